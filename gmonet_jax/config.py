@@ -1,0 +1,254 @@
+"""Frozen configuration dataclasses and named presets.
+
+Every config is a frozen, hashable dataclass so it can be passed as a static argument to ``jax.jit``.
+Change a field with ``dataclasses.replace(cfg, field=value)`` (or ``cfg.replace(...)``). Presets:
+
+* ``3dmatch``  - the paper / GeoTransformer settings for 3DMatch (4 stages, 0.025 m voxel).
+* ``kitti``    - the outdoor settings (5 stages, 0.3 m voxel).
+* ``cpu_demo`` - a reduced 3DMatch-like model that trains in minutes on a laptop CPU.
+* ``test``     - a tiny model for unit tests.
+
+The numbers come from ``shared/docs/reference-notes.md`` section 1 (reference implementations) and the
+GMONet paper Sec. IV-A; deviations are documented in ``docs/interpretation.md``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+
+class _Replace:
+    def replace(self, **changes):
+        return dataclasses.replace(self, **changes)
+
+
+@dataclass(frozen=True)
+class DataConfig(_Replace):
+    """Host-side data pipeline: voxel pyramid, neighbour limits, labels, augmentation."""
+
+    dataset: str = "3dmatch"  # "3dmatch" | "kitti" | "npz" | "synthetic"
+    voxel_size: float = 0.025  # input voxel (m); stage i uses voxel_size * 2**i
+    num_stages: int = 4
+    base_radius: float = 2.5  # r_i = base_radius * voxel_size * 2**i
+    neighbor_limits: tuple[int, ...] = (38, 36, 36, 38)
+    point_limit: int = 30000  # random subsample per cloud above this (training)
+    fine_level: int = 1  # pyramid level carrying the fine features (the second level)
+    matching_radius: float = 0.05  # GT fine correspondences / patch overlap radius (m)
+    overlap_radius: float = 0.0375  # fine overlap label radius (m)
+    patch_k: int = 64  # fine points per superpoint patch
+    positive_overlap: float = 0.1  # patch overlap above which a superpoint pair is positive
+    max_correspondences: int = 4096  # GT fine correspondences kept per pair (padded)
+    # augmentation (training only)
+    augment: bool = True
+    augment_rotation: bool = True  # full-range random rotation on one cloud
+    augment_noise: float = 0.005  # uniform noise (U - 0.5) * augment_noise per coordinate
+    augment_scale: tuple[float, float] | None = None  # KITTI: (0.8, 1.2)
+    augment_shift: float | None = None  # KITTI: 2.0 (U[-shift, shift]^3)
+
+
+@dataclass(frozen=True)
+class ModelConfig(_Replace):
+    """KPConv backbone + geometric transformer + overlap heads (paper Sec. III-B, III-C, III-E)."""
+
+    num_stages: int = 4
+    input_dim: int = 1  # a constant 1 per point
+    init_dim: int = 64
+    kernel_size: int = 15
+    init_radius: float = 0.0625  # base_radius * voxel_size
+    init_sigma: float = 0.05  # 2 * voxel_size (KPConv linear influence extent)
+    group_norm: int = 32
+    encoder_channels: tuple[int, ...] = (128, 256, 512, 1024)
+    fine_dim: int = 256  # output fine feature dim (paper Fig. 1 says 32; reference 256)
+    # geometric transformer
+    transformer_input_dim: int = 1024
+    hidden_dim: int = 256
+    output_dim: int = 256
+    num_heads: int = 4
+    blocks: tuple[str, ...] = ("self", "cross", "self", "cross", "self", "cross")
+    sigma_d: float = 0.2
+    sigma_a: float = 15.0
+    angle_k: int = 3
+    reduction_a: str = "max"
+    kernel_seed: int = 0
+
+
+@dataclass(frozen=True)
+class PGMOConfig(_Replace):
+    """Partial graph matching optimizer on superpoints (paper Sec. III-D, Algorithm 1)."""
+
+    alpha: float = 0.01
+    epsilon: float = 0.03
+    num_outer: int = 20  # K
+    num_inner: int = 1  # L (Dykstra steps per outer iteration)
+
+
+@dataclass(frozen=True)
+class FGMOConfig(_Replace):
+    """Mini-batch full graph matching optimizer on fine points (paper Sec. III-F)."""
+
+    alpha: float = 0.01
+    subset_size: int = 128  # m
+    num_subsets: int = 8  # K
+    epsilon: float = 0.05
+    num_outer: int = 20
+
+
+@dataclass(frozen=True)
+class LossConfig(_Replace):
+    """Loss weights and switches (paper Sec. III-G; ablation Table II)."""
+
+    lambda_c: float = 1.0
+    lambda_f: float = 1.0
+    use_circle: bool = True
+    use_pgm: bool = True
+    use_mbm: bool = True
+    use_overlap: bool = True
+    circle_pos_margin: float = 0.1
+    circle_neg_margin: float = 1.4
+    circle_pos_optimal: float = 0.1
+    circle_neg_optimal: float = 1.4
+    circle_log_scale: float = 24.0
+    circle_pos_radius: float = 0.0375
+    circle_neg_radius: float = 0.1
+    circle_pos_threshold: float = 0.1
+
+
+@dataclass(frozen=True)
+class TrainConfig(_Replace):
+    """Optimisation schedule (paper Sec. IV-A)."""
+
+    learning_rate: float = 1e-4
+    weight_decay: float = 1e-6
+    lr_decay: float = 0.95  # per `lr_decay_epochs` epochs
+    lr_decay_epochs: int = 1
+    grad_clip: float = 1.0
+    epochs: int = 30
+    batch_size: int = 1  # pairs per step (split over the data mesh axis)
+    seed: int = 0
+    max_bad_steps: int = 5  # consecutive NaN/Inf steps before stopping
+    checkpoint_every: int = 1000  # steps
+    max_to_keep: int = 3
+    val_pairs: int = 0  # 0: whole val split
+
+
+@dataclass(frozen=True)
+class EvalConfig(_Replace):
+    """Registration protocol (reference-notes section 3)."""
+
+    samples: tuple[int, ...] = (5000, 2500, 1000, 500, 250)
+    ransac_distance: float = 0.05
+    ransac_n: int = 3
+    ransac_iterations: int = 50000
+    ransac_confidence: float = 0.999
+    mutual: bool = False
+    rr_threshold: float = 0.2  # gt.info criterion: error < threshold**2
+    inlier_threshold: float = 0.1  # IR residual threshold (m)
+    fmr_threshold: float = 0.05
+
+
+@dataclass(frozen=True)
+class Config(_Replace):
+    name: str = "3dmatch"
+    data: DataConfig = field(default_factory=DataConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    pgmo: PGMOConfig = field(default_factory=PGMOConfig)
+    fgmo: FGMOConfig = field(default_factory=FGMOConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+
+
+def _3dmatch() -> Config:
+    return Config(name="3dmatch")
+
+
+def _kitti() -> Config:
+    voxel = 0.3
+    return Config(
+        name="kitti",
+        data=DataConfig(
+            dataset="kitti",
+            voxel_size=voxel,
+            num_stages=5,
+            base_radius=4.25,
+            neighbor_limits=(), # calibrated from data (80th percentile); see data.pyramid.calibrate_neighbor_limits
+            matching_radius=0.6,
+            overlap_radius=0.45,
+            patch_k=128,
+            augment_noise=0.01,
+            augment_scale=(0.8, 1.2),
+            augment_shift=2.0,
+        ),
+        model=ModelConfig(
+            num_stages=5,
+            init_radius=4.25 * voxel,
+            init_sigma=2.0 * voxel,
+            encoder_channels=(128, 256, 512, 1024, 2048),
+            transformer_input_dim=2048,
+            hidden_dim=128,
+            sigma_d=4.8,
+        ),
+        pgmo=PGMOConfig(),
+        fgmo=FGMOConfig(),
+        loss=LossConfig(circle_log_scale=40.0, circle_pos_radius=0.21, circle_neg_radius=0.75),
+        train=TrainConfig(learning_rate=1e-4, lr_decay_epochs=4, epochs=150),
+        eval=EvalConfig(ransac_distance=0.3, ransac_n=4, samples=(5000,)),
+    )
+
+
+def _cpu_demo() -> Config:
+    """A reduced 3DMatch-like model for a 10-20 minute CPU run (fewer channels; same structure)."""
+    base = _3dmatch()
+    return base.replace(
+        name="cpu_demo",
+        data=base.data.replace(point_limit=8000, voxel_size=0.025),
+        model=base.model.replace(
+            init_dim=32,
+            group_norm=8,
+            encoder_channels=(64, 128, 256, 256),
+            transformer_input_dim=256,
+            hidden_dim=128,
+            output_dim=128,
+            fine_dim=64,
+            blocks=("self", "cross", "self", "cross"),
+        ),
+        train=base.train.replace(epochs=4, checkpoint_every=100),
+    )
+
+
+def _test() -> Config:
+    """Tiny model for unit tests: 3 stages, a few channels."""
+    base = _3dmatch()
+    return base.replace(
+        name="test",
+        data=base.data.replace(num_stages=3, neighbor_limits=(16, 16, 16), point_limit=2000, patch_k=16,
+                               max_correspondences=512),
+        model=base.model.replace(
+            num_stages=3,
+            init_dim=8,
+            group_norm=4,
+            encoder_channels=(16, 32, 64),
+            transformer_input_dim=64,
+            hidden_dim=32,
+            output_dim=32,
+            num_heads=2,
+            fine_dim=16,
+            blocks=("self", "cross"),
+        ),
+        pgmo=PGMOConfig(num_outer=5),
+        fgmo=FGMOConfig(subset_size=16, num_subsets=2, num_outer=5),
+        train=base.train.replace(epochs=1, checkpoint_every=2),
+        eval=base.eval.replace(samples=(250,), ransac_iterations=1000),
+    )
+
+
+PRESETS = {"3dmatch": _3dmatch, "kitti": _kitti, "cpu_demo": _cpu_demo, "test": _test}
+
+
+def get_config(name: str) -> Config:
+    """Return the named preset; raises ValueError listing the valid names."""
+    try:
+        return PRESETS[name]()
+    except KeyError:
+        raise ValueError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}") from None
