@@ -172,7 +172,8 @@ def _kitti() -> Config:
             voxel_size=voxel,
             num_stages=5,
             base_radius=4.25,
-            neighbor_limits=(), # calibrated from data (80th percentile); see data.pyramid.calibrate_neighbor_limits
+            # calibrated from data (80th percentile), see data.pyramid.calibrate_neighbor_limits
+            neighbor_limits=(),
             matching_radius=0.6,
             overlap_radius=0.45,
             patch_k=128,
@@ -252,3 +253,41 @@ def get_config(name: str) -> Config:
         return PRESETS[name]()
     except KeyError:
         raise ValueError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}") from None
+
+
+def config_to_dict(cfg: Config) -> dict:
+    """JSON-ready nested dict of a Config (tuples become lists)."""
+    return dataclasses.asdict(cfg)
+
+
+def config_from_dict(d: dict) -> Config:
+    """Inverse of :func:`config_to_dict`; unknown keys raise ValueError naming them (stale checkpoints)."""
+
+    def build(cls, values):
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        unknown = set(values) - set(fields)
+        if unknown:
+            raise ValueError(f"{cls.__name__}: unknown config fields {sorted(unknown)}")
+        kwargs = {}
+        for name, value in values.items():
+            sub = _SECTIONS.get(name) if cls is Config else None
+            if sub is not None:
+                kwargs[name] = build(sub, value)
+            elif isinstance(value, list):
+                kwargs[name] = tuple(tuple(v) if isinstance(v, list) else v for v in value)
+            else:
+                kwargs[name] = value
+        return cls(**kwargs)
+
+    return build(Config, d)
+
+
+_SECTIONS = {
+    "data": DataConfig,
+    "model": ModelConfig,
+    "pgmo": PGMOConfig,
+    "fgmo": FGMOConfig,
+    "loss": LossConfig,
+    "train": TrainConfig,
+    "eval": EvalConfig,
+}

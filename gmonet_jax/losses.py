@@ -1,0 +1,197 @@
+"""GMONet's four loss terms (paper Sec. III-G), each a pure function of one pair.
+
+Total (paper): ``L = lambda_c (L_coc + L_cpgm) + lambda_f (L_mbm + L_o)``. Every term is masked (padding never
+contributes) and returns ``(value, count)``; a term with nothing to supervise (no positives, no valid subsets,
+no overlap) is exactly 0 with count 0, never NaN, so metrics can say that it was empty.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from gmonet_jax.config import LossConfig
+
+_EPS = 1e-6
+
+
+def _masked_mean(values: jax.Array, mask: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Mean of ``values`` over ``mask`` and the count; 0 when the mask is empty."""
+    count = jnp.sum(mask)
+    total = jnp.sum(jnp.where(mask, values, 0.0))
+    return jnp.where(count > 0, total / jnp.maximum(count, 1), 0.0), count
+
+
+def pairwise_feature_distance(a: jax.Array, b: jax.Array) -> jax.Array:
+    """(N, D), (M, D) -> (N, M) Euclidean distances; sqrt guarded so gradients stay finite at 0."""
+    sq = jnp.sum(a * a, -1)[:, None] + jnp.sum(b * b, -1)[None, :] - 2.0 * a @ b.T
+    sq = jnp.maximum(sq, 0.0)
+    safe = jnp.where(sq > 1e-12, sq, 1.0)
+    return jnp.where(sq > 1e-12, jnp.sqrt(safe), 0.0)
+
+
+def overlap_aware_circle_loss(
+    ref_feats: jax.Array,
+    src_feats: jax.Array,
+    patch_overlap: jax.Array,
+    ref_mask: jax.Array,
+    src_mask: jax.Array,
+    cfg: LossConfig,
+) -> tuple[jax.Array, jax.Array]:
+    """Coarse overlap-aware circle loss L_coc (paper Sec. III-G, first equation).
+
+    Pairs with patch overlap > ``circle_pos_threshold`` are positives, weighted by sqrt(overlap); pairs with
+    zero overlap are negatives; the rest are ignored. Per anchor (rows: ref superpoints, columns: src
+    superpoints) the loss is ``softplus(LSE_pos + LSE_neg) / log_scale`` with circle-loss self-paced weights
+    (held constant in the gradient), averaged over anchors that have both a positive and a negative; rows and
+    columns are averaged.
+
+    Args:
+      ref_feats: (Nr, D) superpoint features of the ref cloud. src_feats: (Ns, D).
+      patch_overlap: (Nr, Ns) GT patch overlap ratios.
+      ref_mask: (Nr,) bool, src_mask: (Ns,) bool real superpoints.
+    Returns: (loss, number of anchors used).
+    """
+    valid = ref_mask[:, None] & src_mask[None, :]
+    pos = valid & (patch_overlap > cfg.circle_pos_threshold)
+    neg = valid & (patch_overlap <= 0.0)
+    dist = pairwise_feature_distance(ref_feats, src_feats)  # (Nr, Ns)
+    pos_scale = jnp.sqrt(jnp.where(pos, patch_overlap, 0.0))
+    pos_w = jax.lax.stop_gradient(jnp.maximum(dist - cfg.circle_pos_optimal, 0.0) * pos_scale)
+    neg_w = jax.lax.stop_gradient(jnp.maximum(cfg.circle_neg_optimal - dist, 0.0))
+    gamma = cfg.circle_log_scale
+    neg_inf = jnp.finfo(dist.dtype).min
+    pos_logits = jnp.where(pos, gamma * (dist - cfg.circle_pos_margin) * pos_w, neg_inf)
+    neg_logits = jnp.where(neg, gamma * (cfg.circle_neg_margin - dist) * neg_w, neg_inf)
+
+    def one_side(pl, nl, pm, nm):
+        anchors = jnp.any(pm, -1) & jnp.any(nm, -1)
+        lse_p = jax.nn.logsumexp(jnp.where(anchors[:, None], pl, 0.0), axis=-1)
+        lse_n = jax.nn.logsumexp(jnp.where(anchors[:, None], nl, 0.0), axis=-1)
+        per_anchor = jax.nn.softplus(lse_p + lse_n) / gamma
+        return _masked_mean(per_anchor, anchors)
+
+    row, n_row = one_side(pos_logits, neg_logits, pos, neg)
+    col, n_col = one_side(pos_logits.T, neg_logits.T, pos.T, neg.T)
+    n = n_row + n_col
+    both = (n_row > 0) & (n_col > 0)
+    loss = jnp.where(both, 0.5 * (row + col), row + col)  # one empty side contributes 0
+    return loss, n
+
+
+def superpoint_match_labels(
+    patch_overlap: jax.Array, ref_mask: jax.Array, src_mask: jax.Array, threshold: float
+) -> tuple[jax.Array, jax.Array]:
+    """GT of the PGMO matching scores: a superpoint has a patch partner with overlap > threshold."""
+    pos = (patch_overlap > threshold) & ref_mask[:, None] & src_mask[None, :]
+    return jnp.any(pos, axis=1) & ref_mask, jnp.any(pos, axis=0) & src_mask
+
+
+def transported_mass(patch_overlap, ref_mask, src_mask, threshold: float, floor: float = 0.05) -> jax.Array:
+    """PGMO mass s (paper Sec. III-D): fraction of superpoints with a GT patch partner, min of both sides.
+
+    Clamped to [floor, 1] so a pair without overlap still gives a well-posed (small) partial problem.
+    """
+    ref_lab, src_lab = superpoint_match_labels(patch_overlap, ref_mask, src_mask, threshold)
+    fr = jnp.sum(ref_lab) / jnp.maximum(jnp.sum(ref_mask), 1)
+    fs = jnp.sum(src_lab) / jnp.maximum(jnp.sum(src_mask), 1)
+    return jnp.clip(jnp.minimum(fr, fs), floor, 1.0)
+
+
+def _bce_prob(prob: jax.Array, label: jax.Array) -> jax.Array:
+    p = jnp.clip(prob, _EPS, 1.0 - _EPS)
+    return -(label * jnp.log(p) + (1.0 - label) * jnp.log1p(-p))
+
+
+def partial_matching_loss(
+    row_scores: jax.Array,
+    col_scores: jax.Array,
+    ref_labels: jax.Array,
+    src_labels: jax.Array,
+    ref_mask: jax.Array,
+    src_mask: jax.Array,
+) -> tuple[jax.Array, jax.Array]:
+    """Coarse partial graph matching loss L_cpgm: BCE of PGMO scores vs labels, mean of both directions.
+
+    Args: row_scores (Nr,), col_scores (Ns,) in [0, 1]; labels (Nr,), (Ns,) bool; masks (Nr,), (Ns,) bool.
+    """
+    lr, nr = _masked_mean(_bce_prob(row_scores, ref_labels.astype(row_scores.dtype)), ref_mask)
+    lc, nc = _masked_mean(_bce_prob(col_scores, src_labels.astype(col_scores.dtype)), src_mask)
+    return 0.5 * (lr + lc), nr + nc
+
+
+def minibatch_matching_loss(plans: jax.Array, valid: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Fine mini-batch graph matching loss L_mbm on K subsets of m GT correspondence pairs.
+
+    Subset k pairs ref point i with src point i, so its GT assignment is the identity. Direction P: each
+    row of the plan normalised to a distribution over src points (the matching score of ref point i is
+    its diagonal entry); direction Q: columns likewise. BCE against the identity with positives (diagonal)
+    and negatives (off-diagonal) averaged separately, so the m-1 negatives per row do not drown the
+    positive. See docs/interpretation.md.
+
+    Args:
+      plans: (K, m, m) non-negative plans. valid: (K,) bool, subsets that were really sampled.
+    Returns: (loss, number of valid subsets).
+    """
+    m = plans.shape[-1]
+    eye = jnp.eye(m, dtype=bool)
+
+    def one_direction(p):  # p: (m, m), rows sum to the matching distribution
+        p = p / jnp.maximum(jnp.sum(p, -1, keepdims=True), _EPS)
+        bce = _bce_prob(p, eye.astype(p.dtype))
+        pos = jnp.sum(jnp.where(eye, bce, 0.0)) / m
+        negs = jnp.sum(jnp.where(eye, 0.0, bce)) / max(m * (m - 1), 1)
+        return pos + negs
+
+    per_subset = jax.vmap(lambda p: 0.5 * (one_direction(p) + one_direction(p.T)))(plans)
+    return _masked_mean(per_subset, valid)
+
+
+def overlap_loss(logits: jax.Array, labels: jax.Array, mask: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Fine overlap loss L_o: BCE of fine overlap logits vs GT overlap labels, masked mean over both clouds.
+
+    Args: logits (2, Nf), labels (2, Nf) in {0, 1}, mask (2, Nf) bool.
+    """
+    bce = optax.sigmoid_binary_cross_entropy(logits, labels.astype(logits.dtype))
+    per_cloud = [_masked_mean(bce[c], mask[c]) for c in range(logits.shape[0])]
+    loss = sum(v for v, _ in per_cloud) / len(per_cloud)
+    return loss, sum(n for _, n in per_cloud)
+
+
+class LossTerms(NamedTuple):
+    """Scalar loss terms of one pair (each already masked) and their support counts."""
+
+    total: jax.Array
+    circle: jax.Array
+    pgm: jax.Array
+    mbm: jax.Array
+    overlap: jax.Array
+    circle_count: jax.Array
+    pgm_count: jax.Array
+    mbm_count: jax.Array
+    overlap_count: jax.Array
+
+
+def combine(circle, pgm, mbm, overlap, cfg: LossConfig) -> jax.Array:
+    """Paper total: lambda_c (L_coc + L_cpgm) + lambda_f (L_mbm + L_o), with per-term switches."""
+    zero = jnp.zeros(())
+    coarse = (circle if cfg.use_circle else zero) + (pgm if cfg.use_pgm else zero)
+    fine = (mbm if cfg.use_mbm else zero) + (overlap if cfg.use_overlap else zero)
+    return cfg.lambda_c * coarse + cfg.lambda_f * fine
+
+
+def coarse_matching_precision(
+    ref_feats: jax.Array, src_feats: jax.Array, patch_overlap: jax.Array, ref_mask: jax.Array,
+    src_mask: jax.Array,
+) -> tuple[jax.Array, jax.Array]:
+    """Validation metric: share of ref superpoints (with a GT partner) whose feature-nearest src superpoint
+    has GT patch overlap > 0."""
+    dist = pairwise_feature_distance(ref_feats, src_feats)
+    dist = jnp.where(src_mask[None, :], dist, jnp.inf)
+    nn = jnp.argmin(dist, axis=1)
+    hit = jnp.take_along_axis(patch_overlap, nn[:, None], axis=1)[:, 0] > 0
+    has_partner = jnp.any((patch_overlap > 0) & src_mask[None, :], axis=1) & ref_mask
+    return _masked_mean(hit.astype(jnp.float32), has_partner)

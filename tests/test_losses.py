@@ -1,0 +1,153 @@
+"""Each loss against a naive loop / hand-computed value, plus masking and empty-support behaviour."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gmonet_jax import losses
+from gmonet_jax.config import LossConfig
+
+CFG = LossConfig()
+
+
+def _naive_circle(fr, fs, ov, mr, ms, cfg):
+    """Per-anchor loops, written from the circle-loss formula with the reference's self-paced weights."""
+    g = cfg.circle_log_scale
+
+    def side(a, b, o, ma, mb):
+        vals = []
+        for i in range(len(a)):
+            if not ma[i]:
+                continue
+            pos_terms, neg_terms = [], []
+            for j in range(len(b)):
+                if not mb[j]:
+                    continue
+                d = np.linalg.norm(a[i] - b[j])
+                if o[i, j] > cfg.circle_pos_threshold:
+                    w = max(d - cfg.circle_pos_optimal, 0.0) * math.sqrt(o[i, j])
+                    pos_terms.append(g * (d - cfg.circle_pos_margin) * w)
+                elif o[i, j] <= 0:
+                    w = max(cfg.circle_neg_optimal - d, 0.0)
+                    neg_terms.append(g * (cfg.circle_neg_margin - d) * w)
+            if pos_terms and neg_terms:
+                lse = np.log(np.sum(np.exp(pos_terms))) + np.log(np.sum(np.exp(neg_terms)))
+                vals.append(np.log1p(np.exp(lse)) / g)
+        return np.mean(vals) if vals else 0.0
+
+    return 0.5 * (side(fr, fs, ov, mr, ms) + side(fs, fr, ov.T, ms, mr))
+
+
+def test_circle_loss_matches_naive_loop():
+    rng = np.random.default_rng(0)
+    nr, ns, d = 7, 6, 4
+    fr = rng.normal(size=(nr, d))
+    fr /= np.linalg.norm(fr, axis=1, keepdims=True)
+    fs = rng.normal(size=(ns, d))
+    fs /= np.linalg.norm(fs, axis=1, keepdims=True)
+    ov = np.where(rng.uniform(size=(nr, ns)) < 0.4, rng.uniform(0.0, 0.9, size=(nr, ns)), 0.0)
+    mr = np.array([1, 1, 1, 1, 1, 1, 0], bool)  # last ref row is padding
+    ms = np.array([1, 1, 1, 1, 1, 0], bool)
+    # padding rows carry garbage overlap that must be ignored
+    ov[6, :] = 0.8
+    ov[:, 5] = 0.0
+    got, n = losses.overlap_aware_circle_loss(
+        jnp.asarray(fr, jnp.float32), jnp.asarray(fs, jnp.float32), jnp.asarray(ov, jnp.float32),
+        jnp.asarray(mr), jnp.asarray(ms), CFG)
+    want = _naive_circle(fr, fs, ov, mr, ms, CFG)
+    assert float(got) == pytest.approx(want, rel=1e-4)
+    assert int(n) > 0
+
+
+def test_circle_loss_no_positives_is_zero_not_nan():
+    f = jnp.eye(4, dtype=jnp.float32)
+    loss, n = losses.overlap_aware_circle_loss(f, f, jnp.zeros((4, 4)), jnp.ones(4, bool), jnp.ones(4, bool), CFG)
+    assert float(loss) == 0.0 and int(n) == 0
+    g = jax.grad(lambda x: losses.overlap_aware_circle_loss(x, f, jnp.zeros((4, 4)), jnp.ones(4, bool),
+                                                            jnp.ones(4, bool), CFG)[0])(f)
+    assert np.all(np.isfinite(g))
+
+
+def test_circle_loss_pulls_positives_together():
+    # Gradient descent on the loss must reduce the distance of a positive pair.
+    fr = jnp.array([[1.0, 0.0], [0.0, 1.0]])
+    fs = jnp.array([[0.6, 0.8], [-1.0, 0.0]])
+    ov = jnp.array([[0.5, 0.0], [0.0, 0.0]])
+    m = jnp.ones(2, bool)
+    g = jax.grad(lambda a: losses.overlap_aware_circle_loss(a, fs, ov, m, m, CFG)[0])(fr)
+    moved = fr - 0.01 * g
+    assert jnp.linalg.norm(moved[0] - fs[0]) < jnp.linalg.norm(fr[0] - fs[0])
+
+
+def test_partial_matching_loss_hand_computed():
+    rows = jnp.array([0.9, 0.2, 0.5])
+    cols = jnp.array([0.7, 0.1])
+    lr = jnp.array([True, False, True])
+    lc = jnp.array([True, False])
+    mr = jnp.array([True, True, False])  # third row padding
+    mc = jnp.array([True, True])
+    loss, n = losses.partial_matching_loss(rows, cols, lr, lc, mr, mc)
+    want_r = (-math.log(0.9) - math.log(0.8)) / 2
+    want_c = (-math.log(0.7) - math.log(0.9)) / 2
+    assert float(loss) == pytest.approx(0.5 * (want_r + want_c), rel=1e-5)
+    assert int(n) == 4
+
+
+def test_minibatch_matching_loss_hand_computed():
+    plan = np.array([[0.6, 0.2], [0.1, 0.3]])
+    plans = jnp.asarray(np.stack([plan, np.full((2, 2), 0.25)]), jnp.float32)
+    valid = jnp.array([True, False])  # second subset invalid, must not count
+
+    def direction(p):
+        p = p / p.sum(1, keepdims=True)
+        pos = -(np.log(p[0, 0]) + np.log(p[1, 1])) / 2
+        neg = -(np.log(1 - p[0, 1]) + np.log(1 - p[1, 0])) / 2
+        return pos + neg
+
+    want = 0.5 * (direction(plan) + direction(plan.T))
+    loss, n = losses.minibatch_matching_loss(plans, valid)
+    assert float(loss) == pytest.approx(want, rel=1e-5)
+    assert int(n) == 1
+    loss0, n0 = losses.minibatch_matching_loss(plans, jnp.zeros(2, bool))
+    assert float(loss0) == 0.0 and int(n0) == 0
+
+
+def test_overlap_loss_hand_computed_and_masked():
+    logits = jnp.array([[2.0, -1.0, 5.0], [0.0, 0.0, 0.0]])
+    labels = jnp.array([[1.0, 0.0, 0.0], [1.0, 0.0, 1.0]])
+    mask = jnp.array([[True, True, False], [True, True, True]])
+    sp = lambda x: math.log1p(math.exp(x))  # softplus
+    want0 = (sp(-2.0) + sp(-1.0)) / 2
+    want1 = (sp(0.0) * 3) / 3
+    loss, n = losses.overlap_loss(logits, labels, mask)
+    assert float(loss) == pytest.approx(0.5 * (want0 + want1), rel=1e-5)
+    assert int(n) == 5
+
+
+def test_combine_switches_terms():
+    c, p, m, o = (jnp.array(v) for v in (1.0, 2.0, 3.0, 4.0))
+    assert float(losses.combine(c, p, m, o, CFG)) == 10.0
+    cfg = CFG.replace(use_pgm=False, use_mbm=False, lambda_f=2.0)
+    assert float(losses.combine(c, p, m, o, cfg)) == 1.0 + 2.0 * 4.0
+
+
+def test_transported_mass_and_labels():
+    ov = jnp.array([[0.5, 0.0, 0.0], [0.0, 0.05, 0.0], [0.0, 0.0, 0.0]])
+    mr = jnp.array([True, True, True])
+    ms = jnp.array([True, True, False])
+    lr, ls = losses.superpoint_match_labels(ov, mr, ms, 0.1)
+    assert lr.tolist() == [True, False, False] and ls.tolist() == [True, False, False]
+    s = losses.transported_mass(ov, mr, ms, 0.1)
+    assert float(s) == pytest.approx(min(1 / 3, 1 / 2))
+    assert float(losses.transported_mass(jnp.zeros((3, 3)), mr, ms, 0.1)) == pytest.approx(0.05)
+
+
+def test_coarse_matching_precision():
+    fr = jnp.array([[1.0, 0.0], [0.0, 1.0], [0.0, 1.0]])
+    fs = jnp.array([[1.0, 0.0], [0.0, 1.0]])
+    ov = jnp.array([[0.3, 0.0], [0.2, 0.0], [0.0, 0.0]])  # row 1 partner is src 0 but features say src 1
+    prec, n = losses.coarse_matching_precision(fr, fs, ov, jnp.ones(3, bool), jnp.ones(2, bool))
+    assert float(prec) == pytest.approx(0.5) and int(n) == 2
