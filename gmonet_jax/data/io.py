@@ -1,0 +1,181 @@
+"""Safe file readers for point clouds and metadata (host, numpy).
+
+Pickles (``.pth`` fragments, ``.pkl`` metadata) can execute code when loaded, so they are read with
+:class:`RestrictedUnpickler`, which admits only numpy arrays / dtypes / scalars and the plain containers
+the pickle protocol builds itself (list, dict, tuple, str, numbers). ``.npy``/``.npz`` are never loaded with
+``allow_pickle=True``.
+"""
+
+from __future__ import annotations
+
+import io
+import pickle
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+# (module, name) pairs a metadata pickle or a legacy torch.save of numpy arrays may reference.
+_ALLOWED_GLOBALS = {
+    ("numpy", "ndarray"),
+    ("numpy", "dtype"),
+    ("numpy.core.multiarray", "_reconstruct"),
+    ("numpy.core.multiarray", "scalar"),
+    ("numpy._core.multiarray", "_reconstruct"),
+    ("numpy._core.multiarray", "scalar"),
+    ("numpy.core.numeric", "_frombuffer"),
+    ("numpy._core.numeric", "_frombuffer"),
+    ("collections", "OrderedDict"),
+    # protocol-2 pickles written by Python 3 encode bytes as _codecs.encode(str, "latin1") (torch.save does)
+    ("_codecs", "encode"),
+}
+
+
+class UnsafePickleError(pickle.UnpicklingError):
+    """A pickle referenced a global outside the allow-list (it could run code)."""
+
+
+class RestrictedUnpickler(pickle.Unpickler):
+    """Unpickler that resolves only numpy array/dtype/scalar constructors (and ``OrderedDict``).
+
+    Anything else (``os.system``, ``builtins.eval``, torch storages, ...) raises :class:`UnsafePickleError`
+    naming the offending global and the file.
+    """
+
+    def __init__(self, file, source: str = "<pickle>"):
+        super().__init__(file)
+        self._source = source
+
+    def find_class(self, module: str, name: str):  # noqa: D401 - pickle API
+        if (module, name) in _ALLOWED_GLOBALS:
+            if module.startswith("numpy._core") or module.startswith("numpy.core"):
+                import numpy._core.multiarray as ma  # numpy >= 2
+                import numpy._core.numeric as nu
+
+                return getattr(ma if module.endswith("multiarray") else nu, name)
+            return super().find_class(module, name)
+        raise UnsafePickleError(
+            f"{self._source}: refusing to load global '{module}.{name}' - only numpy arrays, scalars and "
+            "plain containers are allowed in point-cloud / metadata pickles"
+        )
+
+    def persistent_load(self, pid):
+        raise UnsafePickleError(
+            f"{self._source}: pickle uses persistent ids ({pid!r}), i.e. torch tensors/storages; only legacy "
+            "torch.save files of numpy arrays are supported (convert tensors with .numpy() first)"
+        )
+
+
+def restricted_load(path: str | Path, *, max_objects: int = 1) -> list[Any]:
+    """Load up to ``max_objects`` consecutive pickles from ``path`` with :class:`RestrictedUnpickler`.
+
+    Returns the list of objects read (stops at end of file). Raises FileNotFoundError / ValueError naming the
+    file on missing or corrupt input, :class:`UnsafePickleError` on forbidden content.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"pickle file not found: {path}")
+    data = path.read_bytes()
+    buf = io.BytesIO(data)
+    out: list[Any] = []
+    for _ in range(max_objects):
+        if buf.tell() >= len(data):
+            break
+        try:
+            out.append(RestrictedUnpickler(buf, source=str(path)).load())
+        except UnsafePickleError:
+            raise
+        except Exception as e:  # truncated / corrupt
+            raise ValueError(f"{path}: corrupt or unreadable pickle ({type(e).__name__}: {e})") from None
+    if not out:
+        raise ValueError(f"{path}: empty pickle file")
+    return out
+
+
+def load_pickle(path: str | Path) -> Any:
+    """One restricted pickle object (metadata ``.pkl``)."""
+    return restricted_load(path, max_objects=1)[0]
+
+
+def load_pth(path: str | Path) -> np.ndarray:
+    """A legacy (non-zip) ``torch.save`` file holding a numpy array, read without torch.
+
+    The legacy format is a sequence of pickles: magic number, protocol version, system info, then the object
+    (followed by a storage-key list, empty when no tensors are stored). The array is the 4th object (or the
+    last array found when fewer objects are present).
+    """
+    path = Path(path)
+    if path.is_file() and path.read_bytes()[:2] == b"PK":
+        raise ValueError(
+            f"{path}: zip-format torch file (torch >= 1.6 default); only legacy torch.save pickles of numpy "
+            "arrays can be read without torch - re-save with _use_new_zipfile_serialization=False or as .npy"
+        )
+    objs = restricted_load(path, max_objects=4)
+    arrays = [o for o in objs if isinstance(o, np.ndarray)]
+    if not arrays:
+        raise ValueError(f"{path}: no numpy array found in the torch pickle (objects: "
+                         f"{[type(o).__name__ for o in objs]})")
+    return arrays[-1]
+
+
+def load_kitti_bin(path: str | Path) -> np.ndarray:
+    """KITTI velodyne scan: float32 (x, y, z, intensity) records -> (N, 3) float32 xyz."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"KITTI velodyne file not found: {path}")
+    raw = np.fromfile(path, dtype=np.float32)
+    if raw.size == 0 or raw.size % 4:
+        raise ValueError(f"{path}: size {raw.size * 4} bytes is not a multiple of 16 (x, y, z, intensity float32)")
+    return raw.reshape(-1, 4)[:, :3].copy()
+
+
+def load_points(path: str | Path) -> np.ndarray:
+    """Read an (N, 3) point cloud from ``.pth`` (legacy torch pickle), ``.npy``, ``.ply``/``.pcd`` or KITTI ``.bin``.
+
+    Returns float32 (N, 3) with non-finite rows dropped (with a warning). Errors name the file.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"point cloud file not found: {path}")
+    suffix = path.suffix.lower()
+    try:
+        if suffix == ".pth":
+            pts = load_pth(path)
+        elif suffix == ".npy":
+            pts = np.load(path, allow_pickle=False)
+        elif suffix in (".ply", ".pcd"):
+            import open3d as o3d  # lazy: open3d is slow to import
+
+            pcd = o3d.io.read_point_cloud(str(path))
+            pts = np.asarray(pcd.points)
+            if pts.size == 0:
+                raise ValueError("no points read (empty or unreadable file)")
+        elif suffix == ".bin":
+            pts = load_kitti_bin(path)
+        else:
+            raise ValueError(f"unsupported point cloud extension {suffix!r} (use .pth, .npy, .ply, .pcd, .bin)")
+    except (UnsafePickleError, FileNotFoundError):
+        raise
+    except ValueError as e:
+        msg = str(e)
+        raise ValueError(msg if str(path) in msg else f"{path}: {msg}") from None
+    return check_points(pts, name=str(path))
+
+
+def check_points(points: Any, name: str = "points", min_points: int = 1) -> np.ndarray:
+    """Validate an (N, 3+) array; returns float32 (N, 3) xyz with NaN/Inf rows dropped (warns when any are)."""
+    pts = np.asarray(points)
+    if pts.ndim != 2 or pts.shape[1] < 3:
+        raise ValueError(f"{name}: expected an (N, 3) point array, got shape {pts.shape}")
+    if not np.issubdtype(pts.dtype, np.number):
+        raise ValueError(f"{name}: expected numeric coordinates, got dtype {pts.dtype}")
+    pts = pts[:, :3].astype(np.float32, copy=False)
+    finite = np.isfinite(pts).all(axis=1)
+    if not finite.all():
+        bad = int((~finite).sum())
+        warnings.warn(f"{name}: dropped {bad} of {len(pts)} points with NaN/Inf coordinates", stacklevel=2)
+        pts = pts[finite]
+    if len(pts) < min_points:
+        raise ValueError(f"{name}: {len(pts)} valid points, need at least {min_points}")
+    return np.ascontiguousarray(pts)

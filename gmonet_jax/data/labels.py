@@ -1,0 +1,138 @@
+"""Ground-truth labels computed on the host under the GT transform (numpy + SciPy cKDTree).
+
+* :func:`overlap_ratio` - fraction of src points whose nearest ref point lies within a radius (SOURCES.md).
+* :func:`fine_overlap_labels` - per fine point: has a partner in the other cloud within ``overlap_radius``.
+* :func:`superpoint_patches` - each fine point to its nearest superpoint; a patch = the k nearest assigned points.
+* :func:`patch_overlap` - GT overlap ratio between superpoint patches (GeoTransformer's definition: mean over the
+  two sides of the fraction of patch points with a partner within ``matching_radius``), computed sparsely for
+  pairs whose patches can touch and scattered into a dense (Nc, Nc) matrix.
+* :func:`fine_correspondences` - GT fine correspondences within ``matching_radius``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from gmonet_jax.geometry import apply_transform
+
+
+def overlap_ratio(src: np.ndarray, ref: np.ndarray, transform: np.ndarray, radius: float) -> float:
+    """Fraction of src points whose nearest ref point, after ``src -> T src``, lies within ``radius``.
+
+    src: (N, 3); ref: (M, 3); transform: (4, 4) src -> ref. The definition of SOURCES.md (3.75 cm on 3DMatch).
+    """
+    if len(src) == 0 or len(ref) == 0:
+        return 0.0
+    moved = apply_transform(np.asarray(src, np.float64), np.asarray(transform, np.float64))
+    dist, _ = cKDTree(ref).query(moved, k=1, distance_upper_bound=radius, workers=-1)
+    return float(np.mean(np.isfinite(dist)))
+
+
+def nearest_within(query: np.ndarray, tree: cKDTree, radius: float) -> np.ndarray:
+    """(N,) index of each query's nearest tree point within ``radius``, -1 when none."""
+    if len(query) == 0:
+        return np.zeros((0,), np.int64)
+    dist, idx = tree.query(query, k=1, distance_upper_bound=radius, workers=-1)
+    return np.where(np.isfinite(dist), idx, -1).astype(np.int64)
+
+
+def fine_overlap_labels(ref_fine: np.ndarray, src_fine_in_ref: np.ndarray, radius: float,
+                        ref_tree: cKDTree | None = None, src_tree: cKDTree | None = None
+                        ) -> tuple[np.ndarray, np.ndarray]:
+    """Overlap labels: ((M,), (N,)) bool, point has a partner in the other cloud within ``radius``.
+
+    ref_fine: (M, 3) ref fine points; src_fine_in_ref: (N, 3) src fine points already moved by the GT transform.
+    """
+    ref_tree = ref_tree or cKDTree(ref_fine)
+    src_tree = src_tree or cKDTree(src_fine_in_ref)
+    return (nearest_within(ref_fine, src_tree, radius) >= 0,
+            nearest_within(src_fine_in_ref, ref_tree, radius) >= 0)
+
+
+def superpoint_patches(fine: np.ndarray, coarse: np.ndarray, k: int) -> np.ndarray:
+    """Patches: (Nc, k) int indices into ``fine``; padded with ``len(fine)`` (the shadow index).
+
+    Each fine point is assigned to its nearest superpoint; patch j holds the (up to) k assigned points nearest to
+    superpoint j, sorted by distance (GeoTransformer's point-to-node partition).
+    """
+    nf, nc = len(fine), len(coarse)
+    out = np.full((nc, k), nf, dtype=np.int64)
+    if nf == 0 or nc == 0:
+        return out
+    dist, owner = cKDTree(coarse).query(fine, k=1, workers=-1)  # (Nf,), (Nf,)
+    order = np.lexsort((dist, owner))  # by owner, then distance
+    owner_sorted = owner[order]
+    starts = np.searchsorted(owner_sorted, np.arange(nc))
+    rank = np.arange(nf) - starts[owner_sorted]  # position inside its superpoint's list
+    keep = rank < k
+    out[owner_sorted[keep], rank[keep]] = order[keep]
+    return out
+
+
+def patch_overlap(ref_fine: np.ndarray, src_fine_in_ref: np.ndarray, ref_patches: np.ndarray,
+                  src_patches: np.ndarray, ref_coarse: np.ndarray, src_coarse_in_ref: np.ndarray,
+                  radius: float, ref_tree: cKDTree | None = None, src_tree: cKDTree | None = None
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Sparse GT patch overlap between ref superpoint i and src superpoint j.
+
+    Overlap(i, j) = 1/2 (|{p in P_i : exists q in Q_j, |p - q| < r}| / |P_i|
+                        + |{q in Q_j : exists p in P_i, |p - q| < r}| / |Q_j|),
+    GeoTransformer's patch overlap (the coarse-matching supervision, paper Sec. III-G). Only pairs whose patches
+    can touch are evaluated: a fine ref point p with a src partner q within r contributes to pair
+    (patch(p), patch(q)); pairs without such a point have overlap 0 exactly.
+
+    ref_fine (M, 3), src_fine_in_ref (N, 3): fine points (src moved by the GT transform).
+    ref_patches (Ncr, k), src_patches (Ncs, k): patch indices padded with M resp. N.
+    Returns (pairs (P, 2) int64 [ref superpoint, src superpoint], overlaps (P,) float64 > 0).
+    """
+    m, n = len(ref_fine), len(src_fine_in_ref)
+    ncr, ncs = len(ref_patches), len(src_patches)
+    if m == 0 or n == 0 or ncr == 0 or ncs == 0:
+        return np.zeros((0, 2), np.int64), np.zeros((0,), np.float64)
+    # patch membership of each fine point (-1 when in no patch: assigned to a full patch)
+    ref_owner = np.full(m + 1, -1, np.int64)
+    rp_rows = np.repeat(np.arange(ncr), ref_patches.shape[1])
+    ref_owner[ref_patches.reshape(-1)] = rp_rows
+    ref_owner = ref_owner[:m]
+    src_owner = np.full(n + 1, -1, np.int64)
+    sp_rows = np.repeat(np.arange(ncs), src_patches.shape[1])
+    src_owner[src_patches.reshape(-1)] = sp_rows
+    src_owner = src_owner[:n]
+    ref_size = np.maximum((ref_patches < m).sum(1), 1)
+    src_size = np.maximum((src_patches < n).sum(1), 1)
+
+    src_tree = src_tree or cKDTree(src_fine_in_ref)
+    ref_tree = ref_tree or cKDTree(ref_fine)
+    # all (ref point, src point) pairs within r; dedupe per (ref point, src patch) and (src point, ref patch)
+    sparse = ref_tree.sparse_distance_matrix(src_tree, radius, output_type="ndarray")
+    pi = sparse["i"].astype(np.int64)
+    qj = sparse["j"].astype(np.int64)
+    pi_owner, qj_owner = ref_owner[pi], src_owner[qj]
+    valid = (pi_owner >= 0) & (qj_owner >= 0)
+    pi, qj, pi_owner, qj_owner = pi[valid], qj[valid], pi_owner[valid], qj_owner[valid]
+    if len(pi) == 0:
+        return np.zeros((0, 2), np.int64), np.zeros((0,), np.float64)
+    key = pi_owner * ncs + qj_owner  # superpoint pair id
+    # ref side: count distinct ref points per pair
+    ref_hits = np.unique(key * (m + 1) + pi) // (m + 1)
+    src_hits = np.unique(key * (n + 1) + qj) // (n + 1)
+    keys, ref_count = np.unique(ref_hits, return_counts=True)
+    keys_s, src_count = np.unique(src_hits, return_counts=True)
+    assert np.array_equal(keys, keys_s)
+    ri, sj = keys // ncs, keys % ncs
+    ov = 0.5 * (ref_count / ref_size[ri] + src_count / src_size[sj])
+    return np.stack([ri, sj], axis=1), ov
+
+
+def fine_correspondences(ref_fine: np.ndarray, src_fine_in_ref: np.ndarray, radius: float,
+                         ref_tree: cKDTree | None = None, src_tree: cKDTree | None = None) -> np.ndarray:
+    """GT fine correspondences: (P, 2) int64 (ref index, src index), all pairs closer than ``radius``.
+
+    Sorted by distance (closest first) so truncation to a budget keeps the best pairs.
+    """
+    ref_tree = ref_tree or cKDTree(ref_fine)
+    src_tree = src_tree or cKDTree(src_fine_in_ref)
+    sparse = ref_tree.sparse_distance_matrix(src_tree, radius, output_type="ndarray")
+    order = np.argsort(sparse["v"], kind="stable")
+    return np.stack([sparse["i"][order], sparse["j"][order]], axis=1).astype(np.int64)
