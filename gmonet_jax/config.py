@@ -71,6 +71,8 @@ class ModelConfig(_Replace):
     angle_k: int = 3
     reduction_a: str = "max"
     kernel_seed: int = 0
+    fine_level: int = 1  # decoder output level (must equal DataConfig.fine_level)
+    embed_chunk: int = 64  # superpoint rows per chunk when building the geometric embedding (memory bound)
 
 
 @dataclass(frozen=True)
@@ -78,9 +80,15 @@ class PGMOConfig(_Replace):
     """Partial graph matching optimizer on superpoints (paper Sec. III-D, Algorithm 1)."""
 
     alpha: float = 0.01
-    epsilon: float = 0.03
+    epsilon: float = 0.03  # proximal (KL) weight = 1 / mirror-descent step; the final value of the schedule
     num_outer: int = 20  # K
     num_inner: int = 1  # L (Dykstra steps per outer iteration)
+    epsilon_start: float | None = None  # geometric schedule epsilon_start -> epsilon over K steps; None: constant
+    gw_weight: float = 0.5  # weight w of sum (C^P_ik - C^Q_jl)^2 G_ij G_kl (paper Eq. (pgmp2): 1/2)
+    warm_start: bool = True  # carry the Dykstra duals across outer steps (what makes L = 1 converge)
+    final_rounding: bool = True  # exact feasibility repair of the final plan (solvers.pgmo.round_to_polytope)
+    min_mass: float = 1e-3  # traced s is clamped to [min_mass, 1] * min(sum p, sum q)
+    batch_method: str = "auto"  # "auto" | "vmap" | "map" for solvers.pgmo.solve_batch
 
 
 @dataclass(frozen=True)
