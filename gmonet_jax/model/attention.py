@@ -1,0 +1,193 @@
+"""Geometric structure embedding and the geometric self/cross attention stack (paper Sec. III-B, Eqs. 1-5).
+
+Per cloud of superpoints (N, 3) with ``length`` real rows:
+
+* embedding r_ij = sin(delta_ij / sigma_d) W^D + max_x sin(rho^x_ij / sigma_a) W^A    (Eq. 1)
+  with delta_ij = |p_j - p_i|, rho^x_ij = angle(p_x - p_i, p_j - p_i) in degrees for the k nearest real
+  neighbours x of p_i (itself excluded), ``sin`` the interleaved sin/cos sinusoidal embedding;
+* self-attention a_ij = softmax_j((x_i W^q)(x_j W^k + r_ij W^g)^T / sqrt(d_head))     (Eqs. 2-3)
+  evaluated as q_i.k_j + (W^g_h q_ih).r_ij per head, so the (N, N, D) tensor r W^g is never formed;
+* cross-attention on the other cloud's features (Eqs. 4-5); the source attends to the updated reference.
+
+Each attention layer: projection -> residual -> LayerNorm -> ReLU feed-forward (D -> 2D -> D) -> residual ->
+LayerNorm (post-norm, no dropout). Padded keys are masked with ``finfo.min`` before the softmax.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+
+from gmonet_jax.config import ModelConfig
+from gmonet_jax.model import kpconv as kp
+
+
+def sinusoid(x: jax.Array, dim: int) -> jax.Array:
+    """(...,) -> (..., dim): [sin(w_0 x), cos(w_0 x), sin(w_1 x), ...] with w_i = 10000^(-2i/dim)."""
+    if dim % 2:
+        raise ValueError(f"sinusoidal embedding needs an even dim, got {dim}")
+    freqs = jnp.exp(jnp.arange(0, dim, 2, dtype=jnp.float32) * (-math.log(10000.0) / dim))  # (dim/2,)
+    ang = x[..., None] * freqs  # (..., dim/2)
+    return jnp.stack([jnp.sin(ang), jnp.cos(ang)], axis=-1).reshape(x.shape + (dim,))
+
+
+def geometry_indices(points: jax.Array, length: jax.Array, cfg: ModelConfig):
+    """Distance and triplet-angle indices for one cloud (no gradient; geometry only).
+
+    Args: points (N, 3); length () real count.
+    Returns d_idx (N, N) = delta_ij / sigma_d, a_idx (N, N, k) = rho^x_ij (degrees) / sigma_a,
+      a_valid (N, k) bool (the x-th neighbour of i exists).
+    """
+    points = jax.lax.stop_gradient(points)
+    n = points.shape[0]
+    k = cfg.angle_k
+    valid = jnp.arange(n) < length  # (N,)
+    diff = points[None, :, :] - points[:, None, :]  # (N, N, 3) p_j - p_i
+    sq = jnp.sum(jnp.square(diff), axis=-1)  # (N, N)
+    d_idx = jnp.sqrt(jnp.maximum(sq, 0.0)) / cfg.sigma_d  # (N, N)
+    # k nearest real neighbours of each anchor, itself excluded
+    cand = valid[None, :] & ~jnp.eye(n, dtype=bool)  # (N, N)
+    neg = jnp.where(cand, -sq, -jnp.inf)
+    kk = min(k, n)
+    top, knn = jax.lax.top_k(neg, kk)  # (N, k)
+    a_valid = jnp.isfinite(top)  # (N, k)
+    ref_vec = jnp.take(points, knn, axis=0) - points[:, None, :]  # (N, k, 3) p_x - p_i
+    cross = jnp.cross(ref_vec[:, None, :, :], diff[:, :, None, :])  # (N, N, k, 3)
+    sin = jnp.linalg.norm(cross, axis=-1)  # (N, N, k)
+    cos = jnp.sum(ref_vec[:, None, :, :] * diff[:, :, None, :], axis=-1)  # (N, N, k)
+    a_idx = jnp.arctan2(sin, cos) * (180.0 / math.pi / cfg.sigma_a)  # (N, N, k)
+    if kk < k:  # clouds with fewer than k+1 points: pad with invalid neighbours
+        a_idx = jnp.pad(a_idx, ((0, 0), (0, 0), (0, k - kk)))
+        a_valid = jnp.pad(a_valid, ((0, 0), (0, k - kk)))
+    return d_idx, a_idx, a_valid
+
+
+def init_embedding(key, cfg: ModelConfig) -> dict:
+    kd, ka = jax.random.split(key)
+    h = cfg.hidden_dim
+    return {"proj_d": kp.init_linear(kd, h, h), "proj_a": kp.init_linear(ka, h, h)}
+
+
+def _embed_rows(p, d_idx, a_idx, a_valid, dim):
+    """Rows of Eq. (1): d_idx (R, N), a_idx (R, N, k), a_valid (R, k) -> (R, N, dim)."""
+    rd = kp.linear(p["proj_d"], sinusoid(d_idx, dim))  # (R, N, dim)
+    ra = kp.linear(p["proj_a"], sinusoid(a_idx, dim))  # (R, N, k, dim)
+    ra = jnp.where(a_valid[:, None, :, None], ra, jnp.finfo(ra.dtype).min)
+    ra = jnp.max(ra, axis=2)  # (R, N, dim)
+    ra = jnp.where(jnp.any(a_valid, axis=1)[:, None, None], ra, 0.0)
+    return rd + ra
+
+
+def geometric_embedding(p: dict, points: jax.Array, length: jax.Array, cfg: ModelConfig) -> jax.Array:
+    """Eq. (1) for one cloud: points (N, 3) -> r (N, N, hidden_dim).
+
+    Built in chunks of ``cfg.embed_chunk`` anchor rows under ``jax.checkpoint`` so the (N, N, k, hidden)
+    sinusoid / projection tensors exist only chunk by chunk, in the forward and in the backward pass.
+    """
+    d_idx, a_idx, a_valid = geometry_indices(points, length, cfg)
+    n = points.shape[0]
+    dim = cfg.hidden_dim
+    chunk = cfg.embed_chunk if 0 < cfg.embed_chunk < n else n
+    n_pad = -(-n // chunk) * chunk
+    if n_pad != n:
+        d_idx = jnp.pad(d_idx, ((0, n_pad - n), (0, 0)))
+        a_idx = jnp.pad(a_idx, ((0, n_pad - n), (0, 0), (0, 0)))
+        a_valid = jnp.pad(a_valid, ((0, n_pad - n), (0, 0)))
+    nc = n_pad // chunk
+    body = jax.checkpoint(lambda args: _embed_rows(p, *args, dim))
+    r = jax.lax.map(
+        body,
+        (
+            d_idx.reshape(nc, chunk, n),
+            a_idx.reshape(nc, chunk, n, -1),
+            a_valid.reshape(nc, chunk, -1),
+        ),
+    )  # (nc, chunk, N, dim)
+    return r.reshape(n_pad, n, dim)[:n]
+
+
+# --------------------------------------------------------------------------------------------- attention
+def init_attention_layer(key, d: int, geometric: bool) -> dict:
+    ks = jax.random.split(key, 7)
+    p = {
+        "q": kp.init_linear(ks[0], d, d),
+        "k": kp.init_linear(ks[1], d, d),
+        "v": kp.init_linear(ks[2], d, d),
+        "out": kp.init_linear(ks[3], d, d),
+        "norm1": kp.init_norm(d),
+        "ff1": kp.init_linear(ks[4], d, 2 * d),
+        "ff2": kp.init_linear(ks[5], 2 * d, d),
+        "norm2": kp.init_norm(d),
+    }
+    if geometric:
+        # W^g has no bias: a bias term adds q_i.b to every score of row i and cancels in the softmax.
+        p["g"] = kp.init_linear(ks[6], d, d, bias=False)
+    return p
+
+
+def attention_layer(p: dict, x: jax.Array, mem: jax.Array, mem_mask: jax.Array, heads: int,
+                    emb: jax.Array | None = None) -> jax.Array:
+    """One (geometric self- or cross-) attention layer for one cloud.
+
+    Args:
+      x: (N, D) queries; mem: (M, D) keys/values; mem_mask: (M,) bool real keys;
+      emb: (N, M, D) geometric embedding r_ij for self-attention (then M = N), None for cross-attention.
+    Returns (N, D).
+    """
+    n, d = x.shape
+    dh = d // heads
+    q = kp.linear(p["q"], x).reshape(n, heads, dh)  # (N, H, dh)
+    k = kp.linear(p["k"], mem).reshape(-1, heads, dh)  # (M, H, dh)
+    v = kp.linear(p["v"], mem).reshape(-1, heads, dh)  # (M, H, dh)
+    scores = jnp.einsum("nhc,mhc->hnm", q, k)  # (H, N, M)
+    if emb is not None:
+        wg = p["g"]["w"].reshape(d, heads, dh)  # (D_emb, H, dh)
+        qg = jnp.einsum("nhc,ehc->hne", q, wg)  # (H, N, D_emb) = W^g_h q_ih
+        scores = scores + jnp.einsum("hne,nme->hnm", qg, emb)  # (H, N, M)
+    scores = scores / math.sqrt(dh)
+    scores = jnp.where(mem_mask[None, None, :], scores, jnp.finfo(scores.dtype).min)
+    attn = jax.nn.softmax(scores, axis=-1)  # (H, N, M)
+    z = jnp.einsum("hnm,mhc->nhc", attn, v).reshape(n, d)  # (N, D)
+    x = kp.layer_norm(p["norm1"], x + kp.linear(p["out"], z))
+    ff = kp.linear(p["ff2"], jax.nn.relu(kp.linear(p["ff1"], x)))  # (N, D)
+    return kp.layer_norm(p["norm2"], x + ff)
+
+
+def init_transformer(key, cfg: ModelConfig) -> dict:
+    ks = jax.random.split(key, len(cfg.blocks) + 3)
+    d = cfg.hidden_dim
+    if d % cfg.num_heads:
+        raise ValueError(f"hidden_dim {d} not divisible by num_heads {cfg.num_heads}")
+    for b in cfg.blocks:
+        if b not in ("self", "cross"):
+            raise ValueError(f"unknown block {b!r}; use 'self' or 'cross'")
+    return {
+        "embedding": init_embedding(ks[0], cfg),
+        "in_proj": kp.init_linear(ks[1], cfg.transformer_input_dim, d),
+        "blocks": [init_attention_layer(k, d, b == "self") for k, b in zip(ks[3:], cfg.blocks, strict=True)],
+        "out_proj": kp.init_linear(ks[2], d, cfg.output_dim),
+    }
+
+
+def transformer(p: dict, points: jax.Array, feats: jax.Array, lengths: jax.Array, cfg: ModelConfig) -> jax.Array:
+    """Geometric transformer on both clouds' superpoints.
+
+    Args: points (2, Nc, 3), feats (2, Nc, transformer_input_dim), lengths (2,) (cloud 0 = ref, 1 = src).
+    Returns (2, Nc, output_dim) un-normalised features (padded rows 0).
+    """
+    n = points.shape[1]
+    mask = jnp.arange(n)[None, :] < lengths[:, None]  # (2, Nc)
+    emb = jax.vmap(lambda pt, ln: geometric_embedding(p["embedding"], pt, ln, cfg))(points, lengths)
+    x = kp.linear(p["in_proj"], feats)  # (2, Nc, D)
+    heads = cfg.num_heads
+    for bp, kind in zip(p["blocks"], cfg.blocks, strict=True):
+        if kind == "self":
+            x = jax.vmap(lambda xi, mi, ei, bp=bp: attention_layer(bp, xi, xi, mi, heads, ei))(x, mask, emb)
+        else:
+            ref = attention_layer(bp, x[0], x[1], mask[1], heads)  # ref attends to src
+            src = attention_layer(bp, x[1], ref, mask[0], heads)  # src attends to the updated ref
+            x = jnp.stack([ref, src])
+    x = kp.linear(p["out_proj"], x)  # (2, Nc, output_dim)
+    return jnp.where(mask[..., None], x, 0.0)

@@ -1,0 +1,262 @@
+"""KPConv building blocks as pure functions over explicit parameter dicts.
+
+Kernel points, the rigid KPConv operator with linear influence (Thomas et al. 2019), masked GroupNorm over
+both clouds of a pair, unary layers, the residual / strided block and the max-pool shortcut.
+
+Conventions (see ``gmonet_jax.data.batch``): a neighbour index equal to or above the real count of the
+support level is padding (the "shadow" index); validity is always computed from indices. Layers that see
+both clouds take features ``(2, N, C)`` plus a validity mask ``(2, N)`` so GroupNorm statistics cover the
+real points of both clouds together (as the reference does) and padded rows never touch real outputs.
+Parameters are nested dicts of float32 arrays; every ``init_*`` returns one, every layer is
+``layer(params, ...)``.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+Params = dict
+
+LEAKY_SLOPE = 0.1
+NORM_EPS = 1e-5
+KERNEL_SHELL = 0.66  # outer kernel points sit at this fraction of the radius (KPConv's choice)
+
+
+# --------------------------------------------------------------------------------------------- kernel points
+@functools.lru_cache(maxsize=16)
+def _kernel_points_unit(kernel_size: int, seed: int) -> np.ndarray:
+    """(K, 3) float64 points in the unit ball: index 0 at the origin, the rest spread by repulsion.
+
+    Deterministic: a fixed-seed projected gradient descent on the energy
+    ``sum_{i<j} 1/|x_i - x_j| + sum_i 1/|x_i|`` (the origin point repels too), each point clipped to the
+    unit ball; then a seeded random rotation and scaling of the shell to ``KERNEL_SHELL``. Cached in memory.
+    """
+    rng = np.random.default_rng(seed)
+    m = kernel_size - 1
+    x = rng.normal(size=(m, 3))
+    x = x / np.linalg.norm(x, axis=1, keepdims=True) * rng.uniform(0.5, 1.0, size=(m, 1))
+    step = 0.05
+    for _ in range(400):
+        diff = x[:, None, :] - x[None, :, :]  # (m, m, 3)
+        d = np.linalg.norm(diff, axis=-1) + np.eye(m)  # (m, m), diagonal guarded
+        grad = -np.sum(diff / d[..., None] ** 3 * (1 - np.eye(m))[..., None], axis=1)  # (m, 3) dE/dx
+        r = np.linalg.norm(x, axis=1, keepdims=True)
+        grad -= x / r**3
+        g = np.linalg.norm(grad, axis=1, keepdims=True)
+        x = x - step * grad / np.maximum(g, 1e-12)  # normalised step
+        r = np.linalg.norm(x, axis=1, keepdims=True)
+        x = np.where(r > 1.0, x / r, x)
+        step *= 0.99
+    # seeded random rotation (QR of a Gaussian matrix, det fixed to +1)
+    q, rr = np.linalg.qr(rng.normal(size=(3, 3)))
+    q = q * np.sign(np.diag(rr))
+    if np.linalg.det(q) < 0:
+        q[:, 0] = -q[:, 0]
+    x = x @ q.T * KERNEL_SHELL
+    return np.concatenate([np.zeros((1, 3)), x], axis=0)
+
+
+def kernel_points(kernel_size: int, radius: float, seed: int = 0) -> np.ndarray:
+    """(K, 3) float32 kernel points for a KPConv of ``radius`` ("center" disposition, not learned)."""
+    return (_kernel_points_unit(kernel_size, seed) * radius).astype(np.float32)
+
+
+# --------------------------------------------------------------------------------------------- init helpers
+def _uniform(key, shape, fan_in):
+    bound = 1.0 / np.sqrt(fan_in)
+    return jax.random.uniform(key, shape, jnp.float32, -bound, bound)
+
+
+def init_linear(key, cin: int, cout: int, bias: bool = True) -> Params:
+    """PyTorch-style uniform(+-1/sqrt(cin)) linear layer: {'w': (cin, cout), 'b': (cout,)}."""
+    kw, kb = jax.random.split(key)
+    p = {"w": _uniform(kw, (cin, cout), cin)}
+    if bias:
+        p["b"] = _uniform(kb, (cout,), cin)
+    return p
+
+
+def linear(p: Params, x: jax.Array) -> jax.Array:
+    """(..., cin) -> (..., cout)."""
+    y = x @ p["w"]
+    return y + p["b"] if "b" in p else y
+
+
+def init_norm(c: int) -> Params:
+    return {"scale": jnp.ones((c,), jnp.float32), "bias": jnp.zeros((c,), jnp.float32)}
+
+
+def leaky_relu(x: jax.Array) -> jax.Array:
+    return jnp.where(x >= 0, x, LEAKY_SLOPE * x)
+
+
+# --------------------------------------------------------------------------------------------- normalisation
+def group_norm(p: Params, x: jax.Array, mask: jax.Array, groups: int) -> jax.Array:
+    """Masked GroupNorm over all real points of both clouds.
+
+    Args:
+      x: (2, N, C) features; mask: (2, N) bool real rows. Statistics per group over (real points, C/G).
+    Returns (2, N, C); padded rows are 0.
+    """
+    c = x.shape[-1]
+    if c % groups:
+        raise ValueError(f"GroupNorm: {c} channels not divisible by {groups} groups")
+    xg = x.reshape(x.shape[:-1] + (groups, c // groups))  # (2, N, G, C/G)
+    m = mask[..., None, None].astype(x.dtype)  # (2, N, 1, 1)
+    count = jnp.sum(m) * (c // groups)
+    count = jnp.where(count > 0, count, 1.0)
+    mean = jnp.sum(xg * m, axis=(0, 1, 3), keepdims=True) / count  # (1, 1, G, 1)
+    var = jnp.sum(jnp.square(xg - mean) * m, axis=(0, 1, 3), keepdims=True) / count
+    y = ((xg - mean) * jax.lax.rsqrt(var + NORM_EPS)).reshape(x.shape)  # (2, N, C)
+    y = y * p["scale"] + p["bias"]
+    return jnp.where(mask[..., None], y, 0.0)
+
+
+def layer_norm(p: Params, x: jax.Array) -> jax.Array:
+    """(..., C) -> (..., C) LayerNorm over the last axis."""
+    mean = jnp.mean(x, axis=-1, keepdims=True)
+    var = jnp.mean(jnp.square(x - mean), axis=-1, keepdims=True)
+    return (x - mean) * jax.lax.rsqrt(var + NORM_EPS) * p["scale"] + p["bias"]
+
+
+# --------------------------------------------------------------------------------------------- KPConv
+def gather_rows(x: jax.Array, idx: jax.Array) -> jax.Array:
+    """x (N, C), idx (M, K) -> (M, K, C); out-of-range (shadow) indices are clipped (mask them yourself)."""
+    return jnp.take(x, idx, axis=0, mode="clip")
+
+
+def kpconv(
+    weights: jax.Array,
+    kpoints: jax.Array,
+    sigma: float,
+    q_points: jax.Array,
+    s_points: jax.Array,
+    neighbors: jax.Array,
+    s_length: jax.Array,
+    s_feats: jax.Array,
+) -> jax.Array:
+    """Rigid KPConv with linear influence for one cloud.
+
+    out_i = (1 / n_i) sum_k sum_{j in N(i)} max(0, 1 - |p_j - q_i - x_k| / sigma) f_j W_k,
+    with n_i the number of valid neighbours (from indices, at least 1).
+
+    Args:
+      weights: (K, Cin, Cout); kpoints: (K, 3) kernel points (already scaled by the radius).
+      q_points: (M, 3) queries; s_points: (N, 3) support; neighbors: (M, H) int indices into the support
+        (entries >= s_length are padding); s_length: () int real support count; s_feats: (N, Cin).
+    Returns (M, Cout).
+    """
+    valid = neighbors < s_length  # (M, H)
+    nb_pts = gather_rows(s_points, neighbors) - q_points[:, None, :]  # (M, H, 3)
+    diff = nb_pts[:, :, None, :] - kpoints  # (M, H, K, 3)
+    dist = jnp.sqrt(jnp.sum(jnp.square(diff), axis=-1))  # (M, H, K)
+    infl = jnp.maximum(1.0 - dist / sigma, 0.0) * valid[..., None]  # (M, H, K)
+    nb_feats = gather_rows(s_feats, neighbors)  # (M, H, Cin)
+    # Cheapest order: contract the neighbours first (M H K Cin), then one (K Cin, Cout) matmul.
+    wf = jnp.einsum("mhk,mhc->mkc", infl, nb_feats)  # (M, K, Cin)
+    m, k, cin = wf.shape
+    out = wf.reshape(m, k * cin) @ weights.reshape(k * cin, -1)  # (M, Cout)
+    count = jnp.maximum(jnp.sum(valid, axis=-1), 1).astype(out.dtype)  # (M,)
+    return out / count[:, None]
+
+
+def max_pool(s_feats: jax.Array, neighbors: jax.Array, s_length: jax.Array) -> jax.Array:
+    """Max over valid neighbours: s_feats (N, C), neighbors (M, H) -> (M, C); rows with none valid -> 0."""
+    valid = neighbors < s_length  # (M, H)
+    nb = gather_rows(s_feats, neighbors)  # (M, H, C)
+    nb = jnp.where(valid[..., None], nb, jnp.finfo(nb.dtype).min)
+    out = jnp.max(nb, axis=1)  # (M, C)
+    return jnp.where(jnp.any(valid, axis=1)[:, None], out, 0.0)
+
+
+# --------------------------------------------------------------------------------------------- blocks
+def _bias_survives_norm(cout: int, groups: int | None) -> bool:
+    """A per-channel bias right before GroupNorm with one channel per group cancels exactly: omit it."""
+    return groups is None or cout // groups > 1
+
+
+def init_unary(key, cin: int, cout: int, groups: int | None) -> Params:
+    """Linear (+ GroupNorm when ``groups`` is not None)."""
+    p = {"linear": init_linear(key, cin, cout, bias=_bias_survives_norm(cout, groups))}
+    if groups is not None:
+        p["norm"] = init_norm(cout)
+    return p
+
+
+def unary(p: Params, x: jax.Array, mask: jax.Array, groups: int, relu: bool = True) -> jax.Array:
+    """Linear (+ GroupNorm) (+ LeakyReLU): (2, N, Cin) -> (2, N, Cout); padded rows 0."""
+    y = linear(p["linear"], x)
+    if "norm" in p:
+        y = group_norm(p["norm"], y, mask, groups)
+    if relu:
+        y = leaky_relu(y)
+    return jnp.where(mask[..., None], y, 0.0)
+
+
+def init_kpconv(key, kernel_size: int, cin: int, cout: int, groups: int) -> Params:
+    """{'w': (K, Cin, Cout) uniform(+-1/sqrt(K Cin)), 'b': (Cout,) zeros unless GroupNorm cancels it}."""
+    p = {"w": _uniform(key, (kernel_size, cin, cout), kernel_size * cin)}
+    if _bias_survives_norm(cout, groups):
+        p["b"] = jnp.zeros((cout,), jnp.float32)
+    return p
+
+
+def init_conv_block(key, kernel_size: int, cin: int, cout: int, groups: int) -> Params:
+    """KPConv -> GroupNorm -> LeakyReLU (the first layer on the raw input)."""
+    return {"kpconv": init_kpconv(key, kernel_size, cin, cout, groups), "norm": init_norm(cout)}
+
+
+def init_residual_block(key, kernel_size: int, cin: int, cout: int, groups: int) -> Params:
+    """Bottleneck residual block: unary(cin->cout/4) -> KPConv -> GN -> LReLU -> unary(->cout, no act)."""
+    mid = cout // 4
+    k1, k2, k3, k4 = jax.random.split(key, 4)
+    p = {
+        "kpconv": init_kpconv(k2, kernel_size, mid, mid, groups),
+        "norm": init_norm(mid),
+        "unary2": init_unary(k3, mid, cout, groups),
+    }
+    if cin != mid:
+        p["unary1"] = init_unary(k1, cin, mid, groups)
+    if cin != cout:
+        p["shortcut"] = init_unary(k4, cin, cout, groups)
+    return p
+
+
+def _kpconv2(p, kpoints, sigma, q_points, s_points, neighbors, s_lengths, feats):
+    """KPConv (+ bias) vmapped over the cloud axis: (2, M, 3), (2, N, 3), (2, M, H), (2,), (2, N, C) -> (2, M, Cout)."""
+    f = functools.partial(kpconv, p["w"], kpoints, sigma)
+    y = jax.vmap(f)(q_points, s_points, neighbors, s_lengths, feats)
+    return y + p["b"] if "b" in p else y
+
+
+def conv_block(p, kpoints, sigma, groups, q_points, s_points, neighbors, s_lengths, q_mask, feats):
+    """(2, N, Cin) support features -> (2, M, Cout) query features (KPConv + GN + LeakyReLU)."""
+    y = _kpconv2(p["kpconv"], kpoints, sigma, q_points, s_points, neighbors, s_lengths, feats)
+    return leaky_relu(group_norm(p["norm"], y, q_mask, groups))
+
+
+def residual_block(
+    p, kpoints, sigma, groups, q_points, s_points, neighbors, s_lengths, s_mask, q_mask, feats, strided
+):
+    """Residual block; ``strided`` uses max-pooled support features as the shortcut.
+
+    Args:
+      q_points (2, M, 3), s_points (2, N, 3), neighbors (2, M, H) query->support, s_lengths (2,),
+      s_mask (2, N), q_mask (2, M), feats (2, N, Cin). For a non-strided block M = N and queries = support.
+    Returns (2, M, Cout), padded rows 0.
+    """
+    x = unary(p["unary1"], feats, s_mask, groups) if "unary1" in p else feats  # (2, N, mid)
+    x = _kpconv2(p["kpconv"], kpoints, sigma, q_points, s_points, neighbors, s_lengths, x)  # (2, M, mid)
+    x = leaky_relu(group_norm(p["norm"], x, q_mask, groups))
+    x = unary(p["unary2"], x, q_mask, groups, relu=False)  # (2, M, Cout)
+    if strided:
+        sc = jax.vmap(max_pool)(feats, neighbors, s_lengths)  # (2, M, Cin)
+    else:
+        sc = feats
+    if "shortcut" in p:
+        sc = unary(p["shortcut"], sc, q_mask, groups, relu=False)
+    return jnp.where(q_mask[..., None], leaky_relu(x + sc), 0.0)
