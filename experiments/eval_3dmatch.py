@@ -1,0 +1,211 @@
+"""Evaluate registration on 3DMatch / 3DLoMatch with the "N sampled points" protocol (paper Table I).
+
+Examples::
+
+    python -m experiments.eval_3dmatch --features fpfh --pairs ../shared/data/3dmatch --benchmark 3DMatch \
+        --seeds 0,1,2 --json fpfh_3dmatch.json
+    python -m experiments.eval_3dmatch --checkpoint runs/3dmatch --data-root data/3DMatch --benchmark 3DLoMatch
+
+Features come from a *provider*: ``fpfh`` (Open3D FPFH, unit scores) or the network (``--checkpoint``), built by a
+factory ``make(params, cfg) -> describe_fn`` named with ``--provider MODULE:FUNC`` (default
+:data:`DEFAULT_MODEL_PROVIDER`); ``describe_fn(PairSample) -> Description`` (see
+``gmonet_jax/registration/evaluate.py``). Both go through the same sampling / matching / RANSAC / metrics path.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import importlib
+import json
+import math
+import sys
+from pathlib import Path
+
+from gmonet_jax.config import Config, get_config
+from gmonet_jax.paths import shared_data_dir
+
+DEFAULT_MODEL_PROVIDER = "gmonet_jax.model:make_describer"
+
+
+def default_gt_info_root() -> Path | None:
+    d = shared_data_dir()
+    root = d / "3dmatch" / "metadata" / "benchmarks" if d is not None else None
+    return root if root is not None and root.is_dir() else None
+
+
+def _int_list(text: str) -> tuple[int, ...]:
+    try:
+        vals = tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+    if not vals:
+        raise argparse.ArgumentTypeError("empty list")
+    return vals
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m experiments.eval_3dmatch", description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    src = p.add_argument_group("data (one of --pairs / --data-root)")
+    src.add_argument("--pairs", type=Path, help="folder of <scene>__<ref_id>__<src_id>.npz pair files "
+                     "(e.g. ../shared/data/3dmatch); pairs are filtered by their 'benchmark' field")
+    src.add_argument("--data-root", type=Path, help="3DMatch root in the GeoTransformer layout "
+                     "(data/test/<scene>/cloud_bin_N.pth + metadata/<benchmark>.pkl)")
+    src.add_argument("--benchmark", default="3DMatch", choices=["3DMatch", "3DLoMatch"],
+                     help="which benchmark's pairs and gt.info files to use (default 3DMatch)")
+    src.add_argument("--limit", type=int, default=None, help="evaluate only the first N pairs (smoke runs)")
+    feat = p.add_argument_group("features")
+    feat.add_argument("--features", choices=["fpfh", "model"], default=None,
+                      help="fpfh: Open3D FPFH baseline; model: the network (needs --checkpoint). "
+                           "Default: model when --checkpoint is given, else fpfh")
+    feat.add_argument("--checkpoint", type=Path, help="orbax checkpoint (workdir / manager / step folder) or a "
+                      ".npz params export; its stored config must match --preset")
+    feat.add_argument("--provider", default=DEFAULT_MODEL_PROVIDER,
+                      help="MODULE:FUNC of the model feature-provider factory (params, cfg) -> describe_fn "
+                           f"(default {DEFAULT_MODEL_PROVIDER})")
+    feat.add_argument("--voxel", type=float, default=0.025, help="FPFH voxel size in metres (default 0.025)")
+    proto = p.add_argument_group("protocol")
+    proto.add_argument("--preset", default="3dmatch", help="config preset giving the RANSAC / metric settings "
+                       "(3dmatch, kitti, cpu_demo, test; default 3dmatch)")
+    proto.add_argument("--samples", type=_int_list, default=None,
+                       help="comma-separated sample counts per cloud (default 5000,2500,1000,500,250)")
+    proto.add_argument("--seeds", type=_int_list, default=(0,),
+                       help="comma-separated seeds; each changes sampling and RANSAC (default 0)")
+    proto.add_argument("--ransac-iterations", type=int, default=None, help="RANSAC max iterations (default 50000)")
+    proto.add_argument("--ransac-confidence", type=float, default=None,
+                       help="RANSAC confidence for early stopping (Open3D >= 0.12 meaning; default 0.999)")
+    proto.add_argument("--mutual", action="store_true", help="keep only mutual nearest-neighbour matches")
+    proto.add_argument("--gt-info-root", type=Path, default=None,
+                       help="folder holding <benchmark>/<scene>/gt.info (default: "
+                            "../shared/data/3dmatch/metadata/benchmarks when it exists)")
+    proto.add_argument("--missing-gt-info", choices=["error", "rmse"], default="error",
+                       help="a pair without a gt.info entry: 'error' stops naming the pair and file; 'rmse' "
+                            "judges it by the correspondence RMSE (< 0.2 m) over its GT-overlapping points and "
+                            "lists it in the output (use for synthetic pairs)")
+    out = p.add_argument_group("output")
+    out.add_argument("--json", type=Path, help="write the results JSON here")
+    out.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    return p
+
+
+def config_mismatches(ckpt: Config, preset: Config, sections: tuple[str, ...] = ("model", "data")) -> list[str]:
+    """``section.field: checkpoint vs preset`` for every differing field of the given config sections."""
+    diffs = []
+    for sec in sections:
+        a, b = getattr(ckpt, sec), getattr(preset, sec)
+        for f in dataclasses.fields(a):
+            va, vb = getattr(a, f.name), getattr(b, f.name)
+            if va != vb:
+                diffs.append(f"{sec}.{f.name}: checkpoint {va!r} vs preset {vb!r}")
+    return diffs
+
+
+def load_provider_factory(spec: str):
+    mod_name, _, func = spec.partition(":")
+    if not mod_name or not func:
+        raise SystemExit(f"--provider must be MODULE:FUNC, got {spec!r}")
+    try:
+        return getattr(importlib.import_module(mod_name), func)
+    except (ImportError, AttributeError) as e:
+        raise SystemExit(
+            f"the model feature provider {spec!r} is not available ({type(e).__name__}: {e}). It must be a "
+            "factory (params, cfg) -> describe_fn(PairSample) -> Description; pass another with --provider, "
+            "or run the baseline with --features fpfh") from None
+
+
+def model_describer(checkpoint: Path, cfg: Config, provider: str):
+    """Load a checkpoint, check its config against the preset, and build the network's describe_fn."""
+    from gmonet_jax import checkpoint as ckpt_mod
+
+    if not checkpoint.exists():
+        raise SystemExit(f"--checkpoint {checkpoint}: no such file or folder")
+    if checkpoint.suffix == ".npz":
+        params, ckpt_cfg = ckpt_mod.load_numpy(checkpoint)
+    else:
+        params, ckpt_cfg, _ = ckpt_mod.load_checkpoint_params(checkpoint)
+    diffs = config_mismatches(ckpt_cfg, cfg)
+    if diffs:
+        raise SystemExit(f"--checkpoint {checkpoint} does not match --preset {cfg.name}:\n  " + "\n  ".join(diffs))
+    return load_provider_factory(provider)(params, ckpt_cfg)
+
+
+def load_pairs(args):
+    from gmonet_jax.data.sources import NpzPairSource, ThreeDMatchSource
+
+    if (args.pairs is None) == (args.data_root is None):
+        raise SystemExit("give exactly one of --pairs DIR or --data-root DIR")
+    if args.pairs is not None:
+        source = NpzPairSource(args.pairs, benchmark=args.benchmark)
+    else:
+        source = ThreeDMatchSource(args.data_root, split="test", benchmark=args.benchmark)
+    n = len(source) if args.limit is None else min(args.limit, len(source))
+    if n == 0:
+        raise SystemExit(f"no {args.benchmark} pairs found in {args.pairs or args.data_root}")
+    return [source[i] for i in range(n)]
+
+
+def main(argv: list[str] | None = None) -> dict:
+    args = build_parser().parse_args(argv)
+    from gmonet_jax.registration import FPFHDescriber, GtInfoLookup, evaluate
+
+    try:
+        cfg = get_config(args.preset)
+    except ValueError as e:
+        raise SystemExit(f"--preset: {e}") from None
+    ev = cfg.eval
+    if args.samples is not None:
+        ev = ev.replace(samples=args.samples)
+    if args.ransac_iterations is not None:
+        ev = ev.replace(ransac_iterations=args.ransac_iterations)
+    if args.ransac_confidence is not None:
+        ev = ev.replace(ransac_confidence=args.ransac_confidence)
+    if args.mutual:
+        ev = ev.replace(mutual=True)
+    features = args.features or ("model" if args.checkpoint is not None else "fpfh")
+    if features == "model":
+        if args.checkpoint is None:
+            raise SystemExit("--features model needs --checkpoint CKPT (or use --features fpfh)")
+        describe = model_describer(args.checkpoint, cfg, args.provider)
+    else:
+        if args.checkpoint is not None:
+            print("note: --features fpfh ignores --checkpoint", file=sys.stderr)
+        describe = FPFHDescriber(args.voxel)
+    gt_root = args.gt_info_root if args.gt_info_root is not None else default_gt_info_root()
+    if gt_root is None:
+        print("note: no --gt-info-root and ../shared/data/3dmatch/metadata/benchmarks is absent", file=sys.stderr)
+    elif not gt_root.is_dir():
+        raise SystemExit(f"--gt-info-root {gt_root}: not a folder")
+    pairs = load_pairs(args)
+    try:
+        report = evaluate(pairs, describe, ev, benchmark=args.benchmark, gt_info=GtInfoLookup(gt_root),
+                          seeds=args.seeds, on_missing_info=args.missing_gt_info, features_name=features,
+                          progress=not args.no_progress)
+    except KeyError as e:  # GtInfoMissingError
+        raise SystemExit(f"error: {e}") from None
+    print(report.table())
+    if report.missing_info:
+        print(f"{len(report.missing_info)} pair(s) had no gt.info entry and were judged by correspondence RMSE:",
+              *report.missing_info, sep="\n  ")
+    result = report.to_json()
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(_clean(result), indent=2))
+        print(f"wrote {args.json}")
+    return result
+
+
+def _clean(obj):
+    """JSON has no NaN: write null instead."""
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, dict):
+        return {k: _clean(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_clean(v) for v in obj]
+    return obj
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,316 @@
+"""Evaluation driver: any feature provider -> sampling -> JAX matching -> Open3D RANSAC -> benchmark metrics.
+
+The provider is a ``describe_fn(sample: PairSample) -> Description`` (numpy arrays):
+``(ref_points (M, 3), ref_feats (M, D), ref_scores (M,), src_points (N, 3), src_feats (N, D), src_scores (N,))``
+where the points are the ones the features belong to (e.g. the network's fine level or the FPFH voxel grid), in
+each cloud's own frame, and the scores are the sampling weights (GMONet: matching x overlap score; FPFH: ones).
+FPFH (:class:`gmonet_jax.registration.fpfh.FPFHDescriber`) and the network go through the same path.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from gmonet_jax.config import EvalConfig
+from gmonet_jax.data.batch import PairSample
+from gmonet_jax.geometry import relative_rotation_error, relative_translation_error
+from gmonet_jax.registration.matching import feature_correspondences
+from gmonet_jax.registration.metrics import (
+    GtInfoLookup,
+    GtInfoMissingError,
+    PairResult,
+    correspondence_rmse,
+    gt_info_error,
+    inlier_ratio,
+    is_consecutive,
+    kitti_success,
+    summarize,
+)
+from gmonet_jax.registration.ransac import RansacResult, RansacSettings, ransac_correspondences
+from gmonet_jax.registration.sampling import sample_indices
+
+BENCHMARKS_3DMATCH = ("3DMatch", "3DLoMatch")
+
+
+class Description(NamedTuple):
+    """What a feature provider returns for one pair (numpy, each cloud in its own frame)."""
+
+    ref_points: np.ndarray  # (M, 3)
+    ref_feats: np.ndarray  # (M, D)
+    ref_scores: np.ndarray  # (M,) non-negative sampling weights
+    src_points: np.ndarray  # (N, 3)
+    src_feats: np.ndarray  # (N, D)
+    src_scores: np.ndarray  # (N,)
+
+
+DescribeFn = Callable[[PairSample], Description | tuple]
+
+
+def pair_label(sample: PairSample) -> str:
+    m = sample.meta
+    if m.get("path"):
+        return str(m["path"])
+    return f"{m.get('scene', '?')} (ref {m.get('ref_id', '?')}, src {m.get('src_id', '?')})"
+
+
+def check_description(desc: Description | tuple, label: str) -> Description:
+    """Validate a provider's output; errors name the pair and the offending array."""
+    if len(desc) != 6:
+        raise ValueError(f"{label}: describe_fn must return 6 arrays "
+                         f"(ref_points, ref_feats, ref_scores, src_points, src_feats, src_scores), got {len(desc)}")
+    d = Description(*(np.asarray(a) for a in desc))
+    for side in ("ref", "src"):
+        pts, feats, scores = (getattr(d, f"{side}_{k}") for k in ("points", "feats", "scores"))
+        if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) == 0:
+            raise ValueError(f"{label}: {side}_points must be a non-empty (N, 3) array, got {pts.shape}")
+        if feats.ndim != 2 or len(feats) != len(pts):
+            raise ValueError(f"{label}: {side}_feats {feats.shape} does not match {side}_points {pts.shape}")
+        if scores.shape != (len(pts),):
+            raise ValueError(f"{label}: {side}_scores {scores.shape} must be ({len(pts)},)")
+        for name, a in (("points", pts), ("feats", feats), ("scores", scores)):
+            if not np.all(np.isfinite(a)):
+                raise ValueError(f"{label}: {side}_{name} contain NaN or Inf")
+    if d.ref_feats.shape[1] != d.src_feats.shape[1]:
+        raise ValueError(f"{label}: feature dims differ (ref {d.ref_feats.shape[1]}, src {d.src_feats.shape[1]})")
+    return d
+
+
+@dataclass
+class Timing:
+    """Seconds spent per stage, summed over calls, with the call count."""
+
+    describe: float = 0.0
+    sampling: float = 0.0
+    matching: float = 0.0
+    ransac: float = 0.0
+    calls: int = 0
+
+    def per_call(self) -> dict[str, float]:
+        n = max(self.calls, 1)
+        return {k: v / n for k, v in asdict(self).items() if k != "calls"}
+
+
+class Registration(NamedTuple):
+    ransac: RansacResult
+    src_corr: np.ndarray  # (K, 3) source points of the correspondences
+    ref_corr: np.ndarray  # (K, 3)
+
+
+def register_description(desc: Description, num_samples: int | None, settings: RansacSettings, *,
+                         mutual: bool, seed: int, timing: Timing | None = None) -> Registration:
+    """Sample ``num_samples`` points per cloud (None: keep all), match features in JAX, RANSAC in Open3D."""
+    timing = timing if timing is not None else Timing()
+    rng = np.random.default_rng(seed)
+    t0 = time.perf_counter()
+    if num_samples is None:
+        ref_idx, src_idx = np.arange(len(desc.ref_points)), np.arange(len(desc.src_points))
+    else:
+        ref_idx = sample_indices(desc.ref_scores, num_samples, rng)
+        src_idx = sample_indices(desc.src_scores, num_samples, rng)
+    ref_pts, src_pts = desc.ref_points[ref_idx], desc.src_points[src_idx]
+    t1 = time.perf_counter()
+    corr = feature_correspondences(desc.src_feats[src_idx], desc.ref_feats[ref_idx], mutual=mutual)
+    t2 = time.perf_counter()
+    if len(corr) < settings.ransac_n:
+        raise ValueError(f"only {len(corr)} correspondences survive (mutual={mutual}); RANSAC needs at least "
+                         f"ransac_n = {settings.ransac_n}")
+    result = ransac_correspondences(src_pts, ref_pts, corr, settings, seed=int(rng.integers(2**31 - 1)))
+    t3 = time.perf_counter()
+    timing.sampling += t1 - t0
+    timing.matching += t2 - t1
+    timing.ransac += t3 - t2
+    timing.calls += 1
+    return Registration(result, src_pts[corr[:, 0]], ref_pts[corr[:, 1]])
+
+
+def _overlap_points(sample: PairSample, radius: float) -> np.ndarray:
+    """Source points with a reference point within ``radius`` under the GT (all src points if none)."""
+    from scipy.spatial import cKDTree
+
+    from gmonet_jax.geometry import apply_transform
+
+    moved = apply_transform(sample.src.astype(np.float64), sample.transform)
+    dist, _ = cKDTree(sample.ref).query(moved, distance_upper_bound=radius)
+    pts = sample.src[np.isfinite(dist)]
+    return pts if len(pts) else sample.src
+
+
+@dataclass
+class EvalReport:
+    """All pair results plus the aggregates; ``to_json()`` gives the documented layout."""
+
+    benchmark: str
+    features: str
+    samples: tuple[int, ...]
+    seeds: tuple[int, ...]
+    pair_names: list[str]
+    records: dict[tuple[int, int], list[PairResult]]  # (samples, seed) -> results
+    timing: dict[int, Timing]
+    describe_time: float
+    missing_info: list[str] = field(default_factory=list)
+    fmr_threshold: float = 0.05
+
+    def summary(self, num: int) -> dict[str, Any]:
+        per_seed = [summarize(self.records[(num, s)], self.fmr_threshold) for s in self.seeds]
+        out: dict[str, Any] = {}
+        for key in ("RR", "RR_pairs", "RRE", "RTE", "IR", "FMR"):
+            vals = np.array([p[key] for p in per_seed], dtype=np.float64)
+            out[key] = float(np.nanmean(vals)) if np.any(np.isfinite(vals)) else float("nan")
+            out[f"{key}_std"] = float(np.nanstd(vals)) if np.sum(np.isfinite(vals)) > 1 else 0.0
+        out["per_seed"] = per_seed
+        return out
+
+    def to_json(self) -> dict[str, Any]:
+        results = {str(n): self.summary(n) for n in self.samples}
+        top = results[str(max(self.samples))]
+        n_pairs = len(self.pair_names)
+        return {
+            "benchmark": self.benchmark,
+            "features": self.features,
+            "pairs": n_pairs,
+            "pair_names": self.pair_names,
+            "counted_pairs": top["per_seed"][0]["counted_pairs"],
+            "seeds": list(self.seeds),
+            "results": results,
+            "FMR": top["FMR"],
+            "IR": top["IR"],
+            "IR_FMR_samples": max(self.samples),
+            "pairs_without_gt_info": self.missing_info,
+            "timing_per_pair_s": {
+                "describe": self.describe_time / max(n_pairs, 1),
+                **{str(n): self.timing[n].per_call() for n in self.samples},
+            },
+        }
+
+    def table(self) -> str:
+        """The paper's Table I layout (RR / RRE / RTE per sample count) plus IR and FMR."""
+        cols = [str(n) for n in self.samples]
+        rows = [("RR (%)", "RR", 100.0), ("RR pair-weighted (%)", "RR_pairs", 100.0), ("RRE (deg)", "RRE", 1.0),
+                ("RTE (m)", "RTE", 1.0), ("IR (%)", "IR", 100.0), ("FMR (%)", "FMR", 100.0)]
+        s = {n: self.summary(int(n)) for n in cols}
+        head = (f"{self.benchmark} | features {self.features} | {len(self.pair_names)} pairs | "
+                f"seeds {list(self.seeds)}")
+        lines = [head, f"{'# samples':<22}" + "".join(f"{c:>10}" for c in cols)]
+        for label, key, scale in rows:
+            lines.append(f"{label:<22}" + "".join(f"{s[c][key] * scale:>10.2f}" for c in cols))
+        return "\n".join(lines)
+
+
+def evaluate(
+    samples: Sequence[PairSample],
+    describe_fn: DescribeFn,
+    eval_cfg: EvalConfig | None = None,
+    *,
+    benchmark: str = "3DMatch",
+    gt_info: GtInfoLookup | None = None,
+    seeds: Sequence[int] = (0,),
+    criterion: str = "3dmatch",
+    on_missing_info: str = "error",
+    features_name: str = "custom",
+    progress: bool = True,
+    settings: RansacSettings | None = None,
+) -> EvalReport:
+    """Run the N-sample protocol on ``samples`` for every ``eval_cfg.samples`` count and seed.
+
+    Args:
+      samples: the pairs (``meta`` needs scene, ref_id, src_id).
+      describe_fn: feature provider, ``sample -> Description`` (see module docstring).
+      eval_cfg: sample counts, RANSAC and metric thresholds.
+      benchmark: "3DMatch" / "3DLoMatch" (gt.info folder) or a free label for other data.
+      gt_info: where gt.info files are looked up (criterion "3dmatch").
+      seeds: repetitions; each seed changes the interest-point sampling and RANSAC.
+      criterion: "3dmatch" (gt.info, RMSE fallback) or "kitti" (RRE < 5 deg, RTE < 2 m).
+      on_missing_info: "error" raises :class:`GtInfoMissingError` naming the file and pair; "rmse" judges such a
+        pair by the correspondence RMSE over its GT-overlapping source points (< ``rr_threshold``) and lists it.
+      features_name: label stored in the report.
+      settings: RANSAC settings (default: from ``eval_cfg``).
+    """
+    if criterion not in ("3dmatch", "kitti"):
+        raise ValueError(f"criterion must be '3dmatch' or 'kitti', got {criterion!r}")
+    if on_missing_info not in ("error", "rmse"):
+        raise ValueError(f"on_missing_info must be 'error' or 'rmse', got {on_missing_info!r}")
+    samples = list(samples)
+    if not samples:
+        raise ValueError("no pairs to evaluate")
+    eval_cfg = eval_cfg or EvalConfig()
+    settings = settings or RansacSettings.from_eval(eval_cfg)
+    nums = tuple(int(n) for n in eval_cfg.samples)
+    seeds = tuple(int(s) for s in seeds)
+    records: dict[tuple[int, int], list[PairResult]] = {(n, s): [] for n in nums for s in seeds}
+    timing = {n: Timing() for n in nums}
+    describe_time = 0.0
+    missing: list[str] = []
+    names: list[str] = []
+
+    # Resolve gt.info for every pair up front so a missing entry fails before any RANSAC time is spent.
+    infos: list[np.ndarray | None] = []
+    for sample in samples:
+        label = pair_label(sample)
+        names.append(label)
+        info = None
+        if criterion == "3dmatch":
+            try:
+                info = (gt_info or GtInfoLookup(None)).lookup(benchmark, str(sample.meta["scene"]),
+                                                             int(sample.meta["ref_id"]), int(sample.meta["src_id"]))
+            except GtInfoMissingError as e:
+                if on_missing_info == "error":
+                    raise GtInfoMissingError(f"{label}: {e} (use on_missing_info='rmse' / --missing-gt-info rmse "
+                                             "to judge such pairs by correspondence RMSE)") from None
+                missing.append(label)
+        infos.append(info)
+
+    bar = _progress(len(samples) * len(seeds) * len(nums), progress, desc=f"{benchmark} {features_name}")
+    for k, (sample, info) in enumerate(zip(samples, infos, strict=True)):
+        label = names[k]
+        for name, pts in (("src", sample.src), ("ref", sample.ref)):
+            if not np.all(np.isfinite(pts)):
+                raise ValueError(f"{label}: {name} cloud has NaN/Inf coordinates")
+        t0 = time.perf_counter()
+        desc = check_description(describe_fn(sample), label)
+        describe_time += time.perf_counter() - t0
+        if k == 0:  # compile the matching kernel for every sample count outside the timed region
+            for num in nums:
+                dummy = np.zeros((num, desc.src_feats.shape[1]), np.float32)
+                feature_correspondences(dummy, dummy, mutual=eval_cfg.mutual)
+        gt = np.asarray(sample.transform, np.float64)
+        bench_pair = str(sample.meta.get("benchmark", ""))
+        counted = True
+        if criterion == "3dmatch" and any(b in bench_pair for b in BENCHMARKS_3DMATCH):
+            counted = not is_consecutive(sample.meta["ref_id"], sample.meta["src_id"])
+        overlap_pts = _overlap_points(sample, 0.0375) if (criterion == "3dmatch" and info is None) else None
+        for num in nums:
+            for seed in seeds:
+                pair_seed = np.random.SeedSequence([seed, k, num]).generate_state(1)[0]
+                reg = register_description(desc, num, settings, mutual=eval_cfg.mutual, seed=int(pair_seed),
+                                           timing=timing[num])
+                est = reg.ransac.transform
+                if criterion == "kitti":
+                    ok, err, crit = kitti_success(est, gt), float("nan"), "kitti"
+                elif info is not None:
+                    err = gt_info_error(est, gt, info)
+                    ok, crit = err < eval_cfg.rr_threshold**2, "gt.info"
+                else:
+                    err = correspondence_rmse(est, gt, overlap_pts)
+                    ok, crit = err < eval_cfg.rr_threshold, "rmse"
+                records[(num, seed)].append(PairResult(
+                    scene=str(sample.meta.get("scene", "")), ref_id=int(sample.meta.get("ref_id", -1)),
+                    src_id=int(sample.meta.get("src_id", -1)), success=bool(ok), counted=counted,
+                    rre=relative_rotation_error(est[:3, :3], gt[:3, :3]),
+                    rte=relative_translation_error(est[:3, 3], gt[:3, 3]),
+                    inlier_ratio=inlier_ratio(reg.src_corr, reg.ref_corr, gt, eval_cfg.inlier_threshold),
+                    criterion=crit, error=float(err)))
+                bar.update(1)
+    bar.close()
+    return EvalReport(benchmark, features_name, nums, seeds, names, records, timing, describe_time, missing,
+                      eval_cfg.fmr_threshold)
+
+
+def _progress(total: int, enabled: bool, desc: str):
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, disable=not enabled, desc=desc, unit="run")

@@ -1,0 +1,73 @@
+"""Interest-point sampling for the "N sampled points" protocol (paper Sec. IV-B; Predator).
+
+Per cloud, N points are drawn without replacement with probability proportional to the point's score
+(GMONet: matching score x overlap score); a cloud with fewer than N points is sampled with replacement, as in
+the reference evaluation, so both clouds always give exactly N points. Sampling is seeded.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def sample_indices(scores: np.ndarray, num: int, rng: np.random.Generator) -> np.ndarray:
+    """Draw ``num`` indices with probability proportional to ``scores``.
+
+    Args:
+      scores: (N,) non-negative finite scores (any scale; all-zero means uniform).
+      num: how many points to keep (> 0).
+      rng: numpy Generator (the seed of the protocol).
+    Returns:
+      (num,) int64 indices. Without replacement when N >= num; when fewer than ``num`` points have a positive
+      score, all of those are kept and the rest is drawn uniformly from the zero-score points (a distribution
+      with fewer non-zero entries than draws cannot be sampled without replacement).
+    """
+    s = np.asarray(scores, dtype=np.float64).reshape(-1)
+    n = len(s)
+    if num <= 0:
+        raise ValueError(f"number of samples must be positive, got {num}")
+    if n == 0:
+        raise ValueError("cannot sample from an empty cloud (0 points)")
+    if not np.all(np.isfinite(s)):
+        raise ValueError("scores contain NaN or Inf")
+    if np.any(s < 0):
+        raise ValueError(f"scores must be non-negative (min {s.min():.3g})")
+    total = s.sum()
+    p = s / total if total > 0 else np.full(n, 1.0 / n)
+    if n < num:
+        return rng.choice(n, size=num, replace=True, p=p).astype(np.int64)
+    positive = np.flatnonzero(p > 0)
+    if len(positive) >= num:
+        return rng.choice(n, size=num, replace=False, p=p).astype(np.int64)
+    rest = np.flatnonzero(p == 0)
+    extra = rng.choice(rest, size=num - len(positive), replace=False)
+    return rng.permutation(np.concatenate([positive, extra])).astype(np.int64)
+
+
+@jax.jit
+def _max_cosine(a: jax.Array, b: jax.Array) -> jax.Array:
+    a = a / jnp.maximum(jnp.linalg.norm(a, axis=1, keepdims=True), 1e-12)
+    b = b / jnp.maximum(jnp.linalg.norm(b, axis=1, keepdims=True), 1e-12)
+    return jax.lax.map(lambda row: jnp.max(b @ row), a)  # (N,) one row at a time: O(M) memory
+
+
+def matching_scores(feats: np.ndarray, other_feats: np.ndarray) -> np.ndarray:
+    """Per-point matching score: the largest normalised inner product with any feature of the other cloud,
+    mapped from [-1, 1] to [0, 1] (the paper's "normalized inner-product matrix from point features").
+
+    (N, D), (M, D) -> (N,) float32 in [0, 1].
+    """
+    a = jnp.asarray(np.asarray(feats, dtype=np.float32))
+    b = jnp.asarray(np.asarray(other_feats, dtype=np.float32))
+    return np.asarray((_max_cosine(a, b) + 1.0) * 0.5)
+
+
+def interest_scores(overlap: np.ndarray, matching: np.ndarray) -> np.ndarray:
+    """Sampling weight of a point: matching score x overlap score (paper Sec. IV-B)."""
+    overlap = np.asarray(overlap, dtype=np.float64)
+    matching = np.asarray(matching, dtype=np.float64)
+    if overlap.shape != matching.shape:
+        raise ValueError(f"overlap {overlap.shape} and matching {matching.shape} scores must have the same shape")
+    return np.clip(overlap, 0.0, None) * np.clip(matching, 0.0, None)
