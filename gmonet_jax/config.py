@@ -98,8 +98,17 @@ class FGMOConfig(_Replace):
     alpha: float = 0.01
     subset_size: int = 128  # m
     num_subsets: int = 8  # K
-    epsilon: float = 0.05
+    epsilon: float = 0.1  # proximal (KL) weight; the effective entropic weight after n steps is epsilon / n
     num_outer: int = 20
+    epsilon_start: float | None = None  # optional geometric schedule epsilon_start -> epsilon; None: constant
+    num_inner: int = 3  # Sinkhorn/Dykstra steps per outer step (duals carried across steps)
+    quad_weight: float = 1.0  # w in w/m ||C^P - G C^Q G^T||_F^2 + <C^PQ, G>
+    proximal_mix: float = 1.0  # 1: proximal step G * exp(-grad/eps); 0: softassign step exp(-grad/eps)
+    num_final: int = 20  # extra Sinkhorn steps on the last kernel (feasibility of the returned plan)
+    polytope: str = "full"  # "full" (doubly stochastic, Def. 1's Pi(p^m, q^m)) | "sub" (Eq. (pgmp): G 1 <= 1)
+    warm_start: bool = True
+    min_pairs: int = 2  # subsets with fewer valid GT pairs are flagged invalid
+    batch_method: str = "auto"  # "auto" | "vmap" | "map"
 
 
 @dataclass(frozen=True)
