@@ -39,6 +39,14 @@ class DataConfig(_Replace):
     patch_k: int = 64  # fine points per superpoint patch
     positive_overlap: float = 0.1  # patch overlap above which a superpoint pair is positive
     max_correspondences: int = 4096  # GT fine correspondences kept per pair (padded)
+    upsampling_limit: int = 1  # columns of the upsampling indices (the decoder uses column 0, the nearest)
+    # padding budgets (data.pyramid.budget_ladder): size classes, each one point budget per level; the smallest
+    # class that fits every level of both clouds is used. () = derived from point_limit, budget_steps, budget_ratios.
+    # data.loader.calibrate_budget_ladder(source, cfg) gives a tight ladder from the data.
+    budget_ladder: tuple[tuple[int, ...], ...] = ()
+    budget_steps: tuple[float, ...] = (0.25, 0.375, 0.5, 0.75, 1.0)  # level-0 budgets / point_limit
+    budget_ratios: tuple[float, ...] = (1.0, 0.35, 0.11, 0.035, 0.012)  # level-l budget / level-0 budget
+    budget_multiple: int = 64  # every budget is rounded up to a multiple of this
     # augmentation (training only)
     augment: bool = True
     augment_rotation: bool = True  # full-range random rotation on one cloud
@@ -220,7 +228,8 @@ def _cpu_demo() -> Config:
     base = _3dmatch()
     return base.replace(
         name="cpu_demo",
-        data=base.data.replace(point_limit=8000, voxel_size=0.025),
+        data=base.data.replace(point_limit=8000, voxel_size=0.025,
+                               budget_ratios=(1.0, 0.6, 0.2, 0.066)),  # 8000 random of ~19k: sparser levels
         model=base.model.replace(
             init_dim=32,
             group_norm=8,
@@ -241,7 +250,7 @@ def _test() -> Config:
     return base.replace(
         name="test",
         data=base.data.replace(num_stages=3, neighbor_limits=(16, 16, 16), point_limit=2000, patch_k=16,
-                               max_correspondences=512),
+                               max_correspondences=512, budget_ratios=(1.0, 0.95, 0.56)),
         model=base.model.replace(
             num_stages=3,
             init_dim=8,

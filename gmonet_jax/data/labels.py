@@ -70,69 +70,67 @@ def superpoint_patches(fine: np.ndarray, coarse: np.ndarray, k: int) -> np.ndarr
     return out
 
 
-def patch_overlap(ref_fine: np.ndarray, src_fine_in_ref: np.ndarray, ref_patches: np.ndarray,
-                  src_patches: np.ndarray, ref_coarse: np.ndarray, src_coarse_in_ref: np.ndarray,
-                  radius: float, ref_tree: cKDTree | None = None, src_tree: cKDTree | None = None
-                  ) -> tuple[np.ndarray, np.ndarray]:
-    """Sparse GT patch overlap between ref superpoint i and src superpoint j.
+def patch_overlap_from_pairs(pi: np.ndarray, qj: np.ndarray, ref_patches: np.ndarray, src_patches: np.ndarray,
+                             num_ref: int, num_src: int) -> tuple[np.ndarray, np.ndarray]:
+    """Sparse GT patch overlap from the close fine pairs (pi[t], qj[t]) (all pairs with |p - q| < r).
 
     Overlap(i, j) = 1/2 (|{p in P_i : exists q in Q_j, |p - q| < r}| / |P_i|
                         + |{q in Q_j : exists p in P_i, |p - q| < r}| / |Q_j|),
     GeoTransformer's patch overlap (the coarse-matching supervision, paper Sec. III-G). Only pairs whose patches
-    can touch are evaluated: a fine ref point p with a src partner q within r contributes to pair
-    (patch(p), patch(q)); pairs without such a point have overlap 0 exactly.
+    touch get a row: a close pair (p, q) contributes to superpoint pair (patch(p), patch(q)); every other pair
+    has overlap 0 exactly.
 
-    ref_fine (M, 3), src_fine_in_ref (N, 3): fine points (src moved by the GT transform).
-    ref_patches (Ncr, k), src_patches (Ncs, k): patch indices padded with M resp. N.
-    Returns (pairs (P, 2) int64 [ref superpoint, src superpoint], overlaps (P,) float64 > 0).
+    ref_patches (Ncr, k), src_patches (Ncs, k): patch indices padded with num_ref resp. num_src.
+    Returns (pairs (P, 2) int64 [ref superpoint, src superpoint], overlaps (P,) float64 in (0, 1]).
     """
-    m, n = len(ref_fine), len(src_fine_in_ref)
     ncr, ncs = len(ref_patches), len(src_patches)
-    if m == 0 or n == 0 or ncr == 0 or ncs == 0:
-        return np.zeros((0, 2), np.int64), np.zeros((0,), np.float64)
-    # patch membership of each fine point (-1 when in no patch: assigned to a full patch)
-    ref_owner = np.full(m + 1, -1, np.int64)
-    rp_rows = np.repeat(np.arange(ncr), ref_patches.shape[1])
-    ref_owner[ref_patches.reshape(-1)] = rp_rows
-    ref_owner = ref_owner[:m]
-    src_owner = np.full(n + 1, -1, np.int64)
-    sp_rows = np.repeat(np.arange(ncs), src_patches.shape[1])
-    src_owner[src_patches.reshape(-1)] = sp_rows
-    src_owner = src_owner[:n]
-    ref_size = np.maximum((ref_patches < m).sum(1), 1)
-    src_size = np.maximum((src_patches < n).sum(1), 1)
-
-    src_tree = src_tree or cKDTree(src_fine_in_ref)
-    ref_tree = ref_tree or cKDTree(ref_fine)
-    # all (ref point, src point) pairs within r; dedupe per (ref point, src patch) and (src point, ref patch)
-    sparse = ref_tree.sparse_distance_matrix(src_tree, radius, output_type="ndarray")
-    pi = sparse["i"].astype(np.int64)
-    qj = sparse["j"].astype(np.int64)
-    pi_owner, qj_owner = ref_owner[pi], src_owner[qj]
-    valid = (pi_owner >= 0) & (qj_owner >= 0)
-    pi, qj, pi_owner, qj_owner = pi[valid], qj[valid], pi_owner[valid], qj_owner[valid]
+    empty = np.zeros((0, 2), np.int64), np.zeros((0,), np.float64)
+    if num_ref == 0 or num_src == 0 or ncr == 0 or ncs == 0 or len(pi) == 0:
+        return empty
+    # patch membership of each fine point (-1: in no patch, i.e. assigned to a full patch)
+    ref_owner = np.full(num_ref + 1, -1, np.int64)
+    ref_owner[ref_patches.reshape(-1)] = np.repeat(np.arange(ncr), ref_patches.shape[1])
+    src_owner = np.full(num_src + 1, -1, np.int64)
+    src_owner[src_patches.reshape(-1)] = np.repeat(np.arange(ncs), src_patches.shape[1])
+    ref_size = np.maximum((ref_patches < num_ref).sum(1), 1)
+    src_size = np.maximum((src_patches < num_src).sum(1), 1)
+    pi, qj = np.asarray(pi, np.int64), np.asarray(qj, np.int64)
+    po, qo = ref_owner[pi], src_owner[qj]
+    valid = (po >= 0) & (qo >= 0)
+    pi, qj, po, qo = pi[valid], qj[valid], po[valid], qo[valid]
     if len(pi) == 0:
-        return np.zeros((0, 2), np.int64), np.zeros((0,), np.float64)
-    key = pi_owner * ncs + qj_owner  # superpoint pair id
-    # ref side: count distinct ref points per pair
-    ref_hits = np.unique(key * (m + 1) + pi) // (m + 1)
-    src_hits = np.unique(key * (n + 1) + qj) // (n + 1)
-    keys, ref_count = np.unique(ref_hits, return_counts=True)
-    keys_s, src_count = np.unique(src_hits, return_counts=True)
+        return empty
+    key = po * ncs + qo  # superpoint pair id
+    # distinct (pair, ref point) and (pair, src point) incidences, counted per pair
+    keys, ref_count = np.unique(np.unique(key * (num_ref + 1) + pi) // (num_ref + 1), return_counts=True)
+    keys_s, src_count = np.unique(np.unique(key * (num_src + 1) + qj) // (num_src + 1), return_counts=True)
     assert np.array_equal(keys, keys_s)
     ri, sj = keys // ncs, keys % ncs
     ov = 0.5 * (ref_count / ref_size[ri] + src_count / src_size[sj])
     return np.stack([ri, sj], axis=1), ov
 
 
-def fine_correspondences(ref_fine: np.ndarray, src_fine_in_ref: np.ndarray, radius: float,
-                         ref_tree: cKDTree | None = None, src_tree: cKDTree | None = None) -> np.ndarray:
-    """GT fine correspondences: (P, 2) int64 (ref index, src index), all pairs closer than ``radius``.
+def close_pairs(ref_fine: np.ndarray, src_fine_in_ref: np.ndarray, radius: float,
+                ref_tree: cKDTree | None = None, src_tree: cKDTree | None = None
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """All (ref i, src j) with |ref_i - src_j| < radius: (i (P,), j (P,), distance (P,)), one dual-tree pass."""
+    ref_tree = ref_tree or cKDTree(np.asarray(ref_fine, np.float64))
+    src_tree = src_tree or cKDTree(np.asarray(src_fine_in_ref, np.float64))
+    sp = ref_tree.sparse_distance_matrix(src_tree, radius, output_type="ndarray")
+    keep = sp["v"] < radius
+    return sp["i"][keep].astype(np.int64), sp["j"][keep].astype(np.int64), sp["v"][keep]
 
-    Sorted by distance (closest first) so truncation to a budget keeps the best pairs.
-    """
-    ref_tree = ref_tree or cKDTree(ref_fine)
-    src_tree = src_tree or cKDTree(src_fine_in_ref)
-    sparse = ref_tree.sparse_distance_matrix(src_tree, radius, output_type="ndarray")
-    order = np.argsort(sparse["v"], kind="stable")
-    return np.stack([sparse["i"][order], sparse["j"][order]], axis=1).astype(np.int64)
+
+def patch_overlap(ref_fine: np.ndarray, src_fine_in_ref: np.ndarray, ref_patches: np.ndarray,
+                  src_patches: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """Sparse GT patch overlap (see :func:`patch_overlap_from_pairs`); src already moved by the GT transform."""
+    pi, qj, _ = close_pairs(ref_fine, src_fine_in_ref, radius)
+    return patch_overlap_from_pairs(pi, qj, ref_patches, src_patches, len(ref_fine), len(src_fine_in_ref))
+
+
+def fine_correspondences(ref_fine: np.ndarray, src_fine_in_ref: np.ndarray, radius: float) -> np.ndarray:
+    """GT fine correspondences: (P, 2) int64 (ref index, src index), every pair closer than ``radius``,
+    sorted by distance (closest first)."""
+    i, j, d = close_pairs(ref_fine, src_fine_in_ref, radius)
+    order = np.argsort(d, kind="stable")
+    return np.stack([i[order], j[order]], axis=1)

@@ -1,0 +1,242 @@
+"""PairSample -> fixed-shape Batch (:func:`make_batch`) and the parallel, deterministic, resumable loader.
+
+``make_batch`` runs on the host: point limit (random subsample), augmentation (training), the pyramids of both
+clouds (:mod:`gmonet_jax.data.pyramid`), the labels under the GT transform (:mod:`gmonet_jax.data.labels`),
+then pads everything to the smallest class of the budget ladder that fits.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from gmonet_jax.config import DataConfig
+from gmonet_jax.data import labels as lab
+from gmonet_jax.data.augment import augment_pair, sample_rng
+from gmonet_jax.data.batch import Batch, PairSample
+from gmonet_jax.data.pyramid import CloudPyramid, budget_ladder, build_pyramid, choose_budget, pad_rows
+from gmonet_jax.geometry import apply_transform, check_rigid
+
+
+def limit_points(points: np.ndarray, limit: int, rng: np.random.Generator) -> np.ndarray:
+    """Random subset of ``limit`` points (without replacement) when there are more; order kept."""
+    if len(points) <= limit:
+        return points
+    keep = np.sort(rng.choice(len(points), size=limit, replace=False))
+    return points[keep]
+
+
+@dataclass
+class Timings:
+    """Wall times (s) of the last make_batch call, for the benchmark."""
+
+    prepare: float = 0.0
+    pyramid: float = 0.0
+    labels: float = 0.0
+    pad: float = 0.0
+
+
+def make_batch(sample: PairSample, cfg: DataConfig, *, training: bool, seed: int = 0, epoch: int = 0,
+               ladder: Sequence[Sequence[int]] | None = None, timings: Timings | None = None) -> Batch:
+    """One pair -> :class:`~gmonet_jax.data.batch.Batch` (shapes in its docstring; cloud 0 = ref, 1 = src).
+
+    Randomness (point limit, augmentation when ``training and cfg.augment``, correspondence subset) comes from
+    (seed, epoch, sample.meta["index"]) only. ``ladder`` defaults to ``budget_ladder(cfg)``.
+    """
+    t0 = time.perf_counter()
+    index = int(sample.meta.get("index", 0))
+    name = f"pair {sample.meta.get('scene', '')} {sample.meta.get('ref_id', '')}<-{sample.meta.get('src_id', '')}"
+    rng = sample_rng(seed, epoch, index)
+    check_rigid(sample.transform, name=f"{name}: transform")
+    src = limit_points(np.asarray(sample.src, np.float32), cfg.point_limit, rng)
+    ref = limit_points(np.asarray(sample.ref, np.float32), cfg.point_limit, rng)
+    sample = sample._replace(src=src, ref=ref)
+    if training and cfg.augment:
+        sample = augment_pair(sample, cfg, rng)
+    if not (0 <= cfg.fine_level < cfg.num_stages):
+        raise ValueError(f"DataConfig.fine_level={cfg.fine_level} outside [0, num_stages={cfg.num_stages})")
+    t1 = time.perf_counter()
+    pyr_ref = build_pyramid(sample.ref, cfg, name=f"{name} (ref)")
+    pyr_src = build_pyramid(sample.src, cfg, name=f"{name} (src)")
+    t2 = time.perf_counter()
+    ladder = budget_ladder(cfg) if ladder is None else ladder
+    budget = choose_budget([pyr_ref.lengths, pyr_src.lengths], ladder)
+    labels = compute_labels(pyr_ref, pyr_src, sample.transform, cfg, budget, rng)
+    t3 = time.perf_counter()
+    batch = pad_pair(pyr_ref, pyr_src, sample.transform, labels, cfg, budget)
+    t4 = time.perf_counter()
+    if timings is not None:
+        timings.prepare, timings.pyramid, timings.labels, timings.pad = t1 - t0, t2 - t1, t3 - t2, t4 - t3
+    return batch
+
+
+def compute_labels(pyr_ref: CloudPyramid, pyr_src: CloudPyramid, transform: np.ndarray, cfg: DataConfig,
+                   budget: Sequence[int], rng: np.random.Generator) -> dict[str, np.ndarray]:
+    """Padded labels (see Batch): fine_overlap (2, Nf), patches (2, Nc, k), patch_overlap (Nc, Nc), corr (C, 2),
+    corr_mask (C,). One dual-tree pass over the fine level gives every close pair; the three labels use it."""
+    f, c = cfg.fine_level, cfg.num_stages - 1
+    ref_f, src_f = pyr_ref.points[f], pyr_src.points[f]
+    m, n = len(ref_f), len(src_f)
+    src_f_in_ref = apply_transform(src_f.astype(np.float64), transform)
+    radius = max(cfg.matching_radius, cfg.overlap_radius)
+    pi, qj, d = lab.close_pairs(ref_f, src_f_in_ref, radius, ref_tree=pyr_ref.trees[f])
+    # fine overlap labels (nearest partner within overlap_radius <=> any partner within it)
+    close = d < cfg.overlap_radius
+    ref_ov = np.zeros(budget[f], np.float32)
+    src_ov = np.zeros(budget[f], np.float32)
+    ref_ov[pi[close]] = 1.0
+    src_ov[qj[close]] = 1.0
+    # patches (distances are frame-invariant: each cloud in its own frame)
+    ref_patches = lab.superpoint_patches(ref_f, pyr_ref.points[c], cfg.patch_k)
+    src_patches = lab.superpoint_patches(src_f, pyr_src.points[c], cfg.patch_k)
+    match = d < cfg.matching_radius
+    pairs, ov = lab.patch_overlap_from_pairs(pi[match], qj[match], ref_patches, src_patches, m, n)
+    nc = budget[c]
+    dense = np.zeros((nc, nc), np.float32)
+    dense[pairs[:, 0], pairs[:, 1]] = ov
+    # GT fine correspondences: all matches, a random subset when above the budget
+    ci, cj = pi[match], qj[match]
+    cap = cfg.max_correspondences
+    if len(ci) > cap:
+        keep = np.sort(rng.choice(len(ci), size=cap, replace=False))
+        ci, cj = ci[keep], cj[keep]
+    corr = np.empty((cap, 2), np.int32)
+    corr[:, 0], corr[:, 1] = m, n
+    corr[: len(ci), 0], corr[: len(ci), 1] = ci, cj
+    corr_mask = np.zeros(cap, bool)
+    corr_mask[: len(ci)] = True
+    patches = np.stack([pad_rows(ref_patches, nc, m), pad_rows(src_patches, nc, n)]).astype(np.int32)
+    return {"fine_overlap": np.stack([ref_ov, src_ov]), "patches": patches, "patch_overlap": dense,
+            "corr": corr, "corr_mask": corr_mask}
+
+
+def pad_pair(pyr_ref: CloudPyramid, pyr_src: CloudPyramid, transform: np.ndarray, labels: dict[str, np.ndarray],
+             cfg: DataConfig, budget: Sequence[int]) -> Batch:
+    """Stack the two pyramids (ref, src) padded to ``budget``; index arrays padded with their shadow index."""
+    L = cfg.num_stages
+    lengths = np.array([pyr_ref.lengths, pyr_src.lengths], np.int32)  # (2, L)
+    pyrs = (pyr_ref, pyr_src)
+    points = tuple(np.stack([pad_rows(p.points[l], budget[l], 0.0) for p in pyrs]) for l in range(L))
+    neighbors = tuple(np.stack([pad_rows(p.neighbors[l], budget[l], len(p.points[l])) for p in pyrs])
+                      for l in range(L))
+    sub = tuple(np.stack([pad_rows(p.subsampling[l], budget[l + 1], len(p.points[l])) for p in pyrs])
+                for l in range(L - 1))
+    up = tuple(np.stack([pad_rows(p.upsampling[l], budget[l], len(p.points[l + 1])) for p in pyrs])
+               for l in range(L - 1))
+    return Batch(points=points, lengths=lengths, neighbors=neighbors, subsampling=sub, upsampling=up,
+                 transform=np.asarray(transform, np.float32), **labels)
+
+
+def stack_batches(batches: Sequence[Batch]) -> Batch:
+    """B same-shape batches -> one Batch with a leading axis B on every field."""
+    shapes = {b.budget() for b in batches}
+    if len(shapes) != 1:
+        raise ValueError(f"cannot stack batches of different budgets {sorted(shapes)}; group them by budget")
+    import jax  # only for tree_map; no device work
+
+    return jax.tree_util.tree_map(lambda *xs: np.stack(xs), *batches)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# the loader
+
+
+class PairLoader:
+    """Deterministic, resumable, parallel iteration over a source as Batches (numpy, ready for device_put).
+
+    Order: a permutation of the source drawn from (seed, epoch) when ``shuffle``, else 0..n-1. ``len(loader)`` is
+    the number of items per epoch. Position = (epoch, step): ``state()`` / ``restore(state)`` resume mid-epoch.
+    Workers are threads (the heavy parts - cKDTree, numpy - release the GIL) or processes via grain.
+    Each item is one pair's Batch (B = 1); group with :func:`stack_batches` for larger batches.
+    """
+
+    def __init__(self, source, cfg: DataConfig, *, training: bool, seed: int = 0, shuffle: bool | None = None,
+                 num_workers: int = 2, prefetch: int = 4, ladder: Sequence[Sequence[int]] | None = None):
+        self.source, self.cfg, self.training, self.seed = source, cfg, training, seed
+        self.shuffle = training if shuffle is None else shuffle
+        self.num_workers, self.prefetch = max(0, int(num_workers)), max(1, int(prefetch))
+        self.ladder = tuple(budget_ladder(cfg) if ladder is None else ladder)
+        self.epoch, self.step = 0, 0
+
+    def __len__(self) -> int:
+        return len(self.source)
+
+    def order(self, epoch: int) -> np.ndarray:
+        n = len(self.source)
+        if not self.shuffle:
+            return np.arange(n)
+        return np.random.default_rng(np.random.SeedSequence([self.seed, epoch, 7])).permutation(n)
+
+    def state(self) -> dict[str, int]:
+        return {"epoch": self.epoch, "step": self.step, "seed": self.seed}
+
+    def restore(self, state: dict[str, Any]) -> None:
+        if int(state.get("seed", self.seed)) != self.seed:
+            raise ValueError(f"loader state has seed {state['seed']}, this loader uses {self.seed}")
+        self.epoch, self.step = int(state["epoch"]), int(state["step"])
+
+    def _load(self, index: int, epoch: int) -> Batch:
+        sample = self.source[int(index)]
+        sample = sample._replace(meta=dict(sample.meta, index=int(index)))
+        return make_batch(sample, self.cfg, training=self.training, seed=self.seed, epoch=epoch,
+                          ladder=self.ladder)
+
+    def epoch_iter(self) -> Iterator[tuple[dict[str, Any], Batch]]:
+        """Yield (meta, batch) for the rest of the current epoch, from the saved position; then epoch += 1."""
+        epoch = self.epoch
+        order = self.order(epoch)[self.step:]
+        if self.num_workers == 0:
+            results = (self._load(i, epoch) for i in order)
+            for i, b in zip(order, results, strict=True):
+                self.step += 1
+                yield self.source.describe(int(i)), b
+        else:
+            from concurrent.futures import ThreadPoolExecutor
+
+            with ThreadPoolExecutor(self.num_workers) as pool:
+                pending = []
+                it = iter(order)
+                for i in it:
+                    pending.append((i, pool.submit(self._load, i, epoch)))
+                    if len(pending) >= self.prefetch:
+                        break
+                while pending:
+                    i, fut = pending.pop(0)
+                    nxt = next(it, None)
+                    if nxt is not None:
+                        pending.append((nxt, pool.submit(self._load, nxt, epoch)))
+                    batch = fut.result()
+                    self.step += 1
+                    yield self.source.describe(int(i)), batch
+        self.epoch, self.step = epoch + 1, 0
+
+    def __iter__(self) -> Iterator[Batch]:
+        for _, b in self.epoch_iter():
+            yield b
+
+
+def calibrate_budget_ladder(source, cfg: DataConfig, *, training: bool, seed: int = 0, num_pairs: int = 32,
+                            num_classes: int = 4, margin: float = 1.1) -> tuple[tuple[int, ...], ...]:
+    """A tight budget ladder for ``source``: per-level counts of up to ``num_pairs`` pairs (spread over the
+    source; point limit and, when training, augmentation applied as in :func:`make_batch`), turned into size
+    classes by :func:`~gmonet_jax.data.pyramid.ladder_from_counts` (+ the two fallback classes)."""
+    from gmonet_jax.data.pyramid import ladder_from_counts, level_counts
+
+    n = len(source)
+    if n == 0:
+        raise ValueError("calibrate_budget_ladder: empty source")
+    picks = np.unique(np.linspace(0, n - 1, min(n, num_pairs)).round().astype(int))
+    need = []
+    for i in picks:
+        s = source[int(i)]
+        rng = sample_rng(seed, 0, int(i))
+        s = s._replace(src=limit_points(np.asarray(s.src, np.float32), cfg.point_limit, rng),
+                       ref=limit_points(np.asarray(s.ref, np.float32), cfg.point_limit, rng))
+        if training and cfg.augment:
+            s = augment_pair(s, cfg, rng)
+        need.append(np.maximum(level_counts(s.ref, cfg), level_counts(s.src, cfg)))
+    return ladder_from_counts(np.array(need), cfg, num_classes=num_classes, margin=margin)

@@ -1,0 +1,245 @@
+"""The multi-scale point pyramid of one cloud and its padding budgets (host, numpy + SciPy cKDTree).
+
+Per level l (paper Sec. III-B; GeoTransformer's KPConv-FPN input):
+
+* points_0 = the input cloud; points_{l+1} = grid subsampling of points_l with voxel ``voxel_size * 2**(l+1)``
+  (voxel barycenters);
+* neighbors_l   = radius neighbours of points_l in points_l within r_l = base_radius * voxel_size * 2**l;
+* subsampling_l = radius neighbours of points_{l+1} (queries) in points_l (support) within r_l;
+* upsampling_l  = neighbours of points_l (queries) in points_{l+1} (support) within 2 r_l (column 0 = nearest).
+
+Neighbour lists are sorted by distance, truncated to the neighbour limit, and padded with the shadow index
+(= number of support points). Everything is vectorised: one cKDTree per level, ``query(k, distance_upper_bound)``
+returns sorted, truncated neighbours with the support size as the missing index - exactly the shadow index.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Sequence
+from typing import NamedTuple
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from gmonet_jax.config import DataConfig
+
+MIN_POINTS = 4  # a cloud needs at least this many points (after dropping NaN rows) to build a pyramid
+
+
+class CloudPyramid(NamedTuple):
+    """Unpadded pyramid of one cloud; index arrays use the shadow index of the level they index into.
+
+    points:      L arrays (n_l, 3) float32.
+    neighbors:   L arrays (n_l, K_l) int32, shadow n_l.
+    subsampling: L-1 arrays (n_{l+1}, K_l) int32, shadow n_l.
+    upsampling:  L-1 arrays (n_l, K_up) int32, shadow n_{l+1}.
+    trees:       L cKDTrees over points (reused by the labels).
+    """
+
+    points: tuple[np.ndarray, ...]
+    neighbors: tuple[np.ndarray, ...]
+    subsampling: tuple[np.ndarray, ...]
+    upsampling: tuple[np.ndarray, ...]
+    trees: tuple[cKDTree, ...]
+
+    @property
+    def lengths(self) -> tuple[int, ...]:
+        return tuple(len(p) for p in self.points)
+
+
+def grid_subsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
+    """Voxel-barycenter subsampling: (N, 3) -> (M, 3) float32, one point (the mean) per occupied voxel.
+
+    Voxel of p = floor((p - origin) / v) with origin = floor(min / v) * v. Output sorted by voxel key.
+    """
+    if voxel_size <= 0:
+        raise ValueError(f"voxel_size must be positive, got {voxel_size}")
+    if len(points) == 0:
+        return np.zeros((0, 3), np.float32)
+    # voxel keys in float32 arithmetic, as the reference C++ (coordinates are often mm-quantised and sit exactly
+    # on voxel boundaries, where float32 vs float64 rounding changes the count: 5091 vs 5157 on redkitchen 0)
+    p32 = np.asarray(points, np.float32)
+    v = np.float32(voxel_size)
+    origin = np.floor(p32.min(0) * (np.float32(1.0) / v)) * v
+    keys = np.floor((p32 - origin) / v).astype(np.int64)  # (N, 3) >= 0
+    keys = np.maximum(keys, 0)
+    dims = keys.max(0) + 1
+    flat = (keys[:, 0] * dims[1] + keys[:, 1]) * dims[2] + keys[:, 2]
+    pts = p32.astype(np.float64)
+    _, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
+    m = len(counts)
+    out = np.empty((m, 3), np.float64)
+    for d in range(3):  # three bincounts: vectorised over points
+        out[:, d] = np.bincount(inverse, weights=pts[:, d], minlength=m)
+    return (out / counts[:, None]).astype(np.float32)
+
+
+def radius_neighbors(queries: np.ndarray, support: np.ndarray | cKDTree, radius: float, limit: int) -> np.ndarray:
+    """(Nq, limit) int32: the ``limit`` nearest support points within ``radius`` (strictly closer), sorted by
+    distance; missing entries are ``len(support)`` (the shadow index)."""
+    tree = support if isinstance(support, cKDTree) else cKDTree(np.asarray(support, np.float64))
+    n = tree.n
+    if len(queries) == 0 or limit == 0:
+        return np.full((len(queries), limit), n, np.int32)
+    dist, idx = tree.query(np.asarray(queries, np.float64), k=limit, distance_upper_bound=radius, workers=-1)
+    idx = idx.reshape(len(queries), limit)
+    dist = dist.reshape(len(queries), limit)
+    # cKDTree includes d == radius; the reference uses a strict test (d^2 < r^2)
+    idx = np.where(dist < radius, idx, n)
+    return idx.astype(np.int32)
+
+
+def level_radii(cfg: DataConfig) -> tuple[float, ...]:
+    """r_l = base_radius * voxel_size * 2**l."""
+    return tuple(cfg.base_radius * cfg.voxel_size * 2**l for l in range(cfg.num_stages))
+
+
+def _check_limits(cfg: DataConfig) -> tuple[int, ...]:
+    lim = tuple(int(x) for x in cfg.neighbor_limits)
+    if len(lim) != cfg.num_stages:
+        raise ValueError(
+            f"DataConfig.neighbor_limits has {len(lim)} entries for num_stages={cfg.num_stages}; set them from "
+            "the preset or calibrate: cfg.replace(neighbor_limits=calibrate_neighbor_limits(samples, cfg))")
+    if min(lim) < 1:
+        raise ValueError(f"DataConfig.neighbor_limits must be >= 1, got {lim}")
+    return lim
+
+
+def build_pyramid(points: np.ndarray, cfg: DataConfig, name: str = "cloud") -> CloudPyramid:
+    """The pyramid of one cloud (module docstring). points: (N, 3) float32, N >= MIN_POINTS."""
+    limits = _check_limits(cfg)
+    pts = np.asarray(points, np.float32)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise ValueError(f"{name}: expected (N, 3) points, got shape {pts.shape}")
+    if len(pts) < MIN_POINTS:
+        raise ValueError(f"{name}: {len(pts)} points; a pyramid needs at least {MIN_POINTS}")
+    if not np.isfinite(pts).all():
+        raise ValueError(f"{name}: NaN/Inf coordinates (sources drop them; check the augmentation/transform)")
+    radii = level_radii(cfg)
+    levels = [pts]
+    for l in range(1, cfg.num_stages):
+        levels.append(grid_subsample(levels[-1], cfg.voxel_size * 2**l))
+    trees = tuple(cKDTree(p.astype(np.float64)) for p in levels)
+    neighbors, sub, up = [], [], []
+    for l in range(cfg.num_stages):
+        neighbors.append(radius_neighbors(levels[l], trees[l], radii[l], limits[l]))
+        if l + 1 < cfg.num_stages:
+            sub.append(radius_neighbors(levels[l + 1], trees[l], radii[l], limits[l]))
+            up.append(radius_neighbors(levels[l], trees[l + 1], 2 * radii[l], cfg.upsampling_limit))
+    return CloudPyramid(tuple(levels), tuple(neighbors), tuple(sub), tuple(up), trees)
+
+
+def calibrate_neighbor_limits(samples: Iterable, cfg: DataConfig, quantile: float = 0.8,
+                              max_samples: int = 100) -> tuple[int, ...]:
+    """Per-level neighbour limits: the ``quantile`` (80%, as the reference) of radius-neighbour counts over the
+    points of both clouds of up to ``max_samples`` pairs (PairSamples or (src, ref) tuples)."""
+    radii = level_radii(cfg)
+    counts: list[list[np.ndarray]] = [[] for _ in range(cfg.num_stages)]
+    for k, s in enumerate(samples):
+        if k >= max_samples:
+            break
+        for cloud in (s[0], s[1]):
+            pts = np.asarray(cloud, np.float32)
+            if len(pts) > cfg.point_limit:
+                pts = pts[np.random.default_rng(k).permutation(len(pts))[: cfg.point_limit]]
+            for l in range(cfg.num_stages):
+                if l:
+                    pts = grid_subsample(pts, cfg.voxel_size * 2**l)
+                tree = cKDTree(pts.astype(np.float64))
+                counts[l].append(np.asarray(tree.query_ball_point(pts, radii[l], return_length=True)))
+    if not counts[0]:
+        raise ValueError("calibrate_neighbor_limits: no samples given")
+    return tuple(int(math.ceil(np.quantile(np.concatenate(c), quantile))) for c in counts)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# padding budgets
+
+
+def _round_up(x: float, multiple: int) -> int:
+    return max(multiple, int(math.ceil(x / multiple)) * multiple)
+
+
+def budget_ladder(cfg: DataConfig) -> tuple[tuple[int, ...], ...]:
+    """The size classes (each: one point budget per level), ascending; the last class always fits.
+
+    ``cfg.budget_ladder`` when given (validated); otherwise for each step s in ``budget_steps`` the class
+    round_up(point_limit * s * budget_ratios[l]), then a safe class point_limit * 2**-l and the catch-all
+    (point_limit,) * L (no level can exceed the level-0 count, which point_limit caps).
+    """
+    L, P, m = cfg.num_stages, cfg.point_limit, cfg.budget_multiple
+    if cfg.budget_ladder:
+        ladder = tuple(tuple(int(b) for b in c) for c in cfg.budget_ladder)
+        for c in ladder:
+            if len(c) != L:
+                raise ValueError(f"DataConfig.budget_ladder class {c} has {len(c)} budgets, need {L} (one per level)")
+        return tuple(sorted(set(ladder), key=_class_cost))
+    if len(cfg.budget_ratios) < L:
+        raise ValueError(f"DataConfig.budget_ratios has {len(cfg.budget_ratios)} entries, need {L}")
+    classes = {tuple(_round_up(P * s * cfg.budget_ratios[l], m) for l in range(L)) for s in cfg.budget_steps}
+    classes.add(tuple(_round_up(P * 2.0**-l, m) for l in range(L)))
+    classes.add((_round_up(P, m),) * L)
+    return tuple(sorted(classes, key=_class_cost))
+
+
+def _class_cost(c: Sequence[int]) -> tuple[int, tuple[int, ...]]:
+    # ascending total points (ties: lexicographic), so the first class that fits is the cheapest
+    return (sum(c), tuple(c))
+
+
+def choose_budget(counts: Sequence[Sequence[int]], ladder: Sequence[Sequence[int]]) -> tuple[int, ...]:
+    """First class (ladder order: ascending total size) with budget >= count at every level for every cloud.
+
+    counts: per cloud, the per-level real point counts. Raises ValueError when none fits.
+    """
+    need = np.max(np.asarray(counts), axis=0)
+    for c in ladder:
+        if all(b >= n for b, n in zip(c, need, strict=True)):
+            return tuple(c)
+    raise ValueError(f"no budget class fits per-level counts {need.tolist()}; largest class is {tuple(ladder[-1])} "
+                     "(raise DataConfig.point_limit or extend DataConfig.budget_ladder)")
+
+
+def pad_rows(x: np.ndarray, rows: int, value) -> np.ndarray:
+    """Pad axis 0 of ``x`` to ``rows`` with ``value``."""
+    if len(x) > rows:
+        raise ValueError(f"array with {len(x)} rows does not fit the budget {rows}")
+    out = np.full((rows,) + x.shape[1:], value, dtype=x.dtype)
+    out[: len(x)] = x
+    return out
+
+
+def level_counts(points: np.ndarray, cfg: DataConfig) -> tuple[int, ...]:
+    """Per-level point counts of the pyramid of ``points`` (grid subsampling chain only; cheap)."""
+    counts, pts = [len(points)], np.asarray(points, np.float32)
+    for l in range(1, cfg.num_stages):
+        pts = grid_subsample(pts, cfg.voxel_size * 2**l)
+        counts.append(len(pts))
+    return tuple(counts)
+
+
+def ladder_from_counts(need: np.ndarray, cfg: DataConfig, num_classes: int = 4,
+                       margin: float = 1.1) -> tuple[tuple[int, ...], ...]:
+    """Size classes from observed per-pair needs (S, L) (max over the two clouds of each pair).
+
+    Pairs are ordered by total need and cut at ``num_classes`` quantiles; class k budgets every level at
+    ``margin`` x the largest need among pairs up to cut k (so classes grow monotonically), rounded up to
+    ``cfg.budget_multiple``. The safe and catch-all classes of :func:`budget_ladder` are appended, so any pair
+    still fits; at most num_classes + 2 shapes.
+    """
+    need = np.asarray(need, np.int64).reshape(-1, cfg.num_stages)
+    if len(need) == 0:
+        raise ValueError("ladder_from_counts: no counts")
+    if not 1 <= num_classes <= 6:
+        raise ValueError(f"num_classes must be in [1, 6] (<= 8 shapes with the 2 fallback classes), got {num_classes}")
+    need = need[np.argsort(need.sum(1), kind="stable")]
+    m, P, L = cfg.budget_multiple, cfg.point_limit, cfg.num_stages
+    cuts = sorted({int(math.ceil(len(need) * (k + 1) / num_classes)) for k in range(num_classes)})
+    classes = set()
+    for c in cuts:
+        top = need[:c].max(0)
+        classes.add(tuple(min(_round_up(margin * top[l], m), _round_up(P, m)) for l in range(L)))
+    classes.add(tuple(_round_up(P * 2.0**-l, m) for l in range(L)))
+    classes.add((_round_up(P, m),) * L)
+    return tuple(sorted(classes, key=_class_cost))
