@@ -1,0 +1,141 @@
+"""Generate the synthetic indoor benchmark (procedural rooms, virtual depth camera) in the 3DMatch layout.
+
+Examples::
+
+    python -m experiments.make_synthetic --out /tmp/synth                 # the default demo dataset
+    python -m experiments.make_synthetic --default                        # same, into the user cache
+    python -m experiments.make_synthetic --out /tmp/s --scenes 2 --val-scenes 0 --test-scenes 1 --fragments 8
+    python -m experiments.make_synthetic --out /tmp/synth --preview synth.png --stats stats.json
+    python -m experiments.make_synthetic --out /tmp/synth --fpfh-check 20
+
+An existing complete dataset at ``--out`` is reused (not regenerated) for --preview / --stats / --fpfh-check.
+Read the result with ``gmonet_jax.data.sources.ThreeDMatchSource(<out>, split=...)``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from gmonet_jax.data import synthetic as syn
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    d = syn.DEFAULT_CONFIG
+    p = argparse.ArgumentParser(prog="python -m experiments.make_synthetic", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", type=Path, help="dataset root to create (must not exist unless it already holds a "
+                   "complete synthetic dataset, which is then reused)")
+    p.add_argument("--default", action="store_true", help="generate/reuse the default dataset in the user cache "
+                   "($GMONET_CACHE or ~/.cache/gmonet_jax) - what train_3dmatch uses; ignores the size options")
+    p.add_argument("--seed", type=int, default=d.seed, help="master seed; same seed -> byte-identical files")
+    p.add_argument("--scenes", type=int, default=d.train_scenes, help="number of training scenes")
+    p.add_argument("--val-scenes", type=int, default=d.val_scenes, help="number of validation scenes")
+    p.add_argument("--test-scenes", type=int, default=d.test_scenes,
+                   help="number of test scenes (3DMatch / 3DLoMatch benchmark pairs with gt.log / gt.info)")
+    p.add_argument("--fragments", type=int, default=d.fragments_per_scene, help="fragments per scene")
+    p.add_argument("--frames", type=int, default=d.frames_per_fragment, help="depth frames fused per fragment")
+    p.add_argument("--image-size", type=int, nargs=2, metavar=("W", "H"),
+                   default=(d.image_width, d.image_height), help="depth image width and height (pixels)")
+    p.add_argument("--max-pairs", type=int, default=d.max_pairs_per_band,
+                   help="at most this many pairs per scene and overlap band")
+    p.add_argument("--noise-scale", type=float, default=1.0,
+                   help="multiply the depth noise model sigma(z) = 0.001 + 0.001 (z - 0.4)^2 m by this")
+    p.add_argument("--preview", type=Path, metavar="PNG", help="save a picture of a scene and two pairs")
+    p.add_argument("--preview-scene", help="scene to preview (default: the first test scene)")
+    p.add_argument("--stats", type=Path, metavar="JSON", nargs="?", const=Path("-"),
+                   help="realism statistics of the test split beside the real 3DMatch pairs in shared/data "
+                   "(when present); written to JSON (or printed when no file is given)")
+    p.add_argument("--fpfh-check", type=int, metavar="N", default=0,
+                   help="register N test pairs with FPFH + RANSAC (open3d) and report the registration recall")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p.parse_args(argv)
+
+
+def fpfh_check(root: Path, num_pairs: int, seed: int = 0) -> dict:
+    """FPFH + RANSAC (50k iterations, 5 cm) on ``num_pairs`` evenly spread non-consecutive test pairs of each
+    benchmark; success = the gt.info criterion (error < 0.2^2), as in the 3DMatch registration recall."""
+    from gmonet_jax.data.sources import ThreeDMatchSource, read_benchmark
+    from gmonet_jax.registration.fpfh import compute_fpfh
+    from gmonet_jax.registration.metrics import gt_info_error
+    from gmonet_jax.registration.ransac import RansacSettings, ransac_features
+
+    out = {}
+    for bench in ("3DMatch", "3DLoMatch"):
+        src = ThreeDMatchSource(root, split=bench)
+        infos = {s: b.infos for s, b in read_benchmark(root / "metadata" / "benchmarks", bench).items()}
+        cand = [k for k in range(len(src)) if src.describe(k)["src_id"] > src.describe(k)["ref_id"] + 1]
+        pick = [cand[k] for k in np.linspace(0, len(cand) - 1, min(num_pairs, len(cand))).round().astype(int)]
+        ok, errs = 0, []
+        for k in pick:
+            s = src[k]
+            sp, sf = compute_fpfh(s.src, 0.05)
+            rp, rf = compute_fpfh(s.ref, 0.05)
+            res = ransac_features(sp, rp, sf, rf, RansacSettings(distance=0.075), seed=seed)
+            info = infos[s.meta["scene"]][(s.meta["ref_id"], s.meta["src_id"])]
+            err = gt_info_error(res.transform, s.transform, info)
+            errs.append(err)
+            ok += err < 0.2 ** 2
+        out[bench] = {"pairs": len(pick), "recall": ok / max(1, len(pick)), "median_error": float(np.median(errs))}
+    return out
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    if args.default:
+        t0 = time.perf_counter()
+        root = syn.ensure_default_dataset(args.out, seed=args.seed, progress=not args.quiet)
+        print(f"default synthetic dataset: {root} ({time.perf_counter() - t0:.1f} s)")
+    elif args.out is None:
+        print("error: give --out DIR (or --default)", file=sys.stderr)
+        return 2
+    else:
+        root = args.out
+        d = syn.DEFAULT_CONFIG
+        try:
+            cfg = d.replace(seed=args.seed, train_scenes=args.scenes, val_scenes=args.val_scenes,
+                            test_scenes=args.test_scenes, fragments_per_scene=args.fragments,
+                            frames_per_fragment=args.frames, image_width=args.image_size[0],
+                            image_height=args.image_size[1], max_pairs_per_band=args.max_pairs,
+                            noise_sigma0=d.noise_sigma0 * args.noise_scale,
+                            noise_sigma_quad=d.noise_sigma_quad * args.noise_scale)
+        except (TypeError, ValueError) as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        if syn.is_complete(root):
+            print(f"reusing the existing synthetic dataset at {root}")
+        else:
+            t0 = time.perf_counter()
+            syn.generate_dataset(root, cfg, progress=not args.quiet)
+            print(f"wrote {root} in {time.perf_counter() - t0:.1f} s")
+    info = json.loads((root / syn.INFO_FILE).read_text())
+    print("pairs:", info["pairs"])
+    if args.preview:
+        print("preview:", syn.render_preview(root, args.preview, args.preview_scene))
+    if args.stats:
+        from gmonet_jax.paths import shared_data_dir
+
+        stats = {"synthetic_test": syn.synthetic_statistics(root, "test"),
+                 "synthetic_train": syn.synthetic_statistics(root, "train"),
+                 "planar_definition": f"surface variation of {syn.PLANAR_K}-NN < {syn.PLANAR_THRESHOLD}"}
+        shared = shared_data_dir()
+        if shared is not None and (shared / "3dmatch").is_dir():
+            stats["real_3dmatch"] = syn.real_statistics(shared / "3dmatch")
+        text = json.dumps(stats, indent=1, sort_keys=True)
+        if str(args.stats) == "-":
+            print(text)
+        else:
+            args.stats.write_text(text + "\n")
+            print("stats:", args.stats)
+    if args.fpfh_check:
+        print("FPFH + RANSAC:", json.dumps(fpfh_check(root, args.fpfh_check, args.seed), indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
