@@ -81,6 +81,11 @@ class ModelConfig(_Replace):
     kernel_seed: int = 0
     fine_level: int = 1  # decoder output level (must equal DataConfig.fine_level)
     embed_chunk: int = 64  # superpoint rows per chunk when building the geometric embedding (memory bound)
+    # "chebyshev": the projected sinusoid W^T sin(t) is evaluated through its Chebyshev interpolant on the
+    # range of t (exact to float32 for t_max <= ~(nodes - 16) / 0.6); "exact": sinusoid then matmul.
+    embed_method: str = "chebyshev"
+    embed_nodes_d: int = 48  # distance range t = delta / sigma_d up to ~50 (3DMatch: ~10 m)
+    embed_nodes_a: int = 24  # angle range t = rho / sigma_a in [0, 180 / sigma_a] (12 for 15 deg)
 
 
 @dataclass(frozen=True)
