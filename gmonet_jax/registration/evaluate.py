@@ -181,6 +181,10 @@ class EvalReport:
             "IR": top["IR"],
             "IR_FMR_samples": max(self.samples),
             "pairs_without_gt_info": self.missing_info,
+            "per_pair": [
+                {"pair": self.pair_names[k], "samples": n, "seed": s, **asdict(r)}
+                for (n, s), rs in self.records.items() for k, r in enumerate(rs)
+            ],
             "timing_per_pair_s": {
                 "describe": self.describe_time / max(n_pairs, 1),
                 **{str(n): self.timing[n].per_call() for n in self.samples},

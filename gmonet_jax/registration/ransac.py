@@ -41,9 +41,9 @@ class RansacSettings:
 
 class RansacResult(NamedTuple):
     transform: np.ndarray  # (4, 4) float64, src -> ref
-    fitness: float  # inlier correspondences / correspondences (Open3D's definition)
-    inlier_rmse: float  # RMSE of the inlier residuals (m)
-    num_inliers: int
+    fitness: float  # Open3D: fraction of src points with a ref point within `distance` after alignment
+    inlier_rmse: float  # Open3D: RMSE of those nearest-point residuals (m)
+    num_inliers: int  # input correspondences whose residual under `transform` is below `distance`
     num_correspondences: int
 
 
@@ -79,13 +79,15 @@ def _pipeline(settings: RansacSettings):
     return reg, reg.TransformationEstimationPointToPoint(False), checkers, criteria
 
 
-def _finish(src, ref, result, settings: RansacSettings, num_corr: int) -> RansacResult:
+def _finish(src, ref, result, settings: RansacSettings, corr: np.ndarray) -> RansacResult:
     transform = np.asarray(result.transformation, dtype=np.float64).copy()
+    fitness, rmse = float(result.fitness), float(result.inlier_rmse)
     if settings.icp_distance is not None:
-        transform = refine_icp(np.asarray(src.points), np.asarray(ref.points), transform, settings.icp_distance,
-                               settings.icp_iterations)
-    n_in = len(result.correspondence_set)
-    return RansacResult(transform, float(result.fitness), float(result.inlier_rmse), int(n_in), int(num_corr))
+        transform = refine_icp(src, ref, transform, settings.icp_distance, settings.icp_iterations)
+        fitness, rmse = alignment_fitness(src, ref, transform, settings.distance)
+    moved = src[corr[:, 0]] @ transform[:3, :3].T + transform[:3, 3]
+    n_in = int(np.sum(np.linalg.norm(moved - ref[corr[:, 1]], axis=1) < settings.distance))
+    return RansacResult(transform, fitness, rmse, n_in, len(corr))
 
 
 def ransac_correspondences(
@@ -121,7 +123,7 @@ def ransac_correspondences(
     result = reg.registration_ransac_based_on_correspondence(
         s, r, o3d.utility.Vector2iVector(np.ascontiguousarray(corr, dtype=np.int32)), settings.distance, est, n,
         checkers, criteria)
-    return _finish(s, r, result, settings, len(corr))
+    return _finish(src, ref, result, settings, corr)
 
 
 def ransac_features(
@@ -159,7 +161,9 @@ def ransac_features(
     s, r = _cloud(src), _cloud(ref)
     result = reg.registration_ransac_based_on_feature_matching(
         s, r, feature(sf), feature(rf), mutual, settings.distance, est, n, checkers, criteria)
-    return _finish(s, r, result, settings, len(src))
+    from gmonet_jax.registration.matching import feature_correspondences
+
+    return _finish(src, ref, result, settings, feature_correspondences(sf, rf, mutual=mutual))
 
 
 def refine_icp(src_points: np.ndarray, ref_points: np.ndarray, init: np.ndarray, distance: float,

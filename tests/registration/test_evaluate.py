@@ -1,0 +1,122 @@
+"""The evaluation driver end to end on synthetic pairs (perfect / degenerate providers) and one real pair."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from gmonet_jax.config import EvalConfig
+from gmonet_jax.data.batch import PairSample
+from gmonet_jax.geometry import apply_transform
+from gmonet_jax.registration import Description, FPFHDescriber, GtInfoLookup, GtInfoMissingError, evaluate
+
+from .conftest import make_pair
+
+CFG = EvalConfig(samples=(900, 300), ransac_iterations=1000)
+
+
+def sample(seed, ref_id, src_id, scene="scene_a"):
+    src, ref, t = make_pair(seed, n=900)
+    return PairSample(src, ref, t, {"scene": scene, "ref_id": ref_id, "src_id": src_id, "benchmark": "3DMatch",
+                                    "overlap": 1.0, "index": seed})
+
+
+def perfect_describe(s: PairSample) -> Description:
+    """Features = position in the ref frame: every nearest neighbour is the true partner."""
+    src_f = apply_transform(s.src.astype(np.float64), s.transform)
+    return Description(s.ref, s.ref, np.ones(len(s.ref)), s.src, src_f, np.ones(len(s.src)))
+
+
+def write_info(root, scene, pairs, benchmark="3DMatch"):
+    d = root / benchmark / scene
+    d.mkdir(parents=True, exist_ok=True)
+    eye = "\n".join(" ".join(str(float(r == c) * (100 if c < 3 else 50)) for c in range(6)) for r in range(6))
+    (d / "gt.info").write_text("".join(f"{i} {j} 60\n{eye}\n" for i, j in pairs))
+    return GtInfoLookup(root)
+
+
+def test_perfect_provider_registers_everything(tmp_path):
+    samples = [sample(0, 0, 2), sample(1, 3, 7), sample(2, 4, 5)]  # the last is consecutive: not in RR
+    lookup = write_info(tmp_path, "scene_a", [(0, 2), (3, 7), (4, 5)])
+    rep = evaluate(samples, perfect_describe, CFG, gt_info=lookup, seeds=(0, 1), progress=False)
+    out = rep.to_json()
+    assert set(out) >= {"benchmark", "pairs", "results", "FMR", "IR"}
+    assert out["pairs"] == 3 and out["counted_pairs"] == 2 and out["benchmark"] == "3DMatch"
+    # 900 = every point (a permutation): each sampled src point's true partner is sampled too
+    r = out["results"]["900"]
+    assert r["RR"] == 1.0 and r["RR_pairs"] == 1.0 and r["RRE"] < 0.1 and r["RTE"] < 0.002
+    assert out["IR"] == 1.0 and out["FMR"] == 1.0 and out["IR_FMR_samples"] == 900
+    # 300 of 900: partners are mostly not sampled, matches land on the nearest sampled neighbour instead
+    r = out["results"]["300"]
+    assert r["RR"] == 1.0 and r["RRE"] < 10 and 0.1 < r["IR"] < 1.0
+    assert all(p.criterion == "gt.info" for p in rep.records[(900, 0)])
+    assert [p.counted for p in rep.records[(900, 0)]] == [True, True, False]
+    json.dumps(out)  # serialisable
+    assert "RR (%)" in rep.table() and "300" in rep.table()
+    assert out["timing_per_pair_s"]["300"]["ransac"] > 0
+
+
+def test_missing_gt_info_errors_or_falls_back(tmp_path):
+    samples = [sample(0, 0, 2), sample(1, 3, 7)]
+    lookup = write_info(tmp_path, "scene_a", [(0, 2)])
+    with pytest.raises(GtInfoMissingError, match=r"scene_a \(ref 3, src 7\).*no entry for pair \(3, 7\)"):
+        evaluate(samples, perfect_describe, CFG, gt_info=lookup, progress=False)
+    rep = evaluate(samples, perfect_describe, CFG, gt_info=lookup, on_missing_info="rmse", progress=False)
+    assert rep.missing_info == ["scene_a (ref 3, src 7)"]
+    crit = [p.criterion for p in rep.records[(900, 0)]]
+    assert crit == ["gt.info", "rmse"] and rep.summary(900)["RR"] == 1.0
+
+
+def test_bad_provider_and_bad_pairs(tmp_path):
+    lookup = write_info(tmp_path, "scene_a", [(0, 2)])
+    s = sample(0, 0, 2)
+
+    def constant(s):  # identical features: all matches collapse, the mutual filter keeps one
+        return Description(s.ref, np.ones((len(s.ref), 4)), np.ones(len(s.ref)), s.src,
+                           np.ones((len(s.src), 4)), np.ones(len(s.src)))
+
+    with pytest.raises(ValueError, match="only 1 correspondences survive"):
+        evaluate([s], constant, CFG.replace(mutual=True), gt_info=lookup, progress=False)
+    with pytest.raises(ValueError, match="must return 6 arrays"):
+        evaluate([s], lambda s: (s.ref, s.src), CFG, gt_info=lookup, progress=False)
+    with pytest.raises(ValueError, match="src_scores"):
+        evaluate([s], lambda s: perfect_describe(s)._replace(src_scores=np.ones(3)), CFG, gt_info=lookup,
+                 progress=False)
+    nan = s._replace(src=s.src.copy())
+    nan.src[3] = np.nan
+    with pytest.raises(ValueError, match=r"scene_a \(ref 0, src 2\): src cloud has NaN"):
+        evaluate([nan], perfect_describe, CFG, gt_info=lookup, progress=False)
+    with pytest.raises(ValueError, match="no pairs"):
+        evaluate([], perfect_describe, CFG, gt_info=lookup, progress=False)
+
+
+def test_kitti_criterion():
+    s = sample(0, 0, 1)
+    rep = evaluate([s], perfect_describe, CFG.replace(samples=(200,)), criterion="kitti", progress=False)
+    assert rep.summary(200)["RR"] == 1.0 and rep.records[(200, 0)][0].criterion == "kitti"
+
+
+def test_fpfh_provider_on_synthetic_pair():
+    src, ref, t = make_pair(4, n=6000)
+    s = PairSample(src, ref, t, {"scene": "s", "ref_id": 0, "src_id": 1})
+    desc = FPFHDescriber(voxel=0.05)(s)
+    assert desc.ref_feats.shape[1] == 33 and np.all(desc.src_scores == 1)
+    rep = evaluate([s], FPFHDescriber(voxel=0.05), CFG.replace(samples=(500,)), criterion="kitti", progress=False)
+    r = rep.records[(500, 0)][0]
+    assert 0.0 <= r.inlier_ratio <= 1.0 and np.isfinite(r.rre)
+
+
+def test_real_pair_fpfh(real_3dmatch):
+    from gmonet_jax.data.sources import NpzPairSource
+
+    root = real_3dmatch / "metadata" / "benchmarks"
+    src = NpzPairSource([real_3dmatch / "7-scenes-redkitchen__0__5.npz"])
+    pair = src[0]
+    pair.meta["benchmark"] = "3DMatch"
+    rep = evaluate([pair], FPFHDescriber(0.025), EvalConfig(samples=(5000,)), gt_info=GtInfoLookup(root),
+                   progress=False)
+    r = rep.records[(5000, 0)][0]
+    assert r.criterion == "gt.info" and r.counted
+    assert r.success and r.error < 0.2**2  # FPFH registers this 47%-overlap pair with the default protocol
