@@ -136,9 +136,12 @@ def stack_batches(batches: Sequence[Batch]) -> Batch:
     shapes = {b.budget() for b in batches}
     if len(shapes) != 1:
         raise ValueError(f"cannot stack batches of different budgets {sorted(shapes)}; group them by budget")
-    import jax  # only for tree_map; no device work
-
-    return jax.tree_util.tree_map(lambda *xs: np.stack(xs), *batches)
+    fields = {}
+    for name in Batch._fields:
+        vals = [getattr(b, name) for b in batches]
+        fields[name] = (tuple(np.stack(v) for v in zip(*vals, strict=True)) if isinstance(vals[0], tuple)
+                        else np.stack(vals))
+    return Batch(**fields)
 
 
 # ----------------------------------------------------------------------------------------------------------

@@ -428,10 +428,10 @@ def kitti_standard_pairs(poses: np.ndarray, min_distance: float = 10.0, window: 
         if len(far) == 0:
             cur += 1
             continue
-        nxt = cur + far[0] - 1
+        nxt = cur + int(far[0]) - 1
         if nxt >= n:
             break
-        pairs.append((cur, nxt))
+        pairs.append((int(cur), int(nxt)))
         cur = nxt + 1
     return pairs
 

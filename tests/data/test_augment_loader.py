@@ -1,0 +1,123 @@
+"""Augmentation keeps ref ~ T src exactly and is deterministic; the loader is deterministic, resumable, bounded."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from gmonet_jax.config import get_config
+from gmonet_jax.data.augment import augment_pair, sample_rng
+from gmonet_jax.data.batch import PairSample
+from gmonet_jax.data.loader import PairLoader, make_batch, stack_batches
+from gmonet_jax.data.sources import ListSource
+from gmonet_jax.geometry import apply_transform, check_rigid, inverse_transform, make_transform, random_rotation
+
+
+def _exact_pair(rng, n=500):
+    """ref = T src exactly (same points, src expressed in its own frame)."""
+    ref = (rng.random((n, 3)) * [1.0, 0.8, 0.3]).astype(np.float64)
+    t = make_transform(random_rotation(rng), rng.normal(size=3))
+    src = apply_transform(ref, inverse_transform(t))
+    return PairSample(src=src.astype(np.float32), ref=ref.astype(np.float32), transform=t,
+                      meta={"scene": "synthetic", "index": 0, "src_id": 1, "ref_id": 0})
+
+
+@pytest.mark.parametrize("preset", ["3dmatch", "kitti"])
+def test_augmentation_keeps_ref_equal_T_src(preset):
+    rng = np.random.default_rng(0)
+    s = _exact_pair(rng)
+    cfg = get_config(preset).data.replace(augment_noise=0.0)
+    for k in range(8):  # both branches (rotate ref / rotate src), scale and shift for KITTI
+        a = augment_pair(s, cfg, sample_rng(1, 2, k))
+        check_rigid(a.transform)
+        np.testing.assert_allclose(apply_transform(a.src.astype(np.float64), a.transform), a.ref, atol=2e-5)
+        assert not np.allclose(a.ref, s.ref, atol=1e-3) or not np.allclose(a.src, s.src, atol=1e-3)
+    if preset == "kitti":  # scaled: pairwise distances change by a common factor
+        a = augment_pair(s, cfg, sample_rng(0, 0, 0))
+        f = np.linalg.norm(a.ref[1] - a.ref[0]) / np.linalg.norm(s.ref[1] - s.ref[0])
+        assert 0.8 <= f <= 1.2 and abs(f - 1) > 1e-4
+    # with noise the residual is bounded by the noise amplitude
+    cfg = get_config(preset).data
+    a = augment_pair(s, cfg, sample_rng(0, 0, 3))
+    res = np.linalg.norm(apply_transform(a.src.astype(np.float64), a.transform) - a.ref, axis=1).max()
+    assert 0 < res <= np.sqrt(3) * cfg.augment_noise + 1e-5  # two noise vectors, each |n| <= sqrt(3)/2 noise
+
+
+def test_augmentation_deterministic():
+    s = _exact_pair(np.random.default_rng(1))
+    cfg = get_config("3dmatch").data
+    a1, a2 = augment_pair(s, cfg, sample_rng(3, 1, 5)), augment_pair(s, cfg, sample_rng(3, 1, 5))
+    np.testing.assert_array_equal(a1.src, a2.src)
+    np.testing.assert_array_equal(a1.transform, a2.transform)
+    b = augment_pair(s, cfg, sample_rng(3, 2, 5))
+    assert not np.allclose(a1.transform, b.transform)
+
+
+def _source(n=6, seed=0):
+    rng = np.random.default_rng(seed)
+    samples = []
+    for i in range(n):
+        s = _exact_pair(rng, n=int(rng.integers(300, 900)))
+        samples.append(s._replace(meta=dict(s.meta, ref_id=i)))
+    return ListSource(samples)
+
+
+def _key(b):
+    return (b.budget(), b.points[0].tobytes(), b.corr.tobytes(), b.transform.tobytes())
+
+
+def test_loader_deterministic_resumable_and_bounded():
+    cfg = get_config("test").data.replace(voxel_size=0.05)
+    src = _source()
+    full = [(m["ref_id"], _key(b)) for m, b in PairLoader(src, cfg, training=True, seed=4, num_workers=2)
+            .epoch_iter()]
+    again = [(m["ref_id"], _key(b)) for m, b in PairLoader(src, cfg, training=True, seed=4, num_workers=0)
+             .epoch_iter()]
+    assert full == again  # same order and content with or without workers
+    assert sorted(k for k, _ in full) == list(range(6)) and [k for k, _ in full] != list(range(6))
+    # resume mid-epoch from a saved state
+    loader = PairLoader(src, cfg, training=True, seed=4, num_workers=2)
+    it = loader.epoch_iter()
+    head = [(m["ref_id"], _key(b)) for m, b in (next(it), next(it))]
+    state = loader.state()
+    assert state["step"] == 2 and len(loader) == 6
+    resumed = PairLoader(src, cfg, training=True, seed=4, num_workers=1)
+    resumed.restore(state)
+    tail = [(m["ref_id"], _key(b)) for m, b in resumed.epoch_iter()]
+    assert head + tail == full
+    assert resumed.state() == {"epoch": 1, "step": 0, "seed": 4}
+    # the next epoch differs (new order / augmentation)
+    nxt = [(m["ref_id"], _key(b)) for m, b in resumed.epoch_iter()]
+    assert nxt != full
+    with pytest.raises(ValueError, match="seed"):
+        PairLoader(src, cfg, training=True, seed=5).restore(state)
+
+
+def test_distinct_shapes_bounded_on_real_pairs(real_3dmatch):
+    from gmonet_jax.data.pyramid import budget_ladder
+    from gmonet_jax.data.sources import NpzPairSource
+
+    src = NpzPairSource(real_3dmatch)
+    for preset in ("cpu_demo",):
+        cfg = get_config(preset).data
+        shapes = set()
+        for epoch in range(2):
+            for i in range(0, len(src), 2):
+                s = src[i]
+                b = make_batch(s._replace(meta=dict(s.meta, index=i)), cfg, training=True, seed=0, epoch=epoch)
+                shapes.add(b.budget())
+                assert (b.lengths <= np.array(b.budget()[: cfg.num_stages])).all()
+                for l, nb in enumerate(b.neighbors):
+                    assert (nb <= b.lengths[:, l, None, None]).all()
+        assert len(shapes) <= len(budget_ladder(cfg)) <= 8
+
+
+def test_stack_batches_and_mismatch():
+    cfg = get_config("test").data.replace(voxel_size=0.05, budget_ladder=((1024, 1024, 1024),))
+    src = _source(2)
+    b0, b1 = (make_batch(src[i], cfg, training=False) for i in range(2))
+    st = stack_batches([b0, b1])
+    assert st.points[0].shape == (2, 2, 1024, 3) and st.lengths.shape == (2, 2, 3)
+    other = make_batch(src[0], cfg.replace(budget_ladder=((2048, 1024, 1024),)), training=False)
+    with pytest.raises(ValueError, match="different budgets"):
+        stack_batches([b0, other])
