@@ -78,8 +78,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help="RANSAC confidence for early stopping (Open3D >= 0.12 meaning; default 0.999)")
     proto.add_argument("--mutual", action="store_true", help="keep only mutual nearest-neighbour matches")
     proto.add_argument("--gt-info-root", type=Path, default=None,
-                       help="folder holding <benchmark>/<scene>/gt.info (default: "
-                            "../shared/data/3dmatch/metadata/benchmarks when it exists)")
+                       help="folder holding <benchmark>/<scene>/gt.info (default: <data-root>/metadata/benchmarks "
+                            "with --data-root, else ../shared/data/3dmatch/metadata/benchmarks when it exists)")
     proto.add_argument("--missing-gt-info", choices=["error", "rmse"], default="error",
                        help="a pair without a gt.info entry: 'error' stops naming the pair and file; 'rmse' "
                             "judges it by the correspondence RMSE (< 0.2 m) over its GT-overlapping points and "
@@ -172,7 +172,11 @@ def main(argv: list[str] | None = None) -> dict:
         if args.checkpoint is not None:
             print("note: --features fpfh ignores --checkpoint", file=sys.stderr)
         describe = FPFHDescriber(args.voxel)
-    gt_root = args.gt_info_root if args.gt_info_root is not None else default_gt_info_root()
+    gt_root = args.gt_info_root
+    if gt_root is None and args.data_root is not None and (args.data_root / "metadata" / "benchmarks").is_dir():
+        gt_root = args.data_root / "metadata" / "benchmarks"
+    if gt_root is None:
+        gt_root = default_gt_info_root()
     if gt_root is None:
         print("note: no --gt-info-root and ../shared/data/3dmatch/metadata/benchmarks is absent", file=sys.stderr)
     elif not gt_root.is_dir():

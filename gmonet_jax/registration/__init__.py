@@ -4,7 +4,13 @@ benchmark metrics (3DMatch/3DLoMatch gt.info RR, RRE, RTE, IR, FMR; KITTI RR) an
 Open3D is imported lazily (only by ``ransac`` and ``fpfh``), so importing this package stays cheap.
 """
 
-from gmonet_jax.registration.evaluate import Description, EvalReport, evaluate, register_description
+from gmonet_jax.registration.evaluate import (
+    Description,
+    EvalReport,
+    evaluate,
+    network_description,
+    register_description,
+)
 from gmonet_jax.registration.fpfh import FPFHDescriber, compute_fpfh
 from gmonet_jax.registration.matching import feature_correspondences, nearest_neighbors
 from gmonet_jax.registration.metrics import (
@@ -29,7 +35,8 @@ from gmonet_jax.registration.ransac import (
 from gmonet_jax.registration.sampling import interest_scores, matching_scores, sample_indices
 
 __all__ = [
-    "Description", "EvalReport", "evaluate", "register_description", "FPFHDescriber", "compute_fpfh",
+    "Description", "EvalReport", "evaluate", "network_description", "register_description", "FPFHDescriber",
+    "compute_fpfh",
     "feature_correspondences", "nearest_neighbors", "GtInfoLookup", "GtInfoMissingError", "PairResult",
     "correspondence_rmse", "gt_info_error", "inlier_ratio", "is_consecutive", "kitti_success", "summarize",
     "RansacResult", "RansacSettings", "alignment_fitness", "ransac_correspondences", "ransac_features",

@@ -51,6 +51,21 @@ class Description(NamedTuple):
 DescribeFn = Callable[[PairSample], Description | tuple]
 
 
+def network_description(ref_points: np.ndarray, ref_feats: np.ndarray, ref_overlap: np.ndarray,
+                        src_points: np.ndarray, src_feats: np.ndarray, src_overlap: np.ndarray) -> Description:
+    """Build a :class:`Description` from the network's fine-level outputs (numpy, padding already removed).
+
+    The sampling weight is the paper's (Sec. IV-B): matching score (best normalised inner product with the
+    other cloud's features, in [0, 1]) x predicted overlap score.
+    """
+    from gmonet_jax.registration.sampling import interest_scores, matching_scores
+
+    ref_scores = interest_scores(ref_overlap, matching_scores(ref_feats, src_feats))
+    src_scores = interest_scores(src_overlap, matching_scores(src_feats, ref_feats))
+    return Description(np.asarray(ref_points), np.asarray(ref_feats), ref_scores,
+                       np.asarray(src_points), np.asarray(src_feats), src_scores)
+
+
 def pair_label(sample: PairSample) -> str:
     m = sample.meta
     if m.get("path"):
@@ -82,9 +97,8 @@ def check_description(desc: Description | tuple, label: str) -> Description:
 
 @dataclass
 class Timing:
-    """Seconds spent per stage, summed over calls, with the call count."""
+    """Seconds spent per stage of :func:`register_description`, summed over calls, with the call count."""
 
-    describe: float = 0.0
     sampling: float = 0.0
     matching: float = 0.0
     ransac: float = 0.0

@@ -120,3 +120,15 @@ def test_real_pair_fpfh(real_3dmatch):
     r = rep.records[(5000, 0)][0]
     assert r.criterion == "gt.info" and r.counted
     assert r.success and r.error < 0.2**2  # FPFH registers this 47%-overlap pair with the default protocol
+
+
+def test_network_description_scores_are_matching_times_overlap():
+    from gmonet_jax.registration import network_description
+
+    ref_f = np.array([[1.0, 0.0], [0.0, 1.0]])
+    src_f = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, -1.0]])
+    d = network_description(np.zeros((2, 3)), ref_f, np.array([0.5, 1.0]), np.ones((3, 3)), src_f,
+                            np.array([1.0, 0.2, 0.0]))
+    # ref 0 best cosine 1 -> 1.0; ref 1 best cosine 0 -> 0.5. src: 1 -> 1, -1 vs [0,1] cos 0 -> 0.5, [0,-1] -> 0.5
+    np.testing.assert_allclose(d.ref_scores, [0.5 * 1.0, 1.0 * 0.5])
+    np.testing.assert_allclose(d.src_scores, [1.0, 0.2 * 0.5, 0.0])
