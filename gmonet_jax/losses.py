@@ -123,7 +123,9 @@ def partial_matching_loss(
     return 0.5 * (lr + lc), nr + nc
 
 
-def minibatch_matching_loss(plans: jax.Array, valid: jax.Array) -> tuple[jax.Array, jax.Array]:
+def minibatch_matching_loss(
+    plans: jax.Array, valid: jax.Array, node_mask: jax.Array | None = None
+) -> tuple[jax.Array, jax.Array]:
     """Fine mini-batch graph matching loss L_mbm on K subsets of m GT correspondence pairs.
 
     Subset k pairs ref point i with src point i, so its GT assignment is the identity. Direction P: each
@@ -134,19 +136,23 @@ def minibatch_matching_loss(plans: jax.Array, valid: jax.Array) -> tuple[jax.Arr
 
     Args:
       plans: (K, m, m) non-negative plans. valid: (K,) bool, subsets that were really sampled.
+      node_mask: (K, m) bool positions of a subset that hold a real pair (None: all).
     Returns: (loss, number of valid subsets).
     """
-    m = plans.shape[-1]
+    k, m = plans.shape[0], plans.shape[-1]
+    node_mask = jnp.ones((k, m), bool) if node_mask is None else node_mask
     eye = jnp.eye(m, dtype=bool)
 
-    def one_direction(p):  # p: (m, m), rows sum to the matching distribution
+    def one_direction(p, nm):  # p: (m, m); rows are normalised to the matching distribution
+        pair = nm[:, None] & nm[None, :]
+        p = jnp.where(pair, p, 0.0)
         p = p / jnp.maximum(jnp.sum(p, -1, keepdims=True), _EPS)
         bce = _bce_prob(p, eye.astype(p.dtype))
-        pos = jnp.sum(jnp.where(eye, bce, 0.0)) / m
-        negs = jnp.sum(jnp.where(eye, 0.0, bce)) / max(m * (m - 1), 1)
-        return pos + negs
+        pos, _ = _masked_mean(bce, eye & pair)
+        neg, _ = _masked_mean(bce, ~eye & pair)
+        return pos + neg
 
-    per_subset = jax.vmap(lambda p: 0.5 * (one_direction(p) + one_direction(p.T)))(plans)
+    per_subset = jax.vmap(lambda p, nm: 0.5 * (one_direction(p, nm) + one_direction(p.T, nm)))(plans, node_mask)
     return _masked_mean(per_subset, valid)
 
 

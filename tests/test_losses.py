@@ -151,3 +151,15 @@ def test_coarse_matching_precision():
     ov = jnp.array([[0.3, 0.0], [0.2, 0.0], [0.0, 0.0]])  # row 1 partner is src 0 but features say src 1
     prec, n = losses.coarse_matching_precision(fr, fs, ov, jnp.ones(3, bool), jnp.ones(2, bool))
     assert float(prec) == pytest.approx(0.5) and int(n) == 2
+
+
+def test_minibatch_matching_loss_ignores_padded_positions():
+    plan = np.array([[0.6, 0.2], [0.1, 0.3]])
+    big = np.zeros((3, 3))
+    big[:2, :2] = plan
+    big[2, :] = [0.9, 0.9, 0.01]  # a padded position with garbage that must not count
+    big[:, 2] = [0.9, 0.9, 0.01]
+    nm = jnp.array([[True, True, False]])
+    got, _ = losses.minibatch_matching_loss(jnp.asarray(big[None], jnp.float32), jnp.array([True]), nm)
+    want, _ = losses.minibatch_matching_loss(jnp.asarray(plan[None], jnp.float32), jnp.array([True]))
+    assert float(got) == pytest.approx(float(want), rel=1e-5)
