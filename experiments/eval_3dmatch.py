@@ -90,12 +90,19 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def config_mismatches(ckpt: Config, preset: Config, sections: tuple[str, ...] = ("model", "data")) -> list[str]:
-    """``section.field: checkpoint vs preset`` for every differing field of the given config sections."""
+# Data fields that change what the network sees (training-only fields such as point_limit or augmentation may
+# legitimately differ between the training run and the evaluation preset).
+NETWORK_DATA_FIELDS = ("voxel_size", "num_stages", "base_radius", "neighbor_limits", "fine_level")
+
+
+def config_mismatches(ckpt: Config, preset: Config) -> list[str]:
+    """``section.field: checkpoint vs preset`` for every differing model field and network-relevant data field."""
     diffs = []
-    for sec in sections:
+    for sec, names in (("model", None), ("data", NETWORK_DATA_FIELDS)):
         a, b = getattr(ckpt, sec), getattr(preset, sec)
         for f in dataclasses.fields(a):
+            if names is not None and f.name not in names:
+                continue
             va, vb = getattr(a, f.name), getattr(b, f.name)
             if va != vb:
                 diffs.append(f"{sec}.{f.name}: checkpoint {va!r} vs preset {vb!r}")

@@ -100,3 +100,36 @@ def test_register_bad_input(tmp_path):
     np.save(tmp_path / "two.npy", ref[:2])
     with pytest.raises(SystemExit, match="only 2 points left|fewer|ransac_n"):
         register.main([str(tmp_path / "two.npy"), str(tmp_path / "ref.npy"), "--ignore-scale-mismatch"])
+
+
+def test_checkpoint_preset_mismatch_end_to_end(tmp_path):
+    from gmonet_jax.checkpoint import export_numpy
+
+    ckpt = export_numpy({"w": np.zeros(3, np.float32)}, get_config("cpu_demo"), tmp_path / "params.npz")
+    write_pairs(tmp_path / "pairs", [(0, 2, "3DMatch")])
+    args = ["--checkpoint", str(ckpt), "--pairs", str(tmp_path / "pairs"), "--no-progress"]
+    with pytest.raises(SystemExit, match=r"does not match --preset 3dmatch:(.|\n)*model.init_dim: checkpoint 32"):
+        eval_3dmatch.main(args)
+    with pytest.raises(SystemExit, match="provider 'gmonet_jax.registration:missing' is not available"):
+        eval_3dmatch.main([*args, "--preset", "cpu_demo", "--provider", "gmonet_jax.registration:missing"])
+
+
+def test_training_only_fields_do_not_count_as_mismatch():
+    a = get_config("3dmatch")
+    b = a.replace(data=a.data.replace(point_limit=123, augment=False))
+    assert eval_3dmatch.config_mismatches(a, b) == []
+    c = a.replace(data=a.data.replace(voxel_size=0.03))
+    assert eval_3dmatch.config_mismatches(a, c) == ["data.voxel_size: checkpoint 0.025 vs preset 0.03"]
+
+
+@pytest.mark.slow
+def test_eval_on_synthetic_split(tmp_path):
+    from experiments import make_synthetic
+
+    root = tmp_path / "synth"
+    make_synthetic.main(["--out", str(root), "--scenes", "1", "--val-scenes", "0", "--test-scenes", "1",
+                         "--fragments", "8", "--quiet"])
+    result = eval_3dmatch.main(["--data-root", str(root), "--limit", "3", "--samples", "250",
+                                "--ransac-iterations", "1000", "--no-progress"])
+    assert result["pairs"] == 3 and not result["pairs_without_gt_info"]  # the split writes its own gt.info
+    assert {p["criterion"] for p in result["per_pair"]} == {"gt.info"}
