@@ -51,12 +51,14 @@ class Batch(NamedTuple):
     Pyramid (inputs):
       points:      tuple of L arrays (2, N_l, 3) float32; padded rows are 0.
       lengths:     (2, L) int32, real point count per cloud and level.
-      neighbors:   tuple of L arrays (2, N_l, K_l) int32, radius neighbours inside level l sorted by
-                   distance; shadow index = lengths[c, l].
+      neighbors:   tuple of L arrays (2, N_l, K_l) int32, the K_l nearest radius neighbours inside level l;
+                   column 0 is the nearest (the point itself), the other columns are in no particular order
+                   (``data.pyramid.build_pyramid(sort=True)`` sorts them); shadow index = lengths[c, l].
       subsampling: tuple of L-1 arrays (2, N_{l+1}, K_l) int32, level-(l+1) queries into level-l support
-                   (radius r_l); shadow = lengths[c, l].
+                   (radius r_l, same ordering rule); shadow = lengths[c, l].
       upsampling:  tuple of L-1 arrays (2, N_l, K_up) int32, level-l queries into level-(l+1) support
-                   (radius 2 r_l); column 0 is the nearest; shadow = lengths[c, l+1].
+                   (radius 2 r_l); column 0 is the nearest; K_up = DataConfig.upsampling_limit (default 1);
+                   shadow = lengths[c, l+1].
     Ground truth (labels, computed under ``transform``):
       transform:     (4, 4) float32, src -> ref.
       fine_overlap:  (2, Nf) float32 in {0, 1}: fine point has a partner in the other cloud within

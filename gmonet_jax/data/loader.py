@@ -21,6 +21,17 @@ from gmonet_jax.data.batch import Batch, PairSample
 from gmonet_jax.data.pyramid import CloudPyramid, budget_ladder, build_pyramid, choose_budget, pad_rows
 from gmonet_jax.geometry import apply_transform, check_rigid
 
+_EXECUTOR = None
+
+
+def _executor():
+    global _EXECUTOR
+    if _EXECUTOR is None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _EXECUTOR = ThreadPoolExecutor(1, thread_name_prefix="gmonet-pyramid")
+    return _EXECUTOR
+
 
 def limit_points(points: np.ndarray, limit: int, rng: np.random.Generator) -> np.ndarray:
     """Random subset of ``limit`` points (without replacement) when there are more; order kept."""
@@ -41,11 +52,13 @@ class Timings:
 
 
 def make_batch(sample: PairSample, cfg: DataConfig, *, training: bool, seed: int = 0, epoch: int = 0,
-               ladder: Sequence[Sequence[int]] | None = None, timings: Timings | None = None) -> Batch:
+               ladder: Sequence[Sequence[int]] | None = None, timings: Timings | None = None,
+               threads: bool = False) -> Batch:
     """One pair -> :class:`~gmonet_jax.data.batch.Batch` (shapes in its docstring; cloud 0 = ref, 1 = src).
 
     Randomness (point limit, augmentation when ``training and cfg.augment``, correspondence subset) comes from
-    (seed, epoch, sample.meta["index"]) only. ``ladder`` defaults to ``budget_ladder(cfg)``.
+    (seed, epoch, sample.meta["index"]) only. ``ladder`` defaults to ``budget_ladder(cfg)``. ``threads``: build
+    the two pyramids concurrently (single-pair latency; the loader parallelises over pairs instead).
     """
     t0 = time.perf_counter()
     index = int(sample.meta.get("index", 0))
@@ -60,8 +73,13 @@ def make_batch(sample: PairSample, cfg: DataConfig, *, training: bool, seed: int
     if not (0 <= cfg.fine_level < cfg.num_stages):
         raise ValueError(f"DataConfig.fine_level={cfg.fine_level} outside [0, num_stages={cfg.num_stages})")
     t1 = time.perf_counter()
-    pyr_ref = build_pyramid(sample.ref, cfg, name=f"{name} (ref)")
-    pyr_src = build_pyramid(sample.src, cfg, name=f"{name} (src)")
+    if threads:  # the two clouds in two threads (the neighbour search releases the GIL)
+        fut = _executor().submit(build_pyramid, sample.src, cfg, f"{name} (src)")
+        pyr_ref = build_pyramid(sample.ref, cfg, name=f"{name} (ref)")
+        pyr_src = fut.result()
+    else:
+        pyr_ref = build_pyramid(sample.ref, cfg, name=f"{name} (ref)")
+        pyr_src = build_pyramid(sample.src, cfg, name=f"{name} (src)")
     t2 = time.perf_counter()
     ladder = budget_ladder(cfg) if ladder is None else ladder
     budget = choose_budget([pyr_ref.lengths, pyr_src.lengths], ladder)
@@ -83,7 +101,7 @@ def compute_labels(pyr_ref: CloudPyramid, pyr_src: CloudPyramid, transform: np.n
     m, n = len(ref_f), len(src_f)
     src_f_in_ref = apply_transform(src_f.astype(np.float64), transform)
     radius = max(cfg.matching_radius, cfg.overlap_radius)
-    pi, qj, d = lab.close_pairs(ref_f, src_f_in_ref, radius, ref_tree=pyr_ref.trees[f])
+    pi, qj, d = lab.close_pairs(ref_f, src_f_in_ref, radius)
     # fine overlap labels (nearest partner within overlap_radius <=> any partner within it)
     close = d < cfg.overlap_radius
     ref_ov = np.zeros(budget[f], np.float32)
@@ -120,12 +138,20 @@ def pad_pair(pyr_ref: CloudPyramid, pyr_src: CloudPyramid, transform: np.ndarray
     L = cfg.num_stages
     lengths = np.array([pyr_ref.lengths, pyr_src.lengths], np.int32)  # (2, L)
     pyrs = (pyr_ref, pyr_src)
-    points = tuple(np.stack([pad_rows(p.points[l], budget[l], 0.0) for p in pyrs]) for l in range(L))
-    neighbors = tuple(np.stack([pad_rows(p.neighbors[l], budget[l], len(p.points[l])) for p in pyrs])
-                      for l in range(L))
-    sub = tuple(np.stack([pad_rows(p.subsampling[l], budget[l + 1], len(p.points[l])) for p in pyrs])
+
+    def stack(arrays, rows, shadows, dtype):
+        out = np.empty((2, rows) + arrays[0].shape[1:], dtype)
+        for c in range(2):
+            k = len(arrays[c])
+            out[c, :k] = arrays[c]
+            out[c, k:] = shadows[c]
+        return out
+
+    points = tuple(stack([p.points[l] for p in pyrs], budget[l], (0.0, 0.0), np.float32) for l in range(L))
+    neighbors = tuple(stack([p.neighbors[l] for p in pyrs], budget[l], lengths[:, l], np.int32) for l in range(L))
+    sub = tuple(stack([p.subsampling[l] for p in pyrs], budget[l + 1], lengths[:, l], np.int32)
                 for l in range(L - 1))
-    up = tuple(np.stack([pad_rows(p.upsampling[l], budget[l], len(p.points[l + 1])) for p in pyrs])
+    up = tuple(stack([p.upsampling[l] for p in pyrs], budget[l], lengths[:, l + 1], np.int32)
                for l in range(L - 1))
     return Batch(points=points, lengths=lengths, neighbors=neighbors, subsampling=sub, upsampling=up,
                  transform=np.asarray(transform, np.float32), **labels)

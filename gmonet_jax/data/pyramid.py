@@ -34,14 +34,12 @@ class CloudPyramid(NamedTuple):
     neighbors:   L arrays (n_l, K_l) int32, shadow n_l.
     subsampling: L-1 arrays (n_{l+1}, K_l) int32, shadow n_l.
     upsampling:  L-1 arrays (n_l, K_up) int32, shadow n_{l+1}.
-    trees:       L cKDTrees over points (reused by the labels).
     """
 
     points: tuple[np.ndarray, ...]
     neighbors: tuple[np.ndarray, ...]
     subsampling: tuple[np.ndarray, ...]
     upsampling: tuple[np.ndarray, ...]
-    trees: tuple[cKDTree, ...]
 
     @property
     def lengths(self) -> tuple[int, ...]:
@@ -75,19 +73,39 @@ def grid_subsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
     return (out / counts[:, None]).astype(np.float32)
 
 
-def radius_neighbors(queries: np.ndarray, support: np.ndarray | cKDTree, radius: float, limit: int) -> np.ndarray:
-    """(Nq, limit) int32: the ``limit`` nearest support points within ``radius`` (strictly closer), sorted by
-    distance; missing entries are ``len(support)`` (the shadow index)."""
-    tree = support if isinstance(support, cKDTree) else cKDTree(np.asarray(support, np.float64))
-    n = tree.n
-    if len(queries) == 0 or limit == 0:
+try:  # optional compiled cell-list search (3-4x less CPU than cKDTree on 3DMatch level 0)
+    from gmonet_jax.data._grid_search import grid_radius_neighbors as _grid_radius_neighbors
+except ImportError:  # pragma: no cover - numba missing: cKDTree only
+    _grid_radius_neighbors = None
+
+
+def radius_neighbors(queries: np.ndarray, support: np.ndarray | cKDTree, radius: float, limit: int,
+                     sort: bool = True, backend: str = "auto") -> np.ndarray:
+    """(Nq, limit) int32: the ``limit`` nearest support points strictly within ``radius``; missing entries are
+    ``len(support)`` (the shadow index). Column 0 is the nearest; the rest sorted by distance when ``sort``
+    (otherwise any order - KPConv and max-pooling do not depend on it).
+
+    backend: "grid" (numba cell list), "kdtree" (SciPy cKDTree, always sorted) or "auto" (grid when available).
+    """
+    if backend not in ("auto", "grid", "kdtree"):
+        raise ValueError(f"unknown neighbour backend {backend!r}; choose 'auto', 'grid' or 'kdtree'")
+    n = support.n if isinstance(support, cKDTree) else len(support)
+    if len(queries) == 0 or limit == 0 or n == 0:
         return np.full((len(queries), limit), n, np.int32)
+    if backend != "kdtree" and not isinstance(support, cKDTree):
+        if _grid_radius_neighbors is None:
+            if backend == "grid":
+                raise ImportError("backend='grid' needs numba (pip install numba)")
+        else:
+            out = _grid_radius_neighbors(queries, support, radius, limit, sort=sort)
+            if out is not None:
+                return out
+    tree = support if isinstance(support, cKDTree) else cKDTree(np.asarray(support, np.float64))
     dist, idx = tree.query(np.asarray(queries, np.float64), k=limit, distance_upper_bound=radius, workers=-1)
     idx = idx.reshape(len(queries), limit)
     dist = dist.reshape(len(queries), limit)
     # cKDTree includes d == radius; the reference uses a strict test (d^2 < r^2)
-    idx = np.where(dist < radius, idx, n)
-    return idx.astype(np.int32)
+    return np.where(dist < radius, idx, n).astype(np.int32)
 
 
 def level_radii(cfg: DataConfig) -> tuple[float, ...]:
@@ -106,8 +124,13 @@ def _check_limits(cfg: DataConfig) -> tuple[int, ...]:
     return lim
 
 
-def build_pyramid(points: np.ndarray, cfg: DataConfig, name: str = "cloud") -> CloudPyramid:
-    """The pyramid of one cloud (module docstring). points: (N, 3) float32, N >= MIN_POINTS."""
+def build_pyramid(points: np.ndarray, cfg: DataConfig, name: str = "cloud", sort: bool = False,
+                  backend: str = "auto") -> CloudPyramid:
+    """The pyramid of one cloud (module docstring). points: (N, 3) float32, N >= MIN_POINTS.
+
+    sort: neighbour columns sorted by distance (the reference order); by default only column 0 (the nearest,
+    the query itself for ``neighbors``) is guaranteed - the model does not depend on the rest of the order.
+    """
     limits = _check_limits(cfg)
     pts = np.asarray(points, np.float32)
     if pts.ndim != 2 or pts.shape[1] != 3:
@@ -120,14 +143,14 @@ def build_pyramid(points: np.ndarray, cfg: DataConfig, name: str = "cloud") -> C
     levels = [pts]
     for l in range(1, cfg.num_stages):
         levels.append(grid_subsample(levels[-1], cfg.voxel_size * 2**l))
-    trees = tuple(cKDTree(p.astype(np.float64)) for p in levels)
     neighbors, sub, up = [], [], []
+    kw = {"sort": sort, "backend": backend}
     for l in range(cfg.num_stages):
-        neighbors.append(radius_neighbors(levels[l], trees[l], radii[l], limits[l]))
+        neighbors.append(radius_neighbors(levels[l], levels[l], radii[l], limits[l], **kw))
         if l + 1 < cfg.num_stages:
-            sub.append(radius_neighbors(levels[l + 1], trees[l], radii[l], limits[l]))
-            up.append(radius_neighbors(levels[l], trees[l + 1], 2 * radii[l], cfg.upsampling_limit))
-    return CloudPyramid(tuple(levels), tuple(neighbors), tuple(sub), tuple(up), trees)
+            sub.append(radius_neighbors(levels[l + 1], levels[l], radii[l], limits[l], **kw))
+            up.append(radius_neighbors(levels[l], levels[l + 1], 2 * radii[l], cfg.upsampling_limit, **kw))
+    return CloudPyramid(tuple(levels), tuple(neighbors), tuple(sub), tuple(up))
 
 
 def calibrate_neighbor_limits(samples: Iterable, cfg: DataConfig, quantile: float = 0.8,

@@ -53,12 +53,13 @@ def test_grid_subsample_real_counts_match_reference(real_3dmatch):
     assert P.level_counts(d["ref"], get_config("3dmatch").data) == (18977, 5091, 1443, 410)
 
 
-@pytest.mark.parametrize("limit", [3, 12, 200])
-def test_radius_neighbors_vs_brute_force(limit):
+@pytest.mark.parametrize("backend", ["grid", "kdtree"])
+@pytest.mark.parametrize("limit", [1, 3, 12, 200])
+def test_radius_neighbors_vs_brute_force(limit, backend):
     rng = np.random.default_rng(1)
     s = rng.random((400, 3)).astype(np.float32)
     q = rng.random((150, 3)).astype(np.float32)
-    got = P.radius_neighbors(q, s, 0.15, limit)
+    got = P.radius_neighbors(q, s, 0.15, limit, sort=True, backend=backend)
     want = _brute_neighbors(q, s, 0.15, limit)
     assert got.dtype == np.int32 and got.shape == (150, limit)
     np.testing.assert_array_equal(got, want)
@@ -67,19 +68,37 @@ def test_radius_neighbors_vs_brute_force(limit):
         assert (counts > limit).any()  # truncation exercised
     if limit == 200:
         assert (got == 400).any() and ((got < 400).sum(1) == counts).all()  # shadow padding exercised
+    # unsorted mode: same set (the `limit` nearest), nearest first
+    if backend == "grid":
+        uns = P.radius_neighbors(q, s, 0.15, limit, sort=False, backend=backend)
+        np.testing.assert_array_equal(uns[:, 0], want[:, 0])
+        np.testing.assert_array_equal(np.sort(uns, 1), np.sort(want, 1))
     # an empty query set and a single-point support
-    assert P.radius_neighbors(q[:0], s, 0.15, 4).shape == (0, 4)
-    np.testing.assert_array_equal(P.radius_neighbors(q[:5], s[:1], 10.0, 3)[:, 1:], 1)
+    assert P.radius_neighbors(q[:0], s, 0.15, 4, backend=backend).shape == (0, 4)
+    np.testing.assert_array_equal(P.radius_neighbors(q[:5], s[:1], 10.0, 3, backend=backend)[:, 1:], 1)
+
+
+def test_grid_backend_handles_spread_out_and_buffer_overflow():
+    rng = np.random.default_rng(5)
+    # far-apart clusters: the dense cell table would be huge -> KD-tree fallback, same answer
+    s = np.concatenate([rng.random((100, 3)), rng.random((100, 3)) + 1e4]).astype(np.float32)
+    np.testing.assert_array_equal(P.radius_neighbors(s, s, 0.2, 8, sort=True, backend="grid"),
+                                  _brute_neighbors(s, s, 0.2, 8))
+    # a dense blob: more candidates than the kernel's buffer (64 * limit + 64)
+    blob = (rng.random((700, 3)) * 0.01).astype(np.float32)
+    got = P.radius_neighbors(blob[:20], blob, 1.0, 4, sort=True, backend="grid")
+    np.testing.assert_array_equal(got, _brute_neighbors(blob[:20], blob, 1.0, 4))
 
 
 def _assert_same_neighbors(got, want, q, s):
-    """Equal up to the order of equidistant support points (a barycenter of 2 points is equidistant to both)."""
+    """Same sets of the nearest (up to ties: a barycenter of 2 points is equidistant to both), nearest first."""
     assert got.shape == want.shape
-    ext = np.concatenate([s, np.full((1, 3), np.inf, s.dtype)]).astype(np.float64)
+    ext = np.concatenate([s, np.full((1, 3), 1e9, s.dtype)]).astype(np.float64)
     dg = np.linalg.norm(ext[got] - q[:, None].astype(np.float64), axis=-1)
     dw = np.linalg.norm(ext[want] - q[:, None].astype(np.float64), axis=-1)
-    np.testing.assert_allclose(dg, dw, rtol=1e-6, atol=1e-7)
-    mismatch = np.flatnonzero((got != want).any(1))
+    np.testing.assert_allclose(np.sort(dg, 1), dw, rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(dg[:, 0], dw[:, 0], rtol=1e-6, atol=1e-7)
+    mismatch = np.flatnonzero((np.sort(got, 1) != np.sort(want, 1)).any(1))
     assert len(mismatch) <= max(2, len(got) // 100)  # ties only
 
 
@@ -91,8 +110,8 @@ def test_pyramid_indices_vs_brute_force():
     radii = P.level_radii(cfg)
     assert pyr.lengths[0] == 1500 and pyr.lengths[0] > pyr.lengths[1] > pyr.lengths[2]
     for l in range(cfg.num_stages):
-        np.testing.assert_array_equal(
-            pyr.neighbors[l], _brute_neighbors(pyr.points[l], pyr.points[l], radii[l], cfg.neighbor_limits[l]))
+        _assert_same_neighbors(pyr.neighbors[l], _brute_neighbors(
+            pyr.points[l], pyr.points[l], radii[l], cfg.neighbor_limits[l]), pyr.points[l], pyr.points[l])
         assert (pyr.neighbors[l][:, 0] == np.arange(pyr.lengths[l])).all()  # the query itself comes first
         if l + 1 < cfg.num_stages:
             _assert_same_neighbors(pyr.subsampling[l], _brute_neighbors(
