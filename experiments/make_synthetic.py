@@ -45,7 +45,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--max-pairs", type=int, default=d.max_pairs_per_band,
                    help="at most this many pairs per scene and overlap band")
     p.add_argument("--noise-scale", type=float, default=1.0,
-                   help="multiply the depth noise model sigma(z) = 0.001 + 0.001 (z - 0.4)^2 m by this")
+                   help=f"multiply the depth noise model sigma(z) = {d.noise_sigma0} + {d.noise_sigma_quad} "
+                   "(z - 0.4)^2 m by this")
     p.add_argument("--preview", type=Path, metavar="PNG", help="save a picture of a scene and two pairs")
     p.add_argument("--preview-scene", help="scene to preview (default: the first test scene)")
     p.add_argument("--stats", type=Path, metavar="JSON", nargs="?", const=Path("-"),
@@ -109,6 +110,11 @@ def main(argv=None) -> int:
             return 2
         if syn.is_complete(root):
             print(f"reusing the existing synthetic dataset at {root}")
+            old = json.loads((root / syn.INFO_FILE).read_text())["config"]
+            if old != cfg.to_dict():
+                changed = sorted(k for k in old if old[k] != cfg.to_dict().get(k))
+                print(f"warning: it was generated with different settings ({', '.join(changed)}); remove it to "
+                      "regenerate", file=sys.stderr)
         else:
             t0 = time.perf_counter()
             syn.generate_dataset(root, cfg, progress=not args.quiet)

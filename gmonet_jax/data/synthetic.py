@@ -101,7 +101,7 @@ class SyntheticConfig:
     min_range: float = 0.4
     max_range: float = 4.0
     noise_sigma0: float = 0.001
-    noise_sigma_quad: float = 0.001
+    noise_sigma_quad: float = 0.0005
     grazing_start_deg: float = 65.0
     grazing_stop_deg: float = 85.0
     dropout: float = 0.02
@@ -341,7 +341,7 @@ def _table(rng, w, d, h, clutter=True):
             x, y = sx * (w / 2 - leg), sy * (d / 2 - leg)
             parts.append(_box((x - leg / 2, y - leg / 2, 0.0), (x + leg / 2, y + leg / 2, h - top)))
     if clutter:
-        parts += _clutter(rng, -w / 2, w / 2, -d / 2, d / 2, h, int(rng.integers(1, 6)))
+        parts += _clutter(rng, -w / 2, w / 2, -d / 2, d / 2, h, int(rng.integers(2, 9)))
     return parts
 
 
@@ -366,7 +366,7 @@ def _shelf(rng, w, d, h, boards, clutter=True):
         parts.append(_box((-w / 2 + t, -d / 2 + t, z), (w / 2 - t, d / 2, z + t)))
     if clutter:
         for z in levels[:-1]:
-            parts += _clutter(rng, -w / 2 + t, w / 2 - t, -d / 2 + t, d / 2, z + t, int(rng.integers(0, 4)))
+            parts += _clutter(rng, -w / 2 + t, w / 2 - t, -d / 2 + t, d / 2, z + t, int(rng.integers(1, 7)))
     return parts
 
 
@@ -378,7 +378,7 @@ def _cabinet(rng, w, d, h):
     for a, b in zip(edges[:-1], edges[1:], strict=True):
         parts.append(_box((a + 0.01, d / 2, 0.08), (b - 0.01, d / 2 + 0.02, h - 0.04)))
     if rng.random() < 0.5:
-        parts += _clutter(rng, -w / 2, w / 2, -d / 2, d / 2, h, int(rng.integers(1, 4)))
+        parts += _clutter(rng, -w / 2, w / 2, -d / 2, d / 2, h, int(rng.integers(1, 6)))
     return parts
 
 
@@ -423,7 +423,7 @@ def build_scene(rng: np.random.Generator, room_size: tuple[float, float] = (3.0,
     soup.add([_box((-hx, -hy, 0.0), (hx, -hy + 0.015, 0.08)), _box((-hx, hy - 0.015, 0.0), (hx, hy, 0.08)),
               _box((-hx, -hy, 0.0), (-hx + 0.015, hy, 0.08)), _box((hx - 0.015, -hy, 0.0), (hx, hy, 0.08))])
 
-    layout = str(rng.choice(["office", "storage", "living"]))
+    layout = str(rng.choice(["office", "storage", "living", "kitchen"]))
 
     def place_wall(parts_fn, w, d, tries=30, wall=None):
         for _ in range(tries):
@@ -478,6 +478,28 @@ def build_scene(rng: np.random.Generator, room_size: tuple[float, float] = (3.0,
                     floor.take(rect)
                     soup.add(_shelf(rng, w, d, h, boards), yaw, (x, y, 0.0), dark())
         place_free(lambda: _table(rng, 1.2, 0.7, 0.75), 1.2, 0.7)
+    elif layout == "kitchen":
+        # a continuous counter run (identical base cabinets) with wall cabinets above on one or two walls,
+        # cluttered counter tops, a table with chairs in the room
+        for wall in rng.permutation(4)[: int(rng.integers(1, 3))]:
+            length = sx if wall in (0, 2) else sy
+            n = max(1, int((length - 1.4) // 0.6))
+            for k in range(n):
+                along = (k - (n - 1) / 2) * 0.6
+                x, y, yaw = _wall_slot(rng, (hx, hy), 0.6, 0.62, along=along, wall=int(wall))
+                rect = _footprint(x, y, yaw, 0.6, 0.62)
+                if floor.free(rect, margin=0.0):
+                    floor.take(rect)
+                    parts = _cabinet(rng, 0.6, 0.6, 0.9)[:2]  # carcass + one door, no random top clutter
+                    parts.append(_box((-0.3, -0.3, 0.9), (0.3, 0.32, 0.93)))  # worktop
+                    parts += _clutter(rng, -0.3, 0.3, -0.3, 0.3, 0.93, int(rng.integers(0, 4)))
+                    if rng.random() < 0.8:  # wall cabinet fixed to the wall above the counter
+                        parts.append(_box((-0.3, -0.3, 1.45), (0.3, 0.05, 2.15)))
+                        parts.append(_box((-0.28, 0.05, 1.47), (0.28, 0.07, 2.13)))
+                    soup.add(parts, yaw, (x, y, 0.0), dark())
+        place_free(lambda: _table(rng, rng.uniform(0.8, 1.4), rng.uniform(0.7, 0.9), 0.75), 1.4, 0.9)
+        for _ in range(int(rng.integers(2, 5))):
+            place_free(lambda: _chair(rng), 0.5, 0.55)
     else:
         place_wall(lambda: _sofa(rng, rng.uniform(1.6, 2.2), 0.85), 2.2, 0.85)
         place_free(lambda: _table(rng, rng.uniform(0.8, 1.4), rng.uniform(0.6, 0.9), rng.uniform(0.4, 0.76)),
@@ -491,8 +513,8 @@ def build_scene(rng: np.random.Generator, room_size: tuple[float, float] = (3.0,
         for _ in range(int(rng.integers(1, 4))):
             place_free(lambda: _chair(rng), 0.5, 0.55)
     # free-standing clutter on the floor: bins, lamps, balls, boxes, a standing panel (screen)
-    for _ in range(int(rng.integers(5, 12))):
-        kind = rng.choice(["bin", "lamp", "ball", "box", "panel"], p=[0.25, 0.15, 0.15, 0.3, 0.15])
+    for _ in range(int(rng.integers(6, 14))):
+        kind = rng.choice(["bin", "lamp", "ball", "box", "pile", "panel"], p=[0.2, 0.1, 0.15, 0.2, 0.2, 0.15])
         if kind == "bin":
             r, h = rng.uniform(0.12, 0.3), rng.uniform(0.3, 0.9)
             place_free(lambda r=r, h=h: [_cylinder((0.0, 0.0), 0.0, r, h)], 2 * r, 2 * r)
@@ -507,6 +529,20 @@ def build_scene(rng: np.random.Generator, room_size: tuple[float, float] = (3.0,
         elif kind == "box":
             w, d, h = rng.uniform(0.3, 0.8, size=3)
             place_free(lambda w=w, d=d, h=h: [_box((-w / 2, -d / 2, 0.0), (w / 2, d / 2, h))], w, d)
+        elif kind == "pile":  # a stack of 2-4 boxes, each resting on the one below, turned a little
+            base = rng.uniform(0.35, 0.7)
+
+            def pile(base=base):
+                parts, z, size = [], 0.0, base
+                for _ in range(int(rng.integers(2, 5))):
+                    h, a = rng.uniform(0.15, 0.4), rng.uniform(-0.4, 0.4)
+                    c, s = np.cos(a), np.sin(a)
+                    v, f = _box((-size / 2, -size * 0.4, z), (size / 2, size * 0.4, z + h))
+                    parts.append((v @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]).T, f))
+                    z, size = z + h, size * rng.uniform(0.6, 0.9)
+                return parts
+
+            place_free(pile, base * 1.1, base * 1.1)
         else:
             w, h = rng.uniform(0.8, 1.6), rng.uniform(1.0, 1.6)
             place_wall(lambda w=w, h=h: [_box((-w / 2, -0.015, 0.1), (w / 2, 0.015, 0.1 + h)),
@@ -537,7 +573,8 @@ def camera_trajectory(rng: np.random.Generator, scene: Scene, num: int, loops: f
     """(num, 4, 4) camera-to-world poses along a loop around the room, looking outwards at the walls.
 
     Position: an ellipse about the room centre (kept >= 0.8 m from the walls) with a slow radial wobble;
-    height 1.2-1.8 m; yaw = outward heading plus a sinusoidal look-around sweep; pitch 10-35 degrees down;
+    height 1.2-1.8 m; yaw = outward (or, per scene with probability 1/2, inward: across the room) heading
+    plus a sinusoidal look-around sweep; pitch 8-28 degrees down;
     roll within +-4 degrees.
     """
     sx, sy, _ = scene.size
@@ -548,8 +585,9 @@ def camera_trajectory(rng: np.random.Generator, scene: Scene, num: int, loops: f
     wobble = 1.0 + 0.15 * np.sin(3 * phase + rng.uniform(0, 2 * np.pi))
     pos = np.stack([ax * wobble * np.cos(phase), ay * wobble * np.sin(phase),
                     rng.uniform(1.3, 1.7) + 0.15 * np.sin(2 * phase + rng.uniform(0, 2 * np.pi))], 1)
-    yaw = phase + 0.5 * np.sin(5 * phase + rng.uniform(0, 2 * np.pi))
-    pitch = -np.radians(22.0 + 12.0 * np.sin(4 * phase + rng.uniform(0, 2 * np.pi)))
+    # look outwards at the nearest walls, or inwards across the room (a scan of the opposite side)
+    yaw = phase + (np.pi if rng.random() < 0.5 else 0.0) + 0.5 * np.sin(5 * phase + rng.uniform(0, 2 * np.pi))
+    pitch = -np.radians(18.0 + 10.0 * np.sin(4 * phase + rng.uniform(0, 2 * np.pi)))
     roll = np.radians(4.0) * np.sin(7 * phase + rng.uniform(0, 2 * np.pi))
     return np.stack([_camera_pose(p, a, b, c) for p, a, b, c in zip(pos, yaw, pitch, roll, strict=True)])
 
