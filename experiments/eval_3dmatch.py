@@ -155,7 +155,7 @@ def load_pairs(args):
 
 def main(argv: list[str] | None = None) -> dict:
     args = build_parser().parse_args(argv)
-    from gmonet_jax.registration import FPFHDescriber, GtInfoLookup, evaluate
+    from gmonet_jax.registration import FPFHDescriber, GtInfoLookup, GtInfoMissingError, evaluate
 
     try:
         cfg = get_config(args.preset)
@@ -188,12 +188,12 @@ def main(argv: list[str] | None = None) -> dict:
         print("note: no --gt-info-root and ../shared/data/3dmatch/metadata/benchmarks is absent", file=sys.stderr)
     elif not gt_root.is_dir():
         raise SystemExit(f"--gt-info-root {gt_root}: not a folder")
-    pairs = load_pairs(args)
     try:
+        pairs = load_pairs(args)
         report = evaluate(pairs, describe, ev, benchmark=args.benchmark, gt_info=GtInfoLookup(gt_root),
                           seeds=args.seeds, on_missing_info=args.missing_gt_info, features_name=features,
                           progress=not args.no_progress)
-    except KeyError as e:  # GtInfoMissingError
+    except (GtInfoMissingError, FileNotFoundError, ValueError) as e:  # bad files / pairs: one clear line
         raise SystemExit(f"error: {e}") from None
     print(report.table())
     if report.missing_info:

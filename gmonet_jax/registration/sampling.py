@@ -7,6 +7,8 @@ the reference evaluation, so both clouds always give exactly N points. Sampling 
 
 from __future__ import annotations
 
+from functools import partial
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -46,22 +48,35 @@ def sample_indices(scores: np.ndarray, num: int, rng: np.random.Generator) -> np
     return rng.permutation(np.concatenate([positive, extra])).astype(np.int64)
 
 
-@jax.jit
-def _max_cosine(a: jax.Array, b: jax.Array) -> jax.Array:
+@partial(jax.jit, static_argnames=("chunk",))
+def _max_cosine(a: jax.Array, b: jax.Array, num_b: jax.Array, chunk: int) -> jax.Array:
+    """a (N, D) with N % chunk == 0, b (M, D) padded after ``num_b`` rows -> (N,) best cosine with a real b row."""
     a = a / jnp.maximum(jnp.linalg.norm(a, axis=1, keepdims=True), 1e-12)
     b = b / jnp.maximum(jnp.linalg.norm(b, axis=1, keepdims=True), 1e-12)
-    return jax.lax.map(lambda row: jnp.max(b @ row), a)  # (N,) one row at a time: O(M) memory
+    valid = jnp.arange(b.shape[0]) < num_b  # (M,) padded rows never count
+
+    def block(rows):  # (chunk, D) -> (chunk,)
+        return jnp.max(jnp.where(valid[None, :], rows @ b.T, -jnp.inf), axis=1)
+
+    return jax.lax.map(block, a.reshape(-1, chunk, a.shape[1])).reshape(-1)
 
 
-def matching_scores(feats: np.ndarray, other_feats: np.ndarray) -> np.ndarray:
+def matching_scores(feats: np.ndarray, other_feats: np.ndarray, chunk: int = 512) -> np.ndarray:
     """Per-point matching score: the largest normalised inner product with any feature of the other cloud,
     mapped from [-1, 1] to [0, 1] (the paper's "normalized inner-product matrix from point features").
 
-    (N, D), (M, D) -> (N,) float32 in [0, 1].
+    (N, D), (M, D) -> (N,) float32 in [0, 1]; memory ~ chunk x M floats.
     """
-    a = jnp.asarray(np.asarray(feats, dtype=np.float32))
-    b = jnp.asarray(np.asarray(other_feats, dtype=np.float32))
-    return np.asarray((_max_cosine(a, b) + 1.0) * 0.5)
+    from gmonet_jax.registration.matching import _pad_rows
+
+    a = np.asarray(feats, dtype=np.float32)
+    b = np.asarray(other_feats, dtype=np.float32)
+    if a.ndim != 2 or b.ndim != 2 or a.shape[1] != b.shape[1] or len(a) == 0 or len(b) == 0:
+        raise ValueError(f"features must be non-empty (N, D) and (M, D) with the same D, got {a.shape}, {b.shape}")
+    chunk = int(min(chunk, max(8, -(-len(a) // 8) * 8)))
+    best = _max_cosine(jnp.asarray(_pad_rows(a, chunk)), jnp.asarray(_pad_rows(b, 256)), jnp.int32(len(b)),
+                       chunk=chunk)
+    return np.asarray((best[: len(a)] + 1.0) * 0.5)
 
 
 def interest_scores(overlap: np.ndarray, matching: np.ndarray) -> np.ndarray:

@@ -133,3 +133,15 @@ def test_eval_on_synthetic_split(tmp_path):
                                 "--ransac-iterations", "1000", "--no-progress"])
     assert result["pairs"] == 3 and not result["pairs_without_gt_info"]  # the split writes its own gt.info
     assert {p["criterion"] for p in result["per_pair"]} == {"gt.info"}
+
+
+def test_eval_bad_pair_files(tmp_path):
+    write_pairs(tmp_path / "pairs", [(0, 2, "3DMatch")])
+    (tmp_path / "pairs" / "scene_a__3__9.npz").write_bytes(b"not an npz")
+    with pytest.raises(SystemExit, match=r"scene_a__3__9.npz: not a readable .npz"):
+        eval_3dmatch.main(["--pairs", str(tmp_path / "pairs"), *FAST])
+    with pytest.raises(SystemExit, match="npz pair folder not found"):
+        eval_3dmatch.main(["--pairs", str(tmp_path / "nothing"), *FAST])
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(SystemExit, match="no <scene>__<ref_id>__<src_id>.npz files"):
+        eval_3dmatch.main(["--pairs", str(tmp_path / "empty"), *FAST])

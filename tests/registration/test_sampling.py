@@ -60,3 +60,11 @@ def test_matching_and_interest_scores():
     np.testing.assert_allclose(interest_scores(np.array([0.5, 1.0]), np.array([0.4, 0.2])), [0.2, 0.2])
     with pytest.raises(ValueError, match="same shape"):
         interest_scores(np.ones(2), np.ones(3))
+
+
+def test_matching_scores_brute_force_with_padding():
+    rng = np.random.default_rng(5)
+    a, b = rng.normal(size=(1037, 8)), rng.normal(size=(301, 8)) - 3.0  # padding rows (zeros) must not count
+    an = a / np.linalg.norm(a, axis=1, keepdims=True)
+    bn = b / np.linalg.norm(b, axis=1, keepdims=True)
+    np.testing.assert_allclose(matching_scores(a, b, chunk=128), ((an @ bn.T).max(1) + 1) / 2, atol=1e-5)
