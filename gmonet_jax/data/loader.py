@@ -174,21 +174,42 @@ def stack_batches(batches: Sequence[Batch]) -> Batch:
 # the loader
 
 
+class _LoadBatch:
+    """Picklable (index -> Batch) map for worker processes."""
+
+    def __init__(self, source, cfg: DataConfig, training: bool, seed: int, epoch: int, ladder):
+        self.source, self.cfg, self.training, self.seed, self.epoch, self.ladder = (
+            source, cfg, training, seed, epoch, ladder)
+
+    def __call__(self, index: int) -> Batch:
+        sample = self.source[int(index)]
+        sample = sample._replace(meta=dict(sample.meta, index=int(index)))
+        return make_batch(sample, self.cfg, training=self.training, seed=self.seed, epoch=self.epoch,
+                          ladder=self.ladder)
+
+
 class PairLoader:
     """Deterministic, resumable, parallel iteration over a source as Batches (numpy, ready for device_put).
 
-    Order: a permutation of the source drawn from (seed, epoch) when ``shuffle``, else 0..n-1. ``len(loader)`` is
-    the number of items per epoch. Position = (epoch, step): ``state()`` / ``restore(state)`` resume mid-epoch.
-    Workers are threads (the heavy parts - cKDTree, numpy - release the GIL) or processes via grain.
-    Each item is one pair's Batch (B = 1); group with :func:`stack_batches` for larger batches.
+    Order: a permutation of the source drawn from (seed, epoch) when ``shuffle``, else 0..n-1; every random
+    choice inside a pair comes from (seed, epoch, index), so the output does not depend on the workers.
+    ``len(loader)`` is the number of pairs per epoch. Position = (epoch, step): ``state()`` / ``restore(state)``
+    resume mid-epoch. backend: "grain" (worker processes via grain's ``mp_prefetch``; default when
+    ``num_workers > 0``), "threads" (a thread pool; the neighbour search releases the GIL, numpy only partly),
+    or in-process when ``num_workers == 0``. Each item is one pair's Batch (B = 1); group same-budget items with
+    :func:`stack_batches` for B > 1.
     """
 
     def __init__(self, source, cfg: DataConfig, *, training: bool, seed: int = 0, shuffle: bool | None = None,
-                 num_workers: int = 2, prefetch: int = 4, ladder: Sequence[Sequence[int]] | None = None):
+                 num_workers: int = 2, prefetch: int = 4, ladder: Sequence[Sequence[int]] | None = None,
+                 backend: str = "grain"):
+        if backend not in ("grain", "threads"):
+            raise ValueError(f"unknown loader backend {backend!r}; choose 'grain' or 'threads'")
         self.source, self.cfg, self.training, self.seed = source, cfg, training, seed
         self.shuffle = training if shuffle is None else shuffle
         self.num_workers, self.prefetch = max(0, int(num_workers)), max(1, int(prefetch))
-        self.ladder = tuple(budget_ladder(cfg) if ladder is None else ladder)
+        self.backend = backend
+        self.ladder = tuple(tuple(c) for c in (budget_ladder(cfg) if ladder is None else ladder))
         self.epoch, self.step = 0, 0
 
     def __len__(self) -> int:
@@ -208,39 +229,35 @@ class PairLoader:
             raise ValueError(f"loader state has seed {state['seed']}, this loader uses {self.seed}")
         self.epoch, self.step = int(state["epoch"]), int(state["step"])
 
-    def _load(self, index: int, epoch: int) -> Batch:
-        sample = self.source[int(index)]
-        sample = sample._replace(meta=dict(sample.meta, index=int(index)))
-        return make_batch(sample, self.cfg, training=self.training, seed=self.seed, epoch=epoch,
-                          ladder=self.ladder)
+    def _batches(self, order: np.ndarray, load: _LoadBatch) -> Iterator[Batch]:
+        if self.num_workers == 0 or len(order) == 0:
+            yield from (load(i) for i in order)
+        elif self.backend == "grain":
+            import grain.python as gp
+
+            ds = gp.MapDataset.source([int(i) for i in order]).map(load)
+            it = ds.to_iter_dataset(gp.ReadOptions(num_threads=0, prefetch_buffer_size=0)).mp_prefetch(
+                gp.MultiprocessingOptions(num_workers=self.num_workers, per_worker_buffer_size=self.prefetch))
+            yield from it
+        else:
+            from concurrent.futures import ThreadPoolExecutor
+
+            with ThreadPoolExecutor(self.num_workers) as pool:
+                pending = [pool.submit(load, i) for i in order[: self.prefetch]]
+                for k in range(len(order)):
+                    fut = pending.pop(0)
+                    if k + self.prefetch < len(order):
+                        pending.append(pool.submit(load, order[k + self.prefetch]))
+                    yield fut.result()
 
     def epoch_iter(self) -> Iterator[tuple[dict[str, Any], Batch]]:
         """Yield (meta, batch) for the rest of the current epoch, from the saved position; then epoch += 1."""
         epoch = self.epoch
         order = self.order(epoch)[self.step:]
-        if self.num_workers == 0:
-            results = (self._load(i, epoch) for i in order)
-            for i, b in zip(order, results, strict=True):
-                self.step += 1
-                yield self.source.describe(int(i)), b
-        else:
-            from concurrent.futures import ThreadPoolExecutor
-
-            with ThreadPoolExecutor(self.num_workers) as pool:
-                pending = []
-                it = iter(order)
-                for i in it:
-                    pending.append((i, pool.submit(self._load, i, epoch)))
-                    if len(pending) >= self.prefetch:
-                        break
-                while pending:
-                    i, fut = pending.pop(0)
-                    nxt = next(it, None)
-                    if nxt is not None:
-                        pending.append((nxt, pool.submit(self._load, nxt, epoch)))
-                    batch = fut.result()
-                    self.step += 1
-                    yield self.source.describe(int(i)), batch
+        load = _LoadBatch(self.source, self.cfg, self.training, self.seed, epoch, self.ladder)
+        for i, batch in zip(order, self._batches(order, load), strict=True):
+            self.step += 1
+            yield self.source.describe(int(i)), batch
         self.epoch, self.step = epoch + 1, 0
 
     def __iter__(self) -> Iterator[Batch]:

@@ -69,14 +69,14 @@ def _key(b):
 def test_loader_deterministic_resumable_and_bounded():
     cfg = get_config("test").data.replace(voxel_size=0.05)
     src = _source()
-    full = [(m["ref_id"], _key(b)) for m, b in PairLoader(src, cfg, training=True, seed=4, num_workers=2)
+    full = [(m["ref_id"], _key(b)) for m, b in PairLoader(src, cfg, training=True, seed=4, num_workers=0)
             .epoch_iter()]
-    again = [(m["ref_id"], _key(b)) for m, b in PairLoader(src, cfg, training=True, seed=4, num_workers=0)
-             .epoch_iter()]
-    assert full == again  # same order and content with or without workers
+    again = [(m["ref_id"], _key(b)) for m, b in
+             PairLoader(src, cfg, training=True, seed=4, num_workers=2, backend="threads").epoch_iter()]
+    assert again == full  # same order and content with worker threads
     assert sorted(k for k, _ in full) == list(range(6)) and [k for k, _ in full] != list(range(6))
     # resume mid-epoch from a saved state
-    loader = PairLoader(src, cfg, training=True, seed=4, num_workers=2)
+    loader = PairLoader(src, cfg, training=True, seed=4, num_workers=2, backend="threads")
     it = loader.epoch_iter()
     head = [(m["ref_id"], _key(b)) for m, b in (next(it), next(it))]
     state = loader.state()
@@ -91,6 +91,19 @@ def test_loader_deterministic_resumable_and_bounded():
     assert nxt != full
     with pytest.raises(ValueError, match="seed"):
         PairLoader(src, cfg, training=True, seed=5).restore(state)
+
+
+@pytest.mark.slow
+def test_grain_worker_processes_match_in_process():
+    """grain worker processes (slow: each worker process starts Python and imports the package)."""
+    cfg = get_config("test").data.replace(voxel_size=0.05)
+    src = _source()
+    want = [(m["ref_id"], _key(b)) for m, b in PairLoader(src, cfg, training=True, seed=4, num_workers=0)
+            .epoch_iter()]
+    loader = PairLoader(src, cfg, training=True, seed=4, num_workers=2, backend="grain")
+    assert [(m["ref_id"], _key(b)) for m, b in loader.epoch_iter()] == want
+    loader.restore({"epoch": 0, "step": 4, "seed": 4})
+    assert [(m["ref_id"], _key(b)) for m, b in loader.epoch_iter()] == want[4:]
 
 
 def test_distinct_shapes_bounded_on_real_pairs(real_3dmatch):

@@ -1,0 +1,89 @@
+"""Benchmark the host data pipeline: pyramid + labels of one real 3DMatch pair, and loader throughput.
+
+    python -m experiments.bench_pipeline [--json PATH] [--repeats 15] [--pair 7-scenes-redkitchen__0__1]
+
+Needs ``shared/data/3dmatch`` (or ``$GMONET_SHARED_DATA``). Prints a table; ``--json`` writes pyramid_ms,
+labels_ms, pad_ms, total_ms (medians), per-level counts, loader_pairs_per_s and distinct shapes per epoch.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", type=Path, default=None, help="write the results here")
+    ap.add_argument("--repeats", type=int, default=15)
+    ap.add_argument("--pair", default="7-scenes-redkitchen__0__1")
+    ap.add_argument("--preset", default="3dmatch")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--loader-epochs", type=int, default=1)
+    args = ap.parse_args(argv)
+
+    from gmonet_jax.config import get_config
+    from gmonet_jax.data.loader import PairLoader, Timings, make_batch
+    from gmonet_jax.data.pyramid import _grid_radius_neighbors, budget_ladder
+    from gmonet_jax.data.sources import NpzPairSource
+    from gmonet_jax.paths import shared_data_dir
+
+    root = shared_data_dir()
+    if root is None or not (root / "3dmatch").is_dir():
+        sys.exit("bench_pipeline: needs shared/data/3dmatch (set GMONET_SHARED_DATA to the shared data folder)")
+    cfg = get_config(args.preset).data
+    source = NpzPairSource(root / "3dmatch")
+    names = [f.stem for f in source.files]
+    if args.pair not in names:
+        sys.exit(f"bench_pipeline: pair {args.pair!r} not in {root / '3dmatch'}")
+    sample = source[names.index(args.pair)]
+
+    # single pair latency (eval mode: no augmentation, so the counts are the reference's)
+    make_batch(sample, cfg, training=False, threads=True)  # warm-up (numba compile / cache load)
+    tm, rows = Timings(), []
+    for _ in range(args.repeats):
+        t0 = time.perf_counter()
+        batch = make_batch(sample, cfg, training=False, threads=True, timings=tm)
+        rows.append((tm.pyramid, tm.labels, tm.pad, time.perf_counter() - t0))
+    med = [1000 * statistics.median(r[k] for r in rows) for k in range(4)]
+
+    # loader throughput over the real pairs (training mode: augmentation on)
+    loader = PairLoader(source, cfg, training=True, seed=0, num_workers=args.workers)
+    shapes, n = set(), 0
+    t0 = time.perf_counter()
+    for _ in range(args.loader_epochs):
+        for b in loader:
+            shapes.add(b.budget())
+            n += 1
+    loader_rate = n / (time.perf_counter() - t0)
+
+    res = {
+        "pair": args.pair, "preset": args.preset, "repeats": args.repeats,
+        "pyramid_ms": med[0], "labels_ms": med[1], "pad_ms": med[2], "total_ms": med[3],
+        "pyramid_labels_ms": 1000 * statistics.median(r[0] + r[1] for r in rows),
+        "ref_level_counts": batch.lengths[0].tolist(), "src_level_counts": batch.lengths[1].tolist(),
+        "budget": list(batch.budget()), "ladder_size": len(budget_ladder(cfg)),
+        "loader_pairs_per_s": loader_rate, "loader_workers": args.workers, "loader_pairs": n,
+        "distinct_shapes_per_epoch": len(shapes),
+        "neighbor_backend": "numba grid" if _grid_radius_neighbors is not None else "cKDTree",
+        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
+        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+    }
+    print(f"{'metric':<28}{'value':>24}")
+    for k in ("pyramid_ms", "labels_ms", "pad_ms", "total_ms", "pyramid_labels_ms", "loader_pairs_per_s"):
+        print(f"{k:<28}{res[k]:>24.1f}")
+    for k in ("ref_level_counts", "src_level_counts", "budget", "distinct_shapes_per_epoch", "neighbor_backend"):
+        print(f"{k:<28}{str(res[k]):>24}")
+    if args.json:
+        args.json.write_text(json.dumps(res, indent=2))
+    return res
+
+
+if __name__ == "__main__":
+    main()
