@@ -1,0 +1,58 @@
+"""Graph-matching optimizers of GMONet (paper Sec. III-D PGMO, Sec. III-F mini-batch FGMO).
+
+Layout (ott-jax style: problem -> solver -> NamedTuple output):
+
+* :mod:`~gmonet_jax.solvers.costs` - affinity matrices C^P, C^Q, C^PQ from features / points / overlap.
+* :mod:`~gmonet_jax.solvers.pgmo` - partial fused Gromov-Wasserstein by an inexact proximal point method.
+* :mod:`~gmonet_jax.solvers.fgmo` - full graph matching by a proximal entropic continuation + mini-batch driver.
+* :mod:`~gmonet_jax.solvers.sinkhorn` - entropic OT on C^PQ alone (baseline).
+
+Training-step entry points: :func:`pgmo_from_features` and :func:`fgmo_minibatch`.
+"""
+
+from gmonet_jax.solvers import costs, fgmo, pgmo, sinkhorn
+from gmonet_jax.solvers.costs import inter_affinity, intra_affinity, pairwise_distance
+from gmonet_jax.solvers.fgmo import (
+    FGMOMiniBatch,
+    FGMOOutput,
+    FGMOProblem,
+    average_plan,
+    fgmo_minibatch,
+    fgmo_objective,
+    fgmo_problem,
+    fgmo_solve,
+)
+from gmonet_jax.solvers.pgmo import (
+    PGMOOutput,
+    PGMOProblem,
+    pgmo_from_features,
+    pgmo_objective,
+    pgmo_problem,
+    pgmo_solve,
+)
+from gmonet_jax.solvers.sinkhorn import SinkhornOutput
+
+__all__ = [
+    "costs",
+    "pgmo",
+    "fgmo",
+    "sinkhorn",
+    "pairwise_distance",
+    "intra_affinity",
+    "inter_affinity",
+    "PGMOProblem",
+    "PGMOOutput",
+    "pgmo_problem",
+    "pgmo_solve",
+    "pgmo_objective",
+    "pgmo_from_features",
+    "FGMOProblem",
+    "FGMOOutput",
+    "FGMOMiniBatch",
+    "fgmo_problem",
+    "fgmo_solve",
+    "fgmo_objective",
+    "fgmo_minibatch",
+    "average_plan",
+    "SinkhornOutput",
+]

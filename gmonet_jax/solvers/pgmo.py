@@ -151,21 +151,26 @@ def pgmo_objective(plan, problem: PGMOProblem, gw_weight: float = 0.5):
 def round_to_polytope(plan, p, q, mass):
     """Exact feasibility repair onto Pi(p, q, s) (differentiable; an Altschuler-style rounding for partial OT).
 
-    Rows are scaled down to <= p, then columns to <= q; the missing mass d = s - 1^T Gamma 1 >= 0 is added as
-    the rank-one ``d * (p - Gamma 1)(q - Gamma^T 1)^T / (|p - Gamma 1|_1 |q - Gamma^T 1|_1)``, which fits in the
-    slack because d <= |p - Gamma 1|_1 when s <= sum p (likewise for q). Result: Gamma >= 0, Gamma 1 <= p,
-    Gamma^T 1 <= q, 1^T Gamma 1 = s up to float rounding. The correction is small when the iteration converged.
+    Rows are scaled down to <= p, then columns to <= q (then all entries, if the mass still exceeds s). The
+    missing mass d = s - 1^T Gamma 1 >= 0 is added as the rank-one term
+    ``d * (p - Gamma 1)(q - Gamma^T 1)^T / (|p - Gamma 1|_1 |q - Gamma^T 1|_1)``, which fits in the slack because
+    d <= |p - Gamma 1|_1 when s <= sum p (likewise for q). Result: Gamma >= 0, Gamma 1 <= p, Gamma^T 1 <= q,
+    1^T Gamma 1 = s up to float rounding. The correction is small when the iteration converged.
     Args: plan (N, M), p (N,), q (M,), mass (). Returns (N, M).
     """
+    # Denominators are guarded by the selecting condition itself: rows with r ~ 1e-40 would otherwise give
+    # p / r**2 = inf in the unselected branch's gradient, and inf * 0 = NaN.
     r = jnp.sum(plan, axis=1)
-    plan = plan * jnp.where(r > p, p / jnp.where(r > 0, r, 1.0), 1.0)[:, None]
+    plan = plan * jnp.where(r > p, p / jnp.where(r > p, r, 1.0), 1.0)[:, None]
     c = jnp.sum(plan, axis=0)
-    plan = plan * jnp.where(c > q, q / jnp.where(c > 0, c, 1.0), 1.0)[None, :]
+    plan = plan * jnp.where(c > q, q / jnp.where(c > q, c, 1.0), 1.0)[None, :]
+    tot = jnp.sum(plan)
+    plan = plan * jnp.where(tot > mass, mass / jnp.where(tot > mass, tot, 1.0), 1.0)  # excess mass (float error)
     sr = jnp.maximum(p - jnp.sum(plan, axis=1), 0.0)
     sc = jnp.maximum(q - jnp.sum(plan, axis=0), 0.0)
     deficit = jnp.maximum(mass - jnp.sum(plan), 0.0)
     denom = jnp.sum(sr) * jnp.sum(sc)
-    scale = jnp.where(denom > 0, deficit / jnp.where(denom > 0, denom, 1.0), 0.0)
+    scale = jnp.where(denom > 1e-30, deficit / jnp.where(denom > 1e-30, denom, 1.0), 0.0)
     return plan + scale * sr[:, None] * sc[None, :]
 
 

@@ -1,0 +1,388 @@
+"""FGMO: mini-batch full graph matching on fine points (paper Sec. III-F, Eq. (pgmp) and Definition 1).
+
+Per subset of m corresponding points the problem is
+
+    min_{Gamma in Pi}  w / m * ||C^P - Gamma C^Q Gamma^T||_F^2 + <C^PQ, Gamma>,
+
+with Pi the sub-doubly-stochastic polytope {Gamma >= 0, Gamma 1 <= 1, Gamma^T 1 <= 1} of the paper
+(``polytope="sub"``) or the doubly-stochastic one (``polytope="full"``; every sampled node has a partner). The
+paper names a "reduced path following" solver without details; we use a differentiable continuation (documented
+in docs/interpretation.md): entropic mirror descent whose entropic weight eps_n decreases geometrically from
+``epsilon_start`` to ``epsilon`` (the path from a smooth, nearly convex problem to the sharp one),
+
+    Gamma^{n+1} = Proj^KL_Pi( Gamma^n^{mix} * exp(-grad J(Gamma^n) / eps_n) ),
+
+where ``mix = 0`` is softassign / graduated assignment (Gold & Rangarajan 1996) and ``mix = 1`` the proximal
+(KL) step; the projection is ``num_inner`` log-domain Sinkhorn / Dykstra steps with duals carried across outer
+steps. The mini-batch driver :func:`fgmo_minibatch` samples K subsets of m GT correspondence pairs and solves
+them in one batched call (vmap or lax.map, per backend).
+
+Public API: :class:`FGMOProblem`, :class:`FGMOOutput`, :class:`FGMOMiniBatch`, :func:`fgmo_problem`,
+:func:`fgmo_solve`, :func:`solve`, :func:`solve_batch`, :func:`fgmo_minibatch`, :func:`fgmo_objective`,
+:func:`sample_subsets`, :func:`average_plan`.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from gmonet_jax.config import FGMOConfig
+from gmonet_jax.solvers import costs
+from gmonet_jax.solvers._common import NEG, check_finite, check_shape, lse
+
+_DEFAULT = FGMOConfig()
+
+__all__ = [
+    "FGMOProblem",
+    "FGMOOutput",
+    "FGMOMiniBatch",
+    "fgmo_problem",
+    "fgmo_solve",
+    "solve",
+    "solve_batch",
+    "fgmo_objective",
+    "sample_subsets",
+    "fgmo_minibatch",
+    "average_plan",
+]
+
+
+class FGMOProblem(NamedTuple):
+    """One full graph-matching problem on m (padded) nodes per graph.
+
+    Attributes:
+      cost_pq: (N, M) inter-graph cost C^PQ.
+      cost_p: (N, N) symmetric intra-graph affinity C^P.
+      cost_q: (M, M) symmetric intra-graph affinity C^Q.
+      row_mask: (N,) bool, False for padded nodes (they get zero mass).
+      col_mask: (M,) bool.
+    """
+
+    cost_pq: jnp.ndarray
+    cost_p: jnp.ndarray
+    cost_q: jnp.ndarray
+    row_mask: jnp.ndarray
+    col_mask: jnp.ndarray
+
+
+class FGMOOutput(NamedTuple):
+    """Result of :func:`fgmo_solve`.
+
+    Attributes:
+      plan: (N, M) soft assignment in the polytope (zero on padded nodes).
+      row_scores: (N,) Gamma 1 in [0, 1] (matching scores). col_scores: (M,) Gamma^T 1.
+      objective: () J(plan). objectives: (num_outer,) J of the iterate entering each outer step.
+      marginal_error: () max violation of Gamma 1 <= 1, Gamma^T 1 <= 1 (and = 1 for "full") on valid nodes.
+      num_iterations: () outer steps run.
+    """
+
+    plan: jnp.ndarray
+    row_scores: jnp.ndarray
+    col_scores: jnp.ndarray
+    objective: jnp.ndarray
+    objectives: jnp.ndarray
+    marginal_error: jnp.ndarray
+    num_iterations: jnp.ndarray
+
+
+def fgmo_problem(cost_pq, cost_p, cost_q, row_mask=None, col_mask=None) -> FGMOProblem:
+    """Build an :class:`FGMOProblem` (masks default to all valid). Shapes as in the class docstring."""
+    n, m = cost_pq.shape
+    rm = jnp.ones((n,), bool) if row_mask is None else jnp.asarray(row_mask, bool)
+    cm = jnp.ones((m,), bool) if col_mask is None else jnp.asarray(col_mask, bool)
+    return FGMOProblem(cost_pq, cost_p, cost_q, rm, cm)
+
+
+def _quad_scale(problem: FGMOProblem, config: FGMOConfig):
+    n_valid = jnp.minimum(jnp.sum(problem.row_mask), jnp.sum(problem.col_mask))
+    return config.quad_weight / jnp.maximum(n_valid, 1).astype(problem.cost_pq.dtype)
+
+
+def fgmo_objective(plan, problem: FGMOProblem, config: FGMOConfig = _DEFAULT):
+    """J(Gamma) = w / m ||C^P - Gamma C^Q Gamma^T||_F^2 + <C^PQ, Gamma> (Eq. (pgmp), squared norm)."""
+    valid = problem.row_mask[:, None] & problem.row_mask[None, :]
+    res = jnp.where(valid, problem.cost_p - plan @ problem.cost_q @ plan.T, 0.0)
+    return _quad_scale(problem, config) * jnp.sum(res * res) + jnp.sum(problem.cost_pq * plan)
+
+
+def _eps_schedule(config: FGMOConfig, dtype):
+    k = config.num_outer
+    start = config.epsilon if config.epsilon_start is None else config.epsilon_start
+    if k == 1:
+        return jnp.full((1,), config.epsilon, dtype)
+    t = jnp.arange(k, dtype=dtype) / (k - 1)
+    return (start * (config.epsilon / start) ** t).astype(dtype)
+
+
+def fgmo_solve(problem: FGMOProblem, config: FGMOConfig = _DEFAULT) -> FGMOOutput:
+    """Solve one full graph-matching problem by entropic continuation (jit/vmap/grad-able core).
+
+    Args: problem with cost_pq (N, M), cost_p (N, N), cost_q (M, M), masks (N,), (M,). Returns FGMOOutput.
+    """
+    if config.polytope not in ("sub", "full"):
+        raise ValueError(f"FGMOConfig.polytope must be 'sub' or 'full', got {config.polytope!r}")
+    cpq, cp, cq = problem.cost_pq, problem.cost_p, problem.cost_q
+    rm, cm = problem.row_mask, problem.col_mask
+    dt = cpq.dtype
+    n, m = cpq.shape
+    valid = rm[:, None] & cm[None, :]
+    rvalid2 = rm[:, None] & rm[None, :]
+    w = _quad_scale(problem, config)
+    cap = jnp.where(config.polytope == "sub", 0.0, jnp.inf)  # duals f, g <= cap (0: inequality constraints)
+    n_valid = jnp.maximum(jnp.minimum(jnp.sum(rm), jnp.sum(cm)), 1).astype(dt)
+    log_plan0 = jnp.where(valid, -jnp.log(n_valid), NEG)  # uniform 1/m on the valid block
+
+    def outer(carry, eps):
+        log_plan, g = carry
+        plan = jnp.exp(log_plan)
+        pq = plan @ cq  # (N, M)
+        res = jnp.where(rvalid2, cp - pq @ plan.T, 0.0)  # (N, N)
+        obj = w * jnp.sum(res * res) + jnp.sum(cpq * plan)
+        grad = cpq - 4.0 * w * (res @ pq)  # d J / d Gamma (C^P, C^Q, res symmetric)
+        logk = jnp.where(valid, config.proximal_mix * log_plan - grad / eps, NEG)
+        if not config.warm_start:
+            g = jnp.zeros_like(g)
+
+        def inner(_, duals):
+            _, g_ = duals
+            f_ = jnp.where(rm, jnp.minimum(-lse(logk + g_[None, :], axis=1), cap), 0.0)
+            g_ = jnp.where(cm, jnp.minimum(-lse(logk + f_[:, None], axis=0), cap), 0.0)
+            return f_, g_
+
+        f, g = jax.lax.fori_loop(0, config.num_inner, inner, (jnp.zeros((n,), dt), g))
+        log_plan = jnp.where(valid, logk + f[:, None] + g[None, :], NEG)
+        return (log_plan, g), obj
+
+    (log_plan, g), objectives = jax.lax.scan(outer, (log_plan0, jnp.zeros((m,), dt)), _eps_schedule(config, dt))
+    # Finish the projection of the last kernel: the plan is exp(logk + f + g); re-run Sinkhorn on it from the
+    # identity duals (log_plan already contains the last f, g), so only the residual scaling is computed.
+    logk = log_plan
+
+    def final(_, duals):
+        _, g_ = duals
+        f_ = jnp.where(rm, jnp.minimum(-lse(logk + g_[None, :], axis=1), cap), 0.0)
+        g_ = jnp.where(cm, jnp.minimum(-lse(logk + f_[:, None], axis=0), cap), 0.0)
+        return f_, g_
+
+    f, g = jax.lax.fori_loop(0, config.num_final, final, (jnp.zeros((n,), dt), jnp.zeros((m,), dt)))
+    plan = jnp.where(valid, jnp.exp(logk + f[:, None] + g[None, :]), 0.0)
+    # The last Sinkhorn step leaves columns exact and rows within the inner tolerance; scale rows down to <= 1
+    # so the plan is in the sub-doubly-stochastic polytope exactly (a no-op when converged).
+    r = jnp.sum(plan, axis=1)
+    plan = plan * jnp.where(r > 1.0, 1.0 / jnp.where(r > 1.0, r, 1.0), 1.0)[:, None]
+    r, c = jnp.sum(plan, axis=1), jnp.sum(plan, axis=0)
+    if config.polytope == "full":
+        err = jnp.maximum(jnp.max(jnp.where(rm, jnp.abs(r - 1), 0.0)), jnp.max(jnp.where(cm, jnp.abs(c - 1), 0.0)))
+    else:
+        err = jnp.maximum(jnp.max(jnp.where(rm, r - 1, 0.0)), jnp.max(jnp.where(cm, c - 1, 0.0)))
+    return FGMOOutput(
+        plan=plan,
+        row_scores=jnp.clip(r, 0.0, 1.0),
+        col_scores=jnp.clip(c, 0.0, 1.0),
+        objective=fgmo_objective(plan, problem, config),
+        objectives=objectives,
+        marginal_error=jnp.maximum(err, 0.0),
+        num_iterations=jnp.asarray(config.num_outer, jnp.int32),
+    )
+
+
+_fgmo_solve_jit = jax.jit(fgmo_solve, static_argnames=("config",))
+
+
+def _validate(problem: FGMOProblem, batched: bool) -> None:
+    shp = np.shape(problem.cost_pq)
+    if len(shp) != 2 + batched:
+        raise ValueError(f"argument 'cost_pq' must have rank {2 + batched}, got shape {shp}")
+    b = shp[:1] if batched else ()
+    n, m = shp[-2:]
+    check_shape("cost_p", problem.cost_p, (*b, n, n))
+    check_shape("cost_q", problem.cost_q, (*b, m, m))
+    check_shape("row_mask", problem.row_mask, (*b, n))
+    check_shape("col_mask", problem.col_mask, (*b, m))
+    for name in ("cost_pq", "cost_p", "cost_q"):
+        check_finite(name, getattr(problem, name))
+
+
+def solve(problem: FGMOProblem, config: FGMOConfig = _DEFAULT) -> FGMOOutput:
+    """Validated, jitted :func:`fgmo_solve` (raises ValueError on bad shapes / non-finite costs)."""
+    _validate(problem, batched=False)
+    return _fgmo_solve_jit(problem, config)
+
+
+def _batch_method(method: str) -> str:
+    if method != "auto":
+        return method
+    return "map" if jax.default_backend() == "cpu" else "vmap"  # measured: docs/benchmarks.md
+
+
+def _batched(fn, method: str):
+    if method == "vmap":
+        return jax.vmap(fn)
+    if method == "map":
+        return lambda xs: jax.lax.map(fn, xs)
+    raise ValueError(f"argument 'method' must be 'auto', 'vmap' or 'map', got {method!r}")
+
+
+def _solve_batch_impl(problems, config, method):
+    return _batched(lambda pr: fgmo_solve(pr, config), method)(problems)
+
+
+_solve_batch_jit = jax.jit(_solve_batch_impl, static_argnames=("config", "method"))
+
+
+def solve_batch(problems: FGMOProblem, config: FGMOConfig = _DEFAULT, method: str | None = None) -> FGMOOutput:
+    """Solve B stacked problems (leading axis B) in one compiled call; method "vmap" | "map" | "auto"."""
+    _validate(problems, batched=True)
+    return _solve_batch_jit(problems, config, _batch_method(method or config.batch_method))
+
+
+class FGMOMiniBatch(NamedTuple):
+    """Result of :func:`fgmo_minibatch` (K subsets of m GT correspondence pairs).
+
+    Attributes:
+      plans: (K, m, m) per-subset plans; row a <-> ref point ref_indices[k, a], column b <-> src point
+        src_indices[k, b]. The GT assignment of every subset is the identity on its valid positions.
+      ref_indices: (K, m) int32 fine ref point indices (clamped to [0, N_ref); see node_mask).
+      src_indices: (K, m) int32 fine src point indices.
+      corr_indices: (K, m) int32 rows of ``corr`` that were sampled.
+      node_mask: (K, m) bool, False for positions filled from padding (fewer than m valid pairs).
+      subset_valid: (K,) bool, subsets with at least ``config.min_pairs`` valid pairs; use it to mask losses.
+      targets: (K, m, m) float GT assignment (identity masked by node_mask).
+      ref_scores: (N_ref,) mini-batch matching score of each ref point: mean row sum of the plans over the
+        valid subsets that sampled it (0 where never sampled). src_scores: (N_src,) likewise for columns.
+      corr_scores: (C,) plan entry Gamma_aa of each sampled GT pair averaged over its occurrences (the
+        mini-batch plan Gamma^{m,K} of Definition 1 restricted to the GT pairs; 0 where never sampled).
+      objective: (K,) per-subset objective. marginal_error: (K,).
+    """
+
+    plans: jnp.ndarray
+    ref_indices: jnp.ndarray
+    src_indices: jnp.ndarray
+    corr_indices: jnp.ndarray
+    node_mask: jnp.ndarray
+    subset_valid: jnp.ndarray
+    targets: jnp.ndarray
+    ref_scores: jnp.ndarray
+    src_scores: jnp.ndarray
+    corr_scores: jnp.ndarray
+    objective: jnp.ndarray
+    marginal_error: jnp.ndarray
+
+
+def sample_subsets(key, corr_mask, num_subsets: int, subset_size: int):
+    """Sample K subsets of m distinct valid correspondence rows, uniformly without replacement per subset.
+
+    Args:
+      key: PRNG key; corr_mask: (C,) bool. num_subsets K, subset_size m (static).
+    Returns:
+      (indices (K, m) int32 into the C rows, valid (K, m) bool). When fewer than m rows are valid, the
+      remaining positions are filled with invalid rows (valid False); when C < m, with index 0.
+    """
+    c = corr_mask.shape[0]
+    mask = corr_mask.astype(bool)
+    if c < subset_size:  # static: pad so top_k has enough entries
+        mask = jnp.concatenate([mask, jnp.zeros((subset_size - c,), bool)])
+    keys = jax.random.split(key, num_subsets)
+
+    def one(k):
+        u = jax.random.uniform(k, mask.shape)
+        score = jnp.where(mask, u, -1.0 - u)  # valid rows first, then padding in random order
+        _, idx = jax.lax.top_k(score, subset_size)
+        return idx.astype(jnp.int32), mask[idx]
+
+    idx, valid = jax.vmap(one)(keys)
+    return jnp.where(idx < c, idx, 0), valid
+
+
+def _subset_problem(ref_feats, ref_points, src_feats, src_points, ri, si, nm, alpha):
+    fr, pr = ref_feats[ri], ref_points[ri]
+    fs, ps = src_feats[si], src_points[si]
+    cp = costs.intra_affinity(fr, pr, alpha, None, nm)
+    cq = costs.intra_affinity(fs, ps, alpha, None, nm)
+    cpq = costs.inter_affinity(fr, fs, nm, nm)
+    return FGMOProblem(cpq, cp, cq, nm, nm)
+
+
+def fgmo_minibatch(
+    key,
+    ref_feats,
+    ref_points,
+    src_feats,
+    src_points,
+    corr,
+    corr_mask,
+    config: FGMOConfig = _DEFAULT,
+) -> FGMOMiniBatch:
+    """Mini-batch FGMO (Definition 1): K subsets of m GT pairs, one batched solve (training entry point).
+
+    jit/grad-safe: gradients flow to ref_feats / src_feats (and points) through the costs; subsets with fewer
+    than m valid pairs are solved on their valid nodes only, subsets with fewer than ``config.min_pairs`` are
+    flagged invalid in ``subset_valid`` (their plans are all-zero, gradients finite).
+
+    Args:
+      key: PRNG key. ref_feats: (N_ref, D); ref_points: (N_ref, 3); src_feats: (N_src, D); src_points: (N_src, 3).
+      corr: (C, 2) int32 GT pairs (ref index, src index), padded; corr_mask: (C,) bool.
+    Returns:
+      FGMOMiniBatch (shapes in its docstring), K = config.num_subsets, m = config.subset_size.
+    """
+    k, m = config.num_subsets, config.subset_size
+    n_ref, n_src = ref_feats.shape[0], src_feats.shape[0]
+    cidx, valid = sample_subsets(key, corr_mask, k, m)  # (K, m)
+    pair = corr[jnp.clip(cidx, 0, corr.shape[0] - 1)]  # (K, m, 2)
+    ri = jnp.clip(pair[..., 0], 0, n_ref - 1).astype(jnp.int32)
+    si = jnp.clip(pair[..., 1], 0, n_src - 1).astype(jnp.int32)
+    subset_valid = jnp.sum(valid, axis=1) >= config.min_pairs
+    nm = valid & subset_valid[:, None]
+
+    def one(args):
+        ri_, si_, nm_ = args
+        pr = _subset_problem(ref_feats, ref_points, src_feats, src_points, ri_, si_, nm_, config.alpha)
+        return fgmo_solve(pr, config)
+
+    method = _batch_method(config.batch_method)
+    out = _batched(one, method)((ri, si, nm))
+    plans = out.plan  # (K, m, m)
+    eye = jnp.eye(m, dtype=plans.dtype)
+    targets = eye[None] * nm[:, :, None].astype(plans.dtype)
+    nmf = nm.astype(plans.dtype)
+
+    def scatter_mean(values, idx, size):
+        tot = jax.ops.segment_sum((values * nmf).ravel(), idx.ravel(), num_segments=size)
+        cnt = jax.ops.segment_sum(nmf.ravel(), idx.ravel(), num_segments=size)
+        return jnp.where(cnt > 0, tot / jnp.maximum(cnt, 1.0), 0.0)
+
+    diag = jnp.diagonal(plans, axis1=1, axis2=2)  # (K, m)
+    return FGMOMiniBatch(
+        plans=plans,
+        ref_indices=ri,
+        src_indices=si,
+        corr_indices=cidx,
+        node_mask=nm,
+        subset_valid=subset_valid,
+        targets=targets,
+        ref_scores=scatter_mean(out.row_scores, ri, n_ref),
+        src_scores=scatter_mean(out.col_scores, si, n_src),
+        corr_scores=scatter_mean(diag, cidx, corr.shape[0]),
+        objective=out.objective,
+        marginal_error=out.marginal_error,
+    )
+
+
+def average_plan(batch: FGMOMiniBatch, n_ref: int, n_src: int, num_subsets_normalise: bool = True):
+    """Dense mini-batch plan Gamma^{m,K,s} = 1/K sum_k Gamma_k scattered to (n_ref, n_src) (Definition 1).
+
+    Dense (n_ref x n_src): for analysis on small clouds; training uses the sparse fields of FGMOMiniBatch.
+    Only valid subsets are averaged (K = number of valid subsets when ``num_subsets_normalise``).
+    """
+    k, m, _ = batch.plans.shape
+    w = batch.subset_valid.astype(batch.plans.dtype)
+    vals = batch.plans * w[:, None, None]
+    rows = jnp.broadcast_to(batch.ref_indices[:, :, None], (k, m, m)).ravel()
+    cols = jnp.broadcast_to(batch.src_indices[:, None, :], (k, m, m)).ravel()
+    dense = jnp.zeros((n_ref, n_src), vals.dtype).at[rows, cols].add(vals.ravel())
+    denom = jnp.maximum(jnp.sum(w), 1.0) if num_subsets_normalise else k
+    return dense / denom
