@@ -53,36 +53,33 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="realism statistics of the test split beside the real 3DMatch pairs in shared/data "
                    "(when present); written to JSON (or printed when no file is given)")
     p.add_argument("--fpfh-check", type=int, metavar="N", default=0,
-                   help="register N test pairs with FPFH + RANSAC (open3d) and report the registration recall")
+                   help="register N non-consecutive test pairs per benchmark with FPFH + RANSAC (the evaluation "
+                   "harness, 5000 samples) and report registration recall, RRE, RTE, IR, FMR")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p.parse_args(argv)
 
 
-def fpfh_check(root: Path, num_pairs: int, seed: int = 0) -> dict:
-    """FPFH + RANSAC (50k iterations, 5 cm) on ``num_pairs`` evenly spread non-consecutive test pairs of each
-    benchmark; success = the gt.info criterion (error < 0.2^2), as in the 3DMatch registration recall."""
-    from gmonet_jax.data.sources import ThreeDMatchSource, read_benchmark
-    from gmonet_jax.registration.fpfh import compute_fpfh
-    from gmonet_jax.registration.metrics import gt_info_error
-    from gmonet_jax.registration.ransac import RansacSettings, ransac_features
+def fpfh_check(root: Path, num_pairs: int, seed: int = 0, samples: int = 5000) -> dict:
+    """FPFH + RANSAC through the evaluation harness (``gmonet_jax.registration.evaluate``, 3DMatch preset: 5 cm
+    RANSAC, 50k iterations, gt.info criterion) on ``num_pairs`` non-consecutive test pairs of each benchmark,
+    spread evenly over the pair list. Returns {benchmark: {pairs, RR, RRE, RTE, IR, FMR}}."""
+    from gmonet_jax.config import get_config
+    from gmonet_jax.data.sources import ThreeDMatchSource
+    from gmonet_jax.registration.evaluate import evaluate
+    from gmonet_jax.registration.fpfh import FPFHDescriber
+    from gmonet_jax.registration.metrics import GtInfoLookup
 
+    ev = get_config("3dmatch").eval.replace(samples=(samples,))
     out = {}
     for bench in ("3DMatch", "3DLoMatch"):
         src = ThreeDMatchSource(root, split=bench)
-        infos = {s: b.infos for s, b in read_benchmark(root / "metadata" / "benchmarks", bench).items()}
         cand = [k for k in range(len(src)) if src.describe(k)["src_id"] > src.describe(k)["ref_id"] + 1]
         pick = [cand[k] for k in np.linspace(0, len(cand) - 1, min(num_pairs, len(cand))).round().astype(int)]
-        ok, errs = 0, []
-        for k in pick:
-            s = src[k]
-            sp, sf = compute_fpfh(s.src, 0.05)
-            rp, rf = compute_fpfh(s.ref, 0.05)
-            res = ransac_features(sp, rp, sf, rf, RansacSettings(distance=0.075), seed=seed)
-            info = infos[s.meta["scene"]][(s.meta["ref_id"], s.meta["src_id"])]
-            err = gt_info_error(res.transform, s.transform, info)
-            errs.append(err)
-            ok += err < 0.2 ** 2
-        out[bench] = {"pairs": len(pick), "recall": ok / max(1, len(pick)), "median_error": float(np.median(errs))}
+        report = evaluate([src[k] for k in pick], FPFHDescriber(), ev, benchmark=bench,
+                          gt_info=GtInfoLookup(root / "metadata" / "benchmarks"), seeds=(seed,),
+                          features_name="fpfh", progress=False)
+        summ = report.summary(samples)
+        out[bench] = {"pairs": len(pick), **{k: summ[k] for k in ("RR", "RR_pairs", "RRE", "RTE", "IR", "FMR")}}
     return out
 
 

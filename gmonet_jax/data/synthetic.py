@@ -15,13 +15,16 @@ on-disk layout so the *same* 3DMatch source reads it::
 Pipeline per scene (all numpy, vectorised; open3d only for ray casting):
 
 1. :func:`build_scene` - a room (floor, walls, ceiling; 3-8 m) with doors, pictures, radiators, and furniture
-   from one of three layouts: ``office`` (a grid of identical desks and chairs: repetitive), ``storage``
-   (identical shelving units along the walls: repetitive/symmetric) and ``living`` (a random mix). Furniture
-   stands on the floor, clutter (books, cups, bottles, balls) rests on table tops and shelf boards.
+   from one of four layouts (cycling with the scene index): ``office`` (a grid of identical desks and chairs:
+   repetitive), ``storage`` (identical shelving units along two opposite walls: repetitive, mirror-symmetric),
+   ``kitchen`` (a run of identical counter cabinets with wall cabinets above) and ``living`` (a random mix).
+   Furniture stands on the floor; clutter (books, cartons, cups, bottles, balls, box piles) rests on table
+   tops, counters, shelf boards or the floor.
 2. :func:`camera_trajectory` - a hand-held-like loop around the room at 1.2-1.8 m, looking outwards at the
-   walls with a slow yaw sweep, pitch and roll wobble.
-3. :func:`render_fragment` - ``frames_per_fragment`` depth frames (pinhole camera, all rays of the fragment in
-   one ``RaycastingScene.cast_rays`` call), range-dependent axial noise, dropped returns at grazing incidence,
+   walls or inwards across the room, with a slow yaw sweep, pitch and roll wobble.
+3. :meth:`Renderer.fragment` - ``frames_per_fragment`` depth frames (pinhole camera, all rays of the fragment in
+   one ``RaycastingScene.cast_rays`` call), range-dependent axial noise (i.i.d. plus a smooth correlated
+   field), dropped returns at grazing incidence,
    on "dark" objects and at random, fused (concatenated) in the camera frame of the fragment's first frame and
    reduced to the 3DMatch resolution: the *first* point of every occupied 2.5 cm voxel, grid
    ``floor(x / 0.025)`` (the rule that reproduces the published 3DMatch test fragments, see SOURCES.md).
@@ -73,7 +76,9 @@ class SyntheticConfig:
       image_width, image_height: depth image size (pixels); the focal length keeps ``fov_deg``.
       fov_deg: horizontal field of view (Kinect v1: 57 degrees).
       min_range, max_range: depth returns outside [min, max] are dropped (m).
-      noise_sigma0, noise_sigma_quad: axial noise sigma(z) = sigma0 + quad * (z - 0.4)**2 (m).
+      noise_sigma0, noise_sigma_quad: axial noise sigma(z) = sigma0 + quad * (z - 0.4)**2 (m), i.i.d. per pixel.
+      noise_correlated: amplitude (in units of sigma(z)) of an extra smooth noise field per frame (wavelengths of
+        4-24 pixels), the correlated part of real depth error; 0 disables it.
       grazing_start_deg, grazing_stop_deg: drop probability rises linearly from 0 to 1 between these incidence
         angles (angle between the ray and the surface normal).
       dropout: probability of a random missing return per pixel.
@@ -101,7 +106,8 @@ class SyntheticConfig:
     min_range: float = 0.4
     max_range: float = 4.0
     noise_sigma0: float = 0.001
-    noise_sigma_quad: float = 0.0005
+    noise_sigma_quad: float = 0.0008
+    noise_correlated: float = 1.5
     grazing_start_deg: float = 65.0
     grazing_stop_deg: float = 85.0
     dropout: float = 0.02
@@ -138,7 +144,7 @@ class SyntheticConfig:
         if not 0.0 < self.min_range < self.max_range:
             raise ValueError(f"SyntheticConfig: need 0 < min_range < max_range, got min_range={self.min_range}, "
                              f"max_range={self.max_range}")
-        for name in ("noise_sigma0", "noise_sigma_quad"):
+        for name in ("noise_sigma0", "noise_sigma_quad", "noise_correlated"):
             if getattr(self, name) < 0:
                 raise ValueError(f"SyntheticConfig.{name} must be >= 0, got {getattr(self, name)}")
         for name in ("dropout", "dark_object_prob", "dark_dropout"):
@@ -389,9 +395,14 @@ def _sofa(rng, w, d):
             _box((w / 2 - 0.18, -d / 2, 0.42), (w / 2, d / 2, 0.62))]
 
 
+LAYOUTS = ("office", "storage", "living", "kitchen")
+
+
 def build_scene(rng: np.random.Generator, room_size: tuple[float, float] = (3.0, 8.0),
-                dark_object_prob: float = 0.1) -> Scene:
-    """A random furnished room (see the module docstring for the layouts)."""
+                dark_object_prob: float = 0.1, layout: str | None = None) -> Scene:
+    """A random furnished room; ``layout`` one of :data:`LAYOUTS` (None: drawn from ``rng``)."""
+    if layout is not None and layout not in LAYOUTS:
+        raise ValueError(f"unknown layout {layout!r}; choose one of {LAYOUTS}")
     sx, sy = rng.uniform(*room_size, size=2)
     sz = rng.uniform(2.5, 3.2)
     hx, hy = sx / 2, sy / 2
@@ -423,7 +434,7 @@ def build_scene(rng: np.random.Generator, room_size: tuple[float, float] = (3.0,
     soup.add([_box((-hx, -hy, 0.0), (hx, -hy + 0.015, 0.08)), _box((-hx, hy - 0.015, 0.0), (hx, hy, 0.08)),
               _box((-hx, -hy, 0.0), (-hx + 0.015, hy, 0.08)), _box((hx - 0.015, -hy, 0.0), (hx, hy, 0.08))])
 
-    layout = str(rng.choice(["office", "storage", "living", "kitchen"]))
+    layout = str(rng.choice(LAYOUTS)) if layout is None else layout
 
     def place_wall(parts_fn, w, d, tries=30, wall=None):
         for _ in range(tries):
@@ -614,7 +625,7 @@ class Renderer:
         """Noisy depth of every pixel of every pose: ((P, H*W) depth in m, NaN = no return; (P, H*W) valid)."""
         cfg = self.cfg
         p, n = len(poses), len(self.rays_cam)
-        dirs = np.einsum("pij,nj->pni", poses[:, :3, :3], self.rays_cam)  # (P, N, 3) world
+        dirs = self.rays_cam[None] @ poses[:, :3, :3].transpose(0, 2, 1)  # (P, N, 3) world
         origins = np.broadcast_to(poses[:, None, :3, 3], dirs.shape)
         rays = np.concatenate([origins, dirs], -1).reshape(-1, 6).astype(np.float32)
         hit = self._rc.cast_rays(self._o3d.core.Tensor(rays))
@@ -622,7 +633,7 @@ class Renderer:
         normals = hit["primitive_normals"].numpy().reshape(p, n, 3).astype(np.float64)
         prim = hit["primitive_ids"].numpy().reshape(p, n).astype(np.int64)
         finite = np.isfinite(depth)
-        cos_inc = np.abs(np.einsum("pni,pni->pn", normals, dirs)) / np.linalg.norm(dirs, axis=-1)
+        cos_inc = np.abs((normals * dirs).sum(-1)) / np.linalg.norm(dirs, axis=-1)
         angle = np.degrees(np.arccos(np.clip(cos_inc, 0.0, 1.0)))
         p_graze = np.clip((angle - cfg.grazing_start_deg) / (cfg.grazing_stop_deg - cfg.grazing_start_deg), 0, 1)
         dark = np.zeros((p, n), bool)
@@ -631,16 +642,31 @@ class Renderer:
         keep = finite & (rng.random((p, n)) >= p_drop)
         z = np.where(finite, depth, 0.0)
         sigma = cfg.noise_sigma0 + cfg.noise_sigma_quad * (z - 0.4) ** 2
-        z = z + sigma * rng.standard_normal((p, n))
+        z = z + sigma * (rng.standard_normal((p, n)) + cfg.noise_correlated * self._smooth_field(p, rng))
         keep &= (z >= cfg.min_range) & (z <= cfg.max_range)
         return np.where(keep, z, np.nan), keep
+
+    def _smooth_field(self, p: int, rng: np.random.Generator) -> np.ndarray:
+        """(P, H*W) unit-variance, spatially correlated noise: per frame a sum of 6 random plane waves with
+        wavelengths of 4-24 pixels (the low-frequency depth wobble of structured-light sensors and of TSDF fusion
+        of misaligned frames, which bends planes at the centimetre scale)."""
+        w, h = self.cfg.image_width, self.cfg.image_height
+        u, v = np.meshgrid(np.arange(w), np.arange(h))
+        uv = np.stack([u.ravel(), v.ravel()], 1).astype(np.float64)  # (N, 2)
+        k = 6
+        ang = rng.uniform(0, 2 * np.pi, (p, k))
+        freq = 1.0 / rng.uniform(4.0, 24.0, (p, k))
+        wave = np.stack([np.cos(ang), np.sin(ang)], -1) * freq[..., None]  # (P, k, 2) cycles per pixel
+        phase = rng.uniform(0, 2 * np.pi, (p, k))
+        field = np.sin(2 * np.pi * (wave @ uv.T) + phase[..., None]).sum(1)
+        return field * np.sqrt(2.0 / k)
 
     def fragment(self, poses: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """Fuse the frames at ``poses`` in the camera frame of ``poses[0]`` and voxel-reduce: (N, 3) float32."""
         depth, keep = self.depth_frames(poses, rng)
-        to_frag = np.einsum("ij,pjk->pik", inverse_transform(poses[0]), poses)  # (P, 4, 4) frame -> fragment
+        to_frag = inverse_transform(poses[0])[None] @ poses  # (P, 4, 4) frame -> fragment
         pts_cam = depth[..., None] * self.rays_cam[None]  # (P, N, 3)
-        pts = np.einsum("pij,pnj->pni", to_frag[:, :3, :3], pts_cam) + to_frag[:, None, :3, 3]
+        pts = pts_cam @ to_frag[:, :3, :3].transpose(0, 2, 1) + to_frag[:, None, :3, 3]
         return voxel_first_point(pts[keep].astype(np.float32), self.cfg.voxel_size)
 
 
@@ -773,7 +799,8 @@ def generate_scene(cfg: SyntheticConfig, split: str, index: int):
     """Scene, fragment poses (F, 4, 4) camera->world, fragments (list of (N, 3) float32) and pair bands."""
     ss = np.random.SeedSequence((cfg.seed, _SPLITS.index(split), index))
     scene_rng, traj_rng, render_rng, pair_rng, info_rng = (np.random.default_rng(s) for s in ss.spawn(5))
-    scene = build_scene(scene_rng, cfg.room_size, cfg.dark_object_prob)
+    # layouts cycle with the scene index, so every split with >= 4 scenes holds all four
+    scene = build_scene(scene_rng, cfg.room_size, cfg.dark_object_prob, LAYOUTS[index % len(LAYOUTS)])
     nf, nk = cfg.fragments_per_scene, cfg.frames_per_fragment
     # frames of fragment k sweep [k, k + fragment_sweep) fragment spacings of the trajectory
     fine = camera_trajectory(traj_rng, scene, nf * nk, cfg.loops)  # nk samples per fragment spacing
@@ -914,7 +941,7 @@ def planar_fraction(points: np.ndarray, k: int = PLANAR_K, threshold: float = PL
     _, idx = cKDTree(pts).query(pts, k=k)
     nb = pts[idx]  # (N, k, 3)
     nb = nb - nb.mean(1, keepdims=True)
-    cov = np.einsum("nki,nkj->nij", nb, nb) / k
+    cov = nb.transpose(0, 2, 1) @ nb / k
     ev = np.linalg.eigvalsh(cov)  # ascending
     variation = ev[:, 0] / np.maximum(ev.sum(1), 1e-18)
     return float(np.mean(variation < threshold))
