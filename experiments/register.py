@@ -35,6 +35,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--distance", type=float, default=None,
                    help="RANSAC inlier distance (default: the preset's, 0.05 m for 3dmatch, 0.3 m for kitti)")
     p.add_argument("--iterations", type=int, default=None, help="RANSAC iterations (default: the preset's, 50000)")
+    p.add_argument("--ransac-n", type=int, default=None,
+                   help="correspondences per RANSAC hypothesis (default: the preset's, 3 for 3dmatch, 4 for kitti)")
     p.add_argument("--icp", action="store_true", help="refine with point-to-point ICP on the full clouds")
     p.add_argument("--seed", type=int, default=0, help="seed of sampling and RANSAC (default 0)")
     p.add_argument("--src-scale", type=float, default=1.0, help="multiply SRC coordinates by this (e.g. 0.001 for mm)")
@@ -145,6 +147,8 @@ def main(argv: list[str] | None = None) -> np.ndarray:
         overrides["distance"] = args.distance
     if args.iterations is not None:
         overrides["iterations"] = args.iterations
+    if args.ransac_n is not None:
+        overrides["ransac_n"] = args.ransac_n
     settings = RansacSettings.from_eval(cfg.eval, **overrides)
     try:
         desc = check_description(describe(sample), "input clouds")
@@ -152,6 +156,10 @@ def main(argv: list[str] | None = None) -> np.ndarray:
     except ValueError as e:
         raise SystemExit(f"error: {e}") from None
     transform = reg.ransac.transform
+    if not reg.ransac.found:
+        print(f"warning: RANSAC found no hypothesis passing its checks in {settings.iterations} iterations "
+              f"(ransac_n {settings.ransac_n}); the identity below is not an estimate. Too few correct feature "
+              "matches: try --mutual, --ransac-n 3, more --iterations, or a trained --checkpoint", file=sys.stderr)
     if args.icp:
         transform = refine_icp(src, ref, transform, settings.distance)
     fitness, rmse = alignment_fitness(src, ref, transform, settings.distance)

@@ -321,7 +321,7 @@ def evaluate(
                     rre=relative_rotation_error(est[:3, :3], gt[:3, :3]),
                     rte=relative_translation_error(est[:3, 3], gt[:3, 3]),
                     inlier_ratio=inlier_ratio(reg.src_corr, reg.ref_corr, gt, eval_cfg.inlier_threshold),
-                    criterion=crit, error=float(err)))
+                    criterion=crit, error=float(err), ransac_found=reg.ransac.found))
                 bar.update(1)
     bar.close()
     return EvalReport(benchmark, features_name, nums, seeds, names, records, timing, describe_time, missing,

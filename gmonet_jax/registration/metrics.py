@@ -128,6 +128,7 @@ class PairResult:
     inlier_ratio: float
     criterion: str  # "gt.info" | "rmse" | "kitti"
     error: float  # gt.info error (m^2), RMSE (m) or nan for KITTI
+    ransac_found: bool = True  # False: no RANSAC hypothesis passed the checkers (identity returned)
 
 
 def _mean(values: Sequence[float]) -> float:

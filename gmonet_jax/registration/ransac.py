@@ -45,6 +45,7 @@ class RansacResult(NamedTuple):
     inlier_rmse: float  # Open3D: RMSE of those nearest-point residuals (m)
     num_inliers: int  # input correspondences whose residual under `transform` is below `distance`
     num_correspondences: int
+    found: bool  # False when no hypothesis passed the checkers (Open3D then returns the identity)
 
 
 def _o3d():
@@ -87,7 +88,10 @@ def _finish(src, ref, result, settings: RansacSettings, corr: np.ndarray) -> Ran
         fitness, rmse = alignment_fitness(src, ref, transform, settings.distance)
     moved = src[corr[:, 0]] @ transform[:3, :3].T + transform[:3, 3]
     n_in = int(np.sum(np.linalg.norm(moved - ref[corr[:, 1]], axis=1) < settings.distance))
-    return RansacResult(transform, fitness, rmse, n_in, len(corr))
+    # Open3D returns exactly the identity when no sampled hypothesis survives the checkers; a real estimate is
+    # never bit-exactly the identity.
+    found = not np.array_equal(np.asarray(result.transformation), np.eye(4))
+    return RansacResult(transform, fitness, rmse, n_in, len(corr), found)
 
 
 def ransac_correspondences(

@@ -86,3 +86,13 @@ def test_bad_input(pair):
         ransac_correspondences(src, ref, corr + len(ref), FAST)
     with pytest.raises(ValueError, match="features contain NaN"):
         ransac_features(src, ref, np.full((len(src), 4), np.nan), np.zeros((len(ref), 4)), FAST)
+
+
+def test_no_hypothesis_is_flagged(pair):
+    src, ref, _ = pair
+    rng = np.random.default_rng(0)
+    corr = np.stack([np.arange(len(src)), rng.permutation(len(ref))[: len(src)]], 1)  # pure outliers
+    res = ransac_correspondences(src, ref, corr, RansacSettings(iterations=300, ransac_n=4), seed=0)
+    assert not res.found and np.array_equal(res.transform, np.eye(4))
+    good = np.stack([np.arange(len(src)), np.arange(len(src))], 1)
+    assert ransac_correspondences(src, ref, good, RansacSettings(iterations=300), seed=0).found
