@@ -19,6 +19,7 @@ import math
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from gmonet_jax.config import ModelConfig
 from gmonet_jax.model import kpconv as kp
@@ -70,10 +71,48 @@ def init_embedding(key, cfg: ModelConfig) -> dict:
     return {"proj_d": kp.init_linear(kd, h, h), "proj_a": kp.init_linear(ka, h, h)}
 
 
-def _embed_rows(p, d_idx, a_idx, a_valid, dim):
+def _cheb_nodes(m: int) -> tuple[np.ndarray, np.ndarray]:
+    """Chebyshev points of the first kind x_j (m,) in (-1, 1) and the (m, m) map values -> coefficients."""
+    j = np.arange(m)
+    x = np.cos(np.pi * (j + 0.5) / m)
+    d = 2.0 / m * np.cos(np.pi * j[:, None] * (j[None, :] + 0.5) / m)
+    d[0] /= 2.0
+    return x, d
+
+
+def _cheb_values(x: jax.Array, m: int) -> jax.Array:
+    """(...,) in [-1, 1] -> (..., m) Chebyshev polynomials T_0..T_{m-1} by the three-term recurrence."""
+    def step(carry, _):
+        prev, cur = carry
+        return (cur, 2.0 * x * cur - prev), cur
+
+    _, vals = jax.lax.scan(step, (jnp.ones_like(x), x), None, length=m - 1)  # (m - 1, ...) T_1..T_{m-1}
+    return jnp.concatenate([jnp.ones_like(x)[..., None], jnp.moveaxis(vals, 0, -1)], axis=-1)
+
+
+def _cheb_projection(p_lin: dict, t_max: jax.Array, m: int, dim: int) -> jax.Array:
+    """Chebyshev coefficients (m, dim) of t -> linear(p_lin, sinusoid(t)) on [0, t_max] (differentiable in p)."""
+    x, d = _cheb_nodes(m)
+    t_nodes = (jnp.asarray(x, jnp.float32) + 1.0) * 0.5 * t_max  # (m,)
+    f = kp.linear(p_lin, sinusoid(t_nodes, dim))  # (m, dim) projected sinusoid at the nodes
+    return jnp.asarray(d, jnp.float32) @ f  # (m, dim)
+
+
+def _projected_sinusoid(p_lin, t, t_max, m, dim, method):
+    """linear(p_lin, sinusoid(t)) for t (...,) in [0, t_max] -> (..., dim), exactly or via Chebyshev."""
+    if method == "exact":
+        return kp.linear(p_lin, sinusoid(t, dim))
+    coef = _cheb_projection(p_lin, t_max, m, dim)  # (m, dim)
+    x = jnp.clip(2.0 * t / t_max - 1.0, -1.0, 1.0)  # clip: padded pairs may fall outside the range
+    return _cheb_values(x, m) @ coef  # (..., dim)
+
+
+def _embed_rows(p, d_idx, a_idx, a_valid, d_max, cfg: ModelConfig):
     """Rows of Eq. (1): d_idx (R, N), a_idx (R, N, k), a_valid (R, k) -> (R, N, dim)."""
-    rd = kp.linear(p["proj_d"], sinusoid(d_idx, dim))  # (R, N, dim)
-    ra = kp.linear(p["proj_a"], sinusoid(a_idx, dim))  # (R, N, k, dim)
+    dim, method = cfg.hidden_dim, cfg.embed_method
+    a_max = 180.0 / cfg.sigma_a
+    rd = _projected_sinusoid(p["proj_d"], d_idx, d_max, cfg.embed_nodes_d, dim, method)  # (R, N, dim)
+    ra = _projected_sinusoid(p["proj_a"], a_idx, a_max, cfg.embed_nodes_a, dim, method)  # (R, N, k, dim)
     ra = jnp.where(a_valid[:, None, :, None], ra, jnp.finfo(ra.dtype).min)
     ra = jnp.max(ra, axis=2)  # (R, N, dim)
     ra = jnp.where(jnp.any(a_valid, axis=1)[:, None, None], ra, 0.0)
@@ -83,12 +122,21 @@ def _embed_rows(p, d_idx, a_idx, a_valid, dim):
 def geometric_embedding(p: dict, points: jax.Array, length: jax.Array, cfg: ModelConfig) -> jax.Array:
     """Eq. (1) for one cloud: points (N, 3) -> r (N, N, hidden_dim).
 
-    Built in chunks of ``cfg.embed_chunk`` anchor rows under ``jax.checkpoint`` so the (N, N, k, hidden)
-    sinusoid / projection tensors exist only chunk by chunk, in the forward and in the backward pass.
+    ``cfg.embed_method == "chebyshev"`` evaluates each projected sinusoid t -> sin(t) W + b, a smooth
+    function of one scalar, through its Chebyshev interpolant on [0, t_max] (t_max = the largest real
+    distance index, or 180 / sigma_a for angles): ``embed_nodes_*`` polynomial values instead of
+    ``hidden_dim`` sin/cos values per pair, so the cost per pair drops from hidden^2 to nodes * hidden and
+    no transcendental is evaluated per pair. The interpolant matches the sinusoid to ~1e-8 while
+    t_max <= (nodes - 16) / 0.6. Built in chunks of ``cfg.embed_chunk`` anchor rows under ``jax.checkpoint``
+    so the (N, N, k, hidden) tensors exist only chunk by chunk, in the forward and in the backward pass.
     """
+    if cfg.embed_method not in ("chebyshev", "exact"):
+        raise ValueError(f"embed_method must be 'chebyshev' or 'exact', got {cfg.embed_method!r}")
     d_idx, a_idx, a_valid = geometry_indices(points, length, cfg)
     n = points.shape[0]
-    dim = cfg.hidden_dim
+    valid = jnp.arange(n) < length
+    d_max = jnp.max(jnp.where(valid[:, None] & valid[None, :], d_idx, 0.0))
+    d_max = jnp.where(d_max > 0, d_max, 1.0)
     chunk = cfg.embed_chunk if 0 < cfg.embed_chunk < n else n
     n_pad = -(-n // chunk) * chunk
     if n_pad != n:
@@ -96,7 +144,7 @@ def geometric_embedding(p: dict, points: jax.Array, length: jax.Array, cfg: Mode
         a_idx = jnp.pad(a_idx, ((0, n_pad - n), (0, 0), (0, 0)))
         a_valid = jnp.pad(a_valid, ((0, n_pad - n), (0, 0)))
     nc = n_pad // chunk
-    body = jax.checkpoint(lambda args: _embed_rows(p, *args, dim))
+    body = jax.checkpoint(lambda args: _embed_rows(p, *args, d_max, cfg))
     r = jax.lax.map(
         body,
         (
@@ -105,7 +153,7 @@ def geometric_embedding(p: dict, points: jax.Array, length: jax.Array, cfg: Mode
             a_valid.reshape(nc, chunk, -1),
         ),
     )  # (nc, chunk, N, dim)
-    return r.reshape(n_pad, n, dim)[:n]
+    return r.reshape(n_pad, n, cfg.hidden_dim)[:n]
 
 
 # --------------------------------------------------------------------------------------------- attention

@@ -1,0 +1,157 @@
+"""Geometric structure embedding and attention: naive references, rigid invariance, masking, chunking."""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gmonet_jax.config import get_config
+from gmonet_jax.geometry import euler_zyx_to_rotation
+from gmonet_jax.model import attention as att
+
+CFG = get_config("test").model
+EMBED = jax.jit(att.geometric_embedding, static_argnums=3)
+
+
+def _naive_embedding(p, pts, cfg):
+    """Eq. (1) by loops over anchors: pts (n, 3) real points only -> (n, n, h)."""
+    n, h = len(pts), cfg.hidden_dim
+    w_d, b_d = np.asarray(p["proj_d"]["w"]), np.asarray(p["proj_d"]["b"])
+    w_a, b_a = np.asarray(p["proj_a"]["w"]), np.asarray(p["proj_a"]["b"])
+    freqs = np.exp(np.arange(0, h, 2) * (-math.log(10000.0) / h))
+
+    def sin_emb(x):
+        e = np.zeros(h)
+        e[0::2], e[1::2] = np.sin(x * freqs), np.cos(x * freqs)
+        return e
+
+    out = np.zeros((n, n, h))
+    for i in range(n):
+        d = np.linalg.norm(pts - pts[i], axis=1)
+        d[i] = np.inf
+        knn = np.argsort(d)[: cfg.angle_k]
+        for j in range(n):
+            rd = sin_emb(np.linalg.norm(pts[j] - pts[i]) / cfg.sigma_d) @ w_d + b_d
+            ras = []
+            for x in knn:
+                u, v = pts[x] - pts[i], pts[j] - pts[i]
+                ang = np.degrees(np.arctan2(np.linalg.norm(np.cross(u, v)), u @ v))
+                ras.append(sin_emb(ang / cfg.sigma_a) @ w_a + b_a)
+            out[i, j] = rd + np.max(ras, axis=0)
+    return out
+
+
+def _padded(pts, budget, fill=0.0):
+    out = np.full((budget, 3), fill, np.float32)
+    out[: len(pts)] = pts
+    return out
+
+
+@pytest.mark.parametrize("method", ["exact", "chebyshev"])
+def test_embedding_matches_naive_and_ignores_padding(method):
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(0, 3, (9, 3)).astype(np.float32)  # distance indices up to ~25
+    p = att.init_embedding(jax.random.key(0), CFG)
+    want = _naive_embedding(p, pts.astype(np.float64), CFG)
+    cfg = CFG.replace(embed_method=method)
+    got = np.asarray(EMBED(p, pts, jnp.int32(9), cfg.replace(embed_chunk=0)))
+    np.testing.assert_allclose(got, want, rtol=2e-4, atol=2e-4)
+    # padded budget, chunked rows (13 is not a multiple of 4), padding rows next to a real point: they must
+    # not enter any kNN nor change real entries
+    padded = _padded(pts, 13)
+    padded[9:] = pts[0] + 1e-3
+    got = np.asarray(EMBED(p, padded, jnp.int32(9), cfg.replace(embed_chunk=4)))
+    np.testing.assert_allclose(got[:9, :9], want, rtol=2e-4, atol=2e-4)
+    assert np.abs(want).max() > 0.5
+
+
+def _random_rigid(seed):
+    rng = np.random.default_rng(seed)
+    t = np.eye(4)
+    t[:3, :3] = euler_zyx_to_rotation(rng.uniform(0, 2 * np.pi, 3))
+    t[:3, 3] = rng.uniform(-3, 3, 3)
+    return t
+
+
+def test_embedding_rigid_invariance():
+    rng = np.random.default_rng(1)
+    pts = rng.uniform(0, 2, (20, 3)).astype(np.float32)
+    t = _random_rigid(2)
+    moved = (pts @ t[:3, :3].T + t[:3, 3]).astype(np.float32)
+    p = att.init_embedding(jax.random.key(1), CFG)
+    a = EMBED(p, pts, jnp.int32(20), CFG)
+    b = EMBED(p, moved, jnp.int32(20), CFG)
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-3, atol=2e-3)
+
+
+def test_self_attention_matches_explicit_formula():
+    """The per-head (W^g q).r_ij evaluation equals Eq. (2) with the explicit (N, N, D) r W^g tensor."""
+    rng = np.random.default_rng(3)
+    n, d, heads = 7, CFG.hidden_dim, CFG.num_heads
+    p = att.init_attention_layer(jax.random.key(3), d, geometric=True)
+    x = rng.normal(size=(n, d)).astype(np.float32)
+    emb = rng.normal(size=(n, n, d)).astype(np.float32)
+    mask = np.arange(n) < 5
+    got = np.asarray(att.attention_layer(p, x, x, mask, heads, emb))
+
+    def lin(q, z):
+        return z @ np.asarray(q["w"]) + (np.asarray(q["b"]) if "b" in q else 0)
+
+    def ln(q, z):
+        mu, var = z.mean(-1, keepdims=True), z.var(-1, keepdims=True)
+        return (z - mu) / np.sqrt(var + 1e-5) * np.asarray(q["scale"]) + np.asarray(q["bias"])
+
+    dh = d // heads
+    q, k, v = lin(p["q"], x), lin(p["k"], x), lin(p["v"], x)
+    g = lin(p["g"], emb)  # (n, n, d)
+    z = np.zeros((n, d))
+    for h in range(heads):
+        sl = slice(h * dh, (h + 1) * dh)
+        s = np.einsum("nc,nmc->nm", q[:, sl], k[None, :, sl] + g[:, :, sl]) / np.sqrt(dh)
+        s[:, ~mask] = -np.inf
+        a = np.exp(s - s.max(1, keepdims=True))
+        a /= a.sum(1, keepdims=True)
+        z[:, sl] = a @ v[:, sl]
+    y = ln(p["norm1"], x + lin(p["out"], z))
+    want = ln(p["norm2"], y + lin(p["ff2"], np.maximum(lin(p["ff1"], y), 0)))
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4)
+
+
+def test_transformer_rigid_invariance_and_padding():
+    """Independent rigid motions of either cloud leave the stack's output unchanged; so does padding."""
+    rng = np.random.default_rng(4)
+    n = (14, 11)
+    budget = 16
+    pts = np.zeros((2, budget, 3), np.float32)
+    feats = np.zeros((2, budget, CFG.transformer_input_dim), np.float32)
+    for c in range(2):
+        pts[c, : n[c]] = rng.uniform(0, 1.5, (n[c], 3))
+        feats[c, : n[c]] = rng.normal(size=(n[c], CFG.transformer_input_dim))
+    lengths = jnp.asarray(n, jnp.int32)
+    p = att.init_transformer(jax.random.key(4), CFG)
+    run = jax.jit(lambda pt, ft, ln: att.transformer(p, pt, ft, ln, CFG))
+    base = np.asarray(run(pts, feats, lengths))
+    moved = pts.copy()
+    for c in range(2):
+        t = _random_rigid(10 + c)
+        moved[c, : n[c]] = pts[c, : n[c]] @ t[:3, :3].T + t[:3, 3]
+    out = np.asarray(run(moved, feats, lengths))
+    for c in range(2):
+        np.testing.assert_allclose(out[c, : n[c]], base[c, : n[c]], rtol=1e-3, atol=1e-3)
+    # bigger budget with garbage padding rows: real outputs unchanged, padded outputs zero
+    big_p = np.concatenate([pts, rng.normal(size=(2, 8, 3)).astype(np.float32)], axis=1)
+    big_f = np.concatenate([feats, rng.normal(size=(2, 8, feats.shape[2])).astype(np.float32)], axis=1)
+    big_p[:, n[0]:budget] = rng.normal(size=(2, budget - n[0], 3))
+    out2 = np.asarray(jax.jit(lambda pt, ft, ln: att.transformer(p, pt, ft, ln, CFG))(big_p, big_f, lengths))
+    for c in range(2):
+        np.testing.assert_allclose(out2[c, : n[c]], base[c, : n[c]], rtol=1e-4, atol=1e-4)
+        assert np.all(out2[c, n[c]:] == 0)
+    # the cross blocks do couple the clouds: changing the source changes the reference output
+    feats3 = feats.copy()
+    feats3[1, : n[1]] += 1.0
+    out3 = np.asarray(run(pts, feats3, lengths))
+    assert np.abs(out3[0, : n[0]] - base[0, : n[0]]).max() > 1e-3
