@@ -3,7 +3,9 @@
     python -m experiments.bench_pipeline [--json PATH] [--repeats 15] [--pair 7-scenes-redkitchen__0__1]
 
 Needs ``shared/data/3dmatch`` (or ``$GMONET_SHARED_DATA``). Prints a table; ``--json`` writes pyramid_ms,
-labels_ms, pad_ms, total_ms (medians), per-level counts, loader_pairs_per_s and distinct shapes per epoch.
+labels_ms, pad_ms, total_ms, cpu_ms (medians over repeats; cpu_ms = process CPU time per pair, robust to other
+load on the machine), per-level counts, loader_pairs_per_s (after the first batch), loader_startup_s and the
+number of distinct shapes seen.
 """
 
 from __future__ import annotations
@@ -25,7 +27,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--pair", default="7-scenes-redkitchen__0__1")
     ap.add_argument("--preset", default="3dmatch")
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--loader-epochs", type=int, default=1)
+    ap.add_argument("--loader-epochs", type=int, default=2)
+    ap.add_argument("--backend", default="grain", choices=("grain", "threads"))
     args = ap.parse_args(argv)
 
     from gmonet_jax.config import get_config
@@ -48,35 +51,41 @@ def main(argv: list[str] | None = None) -> dict:
     make_batch(sample, cfg, training=False, threads=True)  # warm-up (numba compile / cache load)
     tm, rows = Timings(), []
     for _ in range(args.repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         batch = make_batch(sample, cfg, training=False, threads=True, timings=tm)
-        rows.append((tm.pyramid, tm.labels, tm.pad, time.perf_counter() - t0))
-    med = [1000 * statistics.median(r[k] for r in rows) for k in range(4)]
+        rows.append((tm.pyramid, tm.labels, tm.pad, time.perf_counter() - t0, time.process_time() - c0))
+    med = [1000 * statistics.median(r[k] for r in rows) for k in range(5)]
 
     # loader throughput over the real pairs (training mode: augmentation on)
-    loader = PairLoader(source, cfg, training=True, seed=0, num_workers=args.workers)
+    # (worker start-up - a Python process per worker importing the package - is timed separately)
+    loader = PairLoader(source, cfg, training=True, seed=0, num_workers=args.workers, backend=args.backend)
     shapes, n = set(), 0
     t0 = time.perf_counter()
+    t_first = None
     for _ in range(args.loader_epochs):
         for b in loader:
             shapes.add(b.budget())
             n += 1
-    loader_rate = n / (time.perf_counter() - t0)
+            if t_first is None:
+                t_first = time.perf_counter()
+    loader_rate = (n - 1) / max(time.perf_counter() - t_first, 1e-9)
 
     res = {
         "pair": args.pair, "preset": args.preset, "repeats": args.repeats,
-        "pyramid_ms": med[0], "labels_ms": med[1], "pad_ms": med[2], "total_ms": med[3],
+        "pyramid_ms": med[0], "labels_ms": med[1], "pad_ms": med[2], "total_ms": med[3], "cpu_ms": med[4],
         "pyramid_labels_ms": 1000 * statistics.median(r[0] + r[1] for r in rows),
         "ref_level_counts": batch.lengths[0].tolist(), "src_level_counts": batch.lengths[1].tolist(),
         "budget": list(batch.budget()), "ladder_size": len(budget_ladder(cfg)),
         "loader_pairs_per_s": loader_rate, "loader_workers": args.workers, "loader_pairs": n,
+        "loader_backend": args.backend, "loader_startup_s": t_first - t0,
         "distinct_shapes_per_epoch": len(shapes),
         "neighbor_backend": "numba grid" if _grid_radius_neighbors is not None else "cKDTree",
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
     }
     print(f"{'metric':<28}{'value':>24}")
-    for k in ("pyramid_ms", "labels_ms", "pad_ms", "total_ms", "pyramid_labels_ms", "loader_pairs_per_s"):
+    for k in ("pyramid_ms", "labels_ms", "pad_ms", "total_ms", "pyramid_labels_ms", "cpu_ms", "loader_pairs_per_s",
+              "loader_startup_s"):
         print(f"{k:<28}{res[k]:>24.1f}")
     for k in ("ref_level_counts", "src_level_counts", "budget", "distinct_shapes_per_epoch", "neighbor_backend"):
         print(f"{k:<28}{str(res[k]):>24}")

@@ -174,17 +174,33 @@ def stack_batches(batches: Sequence[Batch]) -> Batch:
 # the loader
 
 
-class _LoadBatch:
-    """Picklable (index -> Batch) map for worker processes."""
+def epoch_order(n: int, seed: int, epoch: int, shuffle: bool) -> np.ndarray:
+    """The visiting order of epoch ``epoch``: a permutation drawn from (seed, epoch), or 0..n-1."""
+    if not shuffle:
+        return np.arange(n)
+    return np.random.default_rng(np.random.SeedSequence([seed, epoch, 7])).permutation(n)
 
-    def __init__(self, source, cfg: DataConfig, training: bool, seed: int, epoch: int, ladder):
-        self.source, self.cfg, self.training, self.seed, self.epoch, self.ladder = (
-            source, cfg, training, seed, epoch, ladder)
 
-    def __call__(self, index: int) -> Batch:
-        sample = self.source[int(index)]
-        sample = sample._replace(meta=dict(sample.meta, index=int(index)))
-        return make_batch(sample, self.cfg, training=self.training, seed=self.seed, epoch=self.epoch,
+class _LoadAt:
+    """Picklable map (global position k = epoch * n + step -> Batch) for worker processes."""
+
+    def __init__(self, source, cfg: DataConfig, training: bool, seed: int, shuffle: bool, ladder):
+        self.source, self.cfg, self.training, self.seed, self.shuffle, self.ladder = (
+            source, cfg, training, seed, shuffle, ladder)
+        self._order: tuple[int, np.ndarray] | None = None
+
+    def index_at(self, k: int) -> tuple[int, int]:
+        n = len(self.source)
+        epoch, pos = divmod(int(k), n)
+        if self._order is None or self._order[0] != epoch:
+            self._order = (epoch, epoch_order(n, self.seed, epoch, self.shuffle))
+        return epoch, int(self._order[1][pos])
+
+    def __call__(self, k: int) -> Batch:
+        epoch, index = self.index_at(k)
+        sample = self.source[index]
+        sample = sample._replace(meta=dict(sample.meta, index=index))
+        return make_batch(sample, self.cfg, training=self.training, seed=self.seed, epoch=epoch,
                           ladder=self.ladder)
 
 
@@ -202,7 +218,7 @@ class PairLoader:
 
     def __init__(self, source, cfg: DataConfig, *, training: bool, seed: int = 0, shuffle: bool | None = None,
                  num_workers: int = 2, prefetch: int = 4, ladder: Sequence[Sequence[int]] | None = None,
-                 backend: str = "grain"):
+                 backend: str = "grain", max_epochs: int = 1000):
         if backend not in ("grain", "threads"):
             raise ValueError(f"unknown loader backend {backend!r}; choose 'grain' or 'threads'")
         self.source, self.cfg, self.training, self.seed = source, cfg, training, seed
@@ -210,16 +226,16 @@ class PairLoader:
         self.num_workers, self.prefetch = max(0, int(num_workers)), max(1, int(prefetch))
         self.backend = backend
         self.ladder = tuple(tuple(c) for c in (budget_ladder(cfg) if ladder is None else ladder))
+        self.max_epochs = int(max_epochs)
         self.epoch, self.step = 0, 0
+        self._it: Iterator[Batch] | None = None
+        self._it_pos = -1
 
     def __len__(self) -> int:
         return len(self.source)
 
     def order(self, epoch: int) -> np.ndarray:
-        n = len(self.source)
-        if not self.shuffle:
-            return np.arange(n)
-        return np.random.default_rng(np.random.SeedSequence([self.seed, epoch, 7])).permutation(n)
+        return epoch_order(len(self.source), self.seed, epoch, self.shuffle)
 
     def state(self) -> dict[str, int]:
         return {"epoch": self.epoch, "step": self.step, "seed": self.seed}
@@ -229,36 +245,46 @@ class PairLoader:
             raise ValueError(f"loader state has seed {state['seed']}, this loader uses {self.seed}")
         self.epoch, self.step = int(state["epoch"]), int(state["step"])
 
-    def _batches(self, order: np.ndarray, load: _LoadBatch) -> Iterator[Batch]:
-        if self.num_workers == 0 or len(order) == 0:
-            yield from (load(i) for i in order)
+    def _stream(self, start: int, stop: int, load: _LoadAt) -> Iterator[Batch]:
+        """Batches of global positions start..stop-1 (k = epoch * n + step)."""
+        if self.num_workers == 0:
+            yield from (load(k) for k in range(start, stop))
         elif self.backend == "grain":
             import grain.python as gp
 
-            ds = gp.MapDataset.source([int(i) for i in order]).map(load)
-            it = ds.to_iter_dataset(gp.ReadOptions(num_threads=0, prefetch_buffer_size=0)).mp_prefetch(
+            ds = gp.MapDataset.range(start, stop).map(load)
+            yield from ds.to_iter_dataset(gp.ReadOptions(num_threads=0, prefetch_buffer_size=0)).mp_prefetch(
                 gp.MultiprocessingOptions(num_workers=self.num_workers, per_worker_buffer_size=self.prefetch))
-            yield from it
         else:
             from concurrent.futures import ThreadPoolExecutor
 
             with ThreadPoolExecutor(self.num_workers) as pool:
-                pending = [pool.submit(load, i) for i in order[: self.prefetch]]
-                for k in range(len(order)):
+                pending = [pool.submit(load, k) for k in range(start, min(start + self.prefetch, stop))]
+                for k in range(start, stop):
                     fut = pending.pop(0)
-                    if k + self.prefetch < len(order):
-                        pending.append(pool.submit(load, order[k + self.prefetch]))
+                    if k + self.prefetch < stop:
+                        pending.append(pool.submit(load, k + self.prefetch))
                     yield fut.result()
 
     def epoch_iter(self) -> Iterator[tuple[dict[str, Any], Batch]]:
-        """Yield (meta, batch) for the rest of the current epoch, from the saved position; then epoch += 1."""
-        epoch = self.epoch
-        order = self.order(epoch)[self.step:]
-        load = _LoadBatch(self.source, self.cfg, self.training, self.seed, epoch, self.ladder)
-        for i, batch in zip(order, self._batches(order, load), strict=True):
+        """Yield (meta, batch) for the rest of the current epoch, from the saved position; then epoch += 1.
+
+        The worker pipeline persists across epochs (workers start once) as long as the position is not changed
+        by ``restore``; it covers ``max_epochs`` epochs from where it was started.
+        """
+        n = len(self.source)
+        start = self.epoch * n + self.step
+        if self._it is None or self._it_pos != start:
+            load = _LoadAt(self.source, self.cfg, self.training, self.seed, self.shuffle, self.ladder)
+            self._it, self._it_pos = self._stream(start, (self.epoch + self.max_epochs) * n, load), start
+        locate = _LoadAt(self.source, self.cfg, self.training, self.seed, self.shuffle, self.ladder)
+        while self.step < n:
+            k = self.epoch * n + self.step
+            batch = next(self._it)
+            self._it_pos = k + 1
             self.step += 1
-            yield self.source.describe(int(i)), batch
-        self.epoch, self.step = epoch + 1, 0
+            yield self.source.describe(locate.index_at(k)[1]), batch
+        self.epoch, self.step = self.epoch + 1, 0
 
     def __iter__(self) -> Iterator[Batch]:
         for _, b in self.epoch_iter():
