@@ -33,6 +33,7 @@ import numpy as np
 from gmonet_jax.config import FGMOConfig
 from gmonet_jax.solvers import costs
 from gmonet_jax.solvers._common import NEG, check_finite, check_shape, lse
+from gmonet_jax.solvers.pgmo import round_to_polytope
 
 _DEFAULT = FGMOConfig()
 
@@ -77,6 +78,7 @@ class FGMOOutput(NamedTuple):
       row_scores: (N,) Gamma 1 in [0, 1] (matching scores). col_scores: (M,) Gamma^T 1.
       objective: () J(plan). objectives: (num_outer,) J of the iterate entering each outer step.
       marginal_error: () max violation of Gamma 1 <= 1, Gamma^T 1 <= 1 (and = 1 for "full") on valid nodes.
+      pre_round_error: () the same before the final exact repair (how far the Sinkhorn steps were).
       num_iterations: () outer steps run.
     """
 
@@ -86,6 +88,7 @@ class FGMOOutput(NamedTuple):
     objective: jnp.ndarray
     objectives: jnp.ndarray
     marginal_error: jnp.ndarray
+    pre_round_error: jnp.ndarray
     num_iterations: jnp.ndarray
 
 
@@ -170,22 +173,33 @@ def fgmo_solve(problem: FGMOProblem, config: FGMOConfig = _DEFAULT) -> FGMOOutpu
 
     f, g = jax.lax.fori_loop(0, config.num_final, final, (jnp.zeros((n,), dt), jnp.zeros((m,), dt)))
     plan = jnp.where(valid, jnp.exp(logk + f[:, None] + g[None, :]), 0.0)
-    # The last Sinkhorn step leaves columns exact and rows within the inner tolerance; scale rows down to <= 1
-    # so the plan is in the sub-doubly-stochastic polytope exactly (a no-op when converged).
-    r = jnp.sum(plan, axis=1)
-    plan = plan * jnp.where(r > 1.0, 1.0 / jnp.where(r > 1.0, r, 1.0), 1.0)[:, None]
-    r, c = jnp.sum(plan, axis=1), jnp.sum(plan, axis=0)
+    # The last Sinkhorn step leaves columns exact and rows within the Sinkhorn tolerance (which can be loose for a
+    # very peaked kernel: tiny eps or huge costs). Repair exactly: "sub" scales rows/columns down to <= 1; "full"
+    # then adds the missing mass as a rank-one term (pgmo.round_to_polytope with p = q = 1, s = m).
+    def violation(pl):
+        r, c = jnp.sum(pl, axis=1), jnp.sum(pl, axis=0)
+        if config.polytope == "full":
+            return jnp.maximum(jnp.max(jnp.where(rm, jnp.abs(r - 1), 0.0)), jnp.max(jnp.where(cm, jnp.abs(c - 1), 0.0)))
+        return jnp.maximum(jnp.maximum(jnp.max(jnp.where(rm, r - 1, 0.0)), jnp.max(jnp.where(cm, c - 1, 0.0))), 0.0)
+
+    pre = violation(plan)
+    ones_r, ones_c = rm.astype(dt), cm.astype(dt)
     if config.polytope == "full":
-        err = jnp.maximum(jnp.max(jnp.where(rm, jnp.abs(r - 1), 0.0)), jnp.max(jnp.where(cm, jnp.abs(c - 1), 0.0)))
+        plan = round_to_polytope(plan, ones_r, ones_c, n_valid)
     else:
-        err = jnp.maximum(jnp.max(jnp.where(rm, r - 1, 0.0)), jnp.max(jnp.where(cm, c - 1, 0.0)))
+        r = jnp.sum(plan, axis=1)
+        plan = plan * jnp.where(r > 1.0, 1.0 / jnp.where(r > 1.0, r, 1.0), 1.0)[:, None]
+        c = jnp.sum(plan, axis=0)
+        plan = plan * jnp.where(c > 1.0, 1.0 / jnp.where(c > 1.0, c, 1.0), 1.0)[None, :]
+    r, c = jnp.sum(plan, axis=1), jnp.sum(plan, axis=0)
     return FGMOOutput(
         plan=plan,
         row_scores=jnp.clip(r, 0.0, 1.0),
         col_scores=jnp.clip(c, 0.0, 1.0),
         objective=fgmo_objective(plan, problem, config),
         objectives=objectives,
-        marginal_error=jnp.maximum(err, 0.0),
+        marginal_error=violation(plan),
+        pre_round_error=pre,
         num_iterations=jnp.asarray(config.num_outer, jnp.int32),
     )
 
