@@ -66,8 +66,9 @@ def network_description(ref_points: np.ndarray, ref_feats: np.ndarray, ref_overl
                        np.asarray(src_points), np.asarray(src_feats), src_scores)
 
 
-def pair_label(sample: PairSample) -> str:
-    m = sample.meta
+def pair_label(sample: PairSample | dict) -> str:
+    """A readable pair name from a sample or its meta dict: the file path, else ``scene (ref i, src j)``."""
+    m = sample if isinstance(sample, dict) else sample.meta
     if m.get("path"):
         return str(m["path"])
     return f"{m.get('scene', '?')} (ref {m.get('ref_id', '?')}, src {m.get('src_id', '?')})"
@@ -220,7 +221,7 @@ class EvalReport:
 
 
 def evaluate(
-    samples: Sequence[PairSample],
+    samples: Sequence[PairSample] | Any,
     describe_fn: DescribeFn,
     eval_cfg: EvalConfig | None = None,
     *,
@@ -236,7 +237,8 @@ def evaluate(
     """Run the N-sample protocol on ``samples`` for every ``eval_cfg.samples`` count and seed.
 
     Args:
-      samples: the pairs (``meta`` needs scene, ref_id, src_id).
+      samples: the pairs (``meta`` needs scene, ref_id, src_id): a list of PairSample or a source object
+        (``len``, ``[i]``, ``describe(i)`` - e.g. ``NpzPairSource``), read one pair at a time.
       describe_fn: feature provider, ``sample -> Description`` (see module docstring).
       eval_cfg: sample counts, RANSAC and metric thresholds.
       benchmark: "3DMatch" / "3DLoMatch" (gt.info folder) or a free label for other data.
@@ -252,8 +254,9 @@ def evaluate(
         raise ValueError(f"criterion must be '3dmatch' or 'kitti', got {criterion!r}")
     if on_missing_info not in ("error", "rmse"):
         raise ValueError(f"on_missing_info must be 'error' or 'rmse', got {on_missing_info!r}")
-    samples = list(samples)
-    if not samples:
+    if not isinstance(samples, Sequence) and not hasattr(samples, "describe"):
+        samples = list(samples)
+    if len(samples) == 0:
         raise ValueError("no pairs to evaluate")
     eval_cfg = eval_cfg or EvalConfig()
     settings = settings or RansacSettings.from_eval(eval_cfg)
@@ -267,14 +270,15 @@ def evaluate(
 
     # Resolve gt.info for every pair up front so a missing entry fails before any RANSAC time is spent.
     infos: list[np.ndarray | None] = []
-    for sample in samples:
-        label = pair_label(sample)
+    for k in range(len(samples)):
+        meta = _meta(samples, k)
+        label = pair_label(meta)
         names.append(label)
         info = None
         if criterion == "3dmatch":
             try:
-                info = (gt_info or GtInfoLookup(None)).lookup(benchmark, str(sample.meta["scene"]),
-                                                             int(sample.meta["ref_id"]), int(sample.meta["src_id"]))
+                info = (gt_info or GtInfoLookup(None)).lookup(benchmark, str(meta["scene"]), int(meta["ref_id"]),
+                                                             int(meta["src_id"]))
             except GtInfoMissingError as e:
                 if on_missing_info == "error":
                     raise GtInfoMissingError(f"{label}: {e} (use on_missing_info='rmse' / --missing-gt-info rmse "
@@ -283,7 +287,8 @@ def evaluate(
         infos.append(info)
 
     bar = _progress(len(samples) * len(seeds) * len(nums), progress, desc=f"{benchmark} {features_name}")
-    for k, (sample, info) in enumerate(zip(samples, infos, strict=True)):
+    for k, info in enumerate(infos):
+        sample = samples[k]  # loaded once, here (a source object reads its files lazily)
         label = names[k]
         for name, pts in (("src", sample.src), ("ref", sample.ref)):
             if not np.all(np.isfinite(pts)):
@@ -326,6 +331,12 @@ def evaluate(
     bar.close()
     return EvalReport(benchmark, features_name, nums, seeds, names, records, timing, describe_time, missing,
                       eval_cfg.fmr_threshold)
+
+
+def _meta(samples, k: int) -> dict:
+    """Pair metadata without loading the clouds when ``samples`` is a source with ``describe(i)``."""
+    describe = getattr(samples, "describe", None)
+    return dict(describe(k)) if callable(describe) else samples[k].meta
 
 
 def _progress(total: int, enabled: bool, desc: str):
