@@ -210,6 +210,7 @@ def _kitti() -> Config:
             augment_noise=0.01,
             augment_scale=(0.8, 1.2),
             augment_shift=2.0,
+            budget_ratios=(1.0, 0.5, 0.22, 0.085, 0.032),  # seq-05 pair at 0.3 m: 0.43 / 0.18 / 0.066 / 0.024
         ),
         model=ModelConfig(
             num_stages=5,

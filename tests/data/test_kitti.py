@@ -98,3 +98,23 @@ def test_kitti_bad_input(tmp_path):
     (tmp_path / "poses.txt").write_text("1 0 0\n")
     with pytest.raises(ValueError, match="12 pose values"):
         S.read_kitti_poses(tmp_path / "poses.txt")
+
+
+def test_kitti_make_batch_with_calibrated_limits(kitti):
+    from gmonet_jax.config import get_config
+    from gmonet_jax.data.batch import PairSample
+    from gmonet_jax.data.loader import make_batch
+    from gmonet_jax.data.pyramid import budget_ladder, calibrate_neighbor_limits, grid_subsample
+
+    z = np.load(kitti / "pairs" / "seq05__000540__001319.npz")
+    src, ref = grid_subsample(z["src"], 0.3), grid_subsample(z["ref"], 0.3)
+    cfg = get_config("kitti").data
+    s = PairSample(src=src, ref=ref, transform=z["transform"], meta={"index": 0})
+    with pytest.raises(ValueError, match="calibrate_neighbor_limits"):
+        make_batch(s, cfg, training=False)
+    cfg = cfg.replace(neighbor_limits=calibrate_neighbor_limits([(src, ref)], cfg))
+    assert len(cfg.neighbor_limits) == 5 and min(cfg.neighbor_limits) > 10
+    b = make_batch(s, cfg, training=True, seed=0, epoch=0)
+    assert b.budget()[:5] in budget_ladder(cfg) and b.budget()[:5] != budget_ladder(cfg)[-1]
+    assert b.corr_mask.sum() > 100 and (b.patch_overlap > cfg.positive_overlap).sum() > 10
+    assert 0.2 < b.fine_overlap[0, : b.lengths[0, 1]].mean() < 0.9

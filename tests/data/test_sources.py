@@ -104,6 +104,11 @@ def test_pth_read_without_torch_and_3dmatch_source(tmp_path, real_3dmatch):
                      "rot": [r[:3, :3]], "trans": [r[:3, 3:4]], "overlap": [np.float64(0.8)]}, f)
     src = S.ThreeDMatchSource(root, split="test", benchmark="3DMatch")
     s = src[0]
+    # a missing fragment names the file and the expected layout
+    (scene / f"cloud_bin_{pair.meta['src_id']}.npy").rename(tmp_path / "moved.npy")
+    with pytest.raises(FileNotFoundError, match=f"(?s)cloud_bin_{pair.meta['src_id']}.pth.*expected 3DMatch layout"):
+        src[0]
+    (tmp_path / "moved.npy").rename(scene / f"cloud_bin_{pair.meta['src_id']}.npy")
     assert len(src) == 1 and s.meta["ref_id"] == pair.meta["ref_id"] and s.meta["benchmark"] == "3DMatch"
     assert np.array_equal(s.ref, pair.ref) and np.array_equal(s.src, pair.src)
     assert np.allclose(s.transform, pair.transform)
