@@ -25,7 +25,7 @@ from pathlib import Path
 from gmonet_jax.config import Config, get_config
 from gmonet_jax.paths import shared_data_dir
 
-DEFAULT_MODEL_PROVIDER = "gmonet_jax.model:make_describer"
+DEFAULT_MODEL_PROVIDER = "gmonet_jax.inference:make_describer"
 
 
 def default_gt_info_root() -> Path | None:

@@ -40,6 +40,8 @@ class DataConfig(_Replace):
     positive_overlap: float = 0.1  # patch overlap above which a superpoint pair is positive
     max_correspondences: int = 4096  # GT fine correspondences kept per pair (padded)
     upsampling_limit: int = 1  # columns of the upsampling indices (the decoder uses column 0, the nearest)
+    voxelize_input: bool = False  # grid-subsample the input at voxel_size first (level 0 = input as given when
+    # False, as the reference: the 3DMatch fragments are already at 2.5 cm); set it for finer or raw data
     # padding budgets (data.pyramid.budget_ladder): size classes, each one point budget per level; the smallest
     # class that fits every level of both clouds is used. () = derived from point_limit, budget_steps, budget_ratios.
     # data.loader.calibrate_budget_ladder(source, cfg) gives a tight ladder from the data.
@@ -230,36 +232,50 @@ def _kitti() -> Config:
 
 
 def _cpu_demo() -> Config:
-    """A reduced 3DMatch-like model for a 10-20 minute CPU run (fewer channels; same structure)."""
+    """A reduced 3DMatch-like model for a 10-20 minute CPU run.
+
+    Same structure as ``3dmatch`` (4 stages, KPConv + geometric transformer + both optimizers), but a 5 cm
+    input voxel on at most 5000 points per cloud (~100 superpoints instead of ~400) and about 1/4 of the
+    channels. All radii scale with the voxel as in the reference (r = 2.5 v 2^i, sigma = 2 v 2^i).
+    """
     base = _3dmatch()
+    v = 0.05
     return base.replace(
         name="cpu_demo",
-        data=base.data.replace(point_limit=8000, voxel_size=0.025,
-                               budget_ratios=(1.0, 0.6, 0.2, 0.066)),  # 8000 random of ~19k: sparser levels
+        data=base.data.replace(point_limit=5000, voxel_size=v, matching_radius=2 * v, overlap_radius=1.5 * v,
+                               patch_k=32, max_correspondences=2048),
         model=base.model.replace(
             init_dim=32,
+            init_radius=2.5 * v,
+            init_sigma=2.0 * v,
             group_norm=8,
             encoder_channels=(64, 128, 256, 256),
             transformer_input_dim=256,
             hidden_dim=128,
             output_dim=128,
             fine_dim=64,
+            sigma_d=0.2 * v / 0.025,
             blocks=("self", "cross", "self", "cross"),
         ),
-        train=base.train.replace(epochs=4, checkpoint_every=100),
+        fgmo=FGMOConfig(subset_size=64, num_subsets=4),
+        train=base.train.replace(epochs=4, checkpoint_every=100, learning_rate=1e-3),
+        eval=base.eval.replace(ransac_distance=2 * v),
     )
 
 
 def _test() -> Config:
-    """Tiny model for unit tests: 3 stages, a few channels."""
+    """Tiny model for unit tests: 3 stages, 8 cm input voxel, <= 1500 points per cloud, a few channels."""
     base = _3dmatch()
+    v = 0.08
     return base.replace(
         name="test",
-        data=base.data.replace(num_stages=3, neighbor_limits=(16, 16, 16), point_limit=2000, patch_k=16,
-                               max_correspondences=512, budget_ratios=(1.0, 0.95, 0.56)),
+        data=base.data.replace(num_stages=3, voxel_size=v, neighbor_limits=(16, 16, 16), point_limit=1500,
+                               patch_k=16, matching_radius=2 * v, overlap_radius=1.5 * v, max_correspondences=512),
         model=base.model.replace(
             num_stages=3,
             init_dim=8,
+            init_radius=2.5 * v,
+            init_sigma=2.0 * v,
             group_norm=4,
             encoder_channels=(16, 32, 64),
             transformer_input_dim=64,
@@ -267,12 +283,13 @@ def _test() -> Config:
             output_dim=32,
             num_heads=2,
             fine_dim=16,
+            sigma_d=0.2 * v / 0.025,
             blocks=("self", "cross"),
         ),
         pgmo=PGMOConfig(num_outer=5),
         fgmo=FGMOConfig(subset_size=16, num_subsets=2, num_outer=5),
         train=base.train.replace(epochs=1, checkpoint_every=2),
-        eval=base.eval.replace(samples=(250,), ransac_iterations=1000),
+        eval=base.eval.replace(samples=(250,), ransac_iterations=1000, ransac_distance=2 * v),
     )
 
 

@@ -1,0 +1,155 @@
+"""Train GMONet on 3DMatch (or, with no dataset, on the embedded synthetic indoor dataset).
+
+    python -m experiments.train_3dmatch                                 # synthetic data, cpu_demo preset
+    python -m experiments.train_3dmatch --data-root data/3DMatch        # the paper's settings (3dmatch preset)
+    python -m experiments.train_3dmatch --workdir runs/x --resume       # continue a killed run exactly
+    python -m experiments.train_3dmatch --preset test --max-steps 3     # a smoke run
+
+Data: ``--data-root`` is a 3DMatch root in the GeoTransformer layout (data/train/<scene>/cloud_bin_N.pth +
+metadata/{train,val}.pkl); ``--pairs`` a folder of <scene>__<ref>__<src>.npz pair files (trains and validates on
+them). With neither, the synthetic indoor dataset (procedural rooms scanned by a virtual depth camera) is
+generated once into the user cache (or ``--synthetic-root``) and used; after training, the model is evaluated
+on its test split beside FPFH + RANSAC on the same pairs.
+
+Outputs in ``--workdir``: metrics.jsonl, curves.png, config.json, checkpoints/{latest,best}/<step>/,
+and (synthetic runs) eval.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import sys
+from pathlib import Path
+
+from experiments.common import add_override_args, build_config, looks_like_3dmatch, shout
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m experiments.train_3dmatch", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--data-root", type=Path, help="3DMatch root (GeoTransformer layout); default: synthetic data")
+    p.add_argument("--pairs", type=Path, help="folder of npz pair files to train (and validate) on instead")
+    p.add_argument("--synthetic-root", type=Path, default=None,
+                   help="where the synthetic dataset is cached (default $GMONET_CACHE or ~/.cache/gmonet_jax)")
+    p.add_argument("--workdir", type=Path, default=Path("runs/train_3dmatch"),
+                   help="output folder: metrics, curves, checkpoints (default runs/train_3dmatch)")
+    p.add_argument("--preset", default=None,
+                   help="3dmatch | cpu_demo | test (default: 3dmatch with --data-root, cpu_demo otherwise)")
+    p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in --workdir")
+    p.add_argument("--max-steps", type=int, default=None, help="stop after this many optimizer steps in total")
+    p.add_argument("--epochs", type=int, default=None, help="override train.epochs")
+    p.add_argument("--max-train-pairs", type=int, default=None, help="use only the first N training pairs")
+    p.add_argument("--val-pairs", type=int, default=None, help="validate on at most N pairs (default: all)")
+    p.add_argument("--val-rr-pairs", type=int, default=0,
+                   help="also register N validation pairs each epoch and report their recall (RANSAC; slow)")
+    p.add_argument("--eval-pairs", type=int, default=None,
+                   help="synthetic runs: evaluate on at most N test pairs per benchmark (default: all)")
+    p.add_argument("--no-eval", action="store_true", help="skip the final test-split evaluation")
+    p.add_argument("--workers", type=int, default=2, help="data loader workers (default 2)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--kill-after-step", type=int, default=None, help=argparse.SUPPRESS)  # tests: SIGKILL self
+    add_override_args(p)
+    return p
+
+
+def select_sources(args, log=print):
+    """(train_source, val_source, synthetic_root or None, default preset)."""
+    from gmonet_jax.data.sources import NpzPairSource, ThreeDMatchSource
+
+    if args.pairs is not None:
+        if not args.pairs.is_dir():
+            raise SystemExit(f"--pairs {args.pairs}: folder not found")
+        src = NpzPairSource(args.pairs)
+        return src, src, None, "3dmatch"
+    if args.data_root is not None:
+        if not looks_like_3dmatch(args.data_root):
+            from gmonet_jax.data.sources import THREEDMATCH_LAYOUT
+
+            raise SystemExit(f"--data-root {args.data_root}: not a 3DMatch root.\n{THREEDMATCH_LAYOUT}")
+        return (ThreeDMatchSource(args.data_root, "train"), ThreeDMatchSource(args.data_root, "val"), None,
+                "3dmatch")
+    from gmonet_jax.data import synthetic
+
+    shout(["No 3DMatch dataset given (--data-root): training on the SYNTHETIC indoor dataset",
+           "(procedural rooms scanned by a virtual depth camera; numbers are not 3DMatch numbers).",
+           "For the real benchmark: download 3DMatch in the GeoTransformer layout and pass",
+           "  --data-root DIR   (DIR/data/train/<scene>/cloud_bin_N.pth, DIR/metadata/train.pkl, ...)"], log)
+    root = synthetic.ensure_default_dataset(args.synthetic_root, progress=not args.no_progress)
+    log(f"[data] synthetic dataset: {root}")
+    return ThreeDMatchSource(root, "train"), ThreeDMatchSource(root, "val"), root, "cpu_demo"
+
+
+def evaluate_synthetic(params, cfg, root: Path, max_pairs, progress: bool, log=print) -> dict:
+    """Registration recall of the model and of FPFH + RANSAC on the synthetic test split (same pairs)."""
+    from gmonet_jax.data.sources import ThreeDMatchSource
+    from gmonet_jax.inference import NetworkDescriber
+    from gmonet_jax.registration.evaluate import evaluate
+    from gmonet_jax.registration.fpfh import FPFHDescriber
+    from gmonet_jax.registration.metrics import GtInfoLookup
+
+    results = {}
+    samples_n = 1000 if 1000 in cfg.eval.samples else max(cfg.eval.samples)
+    for bench in ("3DMatch", "3DLoMatch"):
+        source = ThreeDMatchSource(root, "test", benchmark=bench)
+        n = len(source) if max_pairs is None else min(max_pairs, len(source))
+        pairs = [source[i] for i in range(n)]
+        lookup = GtInfoLookup(root / "metadata" / "benchmarks")
+        row = {}
+        for name, describer, ecfg in (
+            ("gmonet", NetworkDescriber(params, cfg), cfg.eval.replace(samples=(samples_n,))),
+            ("fpfh", FPFHDescriber(), cfg.eval.replace(samples=(samples_n,), ransac_distance=0.05)),
+        ):
+            rep = evaluate(pairs, describer, ecfg, benchmark=bench, gt_info=lookup, on_missing_info="rmse",
+                           features_name=name, progress=progress)
+            s = rep.summary(samples_n)
+            row[name] = {"RR": s["RR"], "RR_pairs": s["RR_pairs"], "RRE": s["RRE"], "RTE": s["RTE"], "IR": s["IR"],
+                         "FMR": s["FMR"]}
+        results[bench] = {"pairs": n, "samples": samples_n, **row}
+        log(f"[eval] {bench} synthetic test ({n} pairs, {samples_n} samples): "
+            f"GMONet RR {100 * row['gmonet']['RR_pairs']:.1f}%  vs  FPFH+RANSAC RR {100 * row['fpfh']['RR_pairs']:.1f}%"
+            f"   (IR {100 * row['gmonet']['IR']:.1f}% vs {100 * row['fpfh']['IR']:.1f}%)")
+    return results
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    from gmonet_jax.data.sources import ListSource
+    from gmonet_jax.train import TrainingStopped, train_and_evaluate
+
+    train_src, val_src, syn_root, default_preset = select_sources(args)
+    cfg = build_config(args.preset or default_preset, args.overrides, args.epochs)
+    if args.max_train_pairs is not None:
+        train_src = ListSource([train_src[i] for i in range(min(args.max_train_pairs, len(train_src)))])
+    print(f"[train] preset {cfg.name}: {len(train_src)} training pairs, {len(val_src)} validation pairs, "
+          f"{cfg.train.epochs} epochs, workdir {args.workdir}")
+
+    on_step = None
+    if args.kill_after_step is not None:
+        def on_step(step, ckpt):  # noqa: F811 - test hook: die like a killed job, after the checkpoint lands
+            if step == args.kill_after_step:
+                ckpt.wait()
+                os.kill(os.getpid(), signal.SIGKILL)
+
+    try:
+        summary = train_and_evaluate(
+            cfg, args.workdir, train_src, val_src, resume=args.resume, max_steps=args.max_steps,
+            num_workers=args.workers, val_pairs=args.val_pairs, val_rr_pairs=args.val_rr_pairs,
+            progress=not args.no_progress, on_step=on_step)
+    except TrainingStopped as e:
+        print(f"[train] stopped: {e}", file=sys.stderr)
+        return 2
+    if syn_root is not None and not args.no_eval:
+        from gmonet_jax.checkpoint import load_checkpoint_params
+
+        params, _, _ = load_checkpoint_params(args.workdir)
+        summary["eval"] = evaluate_synthetic(params, cfg, syn_root, args.eval_pairs, not args.no_progress)
+        (args.workdir / "eval.json").write_text(json.dumps(summary["eval"], indent=1))
+    (args.workdir / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

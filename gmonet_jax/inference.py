@@ -1,0 +1,88 @@
+"""The trained network as a feature provider for registration (``describe_fn`` of registration.evaluate).
+
+``NetworkDescriber(params, cfg)(sample)`` builds the pair's pyramid (no augmentation), runs the jitted network
+and returns the fine-level points, features and sampling scores (matching score x overlap score, paper
+Sec. IV-B) of both clouds with padding removed. Construct it from a checkpoint with :func:`from_checkpoint`.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from gmonet_jax.config import Config
+from gmonet_jax.data.batch import PairSample
+from gmonet_jax.data.loader import make_batch
+from gmonet_jax.model import gmonet
+from gmonet_jax.registration.evaluate import Description, network_description
+
+_apply = jax.jit(gmonet.apply, static_argnames=("config",))
+
+
+class NetworkDescriber:
+    """Callable ``sample -> Description`` using the network's fine features and overlap scores."""
+
+    def __init__(self, params: Any, cfg: Config, ladder=None):
+        self.params = jax.tree.map(jnp.asarray, params)
+        self.cfg = cfg
+        self.ladder = ladder
+
+    def outputs(self, sample: PairSample):
+        batch = make_batch(sample, self.cfg.data, training=False, seed=0, epoch=0, ladder=self.ladder)
+        out = _apply(self.params, jax.tree.map(jnp.asarray, batch), self.cfg.model)
+        return jax.device_get(out)
+
+    def __call__(self, sample: PairSample) -> Description:
+        out = self.outputs(sample)
+        parts = []
+        for c in (0, 1):  # 0 = ref, 1 = src
+            m = np.asarray(out.fine_mask[c])
+            parts.append((np.asarray(out.fine_points[c])[m], np.asarray(out.fine_feats[c])[m],
+                          np.asarray(out.fine_overlap[c])[m]))
+        (rp, rf, ro), (sp, sf, so) = parts
+        return network_description(rp, rf, ro, sp, sf, so)
+
+
+def check_params_match(params: Any, cfg: Config, source: str = "checkpoint") -> None:
+    """Raise ValueError naming the first parameter whose shape differs from what ``cfg.model`` builds."""
+    from gmonet_jax.checkpoint import param_shapes
+
+    expected = param_shapes(jax.eval_shape(lambda: gmonet.init_params(jax.random.PRNGKey(0), cfg.model)))
+    got = param_shapes(params)
+    missing = sorted(set(expected) - set(got))
+    extra = sorted(set(got) - set(expected))
+    if missing or extra:
+        raise ValueError(f"{source} does not match preset {cfg.name!r}: missing parameters {missing[:5]}, "
+                         f"unexpected parameters {extra[:5]}")
+    for name, shape in expected.items():
+        if got[name] != shape:
+            raise ValueError(f"{source} does not match preset {cfg.name!r}: parameter {name!r} has shape "
+                             f"{got[name]}, the config builds {shape}")
+
+
+def from_checkpoint(path: str | Path, preset: Config | None = None) -> NetworkDescriber:
+    """A describer from an orbax workdir/step folder or a ``.npz`` export; checks params against the config.
+
+    ``preset``: when given, the checkpoint must match it (clear error naming the mismatching parameter);
+    otherwise the config stored in the checkpoint is used.
+    """
+    from gmonet_jax import checkpoint
+
+    path = Path(path)
+    if path.suffix == ".npz":
+        params, cfg = checkpoint.load_numpy(path)
+    else:
+        params, cfg, _ = checkpoint.load_checkpoint_params(path)
+    cfg = preset or cfg
+    check_params_match(params, cfg, source=str(path))
+    return NetworkDescriber(params, cfg)
+
+
+def make_describer(params: Any, cfg: Config) -> NetworkDescriber:
+    """Provider factory for ``experiments.eval_3dmatch --provider`` (params, cfg) -> describe_fn."""
+    check_params_match(params, cfg)
+    return NetworkDescriber(params, cfg)

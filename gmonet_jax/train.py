@@ -1,0 +1,448 @@
+"""GMONet training: TrainState, the jitted optax step (network + PGMO + mini-batch FGMO + losses), validation.
+
+One step (paper Sec. III-G, IV-A)::
+
+    batch (B pairs, fixed budget) -> model.apply (vmapped over pairs)
+      -> PGMO on superpoints (mass s from GT patch overlaps)  -> L_cpgm
+      -> mini-batch FGMO on K subsets of m GT correspondences  -> L_mbm
+      -> circle loss on superpoint features -> L_coc ; fine overlap BCE -> L_o
+      -> total = lambda_c (L_coc + L_cpgm) + lambda_f (L_mbm + L_o) -> clipped Adam update
+
+The step is pure: ``train_step(state, batch) -> (state, metrics)``, compiled once per padding budget. A
+non-finite loss or gradient skips the update (params and optimizer state unchanged) and increments
+``state.bad_steps``; the host loop stops after ``TrainConfig.max_bad_steps`` in a row. Data parallelism:
+the pair axis B of the batch is sharded over a ``data`` mesh axis, params are replicated; XLA inserts the
+gradient all-reduce, so the same code runs on 1 CPU, several GPUs, or several hosts.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from gmonet_jax import losses
+from gmonet_jax.config import Config, TrainConfig
+from gmonet_jax.model import gmonet
+from gmonet_jax.solvers import fgmo, pgmo
+
+
+@flax.struct.dataclass
+class TrainState:
+    """Everything a resumed run needs on the device side (checkpointed whole by orbax)."""
+
+    step: jax.Array  # () int32, optimizer steps taken (skipped steps included)
+    params: Any
+    opt_state: Any
+    rng: jax.Array  # (2,) uint32 base key; step keys are fold_in(rng, step)
+    bad_steps: jax.Array  # () int32, consecutive non-finite steps
+
+
+def make_optimizer(cfg: TrainConfig, steps_per_epoch: int) -> optax.GradientTransformation:
+    """Clipped Adam with L2 weight decay (PyTorch Adam semantics) and per-epoch exponential decay."""
+    schedule = optax.exponential_decay(
+        init_value=cfg.learning_rate,
+        transition_steps=max(1, steps_per_epoch * cfg.lr_decay_epochs),
+        decay_rate=cfg.lr_decay,
+        staircase=True,
+    )
+    parts = []
+    if cfg.grad_clip and cfg.grad_clip > 0:
+        parts.append(optax.clip_by_global_norm(cfg.grad_clip))
+    if cfg.weight_decay:
+        parts.append(optax.add_decayed_weights(cfg.weight_decay))
+    parts += [optax.scale_by_adam(), optax.scale_by_learning_rate(schedule)]
+    return optax.chain(*parts)
+
+
+def init_state(cfg: Config, example_batch, tx: optax.GradientTransformation, seed: int | None = None) -> TrainState:
+    """Fresh TrainState from an example (single-pair, unbatched) Batch."""
+    seed = cfg.train.seed if seed is None else seed
+    key = jax.random.PRNGKey(seed)
+    init_key, rng = jax.random.split(key)
+    params = gmonet.init(init_key, jax.tree.map(jnp.asarray, example_batch), cfg.model)
+    return TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params), rng=rng,
+                      bad_steps=jnp.zeros((), jnp.int32))
+
+
+class PairMetrics(NamedTuple):
+    """Per-pair scalars reported by the step (means over the batch on the host)."""
+
+    loss: jax.Array
+    circle: jax.Array
+    pgm: jax.Array
+    mbm: jax.Array
+    overlap: jax.Array
+    circle_count: jax.Array
+    pgm_count: jax.Array
+    mbm_count: jax.Array
+    overlap_count: jax.Array
+    coarse_precision: jax.Array
+    pgmo_mass: jax.Array
+    pgmo_row_error: jax.Array
+
+
+def pair_loss(params, batch, key: jax.Array, cfg: Config) -> tuple[jax.Array, PairMetrics]:
+    """All GMONet losses for one (unbatched) pair. Solvers run only for the terms that are switched on."""
+    out = gmonet.apply(params, batch, cfg.model)
+    lc = cfg.loss
+    zero = jnp.zeros((), jnp.float32)
+    izero = jnp.zeros((), jnp.int32)
+    cref, csrc = out.coarse_mask[0], out.coarse_mask[1]
+
+    circle, circle_n = losses.overlap_aware_circle_loss(
+        out.coarse_feats[0], out.coarse_feats[1], batch.patch_overlap, cref, csrc, lc)
+
+    mass = losses.transported_mass(batch.patch_overlap, cref, csrc, lc.circle_pos_threshold)
+    if lc.use_pgm:
+        sol = pgmo.pgmo_from_features(
+            out.coarse_feats[0], out.coarse_points[0], out.coarse_overlap[0], cref,
+            out.coarse_feats[1], out.coarse_points[1], out.coarse_overlap[1], csrc,
+            jax.lax.stop_gradient(mass), cfg.pgmo)
+        lab_r, lab_s = losses.superpoint_match_labels(batch.patch_overlap, cref, csrc, lc.circle_pos_threshold)
+        pgm, pgm_n = losses.partial_matching_loss(sol.row_scores, sol.col_scores, lab_r, lab_s, cref, csrc)
+        row_err = sol.row_error
+    else:
+        pgm, pgm_n, row_err = zero, izero, zero
+
+    if lc.use_mbm:
+        fo = fgmo.fgmo_minibatch(
+            key, out.fine_feats[0], out.fine_points[0], out.fine_feats[1], out.fine_points[1],
+            batch.corr, batch.corr_mask, cfg.fgmo)
+        mbm, mbm_n = losses.minibatch_matching_loss(fo.plans, fo.subset_valid, fo.node_mask)
+    else:
+        mbm, mbm_n = zero, izero
+
+    ov, ov_n = losses.overlap_loss(out.fine_overlap_logits, batch.fine_overlap, out.fine_mask)
+    total = losses.combine(circle, pgm, mbm, ov, lc)
+    prec, _ = losses.coarse_matching_precision(
+        out.coarse_feats[0], out.coarse_feats[1], batch.patch_overlap, cref, csrc)
+    metrics = PairMetrics(
+        loss=total, circle=circle, pgm=pgm, mbm=mbm, overlap=ov,
+        circle_count=jnp.asarray(circle_n, jnp.int32), pgm_count=jnp.asarray(pgm_n, jnp.int32),
+        mbm_count=jnp.asarray(mbm_n, jnp.int32), overlap_count=jnp.asarray(ov_n, jnp.int32),
+        coarse_precision=prec, pgmo_mass=mass, pgmo_row_error=jnp.asarray(row_err, jnp.float32))
+    return total, metrics
+
+
+def batch_loss(params, batch, key, cfg: Config) -> tuple[jax.Array, PairMetrics]:
+    """Mean loss over the leading pair axis B of ``batch`` (vmap of :func:`pair_loss`)."""
+    num = batch.lengths.shape[0]
+    keys = jax.random.split(key, num)
+    totals, metrics = jax.vmap(pair_loss, in_axes=(None, 0, 0, None))(params, batch, keys, cfg)
+    return jnp.mean(totals), metrics
+
+
+def _tree_all_finite(tree) -> jax.Array:
+    leaves = jax.tree.leaves(tree)
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves])) if leaves else jnp.array(True)
+
+
+def _train_step(state: TrainState, batch, cfg: Config, steps_per_epoch: int):
+    tx = make_optimizer(cfg.train, steps_per_epoch)
+    key = jax.random.fold_in(state.rng, state.step)
+    (loss, metrics), grads = jax.value_and_grad(batch_loss, has_aux=True)(state.params, batch, key, cfg)
+    finite = jnp.isfinite(loss) & _tree_all_finite(grads)
+    # Zero non-finite grads before the update so the (discarded) branch cannot poison anything.
+    safe_grads = jax.tree.map(lambda g: jnp.where(finite, g, 0.0), grads)
+    updates, new_opt = tx.update(safe_grads, state.opt_state, state.params)
+    new_params = optax.apply_updates(state.params, updates)
+    keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(finite, a, b), new, old)
+    new_state = TrainState(
+        step=state.step + 1,
+        params=keep(new_params, state.params),
+        opt_state=keep(new_opt, state.opt_state),
+        rng=state.rng,
+        bad_steps=jnp.where(finite, 0, state.bad_steps + 1),
+    )
+    extra = {"grad_norm": optax.global_norm(grads), "finite": finite, "batch_loss": loss}
+    return new_state, (metrics, extra)
+
+
+#: ``train_step(state, batch, cfg, steps_per_epoch) -> (state, (PairMetrics, extra))``; jitted once per
+#: (config, batch budget); donates ``state``. ``batch`` has a leading pair axis B. PairMetrics leaves are (B,);
+#: ``extra`` holds the scalars ``grad_norm``, ``finite`` (False: the update was skipped) and ``batch_loss``.
+train_step = jax.jit(_train_step, static_argnames=("cfg", "steps_per_epoch"), donate_argnums=0)
+
+
+def _eval_step(params, batch, key, cfg: Config) -> PairMetrics:
+    return batch_loss(params, batch, key, cfg)[1]
+
+
+#: ``eval_step(params, batch, key, cfg) -> PairMetrics`` with (B,) leaves (losses + coarse precision).
+eval_step = jax.jit(_eval_step, static_argnames=("cfg",))
+
+
+def data_mesh(batch_size: int, devices=None) -> Mesh:
+    """A 1-D ``data`` mesh over as many local devices as divide ``batch_size``."""
+    devices = list(devices if devices is not None else jax.devices())
+    n = math.gcd(batch_size, len(devices)) or 1
+    return Mesh(np.array(devices[:n]), ("data",))
+
+
+def shard_batch(batch, mesh: Mesh):
+    """Put a host batch (leading B axis) on the mesh, split along ``data``."""
+    sharding = NamedSharding(mesh, P("data"))
+    return jax.tree.map(lambda x: jax.device_put(np.asarray(x), sharding), batch)
+
+
+def replicate(tree, mesh: Mesh):
+    """Replicate a pytree (params, optimizer state) on every device of the mesh."""
+    return jax.device_put(tree, NamedSharding(mesh, P()))
+
+
+def metrics_to_host(metrics: PairMetrics, extra: dict) -> dict[str, float]:
+    """Batch-mean floats for logging (count-weighted terms are averaged over pairs that had support)."""
+    m = jax.device_get(metrics)
+    out = {}
+    for name in PairMetrics._fields:
+        v = np.asarray(getattr(m, name), np.float64)
+        if name in ("circle", "pgm", "mbm"):
+            cnt = np.asarray(getattr(m, name + "_count"))
+            out[name] = float(v[cnt > 0].mean()) if np.any(cnt > 0) else 0.0
+        else:
+            out[name] = float(v.mean())
+    for k, v in jax.device_get(extra).items():
+        out[k] = float(v)
+    return out
+
+
+# ----------------------------------------------------------------------------------------------------------
+# The host loop
+# ----------------------------------------------------------------------------------------------------------
+
+
+class TrainingStopped(RuntimeError):
+    """Raised when training cannot go on (e.g. too many non-finite steps in a row); the message says why."""
+
+
+def plot_curves(log_path, png_path) -> None:
+    """Training curves (total and per-term losses per step, validation per epoch) from the JSONL log."""
+    import json
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [json.loads(line) for line in open(log_path) if line.strip()]
+    train = [r for r in rows if r.get("kind") == "train"]
+    val = [r for r in rows if r.get("kind") == "val"]
+    if not train:
+        return
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    steps = [r["step"] for r in train]
+    for key in ("loss", "circle", "pgm", "mbm", "overlap"):
+        axes[0].plot(steps, [r[key] for r in train], label=key, lw=1)
+    axes[0].set_xlabel("step")
+    axes[0].set_ylabel("loss")
+    axes[0].set_title("training losses")
+    axes[0].legend()
+    if val:
+        vs = [r["step"] for r in val]
+        axes[1].plot(vs, [r["loss"] for r in val], "o-", label="val loss")
+        axes[1].plot(vs, [r["coarse_precision"] for r in val], "s-", label="val coarse precision")
+        if any("rr" in r for r in val):
+            axes[1].plot(vs, [r.get("rr", np.nan) for r in val], "^-", label="val registration recall")
+        axes[1].legend()
+    axes[1].set_xlabel("step")
+    axes[1].set_title("validation")
+    fig.tight_layout()
+    fig.savefig(png_path, dpi=110)
+    plt.close(fig)
+
+
+def _group(items, batch_size: int):
+    """Group consecutive single-pair batches into steps of ``batch_size`` pairs with the same budget.
+
+    Pairs whose budget differs from the pending group's start a new group (the pending one is flushed when
+    full); a trailing partial group is dropped so every step sees exactly ``batch_size`` pairs.
+    """
+    from gmonet_jax.data.loader import stack_batches
+
+    pending: dict[tuple, list] = {}
+    for meta, b in items:
+        key = b.budget()
+        pending.setdefault(key, []).append((meta, b))
+        if len(pending[key]) == batch_size:
+            group = pending.pop(key)
+            yield [m for m, _ in group], stack_batches([x for _, x in group])
+
+
+def validate(params, cfg: Config, loader, *, max_pairs: int = 0, rr_samples=None, rr_pairs: int = 0,
+             progress: bool = False) -> dict[str, float]:
+    """Mean validation losses and coarse precision over ``loader`` (+ a quick registration recall).
+
+    rr_pairs > 0: register that many validation pairs with the network (RANSAC, ``rr_samples`` interest
+    points) and report their recall (RMSE criterion of the evaluation module when no gt.info applies).
+    """
+    from gmonet_jax.data.loader import stack_batches
+
+    rows = []
+    key = jax.random.PRNGKey(1234)
+    for i, (_, b) in enumerate(loader.epoch_iter()):
+        if max_pairs and i >= max_pairs:
+            break
+        m = eval_step(params, jax.tree.map(jnp.asarray, stack_batches([b])), jax.random.fold_in(key, i), cfg)
+        rows.append(metrics_to_host(m, {}))
+    loader.restore({"epoch": 0, "step": 0, "seed": loader.seed})
+    out = {k: float(np.mean([r[k] for r in rows])) for k in rows[0]} if rows else {}
+    if rr_pairs > 0:
+        from gmonet_jax.inference import NetworkDescriber
+        from gmonet_jax.registration.evaluate import evaluate
+
+        n = min(rr_pairs, len(loader.source))
+        samples = [loader.source[i] for i in range(n)]
+        eval_cfg = cfg.eval.replace(samples=tuple(rr_samples or (min(cfg.eval.samples),)))
+        report = evaluate(samples, NetworkDescriber(params, cfg, ladder=loader.ladder), eval_cfg,
+                          benchmark="val", on_missing_info="rmse", features_name="gmonet", progress=progress)
+        out["rr"] = float(report.summary(int(eval_cfg.samples[0]))["RR_pairs"])
+    return out
+
+
+def train_and_evaluate(
+    cfg: Config,
+    workdir: str | Path,
+    train_source,
+    val_source=None,
+    *,
+    resume: bool = False,
+    max_steps: int | None = None,
+    num_workers: int = 2,
+    val_pairs: int | None = None,
+    val_rr_pairs: int = 0,
+    progress: bool = True,
+    on_step=None,
+    log=print,
+) -> dict[str, Any]:
+    """Train GMONet on ``train_source`` (any source of PairSamples), validating on ``val_source`` each epoch.
+
+    Writes ``<workdir>/metrics.jsonl`` (one JSON row per step and per validation), ``<workdir>/curves.png``,
+    ``<workdir>/config.json`` and orbax checkpoints (``<workdir>/checkpoints``). ``resume``: continue from the
+    newest periodic checkpoint, exactly (same data order, augmentation and solver sampling as an uninterrupted
+    run). ``on_step(step, checkpointer)``: called after every step (tests use it to kill the process).
+    Returns a summary dict (steps, epochs, wall time, compiled shapes, last/best validation metrics).
+    """
+    import json
+    import time
+
+    from tqdm.auto import tqdm
+
+    from gmonet_jax.checkpoint import Checkpointer
+    from gmonet_jax.config import config_to_dict
+    from gmonet_jax.data.loader import PairLoader, calibrate_budget_ladder, make_batch
+
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    tc = cfg.train
+    if len(train_source) < tc.batch_size:
+        raise ValueError(f"training source has {len(train_source)} pairs, fewer than batch_size={tc.batch_size}")
+    ladder = calibrate_budget_ladder(train_source, cfg.data, training=True, seed=tc.seed)
+    loader = PairLoader(train_source, cfg.data, training=True, seed=tc.seed, num_workers=num_workers, ladder=ladder)
+    val_loader = None
+    if val_source is not None and len(val_source):
+        val_loader = PairLoader(val_source, cfg.data, training=False, seed=tc.seed, num_workers=num_workers,
+                                ladder=ladder)
+    steps_per_epoch = max(1, len(loader) // tc.batch_size)
+    mesh = data_mesh(tc.batch_size)
+    ckpt = Checkpointer(workdir, max_to_keep=tc.max_to_keep, best_mode="max")
+    log_path = workdir / "metrics.jsonl"
+
+    first = make_batch(train_source[0], cfg.data, training=False, ladder=ladder)  # shapes for init only
+    tx = make_optimizer(tc, steps_per_epoch)
+    state = init_state(cfg, first, tx)
+    history: dict[str, Any] = {"best": None}
+    if resume:
+        restored = ckpt.restore_latest(state)
+        if restored is None:
+            log(f"[train] --resume: no checkpoint in {workdir / 'checkpoints'}; starting from scratch")
+        else:
+            state, meta = restored
+            loader.restore(meta["loader"])
+            history = meta.get("history", history)
+            log(f"[train] resumed from step {int(state.step)} (epoch {loader.epoch}, pair {loader.step})")
+            # drop log rows written after the checkpoint so the log matches the resumed run
+            if log_path.exists():
+                keep = [r for r in log_path.read_text().splitlines()
+                        if r.strip() and json.loads(r).get("step", 0) <= int(state.step)]
+                log_path.write_text("".join(k + "\n" for k in keep))
+    elif log_path.exists():
+        log_path.unlink()
+    (workdir / "config.json").write_text(json.dumps(config_to_dict(cfg), indent=1, sort_keys=True))
+    state = replicate(state, mesh)
+
+    shapes: set[tuple] = set()
+    total_steps = tc.epochs * steps_per_epoch if max_steps is None else max_steps
+    step = int(state.step)
+    t_start = time.time()
+    last_val: dict[str, float] = {}
+
+    def meta_dict():
+        return {"config": config_to_dict(cfg), "loader": loader.state(), "history": history,
+                "step": step}
+
+    with open(log_path, "a") as logf:
+        while step < total_steps and loader.epoch < tc.epochs:
+            epoch = loader.epoch
+            bar = tqdm(total=steps_per_epoch, initial=loader.step // tc.batch_size, disable=not progress,
+                       desc=f"epoch {epoch + 1}/{tc.epochs}", unit="step")
+            t_prev = time.time()
+            for _, batch in _group(loader.epoch_iter(), tc.batch_size):
+                shapes.add(batch.budget())
+                state, (m, extra) = train_step(state, shard_batch(batch, mesh), cfg, steps_per_epoch)
+                step += 1
+                row = metrics_to_host(m, extra)
+                now = time.time()
+                row.update(kind="train", step=step, epoch=epoch, time=now - t_start,
+                           pairs_per_s=tc.batch_size / max(now - t_prev, 1e-9))
+                t_prev = now
+                logf.write(json.dumps(row) + "\n")
+                logf.flush()
+                bar.set_postfix(loss=f"{row['loss']:.3f}", pairs_s=f"{row['pairs_per_s']:.2f}")
+                bar.update(1)
+                if int(state.bad_steps) >= tc.max_bad_steps:
+                    bar.close()
+                    ckpt.close()
+                    raise TrainingStopped(
+                        f"{int(state.bad_steps)} consecutive steps had a non-finite loss or gradient (last at step "
+                        f"{step}); updates were skipped. Lower train.learning_rate or check the data. The last "
+                        f"good state is in {workdir / 'checkpoints'}.")
+                if step % tc.checkpoint_every == 0:
+                    ckpt.save(step, state, meta_dict())
+                if on_step is not None:
+                    on_step(step, ckpt)
+                if step >= total_steps:
+                    break
+            bar.close()
+            if loader.epoch == epoch:  # stopped mid-epoch by max_steps
+                break
+            if val_loader is not None:
+                last_val = validate(state.params, cfg, val_loader, max_pairs=val_pairs or tc.val_pairs,
+                                    rr_pairs=val_rr_pairs)
+                last_val.update(kind="val", step=step, epoch=epoch)
+                logf.write(json.dumps(last_val) + "\n")
+                logf.flush()
+                score = last_val.get("rr", last_val.get("coarse_precision", 0.0))
+                if history["best"] is None or score > history["best"]["score"]:
+                    history["best"] = {"score": score, "step": step, "epoch": epoch}
+                ckpt.save_best(step, state, meta_dict(), score)
+                log(f"[train] epoch {epoch + 1}: " + ", ".join(
+                    f"{k} {v:.4f}" for k, v in last_val.items() if isinstance(v, float)))
+            ckpt.save(step, state, meta_dict())
+    ckpt.save(step, state, meta_dict())
+    ckpt.close()
+    plot_curves(log_path, workdir / "curves.png")
+    summary = {"steps": step, "epochs_done": loader.epoch, "wall_s": time.time() - t_start,
+               "compiled_shapes": len(shapes), "budgets": sorted(shapes), "last_val": last_val,
+               "best": history["best"], "workdir": str(workdir)}
+    log(f"[train] done: {step} steps, {len(shapes)} distinct compiled batch shapes, "
+        f"{summary['wall_s']:.0f} s")
+    return summary
