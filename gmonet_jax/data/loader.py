@@ -41,6 +41,18 @@ def limit_points(points: np.ndarray, limit: int, rng: np.random.Generator) -> np
     return points[keep]
 
 
+def prepare_points(sample: PairSample, cfg: DataConfig, rng: np.random.Generator) -> PairSample:
+    """Optional input voxelisation at ``voxel_size`` (``cfg.voxelize_input``), then the random point limit."""
+    src, ref = np.asarray(sample.src, np.float32), np.asarray(sample.ref, np.float32)
+    if cfg.voxelize_input:
+        from gmonet_jax.data.pyramid import grid_subsample
+
+        src, ref = grid_subsample(src, cfg.voxel_size), grid_subsample(ref, cfg.voxel_size)
+    src = limit_points(src, cfg.point_limit, rng)
+    ref = limit_points(ref, cfg.point_limit, rng)
+    return sample._replace(src=src, ref=ref)
+
+
 @dataclass
 class Timings:
     """Wall times (s) of the last make_batch call, for the benchmark."""
@@ -65,9 +77,7 @@ def make_batch(sample: PairSample, cfg: DataConfig, *, training: bool, seed: int
     name = f"pair {sample.meta.get('scene', '')} {sample.meta.get('ref_id', '')}<-{sample.meta.get('src_id', '')}"
     rng = sample_rng(seed, epoch, index)
     check_rigid(sample.transform, name=f"{name}: transform")
-    src = limit_points(np.asarray(sample.src, np.float32), cfg.point_limit, rng)
-    ref = limit_points(np.asarray(sample.ref, np.float32), cfg.point_limit, rng)
-    sample = sample._replace(src=src, ref=ref)
+    sample = prepare_points(sample, cfg, rng)
     if training and cfg.augment:
         sample = augment_pair(sample, cfg, rng)
     if not (0 <= cfg.fine_level < cfg.num_stages):
@@ -306,8 +316,7 @@ def calibrate_budget_ladder(source, cfg: DataConfig, *, training: bool, seed: in
     for i in picks:
         s = source[int(i)]
         rng = sample_rng(seed, 0, int(i))
-        s = s._replace(src=limit_points(np.asarray(s.src, np.float32), cfg.point_limit, rng),
-                       ref=limit_points(np.asarray(s.ref, np.float32), cfg.point_limit, rng))
+        s = prepare_points(s, cfg, rng)
         if training and cfg.augment:
             s = augment_pair(s, cfg, rng)
         need.append(np.maximum(level_counts(s.ref, cfg), level_counts(s.src, cfg)))

@@ -134,3 +134,14 @@ def test_stack_batches_and_mismatch():
     other = make_batch(src[0], cfg.replace(budget_ladder=((2048, 1024, 1024),)), training=False)
     with pytest.raises(ValueError, match="different budgets"):
         stack_batches([b0, other])
+
+
+def test_voxelize_input_option(real_3dmatch):
+    from gmonet_jax.data.pyramid import grid_subsample
+    from gmonet_jax.data.sources import NpzPairSource
+
+    s = NpzPairSource(real_3dmatch)[0]
+    cfg = get_config("3dmatch").data.replace(voxel_size=0.05, voxelize_input=True, neighbor_limits=(40,) * 4)
+    b = make_batch(s, cfg, training=False)
+    assert b.lengths[0, 0] == len(grid_subsample(s.ref, 0.05)) < len(s.ref)
+    assert b.lengths[0, 1] == len(grid_subsample(grid_subsample(s.ref, 0.05), 0.1))
