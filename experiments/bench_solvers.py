@@ -1,0 +1,293 @@
+"""Benchmark the graph-matching solvers (PGMO, FGMO) against POT, batched vs looped, and over problem size.
+
+    python -m experiments.bench_solvers [--json PATH] [--plots DIR] [--device cpu|gpu] [--quick]
+
+Runs on whatever JAX backend is present (``--device`` picks one). Uses ``shared/data/solvers/
+pfgw_N256_out30_seed0.npz`` when present, otherwise the same recipe from :mod:`gmonet_jax.solvers.synthetic`.
+Prints a table; ``--json`` writes (at least) pgmo_ms, pgmo_recovered, pot_exact_ms, pot_exact_recovered,
+pot_entropic_ms, pot_entropic_recovered, pgmo_batch32_ms, pgmo_loop32_ms, pot_exact_loop32_ms, fgmo_batched_ms,
+fgmo_loop_ms, plus the vmap / lax.map variants, the scaling table and the machine. ``--plots`` saves
+objective-vs-iteration and time-vs-size PNGs. Times are medians of repeated calls after compilation.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+_CPU_MS: dict = {}  # label -> median process CPU ms of the last timing (robust to other load on the machine)
+
+
+def _timeit(fn, repeats: int, label: str | None = None) -> float:
+    """Median wall time in ms of fn() (result blocked on), after one warm-up call; CPU time goes to _CPU_MS."""
+    import jax
+
+    jax.block_until_ready(fn())
+    ts, cs = [], []
+    for _ in range(repeats):
+        t0, c0 = time.perf_counter(), time.process_time()
+        jax.block_until_ready(fn())
+        ts.append(time.perf_counter() - t0)
+        cs.append(time.process_time() - c0)
+    if label is not None:
+        _CPU_MS[label] = 1e3 * statistics.median(cs)
+    return 1e3 * statistics.median(ts)
+
+
+def _host_time(fn, repeats: int, label: str | None = None) -> float:
+    fn()
+    ts, cs = [], []
+    for _ in range(repeats):
+        t0, c0 = time.perf_counter(), time.process_time()
+        fn()
+        ts.append(time.perf_counter() - t0)
+        cs.append(time.process_time() - c0)
+    if label is not None:
+        _CPU_MS[label] = 1e3 * statistics.median(cs)
+    return 1e3 * statistics.median(ts)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", type=Path, default=None, help="write the results here")
+    ap.add_argument("--plots", type=Path, default=None, help="folder for the PNG plots")
+    ap.add_argument("--device", default=None, help="JAX platform (cpu, gpu, ...); default: JAX's default")
+    ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--sizes", default="64,128,256,512,1024", help="scaling table sizes")
+    ap.add_argument("--quick", action="store_true", help="fewer repeats and sizes (smoke run)")
+    args = ap.parse_args(argv)
+    if args.device:
+        os.environ["JAX_PLATFORMS"] = args.device
+
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from gmonet_jax.config import FGMOConfig, PGMOConfig
+    from gmonet_jax.paths import shared_data_dir
+    from gmonet_jax.solvers import costs, fgmo, pgmo
+    from gmonet_jax.solvers.synthetic import make_pfgw_problem, recovered_fraction
+
+    reps = 2 if args.quick else args.repeats
+    sizes = [64, 256] if args.quick else [int(s) for s in args.sizes.split(",")]
+    res: dict = {
+        "machine": f"{platform.machine()} {os.cpu_count()} cores, backend={jax.default_backend()}, "
+                   f"devices={[d.device_kind for d in jax.devices()]}",
+        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        "python": sys.version.split()[0],
+        "jax": jax.__version__,
+    }
+
+    root = shared_data_dir()
+    f = None if root is None else root / "solvers" / "pfgw_N256_out30_seed0.npz"
+    if f is not None and f.is_file():
+        d = dict(np.load(f))
+        res["problem"] = "shared/data/solvers/pfgw_N256_out30_seed0.npz"
+    else:
+        d = make_pfgw_problem(256, 0.3, seed=0)
+        res["problem"] = "synthetic make_pfgw_problem(256, 0.3, seed=0) (shared data absent)"
+    match = d["match_of_col"]
+
+    def problem_of(dd):
+        return pgmo.pgmo_problem(*(jnp.asarray(dd[k]) for k in ("CPQ", "C1", "C2")), float(dd["s"]),
+                                 jnp.asarray(dd["p"]), jnp.asarray(dd["q"]))
+
+    # The README objective (<CPQ,G> + sum (C1-C2)^2 G G = 2 x POT's with alpha 0.5): gw_weight = 1.
+    cfg = PGMOConfig(gw_weight=1.0)
+    res["pgmo_config"] = repr(cfg)
+    prob = problem_of(d)
+    out = pgmo.solve(prob, cfg)
+    res["pgmo_ms"] = _timeit(lambda: pgmo.solve(prob, cfg).plan, reps, "pgmo")
+    res["pgmo_recovered"] = recovered_fraction(out.plan, match)
+    res["pgmo_objective"] = float(out.objective)
+    res["pgmo_row_error"] = float(out.row_error)
+    res["pgmo_mass_error"] = float(out.mass_error)
+
+    try:
+        import ot
+    except ImportError:  # POT is a test-only dependency
+        ot = None
+    f64 = lambda dd, k: np.asarray(dd[k], np.float64)
+
+    def pot_exact(dd):
+        return ot.gromov.partial_fused_gromov_wasserstein(
+            f64(dd, "CPQ"), f64(dd, "C1"), f64(dd, "C2"), f64(dd, "p"), f64(dd, "q"), m=float(dd["s"]), alpha=0.5)
+
+    if ot is not None:
+        g_ex = pot_exact(d)
+        res["pot_exact_ms"] = _host_time(lambda: pot_exact(d), reps, "pot_exact")
+        res["pot_exact_recovered"] = recovered_fraction(g_ex, match)
+        res["pot_exact_objective"] = float(pgmo.pgmo_objective(jnp.asarray(g_ex, jnp.float32), prob, 1.0))
+        best = None
+        for reg in (0.01, 0.05):
+            def ent(reg=reg):
+                return ot.gromov.entropic_partial_fused_gromov_wasserstein(
+                    f64(d, "CPQ"), f64(d, "C1"), f64(d, "C2"), f64(d, "p"), f64(d, "q"), reg=reg,
+                    m=float(d["s"]), alpha=0.5)
+            g_en = ent()
+            rec = recovered_fraction(g_en, match)
+            ms = _host_time(ent, max(1, reps // 3))
+            res[f"pot_entropic_reg{reg}_ms"], res[f"pot_entropic_reg{reg}_recovered"] = ms, rec
+            if best is None or rec > best[1]:
+                best = (ms, rec, reg)
+        res["pot_entropic_ms"], res["pot_entropic_recovered"], res["pot_entropic_reg"] = best
+
+    # --- batched PGMO: 32 problems of N = 256 (seeds of the same recipe) -----------------------------------
+    batch = [d] + [make_pfgw_problem(256, 0.3, seed=100 + i) for i in range(31)]
+    probs = [problem_of(dd) for dd in batch]
+    stacked = jax.tree.map(lambda *a: jnp.stack(a), *probs)
+    # the loop baseline: jitted single solves without the host-side validation of pgmo.solve
+    single = jax.jit(lambda p: pgmo.pgmo_solve(p, cfg).plan)
+    res["pgmo_loop32_ms"] = _timeit(lambda: [single(p) for p in probs], max(1, reps // 2), "pgmo_loop32")
+    for method in ("vmap", "map"):
+        res[f"pgmo_{method}32_ms"] = _timeit(lambda m=method: pgmo.solve_batch(stacked, cfg, m).plan,
+                                             max(1, reps // 2), f"pgmo_{method}32")
+    res["pgmo_batch_method"] = pgmo._batch_method(cfg.batch_method)
+    res["pgmo_batch32_ms"] = res[f"pgmo_{res['pgmo_batch_method']}32_ms"]
+    out_b = pgmo.solve_batch(stacked, cfg)
+    res["pgmo_batch32_recovered_mean"] = float(np.mean(
+        [recovered_fraction(out_b.plan[i], dd["match_of_col"]) for i, dd in enumerate(batch)]))
+    if ot is not None:
+        res["pot_exact_loop32_ms"] = _host_time(lambda: [pot_exact(dd) for dd in batch], 1, "pot_exact_loop32")
+
+    # --- FGMO: K = 32 subsets of m = 128 (noisy permuted copies) -------------------------------------------
+    fcfg = FGMOConfig(num_subsets=32, subset_size=128)
+    res["fgmo_config"] = repr(fcfg)
+    fprobs, fmatch = [], []
+    for i in range(32):
+        dd = make_pfgw_problem(128, 0.0, feat_noise=1.0, alpha=0.01, seed=200 + i)
+        fx, x, fy, y = (jnp.asarray(dd[k]) for k in ("FX", "X", "FY", "Y"))
+        fprobs.append(fgmo.fgmo_problem(costs.inter_affinity(fx, fy), costs.intra_affinity(fx, x, 0.01),
+                                        costs.intra_affinity(fy, y, 0.01)))
+        fmatch.append(dd["match_of_col"])
+    fstack = jax.tree.map(lambda *a: jnp.stack(a), *fprobs)
+    fsingle = jax.jit(lambda p: fgmo.fgmo_solve(p, fcfg).plan)
+    res["fgmo_loop_ms"] = _timeit(lambda: [fsingle(p) for p in fprobs], max(1, reps // 2), "fgmo_loop")
+    for method in ("vmap", "map"):
+        res[f"fgmo_{method}_ms"] = _timeit(lambda m=method: fgmo.solve_batch(fstack, fcfg, m).plan,
+                                           max(1, reps // 2), f"fgmo_{method}")
+    res["fgmo_batch_method"] = fgmo._batch_method(fcfg.batch_method)
+    res["fgmo_batched_ms"] = res[f"fgmo_{res['fgmo_batch_method']}_ms"]
+    fo = fgmo.solve_batch(fstack, fcfg)
+    res["fgmo_recovered_mean"] = float(np.mean([recovered_fraction(fo.plan[i], fmatch[i]) for i in range(32)]))
+    # the training entry point: K = 32 subsets of m = 128 sampled from 2000 GT pairs, one jitted call
+    n_f = 2000
+    dd = make_pfgw_problem(n_f, 0.0, feat_noise=1.0, alpha=0.01, seed=7, dim=32)
+    corr = jnp.asarray(np.stack([dd["match_of_col"], np.arange(n_f)], 1).astype(np.int32))
+    mb = jax.jit(lambda k: fgmo.fgmo_minibatch(k, jnp.asarray(dd["FX"]), jnp.asarray(dd["X"]),
+                                               jnp.asarray(dd["FY"]), jnp.asarray(dd["Y"]), corr,
+                                               jnp.ones(n_f, bool), fcfg))
+    res["fgmo_minibatch_K32_m128_ms"] = _timeit(lambda: mb(jax.random.key(0)).plans, max(1, reps // 2))
+
+    # --- scaling: PGMO time and compiled peak temp memory vs N ---------------------------------------------
+    scaling = []
+    for n in sizes:
+        dd = make_pfgw_problem(n, 0.3, seed=n)
+        pr = problem_of(dd)
+        fn = jax.jit(lambda p: pgmo.pgmo_solve(p, cfg))
+        compiled = fn.lower(pr).compile()
+        mem = compiled.memory_analysis()
+        temp = getattr(mem, "temp_size_in_bytes", None) if mem is not None else None
+        row = {"n": n, "pgmo_ms": _timeit(lambda p=pr, f=fn: f(p).plan, max(1, reps // 3 if n >= 512 else reps)),
+               "pgmo_recovered": recovered_fraction(fn(pr).plan, dd["match_of_col"]),
+               "pgmo_temp_mib": None if temp is None else temp / 2**20}
+        if ot is not None and n <= 512:
+            row["pot_exact_ms"] = _host_time(lambda dd=dd: pot_exact(dd), 1 if n >= 512 else 3)
+        try:
+            from ott.geometry import geometry
+            from ott.problems.quadratic import quadratic_problem
+            from ott.solvers.quadratic import gromov_wasserstein
+
+            def ott_gw(pr=pr):
+                geom_xx = geometry.Geometry(cost_matrix=pr.cost_p)
+                geom_yy = geometry.Geometry(cost_matrix=pr.cost_q)
+                geom_xy = geometry.Geometry(cost_matrix=pr.cost_pq)
+                qp = quadratic_problem.QuadraticProblem(geom_xx, geom_yy, geom_xy, fused_penalty=1.0)
+                return gromov_wasserstein.GromovWasserstein(epsilon=0.03, max_iterations=20)(qp).matrix
+
+            ott_jit = jax.jit(ott_gw)
+            row["ott_gw_balanced_ms"] = _timeit(ott_jit, max(1, reps // 3))
+        except Exception as e:  # optional benchmark-only dependency (the `bench` extra)
+            row["ott_gw_balanced_ms"] = None
+            res.setdefault("ott_note", f"ott-jax not used: {type(e).__name__}: {str(e)[:80]}")
+        scaling.append(row)
+    res["scaling"] = scaling
+    res["cpu_ms"] = dict(_CPU_MS)
+    for a, b in (("pgmo_batch32", "pgmo_loop32"), ("fgmo_batched", "fgmo_loop")):
+        m = res["pgmo_batch_method"] if a.startswith("pgmo") else res["fgmo_batch_method"]
+        key = f"pgmo_{m}32" if a.startswith("pgmo") else f"fgmo_{m}"
+        res[f"{a}_speedup_wall"] = res[b + "_ms"] / res[a + "_ms"]
+        res[f"{a}_speedup_cpu"] = _CPU_MS[b] / _CPU_MS[key]
+
+    _print_table(res)
+    if args.plots is not None:
+        _plots(args.plots, out, fo, scaling)
+        res["plots"] = str(args.plots)
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(res, indent=1, default=float))
+    return res
+
+
+def _print_table(res: dict) -> None:
+    def fmt(v):
+        return f"{v:.4g}" if isinstance(v, float) else str(v)
+
+    print(f"# bench_solvers  {res['date']}  {res['machine']}")
+    keys = ["pgmo_ms", "pgmo_recovered", "pgmo_objective", "pot_exact_ms", "pot_exact_recovered",
+            "pot_exact_objective", "pot_entropic_ms", "pot_entropic_recovered", "pot_entropic_reg",
+            "pgmo_loop32_ms", "pgmo_vmap32_ms", "pgmo_map32_ms", "pgmo_batch32_ms", "pgmo_batch_method",
+            "pot_exact_loop32_ms", "fgmo_loop_ms", "fgmo_vmap_ms", "fgmo_map_ms", "fgmo_batched_ms",
+            "fgmo_batch_method", "fgmo_recovered_mean", "fgmo_minibatch_K32_m128_ms", "pgmo_batch32_speedup_wall",
+            "pgmo_batch32_speedup_cpu", "fgmo_batched_speedup_wall", "fgmo_batched_speedup_cpu"]
+    for k in keys:
+        if k in res:
+            print(f"{k:32s} {fmt(res[k])}")
+    print("process CPU ms:", {k: round(v, 1) for k, v in res["cpu_ms"].items()})
+    print(f"{'N':>6s} {'pgmo_ms':>10s} {'temp_MiB':>9s} {'recovered':>9s} {'pot_ms':>9s} {'ott_gw_ms':>10s}")
+    for r in res["scaling"]:
+        print(f"{r['n']:6d} {r['pgmo_ms']:10.2f} {fmt(r['pgmo_temp_mib']):>9s} {r['pgmo_recovered']:9.3f} "
+              f"{fmt(r.get('pot_exact_ms', '-')):>9s} {fmt(r.get('ott_gw_balanced_ms')):>10s}")
+
+
+def _plots(folder: Path, pgmo_out, fgmo_out, scaling) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    folder.mkdir(parents=True, exist_ok=True)
+    fig, ax = plt.subplots(1, 2, figsize=(9, 3.5))
+    ax[0].plot(np.asarray(pgmo_out.objectives), marker="o")
+    ax[0].set(title="PGMO, pfgw N=256 30% outliers", xlabel="outer iteration", ylabel="objective")
+    fo = np.asarray(fgmo_out.objectives)
+    ax[1].plot(fo.T, color="C1", alpha=0.3)
+    ax[1].set(title="FGMO, 32 subsets m=128", xlabel="outer iteration", ylabel="objective")
+    fig.tight_layout()
+    fig.savefig(folder / "solvers_objective_vs_iteration.png", dpi=120)
+    plt.close(fig)
+    fig, ax = plt.subplots(figsize=(4.5, 3.5))
+    n = [r["n"] for r in scaling]
+    ax.loglog(n, [r["pgmo_ms"] for r in scaling], marker="o", label="PGMO (jax)")
+    pot = [(r["n"], r["pot_exact_ms"]) for r in scaling if r.get("pot_exact_ms")]
+    if pot:
+        ax.loglog(*zip(*pot, strict=True), marker="s", label="POT exact partial FGW")
+    ott = [(r["n"], r["ott_gw_balanced_ms"]) for r in scaling if r.get("ott_gw_balanced_ms")]
+    if ott:
+        ax.loglog(*zip(*ott, strict=True), marker="^", label="ott-jax GW (balanced)")
+    ax.set(xlabel="N", ylabel="ms per solve", title="time vs problem size")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(folder / "solvers_time_vs_size.png", dpi=120)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    main()
