@@ -87,7 +87,7 @@ class ModelConfig(_Replace):
     # range of t (exact to float32 for t_max <= ~(nodes - 16) / 0.6); "exact": sinusoid then matmul.
     embed_method: str = "chebyshev"
     embed_nodes_d: int = 48  # distance range t = delta / sigma_d up to ~50 (3DMatch: ~10 m)
-    embed_nodes_a: int = 24  # angle range t = rho / sigma_a in [0, 180 / sigma_a] (12 for 15 deg)
+    embed_nodes_a: int = 20  # angle range t = rho / sigma_a in [0, 180 / sigma_a] (12 for 15 deg)
 
 
 @dataclass(frozen=True)

@@ -15,6 +15,7 @@ LayerNorm (post-norm, no dropout). Padded keys are masked with ``finfo.min`` bef
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -98,62 +99,118 @@ def _cheb_projection(p_lin: dict, t_max: jax.Array, m: int, dim: int) -> jax.Arr
     return jnp.asarray(d, jnp.float32) @ f  # (m, dim)
 
 
-def _projected_sinusoid(p_lin, t, t_max, m, dim, method):
-    """linear(p_lin, sinusoid(t)) for t (...,) in [0, t_max] -> (..., dim), exactly or via Chebyshev."""
-    if method == "exact":
-        return kp.linear(p_lin, sinusoid(t, dim))
-    coef = _cheb_projection(p_lin, t_max, m, dim)  # (m, dim)
-    x = jnp.clip(2.0 * t / t_max - 1.0, -1.0, 1.0)  # clip: padded pairs may fall outside the range
-    return _cheb_values(x, m) @ coef  # (..., dim)
-
-
-def _embed_rows(p, d_idx, a_idx, a_valid, d_max, cfg: ModelConfig):
-    """Rows of Eq. (1): d_idx (R, N), a_idx (R, N, k), a_valid (R, k) -> (R, N, dim)."""
-    dim, method = cfg.hidden_dim, cfg.embed_method
-    a_max = 180.0 / cfg.sigma_a
-    rd = _projected_sinusoid(p["proj_d"], d_idx, d_max, cfg.embed_nodes_d, dim, method)  # (R, N, dim)
-    ra = _projected_sinusoid(p["proj_a"], a_idx, a_max, cfg.embed_nodes_a, dim, method)  # (R, N, k, dim)
+def _max_over_neighbours(ra: jax.Array, a_valid: jax.Array) -> jax.Array:
+    """ra (R, C, k, dim), a_valid (R, k) -> (R, C, dim): max over valid x (0 if the anchor has none)."""
     ra = jnp.where(a_valid[:, None, :, None], ra, jnp.finfo(ra.dtype).min)
-    ra = jnp.max(ra, axis=2)  # (R, N, dim)
-    ra = jnp.where(jnp.any(a_valid, axis=1)[:, None, None], ra, 0.0)
-    return rd + ra
+    ra = jnp.max(ra, axis=2)
+    return jnp.where(jnp.any(a_valid, axis=1)[:, None, None], ra, 0.0)
+
+
+def _cheb_tile(coef_d, coef_a, xd, xa, av):
+    """One tile of Eq. (1) from Chebyshev coefficients: xd (R, C), xa (R, C, k), av (R, k) -> (R, C, dim)."""
+    rd = _cheb_values(xd, coef_d.shape[0]) @ coef_d  # (R, C, dim)
+    ra = _cheb_values(xa, coef_a.shape[0]) @ coef_a  # (R, C, k, dim)
+    return rd + _max_over_neighbours(ra, av)
+
+
+def _tile_coords(t, nt, tile):
+    return (t // nt) * tile, (t % nt) * tile
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(6,))
+def _cheb_tiled(coef_d, coef_a, xd, xa, av, length, tile):
+    """r (N, N, dim) over the tiles that hold real pairs only (a loop with a traced trip count).
+
+    xd (N, N), xa (N, N, k) in [-1, 1]; av (N, k); length () real rows; N a multiple of ``tile``.
+    Tiles made only of padded pairs are left at 0. A custom VJP because reverse mode cannot run through
+    a loop of traced length; the backward loops over the same tiles (gradients w.r.t. the coefficients).
+    """
+    n, dim = xd.shape[0], coef_d.shape[1]
+    nt = (length + tile - 1) // tile
+
+    def body(t, out):
+        i, j = _tile_coords(t, nt, tile)
+        r = _cheb_tile(coef_d, coef_a, jax.lax.dynamic_slice(xd, (i, j), (tile, tile)),
+                       jax.lax.dynamic_slice(xa, (i, j, 0), (tile, tile, xa.shape[2])),
+                       jax.lax.dynamic_slice(av, (i, 0), (tile, av.shape[1])))
+        return jax.lax.dynamic_update_slice(out, r, (i, j, 0))
+
+    return jax.lax.fori_loop(0, nt * nt, body, jnp.zeros((n, n, dim), coef_d.dtype))
+
+
+def _cheb_tiled_fwd(coef_d, coef_a, xd, xa, av, length, tile):
+    return _cheb_tiled(coef_d, coef_a, xd, xa, av, length, tile), (coef_d, coef_a, xd, xa, av, length)
+
+
+def _cheb_tiled_bwd(tile, res, g):
+    coef_d, coef_a, xd, xa, av, length = res
+    nt = (length + tile - 1) // tile
+
+    def body(t, acc):
+        i, j = _tile_coords(t, nt, tile)
+        xd_t = jax.lax.dynamic_slice(xd, (i, j), (tile, tile))
+        xa_t = jax.lax.dynamic_slice(xa, (i, j, 0), (tile, tile, xa.shape[2]))
+        av_t = jax.lax.dynamic_slice(av, (i, 0), (tile, av.shape[1]))
+        g_t = jax.lax.dynamic_slice(g, (i, j, 0), (tile, tile, g.shape[2]))
+        _, vjp = jax.vjp(lambda cd, ca: _cheb_tile(cd, ca, xd_t, xa_t, av_t), coef_d, coef_a)
+        dcd, dca = vjp(g_t)
+        return acc[0] + dcd, acc[1] + dca
+
+    dcd, dca = jax.lax.fori_loop(0, nt * nt, body, (jnp.zeros_like(coef_d), jnp.zeros_like(coef_a)))
+    return dcd, dca, None, None, None, None
+
+
+_cheb_tiled.defvjp(_cheb_tiled_fwd, _cheb_tiled_bwd)
 
 
 def geometric_embedding(p: dict, points: jax.Array, length: jax.Array, cfg: ModelConfig) -> jax.Array:
-    """Eq. (1) for one cloud: points (N, 3) -> r (N, N, hidden_dim).
+    """Eq. (1) for one cloud: points (N, 3) -> r (N, N, hidden_dim) (entries with a padded i or j are junk
+    or 0; mask them).
 
-    ``cfg.embed_method == "chebyshev"`` evaluates each projected sinusoid t -> sin(t) W + b, a smooth
-    function of one scalar, through its Chebyshev interpolant on [0, t_max] (t_max = the largest real
-    distance index, or 180 / sigma_a for angles): ``embed_nodes_*`` polynomial values instead of
-    ``hidden_dim`` sin/cos values per pair, so the cost per pair drops from hidden^2 to nodes * hidden and
-    no transcendental is evaluated per pair. The interpolant matches the sinusoid to ~1e-8 while
-    t_max <= (nodes - 16) / 0.6. Built in chunks of ``cfg.embed_chunk`` anchor rows under ``jax.checkpoint``
-    so the (N, N, k, hidden) tensors exist only chunk by chunk, in the forward and in the backward pass.
+    ``cfg.embed_method == "chebyshev"`` (default) evaluates each projected sinusoid t -> sin(t) W + b, a
+    smooth function of one scalar, through its Chebyshev interpolant on [0, t_max] (t_max = the largest
+    real distance index, or 180 / sigma_a for angles): ``embed_nodes_*`` polynomial values per pair instead
+    of ``hidden_dim`` sin/cos values, so the cost per pair drops from hidden^2 to nodes * hidden MACs and no
+    transcendental is evaluated per pair. The interpolant matches the sinusoid to ~1e-8 while
+    t_max <= (nodes - 16) / 0.6. It runs over ``embed_chunk`` x ``embed_chunk`` tiles and skips tiles that
+    hold only padded pairs. ``"exact"``: the sinusoid then the matmul, in row chunks under
+    ``jax.checkpoint`` (the (N, N, k, hidden) tensors exist chunk by chunk only).
     """
     if cfg.embed_method not in ("chebyshev", "exact"):
         raise ValueError(f"embed_method must be 'chebyshev' or 'exact', got {cfg.embed_method!r}")
     d_idx, a_idx, a_valid = geometry_indices(points, length, cfg)
     n = points.shape[0]
+    dim = cfg.hidden_dim
     valid = jnp.arange(n) < length
     d_max = jnp.max(jnp.where(valid[:, None] & valid[None, :], d_idx, 0.0))
     d_max = jnp.where(d_max > 0, d_max, 1.0)
     chunk = cfg.embed_chunk if 0 < cfg.embed_chunk < n else n
     n_pad = -(-n // chunk) * chunk
     if n_pad != n:
-        d_idx = jnp.pad(d_idx, ((0, n_pad - n), (0, 0)))
-        a_idx = jnp.pad(a_idx, ((0, n_pad - n), (0, 0), (0, 0)))
+        d_idx = jnp.pad(d_idx, ((0, n_pad - n), (0, n_pad - n)))
+        a_idx = jnp.pad(a_idx, ((0, n_pad - n), (0, n_pad - n), (0, 0)))
         a_valid = jnp.pad(a_valid, ((0, n_pad - n), (0, 0)))
+    if cfg.embed_method == "chebyshev":
+        a_max = 180.0 / cfg.sigma_a
+        coef_d = _cheb_projection(p["proj_d"], d_max, cfg.embed_nodes_d, dim)  # (Md, dim)
+        coef_a = _cheb_projection(p["proj_a"], a_max, cfg.embed_nodes_a, dim)  # (Ma, dim)
+        xd = jnp.clip(2.0 * d_idx / d_max - 1.0, -1.0, 1.0)  # clip: padded pairs may fall outside the range
+        xa = jnp.clip(2.0 * a_idx / a_max - 1.0, -1.0, 1.0)
+        r = _cheb_tiled(coef_d, coef_a, xd, xa, a_valid, length, chunk)
+        return r if n_pad == n else r[:n, :n]
     nc = n_pad // chunk
-    body = jax.checkpoint(lambda args: _embed_rows(p, *args, d_max, cfg))
+
+    def rows(args):
+        dr, ar, vr = args
+        rd = kp.linear(p["proj_d"], sinusoid(dr, dim))  # (chunk, N, dim)
+        ra = kp.linear(p["proj_a"], sinusoid(ar, dim))  # (chunk, N, k, dim)
+        return rd + _max_over_neighbours(ra, vr)
+
     r = jax.lax.map(
-        body,
-        (
-            d_idx.reshape(nc, chunk, n),
-            a_idx.reshape(nc, chunk, n, -1),
-            a_valid.reshape(nc, chunk, -1),
-        ),
+        jax.checkpoint(rows),
+        (d_idx[:, :n].reshape(nc, chunk, n), a_idx[:, :n].reshape(nc, chunk, n, -1), a_valid.reshape(nc, chunk, -1)),
     )  # (nc, chunk, N, dim)
-    return r.reshape(n_pad, n, cfg.hidden_dim)[:n]
+    return r.reshape(n_pad, n, dim)[:n]
 
 
 # --------------------------------------------------------------------------------------------- attention
@@ -227,12 +284,13 @@ def transformer(p: dict, points: jax.Array, feats: jax.Array, lengths: jax.Array
     """
     n = points.shape[1]
     mask = jnp.arange(n)[None, :] < lengths[:, None]  # (2, Nc)
-    emb = jax.vmap(lambda pt, ln: geometric_embedding(p["embedding"], pt, ln, cfg))(points, lengths)
+    # per cloud (not vmapped: the tiled embedding loops over a traced number of tiles per cloud)
+    emb = [geometric_embedding(p["embedding"], points[c], lengths[c], cfg) for c in range(2)]
     x = kp.linear(p["in_proj"], feats)  # (2, Nc, D)
     heads = cfg.num_heads
     for bp, kind in zip(p["blocks"], cfg.blocks, strict=True):
         if kind == "self":
-            x = jax.vmap(lambda xi, mi, ei, bp=bp: attention_layer(bp, xi, xi, mi, heads, ei))(x, mask, emb)
+            x = jnp.stack([attention_layer(bp, x[c], x[c], mask[c], heads, emb[c]) for c in range(2)])
         else:
             ref = attention_layer(bp, x[0], x[1], mask[1], heads)  # ref attends to src
             src = attention_layer(bp, x[1], ref, mask[0], heads)  # src attends to the updated ref

@@ -155,3 +155,23 @@ def test_transformer_rigid_invariance_and_padding():
     feats3[1, : n[1]] += 1.0
     out3 = np.asarray(run(pts, feats3, lengths))
     assert np.abs(out3[0, : n[0]] - base[0, : n[0]]).max() > 1e-3
+
+
+def test_chebyshev_tiled_embedding_gradients_match_exact():
+    """The tiled custom-VJP path gives the same parameter gradients as autodiff through the exact path."""
+    rng = np.random.default_rng(5)
+    n, budget = 11, 16
+    pts = _padded(rng.uniform(0, 2, (n, 3)).astype(np.float32), budget)
+    w = jnp.asarray(rng.normal(size=(n, n, CFG.hidden_dim)), jnp.float32)
+    p = att.init_embedding(jax.random.key(5), CFG)
+
+    def loss(q, method):
+        r = att.geometric_embedding(q, pts, jnp.int32(n), CFG.replace(embed_method=method, embed_chunk=4))
+        return jnp.sum(r[:n, :n] * w)
+
+    ge = jax.jit(jax.grad(loss), static_argnums=1)
+    g_exact, g_cheb = ge(p, "exact"), ge(p, "chebyshev")
+    for a, b in zip(jax.tree_util.tree_leaves(g_exact), jax.tree_util.tree_leaves(g_cheb), strict=True):
+        scale = np.abs(np.asarray(a)).max()
+        assert scale > 0
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), atol=1e-4 * scale, rtol=1e-3)

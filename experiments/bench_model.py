@@ -1,0 +1,158 @@
+"""Benchmark the GMONet network on one real 3DMatch pair: compile, forward, train step, peak RSS.
+
+    python -m experiments.bench_model [--preset 3dmatch] [--pair PATH.npz] [--repeats 3] [--json OUT.json]
+
+The batch comes from the data pipeline (``gmonet_jax.data.loader.make_batch``, evaluation mode: no
+augmentation). ``train_step_s`` is forward + a simple loss over every head + backward + an Adam update of
+the network alone (the GMONet solvers are measured elsewhere). Reference figures (GeoTransformer's
+3DMatch model, PyTorch 2.13 CPU, 2 threads, same pair) are printed alongside.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import statistics
+import sys
+import time
+from pathlib import Path
+
+REFERENCE = {"forward_s": 6.76, "backbone_s": 2.21, "transformer_s": 4.35, "train_step_s": 17.2,
+             "peak_rss_gb": 5.3, "param_count": 9_829_377}
+DEFAULT_PAIR = "3dmatch/7-scenes-redkitchen__0__1.npz"
+
+
+def _peak_rss_gb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6  # Linux: KiB
+
+
+def _timed(fn, *args, repeats: int) -> float:
+    import jax
+
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t)
+    return statistics.median(times)
+
+
+def load_batch(pair_path: Path, cfg):
+    import numpy as np
+
+    from gmonet_jax.data.batch import PairSample
+    from gmonet_jax.data.loader import make_batch
+
+    d = np.load(pair_path)
+    sample = PairSample(src=d["src"], ref=d["ref"], transform=np.asarray(d["transform"], np.float64),
+                        meta={"index": 0, "scene": pair_path.stem, "src_id": 0, "ref_id": 0})
+    return make_batch(sample, cfg.data, training=False, seed=0)
+
+
+def simple_loss(out, batch):
+    """Touches every head: fine/coarse overlap BCE against the batch labels + a feature agreement term."""
+    import jax
+    import jax.numpy as jnp
+
+    def bce(logits, labels, mask):
+        ll = jax.nn.softplus(logits) - labels * logits
+        return jnp.sum(jnp.where(mask, ll, 0.0)) / jnp.maximum(jnp.sum(mask), 1)
+
+    c_lab = jnp.stack([jnp.max(batch.patch_overlap, axis=1), jnp.max(batch.patch_overlap, axis=0)]) > 0.1
+    sim = out.coarse_feats[0] @ out.coarse_feats[1].T  # (Nc, Nc)
+    feat = -jnp.sum(jnp.where(batch.patch_overlap > 0.1, sim, 0.0)) / jnp.maximum(
+        jnp.sum(batch.patch_overlap > 0.1), 1)
+    fine_sim = jnp.sum(out.fine_feats[0, batch.corr[:, 0] % out.fine_feats.shape[1]]
+                       * out.fine_feats[1, batch.corr[:, 1] % out.fine_feats.shape[1]], axis=-1)
+    fine = -jnp.sum(jnp.where(batch.corr_mask, fine_sim, 0.0)) / jnp.maximum(jnp.sum(batch.corr_mask), 1)
+    return (bce(out.fine_overlap_logits, batch.fine_overlap, out.fine_mask)
+            + bce(out.coarse_overlap_logits, c_lab.astype(jnp.float32), out.coarse_mask) + feat + fine)
+
+
+def run(preset: str, pair_path: Path, repeats: int) -> dict:
+    import jax
+    import optax
+
+    from gmonet_jax.config import get_config
+    from gmonet_jax.model import attention, backbone, gmonet
+
+    cfg = get_config(preset)
+    mc = cfg.model
+    t = time.perf_counter()
+    batch = load_batch(pair_path, cfg)
+    data_s = time.perf_counter() - t
+    batch = jax.device_put(batch)
+    params = gmonet.init(jax.random.key(0), batch, mc)
+    res = {"preset": preset, "pair": pair_path.stem, "lengths": batch.lengths.tolist(),
+           "budget": [int(p.shape[1]) for p in batch.points], "param_count": gmonet.param_count(params),
+           "data_s": data_s}
+
+    t = time.perf_counter()
+    fwd = jax.jit(gmonet.apply, static_argnums=2).lower(params, batch, mc).compile()
+    res["compile_s"] = time.perf_counter() - t
+    res["forward_s"] = _timed(fwd, params, batch, repeats=repeats)
+
+    # the two halves of the forward pass, separately (the reference reports the same split)
+    enc = jax.jit(lambda p, b: backbone.encoder(p["encoder"], b, mc))
+    feats = enc(params, batch)
+    res["backbone_encoder_s"] = _timed(enc, params, batch, repeats=repeats)
+    cl = mc.num_stages - 1
+    tr = jax.jit(lambda p, b, f: attention.transformer(p["transformer"], b.points[cl], f, b.lengths[:, cl], mc))
+    tr(params, batch, feats[cl])
+    res["transformer_s"] = _timed(tr, params, batch, feats[cl], repeats=repeats)
+
+    opt = optax.adam(cfg.train.learning_rate)
+    opt_state = opt.init(params)
+
+    def step(p, s, b):
+        loss, g = jax.value_and_grad(lambda q: simple_loss(gmonet.apply(q, b, mc), b))(p)
+        upd, s = opt.update(g, s, p)
+        return optax.apply_updates(p, upd), s, loss
+
+    t = time.perf_counter()
+    train = jax.jit(step, donate_argnums=(0, 1)).lower(params, opt_state, batch).compile()
+    res["train_compile_s"] = time.perf_counter() - t
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        params, opt_state, loss = train(params, opt_state, batch)
+        jax.block_until_ready(loss)
+        times.append(time.perf_counter() - t)
+    res["train_step_s"] = statistics.median(times)
+    res["loss"] = float(loss)
+    res["peak_rss_gb"] = _peak_rss_gb()
+    return res
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--preset", default="3dmatch")
+    ap.add_argument("--pair", type=Path, default=None, help=f"npz pair (default: shared/data/{DEFAULT_PAIR})")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--json", type=Path, default=None)
+    args = ap.parse_args(argv)
+    pair = args.pair
+    if pair is None:
+        from gmonet_jax.paths import shared_data_dir
+
+        root = shared_data_dir()
+        if root is None or not (root / DEFAULT_PAIR).is_file():
+            print("no --pair given and the shared 3DMatch sample is absent", file=sys.stderr)
+            return 2
+        pair = root / DEFAULT_PAIR
+    res = run(args.preset, pair, args.repeats)
+    print(f"pair {res['pair']}  preset {res['preset']}  lengths {res['lengths']}  budget {res['budget']}")
+    print(f"{'metric':<22}{'gmonet_jax':>12}{'reference':>12}")
+    for key in ("compile_s", "train_compile_s", "forward_s", "backbone_encoder_s", "transformer_s",
+                "train_step_s", "peak_rss_gb", "param_count"):
+        ref = {"backbone_encoder_s": REFERENCE["backbone_s"]}.get(key, REFERENCE.get(key, ""))
+        val = res[key]
+        print(f"{key:<22}{val:>12.3f}{ref!s:>12}" if isinstance(val, float) else f"{key:<22}{val:>12}{ref!s:>12}")
+    if args.json:
+        args.json.write_text(json.dumps(res, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
