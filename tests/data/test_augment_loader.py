@@ -81,7 +81,7 @@ def test_loader_deterministic_resumable_and_bounded():
     head = [(m["ref_id"], _key(b)) for m, b in (next(it), next(it))]
     state = loader.state()
     assert state["step"] == 2 and len(loader) == 6
-    resumed = PairLoader(src, cfg, training=True, seed=4, num_workers=1)
+    resumed = PairLoader(src, cfg, training=True, seed=4, num_workers=1, backend="threads")
     resumed.restore(state)
     tail = [(m["ref_id"], _key(b)) for m, b in resumed.epoch_iter()]
     assert head + tail == full
