@@ -45,6 +45,7 @@ import json
 import os
 import pickle
 import shutil
+import sys
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -897,11 +898,13 @@ def is_complete(root: str | Path) -> bool:
     return (root / INFO_FILE).is_file() and (root / "metadata" / "train.pkl").is_file()
 
 
-def ensure_default_dataset(root: Path | None = None, *, seed: int = 0, progress: bool = True) -> Path:
+def ensure_default_dataset(root: Path | None = None, *, seed: int = 0, progress: bool = True,
+                           config: SyntheticConfig | None = None) -> Path:
     """Return the root of the default synthetic dataset, generating it first when it is absent.
 
     root: where the dataset lives (default :func:`default_cache_dir`). A directory that exists but is not a
-    finished synthetic dataset raises FileExistsError instead of being overwritten.
+    finished synthetic dataset raises FileExistsError instead of being overwritten. config: what to generate
+    (default ``DEFAULT_CONFIG``; its seed is replaced by ``seed``). An existing complete dataset is reused as is.
     """
     root = default_cache_dir(seed) if root is None else Path(root)
     if is_complete(root):
@@ -911,12 +914,21 @@ def ensure_default_dataset(root: Path | None = None, *, seed: int = 0, progress:
                               "or pass another root")
     if root.exists():
         root.rmdir()
+    cfg = (DEFAULT_CONFIG if config is None else config).replace(seed=seed)
+    print(f"gmonet_jax: generating the synthetic 3DMatch-layout dataset ({_size(cfg)}) into {root}; this runs once "
+          "and is reused afterwards", file=sys.stderr, flush=True)
     try:
-        return generate_dataset(root, DEFAULT_CONFIG.replace(seed=seed), progress=progress)
+        return generate_dataset(root, cfg, progress=progress)
     except (FileExistsError, OSError):
         if is_complete(root):  # another process finished first
             return root
         raise
+
+
+def _size(cfg: SyntheticConfig) -> str:
+    scenes = cfg.train_scenes + cfg.val_scenes + cfg.test_scenes
+    return (f"{cfg.train_scenes}/{cfg.val_scenes}/{cfg.test_scenes} train/val/test scenes, "
+            f"{scenes * cfg.fragments_per_scene} fragments")
 
 
 # ---------------------------------------------------------------------------------------------------------

@@ -199,6 +199,16 @@ def test_ensure_default_dataset_reuses_a_complete_root(tiny_root, monkeypatch, t
     assert syn.default_cache_dir(3) == tmp_path / "cache" / f"synthetic3dmatch-{syn.SYNTHETIC_VERSION}-seed3"
 
 
+def test_ensure_default_dataset_generates_once(tmp_path, capsys):
+    root = syn.ensure_default_dataset(tmp_path / "cache" / "ds", seed=2, progress=False, config=TINY)
+    assert syn.is_complete(root) and "generating the synthetic" in capsys.readouterr().err
+    info = json.loads((root / syn.INFO_FILE).read_text())
+    assert info["config"]["seed"] == 2 and info["config"]["fragments_per_scene"] == TINY.fragments_per_scene
+    assert [p.name for p in (tmp_path / "cache").iterdir()] == ["ds"]  # no temporary directory left behind
+    assert syn.ensure_default_dataset(root, seed=2, progress=False, config=TINY) == root
+    assert "generating" not in capsys.readouterr().err
+
+
 def test_voxel_first_point_keeps_the_first_point_of_each_voxel():
     pts = np.array([[0.01, 0.01, 0.01], [0.02, 0.02, 0.02], [0.03, 0.0, 0.0], [-0.001, 0.0, 0.0],
                     [0.024, 0.001, 0.002]], np.float32)
