@@ -176,3 +176,12 @@ def test_calibrate_neighbor_limits_is_quantile_of_brute_counts():
                     c = P.grid_subsample(c, cfg.voxel_size * 2**j)
                 counts.append((_brute_neighbors(c, c, radii[l], len(c)) < len(c)).sum(1))
         assert lim[l] == int(np.ceil(np.quantile(np.concatenate(counts), 0.8)))
+
+
+def test_calibrated_limits_on_real_pairs_near_reference(real_3dmatch):
+    """The reference's 80th-percentile calibration gives [38, 36, 36, 38] on the 3DMatch training set."""
+    from gmonet_jax.data.sources import NpzPairSource
+
+    src = NpzPairSource(real_3dmatch)
+    lim = P.calibrate_neighbor_limits((src[i] for i in range(0, len(src), 3)), get_config("3dmatch").data)
+    assert all(abs(a - b) <= 4 for a, b in zip(lim, (38, 36, 36, 38), strict=True)), lim
