@@ -69,13 +69,14 @@ def make_batch(sample: PairSample, cfg: DataConfig, *, training: bool, seed: int
     """One pair -> :class:`~gmonet_jax.data.batch.Batch` (shapes in its docstring; cloud 0 = ref, 1 = src).
 
     Randomness (point limit, augmentation when ``training and cfg.augment``, correspondence subset) comes from
-    (seed, epoch, sample.meta["index"]) only. ``ladder`` defaults to ``budget_ladder(cfg)``. ``threads``: build
+    (seed, epoch, sample.meta["index"]) only (epoch ignored when not training, so validation is repeatable).
+    ``ladder`` defaults to ``budget_ladder(cfg)``. ``threads``: build
     the two pyramids concurrently (single-pair latency; the loader parallelises over pairs instead).
     """
     t0 = time.perf_counter()
     index = int(sample.meta.get("index", 0))
     name = f"pair {sample.meta.get('scene', '')} {sample.meta.get('ref_id', '')}<-{sample.meta.get('src_id', '')}"
-    rng = sample_rng(seed, epoch, index)
+    rng = sample_rng(seed, epoch if training else 0, index)  # evaluation batches do not change with the epoch
     check_rigid(sample.transform, name=f"{name}: transform")
     sample = prepare_points(sample, cfg, rng)
     if training and cfg.augment:

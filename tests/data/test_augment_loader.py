@@ -145,3 +145,14 @@ def test_voxelize_input_option(real_3dmatch):
     b = make_batch(s, cfg, training=False)
     assert b.lengths[0, 0] == len(grid_subsample(s.ref, 0.05)) < len(s.ref)
     assert b.lengths[0, 1] == len(grid_subsample(grid_subsample(s.ref, 0.05), 0.1))
+
+
+def test_eval_batches_repeat_across_epochs():
+    cfg = get_config("test").data.replace(voxel_size=0.05, point_limit=400)
+    src = _source(3)
+    loader = PairLoader(src, cfg, training=False, seed=1, num_workers=0)
+    first = [_key(b) for b in loader]
+    second = [_key(b) for b in loader]
+    assert first == second and loader.epoch == 2
+    train = PairLoader(src, cfg, training=True, seed=1, num_workers=0)
+    assert [_key(b) for b in train] != [_key(b) for b in train]
