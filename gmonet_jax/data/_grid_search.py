@@ -89,13 +89,23 @@ MAX_CELLS = 1 << 25  # dense cell table size limit (int64 start/end arrays: 512 
 
 
 def grid_radius_neighbors(queries: np.ndarray, support: np.ndarray, radius: float, limit: int,
-                          sort: bool = False) -> np.ndarray | None:
+                          sort: bool = False, nearest_bound: float | None = None) -> np.ndarray | None:
     """(Nq, limit) int32 with shadow ``len(support)``, or None when the grid would be too large (caller falls
-    back to a KD-tree)."""
+    back to a KD-tree).
+
+    nearest_bound (only with ``limit == 1``): a guaranteed upper bound on every query's nearest-support distance
+    (e.g. sqrt(3) x the coarse voxel when the support is the grid subsampling of the queries). Cells of that size
+    still contain each query's nearest point in the 3 x 3 x 3 block around it, with fewer candidates to scan.
+    """
     s = np.asarray(support, np.float64)
     q = np.ascontiguousarray(queries, dtype=np.float64)
+    h = float(radius)
+    if nearest_bound is not None:
+        if limit != 1:
+            raise ValueError("nearest_bound is only valid for limit == 1 (nearest-neighbour queries)")
+        h = min(h, float(nearest_bound))
     origin = s.min(0)
-    keys = np.floor((s - origin) / radius).astype(np.int64)
+    keys = np.floor((s - origin) / h).astype(np.int64)
     dims = keys.max(0) + 1
     ncell = int(np.prod(dims))
     if ncell > min(MAX_CELLS, 64 * len(s) + 4096):
@@ -106,6 +116,6 @@ def grid_radius_neighbors(queries: np.ndarray, support: np.ndarray, radius: floa
     end = np.cumsum(counts)
     start = end - counts
     out = np.empty((len(q), limit), np.int32)
-    _search(q, np.ascontiguousarray(s[order]), order, start, end, origin, float(radius), dims, float(radius),
+    _search(q, np.ascontiguousarray(s[order]), order, start, end, origin, h, dims, float(radius),
             int(limit), bool(sort), out)
     return out

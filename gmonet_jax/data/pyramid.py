@@ -80,12 +80,13 @@ except ImportError:  # pragma: no cover - numba missing: cKDTree only
 
 
 def radius_neighbors(queries: np.ndarray, support: np.ndarray | cKDTree, radius: float, limit: int,
-                     sort: bool = True, backend: str = "auto") -> np.ndarray:
+                     sort: bool = True, backend: str = "auto", nearest_bound: float | None = None) -> np.ndarray:
     """(Nq, limit) int32: the ``limit`` nearest support points strictly within ``radius``; missing entries are
     ``len(support)`` (the shadow index). Column 0 is the nearest; the rest sorted by distance when ``sort``
     (otherwise any order - KPConv and max-pooling do not depend on it).
 
     backend: "grid" (numba cell list), "kdtree" (SciPy cKDTree, always sorted) or "auto" (grid when available).
+    nearest_bound: with limit 1, a guaranteed bound on the nearest distance (speeds up the grid search).
     """
     if backend not in ("auto", "grid", "kdtree"):
         raise ValueError(f"unknown neighbour backend {backend!r}; choose 'auto', 'grid' or 'kdtree'")
@@ -97,7 +98,8 @@ def radius_neighbors(queries: np.ndarray, support: np.ndarray | cKDTree, radius:
             if backend == "grid":
                 raise ImportError("backend='grid' needs numba (pip install numba)")
         else:
-            out = _grid_radius_neighbors(queries, support, radius, limit, sort=sort)
+            out = _grid_radius_neighbors(queries, support, radius, limit, sort=sort,
+                                         nearest_bound=nearest_bound if limit == 1 else None)
             if out is not None:
                 return out
     tree = support if isinstance(support, cKDTree) else cKDTree(np.asarray(support, np.float64))
@@ -149,7 +151,11 @@ def build_pyramid(points: np.ndarray, cfg: DataConfig, name: str = "cloud", sort
         neighbors.append(radius_neighbors(levels[l], levels[l], radii[l], limits[l], **kw))
         if l + 1 < cfg.num_stages:
             sub.append(radius_neighbors(levels[l + 1], levels[l], radii[l], limits[l], **kw))
-            up.append(radius_neighbors(levels[l], levels[l + 1], 2 * radii[l], cfg.upsampling_limit, **kw))
+            # level l+1 is the grid subsampling of level l, so every point's own voxel barycenter is within
+            # sqrt(3) x voxel_{l+1}: a bound on the nearest distance (1 % margin for float32 rounding)
+            bound = 1.01 * math.sqrt(3.0) * cfg.voxel_size * 2 ** (l + 1)
+            up.append(radius_neighbors(levels[l], levels[l + 1], 2 * radii[l], cfg.upsampling_limit,
+                                       nearest_bound=bound, **kw))
     return CloudPyramid(tuple(levels), tuple(neighbors), tuple(sub), tuple(up))
 
 

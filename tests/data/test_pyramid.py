@@ -124,6 +124,21 @@ def test_pyramid_indices_vs_brute_force():
                                        pyr.points[l + 1], atol=1e-6)
 
 
+def test_nearest_upsampling_with_bound_vs_brute_force():
+    """upsampling_limit 1 uses the sqrt(3) x coarse-voxel bound on the nearest distance: same nearest point."""
+    cfg = get_config("test").data.replace(voxel_size=0.05, neighbor_limits=(10, 12, 14), upsampling_limit=1)
+    rng = np.random.default_rng(7)
+    pts = (rng.random((2000, 3)) * [1.5, 1.0, 0.3]).astype(np.float32)
+    pyr = P.build_pyramid(pts, cfg)
+    for l in range(cfg.num_stages - 1):
+        want = _brute_neighbors(pyr.points[l], pyr.points[l + 1], 2 * P.level_radii(cfg)[l], 1)
+        _assert_same_neighbors(pyr.upsampling[l], want, pyr.points[l], pyr.points[l + 1])
+    with pytest.raises(ValueError, match="only valid for limit == 1"):
+        from gmonet_jax.data._grid_search import grid_radius_neighbors
+
+        grid_radius_neighbors(pts, pts, 0.1, 2, nearest_bound=0.05)
+
+
 def test_bad_pyramid_inputs():
     cfg = get_config("test").data
     with pytest.raises(ValueError, match="at least"):
