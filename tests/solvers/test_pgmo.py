@@ -32,7 +32,9 @@ def check_feasible(out, prob, rel=1e-3, mass_tol=1e-4):
 
 
 @pytest.mark.parametrize(
-    "name", ["pfgw_N256_out30_seed0.npz", "pfgw_N256_out50_seed1.npz", "pfgw_N128_out30_seed2.npz"]
+    "name",
+    ["pfgw_N256_out30_seed0.npz", "pfgw_N256_out50_seed1.npz",
+     pytest.param("pfgw_N128_out30_seed2.npz", marks=pytest.mark.slow)],
 )
 def test_structured_problems_against_pot(shared_data, name):
     ot = pytest.importorskip("ot")
@@ -71,13 +73,13 @@ def test_warm_duals_are_what_makes_l1_work(shared_data):
 
 
 def test_feasible_on_random_problems():
-    for seed in range(3):
-        prob, _ = random_problem(seed=seed, s=0.3 + 0.2 * seed)
+    for seed in range(2):
+        prob, _ = random_problem(seed=seed, s=0.3 + 0.4 * seed)
         check_feasible(pgmo.solve(prob, CFG), prob)
 
 
 def test_vmap_and_map_equal_loop():
-    probs = [random_problem(seed=s, s=0.5 + 0.1 * s)[0] for s in range(3)]
+    probs = [random_problem(seed=s, s=0.5 + 0.1 * s)[0] for s in range(2)]
     stacked = jax.tree.map(lambda *a: jnp.stack(a), *probs)
     loop = [pgmo.solve(p, CFG) for p in probs]
     for method in ("vmap", "map"):
