@@ -1,0 +1,247 @@
+"""Evaluate registration on KITTI odometry (paper Table III): RR (RRE < 5 deg and RTE < 2 m), RRE (deg), RTE (cm).
+
+Examples::
+
+    python -m experiments.eval_kitti --features fpfh --pairs ../shared/data/kitti/pairs --json fpfh_kitti.json
+    python -m experiments.eval_kitti --features fpfh --data-root data/KITTI --split test
+    python -m experiments.eval_kitti --features fpfh --synthetic                  # the synthetic LiDAR test split
+    python -m experiments.eval_kitti --checkpoint runs/train_kitti --synthetic
+
+Data (one of): ``--pairs`` a folder of <scene>__<ref_id>__<src_id>.npz pair files (raw velodyne xyz; they are
+grid-subsampled at the preset's voxel, 0.3 m); ``--data-root`` a KITTI odometry root (``sequences/<NN>/velodyne``
++ ``poses/<NN>.txt`` + ``sequences/<NN>/calib.txt``, the standard >= 10 m pairs from the GT poses, or
+GeoTransformer's ``downsampled/`` + ``metadata/<split>.pkl``); ``--synthetic [ROOT]`` the synthetic outdoor
+dataset (procedural streets, simulated 64-beam LiDAR; generated into the user cache when absent).
+
+Protocol (reference-notes sec. 3): interest points sampled by score, feature nearest neighbours, Open3D RANSAC
+with distance 0.3 m, ransac_n 4, 5000 samples (preset ``kitti``). Features come from ``fpfh`` (Open3D FPFH at
+``--voxel``) or the network (``--checkpoint``, through the same provider factory as ``eval_3dmatch``). The JSON
+has the ``eval_3dmatch`` layout (``results.<samples>.{RR, RR_pairs, RRE, RTE}``, RTE in metres as there) plus
+``RTE_cm`` per sample count; ``RR_pairs`` (over all pairs) is the paper's KITTI RR.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from experiments.eval_3dmatch import (
+    DEFAULT_MODEL_PROVIDER,
+    _clean,
+    _Head,
+    _int_list,
+    config_mismatches,
+    load_provider_factory,
+)
+from gmonet_jax.config import get_config
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m experiments.eval_kitti", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    src = p.add_argument_group("data (one of --pairs / --data-root / --synthetic)")
+    src.add_argument("--pairs", type=Path, help="folder of <scene>__<ref_id>__<src_id>.npz pair files with raw "
+                     "velodyne xyz (e.g. ../shared/data/kitti/pairs)")
+    src.add_argument("--data-root", type=Path, help="KITTI odometry root: raw (sequences/<NN>/velodyne, "
+                     "poses/<NN>.txt, calib) or GeoTransformer downsampled (downsampled/ + metadata/)")
+    src.add_argument("--synthetic", nargs="?", const="", default=None, metavar="ROOT",
+                     help="the synthetic outdoor LiDAR dataset at ROOT (default: the user cache, generated "
+                          "when absent)")
+    src.add_argument("--split", default="test", choices=["train", "val", "test"],
+                     help="split of --data-root / --synthetic (default test: sequences 08-10)")
+    src.add_argument("--sequences", type=_int_list, default=None,
+                     help="comma-separated sequence numbers instead of the split's (raw layout)")
+    src.add_argument("--limit", type=int, default=None, help="evaluate only the first N pairs (smoke runs)")
+    feat = p.add_argument_group("features")
+    feat.add_argument("--features", choices=["fpfh", "model"], default=None,
+                      help="fpfh: Open3D FPFH baseline; model: the network (needs --checkpoint). "
+                           "Default: model when --checkpoint is given, else fpfh")
+    feat.add_argument("--checkpoint", type=Path, help="orbax checkpoint (workdir / manager / step folder) or a "
+                      ".npz params export; its stored config must match --preset in the model fields")
+    feat.add_argument("--provider", default=DEFAULT_MODEL_PROVIDER,
+                      help=f"MODULE:FUNC of the model feature-provider factory (default {DEFAULT_MODEL_PROVIDER})")
+    feat.add_argument("--voxel", type=float, default=0.3,
+                      help="FPFH voxel in metres (normals within 2x, features within 5x; default 0.3)")
+    proto = p.add_argument_group("protocol")
+    proto.add_argument("--preset", default=None,
+                       help="config preset giving the input voxel and the RANSAC settings (default: kitti for "
+                            "fpfh; the checkpoint's stored config with --checkpoint, which must otherwise match "
+                            "the preset's model fields; calibrated neighbour limits come from the checkpoint)")
+    proto.add_argument("--input-voxel", type=float, default=None,
+                       help="grid-subsample the raw clouds at this voxel (m) before describing them (default: the "
+                            "preset's data.voxel_size, 0.3 for kitti; 0 keeps the clouds as stored)")
+    proto.add_argument("--samples", type=_int_list, default=None,
+                       help="comma-separated sample counts per cloud (default: the preset's, 5000 for kitti)")
+    proto.add_argument("--seeds", type=_int_list, default=(0,),
+                       help="comma-separated seeds; each changes sampling and RANSAC (default 0)")
+    proto.add_argument("--ransac-distance", type=float, default=None, help="RANSAC inlier distance (m; default 0.3)")
+    proto.add_argument("--ransac-n", type=int, default=None, help="correspondences per RANSAC hypothesis (default 4)")
+    proto.add_argument("--ransac-iterations", type=int, default=None, help="RANSAC max iterations (default 50000)")
+    proto.add_argument("--ransac-confidence", type=float, default=None,
+                       help="RANSAC confidence for early stopping (default 0.999)")
+    proto.add_argument("--mutual", action="store_true", help="keep only mutual nearest-neighbour matches")
+    out = p.add_argument_group("output")
+    out.add_argument("--json", type=Path, help="write the results JSON here")
+    out.add_argument("--no-progress", action="store_true", help="hide progress bars")
+    return p
+
+
+class Voxelized:
+    """A pair source whose clouds are grid-subsampled (barycentres) at ``voxel`` m when read."""
+
+    def __init__(self, source, voxel: float):
+        self.source, self.voxel = source, float(voxel)
+
+    def __len__(self) -> int:
+        return len(self.source)
+
+    def describe(self, i: int) -> dict:
+        return dict(self.source.describe(i), benchmark="KITTI")
+
+    def __getitem__(self, i: int):
+        from gmonet_jax.data.pyramid import grid_subsample
+
+        s = self.source[i]
+        return s._replace(src=grid_subsample(s.src, self.voxel), ref=grid_subsample(s.ref, self.voxel),
+                          meta=dict(s.meta, benchmark="KITTI"))
+
+
+def kitti_layout(root: Path) -> str:
+    """'raw' or 'downsampled' for a KITTI root; SystemExit naming the expected layout otherwise."""
+    from gmonet_jax.data.sources import KITTI_LAYOUT
+
+    if (root / "sequences").is_dir():
+        return "raw"
+    if (root / "downsampled").is_dir() and (root / "metadata").is_dir():
+        return "downsampled"
+    raise SystemExit(f"--data-root {root}: not a KITTI odometry root.\n{KITTI_LAYOUT}")
+
+
+def load_pairs(args, voxel: float, log=print):
+    """(pair source, label) for the data options; clouds come out at ``voxel`` (0: as stored)."""
+    from gmonet_jax.data.sources import KittiSource, NpzPairSource
+
+    given = [x is not None for x in (args.pairs, args.data_root, args.synthetic)]
+    if sum(given) != 1:
+        raise SystemExit("give exactly one of --pairs DIR, --data-root DIR or --synthetic [ROOT]")
+    if args.pairs is not None:
+        source, label = NpzPairSource(args.pairs), f"KITTI pairs {args.pairs}"
+        if voxel:
+            source = Voxelized(source, voxel)
+    elif args.data_root is not None:
+        layout = kitti_layout(args.data_root)
+        source = KittiSource(args.data_root, args.split, layout=layout, voxel_size=voxel or None,
+                             sequences=args.sequences)
+        label = f"KITTI {args.split}"
+    else:
+        from gmonet_jax.data import synthetic_lidar
+
+        root = synthetic_lidar.ensure_default_dataset(Path(args.synthetic) if args.synthetic else None,
+                                                      progress=not args.no_progress)
+        log(f"[data] synthetic KITTI-layout dataset: {root}")
+        seqs = args.sequences or synthetic_lidar.split_sequences(root)[args.split]
+        source = KittiSource(root, args.split, layout="raw", voxel_size=voxel or None, sequences=seqs)
+        label = f"synthetic KITTI {args.split}"
+    n = len(source) if args.limit is None else min(args.limit, len(source))
+    if n == 0:
+        raise SystemExit(f"no pairs found ({label})")
+    return _Head(source, n), label
+
+
+def kitti_results(report) -> dict:
+    """``report.to_json()`` with ``RTE_cm`` added next to each RTE (m)."""
+    result = report.to_json()
+    for row in result["results"].values():
+        row["RTE_cm"] = 100.0 * row["RTE"]
+        row["RTE_cm_std"] = 100.0 * row["RTE_std"]
+    result["criterion"] = "kitti: RRE < 5 deg and RTE < 2 m"
+    return result
+
+
+def kitti_table(report) -> str:
+    """Paper Table III layout: RR (%), RRE (deg), RTE (cm) per sample count, plus IR and FMR."""
+    cols = [str(n) for n in report.samples]
+    s = {n: report.summary(int(n)) for n in cols}
+    rows = [("RR (%)", "RR_pairs", 100.0), ("RRE (deg)", "RRE", 1.0), ("RTE (cm)", "RTE", 100.0),
+            ("IR (%)", "IR", 100.0), ("FMR (%)", "FMR", 100.0)]
+    lines = [f"{report.benchmark} | features {report.features} | {len(report.pair_names)} pairs | "
+             f"seeds {list(report.seeds)}", f"{'# samples':<12}" + "".join(f"{c:>10}" for c in cols)]
+    for label, key, scale in rows:
+        lines.append(f"{label:<12}" + "".join(f"{s[c][key] * scale:>10.2f}" for c in cols))
+    return "\n".join(lines)
+
+
+def load_model(checkpoint: Path, preset: str | None):
+    """(params, config) of a checkpoint; with ``preset``, the checkpoint must match it (network fields)."""
+    from gmonet_jax import checkpoint as ckpt_mod
+
+    if not checkpoint.exists():
+        raise SystemExit(f"--checkpoint {checkpoint}: no such file or folder")
+    if checkpoint.suffix == ".npz":
+        params, ckpt_cfg = ckpt_mod.load_numpy(checkpoint)
+    else:
+        params, ckpt_cfg, _ = ckpt_mod.load_checkpoint_params(checkpoint)
+    if preset is None:
+        return params, ckpt_cfg
+    cfg = _preset(preset)
+    if not cfg.data.neighbor_limits:  # the preset calibrates them from data: take the checkpoint's
+        cfg = cfg.replace(data=cfg.data.replace(neighbor_limits=ckpt_cfg.data.neighbor_limits))
+    diffs = config_mismatches(ckpt_cfg, cfg)
+    if diffs:
+        raise SystemExit(f"--checkpoint {checkpoint} does not match --preset {preset}:\n  " + "\n  ".join(diffs))
+    return params, ckpt_cfg.replace(eval=cfg.eval)
+
+
+def _preset(name: str):
+    try:
+        return get_config(name)
+    except ValueError as e:
+        raise SystemExit(f"--preset: {e}") from None
+
+
+def main(argv: list[str] | None = None) -> dict:
+    args = build_parser().parse_args(argv)
+    from gmonet_jax.registration import FPFHDescriber, evaluate
+
+    features = args.features or ("model" if args.checkpoint is not None else "fpfh")
+    if features == "model":
+        if args.checkpoint is None:
+            raise SystemExit("--features model needs --checkpoint CKPT (or use --features fpfh)")
+        params, cfg = load_model(args.checkpoint, args.preset)
+        describe = load_provider_factory(args.provider)(params, cfg)
+    else:
+        if args.checkpoint is not None:
+            print("note: --features fpfh ignores --checkpoint", file=sys.stderr)
+        cfg = _preset(args.preset or "kitti")
+        describe = FPFHDescriber(args.voxel)
+    ev = cfg.eval
+    for name in ("samples", "ransac_distance", "ransac_n", "ransac_iterations", "ransac_confidence"):
+        if getattr(args, name) is not None:
+            ev = ev.replace(**{name: getattr(args, name)})
+    if args.mutual:
+        ev = ev.replace(mutual=True)
+    voxel = cfg.data.voxel_size if args.input_voxel is None else args.input_voxel
+    if voxel < 0:
+        raise SystemExit(f"--input-voxel must be >= 0, got {voxel}")
+    if features == "model" and voxel != cfg.data.voxel_size:
+        print(f"note: --input-voxel {voxel} differs from the model's data.voxel_size {cfg.data.voxel_size}",
+              file=sys.stderr)
+    try:
+        pairs, label = load_pairs(args, voxel)
+        report = evaluate(pairs, describe, ev, benchmark=label, criterion="kitti", seeds=args.seeds,
+                          features_name=features, progress=not args.no_progress)
+    except (FileNotFoundError, ValueError) as e:  # bad files / pairs: one clear line
+        raise SystemExit(f"error: {e}") from None
+    print(kitti_table(report))
+    result = kitti_results(report)
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(_clean(result), indent=2))
+        print(f"wrote {args.json}")
+    return result
+
+
+if __name__ == "__main__":
+    main()

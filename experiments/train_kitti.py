@@ -1,0 +1,249 @@
+"""Train GMONet on KITTI odometry (or, with no dataset, on the synthetic outdoor LiDAR dataset).
+
+    python -m experiments.train_kitti                                  # synthetic streets, kitti_cpu preset
+    python -m experiments.train_kitti --data-root data/KITTI           # the paper's settings (kitti preset)
+    python -m experiments.train_kitti --workdir runs/k --resume        # continue a killed run exactly
+    python -m experiments.train_kitti --preset kitti_tiny --max-steps 1   # a smoke run
+
+Data: ``--data-root`` is a KITTI odometry root, raw (``sequences/<NN>/velodyne/<FFFFFF>.bin``,
+``poses/<NN>.txt``, ``sequences/<NN>/calib.txt``; training on sequences 00-05 with the standard >= 10 m pairs,
+validation on 06-07) or GeoTransformer's downsampled layout (``downsampled/`` + ``metadata/{train,val}.pkl``);
+``--pairs`` a folder of <scene>__<ref>__<src>.npz pair files (raw velodyne xyz; trains and validates on them).
+With neither, the synthetic outdoor dataset (procedural streets scanned by a simulated 64-beam spinning LiDAR,
+written in the KITTI layout) is generated once into the user cache (or ``--synthetic-root``) and used; after
+training the model is evaluated on its test split beside FPFH + RANSAC on the same pairs (KITTI criterion).
+
+Presets: those of ``gmonet_jax.config`` (``kitti`` = the paper's 5-stage model) plus two reduced KITTI models
+defined here: ``kitti_cpu`` (5 stages, 0.6 m input voxel, ~1/4 of the channels: minutes per epoch on a CPU)
+and ``kitti_tiny`` (3 stages, 1.2 m voxel, a few channels: smoke tests). Empty ``data.neighbor_limits`` (all
+KITTI presets) are calibrated from the training pairs (80th percentile of the radius-neighbour counts).
+
+Outputs in ``--workdir``: metrics.jsonl, curves.png, config.json (with the calibrated limits),
+checkpoints/{latest,best}/<step>/, summary.json and (synthetic runs) eval.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from experiments.common import add_override_args, apply_overrides, shout
+from experiments.eval_3dmatch import _clean
+from gmonet_jax.config import Config, FGMOConfig, PGMOConfig, get_config
+
+
+def kitti_cpu() -> Config:
+    """The KITTI structure (5 stages, KPConv + geometric transformer + both optimizers) at CPU size.
+
+    Input voxel 0.6 m (twice KITTI's) on at most 6000 points per scan, about 1/4 of the channels, two attention
+    block pairs. Every length scales with the voxel as in the kitti preset: r = 4.25 v 2^i, sigma = 2 v 2^i,
+    matching radius 2 v, circle radii 0.7 v / 2.5 v, sigma_d = 16 v.
+    """
+    base = get_config("kitti")
+    v = 0.6
+    return base.replace(
+        name="kitti_cpu",
+        data=base.data.replace(voxel_size=v, point_limit=6000, matching_radius=2 * v, overlap_radius=1.5 * v,
+                               patch_k=64, max_correspondences=2048),
+        model=base.model.replace(
+            init_dim=32, init_radius=4.25 * v, init_sigma=2.0 * v, group_norm=8,
+            encoder_channels=(64, 128, 256, 256, 256), transformer_input_dim=256, hidden_dim=64, output_dim=128,
+            fine_dim=64, sigma_d=4.8 * v / 0.3, blocks=("self", "cross", "self", "cross")),
+        fgmo=FGMOConfig(subset_size=64, num_subsets=4),
+        loss=base.loss.replace(circle_pos_radius=0.7 * v, circle_neg_radius=2.5 * v),
+        train=base.train.replace(epochs=4, lr_decay_epochs=1, checkpoint_every=100),
+        eval=base.eval.replace(ransac_distance=0.5 * v),
+    )
+
+
+def kitti_tiny() -> Config:
+    """A tiny 3-stage KITTI-like model for smoke tests (1.2 m voxel, <= 1500 points per scan)."""
+    base = get_config("kitti")
+    v = 1.2
+    return base.replace(
+        name="kitti_tiny",
+        data=base.data.replace(voxel_size=v, num_stages=3, point_limit=1500, matching_radius=2 * v,
+                               overlap_radius=1.5 * v, patch_k=16, max_correspondences=512,
+                               budget_ratios=(1.0, 0.5, 0.22)),
+        model=base.model.replace(
+            num_stages=3, init_dim=8, init_radius=4.25 * v, init_sigma=2.0 * v, group_norm=4,
+            encoder_channels=(16, 32, 64), transformer_input_dim=64, hidden_dim=32, output_dim=32, num_heads=2,
+            fine_dim=16, sigma_d=4.8 * v / 0.3, blocks=("self", "cross")),
+        pgmo=PGMOConfig(num_outer=5),
+        fgmo=FGMOConfig(subset_size=16, num_subsets=2, num_outer=5),
+        loss=base.loss.replace(circle_pos_radius=0.7 * v, circle_neg_radius=2.5 * v),
+        train=base.train.replace(epochs=1, checkpoint_every=2),
+        eval=base.eval.replace(samples=(250,), ransac_iterations=1000, ransac_distance=0.5 * v),
+    )
+
+
+LOCAL_PRESETS = {"kitti_cpu": kitti_cpu, "kitti_tiny": kitti_tiny}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m experiments.train_kitti", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--data-root", type=Path, help="KITTI odometry root (raw or downsampled layout); "
+                   "default: synthetic data")
+    p.add_argument("--pairs", type=Path, help="folder of npz pair files to train (and validate) on instead")
+    p.add_argument("--synthetic-root", type=Path, default=None,
+                   help="where the synthetic LiDAR dataset is cached (default $GMONET_CACHE or ~/.cache/gmonet_jax)")
+    p.add_argument("--workdir", type=Path, default=Path("runs/train_kitti"),
+                   help="output folder: metrics, curves, checkpoints (default runs/train_kitti)")
+    p.add_argument("--preset", default=None,
+                   help="kitti | kitti_cpu | kitti_tiny | any gmonet_jax.config preset (default: kitti with "
+                        "--data-root or --pairs, kitti_cpu otherwise)")
+    p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in --workdir")
+    p.add_argument("--max-steps", type=int, default=None, help="stop after this many optimizer steps in total")
+    p.add_argument("--epochs", type=int, default=None, help="override train.epochs")
+    p.add_argument("--max-train-pairs", type=int, default=None, help="use only the first N training pairs")
+    p.add_argument("--val-pairs", type=int, default=None, help="validate on at most N pairs (default: all)")
+    p.add_argument("--val-rr-pairs", type=int, default=0,
+                   help="also register N validation pairs each epoch and report their recall (RANSAC; slow)")
+    p.add_argument("--calibration-pairs", type=int, default=20,
+                   help="training pairs used to calibrate empty data.neighbor_limits (default 20)")
+    p.add_argument("--eval-pairs", type=int, default=None,
+                   help="synthetic runs: evaluate on at most N test pairs (default: all)")
+    p.add_argument("--no-eval", action="store_true", help="skip the final test-split evaluation")
+    p.add_argument("--workers", type=int, default=2, help="data loader workers (default 2)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    add_override_args(p)
+    return p
+
+
+def build_kitti_config(preset: str, overrides: list[str], epochs: int | None = None) -> Config:
+    try:
+        cfg = LOCAL_PRESETS[preset]() if preset in LOCAL_PRESETS else get_config(preset)
+    except ValueError as e:
+        raise SystemExit(f"--preset: {e} (or one of {sorted(LOCAL_PRESETS)})") from None
+    cfg = apply_overrides(cfg, overrides)
+    if epochs is not None:
+        if epochs < 1:
+            raise SystemExit(f"--epochs must be >= 1, got {epochs}")
+        cfg = cfg.replace(train=cfg.train.replace(epochs=epochs))
+    return cfg
+
+
+class _Sources:
+    """Builds the train / val / test sources once the input voxel (from the preset) is known."""
+
+    def __init__(self, kind: str, root: Path | None):
+        self.kind, self.root = kind, root
+
+    def get(self, split: str, voxel: float):
+        from experiments.eval_kitti import Voxelized, kitti_layout
+        from gmonet_jax.data.sources import KittiSource, NpzPairSource
+
+        if self.kind == "pairs":
+            return Voxelized(NpzPairSource(self.root), voxel)
+        if self.kind == "kitti":
+            return KittiSource(self.root, split, layout=kitti_layout(self.root), voxel_size=voxel)
+        from gmonet_jax.data import synthetic_lidar
+
+        return synthetic_lidar.kitti_source(self.root, split, voxel_size=voxel)
+
+
+def select_sources(args, log=print) -> tuple[_Sources, str]:
+    """(source factory, default preset)."""
+    if args.pairs is not None:
+        if not args.pairs.is_dir():
+            raise SystemExit(f"--pairs {args.pairs}: folder not found")
+        return _Sources("pairs", args.pairs), "kitti"
+    if args.data_root is not None:
+        from experiments.eval_kitti import kitti_layout
+
+        kitti_layout(args.data_root)  # clear error for a wrong folder
+        return _Sources("kitti", args.data_root), "kitti"
+    from gmonet_jax.data import synthetic_lidar
+
+    shout(["No KITTI dataset given (--data-root): training on the SYNTHETIC outdoor LiDAR dataset",
+           "(procedural streets scanned by a simulated 64-beam LiDAR; numbers are not KITTI numbers).",
+           "For the real benchmark: download KITTI odometry (velodyne, calib, poses) and pass",
+           "  --data-root DIR   (DIR/sequences/<NN>/velodyne/*.bin, DIR/poses/<NN>.txt, calib.txt)"], log)
+    root = synthetic_lidar.ensure_default_dataset(args.synthetic_root, progress=not args.no_progress)
+    log(f"[data] synthetic KITTI-layout dataset: {root}")
+    return _Sources("synthetic", root), "kitti_cpu"
+
+
+def calibrate_limits(cfg: Config, source, num_pairs: int, log=print) -> Config:
+    """Fill empty ``data.neighbor_limits`` from the first ``num_pairs`` training pairs (80th percentile)."""
+    if cfg.data.neighbor_limits:
+        return cfg
+    from gmonet_jax.data.pyramid import calibrate_neighbor_limits
+
+    n = max(1, min(num_pairs, len(source)))
+    limits = calibrate_neighbor_limits((source[i] for i in range(n)), cfg.data)
+    log(f"[data] neighbour limits calibrated on {n} training pairs (80th percentile): {list(limits)}")
+    return cfg.replace(data=cfg.data.replace(neighbor_limits=limits))
+
+
+def evaluate_synthetic(params, cfg: Config, sources: _Sources, max_pairs, progress: bool, log=print) -> dict:
+    """KITTI-criterion recall of the model and of FPFH + RANSAC on the synthetic test split (same pairs; the
+    model reads them at its input voxel, FPFH at the KITTI protocol's 0.3 m voxel and RANSAC settings)."""
+    from experiments.eval_kitti import kitti_results
+    from gmonet_jax.inference import NetworkDescriber
+    from gmonet_jax.registration.evaluate import evaluate
+    from gmonet_jax.registration.fpfh import FPFHDescriber
+
+    kitti = get_config("kitti")
+    out: dict = {"samples": list(cfg.eval.samples)}
+    for name, describer, voxel, ecfg in (
+        ("gmonet", NetworkDescriber(params, cfg), cfg.data.voxel_size, cfg.eval),
+        ("fpfh", FPFHDescriber(kitti.data.voxel_size), kitti.data.voxel_size,
+         kitti.eval.replace(samples=cfg.eval.samples)),
+    ):
+        source = sources.get("test", voxel)
+        n = len(source) if max_pairs is None else min(max_pairs, len(source))
+        out["pairs"] = n
+        rep = evaluate([source[i] for i in range(n)], describer, ecfg, benchmark="synthetic KITTI test",
+                       criterion="kitti",
+                       features_name=name, progress=progress)
+        res = kitti_results(rep)["results"]
+        out[name] = {k: {m: res[k][m] for m in ("RR", "RR_pairs", "RRE", "RTE", "RTE_cm", "IR", "FMR")}
+                     for k in res}
+    top = str(max(cfg.eval.samples))
+    log(f"[eval] synthetic KITTI test ({n} pairs, {top} samples): GMONet RR {100 * out['gmonet'][top]['RR_pairs']:.1f}%"
+        f" vs FPFH+RANSAC RR {100 * out['fpfh'][top]['RR_pairs']:.1f}%   (IR {100 * out['gmonet'][top]['IR']:.1f}% "
+        f"vs {100 * out['fpfh'][top]['IR']:.1f}%)")
+    return out
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    from gmonet_jax.data.sources import ListSource
+    from gmonet_jax.train import TrainingStopped, train_and_evaluate
+
+    sources, default_preset = select_sources(args)
+    cfg = build_kitti_config(args.preset or default_preset, args.overrides, args.epochs)
+    voxel = cfg.data.voxel_size
+    train_src = sources.get("train", voxel)
+    val_src = train_src if sources.kind == "pairs" else sources.get("val", voxel)
+    if len(train_src) == 0:
+        raise SystemExit("no training pairs found")
+    if args.max_train_pairs is not None:
+        train_src = ListSource([train_src[i] for i in range(min(args.max_train_pairs, len(train_src)))])
+    cfg = calibrate_limits(cfg, train_src, args.calibration_pairs)
+    print(f"[train] preset {cfg.name}: {len(train_src)} training pairs, {len(val_src)} validation pairs, "
+          f"{cfg.train.epochs} epochs, lr {cfg.train.learning_rate:g}, workdir {args.workdir}")
+    try:
+        summary = train_and_evaluate(
+            cfg, args.workdir, train_src, val_src if len(val_src) else None, resume=args.resume,
+            max_steps=args.max_steps, num_workers=args.workers, val_pairs=args.val_pairs,
+            val_rr_pairs=args.val_rr_pairs, progress=not args.no_progress)
+    except TrainingStopped as e:
+        print(f"[train] stopped: {e}", file=sys.stderr)
+        return 2
+    if sources.kind == "synthetic" and not args.no_eval:
+        from gmonet_jax.checkpoint import load_checkpoint_params
+
+        params, _, _ = load_checkpoint_params(args.workdir)
+        summary["eval"] = evaluate_synthetic(params, cfg, sources, args.eval_pairs, not args.no_progress)
+        (args.workdir / "eval.json").write_text(json.dumps(_clean(summary["eval"]), indent=1, default=str))
+    (args.workdir / "summary.json").write_text(json.dumps(_clean(summary), indent=1, default=str))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
