@@ -186,3 +186,13 @@ def test_minibatch_degenerate_pairs_mask_and_finite_gradients():
             assert float(np.asarray(out.plans[0])[~nm].sum()) == 0.0
         else:
             assert float(jnp.abs(out.plans).sum()) == 0.0 and float(jnp.abs(gs).sum()) == 0.0
+
+
+@pytest.mark.slow
+def test_jit_equals_eager():
+    prob, _ = copy_problem(m=6, seed=6)
+    cfg = CFG.replace(num_outer=3, num_final=2)
+    jitted = fgmo.solve(prob, cfg)
+    with jax.disable_jit():
+        eager = fgmo.fgmo_solve(prob, cfg)
+    np.testing.assert_allclose(np.asarray(eager.plan), np.asarray(jitted.plan), atol=1e-6)

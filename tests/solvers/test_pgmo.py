@@ -229,3 +229,14 @@ def test_pgmo_from_features_shapes_scores_and_gradients():
     # gradients reach the real features and nothing leaks into the padding
     assert float(jnp.abs(gs[:36]).sum()) > 0 and float(jnp.abs(gr[:40]).sum()) > 0
     assert float(jnp.abs(gs[36:]).sum()) == 0.0 and float(jnp.abs(gr[40:]).sum()) == 0.0
+
+
+def test_no_retrace_for_new_values():
+    from gmonet_jax.solvers.pgmo import _pgmo_solve_jit
+
+    prob, _ = random_problem(n=9, m=7, s=0.4)
+    pgmo.solve(prob, CFG)
+    before = _pgmo_solve_jit._cache_size()
+    for s in (0.2, 0.5, 0.9):
+        pgmo.solve(prob._replace(mass=jnp.asarray(s, jnp.float32), cost_pq=prob.cost_pq * s), CFG)
+    assert _pgmo_solve_jit._cache_size() == before
