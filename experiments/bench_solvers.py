@@ -202,6 +202,7 @@ def main(argv: list[str] | None = None) -> dict:
         try:
             from ott.geometry import geometry
             from ott.problems.quadratic import quadratic_problem
+            from ott.solvers.linear import sinkhorn as ott_sinkhorn
             from ott.solvers.quadratic import gromov_wasserstein
 
             def ott_gw(pr=pr):
@@ -209,10 +210,12 @@ def main(argv: list[str] | None = None) -> dict:
                 geom_yy = geometry.Geometry(cost_matrix=pr.cost_q)
                 geom_xy = geometry.Geometry(cost_matrix=pr.cost_pq)
                 qp = quadratic_problem.QuadraticProblem(geom_xx, geom_yy, geom_xy, fused_penalty=1.0)
-                return gromov_wasserstein.GromovWasserstein(epsilon=0.03, max_iterations=20)(qp).matrix
+                solver = gromov_wasserstein.GromovWasserstein(ott_sinkhorn.Sinkhorn(), epsilon=0.03, max_iterations=20)
+                return solver(qp).matrix
 
             ott_jit = jax.jit(ott_gw)
             row["ott_gw_balanced_ms"] = _timeit(ott_jit, max(1, reps // 3))
+            row["ott_gw_recovered"] = recovered_fraction(ott_jit(), dd["match_of_col"])
         except Exception as e:  # optional benchmark-only dependency (the `bench` extra)
             row["ott_gw_balanced_ms"] = None
             res.setdefault("ott_note", f"ott-jax not used: {type(e).__name__}: {str(e)[:80]}")
