@@ -123,9 +123,11 @@ def main(argv=None) -> int:
     if args.stats:
         from gmonet_jax.paths import shared_data_dir
 
-        stats = {"synthetic_test": syn.synthetic_statistics(root, "test"),
-                 "synthetic_train": syn.synthetic_statistics(root, "train"),
-                 "planar_definition": f"surface variation of {syn.PLANAR_K}-NN < {syn.PLANAR_THRESHOLD}"}
+        counts = info["pairs"]
+        have = {"train": counts["train"], "val": counts["val"], "test": counts["3DMatch"] + counts["3DLoMatch"]}
+        stats = {f"synthetic_{split}": syn.synthetic_statistics(root, split) for split in ("test", "train")
+                 if have[split]}
+        stats["planar_definition"] = f"surface variation of {syn.PLANAR_K}-NN < {syn.PLANAR_THRESHOLD}"
         shared = shared_data_dir()
         if shared is not None and (shared / "3dmatch").is_dir():
             stats["real_3dmatch"] = syn.real_statistics(shared / "3dmatch")

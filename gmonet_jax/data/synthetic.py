@@ -987,6 +987,8 @@ def synthetic_statistics(root: str | Path, split: str = "test", max_fragments: i
     if split not in names:
         raise ValueError(f"unknown split {split!r}; choose one of {sorted(names)}")
     records = [r for n in names[split] for r in load_3dmatch_metadata(root / "metadata" / f"{n}.pkl")]
+    if not records:
+        raise ValueError(f"{root}: the {split} split has no pairs (generated with 0 {split} scenes?)")
     paths = sorted({p for r in records for p in (r["ref_path"], r["src_path"])})
     if max_fragments is not None and len(paths) > max_fragments:
         paths = [paths[k] for k in np.linspace(0, len(paths) - 1, max_fragments).round().astype(int)]
