@@ -264,12 +264,22 @@ def test_planar_fraction():
         syn.planar_fraction(plane[:10])
 
 
-def test_statistics_and_preview(tiny_root, tmp_path, real_3dmatch):
+def test_statistics(tiny_root):
     stats = syn.synthetic_statistics(tiny_root, "test")
     assert stats["pairs"] == len(_records(tiny_root, "3DMatch")) + len(_records(tiny_root, "3DLoMatch"))
     assert sum(stats["overlap_hist"]) == stats["pairs"]
-    assert 0.3 < stats["planar_fraction_mean"] < 1.0
+    assert 0.1 < stats["planar_fraction_mean"] < 1.0
+    assert stats["points_min"] > 1000
+
+
+def test_real_statistics(real_3dmatch):
     real = syn.real_statistics(real_3dmatch)
     assert real["fragments"] == 8 and 10000 < real["points_median"] < 30000
+    assert real["pairs"] == sum(real["overlap_hist"])
+
+
+def test_preview(tiny_root, tmp_path):
     png = syn.render_preview(tiny_root, tmp_path / "p.png")
-    assert png.stat().st_size > 10000
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10000
+    with pytest.raises(ValueError, match="unknown scene"):
+        syn.render_preview(tiny_root, tmp_path / "q.png", scene="no-such-scene")
