@@ -148,3 +148,23 @@ def test_scans_resemble_the_real_kitti_scan(shared_data, street):
     assert rs.max() > 50 and np.median(rs) < 15 and np.median(rr) < 15  # mostly near ground + far structure
     n_real, n_syn = len(grid_subsample(real, 0.3)), len(grid_subsample(syn, 0.3))
     assert 0.25 < n_syn / n_real < 2.0
+
+
+def test_make_synthetic_kitti_cli(tmp_path, capsys):
+    import json
+
+    from experiments import make_synthetic_kitti
+
+    out = tmp_path / "k"
+    assert make_synthetic_kitti.main(["--out", str(out), "--train", "1", "--val", "", "--test", "9",
+                                      "--length", "25", "--azimuth-res", "2", "--beams", "32", "--quiet"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert rep["splits"] == {"train": [1], "val": [], "test": [9]} and rep["pairs"]["train"] >= 1
+    scan = np.fromfile(next((out / "sequences" / "01" / "velodyne").glob("*.bin")), np.float32).reshape(-1, 4)
+    el = np.degrees(np.arctan2(scan[:, 2], np.hypot(scan[:, 0], scan[:, 1])))
+    ring = (2.0 - el) / (26.8 / 31)  # beam index, integral up to float32 rounding
+    assert np.abs(ring - np.round(ring)).max() < 1e-3 and len(np.unique(np.round(ring))) == 32
+    with pytest.raises(SystemExit, match="exactly one of"):
+        make_synthetic_kitti.main([])
+    with pytest.raises(SystemExit, match="test_sequences: 2"):
+        make_synthetic_kitti.main(["--out", str(tmp_path / "x"), "--test", "2"])
