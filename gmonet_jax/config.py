@@ -270,7 +270,9 @@ def _test() -> Config:
     return base.replace(
         name="test",
         data=base.data.replace(num_stages=3, voxel_size=v, neighbor_limits=(16, 16, 16), point_limit=1500,
-                               patch_k=16, matching_radius=2 * v, overlap_radius=1.5 * v, max_correspondences=512),
+                               patch_k=16, matching_radius=2 * v, overlap_radius=1.5 * v, max_correspondences=512,
+                               # one tight class + the catch-all: tests compile the step once
+                               budget_ladder=((1536, 1024, 384), (1536, 1536, 1536))),
         model=base.model.replace(
             num_stages=3,
             init_dim=8,

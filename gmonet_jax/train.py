@@ -163,7 +163,7 @@ def _train_step(state: TrainState, batch, cfg: Config, steps_per_epoch: int):
         rng=state.rng,
         bad_steps=jnp.where(finite, 0, state.bad_steps + 1),
     )
-    extra = {"grad_norm": optax.global_norm(grads), "finite": finite, "batch_loss": loss}
+    extra = {"grad_norm": optax.tree.norm(grads), "finite": finite, "batch_loss": loss}
     return new_state, (metrics, extra)
 
 
@@ -233,7 +233,7 @@ def plot_curves(log_path, png_path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = [json.loads(line) for line in open(log_path) if line.strip()]
+    rows = [json.loads(line) for line in Path(log_path).read_text().splitlines() if line.strip()]
     train = [r for r in rows if r.get("kind") == "train"]
     val = [r for r in rows if r.get("kind") == "val"]
     if not train:
@@ -339,13 +339,16 @@ def train_and_evaluate(
     from gmonet_jax.checkpoint import Checkpointer
     from gmonet_jax.config import config_to_dict
     from gmonet_jax.data.loader import PairLoader, calibrate_budget_ladder, make_batch
+    from gmonet_jax.data.pyramid import budget_ladder
 
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     tc = cfg.train
     if len(train_source) < tc.batch_size:
         raise ValueError(f"training source has {len(train_source)} pairs, fewer than batch_size={tc.batch_size}")
-    ladder = calibrate_budget_ladder(train_source, cfg.data, training=True, seed=tc.seed)
+    # An explicit DataConfig.budget_ladder wins; otherwise size classes are calibrated on the training data.
+    ladder = (budget_ladder(cfg.data) if cfg.data.budget_ladder
+              else calibrate_budget_ladder(train_source, cfg.data, training=True, seed=tc.seed))
     loader = PairLoader(train_source, cfg.data, training=True, seed=tc.seed, num_workers=num_workers, ladder=ladder)
     val_loader = None
     if val_source is not None and len(val_source):

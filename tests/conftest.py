@@ -28,3 +28,23 @@ def real_3dmatch(shared_data):
     if not d.is_dir():
         pytest.skip("shared/data/3dmatch not present")
     return d
+
+
+@pytest.fixture(scope="session")
+def tiny_synthetic_root(tmp_path_factory):
+    """A tiny synthetic dataset in the 3DMatch layout (seconds to generate), shared by the training tests."""
+    from gmonet_jax.data import synthetic as syn
+
+    cfg = syn.SyntheticConfig(train_scenes=1, val_scenes=1, test_scenes=1, fragments_per_scene=8,
+                              frames_per_fragment=2, image_width=64, image_height=48, max_pairs_per_band=6)
+    return syn.generate_dataset(tmp_path_factory.mktemp("synthetic") / "tiny", cfg, progress=False)
+
+
+@pytest.fixture(scope="session")
+def compile_cache(tmp_path_factory):
+    """Environment for subprocesses that share one persistent XLA compilation cache (saves recompiles)."""
+    cache = tmp_path_factory.mktemp("xla_cache")
+    env = dict(os.environ)
+    env.update(JAX_COMPILATION_CACHE_DIR=str(cache), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+               JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
+    return env

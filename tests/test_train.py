@@ -1,0 +1,112 @@
+"""Training: one-step smoke run of the main command, exact resume after SIGKILL, data-parallel equivalence,
+NaN guard, numpy export of a trained checkpoint."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gmonet_jax import train
+from gmonet_jax.config import get_config
+from gmonet_jax.data.loader import make_batch, stack_batches
+from gmonet_jax.data.sources import ThreeDMatchSource
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _rows(workdir: Path, kind: str = "train") -> list[dict]:
+    return [json.loads(r) for r in (workdir / "metrics.jsonl").read_text().splitlines()
+            if r.strip() and json.loads(r)["kind"] == kind]
+
+
+def _run(args, env, expect_rc=0):
+    proc = subprocess.run([sys.executable, "-m", "experiments.train_3dmatch", *args], cwd=REPO, env=env,
+                          capture_output=True, text=True, timeout=900)
+    assert proc.returncode == expect_rc, proc.stdout[-3000:] + proc.stderr[-3000:]
+    return proc
+
+
+def test_smoke_main_command_three_steps(tiny_synthetic_root, tmp_path):
+    from experiments import train_3dmatch
+
+    wd = tmp_path / "wd"
+    rc = train_3dmatch.main(["--preset", "test", "--max-steps", "3", "--data-root", str(tiny_synthetic_root),
+                             "--workdir", str(wd), "--no-progress", "--workers", "0"])
+    assert rc == 0
+    rows = _rows(wd)
+    assert [r["step"] for r in rows] == [1, 2, 3]
+    for r in rows:
+        assert np.isfinite(r["loss"]) and r["finite"] == 1.0
+        assert r["circle_count"] > 0 and r["overlap_count"] > 0
+    assert (wd / "curves.png").stat().st_size > 1000
+    summary = json.loads((wd / "summary.json").read_text())
+    assert summary["compiled_shapes"] <= 8
+    assert any(p.name.isdigit() for p in (wd / "checkpoints" / "latest").iterdir())
+
+
+def test_resume_after_sigkill_matches_uninterrupted(tiny_synthetic_root, tmp_path, compile_cache):
+    common = ["--preset", "test", "--data-root", str(tiny_synthetic_root), "--no-progress", "--workers", "0",
+              "--max-steps", "4", "--set", "train.checkpoint_every=2"]
+    a, b = tmp_path / "a", tmp_path / "b"
+    _run(common + ["--workdir", str(a)], compile_cache)
+    killed = subprocess.run([sys.executable, "-m", "experiments.train_3dmatch", *common, "--workdir", str(b),
+                             "--kill-after-step", "2"], cwd=REPO, env=compile_cache, capture_output=True,
+                            text=True, timeout=900)
+    assert killed.returncode == -9, killed.stderr[-2000:]
+    assert [r["step"] for r in _rows(b)] == [1, 2]
+    _run(common + ["--workdir", str(b), "--resume"], compile_cache)
+    ra, rb = _rows(a), _rows(b)
+    assert [r["step"] for r in rb] == [1, 2, 3, 4]
+    for x, y in zip(ra, rb, strict=True):
+        for key in ("loss", "circle", "pgm", "mbm", "overlap"):
+            assert y[key] == pytest.approx(x[key], rel=1e-5, abs=1e-6), (x["step"], key)
+
+
+def _two_pair_batch(root, cfg):
+    src = ThreeDMatchSource(root, "train")
+    ladder = ((cfg.data.point_limit, cfg.data.point_limit, cfg.data.point_limit),)  # one class: same budget
+    bs = [make_batch(src[i], cfg.data, training=False, ladder=ladder) for i in range(2)]
+    return bs, stack_batches(bs)
+
+
+def test_data_parallel_step_equals_single_device(tiny_synthetic_root):
+    if jax.device_count() < 2:
+        pytest.skip("needs XLA_FLAGS=--xla_force_host_platform_device_count=2 (set by conftest)")
+    cfg = get_config("test")
+    cfg = cfg.replace(train=cfg.train.replace(batch_size=2))
+    singles, batch = _two_pair_batch(tiny_synthetic_root, cfg)
+    tx = train.make_optimizer(cfg.train, 10)
+    state0 = train.init_state(cfg, singles[0], tx)
+    mesh1 = train.data_mesh(2, devices=jax.devices()[:1])
+    mesh2 = train.data_mesh(2)
+    assert mesh2.devices.size == 2
+    s1, (m1, _) = train.train_step(train.replicate(jax.tree.map(jnp.copy, state0), mesh1),
+                                   train.shard_batch(batch, mesh1), cfg, 10)
+    s2, (m2, _) = train.train_step(train.replicate(jax.tree.map(jnp.copy, state0), mesh2),
+                                   train.shard_batch(batch, mesh2), cfg, 10)
+    np.testing.assert_allclose(np.asarray(m1.loss), np.asarray(m2.loss), rtol=1e-5)
+    for a, b in zip(jax.tree.leaves(s1.params), jax.tree.leaves(s2.params), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
+
+
+def test_nan_guard_skips_update(tiny_synthetic_root):
+    cfg = get_config("test")
+    singles, batch = _two_pair_batch(tiny_synthetic_root, cfg)
+    tx = train.make_optimizer(cfg.train, 10)
+    state = train.init_state(cfg, singles[0], tx)
+    before = jax.tree.map(np.asarray, state.params)
+    bad = batch._replace(points=tuple(p.copy() for p in batch.points))
+    bad.points[0][0, 0, 0] = np.nan  # a NaN coordinate that slipped past the host checks
+    mesh = train.data_mesh(2, devices=jax.devices()[:1])
+    state, (_, extra) = train.train_step(train.replicate(state, mesh), train.shard_batch(bad, mesh), cfg, 10)
+    assert not bool(extra["finite"])
+    assert int(state.bad_steps) == 1 and int(state.step) == 1
+    for a, b in zip(jax.tree.leaves(before), jax.tree.leaves(state.params), strict=True):
+        np.testing.assert_array_equal(a, np.asarray(b))
