@@ -69,7 +69,9 @@ def geometry_indices(points: jax.Array, length: jax.Array, cfg: ModelConfig):
 def init_embedding(key, cfg: ModelConfig) -> dict:
     kd, ka = jax.random.split(key)
     h = cfg.hidden_dim
-    return {"proj_d": kp.init_linear(kd, h, h), "proj_a": kp.init_linear(ka, h, h)}
+    # No biases: r_ij only enters the softmax scores as q_i . r_ij, where a bias of W^D or W^A (added before
+    # the max over x, so it passes through) is constant over j and cancels (zero gradient).
+    return {"proj_d": kp.init_linear(kd, h, h, bias=False), "proj_a": kp.init_linear(ka, h, h, bias=False)}
 
 
 def _cheb_nodes(m: int) -> tuple[np.ndarray, np.ndarray]:
@@ -163,19 +165,89 @@ def _cheb_tiled_bwd(tile, res, g):
 _cheb_tiled.defvjp(_cheb_tiled_fwd, _cheb_tiled_bwd)
 
 
-def geometric_embedding(p: dict, points: jax.Array, length: jax.Array, cfg: ModelConfig) -> jax.Array:
-    """Eq. (1) for one cloud: points (N, 3) -> r (N, N, hidden_dim) (entries with a padded i or j are junk
-    or 0; mask them).
+def _score_tile(q_t, coef_d, coef_a, xd, xa, av):
+    """q_t (H, R, dim) . r over one tile -> (H, R, C)."""
+    return jnp.einsum("hne,nme->hnm", q_t, _cheb_tile(coef_d, coef_a, xd, xa, av))
 
-    ``cfg.embed_method == "chebyshev"`` (default) evaluates each projected sinusoid t -> sin(t) W + b, a
-    smooth function of one scalar, through its Chebyshev interpolant on [0, t_max] (t_max = the largest
-    real distance index, or 180 / sigma_a for angles): ``embed_nodes_*`` polynomial values per pair instead
-    of ``hidden_dim`` sin/cos values, so the cost per pair drops from hidden^2 to nodes * hidden MACs and no
-    transcendental is evaluated per pair. The interpolant matches the sinusoid to ~1e-8 while
-    t_max <= (nodes - 16) / 0.6. It runs over ``embed_chunk`` x ``embed_chunk`` tiles and skips tiles that
-    hold only padded pairs. ``"exact"``: the sinusoid then the matmul, in row chunks under
-    ``jax.checkpoint`` (the (N, N, k, hidden) tensors exist chunk by chunk only).
+
+def _tile_slices(xd, xa, av, i, j, tile):
+    return (jax.lax.dynamic_slice(xd, (i, j), (tile, tile)),
+            jax.lax.dynamic_slice(xa, (i, j, 0), (tile, tile, xa.shape[2])),
+            jax.lax.dynamic_slice(av, (i, 0), (tile, av.shape[1])))
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(7,))
+def _cheb_scores(qg, coef_d, coef_a, xd, xa, av, length, tile):
+    """Geometric score term s[h, i, j] = qg[h, i] . r_ij (H, N, N) without ever storing r (N, N, dim).
+
+    Tile by tile over the tiles holding real pairs (others stay 0): r_ij is rebuilt from the Chebyshev
+    coefficients inside each tile, in the forward and again in the backward pass, so memory is O(H N^2)
+    instead of O(N^2 dim) for r and each of its cotangents.
     """
+    heads, n, dim = qg.shape
+    nt = (length + tile - 1) // tile
+
+    def body(t, out):
+        i, j = _tile_coords(t, nt, tile)
+        q_t = jax.lax.dynamic_slice(qg, (0, i, 0), (heads, tile, dim))
+        s = _score_tile(q_t, coef_d, coef_a, *_tile_slices(xd, xa, av, i, j, tile))
+        return jax.lax.dynamic_update_slice(out, s, (0, i, j))
+
+    return jax.lax.fori_loop(0, nt * nt, body, jnp.zeros((heads, n, n), qg.dtype))
+
+
+def _cheb_scores_fwd(qg, coef_d, coef_a, xd, xa, av, length, tile):
+    return _cheb_scores(qg, coef_d, coef_a, xd, xa, av, length, tile), (qg, coef_d, coef_a, xd, xa, av, length)
+
+
+def _cheb_scores_bwd(tile, res, g):
+    qg, coef_d, coef_a, xd, xa, av, length = res
+    heads, _, dim = qg.shape
+    nt = (length + tile - 1) // tile
+
+    def body(t, acc):
+        dq, dcd, dca = acc
+        i, j = _tile_coords(t, nt, tile)
+        q_t = jax.lax.dynamic_slice(qg, (0, i, 0), (heads, tile, dim))
+        g_t = jax.lax.dynamic_slice(g, (0, i, j), (heads, tile, tile))
+        sl = _tile_slices(xd, xa, av, i, j, tile)
+        _, vjp = jax.vjp(lambda q, cd, ca: _score_tile(q, cd, ca, *sl), q_t, coef_d, coef_a)
+        dq_t, dcd_t, dca_t = vjp(g_t)
+        dq = jax.lax.dynamic_update_slice(dq, jax.lax.dynamic_slice(dq, (0, i, 0), (heads, tile, dim)) + dq_t,
+                                          (0, i, 0))
+        return dq, dcd + dcd_t, dca + dca_t
+
+    init = (jnp.zeros_like(qg), jnp.zeros_like(coef_d), jnp.zeros_like(coef_a))
+    dq, dcd, dca = jax.lax.fori_loop(0, nt * nt, body, init)
+    return dq, dcd, dca, None, None, None, None
+
+
+_cheb_scores.defvjp(_cheb_scores_fwd, _cheb_scores_bwd)
+
+
+def geometric_scores(p: dict, points: jax.Array, length: jax.Array, cfg: ModelConfig):
+    """A function qg (H, N, dim) -> (H, N, N), s[h, i, j] = qg[h, i] . r_ij with r of Eq. (1) for this cloud.
+
+    Chebyshev method: fused and tiled (r never stored; see ``_cheb_scores``). Exact method: r materialised
+    once and contracted. Padded i or j entries are junk or 0; mask them.
+    """
+    if cfg.embed_method == "exact":
+        r = geometric_embedding(p, points, length, cfg)  # (N, N, dim)
+        return lambda qg: jnp.einsum("hne,nme->hnm", qg, r)
+    g = _prepare(p, points, length, cfg)
+    n, chunk = g["n"], g["chunk"]
+    n_pad = g["xd"].shape[0]
+
+    def scores(qg):
+        qp = qg if n_pad == n else jnp.pad(qg, ((0, 0), (0, n_pad - n), (0, 0)))
+        s = _cheb_scores(qp, g["coef_d"], g["coef_a"], g["xd"], g["xa"], g["a_valid"], length, chunk)
+        return s[:, :n, :n]
+
+    return scores
+
+
+def _prepare(p: dict, points: jax.Array, length: jax.Array, cfg: ModelConfig):
+    """Indices padded to a multiple of the tile, and (chebyshev) the coefficients and clipped abscissae."""
     if cfg.embed_method not in ("chebyshev", "exact"):
         raise ValueError(f"embed_method must be 'chebyshev' or 'exact', got {cfg.embed_method!r}")
     d_idx, a_idx, a_valid = geometry_indices(points, length, cfg)
@@ -190,14 +262,38 @@ def geometric_embedding(p: dict, points: jax.Array, length: jax.Array, cfg: Mode
         d_idx = jnp.pad(d_idx, ((0, n_pad - n), (0, n_pad - n)))
         a_idx = jnp.pad(a_idx, ((0, n_pad - n), (0, n_pad - n), (0, 0)))
         a_valid = jnp.pad(a_valid, ((0, n_pad - n), (0, 0)))
+    if cfg.embed_method == "exact":
+        return {"d_idx": d_idx, "a_idx": a_idx, "a_valid": a_valid, "chunk": chunk, "n": n}
+    a_max = 180.0 / cfg.sigma_a
+    return {
+        "coef_d": _cheb_projection(p["proj_d"], d_max, cfg.embed_nodes_d, dim),  # (Md, dim)
+        "coef_a": _cheb_projection(p["proj_a"], a_max, cfg.embed_nodes_a, dim),  # (Ma, dim)
+        "xd": jnp.clip(2.0 * d_idx / d_max - 1.0, -1.0, 1.0),  # clip: padded pairs may fall outside
+        "xa": jnp.clip(2.0 * a_idx / a_max - 1.0, -1.0, 1.0),
+        "a_valid": a_valid, "length": length, "chunk": chunk, "n": n,
+    }
+
+
+def geometric_embedding(p: dict, points: jax.Array, length: jax.Array, cfg: ModelConfig) -> jax.Array:
+    """Eq. (1) for one cloud: points (N, 3) -> r (N, N, hidden_dim) (entries with a padded i or j are junk
+    or 0; mask them).
+
+    ``cfg.embed_method == "chebyshev"`` (default) evaluates each projected sinusoid t -> sin(t) W + b, a
+    smooth function of one scalar, through its Chebyshev interpolant on [0, t_max] (t_max = the largest
+    real distance index, or 180 / sigma_a for angles): ``embed_nodes_*`` polynomial values per pair instead
+    of ``hidden_dim`` sin/cos values, so the cost per pair drops from hidden^2 to nodes * hidden MACs and no
+    transcendental is evaluated per pair. The interpolant matches the sinusoid to ~1e-8 while
+    t_max <= (nodes - 16) / 0.6. It runs over ``embed_chunk`` x ``embed_chunk`` tiles and skips tiles that
+    hold only padded pairs. ``"exact"``: the sinusoid then the matmul, in row chunks under
+    ``jax.checkpoint`` (the (N, N, k, hidden) tensors exist chunk by chunk only).
+    """
+    g = _prepare(p, points, length, cfg)
+    n, chunk, dim = g["n"], g["chunk"], cfg.hidden_dim
     if cfg.embed_method == "chebyshev":
-        a_max = 180.0 / cfg.sigma_a
-        coef_d = _cheb_projection(p["proj_d"], d_max, cfg.embed_nodes_d, dim)  # (Md, dim)
-        coef_a = _cheb_projection(p["proj_a"], a_max, cfg.embed_nodes_a, dim)  # (Ma, dim)
-        xd = jnp.clip(2.0 * d_idx / d_max - 1.0, -1.0, 1.0)  # clip: padded pairs may fall outside the range
-        xa = jnp.clip(2.0 * a_idx / a_max - 1.0, -1.0, 1.0)
-        r = _cheb_tiled(coef_d, coef_a, xd, xa, a_valid, length, chunk)
-        return r if n_pad == n else r[:n, :n]
+        r = _cheb_tiled(g["coef_d"], g["coef_a"], g["xd"], g["xa"], g["a_valid"], length, chunk)
+        return r[:n, :n]
+    d_idx, a_idx, a_valid = g["d_idx"], g["a_idx"], g["a_valid"]
+    n_pad = d_idx.shape[0]
     nc = n_pad // chunk
 
     def rows(args):
@@ -218,7 +314,8 @@ def init_attention_layer(key, d: int, geometric: bool) -> dict:
     ks = jax.random.split(key, 7)
     p = {
         "q": kp.init_linear(ks[0], d, d),
-        "k": kp.init_linear(ks[1], d, d),
+        # no key bias: q_i . b is constant over the keys j and cancels in the softmax (zero gradient)
+        "k": kp.init_linear(ks[1], d, d, bias=False),
         "v": kp.init_linear(ks[2], d, d),
         "out": kp.init_linear(ks[3], d, d),
         "norm1": kp.init_norm(d),
@@ -233,12 +330,13 @@ def init_attention_layer(key, d: int, geometric: bool) -> dict:
 
 
 def attention_layer(p: dict, x: jax.Array, mem: jax.Array, mem_mask: jax.Array, heads: int,
-                    emb: jax.Array | None = None) -> jax.Array:
+                    geo=None) -> jax.Array:
     """One (geometric self- or cross-) attention layer for one cloud.
 
     Args:
       x: (N, D) queries; mem: (M, D) keys/values; mem_mask: (M,) bool real keys;
-      emb: (N, M, D) geometric embedding r_ij for self-attention (then M = N), None for cross-attention.
+      geo: for geometric self-attention (then M = N) either the (N, N, D) embedding r_ij or a function
+        qg (H, N, D) -> (H, N, N) giving qg[h, i] . r_ij (``geometric_scores``); None for cross-attention.
     Returns (N, D).
     """
     n, d = x.shape
@@ -247,10 +345,13 @@ def attention_layer(p: dict, x: jax.Array, mem: jax.Array, mem_mask: jax.Array, 
     k = kp.linear(p["k"], mem).reshape(-1, heads, dh)  # (M, H, dh)
     v = kp.linear(p["v"], mem).reshape(-1, heads, dh)  # (M, H, dh)
     scores = jnp.einsum("nhc,mhc->hnm", q, k)  # (H, N, M)
-    if emb is not None:
+    if geo is not None:
         wg = p["g"]["w"].reshape(d, heads, dh)  # (D_emb, H, dh)
         qg = jnp.einsum("nhc,ehc->hne", q, wg)  # (H, N, D_emb) = W^g_h q_ih
-        scores = scores + jnp.einsum("hne,nme->hnm", qg, emb)  # (H, N, M)
+        if callable(geo):
+            scores = scores + geo(qg)  # (H, N, M)
+        else:
+            scores = scores + jnp.einsum("hne,nme->hnm", qg, geo)  # (H, N, M)
     scores = scores / math.sqrt(dh)
     scores = jnp.where(mem_mask[None, None, :], scores, jnp.finfo(scores.dtype).min)
     attn = jax.nn.softmax(scores, axis=-1)  # (H, N, M)
@@ -285,12 +386,12 @@ def transformer(p: dict, points: jax.Array, feats: jax.Array, lengths: jax.Array
     n = points.shape[1]
     mask = jnp.arange(n)[None, :] < lengths[:, None]  # (2, Nc)
     # per cloud (not vmapped: the tiled embedding loops over a traced number of tiles per cloud)
-    emb = [geometric_embedding(p["embedding"], points[c], lengths[c], cfg) for c in range(2)]
+    geo = [geometric_scores(p["embedding"], points[c], lengths[c], cfg) for c in range(2)]
     x = kp.linear(p["in_proj"], feats)  # (2, Nc, D)
     heads = cfg.num_heads
     for bp, kind in zip(p["blocks"], cfg.blocks, strict=True):
         if kind == "self":
-            x = jnp.stack([attention_layer(bp, x[c], x[c], mask[c], heads, emb[c]) for c in range(2)])
+            x = jnp.stack([attention_layer(bp, x[c], x[c], mask[c], heads, geo[c]) for c in range(2)])
         else:
             ref = attention_layer(bp, x[0], x[1], mask[1], heads)  # ref attends to src
             src = attention_layer(bp, x[1], ref, mask[0], heads)  # src attends to the updated ref

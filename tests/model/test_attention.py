@@ -20,8 +20,8 @@ EMBED = jax.jit(att.geometric_embedding, static_argnums=3)
 def _naive_embedding(p, pts, cfg):
     """Eq. (1) by loops over anchors: pts (n, 3) real points only -> (n, n, h)."""
     n, h = len(pts), cfg.hidden_dim
-    w_d, b_d = np.asarray(p["proj_d"]["w"]), np.asarray(p["proj_d"]["b"])
-    w_a, b_a = np.asarray(p["proj_a"]["w"]), np.asarray(p["proj_a"]["b"])
+    w_d, b_d = np.asarray(p["proj_d"]["w"]), np.asarray(p["proj_d"].get("b", 0.0))
+    w_a, b_a = np.asarray(p["proj_a"]["w"]), np.asarray(p["proj_a"].get("b", 0.0))
     freqs = np.exp(np.arange(0, h, 2) * (-math.log(10000.0) / h))
 
     def sin_emb(x):
@@ -175,3 +175,32 @@ def test_chebyshev_tiled_embedding_gradients_match_exact():
         scale = np.abs(np.asarray(a)).max()
         assert scale > 0
         np.testing.assert_allclose(np.asarray(b), np.asarray(a), atol=1e-4 * scale, rtol=1e-3)
+
+
+def test_fused_chebyshev_transformer_matches_exact_with_gradients():
+    """The fused tiled score path (r never stored, custom VJP) equals the exact, materialised one: outputs and
+    gradients w.r.t. every transformer parameter, on clouds with padding."""
+    rng = np.random.default_rng(6)
+    n, budget = (13, 9), 16
+    pts = np.zeros((2, budget, 3), np.float32)
+    feats = np.zeros((2, budget, CFG.transformer_input_dim), np.float32)
+    for c in range(2):
+        pts[c, : n[c]] = rng.uniform(0, 2, (n[c], 3))
+        feats[c, : n[c]] = rng.normal(size=(n[c], CFG.transformer_input_dim))
+    lengths = jnp.asarray(n, jnp.int32)
+    w = jnp.asarray(rng.normal(size=(2, budget, CFG.output_dim)), jnp.float32)
+    p = att.init_transformer(jax.random.key(6), CFG)
+
+    def loss(q, method):
+        cfg = CFG.replace(embed_method=method, embed_chunk=8)
+        return jnp.sum(att.transformer(q, pts, feats, lengths, cfg) * w)
+
+    vg = jax.jit(jax.value_and_grad(loss), static_argnums=1)
+    (l_exact, g_exact), (l_cheb, g_cheb) = vg(p, "exact"), vg(p, "chebyshev")
+    np.testing.assert_allclose(float(l_cheb), float(l_exact), rtol=1e-4)
+    flat_e = jax.tree_util.tree_flatten_with_path(g_exact)[0]
+    for (path, a), b in zip(flat_e, jax.tree_util.tree_leaves(g_cheb), strict=True):
+        scale = np.abs(np.asarray(a)).max()
+        assert scale > 0, jax.tree_util.keystr(path)
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), atol=1e-3 * scale, rtol=1e-3,
+                                   err_msg=jax.tree_util.keystr(path))

@@ -120,11 +120,13 @@ def test_gradients_reach_every_parameter(real_3dmatch):
     grads = jax.jit(jax.grad(lambda p: _toy_loss(gmonet.apply(p, batch, CFG), batch)))(params)
     flat = jax.tree_util.tree_flatten_with_path(grads)[0]
     assert len(flat) == len(jax.tree_util.tree_leaves(params))
+    top = max(float(np.abs(np.asarray(g)).max()) for _, g in flat)
     for path, g in flat:
         g = np.asarray(g)
         name = jax.tree_util.keystr(path)
         assert np.all(np.isfinite(g)), name
-        assert np.abs(g).max() > 1e-9, f"zero gradient for {name}"
+        # relative threshold: a mathematically zero gradient shows up as float round-off (~1e-8 of the top)
+        assert np.abs(g).max() > 1e-6 * top, f"(numerically) zero gradient for {name}"
 
 
 def test_no_retrace_for_same_budget(pair):
@@ -152,11 +154,13 @@ def test_3dmatch_param_count_accounted():
     last_ours = 768 * 257 + 257  # ours -> 256 features + 1 fine overlap logit
     coarse_head = 256 + 1  # GMONet's coarse overlap projection
     w_g_bias = 3 * 256  # the 3 self-attention W^g biases (cancel in the softmax) are omitted
+    key_bias = 6 * 256  # so are the 6 key-projection biases (q_i . b_k is constant over keys j)
+    emb_bias = 2 * 256  # and the W^D, W^A biases of the embedding (r_ij only enters as q_i . r_ij)
     # KPConv / unary biases right before a one-channel-per-group GroupNorm (32 channels, 32 groups) cancel
     # exactly and are omitted: KPConv and unary1 of the two 32-channel bottlenecks.
     gn_cancelled = 2 * 32 + 2 * 32
     ot_alpha = 1  # GeoTransformer's learnable optimal-transport dustbin score (no counterpart here)
-    expected = (REFERENCE_PARAMS - dec_ref + dec_ours - last_ref + last_ours + coarse_head - w_g_bias
+    expected = (REFERENCE_PARAMS - dec_ref + dec_ours - last_ref + last_ours + coarse_head - w_g_bias - key_bias - emb_bias
                 - gn_cancelled - ot_alpha)
     assert ours == expected
     assert abs(ours - REFERENCE_PARAMS) / REFERENCE_PARAMS < 0.05
