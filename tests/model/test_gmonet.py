@@ -160,7 +160,7 @@ def test_3dmatch_param_count_accounted():
     # exactly and are omitted: KPConv and unary1 of the two 32-channel bottlenecks.
     gn_cancelled = 2 * 32 + 2 * 32
     ot_alpha = 1  # GeoTransformer's learnable optimal-transport dustbin score (no counterpart here)
-    expected = (REFERENCE_PARAMS - dec_ref + dec_ours - last_ref + last_ours + coarse_head - w_g_bias - key_bias - emb_bias
-                - gn_cancelled - ot_alpha)
+    expected = (REFERENCE_PARAMS - dec_ref + dec_ours - last_ref + last_ours + coarse_head
+                - w_g_bias - key_bias - emb_bias - gn_cancelled - ot_alpha)
     assert ours == expected
     assert abs(ours - REFERENCE_PARAMS) / REFERENCE_PARAMS < 0.05
