@@ -103,7 +103,7 @@ class PGMOConfig(_Replace):
     warm_start: bool = True  # carry the Dykstra duals across outer steps (what makes L = 1 converge)
     final_rounding: bool = True  # exact feasibility repair of the final plan (solvers.pgmo.round_to_polytope)
     min_mass: float = 1e-3  # traced s is clamped to [min_mass, 1] * min(sum p, sum q)
-    batch_method: str = "auto"  # "auto" | "vmap" | "map" for solvers.pgmo.solve_batch
+    batch_method: str = "auto"  # "auto" | "vmap" | "map" | "split" for solvers.pgmo.solve_batch
 
 
 @dataclass(frozen=True)
@@ -123,7 +123,7 @@ class FGMOConfig(_Replace):
     polytope: str = "full"  # "full" (doubly stochastic, Def. 1's Pi(p^m, q^m)) | "sub" (Eq. (pgmp): G 1 <= 1)
     warm_start: bool = True
     min_pairs: int = 2  # subsets with fewer valid GT pairs are flagged invalid
-    batch_method: str = "auto"  # "auto" | "vmap" | "map"
+    batch_method: str = "auto"  # "auto" | "vmap" | "map" | "split" (host-level; the mini-batch driver maps)
 
 
 @dataclass(frozen=True)
