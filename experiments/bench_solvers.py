@@ -145,7 +145,7 @@ def main(argv: list[str] | None = None) -> dict:
     # the loop baseline: jitted single solves without the host-side validation of pgmo.solve
     single = jax.jit(lambda p: pgmo.pgmo_solve(p, cfg).plan)
     res["pgmo_loop32_ms"] = _timeit(lambda: [single(p) for p in probs], max(1, reps // 2), "pgmo_loop32")
-    for method in ("vmap", "map"):
+    for method in ("vmap", "map", "split"):
         res[f"pgmo_{method}32_ms"] = _timeit(lambda m=method: pgmo.solve_batch(stacked, cfg, m).plan,
                                              max(1, reps // 2), f"pgmo_{method}32")
     res["pgmo_batch_method"] = pgmo._batch_method(cfg.batch_method)
@@ -169,7 +169,7 @@ def main(argv: list[str] | None = None) -> dict:
     fstack = jax.tree.map(lambda *a: jnp.stack(a), *fprobs)
     fsingle = jax.jit(lambda p: fgmo.fgmo_solve(p, fcfg).plan)
     res["fgmo_loop_ms"] = _timeit(lambda: [fsingle(p) for p in fprobs], max(1, reps // 2), "fgmo_loop")
-    for method in ("vmap", "map"):
+    for method in ("vmap", "map", "split"):
         res[f"fgmo_{method}_ms"] = _timeit(lambda m=method: fgmo.solve_batch(fstack, fcfg, m).plan,
                                            max(1, reps // 2), f"fgmo_{method}")
     res["fgmo_batch_method"] = fgmo._batch_method(fcfg.batch_method)
@@ -245,8 +245,9 @@ def _print_table(res: dict) -> None:
     print(f"# bench_solvers  {res['date']}  {res['machine']}")
     keys = ["pgmo_ms", "pgmo_recovered", "pgmo_objective", "pot_exact_ms", "pot_exact_recovered",
             "pot_exact_objective", "pot_entropic_ms", "pot_entropic_recovered", "pot_entropic_reg",
-            "pgmo_loop32_ms", "pgmo_vmap32_ms", "pgmo_map32_ms", "pgmo_batch32_ms", "pgmo_batch_method",
-            "pot_exact_loop32_ms", "fgmo_loop_ms", "fgmo_vmap_ms", "fgmo_map_ms", "fgmo_batched_ms",
+            "pgmo_loop32_ms", "pgmo_vmap32_ms", "pgmo_map32_ms", "pgmo_split32_ms", "pgmo_batch32_ms",
+            "pgmo_batch_method",
+            "pot_exact_loop32_ms", "fgmo_loop_ms", "fgmo_vmap_ms", "fgmo_map_ms", "fgmo_split_ms", "fgmo_batched_ms",
             "fgmo_batch_method", "fgmo_recovered_mean", "fgmo_minibatch_K32_m128_ms", "pgmo_batch32_speedup_wall",
             "pgmo_batch32_speedup_cpu", "fgmo_batched_speedup_wall", "fgmo_batched_speedup_cpu"]
     for k in keys:

@@ -38,3 +38,19 @@ def check_shape(name: str, x, shape: tuple) -> None:
 def check_finite(name: str, x) -> None:
     if is_concrete(x) and not bool(np.all(np.isfinite(np.asarray(x)))):
         raise ValueError(f"argument {name!r} contains NaN or Inf")
+
+
+def split_batch(fn, batch, num_chunks: int | None = None):
+    """Host-level batching: fn on ``num_chunks`` (default: CPU count) contiguous chunks, concatenated.
+
+    The chunk calls are dispatched asynchronously, so on a multi-core CPU they can run concurrently (one
+    lax.map per core) - what a Python loop of jitted calls gets from async dispatch, with fewer dispatches.
+    Not usable inside jit (the training step uses lax.map / vmap).
+    """
+    import os
+
+    b = jax.tree.leaves(batch)[0].shape[0]
+    k = max(1, min(num_chunks or os.cpu_count() or 1, b))
+    bounds = np.linspace(0, b, k + 1).astype(int)
+    outs = [fn(jax.tree.map(lambda a, i=i, j=j: a[i:j], batch)) for i, j in zip(bounds[:-1], bounds[1:], strict=True)]
+    return jax.tree.map(lambda *a: jnp.concatenate(a), *outs)

@@ -32,7 +32,7 @@ import numpy as np
 
 from gmonet_jax.config import FGMOConfig
 from gmonet_jax.solvers import costs
-from gmonet_jax.solvers._common import NEG, check_finite, check_shape, lse
+from gmonet_jax.solvers._common import NEG, check_finite, check_shape, lse, split_batch
 from gmonet_jax.solvers.pgmo import round_to_polytope
 
 _DEFAULT = FGMOConfig()
@@ -238,7 +238,7 @@ def _batched(fn, method: str):
         return jax.vmap(fn)
     if method == "map":
         return lambda xs: jax.lax.map(fn, xs)
-    raise ValueError(f"argument 'method' must be 'auto', 'vmap' or 'map', got {method!r}")
+    raise ValueError(f"argument 'method' must be 'auto', 'vmap', 'map' or 'split', got {method!r}")
 
 
 def _solve_batch_impl(problems, config, method):
@@ -249,9 +249,12 @@ _solve_batch_jit = jax.jit(_solve_batch_impl, static_argnames=("config", "method
 
 
 def solve_batch(problems: FGMOProblem, config: FGMOConfig = _DEFAULT, method: str | None = None) -> FGMOOutput:
-    """Solve B stacked problems (leading axis B) in one compiled call; method "vmap" | "map" | "auto"."""
+    """Solve B stacked problems (leading axis B); method "vmap" | "map" | "split" | "auto" (as pgmo.solve_batch)."""
     _validate(problems, batched=True)
-    return _solve_batch_jit(problems, config, _batch_method(method or config.batch_method))
+    method = _batch_method(method or config.batch_method)
+    if method == "split":
+        return split_batch(lambda chunk: _solve_batch_jit(chunk, config, "map"), problems)
+    return _solve_batch_jit(problems, config, method)
 
 
 class FGMOMiniBatch(NamedTuple):
@@ -358,6 +361,7 @@ def fgmo_minibatch(
         return fgmo_solve(pr, config)
 
     method = _batch_method(config.batch_method)
+    method = "map" if method == "split" else method  # inside jit: no host-level splitting
     out = _batched(one, method)((ri, si, nm))
     plans = out.plan  # (K, m, m)
     eye = jnp.eye(m, dtype=plans.dtype)

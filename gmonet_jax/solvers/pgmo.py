@@ -32,7 +32,7 @@ import numpy as np
 
 from gmonet_jax.config import PGMOConfig
 from gmonet_jax.solvers import costs
-from gmonet_jax.solvers._common import NEG, check_finite, check_shape, is_concrete, lse, safe_log
+from gmonet_jax.solvers._common import NEG, check_finite, check_shape, is_concrete, lse, safe_log, split_batch
 
 _DEFAULT = PGMOConfig()
 
@@ -317,7 +317,7 @@ def _solve_batch_impl(problems: PGMOProblem, config: PGMOConfig, method: str) ->
         return jax.vmap(fn)(problems)
     if method == "map":
         return jax.lax.map(fn, problems)
-    raise ValueError(f"argument 'method' must be 'auto', 'vmap' or 'map', got {method!r}")
+    raise ValueError(f"argument 'method' must be 'auto', 'vmap', 'map' or 'split', got {method!r}")
 
 
 _solve_batch_jit = jax.jit(_solve_batch_impl, static_argnames=("config", "method"))
@@ -326,10 +326,14 @@ _solve_batch_jit = jax.jit(_solve_batch_impl, static_argnames=("config", "method
 def solve_batch(problems: PGMOProblem, config: PGMOConfig = _DEFAULT, method: str | None = None) -> PGMOOutput:
     """Solve B stacked problems (leaves with a leading axis B) in one compiled call.
 
-    ``method``: "vmap", "map" (lax.map) or "auto"/None (config.batch_method; auto = map on CPU, vmap elsewhere).
+    ``method``: "vmap", "map" (one lax.map), "split" (one lax.map per CPU core, dispatched asynchronously; see
+    _common.split_batch) or "auto"/None (config.batch_method; auto = map on CPU, vmap elsewhere).
     """
     _validate(problems, batched=True)
-    return _solve_batch_jit(problems, config, _batch_method(method or config.batch_method))
+    method = _batch_method(method or config.batch_method)
+    if method == "split":
+        return split_batch(lambda chunk: _solve_batch_jit(chunk, config, "map"), problems)
+    return _solve_batch_jit(problems, config, method)
 
 
 def pgmo_from_features(

@@ -39,7 +39,7 @@ def test_vmap_and_map_equal_loop():
     probs = [copy_problem(m=16, seed=s)[0] for s in range(3)]
     stacked = jax.tree.map(lambda *a: jnp.stack(a), *probs)
     loop = [fgmo.solve(p, CFG) for p in probs]
-    for method in ("vmap", "map"):
+    for method in ("vmap", "map", "split"):
         out = fgmo.solve_batch(stacked, CFG, method=method)
         for i, ref in enumerate(loop):
             np.testing.assert_allclose(np.asarray(out.plan[i]), np.asarray(ref.plan), atol=1e-5)

@@ -82,7 +82,7 @@ def test_vmap_and_map_equal_loop():
     probs = [random_problem(seed=s, s=0.5 + 0.1 * s)[0] for s in range(2)]
     stacked = jax.tree.map(lambda *a: jnp.stack(a), *probs)
     loop = [pgmo.solve(p, CFG) for p in probs]
-    for method in ("vmap", "map"):
+    for method in ("vmap", "map", "split"):
         out = pgmo.solve_batch(stacked, CFG, method=method)
         for i, ref in enumerate(loop):
             np.testing.assert_allclose(np.asarray(out.plan[i]), np.asarray(ref.plan), atol=1e-6)
