@@ -6,7 +6,9 @@ Per cloud of superpoints (N, 3) with ``length`` real rows:
   with delta_ij = |p_j - p_i|, rho^x_ij = angle(p_x - p_i, p_j - p_i) in degrees for the k nearest real
   neighbours x of p_i (itself excluded), ``sin`` the interleaved sin/cos sinusoidal embedding;
 * self-attention a_ij = softmax_j((x_i W^q)(x_j W^k + r_ij W^g)^T / sqrt(d_head))     (Eqs. 2-3)
-  evaluated as q_i.k_j + (W^g_h q_ih).r_ij per head, so the (N, N, D) tensor r W^g is never formed;
+  evaluated as q_i.k_j + (W^g_h q_ih).r_ij per head, so the (N, N, D) tensor r W^g is never formed; with the
+  default Chebyshev method not even r is stored: the score term is computed tile by tile over the tiles that
+  hold real superpoints (``geometric_scores``, custom VJP), memory O(heads N^2);
 * cross-attention on the other cloud's features (Eqs. 4-5); the source attends to the updated reference.
 
 Each attention layer: projection -> residual -> LayerNorm -> ReLU feed-forward (D -> 2D -> D) -> residual ->

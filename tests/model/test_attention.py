@@ -177,6 +177,32 @@ def test_chebyshev_tiled_embedding_gradients_match_exact():
         np.testing.assert_allclose(np.asarray(b), np.asarray(a), atol=1e-4 * scale, rtol=1e-3)
 
 
+def test_fused_scores_match_exact_with_gradients():
+    """geometric_scores: the fused tiled Chebyshev path (custom VJP) vs the materialised exact r, values and
+    gradients w.r.t. the embedding parameters and the projected queries."""
+    rng = np.random.default_rng(7)
+    n, budget, heads = 11, 16, CFG.num_heads
+    pts = _padded(rng.uniform(0, 2, (n, 3)).astype(np.float32), budget)
+    qg = jnp.asarray(rng.normal(size=(heads, budget, CFG.hidden_dim)), jnp.float32)
+    w = jnp.asarray(rng.normal(size=(heads, n, n)), jnp.float32)
+    p = att.init_embedding(jax.random.key(7), CFG)
+
+    def loss(q, x, method):
+        s = att.geometric_scores(q, pts, jnp.int32(n), CFG.replace(embed_method=method, embed_chunk=8))(x)
+        return jnp.sum(s[:, :n, :n] * w)
+
+    vg = jax.jit(jax.value_and_grad(loss, argnums=(0, 1)), static_argnums=2)
+    (l_e, g_e), (l_c, g_c) = vg(p, qg, "exact"), vg(p, qg, "chebyshev")
+    np.testing.assert_allclose(float(l_c), float(l_e), rtol=1e-4)
+    for a, b in zip(jax.tree_util.tree_leaves(g_e), jax.tree_util.tree_leaves(g_c), strict=True):
+        scale = np.abs(np.asarray(a)).max()
+        assert scale > 0
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), atol=1e-3 * scale, rtol=1e-3)
+    # rows of padded queries carry no gradient
+    assert np.all(np.asarray(g_c[1])[:, n:] == 0)
+
+
+@pytest.mark.slow
 def test_fused_chebyshev_transformer_matches_exact_with_gradients():
     """The fused tiled score path (r never stored, custom VJP) equals the exact, materialised one: outputs and
     gradients w.r.t. every transformer parameter, on clouds with padding."""
