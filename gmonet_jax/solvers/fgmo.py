@@ -15,7 +15,7 @@ in docs/interpretation.md): entropic mirror descent whose entropic weight eps_n 
 where ``mix = 0`` is softassign / graduated assignment (Gold & Rangarajan 1996) and ``mix = 1`` the proximal
 (KL) step; the projection is ``num_inner`` log-domain Sinkhorn / Dykstra steps with duals carried across outer
 steps. The mini-batch driver :func:`fgmo_minibatch` samples K subsets of m GT correspondence pairs and solves
-them in one batched call (vmap or lax.map, per backend).
+them in one batched call (vmap on accelerators, lax.map on CPU).
 
 Public API: :class:`FGMOProblem`, :class:`FGMOOutput`, :class:`FGMOMiniBatch`, :func:`fgmo_problem`,
 :func:`fgmo_solve`, :func:`solve`, :func:`solve_batch`, :func:`fgmo_minibatch`, :func:`fgmo_objective`,
@@ -230,7 +230,7 @@ def solve(problem: FGMOProblem, config: FGMOConfig = _DEFAULT) -> FGMOOutput:
 def _batch_method(method: str) -> str:
     if method != "auto":
         return method
-    return "map" if jax.default_backend() == "cpu" else "vmap"  # measured: docs/benchmarks.md
+    return "split" if jax.default_backend() == "cpu" else "vmap"  # measured: docs/benchmarks.md (as pgmo)
 
 
 def _batched(fn, method: str):

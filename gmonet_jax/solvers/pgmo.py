@@ -306,9 +306,10 @@ def solve(problem: PGMOProblem, config: PGMOConfig = _DEFAULT) -> PGMOOutput:
 def _batch_method(config_method: str) -> str:
     if config_method != "auto":
         return config_method
-    # Measured (docs/benchmarks.md): on CPU vmap's batched matmuls/exps buy nothing over a sequential map on a
-    # few cores, while lax.map keeps the per-problem working set in cache; on accelerators vmap wins.
-    return "map" if jax.default_backend() == "cpu" else "vmap"
+    # Measured (docs/benchmarks.md): on CPU vmap is the slowest (the (B, N, N) working set leaves the cache) and
+    # one lax.map ~ a loop; one lax.map per core, dispatched asynchronously ("split"), was fastest. Accelerators:
+    # vmap.
+    return "split" if jax.default_backend() == "cpu" else "vmap"
 
 
 def _solve_batch_impl(problems: PGMOProblem, config: PGMOConfig, method: str) -> PGMOOutput:
@@ -327,7 +328,7 @@ def solve_batch(problems: PGMOProblem, config: PGMOConfig = _DEFAULT, method: st
     """Solve B stacked problems (leaves with a leading axis B) in one compiled call.
 
     ``method``: "vmap", "map" (one lax.map), "split" (one lax.map per CPU core, dispatched asynchronously; see
-    _common.split_batch) or "auto"/None (config.batch_method; auto = map on CPU, vmap elsewhere).
+    _common.split_batch) or "auto"/None (config.batch_method; auto = split on CPU, vmap elsewhere).
     """
     _validate(problems, batched=True)
     method = _batch_method(method or config.batch_method)
