@@ -228,8 +228,10 @@ def init_residual_block(key, kernel_size: int, cin: int, cout: int, groups: int)
 
 def _kpconv2(p, kpoints, sigma, q_points, s_points, neighbors, s_lengths, feats):
     """KPConv (+ bias) vmapped over the cloud axis: (2, M, 3), (2, N, 3), (2, M, H), (2,), (2, N, C) -> (2, M, Cout)."""
-    f = functools.partial(kpconv, p["w"], kpoints, sigma)
-    y = jax.vmap(f)(q_points, s_points, neighbors, s_lengths, feats)
+    # Rematerialised in the backward pass: the (M, H, Cin) gathered features and (M, H, K) influences are
+    # the largest activations of the backbone; recomputing them is cheaper than keeping them (peak memory).
+    f = jax.checkpoint(lambda w, q, sp, nb, sl, x: kpconv(w, kpoints, sigma, q, sp, nb, sl, x))
+    y = jax.vmap(f, in_axes=(None, 0, 0, 0, 0, 0))(p["w"], q_points, s_points, neighbors, s_lengths, feats)
     return y + p["b"] if "b" in p else y
 
 
