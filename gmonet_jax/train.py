@@ -392,6 +392,13 @@ def train_and_evaluate(
         return {"config": config_to_dict(cfg), "loader": loader.state(), "history": history,
                 "step": step}
 
+    saved = {"step": step if resume else -1}
+
+    def save_periodic():
+        if saved["step"] != step:  # one periodic checkpoint per step at most
+            ckpt.save(step, state, meta_dict())
+            saved["step"] = step
+
     with open(log_path, "a") as logf:
         while step < total_steps and loader.epoch < tc.epochs:
             epoch = loader.epoch
@@ -419,7 +426,7 @@ def train_and_evaluate(
                         f"{step}); updates were skipped. Lower train.learning_rate or check the data. The last "
                         f"good state is in {workdir / 'checkpoints'}.")
                 if step % tc.checkpoint_every == 0:
-                    ckpt.save(step, state, meta_dict())
+                    save_periodic()
                 if on_step is not None:
                     on_step(step, ckpt)
                 if step >= total_steps:
@@ -439,8 +446,8 @@ def train_and_evaluate(
                 ckpt.save_best(step, state, meta_dict(), score)
                 log(f"[train] epoch {epoch + 1}: " + ", ".join(
                     f"{k} {v:.4f}" for k, v in last_val.items() if isinstance(v, float)))
-            ckpt.save(step, state, meta_dict())
-    ckpt.save(step, state, meta_dict())
+            save_periodic()
+    save_periodic()
     ckpt.close()
     plot_curves(log_path, workdir / "curves.png")
     summary = {"steps": step, "epochs_done": loader.epoch, "wall_s": time.time() - t_start,

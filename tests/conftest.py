@@ -3,10 +3,15 @@
 from __future__ import annotations
 
 import os
+import tempfile
 
 # Two host devices so data-parallel tests can run on CPU; must be set before jax is imported.
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+# A persistent XLA cache shared by this run's processes (the training step takes a minute to compile on 2 cores;
+# subprocess tests and repeated runs reuse it). Keyed by the program's hash, so it can never serve a stale one.
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(tempfile.gettempdir(), "gmonet_jax_xla_cache"))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
 
 import pytest  # noqa: E402
 
@@ -43,8 +48,6 @@ def tiny_synthetic_root(tmp_path_factory):
 @pytest.fixture(scope="session")
 def compile_cache(tmp_path_factory):
     """Environment for subprocesses that share one persistent XLA compilation cache (saves recompiles)."""
-    cache = tmp_path_factory.mktemp("xla_cache")
     env = dict(os.environ)
-    env.update(JAX_COMPILATION_CACHE_DIR=str(cache), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
-               JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
+    env.setdefault("JAX_COMPILATION_CACHE_DIR", str(tmp_path_factory.mktemp("xla_cache")))
     return env

@@ -50,6 +50,20 @@ def test_smoke_main_command_three_steps(tiny_synthetic_root, tmp_path):
     assert summary["compiled_shapes"] <= 8
     assert any(p.name.isdigit() for p in (wd / "checkpoints" / "latest").iterdir())
 
+    # numpy export of the trained checkpoint: same arrays, same structure, same config
+    from experiments import export_numpy
+    from gmonet_jax import checkpoint
+
+    assert export_numpy.main([str(wd), str(tmp_path / "p.npz")]) == 0
+    params, cfg = checkpoint.load_numpy(tmp_path / "p.npz")
+    ref_params, ref_cfg, _ = checkpoint.load_checkpoint_params(wd)
+    assert cfg == ref_cfg == get_config("test")
+    flat, ref_flat = checkpoint.flatten_params(params), checkpoint.flatten_params(ref_params)
+    assert flat.keys() == ref_flat.keys()
+    for k in flat:
+        np.testing.assert_array_equal(flat[k], ref_flat[k])
+    assert export_numpy.main([str(tmp_path / "nothing"), str(tmp_path / "q.npz")]) == 2
+
 
 def test_resume_after_sigkill_matches_uninterrupted(tiny_synthetic_root, tmp_path, compile_cache):
     common = ["--preset", "test", "--data-root", str(tiny_synthetic_root), "--no-progress", "--workers", "0",
