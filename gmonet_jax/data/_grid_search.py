@@ -1,10 +1,19 @@
-"""Cell-list radius search compiled with numba (optional fast path of :func:`gmonet_jax.data.pyramid.radius_neighbors`).
+"""Cell-list radius search compiled with numba (fast path of :func:`gmonet_jax.data.pyramid.radius_neighbors`).
 
-A uniform grid of cell size ``radius`` over the support (points sorted by cell, so every (x, y) column of cells
-is one contiguous run); each query scans the 3 x 3 columns around its cell. Returns the ``limit`` nearest
-support points strictly within ``radius``: column 0 is always the nearest; the rest are in scan order unless
-``sort`` (the reference order, sorted by distance), except that rows with more than ``limit`` candidates are
-always reduced to their ``limit`` nearest. The kernel releases the GIL, so two clouds can run in two threads.
+A uniform grid of cell size ``radius`` over the support (points sorted by cell, so the 3 cells of every (x, y)
+column around a query are one contiguous run); each query scans the 3 x 3 runs around its cell with a
+branch-free distance loop (every candidate is stored, the count advances only when d^2 < r^2, the exact strict
+test in float64). Scanning is cheap (~3 ns a candidate); what used to dominate was the per-row reduction, now
+an in-place quickselect instead of an allocating argsort.
+
+Result per query: the ``limit`` nearest support points strictly within ``radius``, ties broken by the smaller
+support index (a canonical answer, independent of the scan order). Column 0 is always the nearest; the other
+columns are in scan order unless ``sort`` (sorted by (distance, index), the reference order). Rows with more
+candidates than ``limit`` are reduced by an in-place quickselect. With ``limit == 1`` (nearest neighbour) only
+the best (distance, index) is kept and the cells have the size of the nearest-distance bound when one is given.
+
+The kernels release the GIL (the two clouds of a pair run in two threads) and are cached on disk
+(``cache=True``), so a new process loads them instead of compiling.
 """
 
 from __future__ import annotations
@@ -12,12 +21,54 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
+MAX_CELLS = 1 << 25  # dense cell table size limit (a KD-tree takes over beyond it)
+
+
+@nb.njit(nogil=True, cache=True)
+def _less(da, ia, db, ib):  # pragma: no cover - compiled
+    return da < db or (da == db and ia < ib)
+
+
+@nb.njit(nogil=True, cache=True)
+def _select(bd, bi, cnt, k):  # pragma: no cover - compiled
+    """Quickselect: rearrange bd/bi[:cnt] so the first k are the k smallest by (distance, index)."""
+    lo, hi = 0, cnt - 1
+    kk = k - 1
+    while lo < hi:
+        mid = (lo + hi) // 2
+        # median of three as pivot
+        a, b, c = lo, mid, hi
+        if _less(bd[b], bi[b], bd[a], bi[a]):
+            a, b = b, a
+        if _less(bd[c], bi[c], bd[b], bi[b]):
+            b, c = c, b
+            if _less(bd[b], bi[b], bd[a], bi[a]):
+                a, b = b, a
+        pd, pi = bd[b], bi[b]
+        i, j = lo, hi
+        while i <= j:
+            while _less(bd[i], bi[i], pd, pi):
+                i += 1
+            while _less(pd, pi, bd[j], bi[j]):
+                j -= 1
+            if i <= j:
+                bd[i], bd[j] = bd[j], bd[i]
+                bi[i], bi[j] = bi[j], bi[i]
+                i += 1
+                j -= 1
+        if kk <= j:
+            hi = j
+        elif kk >= i:
+            lo = i
+        else:
+            break
+
 
 @nb.njit(nogil=True, cache=True)
 def _search(queries, sup, order, cell_start, cell_end, origin, h, dims, radius, limit, sort, out):  # pragma: no cover
     r2 = radius * radius
     n = sup.shape[0]
-    cap = 64 * limit + 64
+    cap = 16 * limit + 256
     bd = np.empty(cap, np.float64)
     bi = np.empty(cap, np.int64)
     for q in range(queries.shape[0]):
@@ -28,64 +79,150 @@ def _search(queries, sup, order, cell_start, cell_end, origin, h, dims, radius, 
         z0 = max(cz - 1, 0)
         z1 = min(cz + 2, dims[2])
         cnt = 0
+        best2 = r2
+        bestj = n
         if z0 < z1:
             for x in range(max(cx - 1, 0), min(cx + 2, dims[0])):
                 for y in range(max(cy - 1, 0), min(cy + 2, dims[1])):
                     base = (x * dims[1] + y) * dims[2]
-                    for t in range(cell_start[base + z0], cell_end[base + z1 - 1]):
+                    t0, t1 = cell_start[base + z0], cell_end[base + z1 - 1]
+                    if limit == 1:  # nearest only: keep the best (distance, index)
+                        for t in range(t0, t1):
+                            ex = sup[t, 0] - qx
+                            ey = sup[t, 1] - qy
+                            ez = sup[t, 2] - qz
+                            d2 = ex * ex + ey * ey + ez * ez
+                            if d2 <= best2:
+                                j = order[t]
+                                if d2 < best2 or j < bestj:
+                                    if d2 < r2:
+                                        best2 = d2
+                                        bestj = j
+                        continue
+                    if cnt + (t1 - t0) > cap and cnt > limit:  # could overflow: keep the `limit` nearest
+                        _select(bd, bi, cnt, limit)
+                        cnt = limit
+                    if cnt + (t1 - t0) > cap:  # a huge run (dense blob): one candidate at a time
+                        for t in range(t0, t1):
+                            ex = sup[t, 0] - qx
+                            ey = sup[t, 1] - qy
+                            ez = sup[t, 2] - qz
+                            d2 = ex * ex + ey * ey + ez * ez
+                            if d2 < r2:
+                                if cnt == cap:
+                                    _select(bd, bi, cnt, limit)
+                                    cnt = limit
+                                bd[cnt] = d2
+                                bi[cnt] = order[t]
+                                cnt += 1
+                        continue
+                    for t in range(t0, t1):  # branch-free: store every candidate, advance when inside
                         ex = sup[t, 0] - qx
                         ey = sup[t, 1] - qy
                         ez = sup[t, 2] - qz
                         d2 = ex * ex + ey * ey + ez * ez
-                        if d2 < r2:
-                            if limit == 1:  # nearest only (upsampling): no buffer
-                                if cnt == 0 or d2 < bd[0]:
-                                    bd[0] = d2
-                                    bi[0] = order[t]
-                                cnt = 1
-                                continue
-                            if cnt == cap:  # buffer full: keep the `limit` nearest and go on
-                                idx = np.argsort(bd[:cnt], kind="mergesort")[:limit]
-                                bd[:limit] = bd[idx]
-                                bi[:limit] = bi[idx]
-                                cnt = limit
-                            bd[cnt] = d2
-                            bi[cnt] = order[t]
-                            cnt += 1
-        if limit <= 8 and (cnt > limit or sort):
-            # partial selection sort: the `limit` nearest, in order, without allocating
-            m = min(cnt, limit)
-            for j in range(m):
-                best = j
-                for u in range(j + 1, cnt):
-                    if bd[u] < bd[best]:
-                        best = u
-                bd[j], bd[best] = bd[best], bd[j]
-                bi[j], bi[best] = bi[best], bi[j]
-                out[q, j] = bi[j]
-            cnt = m
-        elif cnt > limit or (sort and cnt > 1):
-            idx = np.argsort(bd[:cnt], kind="mergesort")[:limit]
-            for j in range(idx.shape[0]):
-                out[q, j] = bi[idx[j]]
-            cnt = idx.shape[0]
-        elif cnt > 0:
-            best = 0
-            for j in range(1, cnt):
-                if bd[j] < bd[best]:
-                    best = j
-            out[q, 0] = bi[best]
-            k = 1
-            for j in range(cnt):
-                if j != best:
-                    out[q, k] = bi[j]
-                    k += 1
+                        bd[cnt] = d2
+                        bi[cnt] = order[t]
+                        cnt += d2 < r2
+        if limit == 1:
+            out[q, 0] = bestj
+            continue
+        if cnt > limit:
+            _select(bd, bi, cnt, limit)
+            cnt = limit
+        if cnt > 1:
+            if sort:  # insertion sort by (distance, index)
+                for j in range(1, cnt):
+                    d, i = bd[j], bi[j]
+                    u = j - 1
+                    while u >= 0 and _less(d, i, bd[u], bi[u]):
+                        bd[u + 1] = bd[u]
+                        bi[u + 1] = bi[u]
+                        u -= 1
+                    bd[u + 1] = d
+                    bi[u + 1] = i
+            else:  # the nearest to column 0
+                best = 0
+                for j in range(1, cnt):
+                    if _less(bd[j], bi[j], bd[best], bi[best]):
+                        best = j
+                bd[0], bd[best] = bd[best], bd[0]
+                bi[0], bi[best] = bi[best], bi[0]
+        for j in range(cnt):
+            out[q, j] = bi[j]
         for j in range(cnt, limit):
             out[q, j] = n
     return out
 
 
-MAX_CELLS = 1 << 25  # dense cell table size limit (int64 start/end arrays: 512 MiB at most ... kept far lower)
+@nb.njit(nogil=True, cache=True)
+def _build(s, origin, h):  # pragma: no cover - compiled
+    """Cell list of the support: (points sorted by cell (stable), order, cell start, cell end, dims)."""
+    n = s.shape[0]
+    keys = np.empty((n, 3), np.int64)
+    dims = np.ones(3, np.int64)
+    for t in range(n):
+        for d in range(3):
+            k = max(int(np.floor((s[t, d] - origin[d]) / h)), 0)
+            keys[t, d] = k
+            dims[d] = max(dims[d], k + 1)
+    ncell = dims[0] * dims[1] * dims[2]
+    flat = np.empty(n, np.int64)
+    end = np.zeros(ncell, np.int64)
+    for t in range(n):
+        f = (keys[t, 0] * dims[1] + keys[t, 1]) * dims[2] + keys[t, 2]
+        flat[t] = f
+        end[f] += 1
+    start = np.empty(ncell, np.int64)
+    acc = 0
+    for c in range(ncell):
+        start[c] = acc
+        acc += end[c]
+        end[c] = start[c]
+    order = np.empty(n, np.int64)
+    srt = np.empty((n, 3), np.float64)
+    for t in range(n):  # counting sort: stable, so points of one cell stay in index order
+        u = end[flat[t]]
+        end[flat[t]] = u + 1
+        order[u] = t
+        srt[u, 0] = s[t, 0]
+        srt[u, 1] = s[t, 1]
+        srt[u, 2] = s[t, 2]
+    return srt, order, start, end, dims
+
+
+class CellGrid:
+    """A support cloud binned into cells of size ``h``, reusable for every radius search with radius <= h (a
+    query's 3 x 3 x 3 block of cells holds every point within h) and nearest searches whose nearest distance is
+    guaranteed <= h (``nearest_bound``)."""
+
+    __slots__ = ("n", "h", "origin", "sorted", "order", "start", "end", "dims")
+
+    def __init__(self, support: np.ndarray, h: float):
+        s = np.ascontiguousarray(support, dtype=np.float64)
+        self.n, self.h = len(s), float(h)
+        self.origin = s.min(0)
+        self.sorted, self.order, self.start, self.end, self.dims = _build(s, self.origin, self.h)
+
+    @staticmethod
+    def fits(support: np.ndarray, h: float) -> bool:
+        """Whether the dense cell table stays small (otherwise use a KD-tree)."""
+        if len(support) == 0:
+            return False
+        ext = np.asarray(support.max(0), np.float64) - np.asarray(support.min(0), np.float64)
+        ncell = np.prod(np.floor(ext / float(h)) + 2)
+        return bool(np.isfinite(ncell) and ncell <= min(MAX_CELLS, 64 * len(support) + 4096))
+
+    def query(self, queries: np.ndarray, radius: float, limit: int, sort: bool = False,
+              nearest_bound: float | None = None) -> np.ndarray:
+        reach = radius if nearest_bound is None or limit != 1 else min(radius, nearest_bound)
+        if reach > self.h:
+            raise ValueError(f"radius {radius} exceeds the cell size {self.h} of this grid")
+        q = np.ascontiguousarray(queries, dtype=np.float64)
+        out = np.empty((len(q), int(limit)), np.int32)
+        _search(q, self.sorted, self.order, self.start, self.end, self.origin, self.h, self.dims, float(radius),
+                int(limit), bool(sort), out)
+        return out
 
 
 def grid_radius_neighbors(queries: np.ndarray, support: np.ndarray, radius: float, limit: int,
@@ -97,25 +234,11 @@ def grid_radius_neighbors(queries: np.ndarray, support: np.ndarray, radius: floa
     (e.g. sqrt(3) x the coarse voxel when the support is the grid subsampling of the queries). Cells of that size
     still contain each query's nearest point in the 3 x 3 x 3 block around it, with fewer candidates to scan.
     """
-    s = np.asarray(support, np.float64)
-    q = np.ascontiguousarray(queries, dtype=np.float64)
     h = float(radius)
     if nearest_bound is not None:
         if limit != 1:
             raise ValueError("nearest_bound is only valid for limit == 1 (nearest-neighbour queries)")
         h = min(h, float(nearest_bound))
-    origin = s.min(0)
-    keys = np.floor((s - origin) / h).astype(np.int64)
-    dims = keys.max(0) + 1
-    ncell = int(np.prod(dims))
-    if ncell > min(MAX_CELLS, 64 * len(s) + 4096):
+    if not CellGrid.fits(support, h):
         return None
-    flat = (keys[:, 0] * dims[1] + keys[:, 1]) * dims[2] + keys[:, 2]
-    order = np.argsort(flat, kind="stable")
-    counts = np.bincount(flat, minlength=ncell)
-    end = np.cumsum(counts)
-    start = end - counts
-    out = np.empty((len(q), limit), np.int32)
-    _search(q, np.ascontiguousarray(s[order]), order, start, end, origin, h, dims, float(radius),
-            int(limit), bool(sort), out)
-    return out
+    return CellGrid(support, h).query(queries, radius, limit, sort=sort, nearest_bound=nearest_bound)

@@ -73,10 +73,11 @@ def grid_subsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
     return (out / counts[:, None]).astype(np.float32)
 
 
-try:  # optional compiled cell-list search (3-4x less CPU than cKDTree on 3DMatch level 0)
+try:  # optional compiled cell-list search (~5x less CPU than cKDTree on 3DMatch level 0)
+    from gmonet_jax.data._grid_search import CellGrid as _CellGrid
     from gmonet_jax.data._grid_search import grid_radius_neighbors as _grid_radius_neighbors
 except ImportError:  # pragma: no cover - numba missing: cKDTree only
-    _grid_radius_neighbors = None
+    _grid_radius_neighbors = _CellGrid = None
 
 
 def radius_neighbors(queries: np.ndarray, support: np.ndarray | cKDTree, radius: float, limit: int,
@@ -147,10 +148,20 @@ def build_pyramid(points: np.ndarray, cfg: DataConfig, name: str = "cloud", sort
         levels.append(grid_subsample(levels[-1], cfg.voxel_size * 2**l))
     neighbors, sub, up = [], [], []
     kw = {"sort": sort, "backend": backend}
+    use_grid = backend != "kdtree" and _CellGrid is not None
     for l in range(cfg.num_stages):
-        neighbors.append(radius_neighbors(levels[l], levels[l], radii[l], limits[l], **kw))
-        if l + 1 < cfg.num_stages:
-            sub.append(radius_neighbors(levels[l + 1], levels[l], radii[l], limits[l], **kw))
+        last = l + 1 == cfg.num_stages
+        # one cell list of level l (cell = r_l) serves both its own neighbours and the subsampling queries
+        grid = _CellGrid(levels[l], radii[l]) if use_grid and _CellGrid.fits(levels[l], radii[l]) else None
+        if grid is not None:
+            neighbors.append(grid.query(levels[l], radii[l], limits[l], sort=sort))
+            if not last:
+                sub.append(grid.query(levels[l + 1], radii[l], limits[l], sort=sort))
+        else:
+            neighbors.append(radius_neighbors(levels[l], levels[l], radii[l], limits[l], **kw))
+            if not last:
+                sub.append(radius_neighbors(levels[l + 1], levels[l], radii[l], limits[l], **kw))
+        if not last:
             # level l+1 is the grid subsampling of level l, so every point's own voxel barycenter is within
             # sqrt(3) x voxel_{l+1}: a bound on the nearest distance (1 % margin for float32 rounding)
             bound = 1.01 * math.sqrt(3.0) * cfg.voxel_size * 2 ** (l + 1)
