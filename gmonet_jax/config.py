@@ -226,6 +226,8 @@ def _kitti() -> Config:
         pgmo=PGMOConfig(),
         fgmo=FGMOConfig(),
         loss=LossConfig(circle_log_scale=40.0, circle_pos_radius=0.21, circle_neg_radius=0.75),
+        # the paper's 5e-2 is not used: with Adam every weight moves ~lr per step, and a short check on the
+        # synthetic streets threw the overlap head far off (docs/interpretation.md, KITTI); the reference's 1e-4
         train=TrainConfig(learning_rate=1e-4, lr_decay_epochs=4, epochs=150),
         eval=EvalConfig(ransac_distance=0.3, ransac_n=4, samples=(5000,)),
     )
