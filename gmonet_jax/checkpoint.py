@@ -112,11 +112,20 @@ def load_checkpoint_params(path: str | Path) -> tuple[Any, Config, dict[str, Any
     return out.state["params"], config_from_dict(meta["config"]), meta
 
 
+def _leaf_name(path) -> str:
+    return "/".join(str(getattr(k, "key", getattr(k, "idx", getattr(k, "name", k)))) for k in path)
+
+
+def param_shapes(params: Any) -> dict[str, tuple[int, ...]]:
+    """{'a/b/c': shape} for a params pytree (arrays or ShapeDtypeStructs)."""
+    return {_leaf_name(p): tuple(leaf.shape) for p, leaf in jax.tree_util.tree_flatten_with_path(params)[0]}
+
+
 def flatten_params(params: Any) -> dict[str, np.ndarray]:
     """Nested params pytree -> {'a/b/c': array}."""
     flat = {}
     for path, leaf in jax.tree_util.tree_flatten_with_path(params)[0]:
-        name = "/".join(str(getattr(k, "key", getattr(k, "idx", getattr(k, "name", k)))) for k in path)
+        name = _leaf_name(path)
         if name in flat or name == CONFIG_KEY:
             raise ValueError(f"parameter name collision: {name}")
         flat[name] = np.asarray(leaf)
