@@ -41,12 +41,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in --workdir")
     p.add_argument("--max-steps", type=int, default=None, help="stop after this many optimizer steps in total")
     p.add_argument("--epochs", type=int, default=None, help="override train.epochs")
-    p.add_argument("--max-train-pairs", type=int, default=None, help="use only the first N training pairs")
-    p.add_argument("--val-pairs", type=int, default=None, help="validate on at most N pairs (default: all)")
+    p.add_argument("--max-train-pairs", type=int, default=None,
+                   help="train on N pairs spread over the training split (= --set train.train_pairs=N; "
+                        "cpu_demo: 160)")
+    p.add_argument("--val-pairs", type=int, default=None,
+                   help="validate on N pairs each epoch (= --set train.val_pairs=N; cpu_demo: 16, else all)")
     p.add_argument("--val-rr-pairs", type=int, default=0,
                    help="also register N validation pairs each epoch and report their recall (RANSAC; slow)")
-    p.add_argument("--eval-pairs", type=int, default=None,
-                   help="synthetic runs: evaluate on at most N test pairs per benchmark (default: all)")
+    p.add_argument("--eval-pairs", type=int, default=50,
+                   help="synthetic runs: evaluate on N test pairs per benchmark (default 50; 0: all)")
     p.add_argument("--no-eval", action="store_true", help="skip the final test-split evaluation")
     p.add_argument("--workers", type=int, default=2, help="data loader workers (default 2)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -82,7 +85,7 @@ def select_sources(args, log=print):
     return ThreeDMatchSource(root, "train"), ThreeDMatchSource(root, "val"), root, "cpu_demo"
 
 
-def evaluate_synthetic(params, cfg, root: Path, max_pairs, progress: bool, log=print) -> dict:
+def evaluate_synthetic(params, cfg, root: Path, max_pairs, progress: bool, ladder=None, log=print) -> dict:
     """Registration recall of the model and of FPFH + RANSAC on the synthetic test split (same pairs)."""
     from gmonet_jax.data.sources import ThreeDMatchSource
     from gmonet_jax.inference import NetworkDescriber
@@ -99,7 +102,7 @@ def evaluate_synthetic(params, cfg, root: Path, max_pairs, progress: bool, log=p
         lookup = GtInfoLookup(root / "metadata" / "benchmarks")
         row = {}
         for name, describer, ecfg in (
-            ("gmonet", NetworkDescriber(params, cfg), cfg.eval.replace(samples=(samples_n,))),
+            ("gmonet", NetworkDescriber(params, cfg, ladder=ladder), cfg.eval.replace(samples=(samples_n,))),
             ("fpfh", FPFHDescriber(), cfg.eval.replace(samples=(samples_n,), ransac_distance=0.05)),
         ):
             rep = evaluate(pairs, describer, ecfg, benchmark=bench, gt_info=lookup, on_missing_info="rmse",
@@ -116,14 +119,17 @@ def evaluate_synthetic(params, cfg, root: Path, max_pairs, progress: bool, log=p
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    from gmonet_jax.data.sources import ListSource
     from gmonet_jax.train import TrainingStopped, train_and_evaluate
 
     train_src, val_src, syn_root, default_preset = select_sources(args)
     cfg = build_config(args.preset or default_preset, args.overrides, args.epochs)
     if args.max_train_pairs is not None:
-        train_src = ListSource([train_src[i] for i in range(min(args.max_train_pairs, len(train_src)))])
-    print(f"[train] preset {cfg.name}: {len(train_src)} training pairs, {len(val_src)} validation pairs, "
+        cfg = cfg.replace(train=cfg.train.replace(train_pairs=args.max_train_pairs))
+    if args.val_pairs is not None:
+        cfg = cfg.replace(train=cfg.train.replace(val_pairs=args.val_pairs))
+    n_train = min(len(train_src), cfg.train.train_pairs or len(train_src))
+    n_val = min(len(val_src), cfg.train.val_pairs or len(val_src))
+    print(f"[train] preset {cfg.name}: {n_train} of {len(train_src)} training pairs, {n_val} validation pairs, "
           f"{cfg.train.epochs} epochs, workdir {args.workdir}")
 
     on_step = None
@@ -136,7 +142,7 @@ def main(argv=None) -> int:
     try:
         summary = train_and_evaluate(
             cfg, args.workdir, train_src, val_src, resume=args.resume, max_steps=args.max_steps,
-            num_workers=args.workers, val_pairs=args.val_pairs, val_rr_pairs=args.val_rr_pairs,
+            num_workers=args.workers, val_rr_pairs=args.val_rr_pairs,
             progress=not args.no_progress, on_step=on_step)
     except TrainingStopped as e:
         print(f"[train] stopped: {e}", file=sys.stderr)
@@ -145,7 +151,9 @@ def main(argv=None) -> int:
         from gmonet_jax.checkpoint import load_checkpoint_params
 
         params, _, _ = load_checkpoint_params(args.workdir)
-        summary["eval"] = evaluate_synthetic(params, cfg, syn_root, args.eval_pairs, not args.no_progress)
+        ladder = tuple(tuple(c) for c in summary["ladder"])  # the training shapes: no new compiles
+        summary["eval"] = evaluate_synthetic(params, cfg, syn_root, args.eval_pairs or None, not args.no_progress,
+                                             ladder)
         (args.workdir / "eval.json").write_text(json.dumps(summary["eval"], indent=1))
     (args.workdir / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
     return 0

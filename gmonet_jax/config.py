@@ -49,6 +49,7 @@ class DataConfig(_Replace):
     budget_steps: tuple[float, ...] = (0.25, 0.375, 0.5, 0.75, 1.0)  # level-0 budgets / point_limit
     budget_ratios: tuple[float, ...] = (1.0, 0.35, 0.11, 0.035, 0.012)  # level-l budget / level-0 budget
     budget_multiple: int = 64  # every budget is rounded up to a multiple of this
+    ladder_classes: int = 4  # size classes calibrated on the training data (train.py), + 2 fallback classes
     # augmentation (training only)
     augment: bool = True
     augment_rotation: bool = True  # full-range random rotation on one cloud
@@ -161,7 +162,8 @@ class TrainConfig(_Replace):
     max_bad_steps: int = 5  # consecutive NaN/Inf steps before stopping
     checkpoint_every: int = 1000  # steps
     max_to_keep: int = 3
-    val_pairs: int = 0  # 0: whole val split
+    val_pairs: int = 0  # validate on at most this many pairs per epoch (0: the whole val split)
+    train_pairs: int = 0  # train on a fixed subset of this many pairs spread over the source (0: all)
 
 
 @dataclass(frozen=True)
@@ -245,7 +247,7 @@ def _cpu_demo() -> Config:
     return base.replace(
         name="cpu_demo",
         data=base.data.replace(point_limit=5000, voxel_size=v, matching_radius=2 * v, overlap_radius=1.5 * v,
-                               patch_k=32, max_correspondences=2048),
+                               patch_k=32, max_correspondences=2048, ladder_classes=1),  # one compiled shape
         model=base.model.replace(
             init_dim=32,
             init_radius=2.5 * v,
@@ -260,7 +262,7 @@ def _cpu_demo() -> Config:
             blocks=("self", "cross", "self", "cross"),
         ),
         fgmo=FGMOConfig(subset_size=64, num_subsets=4),
-        train=base.train.replace(epochs=4, checkpoint_every=100, learning_rate=1e-3),
+        train=base.train.replace(epochs=2, train_pairs=160, val_pairs=16, checkpoint_every=50, learning_rate=1e-3),
         eval=base.eval.replace(ransac_distance=2 * v),
     )
 

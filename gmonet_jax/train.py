@@ -277,6 +277,29 @@ def _group(items, batch_size: int):
             yield [m for m, _ in group], stack_batches([x for _, x in group])
 
 
+class SubsetSource:
+    """A lazy view of ``indices`` of another source (``len``, ``[i]``, ``describe``)."""
+
+    def __init__(self, source, indices):
+        self.source, self.indices = source, [int(i) for i in indices]
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def __getitem__(self, i: int):
+        return self.source[self.indices[i]]
+
+    def describe(self, i: int):
+        return self.source.describe(self.indices[i])
+
+
+def spread_subset(source, n: int):
+    """``n`` pairs evenly spread over ``source`` (all of it when n <= 0 or n >= len)."""
+    if n <= 0 or n >= len(source):
+        return source
+    return SubsetSource(source, np.unique(np.linspace(0, len(source) - 1, n).round().astype(int)))
+
+
 def validate(params, cfg: Config, loader, *, max_pairs: int = 0, rr_samples=None, rr_pairs: int = 0,
              progress: bool = False) -> dict[str, float]:
     """Mean validation losses and coarse precision over ``loader`` (+ a quick registration recall).
@@ -344,11 +367,15 @@ def train_and_evaluate(
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     tc = cfg.train
+    train_source = spread_subset(train_source, tc.train_pairs)
+    if val_source is not None:
+        val_source = spread_subset(val_source, val_pairs or tc.val_pairs)
     if len(train_source) < tc.batch_size:
         raise ValueError(f"training source has {len(train_source)} pairs, fewer than batch_size={tc.batch_size}")
     # An explicit DataConfig.budget_ladder wins; otherwise size classes are calibrated on the training data.
     ladder = (budget_ladder(cfg.data) if cfg.data.budget_ladder
-              else calibrate_budget_ladder(train_source, cfg.data, training=True, seed=tc.seed))
+              else calibrate_budget_ladder(train_source, cfg.data, training=True, seed=tc.seed,
+                                   num_classes=cfg.data.ladder_classes))
     loader = PairLoader(train_source, cfg.data, training=True, seed=tc.seed, num_workers=num_workers, ladder=ladder)
     val_loader = None
     if val_source is not None and len(val_source):
@@ -435,8 +462,7 @@ def train_and_evaluate(
             if loader.epoch == epoch:  # stopped mid-epoch by max_steps
                 break
             if val_loader is not None:
-                last_val = validate(state.params, cfg, val_loader, max_pairs=val_pairs or tc.val_pairs,
-                                    rr_pairs=val_rr_pairs)
+                last_val = validate(state.params, cfg, val_loader, rr_pairs=val_rr_pairs)
                 last_val.update(kind="val", step=step, epoch=epoch)
                 logf.write(json.dumps(last_val) + "\n")
                 logf.flush()
@@ -452,7 +478,7 @@ def train_and_evaluate(
     plot_curves(log_path, workdir / "curves.png")
     summary = {"steps": step, "epochs_done": loader.epoch, "wall_s": time.time() - t_start,
                "compiled_shapes": len(shapes), "budgets": sorted(shapes), "last_val": last_val,
-               "best": history["best"], "workdir": str(workdir)}
+               "best": history["best"], "workdir": str(workdir), "ladder": [list(c) for c in ladder]}
     log(f"[train] done: {step} steps, {len(shapes)} distinct compiled batch shapes, "
         f"{summary['wall_s']:.0f} s")
     return summary
