@@ -191,6 +191,75 @@ def _build(s, origin, h):  # pragma: no cover - compiled
     return srt, order, start, end, dims
 
 
+@nb.njit(nogil=True, cache=True)
+def _extent(s):  # pragma: no cover - compiled
+    """Per-axis (min, max) in float64, one pass (numpy's axis-0 reductions of an (N, 3) array are slow)."""
+    lo = np.empty(3, np.float64)
+    hi = np.empty(3, np.float64)
+    for d in range(3):
+        lo[d] = s[0, d]
+        hi[d] = s[0, d]
+    for t in range(1, s.shape[0]):
+        for d in range(3):
+            v = s[t, d]
+            if v < lo[d]:
+                lo[d] = v
+            if v > hi[d]:
+                hi[d] = v
+    return lo, hi
+
+
+@nb.njit(nogil=True, cache=True)
+def _pairs(queries, sup, order, cell_start, cell_end, origin, h, dims, radius):  # pragma: no cover - compiled
+    """Every (query i, support j) with d^2 < r^2, grouped by query, support index ascending within a query."""
+    r2 = radius * radius
+    nq = queries.shape[0]
+    cap = 1024
+    qi = np.empty(cap, np.int64)
+    sj = np.empty(cap, np.int64)
+    dd = np.empty(cap, np.float64)
+    cnt = 0
+    for q in range(nq):
+        qx, qy, qz = queries[q, 0], queries[q, 1], queries[q, 2]
+        cx = int(np.floor((qx - origin[0]) / h))
+        cy = int(np.floor((qy - origin[1]) / h))
+        cz = int(np.floor((qz - origin[2]) / h))
+        z0 = max(cz - 1, 0)
+        z1 = min(cz + 2, dims[2])
+        if z0 >= z1:
+            continue
+        first = cnt
+        for x in range(max(cx - 1, 0), min(cx + 2, dims[0])):
+            for y in range(max(cy - 1, 0), min(cy + 2, dims[1])):
+                base = (x * dims[1] + y) * dims[2]
+                t0, t1 = cell_start[base + z0], cell_end[base + z1 - 1]
+                if cnt + (t1 - t0) > cap:
+                    cap = 2 * (cnt + (t1 - t0))
+                    qi = np.concatenate((qi[:cnt], np.empty(cap - cnt, np.int64)))
+                    sj = np.concatenate((sj[:cnt], np.empty(cap - cnt, np.int64)))
+                    dd = np.concatenate((dd[:cnt], np.empty(cap - cnt, np.float64)))
+                for t in range(t0, t1):
+                    ax = sup[t, 0] - qx
+                    ay = sup[t, 1] - qy
+                    az = sup[t, 2] - qz
+                    d2 = ax * ax + ay * ay + az * az
+                    qi[cnt] = q
+                    sj[cnt] = order[t]
+                    dd[cnt] = d2
+                    cnt += d2 < r2
+        if cnt - first > 1:  # canonical order: support index ascending (insertion sort, rows are short)
+            for u in range(first + 1, cnt):
+                j, d = sj[u], dd[u]
+                v = u - 1
+                while v >= first and sj[v] > j:
+                    sj[v + 1] = sj[v]
+                    dd[v + 1] = dd[v]
+                    v -= 1
+                sj[v + 1] = j
+                dd[v + 1] = d
+    return qi[:cnt], sj[:cnt], dd[:cnt]
+
+
 class CellGrid:
     """A support cloud binned into cells of size ``h``, reusable for every radius search with radius <= h (a
     query's 3 x 3 x 3 block of cells holds every point within h) and nearest searches whose nearest distance is
@@ -201,7 +270,7 @@ class CellGrid:
     def __init__(self, support: np.ndarray, h: float):
         s = np.ascontiguousarray(support, dtype=np.float64)
         self.n, self.h = len(s), float(h)
-        self.origin = s.min(0)
+        self.origin = _extent(s)[0]
         self.sorted, self.order, self.start, self.end, self.dims = _build(s, self.origin, self.h)
 
     @staticmethod
@@ -209,7 +278,8 @@ class CellGrid:
         """Whether the dense cell table stays small (otherwise use a KD-tree)."""
         if len(support) == 0:
             return False
-        ext = np.asarray(support.max(0), np.float64) - np.asarray(support.min(0), np.float64)
+        lo, hi = _extent(np.ascontiguousarray(support))
+        ext = hi - lo
         ncell = np.prod(np.floor(ext / float(h)) + 2)
         return bool(np.isfinite(ncell) and ncell <= min(MAX_CELLS, 64 * len(support) + 4096))
 
@@ -242,3 +312,16 @@ def grid_radius_neighbors(queries: np.ndarray, support: np.ndarray, radius: floa
     if not CellGrid.fits(support, h):
         return None
     return CellGrid(support, h).query(queries, radius, limit, sort=sort, nearest_bound=nearest_bound)
+
+
+def grid_close_pairs(queries: np.ndarray, support: np.ndarray, radius: float
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """All (query i, support j) with |q_i - s_j| < radius as (i, j, squared distance) int64/int64/float64,
+    sorted by (i, j); None when the grid would be too large (caller falls back to a KD-tree)."""
+    if len(queries) == 0 or len(support) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.float64)
+    if not CellGrid.fits(support, radius):
+        return None
+    g = CellGrid(support, radius)
+    q = np.ascontiguousarray(queries, dtype=np.float64)
+    return _pairs(q, g.sorted, g.order, g.start, g.end, g.origin, g.h, g.dims, float(radius))

@@ -16,6 +16,17 @@ from scipy.spatial import cKDTree
 
 from gmonet_jax.geometry import apply_transform
 
+try:  # optional numba cell list (pyramid's fast path)
+    from gmonet_jax.data._grid_search import grid_close_pairs as _grid_close_pairs
+except ImportError:  # pragma: no cover - numba missing: cKDTree only
+    _grid_close_pairs = None
+
+
+def _workers(num_queries: int) -> int:
+    """cKDTree query threads: 1 for small query sets (thread start-up costs more than it saves; the loader
+    already runs pairs in parallel), all cores for large ones."""
+    return -1 if num_queries > 100_000 else 1
+
 
 def overlap_ratio(src: np.ndarray, ref: np.ndarray, transform: np.ndarray, radius: float) -> float:
     """Fraction of src points whose nearest ref point, after ``src -> T src``, lies within ``radius``.
@@ -25,7 +36,7 @@ def overlap_ratio(src: np.ndarray, ref: np.ndarray, transform: np.ndarray, radiu
     if len(src) == 0 or len(ref) == 0:
         return 0.0
     moved = apply_transform(np.asarray(src, np.float64), np.asarray(transform, np.float64))
-    dist, _ = cKDTree(ref).query(moved, k=1, distance_upper_bound=radius, workers=-1)
+    dist, _ = cKDTree(ref).query(moved, k=1, distance_upper_bound=radius, workers=_workers(len(moved)))
     return float(np.mean(np.isfinite(dist)))
 
 
@@ -33,7 +44,7 @@ def nearest_within(query: np.ndarray, tree: cKDTree, radius: float) -> np.ndarra
     """(N,) index of each query's nearest tree point within ``radius``, -1 when none."""
     if len(query) == 0:
         return np.zeros((0,), np.int64)
-    dist, idx = tree.query(query, k=1, distance_upper_bound=radius, workers=-1)
+    dist, idx = tree.query(query, k=1, distance_upper_bound=radius, workers=_workers(len(query)))
     return np.where(np.isfinite(dist), idx, -1).astype(np.int64)
 
 
@@ -60,7 +71,7 @@ def superpoint_patches(fine: np.ndarray, coarse: np.ndarray, k: int) -> np.ndarr
     out = np.full((nc, k), nf, dtype=np.int64)
     if nf == 0 or nc == 0:
         return out
-    dist, owner = cKDTree(coarse).query(fine, k=1, workers=-1)  # (Nf,), (Nf,)
+    dist, owner = cKDTree(coarse).query(fine, k=1, workers=_workers(nf))  # (Nf,), (Nf,)
     order = np.lexsort((dist, owner))  # by owner, then distance
     owner_sorted = owner[order]
     starts = np.searchsorted(owner_sorted, np.arange(nc))
@@ -113,12 +124,25 @@ def patch_overlap_from_pairs(pi: np.ndarray, qj: np.ndarray, ref_patches: np.nda
 def close_pairs(ref_fine: np.ndarray, src_fine_in_ref: np.ndarray, radius: float,
                 ref_tree: cKDTree | None = None, src_tree: cKDTree | None = None
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """All (ref i, src j) with |ref_i - src_j| < radius: (i (P,), j (P,), distance (P,)), one dual-tree pass."""
+    """All (ref i, src j) with |ref_i - src_j| < radius: (i (P,), j (P,), distance (P,)), sorted by (i, j).
+
+    The numba cell list (one pass over the ref points, the src points binned in cells of size ``radius``) when
+    available and no trees are given; otherwise one cKDTree dual-tree pass (then sorted the same way).
+    """
+    if _grid_close_pairs is not None and ref_tree is None and src_tree is None:
+        res = _grid_close_pairs(ref_fine, src_fine_in_ref, radius)
+        if res is not None:
+            i, j, d2 = res
+            d = np.sqrt(d2)
+            keep = d < radius  # the same strict test on the Euclidean distance as the KD-tree path
+            return i[keep], j[keep], d[keep]
     ref_tree = ref_tree or cKDTree(np.asarray(ref_fine, np.float64))
     src_tree = src_tree or cKDTree(np.asarray(src_fine_in_ref, np.float64))
     sp = ref_tree.sparse_distance_matrix(src_tree, radius, output_type="ndarray")
     keep = sp["v"] < radius
-    return sp["i"][keep].astype(np.int64), sp["j"][keep].astype(np.int64), sp["v"][keep]
+    i, j, d = sp["i"][keep].astype(np.int64), sp["j"][keep].astype(np.int64), sp["v"][keep]
+    order = np.lexsort((j, i))
+    return i[order], j[order], d[order]
 
 
 def patch_overlap(ref_fine: np.ndarray, src_fine_in_ref: np.ndarray, ref_patches: np.ndarray,
