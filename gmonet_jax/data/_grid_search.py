@@ -325,3 +325,51 @@ def grid_close_pairs(queries: np.ndarray, support: np.ndarray, radius: float
     g = CellGrid(support, radius)
     q = np.ascontiguousarray(queries, dtype=np.float64)
     return _pairs(q, g.sorted, g.order, g.start, g.end, g.origin, g.h, g.dims, float(radius))
+
+
+@nb.njit(nogil=True, cache=True)
+def _voxel_means(p, origin, v, max_cells):  # pragma: no cover - compiled
+    """Voxel barycenters of float32 points p (voxel keys in float32 arithmetic, exactly as numpy's
+    ``floor((p - origin) / v)``), ascending voxel key; sums in float64 in point order (as ``np.bincount``).
+    Returns an empty (0, 3) array when the dense voxel table would exceed ``max_cells`` (caller falls back)."""
+    n = p.shape[0]
+    keys = np.empty((n, 3), np.int64)
+    dims = np.ones(3, np.int64)
+    for t in range(n):
+        for d in range(3):
+            k = max(int(np.floor((p[t, d] - origin[d]) / v)), 0)
+            keys[t, d] = k
+            dims[d] = max(dims[d], k + 1)
+    ncell = dims[0] * dims[1] * dims[2]
+    if ncell > max_cells:
+        return np.zeros((0, 3), np.float32)
+    rank = np.zeros(ncell, np.int64)
+    flat = np.empty(n, np.int64)
+    for t in range(n):
+        f = (keys[t, 0] * dims[1] + keys[t, 1]) * dims[2] + keys[t, 2]
+        flat[t] = f
+        rank[f] = 1
+    m = 0
+    for c in range(ncell):
+        if rank[c]:
+            rank[c] = m
+            m += 1
+    sums = np.zeros((m, 3), np.float64)
+    counts = np.zeros(m, np.int64)
+    for t in range(n):
+        r = rank[flat[t]]
+        counts[r] += 1
+        for d in range(3):
+            sums[r, d] += np.float64(p[t, d])
+    out = np.empty((m, 3), np.float32)
+    for r in range(m):
+        for d in range(3):
+            out[r, d] = np.float32(sums[r, d] / counts[r])
+    return out
+
+
+def voxel_means(points: np.ndarray, origin: np.ndarray, voxel: np.float32) -> np.ndarray | None:
+    """Grid subsampling kernel (see :func:`gmonet_jax.data.pyramid.grid_subsample`); None when too sparse."""
+    p = np.ascontiguousarray(points, dtype=np.float32)
+    out = _voxel_means(p, np.asarray(origin, np.float32), np.float32(voxel), 64 * len(p) + 4096)
+    return out if len(out) else None

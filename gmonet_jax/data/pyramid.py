@@ -46,6 +46,14 @@ class CloudPyramid(NamedTuple):
         return tuple(len(p) for p in self.points)
 
 
+try:  # optional compiled cell-list search (~5x less CPU than cKDTree on 3DMatch level 0)
+    from gmonet_jax.data._grid_search import CellGrid as _CellGrid
+    from gmonet_jax.data._grid_search import grid_radius_neighbors as _grid_radius_neighbors
+    from gmonet_jax.data._grid_search import voxel_means as _voxel_means
+except ImportError:  # pragma: no cover - numba missing: cKDTree only
+    _grid_radius_neighbors = _CellGrid = _voxel_means = None
+
+
 def grid_subsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
     """Voxel-barycenter subsampling: (N, 3) -> (M, 3) float32, one point (the mean) per occupied voxel.
 
@@ -60,6 +68,10 @@ def grid_subsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
     p32 = np.asarray(points, np.float32)
     v = np.float32(voxel_size)
     origin = np.floor(p32.min(0) * (np.float32(1.0) / v)) * v
+    if _voxel_means is not None:  # compiled dense-table reduction (same keys, same float64 sums)
+        out = _voxel_means(p32, origin, v)
+        if out is not None:
+            return out
     keys = np.floor((p32 - origin) / v).astype(np.int64)  # (N, 3) >= 0
     keys = np.maximum(keys, 0)
     dims = keys.max(0) + 1
@@ -71,13 +83,6 @@ def grid_subsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
     for d in range(3):  # three bincounts: vectorised over points
         out[:, d] = np.bincount(inverse, weights=pts[:, d], minlength=m)
     return (out / counts[:, None]).astype(np.float32)
-
-
-try:  # optional compiled cell-list search (~5x less CPU than cKDTree on 3DMatch level 0)
-    from gmonet_jax.data._grid_search import CellGrid as _CellGrid
-    from gmonet_jax.data._grid_search import grid_radius_neighbors as _grid_radius_neighbors
-except ImportError:  # pragma: no cover - numba missing: cKDTree only
-    _grid_radius_neighbors = _CellGrid = None
 
 
 def radius_neighbors(queries: np.ndarray, support: np.ndarray | cKDTree, radius: float, limit: int,

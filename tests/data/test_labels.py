@@ -104,3 +104,23 @@ def test_make_batch_labels_vs_oracle(real_3dmatch):
     assert (b.corr[k:] == [m, n]).all() and not b.corr_mask[k:].any()
     total = len(lab.fine_correspondences(ref_f, moved, cfg.matching_radius))
     assert k == min(total, cfg.max_correspondences)
+
+
+def test_close_pairs_grid_and_kdtree_vs_brute_force():
+    """The numba cell-list path and the cKDTree path give every pair closer than r, sorted by (i, j)."""
+    rng = np.random.default_rng(3)
+    a = rng.random((700, 3)) * [1.0, 0.6, 0.3]
+    b = np.concatenate([rng.random((500, 3)) * [1.0, 0.6, 0.3], a[:20]])  # exact duplicates: distance 0
+    d = np.linalg.norm(a[:, None] - b[None], axis=-1)
+    wi, wj = np.nonzero(d < 0.07)  # row-major: sorted by (i, j)
+    grid = lab.close_pairs(a, b, 0.07)
+    tree = lab.close_pairs(a, b, 0.07, ref_tree=cKDTree(a))
+    for i, j, dist in (grid, tree):
+        np.testing.assert_array_equal(i, wi)
+        np.testing.assert_array_equal(j, wj)
+        np.testing.assert_allclose(dist, d[wi, wj], atol=1e-12)
+    # a spread-out support (grid too large) falls back to the KD-tree; empty inputs
+    far = np.concatenate([b, b[:5] + 1e5])
+    i, j, _ = lab.close_pairs(a, far, 0.07)
+    np.testing.assert_array_equal(i, wi) and np.testing.assert_array_equal(j, wj)
+    assert all(len(x) == 0 for x in lab.close_pairs(a[:0], b, 0.07))

@@ -47,6 +47,21 @@ def test_grid_subsample_matches_naive_loop(voxel):
     assert len(P.grid_subsample(got, voxel)) == len(got)
 
 
+@pytest.mark.parametrize("voxel", [0.01, 0.05, 0.2])
+def test_grid_subsample_compiled_path_bit_identical(voxel, monkeypatch):
+    """The numba dense-table reduction gives exactly the numpy path's output (keys, order, float32 means),
+    including mm-quantised coordinates that sit on voxel boundaries."""
+    if P._voxel_means is None:
+        pytest.skip("numba missing")
+    rng = np.random.default_rng(4)
+    pts = np.concatenate([rng.random((2000, 3)), np.round(rng.random((2000, 3)), 3)]).astype(np.float32) - 0.3
+    got = P.grid_subsample(pts, voxel)
+    monkeypatch.setattr(P, "_voxel_means", None)
+    want = P.grid_subsample(pts, voxel)
+    assert got.dtype == want.dtype == np.float32
+    np.testing.assert_array_equal(got, want)
+
+
 def test_grid_subsample_real_counts_match_reference(real_3dmatch):
     """The reference (GeoTransformer C++) gets 18977/5091/1443/410 ref points on redkitchen 0-1."""
     d = np.load(real_3dmatch / "7-scenes-redkitchen__0__1.npz")
