@@ -46,8 +46,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "cpu_demo: 160)")
     p.add_argument("--val-pairs", type=int, default=None,
                    help="validate on N pairs each epoch (= --set train.val_pairs=N; cpu_demo: 16, else all)")
-    p.add_argument("--val-rr-pairs", type=int, default=0,
-                   help="also register N validation pairs each epoch and report their recall (RANSAC; slow)")
+    p.add_argument("--val-rr-pairs", type=int, default=4,
+                   help="also register N validation pairs each epoch and report their recall (RANSAC, "
+                        "the smallest sample count of the preset; default 4, 0 to skip)")
     p.add_argument("--eval-pairs", type=int, default=50,
                    help="synthetic runs: evaluate on N test pairs per benchmark (default 50; 0: all)")
     p.add_argument("--no-eval", action="store_true", help="skip the final test-split evaluation")

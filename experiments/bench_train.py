@@ -1,0 +1,98 @@
+"""Benchmark the full training step (network + PGMO + mini-batch FGMO + losses + Adam) on a real pair.
+
+    python -m experiments.bench_train [--preset 3dmatch] [--pair PATH.npz] [--repeats 3] [--json PATH]
+
+Times one jitted ``train_step`` with both optimizers and without them (``loss.use_pgm = use_mbm = False``), so
+the difference is the share of the step spent in PGMO/FGMO (paper, on a TITAN GPU: PGMO 150 ms, FGMO 90 ms).
+Prints a table; ``--json`` writes compile_s / step_s per variant, solver_share and peak_rss_gb.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from gmonet_jax.paths import shared_data_dir
+
+
+def _default_pair() -> Path | None:
+    d = shared_data_dir()
+    p = d / "3dmatch" / "7-scenes-redkitchen__0__1.npz" if d else None
+    return p if p is not None and p.is_file() else None
+
+
+def time_variant(cfg, batch, repeats: int) -> dict[str, float]:
+    from gmonet_jax import train
+    from gmonet_jax.data.loader import stack_batches
+
+    bb = stack_batches([batch])
+    tx = train.make_optimizer(cfg.train, 1000)
+    state = train.init_state(cfg, batch, tx)
+    mesh = train.data_mesh(1)
+    state = train.replicate(state, mesh)
+    dev_batch = train.shard_batch(bb, mesh)
+    t0, c0 = time.perf_counter(), time.process_time()
+    compiled = train.train_step.lower(state, dev_batch, cfg, 1000).compile()
+    compile_s, compile_cpu = time.perf_counter() - t0, time.process_time() - c0
+    times, cpus = [], []
+    for _ in range(repeats + 1):  # the first run warms up buffers
+        t0, c0 = time.perf_counter(), time.process_time()
+        state, (m, extra) = compiled(state, dev_batch)
+        jax.block_until_ready(state)
+        times.append(time.perf_counter() - t0)
+        cpus.append(time.process_time() - c0)
+    return {"compile_s": compile_s, "compile_cpu_s": compile_cpu, "step_s": float(np.median(times[1:])),
+            "step_cpu_s": float(np.median(cpus[1:])), "loss": float(np.asarray(m.loss)[0])}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m experiments.bench_train", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--preset", default="3dmatch", help="config preset (default 3dmatch)")
+    p.add_argument("--pair", type=Path, default=None,
+                   help="npz pair file (default ../shared/data/3dmatch/7-scenes-redkitchen__0__1.npz)")
+    p.add_argument("--repeats", type=int, default=3, help="timed steps per variant (median; default 3)")
+    p.add_argument("--json", type=Path, default=None, help="write the results as JSON")
+    args = p.parse_args(argv)
+    from gmonet_jax.config import get_config
+    from gmonet_jax.data.loader import calibrate_budget_ladder, make_batch
+    from gmonet_jax.data.sources import NpzPairSource
+
+    pair = args.pair or _default_pair()
+    if pair is None or not pair.is_file():
+        print("bench_train: no pair file (pass --pair PATH.npz; the default needs ../shared/data)", file=sys.stderr)
+        return 2
+    cfg = get_config(args.preset)
+    source = NpzPairSource([pair])
+    ladder = calibrate_budget_ladder(source, cfg.data, training=False, num_classes=1, margin=1.0)
+    batch = make_batch(source[0], cfg.data, training=False, ladder=ladder)
+    lengths = batch.lengths
+    results = {"preset": cfg.name, "pair": pair.name, "points_per_level_ref": lengths[0].tolist(),
+               "budget": list(batch.budget()), "devices": str(jax.devices()[0].device_kind), "variants": {}}
+    for name, c in (("full", cfg),
+                    ("no_solvers", cfg.replace(loss=cfg.loss.replace(use_pgm=False, use_mbm=False)))):
+        results["variants"][name] = time_variant(c, batch, args.repeats)
+    full, base = results["variants"]["full"], results["variants"]["no_solvers"]
+    results["solver_share"] = max(0.0, (full["step_s"] - base["step_s"]) / full["step_s"])
+    results["peak_rss_gb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
+    print(f"train step on {pair.name} ({cfg.name} preset), ref points per level {lengths[0].tolist()}, "
+          f"budget {list(batch.budget())}")
+    print(f"{'variant':<12}{'compile s':>11}{'step s':>9}{'step CPU s':>12}{'loss':>9}")
+    for name, r in results["variants"].items():
+        print(f"{name:<12}{r['compile_s']:>11.1f}{r['step_s']:>9.2f}{r['step_cpu_s']:>12.2f}{r['loss']:>9.3f}")
+    print(f"share of the step in PGMO + FGMO: {100 * results['solver_share']:.1f}%   "
+          f"peak RSS {results['peak_rss_gb']:.2f} GB")
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
