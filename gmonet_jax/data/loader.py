@@ -55,12 +55,16 @@ def prepare_points(sample: PairSample, cfg: DataConfig, rng: np.random.Generator
 
 @dataclass
 class Timings:
-    """Wall times (s) of the last make_batch call, for the benchmark."""
+    """Wall times (s) of the last make_batch call, and process CPU times (s, all threads) of its stages, for the
+    benchmark (CPU times are robust to other load on a shared machine)."""
 
     prepare: float = 0.0
     pyramid: float = 0.0
     labels: float = 0.0
     pad: float = 0.0
+    cpu_pyramid: float = 0.0
+    cpu_labels: float = 0.0
+    cpu_pad: float = 0.0
 
 
 def make_batch(sample: PairSample, cfg: DataConfig, *, training: bool, seed: int = 0, epoch: int = 0,
@@ -83,7 +87,7 @@ def make_batch(sample: PairSample, cfg: DataConfig, *, training: bool, seed: int
         sample = augment_pair(sample, cfg, rng)
     if not (0 <= cfg.fine_level < cfg.num_stages):
         raise ValueError(f"DataConfig.fine_level={cfg.fine_level} outside [0, num_stages={cfg.num_stages})")
-    t1 = time.perf_counter()
+    t1, c1 = time.perf_counter(), time.process_time()
     if threads:  # the two clouds in two threads (the neighbour search releases the GIL)
         fut = _executor().submit(build_pyramid, sample.src, cfg, f"{name} (src)")
         pyr_ref = build_pyramid(sample.ref, cfg, name=f"{name} (ref)")
@@ -91,15 +95,16 @@ def make_batch(sample: PairSample, cfg: DataConfig, *, training: bool, seed: int
     else:
         pyr_ref = build_pyramid(sample.ref, cfg, name=f"{name} (ref)")
         pyr_src = build_pyramid(sample.src, cfg, name=f"{name} (src)")
-    t2 = time.perf_counter()
+    t2, c2 = time.perf_counter(), time.process_time()
     ladder = budget_ladder(cfg) if ladder is None else ladder
     budget = choose_budget([pyr_ref.lengths, pyr_src.lengths], ladder)
     labels = compute_labels(pyr_ref, pyr_src, sample.transform, cfg, budget, rng)
-    t3 = time.perf_counter()
+    t3, c3 = time.perf_counter(), time.process_time()
     batch = pad_pair(pyr_ref, pyr_src, sample.transform, labels, cfg, budget)
-    t4 = time.perf_counter()
+    t4, c4 = time.perf_counter(), time.process_time()
     if timings is not None:
         timings.prepare, timings.pyramid, timings.labels, timings.pad = t1 - t0, t2 - t1, t3 - t2, t4 - t3
+        timings.cpu_pyramid, timings.cpu_labels, timings.cpu_pad = c2 - c1, c3 - c2, c4 - c3
     return batch
 
 
