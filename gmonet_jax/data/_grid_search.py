@@ -92,12 +92,10 @@ def _search(queries, sup, order, cell_start, cell_end, origin, h, dims, radius, 
                             ey = sup[t, 1] - qy
                             ez = sup[t, 2] - qz
                             d2 = ex * ex + ey * ey + ez * ez
-                            if d2 <= best2:
-                                j = order[t]
-                                if d2 < best2 or j < bestj:
-                                    if d2 < r2:
-                                        best2 = d2
-                                        bestj = j
+                            j = order[t]  # branch-free update (select instructions, no mispredictions)
+                            better = ((d2 < best2) | ((d2 == best2) & (j < bestj))) & (d2 < r2)
+                            best2 = d2 if better else best2
+                            bestj = j if better else bestj
                         continue
                     if cnt + (t1 - t0) > cap and cnt > limit:  # could overflow: keep the `limit` nearest
                         _select(bd, bi, cnt, limit)
