@@ -262,7 +262,7 @@ def _cpu_demo() -> Config:
             blocks=("self", "cross", "self", "cross"),
         ),
         fgmo=FGMOConfig(subset_size=64, num_subsets=4),
-        train=base.train.replace(epochs=2, train_pairs=160, val_pairs=16, checkpoint_every=50, learning_rate=1e-3),
+        train=base.train.replace(epochs=2, train_pairs=100, val_pairs=16, checkpoint_every=50, learning_rate=1e-3),
         eval=base.eval.replace(ransac_distance=2 * v),
     )
 
