@@ -125,8 +125,10 @@ def test_nan_guard_skips_update(tiny_synthetic_root):
     tx = train.make_optimizer(cfg.train, 10)
     state = train.init_state(cfg, singles[0], tx)
     before = jax.tree.map(np.asarray, state.params)
-    bad = batch._replace(points=tuple(p.copy() for p in batch.points))
-    bad.points[0][0, 0, 0] = np.nan  # a NaN coordinate that slipped past the host checks
+    # A corrupt label that slipped past the host checks (the network itself ignores a NaN coordinate: its
+    # neighbourhoods are built from index validity and distance tests, which NaN fails).
+    bad = batch._replace(fine_overlap=batch.fine_overlap.copy())
+    bad.fine_overlap[0, 0, 0] = np.nan
     mesh = train.data_mesh(2, devices=jax.devices()[:1])
     state, (_, extra) = train.train_step(train.replicate(state, mesh), train.shard_batch(bad, mesh), cfg, 10)
     assert not bool(extra["finite"])
