@@ -41,11 +41,14 @@ def apply_overrides(cfg: Config, overrides: list[str]) -> Config:
     return cfg
 
 
-def build_config(preset: str, overrides: list[str], epochs: int | None = None) -> Config:
+def build_config(preset: str, overrides: list[str], epochs: int | None = None, extra_presets=None) -> Config:
+    """Preset (``extra_presets``: command-specific name -> factory, tried first) + overrides + epochs."""
+    extra = extra_presets or {}
     try:
-        cfg = get_config(preset)
+        cfg = extra[preset]() if preset in extra else get_config(preset)
     except ValueError as e:
-        raise SystemExit(f"--preset: {e}") from None
+        more = f" (or one of {sorted(extra)})" if extra else ""
+        raise SystemExit(f"--preset: {e}{more}") from None
     cfg = apply_overrides(cfg, overrides)
     if epochs is not None:
         if epochs < 1:

@@ -29,7 +29,7 @@ import json
 import sys
 from pathlib import Path
 
-from experiments.common import add_override_args, apply_overrides, shout
+from experiments.common import add_override_args, build_config, shout
 from experiments.eval_3dmatch import _clean
 from gmonet_jax.config import Config, FGMOConfig, PGMOConfig, get_config
 
@@ -114,16 +114,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def build_kitti_config(preset: str, overrides: list[str], epochs: int | None = None) -> Config:
-    try:
-        cfg = LOCAL_PRESETS[preset]() if preset in LOCAL_PRESETS else get_config(preset)
-    except ValueError as e:
-        raise SystemExit(f"--preset: {e} (or one of {sorted(LOCAL_PRESETS)})") from None
-    cfg = apply_overrides(cfg, overrides)
-    if epochs is not None:
-        if epochs < 1:
-            raise SystemExit(f"--epochs must be >= 1, got {epochs}")
-        cfg = cfg.replace(train=cfg.train.replace(epochs=epochs))
-    return cfg
+    return build_config(preset, overrides, epochs, extra_presets=LOCAL_PRESETS)
 
 
 class _Sources:

@@ -826,6 +826,14 @@ def generate_dataset(out: str | Path, cfg: SyntheticConfig = DEFAULT_CONFIG, *, 
     """
     if not isinstance(cfg, SyntheticConfig):
         raise TypeError(f"cfg must be a SyntheticConfig, got {type(cfg).__name__}")
+    return write_directory_atomically(out, lambda tmp: _generate_into(tmp, cfg, progress))
+
+
+def write_directory_atomically(out: str | Path, fill) -> Path:
+    """Create the new directory ``out`` by ``fill(tmp)`` into a temporary sibling that is renamed at the end.
+
+    An interrupted or failing ``fill`` leaves nothing behind. Raises FileExistsError when ``out`` exists.
+    """
     out = Path(out)
     if out.exists():
         raise FileExistsError(f"generate_dataset: output directory already exists: {out} (remove it or choose "
@@ -833,7 +841,7 @@ def generate_dataset(out: str | Path, cfg: SyntheticConfig = DEFAULT_CONFIG, *, 
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
     try:
-        _generate_into(tmp, cfg, progress)
+        fill(tmp)
         os.replace(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)

@@ -39,8 +39,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import shutil
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -498,19 +496,9 @@ def generate_dataset(out: str | Path, cfg: SyntheticLidarConfig = DEFAULT_CONFIG
     """
     if not isinstance(cfg, SyntheticLidarConfig):
         raise TypeError(f"cfg must be a SyntheticLidarConfig, got {type(cfg).__name__}")
-    out = Path(out)
-    if out.exists():
-        raise FileExistsError(f"generate_dataset: output directory already exists: {out} (remove it or choose "
-                              "another --out)")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
-    try:
-        _generate_into(tmp, cfg, progress)
-        os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    return out
+    from gmonet_jax.data.synthetic import write_directory_atomically
+
+    return write_directory_atomically(out, lambda tmp: _generate_into(tmp, cfg, progress))
 
 
 def _generate_into(root: Path, cfg: SyntheticLidarConfig, progress: bool) -> None:
