@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
 import statistics
 import sys
@@ -38,16 +39,24 @@ def _timed(fn, *args, repeats: int) -> float:
     return statistics.median(times)
 
 
-def load_batch(pair_path: Path, cfg):
+def load_batch(pair_path: Path, cfg, tight: bool = True):
+    """The pair as a Batch. ``tight``: budgets from ``calibrate_budget_ladder`` on this pair (what a run on a
+    dataset gets from its calibrated ladder); otherwise the preset's default ladder, whose coarse budget can
+    be ~2x the real superpoint count (the coarse level costs O(budget^2))."""
     import numpy as np
 
     from gmonet_jax.data.batch import PairSample
-    from gmonet_jax.data.loader import make_batch
+    from gmonet_jax.data.loader import calibrate_budget_ladder, make_batch
+    from gmonet_jax.data.sources import ListSource
 
     d = np.load(pair_path)
     sample = PairSample(src=d["src"], ref=d["ref"], transform=np.asarray(d["transform"], np.float64),
                         meta={"index": 0, "scene": pair_path.stem, "src_id": 0, "ref_id": 0})
-    return make_batch(sample, cfg.data, training=False, seed=0)
+    data_cfg = cfg.data
+    if tight:
+        data_cfg = data_cfg.replace(budget_ladder=calibrate_budget_ladder(ListSource([sample]), data_cfg,
+                                                                          training=False))
+    return make_batch(sample, data_cfg, training=False, seed=0)
 
 
 def simple_loss(out, batch):
@@ -70,7 +79,7 @@ def simple_loss(out, batch):
             + bce(out.coarse_overlap_logits, c_lab.astype(jnp.float32), out.coarse_mask) + feat + fine)
 
 
-def run(preset: str, pair_path: Path, repeats: int) -> dict:
+def run(preset: str, pair_path: Path, repeats: int, tight: bool = True) -> dict:
     import jax
     import optax
 
@@ -80,17 +89,18 @@ def run(preset: str, pair_path: Path, repeats: int) -> dict:
     cfg = get_config(preset)
     mc = cfg.model
     t = time.perf_counter()
-    batch = load_batch(pair_path, cfg)
+    batch = load_batch(pair_path, cfg, tight)
     data_s = time.perf_counter() - t
     batch = jax.device_put(batch)
     params = gmonet.init(jax.random.key(0), batch, mc)
     res = {"preset": preset, "pair": pair_path.stem, "lengths": batch.lengths.tolist(),
-           "budget": [int(p.shape[1]) for p in batch.points], "param_count": gmonet.param_count(params),
+           "budget": [int(p.shape[1]) for p in batch.points], "tight_budget": tight,
+           "param_count": gmonet.param_count(params),
            "data_s": data_s}
 
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     fwd = jax.jit(gmonet.apply, static_argnums=2).lower(params, batch, mc).compile()
-    res["compile_s"] = time.perf_counter() - t
+    res["compile_s"], res["compile_cpu_s"] = time.perf_counter() - t, time.process_time() - c
     res["forward_s"] = _timed(fwd, params, batch, repeats=repeats)
 
     # the two halves of the forward pass, separately (the reference reports the same split)
@@ -110,9 +120,9 @@ def run(preset: str, pair_path: Path, repeats: int) -> dict:
         upd, s = opt.update(g, s, p)
         return optax.apply_updates(p, upd), s, loss
 
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     train = jax.jit(step, donate_argnums=(0, 1)).lower(params, opt_state, batch).compile()
-    res["train_compile_s"] = time.perf_counter() - t
+    res["train_compile_s"], res["train_compile_cpu_s"] = time.perf_counter() - t, time.process_time() - c
     times = []
     for _ in range(repeats):
         t = time.perf_counter()
@@ -122,6 +132,7 @@ def run(preset: str, pair_path: Path, repeats: int) -> dict:
     res["train_step_s"] = statistics.median(times)
     res["loss"] = float(loss)
     res["peak_rss_gb"] = _peak_rss_gb()
+    res["load_average"] = os.getloadavg()[0]  # the machine may be shared: wall times scale with the load
     return res
 
 
@@ -131,6 +142,8 @@ def main(argv=None) -> int:
     ap.add_argument("--pair", type=Path, default=None, help=f"npz pair (default: shared/data/{DEFAULT_PAIR})")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--default-ladder", action="store_true",
+                    help="pad to the preset's default budget ladder instead of a ladder calibrated on the pair")
     args = ap.parse_args(argv)
     pair = args.pair
     if pair is None:
@@ -141,11 +154,11 @@ def main(argv=None) -> int:
             print("no --pair given and the shared 3DMatch sample is absent", file=sys.stderr)
             return 2
         pair = root / DEFAULT_PAIR
-    res = run(args.preset, pair, args.repeats)
+    res = run(args.preset, pair, args.repeats, tight=not args.default_ladder)
     print(f"pair {res['pair']}  preset {res['preset']}  lengths {res['lengths']}  budget {res['budget']}")
     print(f"{'metric':<22}{'gmonet_jax':>12}{'reference':>12}")
-    for key in ("compile_s", "train_compile_s", "forward_s", "backbone_encoder_s", "transformer_s",
-                "train_step_s", "peak_rss_gb", "param_count"):
+    for key in ("compile_s", "compile_cpu_s", "train_compile_s", "train_compile_cpu_s", "forward_s",
+                "backbone_encoder_s", "transformer_s", "train_step_s", "peak_rss_gb", "param_count", "load_average"):
         ref = {"backbone_encoder_s": REFERENCE["backbone_s"]}.get(key, REFERENCE.get(key, ""))
         val = res[key]
         print(f"{key:<22}{val:>12.3f}{ref!s:>12}" if isinstance(val, float) else f"{key:<22}{val:>12}{ref!s:>12}")

@@ -202,6 +202,29 @@ def _cheb_scores_fwd(qg, coef_d, coef_a, xd, xa, av, length, tile):
     return _cheb_scores(qg, coef_d, coef_a, xd, xa, av, length, tile), (qg, coef_d, coef_a, xd, xa, av, length)
 
 
+def _score_tile_bwd(q_t, coef_d, coef_a, xd, xa, av, g_t):
+    """Closed-form VJP of ``_score_tile`` w.r.t. (q_t, coef_d, coef_a) for one tile (g_t (H, R, C)).
+
+    Written out rather than ``jax.vjp``: autodiff of the tile (polynomial values, matmuls, masked max over
+    the k neighbours) ran ~10x slower than the forward tile on XLA CPU. The max routes its cotangent to the
+    arg-max neighbour, split evenly among ties (the rule ``jnp.max`` differentiates with).
+    """
+    vd = _cheb_values(xd, coef_d.shape[0])  # (R, C, Md)
+    va = _cheb_values(xa, coef_a.shape[0])  # (R, C, k, Ma)
+    ra = va @ coef_a  # (R, C, k, dim)
+    ra = jnp.where(av[:, None, :, None], ra, jnp.finfo(ra.dtype).min)
+    mx = jnp.max(ra, axis=2)  # (R, C, dim)
+    has = jnp.any(av, axis=1)[:, None, None]  # (R, 1, 1)
+    r = vd @ coef_d + jnp.where(has, mx, 0.0)  # (R, C, dim)
+    dq = jnp.einsum("hnm,nme->hne", g_t, r)  # (H, R, dim)
+    gr = jnp.einsum("hnm,hne->nme", g_t, q_t)  # (R, C, dim) cotangent of r
+    dcd = jnp.einsum("rcm,rcd->md", vd, gr)
+    sel = (ra == mx[:, :, None, :]).astype(ra.dtype)  # (R, C, k, dim)
+    w = sel / jnp.maximum(jnp.sum(sel, axis=2, keepdims=True), 1.0)
+    dca = jnp.einsum("rcxm,rcxd->md", va, jnp.where(has[..., None], w * gr[:, :, None, :], 0.0))
+    return dq, dcd, dca
+
+
 def _cheb_scores_bwd(tile, res, g):
     qg, coef_d, coef_a, xd, xa, av, length = res
     heads, _, dim = qg.shape
@@ -212,9 +235,7 @@ def _cheb_scores_bwd(tile, res, g):
         i, j = _tile_coords(t, nt, tile)
         q_t = jax.lax.dynamic_slice(qg, (0, i, 0), (heads, tile, dim))
         g_t = jax.lax.dynamic_slice(g, (0, i, j), (heads, tile, tile))
-        sl = _tile_slices(xd, xa, av, i, j, tile)
-        _, vjp = jax.vjp(lambda q, cd, ca: _score_tile(q, cd, ca, *sl), q_t, coef_d, coef_a)
-        dq_t, dcd_t, dca_t = vjp(g_t)
+        dq_t, dcd_t, dca_t = _score_tile_bwd(q_t, coef_d, coef_a, *_tile_slices(xd, xa, av, i, j, tile), g_t)
         dq = jax.lax.dynamic_update_slice(dq, jax.lax.dynamic_slice(dq, (0, i, 0), (heads, tile, dim)) + dq_t,
                                           (0, i, 0))
         return dq, dcd + dcd_t, dca + dca_t

@@ -95,6 +95,39 @@ def leaky_relu(x: jax.Array) -> jax.Array:
 
 
 # --------------------------------------------------------------------------------------------- normalisation
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
+def _standardize(x: jax.Array, m: jax.Array, axes: tuple[int, ...]) -> jax.Array:
+    """(x - mean) / sqrt(var + eps) over ``axes`` with the statistics taken over entries where ``m`` = 1.
+
+    ``m`` (0/1, broadcastable to ``x``, no gradient) weights the statistics; masked-out entries of the
+    result are junk (callers mask them). A custom VJP with the closed-form backward
+    dx = m rstd (g - mean(g) - xhat mean(g xhat)) (g already masked): two reductions instead of the ~8
+    small reduce fusions autodiff emits per norm, which dominated the backward's XLA compile time.
+    """
+    return _standardize_fwd(x, m, axes)[0]
+
+
+def _standardize_fwd(x, m, axes):
+    count = jnp.sum(jnp.broadcast_to(m, x.shape), axis=axes, keepdims=True)
+    count = jnp.where(count > 0, count, 1.0)
+    mean = jnp.sum(x * m, axis=axes, keepdims=True) / count
+    var = jnp.sum(jnp.square(x - mean) * m, axis=axes, keepdims=True) / count
+    rstd = jax.lax.rsqrt(var + NORM_EPS)
+    xhat = (x - mean) * rstd
+    return xhat, (xhat, m, rstd, count)
+
+
+def _standardize_bwd(axes, res, g):
+    xhat, m, rstd, count = res
+    g = g * m
+    mg = jnp.sum(g, axis=axes, keepdims=True) / count
+    mgx = jnp.sum(g * xhat, axis=axes, keepdims=True) / count
+    return m * rstd * (g - mg - xhat * mgx), jnp.zeros_like(m)
+
+
+_standardize.defvjp(_standardize_fwd, _standardize_bwd)
+
+
 def group_norm(p: Params, x: jax.Array, mask: jax.Array, groups: int) -> jax.Array:
     """Masked GroupNorm over all real points of both clouds.
 
@@ -107,20 +140,14 @@ def group_norm(p: Params, x: jax.Array, mask: jax.Array, groups: int) -> jax.Arr
         raise ValueError(f"GroupNorm: {c} channels not divisible by {groups} groups")
     xg = x.reshape(x.shape[:-1] + (groups, c // groups))  # (2, N, G, C/G)
     m = mask[..., None, None].astype(x.dtype)  # (2, N, 1, 1)
-    count = jnp.sum(m) * (c // groups)
-    count = jnp.where(count > 0, count, 1.0)
-    mean = jnp.sum(xg * m, axis=(0, 1, 3), keepdims=True) / count  # (1, 1, G, 1)
-    var = jnp.sum(jnp.square(xg - mean) * m, axis=(0, 1, 3), keepdims=True) / count
-    y = ((xg - mean) * jax.lax.rsqrt(var + NORM_EPS)).reshape(x.shape)  # (2, N, C)
+    y = _standardize(xg, m, (0, 1, 3)).reshape(x.shape)  # (2, N, C)
     y = y * p["scale"] + p["bias"]
     return jnp.where(mask[..., None], y, 0.0)
 
 
 def layer_norm(p: Params, x: jax.Array) -> jax.Array:
     """(..., C) -> (..., C) LayerNorm over the last axis."""
-    mean = jnp.mean(x, axis=-1, keepdims=True)
-    var = jnp.mean(jnp.square(x - mean), axis=-1, keepdims=True)
-    return (x - mean) * jax.lax.rsqrt(var + NORM_EPS) * p["scale"] + p["bias"]
+    return _standardize(x, jnp.ones((1,) * x.ndim, x.dtype), (x.ndim - 1,)) * p["scale"] + p["bias"]
 
 
 # --------------------------------------------------------------------------------------------- KPConv
