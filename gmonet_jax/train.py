@@ -456,8 +456,8 @@ def train_and_evaluate(
                     save_periodic()
                 if on_step is not None:
                     on_step(step, ckpt)
-                if step >= total_steps:
-                    break
+                if max_steps is not None and step >= max_steps:
+                    break  # (a natural epoch end exhausts the loader instead, so its validation runs)
             bar.close()
             if loader.epoch == epoch:  # stopped mid-epoch by max_steps
                 break
