@@ -7,8 +7,6 @@ no overlap) is exactly 0 with count 0, never NaN, so metrics can say that it was
 
 from __future__ import annotations
 
-from typing import NamedTuple
-
 import jax
 import jax.numpy as jnp
 import optax
@@ -165,20 +163,6 @@ def overlap_loss(logits: jax.Array, labels: jax.Array, mask: jax.Array) -> tuple
     per_cloud = [_masked_mean(bce[c], mask[c]) for c in range(logits.shape[0])]
     loss = sum(v for v, _ in per_cloud) / len(per_cloud)
     return loss, sum(n for _, n in per_cloud)
-
-
-class LossTerms(NamedTuple):
-    """Scalar loss terms of one pair (each already masked) and their support counts."""
-
-    total: jax.Array
-    circle: jax.Array
-    pgm: jax.Array
-    mbm: jax.Array
-    overlap: jax.Array
-    circle_count: jax.Array
-    pgm_count: jax.Array
-    mbm_count: jax.Array
-    overlap_count: jax.Array
 
 
 def combine(circle, pgm, mbm, overlap, cfg: LossConfig) -> jax.Array:
