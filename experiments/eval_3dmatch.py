@@ -44,6 +44,39 @@ def _int_list(text: str) -> tuple[int, ...]:
     return vals
 
 
+def add_feature_args(p: argparse.ArgumentParser, *, voxel_default: float, checkpoint_note: str) -> None:
+    """The "features" group shared by eval_3dmatch and eval_kitti: --features, --checkpoint, --provider, --voxel."""
+    feat = p.add_argument_group("features")
+    feat.add_argument("--features", choices=["fpfh", "model"], default=None,
+                      help="fpfh: Open3D FPFH baseline; model: the network (needs --checkpoint). "
+                           "Default: model when --checkpoint is given, else fpfh")
+    feat.add_argument("--checkpoint", type=Path, help="orbax checkpoint (workdir / manager / step folder) or a "
+                      f".npz params export; {checkpoint_note}")
+    feat.add_argument("--provider", default=DEFAULT_MODEL_PROVIDER,
+                      help="MODULE:FUNC of the model feature-provider factory (params, cfg) -> describe_fn "
+                           f"(default {DEFAULT_MODEL_PROVIDER})")
+    feat.add_argument("--voxel", type=float, default=voxel_default,
+                      help=f"FPFH voxel in metres (normals within 2x, features within 5x; default {voxel_default})")
+
+
+def add_ransac_args(proto, *, samples_default: str) -> None:
+    """Sampling / RANSAC options shared by the evaluation commands (None = the preset's value)."""
+    proto.add_argument("--samples", type=_int_list, default=None,
+                       help=f"comma-separated sample counts per cloud (default: the preset's, {samples_default})")
+    proto.add_argument("--seeds", type=_int_list, default=(0,),
+                       help="comma-separated seeds; each changes sampling and RANSAC (default 0)")
+    proto.add_argument("--ransac-iterations", type=int, default=None, help="RANSAC max iterations (default 50000)")
+    proto.add_argument("--ransac-confidence", type=float, default=None,
+                       help="RANSAC confidence for early stopping (Open3D >= 0.12 meaning; default 0.999)")
+    proto.add_argument("--mutual", action="store_true", help="keep only mutual nearest-neighbour matches")
+
+
+def add_output_args(p: argparse.ArgumentParser) -> None:
+    out = p.add_argument_group("output")
+    out.add_argument("--json", type=Path, help="write the results JSON here")
+    out.add_argument("--no-progress", action="store_true", help="hide progress bars")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m experiments.eval_3dmatch", description=__doc__,
@@ -56,27 +89,11 @@ def build_parser() -> argparse.ArgumentParser:
     src.add_argument("--benchmark", default="3DMatch", choices=["3DMatch", "3DLoMatch"],
                      help="which benchmark's pairs and gt.info files to use (default 3DMatch)")
     src.add_argument("--limit", type=int, default=None, help="evaluate only the first N pairs (smoke runs)")
-    feat = p.add_argument_group("features")
-    feat.add_argument("--features", choices=["fpfh", "model"], default=None,
-                      help="fpfh: Open3D FPFH baseline; model: the network (needs --checkpoint). "
-                           "Default: model when --checkpoint is given, else fpfh")
-    feat.add_argument("--checkpoint", type=Path, help="orbax checkpoint (workdir / manager / step folder) or a "
-                      ".npz params export; its stored config must match --preset")
-    feat.add_argument("--provider", default=DEFAULT_MODEL_PROVIDER,
-                      help="MODULE:FUNC of the model feature-provider factory (params, cfg) -> describe_fn "
-                           f"(default {DEFAULT_MODEL_PROVIDER})")
-    feat.add_argument("--voxel", type=float, default=0.025, help="FPFH voxel size in metres (default 0.025)")
+    add_feature_args(p, voxel_default=0.025, checkpoint_note="its stored config must match --preset")
     proto = p.add_argument_group("protocol")
     proto.add_argument("--preset", default="3dmatch", help="config preset giving the RANSAC / metric settings "
                        "(3dmatch, kitti, cpu_demo, test; default 3dmatch)")
-    proto.add_argument("--samples", type=_int_list, default=None,
-                       help="comma-separated sample counts per cloud (default 5000,2500,1000,500,250)")
-    proto.add_argument("--seeds", type=_int_list, default=(0,),
-                       help="comma-separated seeds; each changes sampling and RANSAC (default 0)")
-    proto.add_argument("--ransac-iterations", type=int, default=None, help="RANSAC max iterations (default 50000)")
-    proto.add_argument("--ransac-confidence", type=float, default=None,
-                       help="RANSAC confidence for early stopping (Open3D >= 0.12 meaning; default 0.999)")
-    proto.add_argument("--mutual", action="store_true", help="keep only mutual nearest-neighbour matches")
+    add_ransac_args(proto, samples_default="5000,2500,1000,500,250")
     proto.add_argument("--gt-info-root", type=Path, default=None,
                        help="folder holding <benchmark>/<scene>/gt.info (default: <data-root>/metadata/benchmarks "
                             "with --data-root, else ../shared/data/3dmatch/metadata/benchmarks when it exists)")
@@ -84,9 +101,7 @@ def build_parser() -> argparse.ArgumentParser:
                        help="a pair without a gt.info entry: 'error' stops naming the pair and file; 'rmse' "
                             "judges it by the correspondence RMSE (< 0.2 m) over its GT-overlapping points and "
                             "lists it in the output (use for synthetic pairs)")
-    out = p.add_argument_group("output")
-    out.add_argument("--json", type=Path, help="write the results JSON here")
-    out.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    add_output_args(p)
     return p
 
 

@@ -28,10 +28,12 @@ import sys
 from pathlib import Path
 
 from experiments.eval_3dmatch import (
-    DEFAULT_MODEL_PROVIDER,
     _clean,
     _Head,
     _int_list,
+    add_feature_args,
+    add_output_args,
+    add_ransac_args,
     config_mismatches,
     load_provider_factory,
 )
@@ -54,16 +56,8 @@ def build_parser() -> argparse.ArgumentParser:
     src.add_argument("--sequences", type=_int_list, default=None,
                      help="comma-separated sequence numbers instead of the split's (raw layout)")
     src.add_argument("--limit", type=int, default=None, help="evaluate only the first N pairs (smoke runs)")
-    feat = p.add_argument_group("features")
-    feat.add_argument("--features", choices=["fpfh", "model"], default=None,
-                      help="fpfh: Open3D FPFH baseline; model: the network (needs --checkpoint). "
-                           "Default: model when --checkpoint is given, else fpfh")
-    feat.add_argument("--checkpoint", type=Path, help="orbax checkpoint (workdir / manager / step folder) or a "
-                      ".npz params export; its stored config must match --preset in the model fields")
-    feat.add_argument("--provider", default=DEFAULT_MODEL_PROVIDER,
-                      help=f"MODULE:FUNC of the model feature-provider factory (default {DEFAULT_MODEL_PROVIDER})")
-    feat.add_argument("--voxel", type=float, default=0.3,
-                      help="FPFH voxel in metres (normals within 2x, features within 5x; default 0.3)")
+    add_feature_args(p, voxel_default=0.3,
+                     checkpoint_note="its stored config must match --preset in the model fields")
     proto = p.add_argument_group("protocol")
     proto.add_argument("--preset", default=None,
                        help="config preset giving the input voxel and the RANSAC settings (default: kitti for "
@@ -72,19 +66,10 @@ def build_parser() -> argparse.ArgumentParser:
     proto.add_argument("--input-voxel", type=float, default=None,
                        help="grid-subsample the raw clouds at this voxel (m) before describing them (default: the "
                             "preset's data.voxel_size, 0.3 for kitti; 0 keeps the clouds as stored)")
-    proto.add_argument("--samples", type=_int_list, default=None,
-                       help="comma-separated sample counts per cloud (default: the preset's, 5000 for kitti)")
-    proto.add_argument("--seeds", type=_int_list, default=(0,),
-                       help="comma-separated seeds; each changes sampling and RANSAC (default 0)")
+    add_ransac_args(proto, samples_default="5000 for kitti")
     proto.add_argument("--ransac-distance", type=float, default=None, help="RANSAC inlier distance (m; default 0.3)")
     proto.add_argument("--ransac-n", type=int, default=None, help="correspondences per RANSAC hypothesis (default 4)")
-    proto.add_argument("--ransac-iterations", type=int, default=None, help="RANSAC max iterations (default 50000)")
-    proto.add_argument("--ransac-confidence", type=float, default=None,
-                       help="RANSAC confidence for early stopping (default 0.999)")
-    proto.add_argument("--mutual", action="store_true", help="keep only mutual nearest-neighbour matches")
-    out = p.add_argument_group("output")
-    out.add_argument("--json", type=Path, help="write the results JSON here")
-    out.add_argument("--no-progress", action="store_true", help="hide progress bars")
+    add_output_args(p)
     return p
 
 
