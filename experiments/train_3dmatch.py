@@ -43,7 +43,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--epochs", type=int, default=None, help="override train.epochs")
     p.add_argument("--max-train-pairs", type=int, default=None,
                    help="train on N pairs spread over the training split (= --set train.train_pairs=N; "
-                        "cpu_demo: 100)")
+                        "cpu_demo: 150)")
     p.add_argument("--val-pairs", type=int, default=None,
                    help="validate on N pairs each epoch (= --set train.val_pairs=N; cpu_demo: 16, else all)")
     p.add_argument("--val-rr-pairs", type=int, default=4,

@@ -181,13 +181,21 @@ class EvalConfig(_Replace):
     fmr_threshold: float = 0.05
 
 
+# Solver temperatures used in training (every preset). The solvers' own defaults (PGMOConfig() eps 0.03,
+# FGMOConfig() eps 0.1) solve standalone problems accurately but, unrolled over K = 20 steps, give a near-hard
+# plan whose gradients are ~100x the other losses' and point against the circle loss; measured with
+# experiments.loss_gradients, see docs/interpretation.md ("Solver temperature in training").
+TRAIN_PGMO_EPSILON = 1.0
+TRAIN_FGMO_EPSILON = 1.0
+
+
 @dataclass(frozen=True)
 class Config(_Replace):
     name: str = "3dmatch"
     data: DataConfig = field(default_factory=DataConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
-    pgmo: PGMOConfig = field(default_factory=PGMOConfig)
-    fgmo: FGMOConfig = field(default_factory=FGMOConfig)
+    pgmo: PGMOConfig = field(default_factory=lambda: PGMOConfig(epsilon=TRAIN_PGMO_EPSILON))
+    fgmo: FGMOConfig = field(default_factory=lambda: FGMOConfig(epsilon=TRAIN_FGMO_EPSILON))
     loss: LossConfig = field(default_factory=LossConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
@@ -225,8 +233,6 @@ def _kitti() -> Config:
             hidden_dim=128,
             sigma_d=4.8,
         ),
-        pgmo=PGMOConfig(),
-        fgmo=FGMOConfig(),
         loss=LossConfig(circle_log_scale=40.0, circle_pos_radius=0.21, circle_neg_radius=0.75),
         # the paper's 5e-2 is not used: with Adam every weight moves ~lr per step, and a short check on the
         # synthetic streets threw the overlap head far off (docs/interpretation.md, KITTI); the reference's 1e-4
@@ -246,8 +252,10 @@ def _cpu_demo() -> Config:
     v = 0.05
     return base.replace(
         name="cpu_demo",
+        # one compiled shape; no rotation augmentation: 300 steps cannot learn rotation invariance (the fragments
+        # keep their camera frames, as the test pairs; docs/interpretation.md, "cpu_demo preset")
         data=base.data.replace(point_limit=5000, voxel_size=v, matching_radius=2 * v, overlap_radius=1.5 * v,
-                               patch_k=32, max_correspondences=2048, ladder_classes=1),  # one compiled shape
+                               patch_k=32, max_correspondences=2048, ladder_classes=1, augment_rotation=False),
         model=base.model.replace(
             init_dim=32,
             init_radius=2.5 * v,
@@ -261,8 +269,8 @@ def _cpu_demo() -> Config:
             sigma_d=0.2 * v / 0.025,
             blocks=("self", "cross", "self", "cross"),
         ),
-        fgmo=FGMOConfig(subset_size=64, num_subsets=4),
-        train=base.train.replace(epochs=2, train_pairs=100, val_pairs=16, checkpoint_every=50, learning_rate=1e-3),
+        fgmo=base.fgmo.replace(subset_size=64, num_subsets=4),
+        train=base.train.replace(epochs=2, train_pairs=150, val_pairs=16, checkpoint_every=50, learning_rate=3e-4),
         eval=base.eval.replace(ransac_distance=2 * v),
     )
 
@@ -292,8 +300,8 @@ def _test() -> Config:
             sigma_d=0.2 * v / 0.025,
             blocks=("self", "cross"),
         ),
-        pgmo=PGMOConfig(num_outer=5),
-        fgmo=FGMOConfig(subset_size=16, num_subsets=2, num_outer=5),
+        pgmo=base.pgmo.replace(num_outer=5),
+        fgmo=base.fgmo.replace(subset_size=16, num_subsets=2, num_outer=5),
         train=base.train.replace(epochs=1, checkpoint_every=2),
         eval=base.eval.replace(samples=(250,), ransac_iterations=1000, ransac_distance=2 * v),
     )
