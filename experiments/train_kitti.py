@@ -31,7 +31,7 @@ from pathlib import Path
 
 from experiments.common import add_override_args, build_config, shout
 from experiments.eval_3dmatch import _clean
-from gmonet_jax.config import Config, FGMOConfig, PGMOConfig, get_config
+from gmonet_jax.config import Config, get_config
 
 
 def kitti_cpu() -> Config:
@@ -51,7 +51,7 @@ def kitti_cpu() -> Config:
             init_dim=32, init_radius=4.25 * v, init_sigma=2.0 * v, group_norm=8,
             encoder_channels=(64, 128, 256, 256, 256), transformer_input_dim=256, hidden_dim=64, output_dim=128,
             fine_dim=64, sigma_d=4.8 * v / 0.3, blocks=("self", "cross", "self", "cross")),
-        fgmo=FGMOConfig(subset_size=64, num_subsets=4),
+        fgmo=base.fgmo.replace(subset_size=64, num_subsets=4),
         loss=base.loss.replace(circle_pos_radius=0.7 * v, circle_neg_radius=2.5 * v),
         train=base.train.replace(epochs=4, lr_decay_epochs=1, checkpoint_every=100),
         eval=base.eval.replace(ransac_distance=0.5 * v),
@@ -71,8 +71,8 @@ def kitti_tiny() -> Config:
             num_stages=3, init_dim=8, init_radius=4.25 * v, init_sigma=2.0 * v, group_norm=4,
             encoder_channels=(16, 32, 64), transformer_input_dim=64, hidden_dim=32, output_dim=32, num_heads=2,
             fine_dim=16, sigma_d=4.8 * v / 0.3, blocks=("self", "cross")),
-        pgmo=PGMOConfig(num_outer=5),
-        fgmo=FGMOConfig(subset_size=16, num_subsets=2, num_outer=5),
+        pgmo=base.pgmo.replace(num_outer=5),
+        fgmo=base.fgmo.replace(subset_size=16, num_subsets=2, num_outer=5),
         loss=base.loss.replace(circle_pos_radius=0.7 * v, circle_neg_radius=2.5 * v),
         train=base.train.replace(epochs=1, checkpoint_every=2),
         eval=base.eval.replace(samples=(250,), ransac_iterations=1000, ransac_distance=0.5 * v),
