@@ -154,23 +154,33 @@ def _search(queries, sup, order, cell_start, cell_end, origin, h, dims, radius, 
 
 
 @nb.njit(nogil=True, cache=True)
-def _build(s, origin, h):  # pragma: no cover - compiled
-    """Cell list of the support: (points sorted by cell (stable), order, cell start, cell end, dims)."""
-    n = s.shape[0]
+def _flat_cell_keys(p, origin, h):  # pragma: no cover - compiled
+    """Cell of every point in a dense grid of cells of size ``h`` from ``origin`` (negative keys clamped to 0):
+    (flat cell index (N,) int64, grid dims (3,) int64). The key arithmetic keeps the inputs' dtype (float32
+    for the grid subsampling, whose keys must equal numpy's float32 ``floor((p - origin) / v)``)."""
+    n = p.shape[0]
     keys = np.empty((n, 3), np.int64)
     dims = np.ones(3, np.int64)
     for t in range(n):
         for d in range(3):
-            k = max(int(np.floor((s[t, d] - origin[d]) / h)), 0)
+            k = max(int(np.floor((p[t, d] - origin[d]) / h)), 0)
             keys[t, d] = k
             dims[d] = max(dims[d], k + 1)
-    ncell = dims[0] * dims[1] * dims[2]
     flat = np.empty(n, np.int64)
+    for t in range(n):
+        flat[t] = (keys[t, 0] * dims[1] + keys[t, 1]) * dims[2] + keys[t, 2]
+    return flat, dims
+
+
+@nb.njit(nogil=True, cache=True)
+def _build(s, origin, h):  # pragma: no cover - compiled
+    """Cell list of the support: (points sorted by cell (stable), order, cell start, cell end, dims)."""
+    n = s.shape[0]
+    flat, dims = _flat_cell_keys(s, origin, h)
+    ncell = dims[0] * dims[1] * dims[2]
     end = np.zeros(ncell, np.int64)
     for t in range(n):
-        f = (keys[t, 0] * dims[1] + keys[t, 1]) * dims[2] + keys[t, 2]
-        flat[t] = f
-        end[f] += 1
+        end[flat[t]] += 1
     start = np.empty(ncell, np.int64)
     acc = 0
     for c in range(ncell):
@@ -331,22 +341,13 @@ def _voxel_means(p, origin, v, max_cells):  # pragma: no cover - compiled
     ``floor((p - origin) / v)``), ascending voxel key; sums in float64 in point order (as ``np.bincount``).
     Returns an empty (0, 3) array when the dense voxel table would exceed ``max_cells`` (caller falls back)."""
     n = p.shape[0]
-    keys = np.empty((n, 3), np.int64)
-    dims = np.ones(3, np.int64)
-    for t in range(n):
-        for d in range(3):
-            k = max(int(np.floor((p[t, d] - origin[d]) / v)), 0)
-            keys[t, d] = k
-            dims[d] = max(dims[d], k + 1)
+    flat, dims = _flat_cell_keys(p, origin, v)
     ncell = dims[0] * dims[1] * dims[2]
     if ncell > max_cells:
         return np.zeros((0, 3), np.float32)
     rank = np.zeros(ncell, np.int64)
-    flat = np.empty(n, np.int64)
     for t in range(n):
-        f = (keys[t, 0] * dims[1] + keys[t, 1]) * dims[2] + keys[t, 2]
-        flat[t] = f
-        rank[f] = 1
+        rank[flat[t]] = 1
     m = 0
     for c in range(ncell):
         if rank[c]:
