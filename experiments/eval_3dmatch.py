@@ -153,27 +153,9 @@ def model_describer(checkpoint: Path, cfg: Config, provider: str):
     return load_provider_factory(provider)(params, ckpt_cfg)
 
 
-class _Head:
-    """The first ``n`` pairs of a source, still read lazily (``--limit``)."""
-
-    def __init__(self, source, n: int):
-        self.source, self.n = source, n
-
-    def __len__(self) -> int:
-        return self.n
-
-    def __getitem__(self, i: int):
-        if not 0 <= i < self.n:
-            raise IndexError(i)
-        return self.source[i]
-
-    def describe(self, i: int) -> dict:
-        return self.source.describe(i)
-
-
 def load_pairs(args):
     """The pair source named on the command line (pairs are read one at a time during the evaluation)."""
-    from gmonet_jax.data.sources import NpzPairSource, ThreeDMatchSource
+    from gmonet_jax.data.sources import NpzPairSource, SubsetSource, ThreeDMatchSource
 
     if (args.pairs is None) == (args.data_root is None):
         raise SystemExit("give exactly one of --pairs DIR or --data-root DIR")
@@ -184,7 +166,7 @@ def load_pairs(args):
     n = len(source) if args.limit is None else min(args.limit, len(source))
     if n == 0:
         raise SystemExit(f"no {args.benchmark} pairs found in {args.pairs or args.data_root}")
-    return _Head(source, n)
+    return SubsetSource(source, range(n))
 
 
 def main(argv: list[str] | None = None) -> dict:

@@ -29,7 +29,6 @@ from pathlib import Path
 
 from experiments.eval_3dmatch import (
     _clean,
-    _Head,
     _int_list,
     add_feature_args,
     add_output_args,
@@ -106,7 +105,7 @@ def kitti_layout(root: Path) -> str:
 
 def load_pairs(args, voxel: float, log=print):
     """(pair source, label) for the data options; clouds come out at ``voxel`` (0: as stored)."""
-    from gmonet_jax.data.sources import KittiSource, NpzPairSource
+    from gmonet_jax.data.sources import KittiSource, NpzPairSource, SubsetSource
 
     given = [x is not None for x in (args.pairs, args.data_root, args.synthetic)]
     if sum(given) != 1:
@@ -132,7 +131,7 @@ def load_pairs(args, voxel: float, log=print):
     n = len(source) if args.limit is None else min(args.limit, len(source))
     if n == 0:
         raise SystemExit(f"no pairs found ({label})")
-    return _Head(source, n), label
+    return SubsetSource(source, range(n)), label
 
 
 def kitti_results(report) -> dict:

@@ -92,7 +92,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
 
     from gmonet_jax import train
     from gmonet_jax.data.loader import calibrate_budget_ladder, make_batch
-    from gmonet_jax.data.sources import NpzPairSource, ThreeDMatchSource
+    from gmonet_jax.data.sources import NpzPairSource, ThreeDMatchSource, spread_subset
 
     if args.pairs is not None:
         if not args.pairs.is_dir():
@@ -102,7 +102,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
         from gmonet_jax.data import synthetic
 
         source = ThreeDMatchSource(synthetic.ensure_default_dataset(args.synthetic_root), "train")
-    source = train.spread_subset(source, args.num_pairs)
+    source = spread_subset(source, args.num_pairs)
     ladder = calibrate_budget_ladder(source, cfg.data, training=False, num_classes=1)
     batches = [jax.tree.map(jnp.asarray, make_batch(source[i], cfg.data, training=False, ladder=ladder))
                for i in range(len(source))]

@@ -31,6 +31,7 @@ from jax.sharding import PartitionSpec as P
 
 from gmonet_jax import losses
 from gmonet_jax.config import Config, TrainConfig
+from gmonet_jax.data.sources import spread_subset
 from gmonet_jax.model import gmonet
 from gmonet_jax.solvers import fgmo, pgmo
 
@@ -275,29 +276,6 @@ def _group(items, batch_size: int):
         if len(pending[key]) == batch_size:
             group = pending.pop(key)
             yield [m for m, _ in group], stack_batches([x for _, x in group])
-
-
-class SubsetSource:
-    """A lazy view of ``indices`` of another source (``len``, ``[i]``, ``describe``)."""
-
-    def __init__(self, source, indices):
-        self.source, self.indices = source, [int(i) for i in indices]
-
-    def __len__(self) -> int:
-        return len(self.indices)
-
-    def __getitem__(self, i: int):
-        return self.source[self.indices[i]]
-
-    def describe(self, i: int):
-        return self.source.describe(self.indices[i])
-
-
-def spread_subset(source, n: int):
-    """``n`` pairs evenly spread over ``source`` (all of it when n <= 0 or n >= len)."""
-    if n <= 0 or n >= len(source):
-        return source
-    return SubsetSource(source, np.unique(np.linspace(0, len(source) - 1, n).round().astype(int)))
 
 
 def validate(params, cfg: Config, loader, *, max_pairs: int = 0, rr_samples=None, rr_pairs: int = 0,

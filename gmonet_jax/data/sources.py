@@ -527,3 +527,30 @@ class ListSource:
     def __getitem__(self, index: int) -> PairSample:
         s = self.samples[index]
         return s._replace(meta=dict(s.meta, index=index))
+
+
+
+class SubsetSource:
+    """A lazy view of ``indices`` of another source (``len``, ``[i]``, ``describe``). Samples keep the parent's
+    ``meta["index"]``, so their per-pair randomness is the same as in the full source."""
+
+    def __init__(self, source, indices):
+        self.source, self.indices = source, [int(i) for i in indices]
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def __getitem__(self, i: int) -> PairSample:
+        if not 0 <= i < len(self.indices):
+            raise IndexError(f"pair index {i} out of range [0, {len(self.indices)})")
+        return self.source[self.indices[i]]
+
+    def describe(self, i: int) -> Mapping[str, Any]:
+        return self.source.describe(self.indices[i])
+
+
+def spread_subset(source, n: int):
+    """``n`` pairs evenly spread over ``source`` (all of it when n <= 0 or n >= len)."""
+    if n <= 0 or n >= len(source):
+        return source
+    return SubsetSource(source, np.unique(np.linspace(0, len(source) - 1, n).round().astype(int)))
