@@ -10,6 +10,21 @@ from pathlib import Path
 from gmonet_jax.config import Config, get_config
 
 
+def comma_list(cast, what: str):
+    """argparse type: a comma-separated list of ``cast`` values (e.g. ``comma_list(int, "integers")``)."""
+
+    def parse(text: str) -> tuple:
+        try:
+            vals = tuple(cast(v) for v in text.split(",") if v.strip())
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected comma-separated {what}, got {text!r}") from None
+        if not vals:
+            raise argparse.ArgumentTypeError("empty list")
+        return vals
+
+    return parse
+
+
 def add_override_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--set", dest="overrides", action="append", default=[], metavar="SECTION.FIELD=VALUE",

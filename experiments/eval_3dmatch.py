@@ -22,6 +22,7 @@ import math
 import sys
 from pathlib import Path
 
+from experiments.common import comma_list
 from gmonet_jax.config import Config, get_config
 from gmonet_jax.paths import shared_data_dir
 
@@ -34,14 +35,7 @@ def default_gt_info_root() -> Path | None:
     return root if root is not None and root.is_dir() else None
 
 
-def _int_list(text: str) -> tuple[int, ...]:
-    try:
-        vals = tuple(int(v) for v in text.split(",") if v.strip())
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
-    if not vals:
-        raise argparse.ArgumentTypeError("empty list")
-    return vals
+_int_list = comma_list(int, "integers")
 
 
 def add_feature_args(p: argparse.ArgumentParser, *, voxel_default: float, checkpoint_note: str) -> None:

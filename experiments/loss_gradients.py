@@ -18,17 +18,14 @@ import argparse
 import json
 from pathlib import Path
 
-from experiments.common import add_override_args, build_config
+from experiments.common import add_override_args, apply_overrides, build_config, comma_list
 
 TERMS = ("circle", "pgm", "mbm", "overlap")
 
 
-def _float_list(text: str) -> tuple[float, ...]:
-    try:
-        vals = tuple(float(v) for v in text.split(",") if v.strip())
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
-    if not vals or any(v <= 0 for v in vals):
+def _positive_list(text: str) -> tuple[float, ...]:
+    vals = comma_list(float, "numbers")(text)
+    if any(v <= 0 for v in vals):
         raise argparse.ArgumentTypeError(f"expected positive numbers, got {text!r}")
     return vals
 
@@ -39,11 +36,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pairs", type=Path, help="folder of npz pair files (default: the synthetic training split)")
     p.add_argument("--synthetic-root", type=Path, default=None, help="synthetic dataset cache (default: user cache)")
     p.add_argument("--preset", default="cpu_demo", help="config preset (default cpu_demo)")
-    p.add_argument("--checkpoint", type=Path, help="measure at these parameters instead of the initialisation")
+    p.add_argument("--checkpoint", type=Path, help="measure at these parameters instead of the initialisation, "
+                   "with the checkpoint's stored config (--set overrides applied; --preset ignored)")
     p.add_argument("--num-pairs", type=int, default=2, help="pairs spread over the source (default 2)")
-    p.add_argument("--pgmo-eps", type=_float_list, default=None,
+    p.add_argument("--pgmo-eps", type=_positive_list, default=None,
                    help="comma-separated PGMO epsilons to compare (default: the preset's)")
-    p.add_argument("--fgmo-eps", type=_float_list, default=None,
+    p.add_argument("--fgmo-eps", type=_positive_list, default=None,
                    help="comma-separated FGMO epsilons to compare (default: the preset's)")
     p.add_argument("--seed", type=int, default=0, help="initialisation and FGMO subset seed (default 0)")
     p.add_argument("--json", type=Path, help="write the rows as JSON here")
@@ -86,7 +84,14 @@ def main(argv: list[str] | None = None) -> list[dict]:
     args = build_parser().parse_args(argv)
     if args.num_pairs < 1:
         raise SystemExit(f"--num-pairs must be >= 1, got {args.num_pairs}")
-    cfg = build_config(args.preset, args.overrides)
+    params = None
+    if args.checkpoint is not None:
+        from gmonet_jax.checkpoint import load_checkpoint_params
+
+        params, stored, _ = load_checkpoint_params(args.checkpoint)
+        cfg = apply_overrides(stored, args.overrides)
+    else:
+        cfg = build_config(args.preset, args.overrides)
     import jax
     import jax.numpy as jnp
 
@@ -106,11 +111,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     ladder = calibrate_budget_ladder(source, cfg.data, training=False, num_classes=1)
     batches = [jax.tree.map(jnp.asarray, make_batch(source[i], cfg.data, training=False, ladder=ladder))
                for i in range(len(source))]
-    if args.checkpoint is not None:
-        from gmonet_jax.checkpoint import load_checkpoint_params
-
-        params, _, _ = load_checkpoint_params(args.checkpoint)
-    else:
+    if params is None:
         params = train.init_state(cfg, batches[0], train.make_optimizer(cfg.train, 1), seed=args.seed).params
     pgmo_eps = args.pgmo_eps or (cfg.pgmo.epsilon,)
     fgmo_eps = args.fgmo_eps or (cfg.fgmo.epsilon,)
@@ -126,8 +127,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
                   f"{r['cos_circle']:>11.3f}", flush=True)
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"preset": args.preset, "overrides": args.overrides, "rows": rows},
-                                        indent=1))
+        meta = {"preset": cfg.name, "checkpoint": str(args.checkpoint or ""), "overrides": args.overrides}
+        args.json.write_text(json.dumps({**meta, "rows": rows}, indent=1))
     return rows
 
 
