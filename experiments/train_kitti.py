@@ -203,7 +203,7 @@ def evaluate_synthetic(params, cfg: Config, sources: _Sources, max_pairs, progre
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    from gmonet_jax.data.sources import ListSource
+    from gmonet_jax.data.sources import SubsetSource
     from gmonet_jax.train import TrainingStopped, train_and_evaluate
 
     sources, default_preset = select_sources(args)
@@ -214,7 +214,7 @@ def main(argv=None) -> int:
     if len(train_src) == 0:
         raise SystemExit("no training pairs found")
     if args.max_train_pairs is not None:
-        train_src = ListSource([train_src[i] for i in range(min(args.max_train_pairs, len(train_src)))])
+        train_src = SubsetSource(train_src, range(min(args.max_train_pairs, len(train_src))))  # lazy
     cfg = calibrate_limits(cfg, train_src, args.calibration_pairs)
     print(f"[train] preset {cfg.name}: {len(train_src)} training pairs, {len(val_src)} validation pairs, "
           f"{cfg.train.epochs} epochs, lr {cfg.train.learning_rate:g}, workdir {args.workdir}")
