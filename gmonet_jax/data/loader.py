@@ -274,13 +274,19 @@ class PairLoader:
         else:
             from concurrent.futures import ThreadPoolExecutor
 
-            with ThreadPoolExecutor(self.num_workers) as pool:
+            # no ``with``: an abandoned generator may be closed by the garbage collector on one of the pool's own
+            # threads, where shutdown(wait=True) would try to join itself (RuntimeError); when the stream runs to
+            # the end every future is already done, so not waiting loses nothing
+            pool = ThreadPoolExecutor(self.num_workers)
+            try:
                 pending = [pool.submit(load, k) for k in range(start, min(start + self.prefetch, stop))]
                 for k in range(start, stop):
                     fut = pending.pop(0)
                     if k + self.prefetch < stop:
                         pending.append(pool.submit(load, k + self.prefetch))
                     yield fut.result()
+            finally:
+                pool.shutdown(wait=False, cancel_futures=True)
 
     def epoch_iter(self) -> Iterator[tuple[dict[str, Any], Batch]]:
         """Yield (meta, batch) for the rest of the current epoch, from the saved position; then epoch += 1.
