@@ -1,13 +1,14 @@
 """Benchmark the graph-matching solvers (PGMO, FGMO) against POT, batched vs looped, and over problem size.
 
-    python -m experiments.bench_solvers [--json PATH] [--plots DIR] [--device cpu|gpu] [--quick]
+    python -m experiments.bench_solvers [--json PATH] [--plots DIR] [--device cpu|gpu] [--quick] [--cpu-devices N]
 
 Runs on whatever JAX backend is present (``--device`` picks one). Uses ``shared/data/solvers/
 pfgw_N256_out30_seed0.npz`` when present, otherwise the same recipe from :mod:`gmonet_jax.solvers.synthetic`.
 Prints a table; ``--json`` writes (at least) pgmo_ms, pgmo_recovered, pot_exact_ms, pot_exact_recovered,
 pot_entropic_ms, pot_entropic_recovered, pgmo_batch32_ms, pgmo_loop32_ms, pot_exact_loop32_ms, fgmo_batched_ms,
 fgmo_loop_ms, plus the vmap / lax.map variants, the scaling table and the machine. ``--plots`` saves
-objective-vs-iteration and time-vs-size PNGs. Times are medians of repeated calls after compilation.
+objective-vs-iteration and time-vs-size PNGs. Times are medians of repeated calls after compilation. On a CPU
+backend the run exposes one XLA host device per core (``--cpu-devices``); the loop baseline runs on the first.
 """
 
 from __future__ import annotations
@@ -61,17 +62,26 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--sizes", default="64,128,256,512,1024", help="scaling table sizes")
     ap.add_argument("--quick", action="store_true", help="fewer repeats and sizes (smoke run)")
+    ap.add_argument("--cpu-devices", type=int, default=0,
+                    help="XLA host devices on a CPU backend (default 0: one per core, so that solve_batch's "
+                         "'split' runs one chunk per core; 1: plain JAX's single device)")
     args = ap.parse_args(argv)
+    if args.cpu_devices < 0:
+        ap.error(f"argument --cpu-devices must be >= 0, got {args.cpu_devices}")
     if args.device:
         os.environ["JAX_PLATFORMS"] = args.device
 
     import jax
+
+    from gmonet_jax.solvers import use_cpu_cores
+
+    use_cpu_cores(args.cpu_devices or None)  # before any JAX operation
     import jax.numpy as jnp
     import numpy as np
 
     from gmonet_jax.config import FGMOConfig, PGMOConfig
     from gmonet_jax.paths import shared_data_dir
-    from gmonet_jax.solvers import costs, fgmo, pgmo
+    from gmonet_jax.solvers import costs, fgmo, pgmo, resolve_batch_method
     from gmonet_jax.solvers.synthetic import make_pfgw_problem, recovered_fraction
 
     reps = 2 if args.quick else args.repeats
@@ -82,6 +92,7 @@ def main(argv: list[str] | None = None) -> dict:
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
         "python": sys.version.split()[0],
         "jax": jax.__version__,
+        "local_devices": jax.local_device_count(),
     }
 
     root = shared_data_dir()
@@ -142,13 +153,13 @@ def main(argv: list[str] | None = None) -> dict:
     batch = [d] + [make_pfgw_problem(256, 0.3, seed=100 + i) for i in range(31)]
     probs = [problem_of(dd) for dd in batch]
     stacked = jax.tree.map(lambda *a: jnp.stack(a), *probs)
-    # the loop baseline: jitted single solves without the host-side validation of pgmo.solve
-    single = jax.jit(lambda p: pgmo.pgmo_solve(p, cfg).plan)
+    # the loop baseline: jitted single solves (pgmo.solve without its host-side validation), full outputs
+    single = jax.jit(lambda p: pgmo.pgmo_solve(p, cfg))  # the whole output, as solve_batch returns
     res["pgmo_loop32_ms"] = _timeit(lambda: [single(p) for p in probs], max(1, reps // 2), "pgmo_loop32")
     for method in ("vmap", "map", "split"):
         res[f"pgmo_{method}32_ms"] = _timeit(lambda m=method: pgmo.solve_batch(stacked, cfg, m).plan,
                                              max(1, reps // 2), f"pgmo_{method}32")
-    res["pgmo_batch_method"] = pgmo._batch_method(cfg.batch_method)
+    res["pgmo_batch_method"] = resolve_batch_method(cfg.batch_method)
     res["pgmo_batch32_ms"] = res[f"pgmo_{res['pgmo_batch_method']}32_ms"]
     out_b = pgmo.solve_batch(stacked, cfg)
     res["pgmo_batch32_recovered_mean"] = float(np.mean(
@@ -167,12 +178,12 @@ def main(argv: list[str] | None = None) -> dict:
                                         costs.intra_affinity(fy, y, 0.01)))
         fmatch.append(dd["match_of_col"])
     fstack = jax.tree.map(lambda *a: jnp.stack(a), *fprobs)
-    fsingle = jax.jit(lambda p: fgmo.fgmo_solve(p, fcfg).plan)
+    fsingle = jax.jit(lambda p: fgmo.fgmo_solve(p, fcfg))  # full outputs, as solve_batch
     res["fgmo_loop_ms"] = _timeit(lambda: [fsingle(p) for p in fprobs], max(1, reps // 2), "fgmo_loop")
     for method in ("vmap", "map", "split"):
         res[f"fgmo_{method}_ms"] = _timeit(lambda m=method: fgmo.solve_batch(fstack, fcfg, m).plan,
                                            max(1, reps // 2), f"fgmo_{method}")
-    res["fgmo_batch_method"] = fgmo._batch_method(fcfg.batch_method)
+    res["fgmo_batch_method"] = resolve_batch_method(fcfg.batch_method)
     res["fgmo_batched_ms"] = res[f"fgmo_{res['fgmo_batch_method']}_ms"]
     fo = fgmo.solve_batch(fstack, fcfg)
     res["fgmo_recovered_mean"] = float(np.mean([recovered_fraction(fo.plan[i], fmatch[i]) for i in range(32)]))

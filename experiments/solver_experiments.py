@@ -38,10 +38,11 @@ def main(argv: list[str] | None = None) -> dict:
     import numpy as np
 
     from gmonet_jax.config import FGMOConfig, PGMOConfig
-    from gmonet_jax.solvers import fgmo, pgmo
+    from gmonet_jax.solvers import fgmo, pgmo, use_cpu_cores
     from gmonet_jax.solvers.sinkhorn import sinkhorn
     from gmonet_jax.solvers.synthetic import make_pfgw_problem, recovered_fraction
 
+    use_cpu_cores()  # one host device per core: solve_batch splits each batch across them (no-op on accelerators)
     pcfg = PGMOConfig(gw_weight=1.0)
     fcfg = FGMOConfig()
     sink = jax.jit(jax.vmap(lambda c: sinkhorn(c, epsilon=0.01, num_iters=300).plan))

@@ -7,10 +7,14 @@ Layout (ott-jax style: problem -> solver -> NamedTuple output):
 * :mod:`~gmonet_jax.solvers.fgmo` - full graph matching by a proximal entropic continuation + mini-batch driver.
 * :mod:`~gmonet_jax.solvers.sinkhorn` - entropic OT on C^PQ alone (baseline).
 
+Batched solving: ``pgmo.solve_batch`` / ``fgmo.solve_batch``; on a multi-core CPU call :func:`use_cpu_cores`
+right after ``import jax`` so that ``method="split"`` can put one chunk on each core.
+
 Training-step entry points: :func:`pgmo_from_features` and :func:`fgmo_minibatch`.
 """
 
 from gmonet_jax.solvers import costs, fgmo, pgmo, sinkhorn
+from gmonet_jax.solvers._common import resolve_batch_method, use_cpu_cores
 from gmonet_jax.solvers.costs import inter_affinity, intra_affinity, pairwise_distance
 from gmonet_jax.solvers.fgmo import (
     FGMOMiniBatch,
@@ -55,4 +59,6 @@ __all__ = [
     "fgmo_minibatch",
     "average_plan",
     "SinkhornOutput",
+    "use_cpu_cores",
+    "resolve_batch_method",
 ]

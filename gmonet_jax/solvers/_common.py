@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 # A large finite negative log-value for masked kernel entries: exp() of it is exactly 0 in float32/64, sums of a
 # few of them stay finite, and gradients through it are 0 (never NaN, unlike -inf - -inf).
@@ -40,17 +43,91 @@ def check_finite(name: str, x) -> None:
         raise ValueError(f"argument {name!r} contains NaN or Inf")
 
 
-def split_batch(fn, batch, num_chunks: int | None = None):
-    """Host-level batching: fn on ``num_chunks`` (default: CPU count) contiguous chunks, concatenated.
+BATCH_METHODS = ("auto", "vmap", "map", "split")
 
-    The chunk calls are dispatched asynchronously, so on a multi-core CPU they can run concurrently (one
-    lax.map per core) - what a Python loop of jitted calls gets from async dispatch, with fewer dispatches.
-    Not usable inside jit (the training step uses lax.map / vmap).
+
+def inner_batch_method() -> str:
+    """The per-device batching of the default backend: lax.map on CPU, vmap on accelerators (measured:
+    docs/benchmarks.md, Solvers - on CPU the (B, N, N) working set of vmap leaves the cache)."""
+    return "map" if jax.default_backend() == "cpu" else "vmap"
+
+
+def resolve_batch_method(method: str, in_jit: bool = False) -> str:
+    """"auto" -> "split" across the local devices when there are several (and not inside jit), else the
+    backend's inner method; other names pass through (checked)."""
+    if method not in BATCH_METHODS:
+        raise ValueError(f"argument 'method' must be one of {BATCH_METHODS}, got {method!r}")
+    if method == "auto":
+        method = "split" if jax.local_device_count() > 1 else inner_batch_method()
+    if method == "split" and in_jit:
+        method = inner_batch_method()
+    return method
+
+
+def use_cpu_cores(num_devices: int | None = None) -> int:
+    """Expose the CPU's cores as ``num_devices`` XLA host devices (default: one per core); returns the count.
+
+    One XLA device runs one computation at a time, and a solve of one N = 256 problem keeps about one core busy,
+    so on a multi-core CPU ``solve_batch(method="split")`` needs several host devices to run chunks side by side
+    (measured: docs/benchmarks.md, Solvers). Call it right after ``import jax``, before any JAX operation; it is
+    the same as ``XLA_FLAGS=--xla_force_host_platform_device_count=N``. When JAX has already started, it changes
+    nothing and returns the CPU device count JAX has.
     """
     import os
 
+    n = num_devices or os.cpu_count() or 1
+    if n < 1:
+        raise ValueError(f"argument 'num_devices' must be >= 1, got {n}")
+    try:
+        jax.config.update("jax_num_cpu_devices", n)
+    except RuntimeError:  # backends already initialised: keep what they have
+        pass
+    try:
+        return len(jax.devices("cpu"))
+    except RuntimeError:
+        return 0
+
+
+@functools.lru_cache(maxsize=32)
+def _split_program(impl, config, inner: str, devices: tuple):
+    mesh = Mesh(np.array(devices), ("batch",))
+    spec = PartitionSpec("batch")
+    # check_vma=False: the solvers build per-device constants (zeros) inside loops; no collectives run here.
+    fn = jax.shard_map(lambda b: impl(b, config, inner), mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
+    return jax.jit(fn), NamedSharding(mesh, spec)
+
+
+def split_batch(impl, batch, config, inner: str, single=None):
+    """``impl(batch, config, inner)`` computed with the batch spread over the backend's local devices.
+
+    ``impl`` is a pure batched solver (``inner`` = "map" or "vmap" over the leading axis); ``single(problem,
+    config)`` the jitted single solve. On CPU (when ``single`` is given) each problem goes to device i mod D as
+    one asynchronously dispatched ``single`` call - the loop a user would write, spread over the cores, and no
+    extra compilation. Elsewhere each device solves a contiguous chunk (shard_map; the batch is padded to a
+    multiple of D by repeating its first problem). The result comes back stacked on the first device, unpadded.
+    With one device, or fewer problems than devices, this is one jitted ``impl`` call. Not usable inside jit
+    (the training step uses lax.map / vmap directly).
+    """
+    devices = tuple(jax.local_devices())
     b = jax.tree.leaves(batch)[0].shape[0]
-    k = max(1, min(num_chunks or os.cpu_count() or 1, b))
-    bounds = np.linspace(0, b, k + 1).astype(int)
-    outs = [fn(jax.tree.map(lambda a, i=i, j=j: a[i:j], batch)) for i, j in zip(bounds[:-1], bounds[1:], strict=True)]
-    return jax.tree.map(lambda *a: jnp.concatenate(a), *outs)
+    if len(devices) == 1 or b < len(devices):
+        return _jit_impl(impl, config, inner)(batch)
+    if single is not None and jax.default_backend() == "cpu":
+        # Measured (docs/benchmarks.md, Solvers): on 2 cores this beats a shard_map of two lax.maps by ~10 %,
+        # since a lax.map of solves runs ~15 % slower per problem than separate calls of the same solve.
+        host = jax.device_get(batch)
+        outs = [single(jax.device_put(jax.tree.map(lambda a, i=i: a[i], host), devices[i % len(devices)]), config)
+                for i in range(b)]
+        outs = jax.device_put(outs, devices[0])
+        return jax.tree.map(lambda *a: jnp.stack(a), *outs)
+    pad = (-b) % len(devices)
+    if pad:
+        batch = jax.tree.map(lambda a: jnp.concatenate([a, jnp.repeat(a[:1], pad, axis=0)]), batch)
+    program, sharding = _split_program(impl, config, inner, devices)
+    out = jax.device_put(program(jax.device_put(batch, sharding)), devices[0])
+    return jax.tree.map(lambda a: a[:b], out) if pad else out
+
+
+@functools.lru_cache(maxsize=32)
+def _jit_impl(impl, config, inner: str):
+    return jax.jit(lambda b: impl(b, config, inner))

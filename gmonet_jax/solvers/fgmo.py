@@ -32,7 +32,15 @@ import numpy as np
 
 from gmonet_jax.config import FGMOConfig
 from gmonet_jax.solvers import costs
-from gmonet_jax.solvers._common import NEG, check_finite, check_shape, lse, split_batch
+from gmonet_jax.solvers._common import (
+    NEG,
+    check_finite,
+    check_shape,
+    inner_batch_method,
+    lse,
+    resolve_batch_method,
+    split_batch,
+)
 from gmonet_jax.solvers.pgmo import round_to_polytope
 
 _DEFAULT = FGMOConfig()
@@ -227,18 +235,12 @@ def solve(problem: FGMOProblem, config: FGMOConfig = _DEFAULT) -> FGMOOutput:
     return _fgmo_solve_jit(problem, config)
 
 
-def _batch_method(method: str) -> str:
-    if method != "auto":
-        return method
-    return "split" if jax.default_backend() == "cpu" else "vmap"  # measured: docs/benchmarks.md (as pgmo)
-
-
 def _batched(fn, method: str):
     if method == "vmap":
         return jax.vmap(fn)
     if method == "map":
         return lambda xs: jax.lax.map(fn, xs)
-    raise ValueError(f"argument 'method' must be 'auto', 'vmap', 'map' or 'split', got {method!r}")
+    raise ValueError(f"argument 'method' must be 'vmap' or 'map' inside the batched solver, got {method!r}")
 
 
 def _solve_batch_impl(problems, config, method):
@@ -251,9 +253,9 @@ _solve_batch_jit = jax.jit(_solve_batch_impl, static_argnames=("config", "method
 def solve_batch(problems: FGMOProblem, config: FGMOConfig = _DEFAULT, method: str | None = None) -> FGMOOutput:
     """Solve B stacked problems (leading axis B); method "vmap" | "map" | "split" | "auto" (as pgmo.solve_batch)."""
     _validate(problems, batched=True)
-    method = _batch_method(method or config.batch_method)
+    method = resolve_batch_method(method or config.batch_method)
     if method == "split":
-        return split_batch(lambda chunk: _solve_batch_jit(chunk, config, "map"), problems)
+        return split_batch(_solve_batch_impl, problems, config, inner_batch_method(), single=_fgmo_solve_jit)
     return _solve_batch_jit(problems, config, method)
 
 
@@ -360,8 +362,7 @@ def fgmo_minibatch(
         pr = _subset_problem(ref_feats, ref_points, src_feats, src_points, ri_, si_, nm_, config.alpha)
         return fgmo_solve(pr, config)
 
-    method = _batch_method(config.batch_method)
-    method = "map" if method == "split" else method  # inside jit: no host-level splitting
+    method = resolve_batch_method(config.batch_method, in_jit=True)  # inside jit: no splitting across devices
     out = _batched(one, method)((ri, si, nm))
     plans = out.plan  # (K, m, m)
     eye = jnp.eye(m, dtype=plans.dtype)

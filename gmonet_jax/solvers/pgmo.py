@@ -32,7 +32,17 @@ import numpy as np
 
 from gmonet_jax.config import PGMOConfig
 from gmonet_jax.solvers import costs
-from gmonet_jax.solvers._common import NEG, check_finite, check_shape, is_concrete, lse, safe_log, split_batch
+from gmonet_jax.solvers._common import (
+    NEG,
+    check_finite,
+    check_shape,
+    inner_batch_method,
+    is_concrete,
+    lse,
+    resolve_batch_method,
+    safe_log,
+    split_batch,
+)
 
 _DEFAULT = PGMOConfig()
 
@@ -303,22 +313,13 @@ def solve(problem: PGMOProblem, config: PGMOConfig = _DEFAULT) -> PGMOOutput:
     return _pgmo_solve_jit(problem, config)
 
 
-def _batch_method(config_method: str) -> str:
-    if config_method != "auto":
-        return config_method
-    # Measured (docs/benchmarks.md): on CPU vmap is the slowest (the (B, N, N) working set leaves the cache) and
-    # one lax.map ~ a loop; one lax.map per core, dispatched asynchronously ("split"), was fastest. Accelerators:
-    # vmap.
-    return "split" if jax.default_backend() == "cpu" else "vmap"
-
-
 def _solve_batch_impl(problems: PGMOProblem, config: PGMOConfig, method: str) -> PGMOOutput:
     fn = lambda pr: pgmo_solve(pr, config)
     if method == "vmap":
         return jax.vmap(fn)(problems)
     if method == "map":
         return jax.lax.map(fn, problems)
-    raise ValueError(f"argument 'method' must be 'auto', 'vmap', 'map' or 'split', got {method!r}")
+    raise ValueError(f"argument 'method' must be 'vmap' or 'map' inside the batched solver, got {method!r}")
 
 
 _solve_batch_jit = jax.jit(_solve_batch_impl, static_argnames=("config", "method"))
@@ -327,13 +328,16 @@ _solve_batch_jit = jax.jit(_solve_batch_impl, static_argnames=("config", "method
 def solve_batch(problems: PGMOProblem, config: PGMOConfig = _DEFAULT, method: str | None = None) -> PGMOOutput:
     """Solve B stacked problems (leaves with a leading axis B) in one compiled call.
 
-    ``method``: "vmap", "map" (one lax.map), "split" (one lax.map per CPU core, dispatched asynchronously; see
-    _common.split_batch) or "auto"/None (config.batch_method; auto = split on CPU, vmap elsewhere).
+    ``method``: "vmap", "map" (one lax.map), "split" (the batch split across the local devices, each solving
+    its chunk with lax.map on CPU or vmap on accelerators; see _common.split_batch) or "auto"/None
+    (config.batch_method; auto = split when there are several local devices, else lax.map on CPU and vmap on
+    accelerators). On a multi-core CPU, "split" needs several host devices: call :func:`use_cpu_cores` right
+    after ``import jax``.
     """
     _validate(problems, batched=True)
-    method = _batch_method(method or config.batch_method)
+    method = resolve_batch_method(method or config.batch_method)
     if method == "split":
-        return split_batch(lambda chunk: _solve_batch_jit(chunk, config, "map"), problems)
+        return split_batch(_solve_batch_impl, problems, config, inner_batch_method(), single=_pgmo_solve_jit)
     return _solve_batch_jit(problems, config, method)
 
 

@@ -41,6 +41,7 @@ def test_vmap_and_map_equal_loop():
     loop = [fgmo.solve(p, CFG) for p in probs]
     for method in ("vmap", "map", "split"):
         out = fgmo.solve_batch(stacked, CFG, method=method)
+        assert out.plan.shape[0] == 3 and len(out.plan.devices()) == 1
         for i, ref in enumerate(loop):
             np.testing.assert_allclose(np.asarray(out.plan[i]), np.asarray(ref.plan), atol=1e-5)
 

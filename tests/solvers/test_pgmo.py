@@ -78,12 +78,15 @@ def test_feasible_on_random_problems():
         check_feasible(pgmo.solve(prob, CFG), prob)
 
 
-def test_vmap_and_map_equal_loop():
-    probs = [random_problem(seed=s, s=0.5 + 0.1 * s)[0] for s in range(2)]
+def test_vmap_map_and_split_equal_loop():
+    # 3 problems on conftest's 2 host devices: "split" pads to 4, solves 2 per device, and unpads.
+    assert jax.local_device_count() == 2
+    probs = [random_problem(seed=s, s=0.5 + 0.1 * s)[0] for s in range(3)]
     stacked = jax.tree.map(lambda *a: jnp.stack(a), *probs)
     loop = [pgmo.solve(p, CFG) for p in probs]
-    for method in ("vmap", "map", "split"):
+    for method in ("vmap", "map", "split", "auto"):
         out = pgmo.solve_batch(stacked, CFG, method=method)
+        assert out.plan.shape[0] == 3 and len(out.plan.devices()) == 1  # back on one device
         for i, ref in enumerate(loop):
             np.testing.assert_allclose(np.asarray(out.plan[i]), np.asarray(ref.plan), atol=1e-6)
             np.testing.assert_allclose(float(out.objective[i]), float(ref.objective), rtol=1e-5)
