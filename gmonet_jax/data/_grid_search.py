@@ -1,10 +1,13 @@
 """Cell-list radius search compiled with numba (fast path of :func:`gmonet_jax.data.pyramid.radius_neighbors`).
 
 A uniform grid of cell size ``radius`` over the support (points sorted by cell, so the 3 cells of every (x, y)
-column around a query are one contiguous run); each query scans the 3 x 3 runs around its cell with a
-branch-free distance loop (every candidate is stored, the count advances only when d^2 < r^2, the exact strict
-test in float64). Scanning is cheap (~3 ns a candidate); what used to dominate was the per-row reduction, now
-an in-place quickselect instead of an allocating argsort.
+column around a query are one contiguous run). The queries are binned into the same cells (a counting sort); for
+each occupied query cell the 3 x 3 x 3 block of support points is gathered once into contiguous coordinate
+arrays, and each of the cell's queries then computes its distances to the block in one vectorised loop and
+compacts the hits branch-free (every candidate is stored, the count advances only when d^2 < r^2, the exact
+strict test in float64). Rows with more hits than the limit are reduced by an in-place quickselect. Gathering
+per cell instead of scanning the support per query halved the level-0 upsampling search and cut the level-0
+neighbour search by a quarter (docs/benchmarks.md, Pipeline).
 
 Result per query: the ``limit`` nearest support points strictly within ``radius``, ties broken by the smaller
 support index (a canonical answer, independent of the scan order). Column 0 is always the nearest; the other
@@ -65,91 +68,139 @@ def _select(bd, bi, cnt, k):  # pragma: no cover - compiled
 
 
 @nb.njit(nogil=True, cache=True)
-def _search(queries, sup, order, cell_start, cell_end, origin, h, dims, radius, limit, sort, out):  # pragma: no cover
+def _bin_queries(queries, origin, h, dims):  # pragma: no cover - compiled
+    """Counting sort of the queries by cell, in the grid extended by one cell on every side (a query further out
+    has no support point within one cell: key = the extended cell count, "out of reach").
+    Returns (query order (Nq,), cell starts (ncell_ext + 2,)): cell c's queries are order[starts[c]:starts[c+1]]."""
+    nq = queries.shape[0]
+    e0, e1, e2 = dims[0] + 2, dims[1] + 2, dims[2] + 2
+    ncell = e0 * e1 * e2
+    key = np.empty(nq, np.int64)
+    counts = np.zeros(ncell + 1, np.int64)
+    for q in range(nq):
+        cx = int(np.floor((queries[q, 0] - origin[0]) / h)) + 1
+        cy = int(np.floor((queries[q, 1] - origin[1]) / h)) + 1
+        cz = int(np.floor((queries[q, 2] - origin[2]) / h)) + 1
+        if cx < 0 or cy < 0 or cz < 0 or cx >= e0 or cy >= e1 or cz >= e2:
+            k = ncell
+        else:
+            k = (cx * e1 + cy) * e2 + cz
+        key[q] = k
+        counts[k] += 1
+    starts = np.empty(ncell + 2, np.int64)
+    acc = 0
+    for c in range(ncell + 1):
+        starts[c] = acc
+        acc += counts[c]
+    starts[ncell + 1] = acc
+    pos = starts[:-1].copy()
+    order = np.empty(nq, np.int64)
+    for q in range(nq):
+        order[pos[key[q]]] = q
+        pos[key[q]] += 1
+    return order, starts
+
+
+# nnan/ninf/nsz let LLVM vectorise the minimum reduction of the nearest search; no reassociation or contraction,
+# so every squared distance is computed exactly as in the reference order (the strict d^2 < r^2 test is exact)
+@nb.njit(nogil=True, cache=True, fastmath={"nnan", "ninf", "nsz"})
+def _search(queries, sx, sy, sz, order, cell_start, cell_end, origin, h, dims, radius, limit, sort,
+            out):  # pragma: no cover - compiled
     r2 = radius * radius
-    n = sup.shape[0]
-    cap = 16 * limit + 256
-    bd = np.empty(cap, np.float64)
+    n = sx.shape[0]
+    qorder, qstarts = _bin_queries(queries, origin, h, dims)
+    e1, e2 = dims[1] + 2, dims[2] + 2
+    ncell = (dims[0] + 2) * e1 * e2
+    cap = max(n, 1)  # a gathered block never holds more than the support (no reallocation in the loop)
+    xs = np.empty(cap)
+    ys = np.empty(cap)
+    zs = np.empty(cap)
+    ids = np.empty(cap, np.int64)
+    d2 = np.empty(cap)
+    bd = np.empty(cap)
     bi = np.empty(cap, np.int64)
-    for q in range(queries.shape[0]):
-        qx, qy, qz = queries[q, 0], queries[q, 1], queries[q, 2]
-        cx = int(np.floor((qx - origin[0]) / h))
-        cy = int(np.floor((qy - origin[1]) / h))
-        cz = int(np.floor((qz - origin[2]) / h))
+    for u in range(qstarts[ncell], qstarts[ncell + 1]):  # out of reach: no neighbours
+        q = qorder[u]
+        for j in range(limit):
+            out[q, j] = n
+    for c in range(ncell):
+        u0, u1 = qstarts[c], qstarts[c + 1]
+        if u0 == u1:
+            continue
+        cz = c % e2 - 1
+        cy = (c // e2) % e1 - 1
+        cx = c // (e1 * e2) - 1
         z0 = max(cz - 1, 0)
         z1 = min(cz + 2, dims[2])
-        cnt = 0
-        best2 = r2
-        bestj = n
+        m = 0  # gather the 3 x 3 x 3 block once for all queries of this cell (structure of arrays)
         if z0 < z1:
             for x in range(max(cx - 1, 0), min(cx + 2, dims[0])):
                 for y in range(max(cy - 1, 0), min(cy + 2, dims[1])):
                     base = (x * dims[1] + y) * dims[2]
-                    t0, t1 = cell_start[base + z0], cell_end[base + z1 - 1]
-                    if limit == 1:  # nearest only: keep the best (distance, index)
-                        for t in range(t0, t1):
-                            ex = sup[t, 0] - qx
-                            ey = sup[t, 1] - qy
-                            ez = sup[t, 2] - qz
-                            d2 = ex * ex + ey * ey + ez * ez
-                            j = order[t]  # branch-free update (select instructions, no mispredictions)
-                            better = ((d2 < best2) | ((d2 == best2) & (j < bestj))) & (d2 < r2)
-                            best2 = d2 if better else best2
-                            bestj = j if better else bestj
-                        continue
-                    if cnt + (t1 - t0) > cap and cnt > limit:  # could overflow: keep the `limit` nearest
-                        _select(bd, bi, cnt, limit)
-                        cnt = limit
-                    if cnt + (t1 - t0) > cap:  # a huge run (dense blob): one candidate at a time
-                        for t in range(t0, t1):
-                            ex = sup[t, 0] - qx
-                            ey = sup[t, 1] - qy
-                            ez = sup[t, 2] - qz
-                            d2 = ex * ex + ey * ey + ez * ez
-                            if d2 < r2:
-                                if cnt == cap:
-                                    _select(bd, bi, cnt, limit)
-                                    cnt = limit
-                                bd[cnt] = d2
-                                bi[cnt] = order[t]
-                                cnt += 1
-                        continue
-                    for t in range(t0, t1):  # branch-free: store every candidate, advance when inside
-                        ex = sup[t, 0] - qx
-                        ey = sup[t, 1] - qy
-                        ez = sup[t, 2] - qz
-                        d2 = ex * ex + ey * ey + ez * ez
-                        bd[cnt] = d2
-                        bi[cnt] = order[t]
-                        cnt += d2 < r2
-        if limit == 1:
-            out[q, 0] = bestj
-            continue
-        if cnt > limit:
-            _select(bd, bi, cnt, limit)
-            cnt = limit
-        if cnt > 1:
-            if sort:  # insertion sort by (distance, index)
-                for j in range(1, cnt):
-                    d, i = bd[j], bi[j]
-                    u = j - 1
-                    while u >= 0 and _less(d, i, bd[u], bi[u]):
-                        bd[u + 1] = bd[u]
-                        bi[u + 1] = bi[u]
-                        u -= 1
-                    bd[u + 1] = d
-                    bi[u + 1] = i
-            else:  # the nearest to column 0
-                best = 0
-                for j in range(1, cnt):
-                    if _less(bd[j], bi[j], bd[best], bi[best]):
-                        best = j
-                bd[0], bd[best] = bd[best], bd[0]
-                bi[0], bi[best] = bi[best], bi[0]
-        for j in range(cnt):
-            out[q, j] = bi[j]
-        for j in range(cnt, limit):
-            out[q, j] = n
+                    for t in range(cell_start[base + z0], cell_end[base + z1 - 1]):
+                        xs[m] = sx[t]
+                        ys[m] = sy[t]
+                        zs[m] = sz[t]
+                        ids[m] = order[t]
+                        m += 1
+        for u in range(u0, u1):
+            q = qorder[u]
+            qx, qy, qz = queries[q, 0], queries[q, 1], queries[q, 2]
+            if limit == 1:  # nearest only: vectorised minimum, then the smallest index at that distance
+                mn = r2
+                for k in range(m):
+                    ex = xs[k] - qx
+                    ey = ys[k] - qy
+                    ez = zs[k] - qz
+                    dk = ex * ex + ey * ey + ez * ez
+                    d2[k] = dk
+                    mn = min(mn, dk)
+                bj = n
+                if mn < r2:
+                    for k in range(m):
+                        if d2[k] == mn and ids[k] < bj:
+                            bj = ids[k]
+                out[q, 0] = bj
+                continue
+            for k in range(m):  # vectorised distances
+                ex = xs[k] - qx
+                ey = ys[k] - qy
+                ez = zs[k] - qz
+                d2[k] = ex * ex + ey * ey + ez * ez
+            cnt = 0
+            for k in range(m):  # branch-free compaction: store every candidate, advance when inside
+                bd[cnt] = d2[k]
+                bi[cnt] = ids[k]
+                cnt += d2[k] < r2
+            if cnt > limit:
+                _select(bd, bi, cnt, limit)
+                cnt = limit
+            if cnt > 1:
+                if sort:  # insertion sort by (distance, index)
+                    for j in range(1, cnt):
+                        d, i = bd[j], bi[j]
+                        v = j - 1
+                        while v >= 0 and _less(d, i, bd[v], bi[v]):
+                            bd[v + 1] = bd[v]
+                            bi[v + 1] = bi[v]
+                            v -= 1
+                        bd[v + 1] = d
+                        bi[v + 1] = i
+                else:  # the nearest to column 0 (branch-free)
+                    best = 0
+                    b2, bj = bd[0], bi[0]
+                    for j in range(1, cnt):
+                        dj, ij = bd[j], bi[j]
+                        better = (dj < b2) | ((dj == b2) & (ij < bj))
+                        best = j if better else best
+                        b2 = dj if better else b2
+                        bj = ij if better else bj
+                    bd[0], bd[best] = bd[best], bd[0]
+                    bi[0], bi[best] = bi[best], bi[0]
+            for j in range(cnt):
+                out[q, j] = bi[j]
+            for j in range(cnt, limit):
+                out[q, j] = n
     return out
 
 
@@ -273,13 +324,14 @@ class CellGrid:
     query's 3 x 3 x 3 block of cells holds every point within h) and nearest searches whose nearest distance is
     guaranteed <= h (``nearest_bound``)."""
 
-    __slots__ = ("n", "h", "origin", "sorted", "order", "start", "end", "dims")
+    __slots__ = ("n", "h", "origin", "sorted", "sx", "sy", "sz", "order", "start", "end", "dims")
 
     def __init__(self, support: np.ndarray, h: float):
         s = np.ascontiguousarray(support, dtype=np.float64)
         self.n, self.h = len(s), float(h)
         self.origin = _extent(s)[0]
         self.sorted, self.order, self.start, self.end, self.dims = _build(s, self.origin, self.h)
+        self.sx, self.sy, self.sz = (np.ascontiguousarray(self.sorted[:, d]) for d in range(3))
 
     @staticmethod
     def fits(support: np.ndarray, h: float) -> bool:
@@ -298,8 +350,8 @@ class CellGrid:
             raise ValueError(f"radius {radius} exceeds the cell size {self.h} of this grid")
         q = np.ascontiguousarray(queries, dtype=np.float64)
         out = np.empty((len(q), int(limit)), np.int32)
-        _search(q, self.sorted, self.order, self.start, self.end, self.origin, self.h, self.dims, float(radius),
-                int(limit), bool(sort), out)
+        _search(q, self.sx, self.sy, self.sz, self.order, self.start, self.end, self.origin, self.h, self.dims,
+                float(radius), int(limit), bool(sort), out)
         return out
 
 

@@ -105,6 +105,23 @@ def test_grid_backend_handles_spread_out_and_buffer_overflow():
     np.testing.assert_array_equal(got, _brute_neighbors(blob[:20], blob, 1.0, 4))
 
 
+@pytest.mark.parametrize("limit", [1, 5, 30])
+def test_grid_backend_ties_and_queries_outside_the_support(limit):
+    # a lattice with shuffled indices: many exactly equal distances, broken by the smaller support index; the
+    # queries include lattice points, points between them, and points just and far outside the support's box
+    rng = np.random.default_rng(11)
+    g = np.stack(np.meshgrid(*[np.arange(6)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    s = (0.1 * g[rng.permutation(len(g))]).astype(np.float32)
+    q = np.concatenate([s[:40], s[40:80] + 0.05, [[-0.12, 0.2, 0.2], [0.25, 0.25, 0.62], [5.0, 5.0, 5.0],
+                                                  [-3.0, 0.0, 0.0]]]).astype(np.float32)
+    want = _brute_neighbors(q, s, 0.21, limit)
+    np.testing.assert_array_equal(P.radius_neighbors(q, s, 0.21, limit, sort=True, backend="grid"), want)
+    uns = P.radius_neighbors(q, s, 0.21, limit, sort=False, backend="grid")
+    np.testing.assert_array_equal(uns[:, 0], want[:, 0])
+    np.testing.assert_array_equal(np.sort(uns, 1), np.sort(want, 1))
+    assert (want[-2:] == len(s)).all()  # far outside: shadow rows
+
+
 def _assert_same_neighbors(got, want, q, s):
     """Same sets of the nearest (up to ties: a barycenter of 2 points is equidistant to both), nearest first."""
     assert got.shape == want.shape
