@@ -68,19 +68,26 @@ def _select(bd, bi, cnt, k):  # pragma: no cover - compiled
 
 
 @nb.njit(nogil=True, cache=True)
-def _bin_queries(queries, origin, h, dims):  # pragma: no cover - compiled
+def _qdims(dims, f):  # pragma: no cover - compiled
+    """Dims of the query grid: cells of f x f x f support cells, covering the support grid extended by one cell."""
+    return (dims[0] + 1) // f + 1, (dims[1] + 1) // f + 1, (dims[2] + 1) // f + 1
+
+
+@nb.njit(nogil=True, cache=True)
+def _bin_queries(queries, origin, h, dims, f=1):  # pragma: no cover - compiled
     """Counting sort of the queries by cell, in the grid extended by one cell on every side (a query further out
     has no support point within one cell: key = the extended cell count, "out of reach").
     Returns (query order (Nq,), cell starts (ncell_ext + 2,)): cell c's queries are order[starts[c]:starts[c+1]]."""
     nq = queries.shape[0]
-    e0, e1, e2 = dims[0] + 2, dims[1] + 2, dims[2] + 2
+    e0, e1, e2 = _qdims(dims, f)
     ncell = e0 * e1 * e2
     key = np.empty(nq, np.int64)
     counts = np.zeros(ncell + 1, np.int64)
+    hf = h * f
     for q in range(nq):
-        cx = int(np.floor((queries[q, 0] - origin[0]) / h)) + 1
-        cy = int(np.floor((queries[q, 1] - origin[1]) / h)) + 1
-        cz = int(np.floor((queries[q, 2] - origin[2]) / h)) + 1
+        cx = int(np.floor((queries[q, 0] - origin[0] + h) / hf))
+        cy = int(np.floor((queries[q, 1] - origin[1] + h) / hf))
+        cz = int(np.floor((queries[q, 2] - origin[2] + h) / hf))
         if cx < 0 or cy < 0 or cz < 0 or cx >= e0 or cy >= e1 or cz >= e2:
             k = ncell
         else:
@@ -105,12 +112,12 @@ def _bin_queries(queries, origin, h, dims):  # pragma: no cover - compiled
 # so every squared distance is computed exactly as in the reference order (the strict d^2 < r^2 test is exact)
 @nb.njit(nogil=True, cache=True, fastmath={"nnan", "ninf", "nsz"})
 def _search(queries, sx, sy, sz, order, cell_start, cell_end, origin, h, dims, radius, limit, sort,
-            out):  # pragma: no cover - compiled
+            out, f):  # pragma: no cover - compiled
     r2 = radius * radius
     n = sx.shape[0]
-    qorder, qstarts = _bin_queries(queries, origin, h, dims)
-    e1, e2 = dims[1] + 2, dims[2] + 2
-    ncell = (dims[0] + 2) * e1 * e2
+    qorder, qstarts = _bin_queries(queries, origin, h, dims, f)
+    qd0, qd1, qd2 = _qdims(dims, f)
+    ncell = qd0 * qd1 * qd2
     cap = max(n, 1)  # a gathered block never holds more than the support (no reallocation in the loop)
     xs = np.empty(cap)
     ys = np.empty(cap)
@@ -127,22 +134,7 @@ def _search(queries, sx, sy, sz, order, cell_start, cell_end, origin, h, dims, r
         u0, u1 = qstarts[c], qstarts[c + 1]
         if u0 == u1:
             continue
-        cz = c % e2 - 1
-        cy = (c // e2) % e1 - 1
-        cx = c // (e1 * e2) - 1
-        z0 = max(cz - 1, 0)
-        z1 = min(cz + 2, dims[2])
-        m = 0  # gather the 3 x 3 x 3 block once for all queries of this cell (structure of arrays)
-        if z0 < z1:
-            for x in range(max(cx - 1, 0), min(cx + 2, dims[0])):
-                for y in range(max(cy - 1, 0), min(cy + 2, dims[1])):
-                    base = (x * dims[1] + y) * dims[2]
-                    for t in range(cell_start[base + z0], cell_end[base + z1 - 1]):
-                        xs[m] = sx[t]
-                        ys[m] = sy[t]
-                        zs[m] = sz[t]
-                        ids[m] = order[t]
-                        m += 1
+        m = _gather(c, qd1, qd2, f, sx, sy, sz, order, cell_start, cell_end, dims, xs, ys, zs, ids)
         for u in range(u0, u1):
             q = qorder[u]
             qx, qy, qz = queries[q, 0], queries[q, 1], queries[q, 2]
@@ -225,7 +217,8 @@ def _flat_cell_keys(p, origin, h):  # pragma: no cover - compiled
 
 @nb.njit(nogil=True, cache=True)
 def _build(s, origin, h):  # pragma: no cover - compiled
-    """Cell list of the support: (points sorted by cell (stable), order, cell start, cell end, dims)."""
+    """Cell list of the support: (x, y, z of the points sorted by cell (stable), order, cell start, cell end, dims,
+    number of occupied cells)."""
     n = s.shape[0]
     flat, dims = _flat_cell_keys(s, origin, h)
     ncell = dims[0] * dims[1] * dims[2]
@@ -234,20 +227,24 @@ def _build(s, origin, h):  # pragma: no cover - compiled
         end[flat[t]] += 1
     start = np.empty(ncell, np.int64)
     acc = 0
+    occupied = 0
     for c in range(ncell):
         start[c] = acc
+        occupied += end[c] > 0
         acc += end[c]
         end[c] = start[c]
     order = np.empty(n, np.int64)
-    srt = np.empty((n, 3), np.float64)
+    sx = np.empty(n, np.float64)
+    sy = np.empty(n, np.float64)
+    sz = np.empty(n, np.float64)
     for t in range(n):  # counting sort: stable, so points of one cell stay in index order
         u = end[flat[t]]
         end[flat[t]] = u + 1
         order[u] = t
-        srt[u, 0] = s[t, 0]
-        srt[u, 1] = s[t, 1]
-        srt[u, 2] = s[t, 2]
-    return srt, order, start, end, dims
+        sx[u] = s[t, 0]
+        sy[u] = s[t, 1]
+        sz[u] = s[t, 2]
+    return sx, sy, sz, order, start, end, dims, occupied
 
 
 @nb.njit(nogil=True, cache=True)
@@ -269,54 +266,175 @@ def _extent(s):  # pragma: no cover - compiled
 
 
 @nb.njit(nogil=True, cache=True)
-def _pairs(queries, sup, order, cell_start, cell_end, origin, h, dims, radius):  # pragma: no cover - compiled
-    """Every (query i, support j) with d^2 < r^2, grouped by query, support index ascending within a query."""
+def _gather(c, qd1, qd2, f, sx, sy, sz, order, cell_start, cell_end, dims, xs, ys, zs, ids):  # pragma: no cover
+    """Copy the support points that any query of query cell ``c`` (see _bin_queries) can reach - support cells
+    Q f - 2 .. Q f + f - 1 on each axis - into xs/ys/zs/ids; returns the count."""
+    qz = c % qd2
+    qy = (c // qd2) % qd1
+    qx = c // (qd1 * qd2)
+    z0 = max(qz * f - 2, 0)
+    z1 = min(qz * f + f, dims[2])
+    m = 0
+    if z0 < z1:
+        for x in range(max(qx * f - 2, 0), min(qx * f + f, dims[0])):
+            for y in range(max(qy * f - 2, 0), min(qy * f + f, dims[1])):
+                base = (x * dims[1] + y) * dims[2]
+                for t in range(cell_start[base + z0], cell_end[base + z1 - 1]):
+                    xs[m] = sx[t]
+                    ys[m] = sy[t]
+                    zs[m] = sz[t]
+                    ids[m] = order[t]
+                    m += 1
+    return m
+
+
+@nb.njit(nogil=True, cache=True)
+def _pairs_pass(write, queries, sx, sy, sz, order, cell_start, cell_end, dims, f, r2, qorder, qstarts,
+                counts, offsets, qi, sj, dd):  # pragma: no cover - compiled
+    """One pass of :func:`_pairs` over the query cells: count hits per query, or write them at their offsets."""
+    n = sx.shape[0]
+    qd0, qd1, qd2 = _qdims(dims, f)
+    ncell = qd0 * qd1 * qd2
+    cap = max(n, 1)
+    xs = np.empty(cap)
+    ys = np.empty(cap)
+    zs = np.empty(cap)
+    ids = np.empty(cap, np.int64)
+    d2 = np.empty(cap)
+    for c in range(ncell):
+        u0, u1 = qstarts[c], qstarts[c + 1]
+        if u0 == u1:
+            continue
+        m = _gather(c, qd1, qd2, f, sx, sy, sz, order, cell_start, cell_end, dims, xs, ys, zs, ids)
+        for u in range(u0, u1):
+            q = qorder[u]
+            qx, qy, qz = queries[q, 0], queries[q, 1], queries[q, 2]
+            cnt = 0
+            for k in range(m):
+                ex = xs[k] - qx
+                ey = ys[k] - qy
+                ez = zs[k] - qz
+                dk = ex * ex + ey * ey + ez * ez
+                d2[k] = dk
+                cnt += dk < r2
+            if not write:
+                counts[q] = cnt
+                continue
+            first = offsets[q]
+            w = first
+            for k in range(m):
+                if d2[k] < r2:
+                    j, d = ids[k], d2[k]
+                    v = w - 1  # insertion by support index (rows are short)
+                    while v >= first and sj[v] > j:
+                        sj[v + 1] = sj[v]
+                        dd[v + 1] = dd[v]
+                        v -= 1
+                    sj[v + 1] = j
+                    dd[v + 1] = d
+                    qi[w] = q
+                    w += 1
+
+
+@nb.njit(nogil=True, cache=True)
+def _pairs(queries, sx, sy, sz, order, cell_start, cell_end, origin, h, dims, radius, f):  # pragma: no cover
+    """Every (query i, support j) with d^2 < r^2, grouped by query, support index ascending within a query.
+
+    Two passes over the query cells (count, then write at each query's offset), each gathering a cell's 3 x 3 x 3
+    block once; the outputs are allocated once at their final size."""
     r2 = radius * radius
     nq = queries.shape[0]
-    cap = 1024
-    qi = np.empty(cap, np.int64)
-    sj = np.empty(cap, np.int64)
-    dd = np.empty(cap, np.float64)
-    cnt = 0
+    qorder, qstarts = _bin_queries(queries, origin, h, dims, f)
+    counts = np.zeros(nq, np.int64)
+    offsets = np.zeros(nq, np.int64)
+    empty_i = np.empty(0, np.int64)
+    _pairs_pass(False, queries, sx, sy, sz, order, cell_start, cell_end, dims, f, r2, qorder, qstarts,
+                counts, offsets, empty_i, empty_i, np.empty(0, np.float64))
+    acc = 0
     for q in range(nq):
-        qx, qy, qz = queries[q, 0], queries[q, 1], queries[q, 2]
-        cx = int(np.floor((qx - origin[0]) / h))
-        cy = int(np.floor((qy - origin[1]) / h))
-        cz = int(np.floor((qz - origin[2]) / h))
-        z0 = max(cz - 1, 0)
-        z1 = min(cz + 2, dims[2])
-        if z0 >= z1:
-            continue
-        first = cnt
-        for x in range(max(cx - 1, 0), min(cx + 2, dims[0])):
-            for y in range(max(cy - 1, 0), min(cy + 2, dims[1])):
-                base = (x * dims[1] + y) * dims[2]
-                t0, t1 = cell_start[base + z0], cell_end[base + z1 - 1]
-                if cnt + (t1 - t0) > cap:
-                    cap = 2 * (cnt + (t1 - t0))
-                    qi = np.concatenate((qi[:cnt], np.empty(cap - cnt, np.int64)))
-                    sj = np.concatenate((sj[:cnt], np.empty(cap - cnt, np.int64)))
-                    dd = np.concatenate((dd[:cnt], np.empty(cap - cnt, np.float64)))
-                for t in range(t0, t1):
-                    ax = sup[t, 0] - qx
-                    ay = sup[t, 1] - qy
-                    az = sup[t, 2] - qz
-                    d2 = ax * ax + ay * ay + az * az
-                    qi[cnt] = q
-                    sj[cnt] = order[t]
-                    dd[cnt] = d2
-                    cnt += d2 < r2
-        if cnt - first > 1:  # canonical order: support index ascending (insertion sort, rows are short)
-            for u in range(first + 1, cnt):
-                j, d = sj[u], dd[u]
-                v = u - 1
-                while v >= first and sj[v] > j:
-                    sj[v + 1] = sj[v]
-                    dd[v + 1] = dd[v]
-                    v -= 1
-                sj[v + 1] = j
-                dd[v + 1] = d
-    return qi[:cnt], sj[:cnt], dd[:cnt]
+        offsets[q] = acc
+        acc += counts[q]
+    qi = np.empty(acc, np.int64)
+    sj = np.empty(acc, np.int64)
+    dd = np.empty(acc, np.float64)
+    _pairs_pass(True, queries, sx, sy, sz, order, cell_start, cell_end, dims, f, r2, qorder, qstarts,
+                counts, offsets, qi, sj, dd)
+    return qi, sj, dd
+
+
+@nb.njit(nogil=True, cache=True)
+def _patches(owner, dist, nc, k):  # pragma: no cover - compiled
+    """(nc, k) patches: per superpoint, its assigned fine points by (distance, index), first k, padded with the
+    fine count. Stable counting sort by owner, then a stable insertion sort by distance inside each group
+    (= ``np.lexsort((dist, owner))``)."""
+    nf = owner.shape[0]
+    out = np.full((nc, k), nf, np.int64)
+    start = np.zeros(nc + 1, np.int64)
+    for t in range(nf):
+        start[owner[t] + 1] += 1
+    for c in range(nc):
+        start[c + 1] += start[c]
+    pos = start[:-1].copy()
+    idx = np.empty(nf, np.int64)
+    for t in range(nf):
+        idx[pos[owner[t]]] = t
+        pos[owner[t]] += 1
+    for c in range(nc):
+        a, b = start[c], start[c + 1]
+        for u in range(a + 1, b):  # stable insertion sort by distance
+            t = idx[u]
+            d = dist[t]
+            v = u - 1
+            while v >= a and dist[idx[v]] > d:
+                idx[v + 1] = idx[v]
+                v -= 1
+            idx[v + 1] = t
+        for u in range(a, min(b, a + k)):
+            out[c, u - a] = idx[u]
+    return out
+
+
+@nb.njit(nogil=True, cache=True)
+def _pair_incidences(po, qo, pi, qj, ncs, num_ref, num_src):  # pragma: no cover - compiled
+    """Per superpoint pair key = po * ncs + qo (ascending): (keys, distinct ref points, distinct src points)."""
+    t_n = po.shape[0]
+    key = po * ncs + qo
+    srt = np.argsort(key, kind="mergesort")
+    keys = np.empty(t_n, np.int64)
+    rc = np.empty(t_n, np.int64)
+    sc = np.empty(t_n, np.int64)
+    seen_r = np.full(num_ref + 1, -1, np.int64)  # the last group that counted this ref point
+    seen_s = np.full(num_src + 1, -1, np.int64)
+    g = -1
+    prev = -1
+    for u in range(t_n):
+        t = srt[u]
+        kk = key[t]
+        if kk != prev:
+            g += 1
+            keys[g] = kk
+            rc[g] = 0
+            sc[g] = 0
+            prev = kk
+        if seen_r[pi[t]] != g:
+            seen_r[pi[t]] = g
+            rc[g] += 1
+        if seen_s[qj[t]] != g:
+            seen_s[qj[t]] = g
+            sc[g] += 1
+    return keys[: g + 1], rc[: g + 1], sc[: g + 1]
+
+
+def superpoint_patch_table(owner: np.ndarray, dist: np.ndarray, num_superpoints: int, k: int) -> np.ndarray:
+    """Compiled :func:`gmonet_jax.data.labels.superpoint_patches` core (owner/dist of every fine point)."""
+    return _patches(np.ascontiguousarray(owner, np.int64), np.ascontiguousarray(dist, np.float64),
+                    int(num_superpoints), int(k))
+
+
+def pair_incidences(po, qo, pi, qj, ncs: int, num_ref: int, num_src: int):
+    """Compiled core of :func:`gmonet_jax.data.labels.patch_overlap_from_pairs`."""
+    c = lambda a: np.ascontiguousarray(a, np.int64)  # noqa: E731
+    return _pair_incidences(c(po), c(qo), c(pi), c(qj), int(ncs), int(num_ref), int(num_src))
 
 
 class CellGrid:
@@ -324,14 +442,20 @@ class CellGrid:
     query's 3 x 3 x 3 block of cells holds every point within h) and nearest searches whose nearest distance is
     guaranteed <= h (``nearest_bound``)."""
 
-    __slots__ = ("n", "h", "origin", "sorted", "sx", "sy", "sz", "order", "start", "end", "dims")
+    __slots__ = ("n", "h", "origin", "sx", "sy", "sz", "order", "start", "end", "dims", "occupied")
 
     def __init__(self, support: np.ndarray, h: float):
         s = np.ascontiguousarray(support, dtype=np.float64)
         self.n, self.h = len(s), float(h)
         self.origin = _extent(s)[0]
-        self.sorted, self.order, self.start, self.end, self.dims = _build(s, self.origin, self.h)
-        self.sx, self.sy, self.sz = (np.ascontiguousarray(self.sorted[:, d]) for d in range(3))
+        (self.sx, self.sy, self.sz, self.order, self.start, self.end, self.dims,
+         self.occupied) = _build(s, self.origin, self.h)
+
+    def cell_factor(self, num_queries: int) -> int:
+        """Query cells of 1 or 2 support cells a side: with few queries per occupied cell (coarse queries into
+        a fine support, or two clouds of one density) a query cell of 2 x 2 x 2 gathers its 4 x 4 x 4 block once
+        for ~8x as many queries, which pays for the larger block (measured: docs/benchmarks.md, Pipeline)."""
+        return 2 if num_queries < 3 * self.occupied else 1
 
     @staticmethod
     def fits(support: np.ndarray, h: float) -> bool:
@@ -344,14 +468,14 @@ class CellGrid:
         return bool(np.isfinite(ncell) and ncell <= min(MAX_CELLS, 64 * len(support) + 4096))
 
     def query(self, queries: np.ndarray, radius: float, limit: int, sort: bool = False,
-              nearest_bound: float | None = None) -> np.ndarray:
+              nearest_bound: float | None = None, cell_factor: int | None = None) -> np.ndarray:
         reach = radius if nearest_bound is None or limit != 1 else min(radius, nearest_bound)
         if reach > self.h:
             raise ValueError(f"radius {radius} exceeds the cell size {self.h} of this grid")
         q = np.ascontiguousarray(queries, dtype=np.float64)
         out = np.empty((len(q), int(limit)), np.int32)
         _search(q, self.sx, self.sy, self.sz, self.order, self.start, self.end, self.origin, self.h, self.dims,
-                float(radius), int(limit), bool(sort), out)
+                float(radius), int(limit), bool(sort), out, int(cell_factor or self.cell_factor(len(q))))
         return out
 
 
@@ -374,7 +498,7 @@ def grid_radius_neighbors(queries: np.ndarray, support: np.ndarray, radius: floa
     return CellGrid(support, h).query(queries, radius, limit, sort=sort, nearest_bound=nearest_bound)
 
 
-def grid_close_pairs(queries: np.ndarray, support: np.ndarray, radius: float
+def grid_close_pairs(queries: np.ndarray, support: np.ndarray, radius: float, cell_factor: int | None = None
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """All (query i, support j) with |q_i - s_j| < radius as (i, j, squared distance) int64/int64/float64,
     sorted by (i, j); None when the grid would be too large (caller falls back to a KD-tree)."""
@@ -384,7 +508,8 @@ def grid_close_pairs(queries: np.ndarray, support: np.ndarray, radius: float
         return None
     g = CellGrid(support, radius)
     q = np.ascontiguousarray(queries, dtype=np.float64)
-    return _pairs(q, g.sorted, g.order, g.start, g.end, g.origin, g.h, g.dims, float(radius))
+    return _pairs(q, g.sx, g.sy, g.sz, g.order, g.start, g.end, g.origin, g.h, g.dims, float(radius),
+                  int(cell_factor or g.cell_factor(len(q))))
 
 
 @nb.njit(nogil=True, cache=True)

@@ -16,10 +16,13 @@ from scipy.spatial import cKDTree
 
 from gmonet_jax.geometry import apply_transform
 
-try:  # optional numba cell list (pyramid's fast path)
+try:  # optional numba kernels (pyramid's fast path)
     from gmonet_jax.data._grid_search import grid_close_pairs as _grid_close_pairs
-except ImportError:  # pragma: no cover - numba missing: cKDTree only
-    _grid_close_pairs = None
+    from gmonet_jax.data._grid_search import grid_radius_neighbors as _grid_radius_neighbors
+    from gmonet_jax.data._grid_search import pair_incidences as _pair_incidences
+    from gmonet_jax.data._grid_search import superpoint_patch_table as _patch_table
+except ImportError:  # pragma: no cover - numba missing: cKDTree and numpy only
+    _grid_close_pairs = _grid_radius_neighbors = _pair_incidences = _patch_table = None
 
 
 def _workers(num_queries: int) -> int:
@@ -61,17 +64,37 @@ def fine_overlap_labels(ref_fine: np.ndarray, src_fine_in_ref: np.ndarray, radiu
             nearest_within(src_fine_in_ref, ref_tree, radius) >= 0)
 
 
-def superpoint_patches(fine: np.ndarray, coarse: np.ndarray, k: int) -> np.ndarray:
+def superpoint_patches(fine: np.ndarray, coarse: np.ndarray, k: int,
+                       nearest_bound: float | None = None) -> np.ndarray:
     """Patches: (Nc, k) int indices into ``fine``; padded with ``len(fine)`` (the shadow index).
 
     Each fine point is assigned to its nearest superpoint; patch j holds the (up to) k assigned points nearest to
-    superpoint j, sorted by distance (GeoTransformer's point-to-node partition).
+    superpoint j, sorted by distance (GeoTransformer's point-to-node partition); ties in distance keep the fine
+    index order.
+
+    nearest_bound: a bound on every fine point's nearest-superpoint distance (the pyramid gives one, see
+    :func:`gmonet_jax.data.pyramid.nearest_bound`): the nearest search then runs on the numba cell list. A point
+    the bound misses falls back to the KD-tree, so a wrong bound costs time, never correctness.
     """
     nf, nc = len(fine), len(coarse)
     out = np.full((nc, k), nf, dtype=np.int64)
     if nf == 0 or nc == 0:
         return out
-    dist, owner = cKDTree(coarse).query(fine, k=1, workers=_workers(nf))  # (Nf,), (Nf,)
+    owner = None
+    if nearest_bound is not None and _grid_radius_neighbors is not None:
+        owner = _grid_radius_neighbors(fine, coarse, 1.0001 * nearest_bound, 1, nearest_bound=nearest_bound)
+        if owner is not None:
+            owner = owner[:, 0].astype(np.int64)
+            miss = owner == nc
+            if miss.any():
+                owner[miss] = cKDTree(coarse).query(fine[miss], k=1)[1]
+    if owner is None:
+        _, owner = cKDTree(coarse).query(fine, k=1, workers=_workers(nf))  # (Nf,)
+    # distances in float64 from float32 inputs, as the KD-tree computes them
+    diff = np.asarray(fine, np.float64) - np.asarray(coarse, np.float64)[owner]
+    dist = np.sqrt(np.einsum("ij,ij->i", diff, diff))
+    if _patch_table is not None:
+        return _patch_table(owner, dist, nc, k)
     order = np.lexsort((dist, owner))  # by owner, then distance
     owner_sorted = owner[order]
     starts = np.searchsorted(owner_sorted, np.arange(nc))
@@ -111,11 +134,14 @@ def patch_overlap_from_pairs(pi: np.ndarray, qj: np.ndarray, ref_patches: np.nda
     pi, qj, po, qo = pi[valid], qj[valid], po[valid], qo[valid]
     if len(pi) == 0:
         return empty
-    key = po * ncs + qo  # superpoint pair id
-    # distinct (pair, ref point) and (pair, src point) incidences, counted per pair
-    keys, ref_count = np.unique(np.unique(key * (num_ref + 1) + pi) // (num_ref + 1), return_counts=True)
-    keys_s, src_count = np.unique(np.unique(key * (num_src + 1) + qj) // (num_src + 1), return_counts=True)
-    assert np.array_equal(keys, keys_s)
+    if _pair_incidences is not None:  # compiled: one sort by pair, distinct points counted with marks
+        keys, ref_count, src_count = _pair_incidences(po, qo, pi, qj, ncs, num_ref, num_src)
+    else:
+        key = po * ncs + qo  # superpoint pair id
+        # distinct (pair, ref point) and (pair, src point) incidences, counted per pair
+        keys, ref_count = np.unique(np.unique(key * (num_ref + 1) + pi) // (num_ref + 1), return_counts=True)
+        keys_s, src_count = np.unique(np.unique(key * (num_src + 1) + qj) // (num_src + 1), return_counts=True)
+        assert np.array_equal(keys, keys_s)
     ri, sj = keys // ncs, keys % ncs
     ov = 0.5 * (ref_count / ref_size[ri] + src_count / src_size[sj])
     return np.stack([ri, sj], axis=1), ov

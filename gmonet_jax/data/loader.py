@@ -18,7 +18,14 @@ from gmonet_jax.config import DataConfig
 from gmonet_jax.data import labels as lab
 from gmonet_jax.data.augment import augment_pair, sample_rng
 from gmonet_jax.data.batch import Batch, PairSample
-from gmonet_jax.data.pyramid import CloudPyramid, budget_ladder, build_pyramid, choose_budget, pad_rows
+from gmonet_jax.data.pyramid import (
+    CloudPyramid,
+    budget_ladder,
+    build_pyramid,
+    choose_budget,
+    nearest_bound,
+    pad_rows,
+)
 from gmonet_jax.geometry import apply_transform, check_rigid
 
 _EXECUTOR = None
@@ -125,8 +132,9 @@ def compute_labels(pyr_ref: CloudPyramid, pyr_src: CloudPyramid, transform: np.n
     ref_ov[pi[close]] = 1.0
     src_ov[qj[close]] = 1.0
     # patches (distances are frame-invariant: each cloud in its own frame)
-    ref_patches = lab.superpoint_patches(ref_f, pyr_ref.points[c], cfg.patch_k)
-    src_patches = lab.superpoint_patches(src_f, pyr_src.points[c], cfg.patch_k)
+    bound = nearest_bound(cfg, f, c) if f < c else None
+    ref_patches = lab.superpoint_patches(ref_f, pyr_ref.points[c], cfg.patch_k, nearest_bound=bound)
+    src_patches = lab.superpoint_patches(src_f, pyr_src.points[c], cfg.patch_k, nearest_bound=bound)
     match = d < cfg.matching_radius
     pairs, ov = lab.patch_overlap_from_pairs(pi[match], qj[match], ref_patches, src_patches, m, n)
     nc = budget[c]

@@ -121,6 +121,17 @@ def level_radii(cfg: DataConfig) -> tuple[float, ...]:
     return tuple(cfg.base_radius * cfg.voxel_size * 2**l for l in range(cfg.num_stages))
 
 
+def nearest_bound(cfg: DataConfig, fine_level: int, coarse_level: int) -> float:
+    """A bound on the distance from any level-``fine_level`` point to its nearest level-``coarse_level`` point.
+
+    Level l+1 is the voxel-barycenter subsampling of level l, so a point's own voxel barycenter lies within the
+    voxel diagonal sqrt(3) x voxel_{l+1}; chaining the levels adds those diagonals (1 % margin for float32).
+    """
+    if not 0 <= fine_level < coarse_level < cfg.num_stages:
+        raise ValueError(f"need 0 <= fine_level < coarse_level < num_stages, got {fine_level}, {coarse_level}")
+    return 1.01 * math.sqrt(3.0) * sum(cfg.voxel_size * 2**l for l in range(fine_level + 1, coarse_level + 1))
+
+
 def _check_limits(cfg: DataConfig) -> tuple[int, ...]:
     lim = tuple(int(x) for x in cfg.neighbor_limits)
     if len(lim) != cfg.num_stages:
@@ -167,11 +178,8 @@ def build_pyramid(points: np.ndarray, cfg: DataConfig, name: str = "cloud", sort
             if not last:
                 sub.append(radius_neighbors(levels[l + 1], levels[l], radii[l], limits[l], **kw))
         if not last:
-            # level l+1 is the grid subsampling of level l, so every point's own voxel barycenter is within
-            # sqrt(3) x voxel_{l+1}: a bound on the nearest distance (1 % margin for float32 rounding)
-            bound = 1.01 * math.sqrt(3.0) * cfg.voxel_size * 2 ** (l + 1)
             up.append(radius_neighbors(levels[l], levels[l + 1], 2 * radii[l], cfg.upsampling_limit,
-                                       nearest_bound=bound, **kw))
+                                       nearest_bound=nearest_bound(cfg, l, l + 1), **kw))
     return CloudPyramid(tuple(levels), tuple(neighbors), tuple(sub), tuple(up))
 
 

@@ -119,8 +119,60 @@ def test_close_pairs_grid_and_kdtree_vs_brute_force():
         np.testing.assert_array_equal(i, wi)
         np.testing.assert_array_equal(j, wj)
         np.testing.assert_allclose(dist, d[wi, wj], atol=1e-12)
+    from gmonet_jax.data._grid_search import grid_close_pairs
+
+    for f in (1, 2, 3):  # query cells of 1, 2, 3 support cells a side
+        i, j, d2 = grid_close_pairs(a, b, 0.07, cell_factor=f)
+        np.testing.assert_array_equal(i, wi)
+        np.testing.assert_array_equal(j, wj)
     # a spread-out support (grid too large) falls back to the KD-tree; empty inputs
     far = np.concatenate([b, b[:5] + 1e5])
     i, j, _ = lab.close_pairs(a, far, 0.07)
     np.testing.assert_array_equal(i, wi) and np.testing.assert_array_equal(j, wj)
     assert all(len(x) == 0 for x in lab.close_pairs(a[:0], b, 0.07))
+
+
+def _brute_patches(fine, coarse, k):
+    """Per superpoint, a Python loop over its assigned fine points sorted by (distance, index) (the oracle)."""
+    d = np.linalg.norm(fine[:, None].astype(np.float64) - coarse[None].astype(np.float64), axis=-1)
+    owner = d.argmin(1)  # first minimum: the smaller superpoint index on ties
+    out = np.full((len(coarse), k), len(fine), np.int64)
+    for j in range(len(coarse)):
+        members = [i for i in range(len(fine)) if owner[i] == j]
+        members.sort(key=lambda i: (d[i, j], i))
+        out[j, : min(k, len(members))] = members[:k]
+    return out
+
+
+def test_superpoint_patches_grid_bound_and_numpy_paths_agree_with_the_oracle(monkeypatch):
+    from gmonet_jax.data import pyramid as P
+
+    cfg = get_config("test").data.replace(voxel_size=0.05, neighbor_limits=(10, 12, 14))
+    rng = np.random.default_rng(8)
+    pyr = P.build_pyramid((rng.random((3000, 3)) * [1.5, 1.0, 0.3]).astype(np.float32), cfg)
+    fine, coarse = pyr.points[0], pyr.points[2]
+    want = _brute_patches(fine, coarse, 7)
+    bound = P.nearest_bound(cfg, 0, 2)
+    assert np.linalg.norm(fine[:, None] - coarse[None], axis=-1).min(1).max() <= bound
+    np.testing.assert_array_equal(lab.superpoint_patches(fine, coarse, 7, nearest_bound=bound), want)
+    # a bound that misses most points: the KD-tree answers for them, same patches
+    np.testing.assert_array_equal(lab.superpoint_patches(fine, coarse, 7, nearest_bound=0.2 * bound), want)
+    np.testing.assert_array_equal(lab.superpoint_patches(fine, coarse, 7), want)
+    monkeypatch.setattr(lab, "_patch_table", None)  # the numpy (lexsort) path
+    np.testing.assert_array_equal(lab.superpoint_patches(fine, coarse, 7), want)
+
+
+def test_patch_overlap_compiled_and_numpy_paths_agree(monkeypatch):
+    rng = np.random.default_rng(9)
+    ref, src = rng.random((400, 3)), rng.random((350, 3))
+    rp = lab.superpoint_patches(ref, ref[::20], 12)
+    sp = lab.superpoint_patches(src, src[::25], 12)  # k below some patch sizes: points in no patch
+    pi, qj, _ = lab.close_pairs(ref, src, 0.08)
+    got = lab.patch_overlap_from_pairs(pi, qj, rp, sp, len(ref), len(src))
+    monkeypatch.setattr(lab, "_pair_incidences", None)
+    want = lab.patch_overlap_from_pairs(pi, qj, rp, sp, len(ref), len(src))
+    np.testing.assert_array_equal(got[0], want[0])
+    np.testing.assert_allclose(got[1], want[1], rtol=1e-12)
+    dense = np.zeros((len(rp), len(sp)))
+    dense[got[0][:, 0], got[0][:, 1]] = got[1]
+    np.testing.assert_allclose(dense, _brute_patch_overlap(ref, src, rp, sp, 0.08), atol=1e-12)

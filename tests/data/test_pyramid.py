@@ -120,6 +120,12 @@ def test_grid_backend_ties_and_queries_outside_the_support(limit):
     np.testing.assert_array_equal(uns[:, 0], want[:, 0])
     np.testing.assert_array_equal(np.sort(uns, 1), np.sort(want, 1))
     assert (want[-2:] == len(s)).all()  # far outside: shadow rows
+    # every query-cell size (1, 2 or 3 support cells a side) gives the same answer
+    from gmonet_jax.data._grid_search import CellGrid
+
+    grid = CellGrid(s, 0.21)
+    for f in (1, 2, 3):
+        np.testing.assert_array_equal(grid.query(q, 0.21, limit, sort=True, cell_factor=f), want)
 
 
 def _assert_same_neighbors(got, want, q, s):
