@@ -4,7 +4,8 @@
 
 Needs ``shared/data/3dmatch`` (or ``$GMONET_SHARED_DATA``). Prints a table; ``--json`` writes pyramid_ms,
 labels_ms, pad_ms, total_ms, cpu_ms (medians over repeats; cpu_ms = process CPU time per pair, robust to other
-load on the machine; cpu_pyramid_ms / cpu_labels_ms / cpu_pad_ms per stage), the 1-min load average,
+load on the machine; cpu_pyramid_ms / cpu_labels_ms / cpu_pad_ms per stage; the pyramid stage also builds each
+cloud's superpoint patches beside its pyramid, patches_in_pyramid_ms), the 1-min load average,
 per-level counts, loader_pairs_per_s (after the first batch), loader_startup_s and the number of distinct
 shapes seen.
 """
@@ -55,8 +56,8 @@ def main(argv: list[str] | None = None) -> dict:
         t0, c0 = time.perf_counter(), time.process_time()
         batch = make_batch(sample, cfg, training=False, threads=True, timings=tm)
         rows.append((tm.pyramid, tm.labels, tm.pad, time.perf_counter() - t0, time.process_time() - c0,
-                     tm.cpu_pyramid, tm.cpu_labels, tm.cpu_pad))
-    med = [1000 * statistics.median(r[k] for r in rows) for k in range(8)]
+                     tm.cpu_pyramid, tm.cpu_labels, tm.cpu_pad, tm.patches))
+    med = [1000 * statistics.median(r[k] for r in rows) for k in range(9)]
 
     # loader throughput over the real pairs (training mode: augmentation on)
     # (worker start-up - a Python process per worker importing the package - is timed separately)
@@ -75,7 +76,7 @@ def main(argv: list[str] | None = None) -> dict:
     res = {
         "pair": args.pair, "preset": args.preset, "repeats": args.repeats,
         "pyramid_ms": med[0], "labels_ms": med[1], "pad_ms": med[2], "total_ms": med[3], "cpu_ms": med[4],
-        "cpu_pyramid_ms": med[5], "cpu_labels_ms": med[6], "cpu_pad_ms": med[7],
+        "cpu_pyramid_ms": med[5], "cpu_labels_ms": med[6], "cpu_pad_ms": med[7], "patches_in_pyramid_ms": med[8],
         "load_average_1min": os.getloadavg()[0],
         "pyramid_labels_ms": 1000 * statistics.median(r[0] + r[1] for r in rows),
         "ref_level_counts": batch.lengths[0].tolist(), "src_level_counts": batch.lengths[1].tolist(),
@@ -88,8 +89,9 @@ def main(argv: list[str] | None = None) -> dict:
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
     }
     print(f"{'metric':<28}{'value':>24}")
-    for k in ("pyramid_ms", "labels_ms", "pad_ms", "total_ms", "pyramid_labels_ms", "cpu_ms", "cpu_pyramid_ms",
-              "cpu_labels_ms", "cpu_pad_ms", "loader_pairs_per_s", "loader_startup_s", "load_average_1min"):
+    for k in ("pyramid_ms", "patches_in_pyramid_ms", "labels_ms", "pad_ms", "total_ms", "pyramid_labels_ms",
+              "cpu_ms", "cpu_pyramid_ms", "cpu_labels_ms", "cpu_pad_ms", "loader_pairs_per_s", "loader_startup_s",
+              "load_average_1min"):
         print(f"{k:<28}{res[k]:>24.1f}")
     for k in ("ref_level_counts", "src_level_counts", "budget", "distinct_shapes_per_epoch", "neighbor_backend"):
         print(f"{k:<28}{str(res[k]):>24}")

@@ -63,10 +63,13 @@ def prepare_points(sample: PairSample, cfg: DataConfig, rng: np.random.Generator
 @dataclass
 class Timings:
     """Wall times (s) of the last make_batch call, and process CPU times (s, all threads) of its stages, for the
-    benchmark (CPU times are robust to other load on a shared machine)."""
+    benchmark (CPU times are robust to other load on a shared machine). The pyramid stage also computes each
+    cloud's superpoint patches beside its pyramid (``patches``: the longer of the two, inside ``pyramid``);
+    ``labels`` is the rest of the labels (close pairs, overlaps, patch overlap, correspondences)."""
 
     prepare: float = 0.0
     pyramid: float = 0.0
+    patches: float = 0.0
     labels: float = 0.0
     pad: float = 0.0
     cpu_pyramid: float = 0.0
@@ -95,30 +98,50 @@ def make_batch(sample: PairSample, cfg: DataConfig, *, training: bool, seed: int
     if not (0 <= cfg.fine_level < cfg.num_stages):
         raise ValueError(f"DataConfig.fine_level={cfg.fine_level} outside [0, num_stages={cfg.num_stages})")
     t1, c1 = time.perf_counter(), time.process_time()
-    if threads:  # the two clouds in two threads (the neighbour search releases the GIL)
-        fut = _executor().submit(build_pyramid, sample.src, cfg, f"{name} (src)")
-        pyr_ref = build_pyramid(sample.ref, cfg, name=f"{name} (ref)")
-        pyr_src = fut.result()
+    patch_s = [0.0, 0.0]
+
+    def pyramid_and_patches(points, which):  # per cloud; the patches need only this cloud's levels
+        pyr = build_pyramid(points, cfg, name=f"{name} ({which})")
+        tp = time.perf_counter()
+        patches = cloud_patches(pyr, cfg)
+        patch_s[which == "src"] = time.perf_counter() - tp
+        return pyr, patches
+
+    if threads:  # the two clouds in two threads (the numba kernels release the GIL)
+        fut = _executor().submit(pyramid_and_patches, sample.src, "src")
+        pyr_ref, ref_patches = pyramid_and_patches(sample.ref, "ref")
+        pyr_src, src_patches = fut.result()
     else:
-        pyr_ref = build_pyramid(sample.ref, cfg, name=f"{name} (ref)")
-        pyr_src = build_pyramid(sample.src, cfg, name=f"{name} (src)")
+        pyr_ref, ref_patches = pyramid_and_patches(sample.ref, "ref")
+        pyr_src, src_patches = pyramid_and_patches(sample.src, "src")
     t2, c2 = time.perf_counter(), time.process_time()
     ladder = budget_ladder(cfg) if ladder is None else ladder
     budget = choose_budget([pyr_ref.lengths, pyr_src.lengths], ladder)
-    labels = compute_labels(pyr_ref, pyr_src, sample.transform, cfg, budget, rng)
+    labels = compute_labels(pyr_ref, pyr_src, sample.transform, cfg, budget, rng,
+                            patches=(ref_patches, src_patches))
     t3, c3 = time.perf_counter(), time.process_time()
     batch = pad_pair(pyr_ref, pyr_src, sample.transform, labels, cfg, budget)
     t4, c4 = time.perf_counter(), time.process_time()
     if timings is not None:
         timings.prepare, timings.pyramid, timings.labels, timings.pad = t1 - t0, t2 - t1, t3 - t2, t4 - t3
         timings.cpu_pyramid, timings.cpu_labels, timings.cpu_pad = c2 - c1, c3 - c2, c4 - c3
+        timings.patches = max(patch_s)
     return batch
 
 
+def cloud_patches(pyr: CloudPyramid, cfg: DataConfig) -> np.ndarray:
+    """Superpoint patches of one cloud (fine level -> coarsest level), (Nc, patch_k), shadow = fine count."""
+    f, c = cfg.fine_level, cfg.num_stages - 1
+    bound = nearest_bound(cfg, f, c) if f < c else None
+    return lab.superpoint_patches(pyr.points[f], pyr.points[c], cfg.patch_k, nearest_bound=bound)
+
+
 def compute_labels(pyr_ref: CloudPyramid, pyr_src: CloudPyramid, transform: np.ndarray, cfg: DataConfig,
-                   budget: Sequence[int], rng: np.random.Generator) -> dict[str, np.ndarray]:
+                   budget: Sequence[int], rng: np.random.Generator,
+                   patches: tuple[np.ndarray, np.ndarray] | None = None) -> dict[str, np.ndarray]:
     """Padded labels (see Batch): fine_overlap (2, Nf), patches (2, Nc, k), patch_overlap (Nc, Nc), corr (C, 2),
-    corr_mask (C,). One dual-tree pass over the fine level gives every close pair; the three labels use it."""
+    corr_mask (C,). One pass over the fine level gives every close pair; the three labels use it. ``patches``:
+    the two clouds' :func:`cloud_patches` when already computed (make_batch builds them beside each pyramid)."""
     f, c = cfg.fine_level, cfg.num_stages - 1
     ref_f, src_f = pyr_ref.points[f], pyr_src.points[f]
     m, n = len(ref_f), len(src_f)
@@ -132,9 +155,7 @@ def compute_labels(pyr_ref: CloudPyramid, pyr_src: CloudPyramid, transform: np.n
     ref_ov[pi[close]] = 1.0
     src_ov[qj[close]] = 1.0
     # patches (distances are frame-invariant: each cloud in its own frame)
-    bound = nearest_bound(cfg, f, c) if f < c else None
-    ref_patches = lab.superpoint_patches(ref_f, pyr_ref.points[c], cfg.patch_k, nearest_bound=bound)
-    src_patches = lab.superpoint_patches(src_f, pyr_src.points[c], cfg.patch_k, nearest_bound=bound)
+    ref_patches, src_patches = patches or (cloud_patches(pyr_ref, cfg), cloud_patches(pyr_src, cfg))
     match = d < cfg.matching_radius
     pairs, ov = lab.patch_overlap_from_pairs(pi[match], qj[match], ref_patches, src_patches, m, n)
     nc = budget[c]
