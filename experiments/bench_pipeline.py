@@ -72,6 +72,7 @@ def main(argv: list[str] | None = None) -> dict:
             if t_first is None:
                 t_first = time.perf_counter()
     loader_rate = (n - 1) / max(time.perf_counter() - t_first, 1e-9)
+    loader.close()
 
     res = {
         "pair": args.pair, "preset": args.preset, "repeats": args.repeats,

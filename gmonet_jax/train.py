@@ -17,6 +17,7 @@ gradient all-reduce, so the same code runs on 1 CPU, several GPUs, or several ho
 
 from __future__ import annotations
 
+import contextlib
 import math
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -261,21 +262,36 @@ def plot_curves(log_path, png_path) -> None:
     plt.close(fig)
 
 
-def _group(items, batch_size: int):
+def _group(items, batch_size: int, ladder=None, fine_level: int = 0):
     """Group consecutive single-pair batches into steps of ``batch_size`` pairs with the same budget.
 
-    Pairs whose budget differs from the pending group's start a new group (the pending one is flushed when
-    full); a trailing partial group is dropped so every step sees exactly ``batch_size`` pairs.
+    Each budget class collects its own pending group, yielded when full. At the end of the epoch the pairs
+    still pending (fewer than ``batch_size`` in each class) are not dropped: with ``ladder`` they are taken in
+    arrival order in steps of ``batch_size``, each step re-padded to the first ladder class that holds all its
+    pairs (``repad_batch``; no shape outside the ladder, so no new compilation). Only the last < ``batch_size`` pairs
+    of an epoch are dropped (every step sees exactly ``batch_size`` pairs); the epoch order is a new
+    permutation each epoch, so these are different pairs each time.
     """
-    from gmonet_jax.data.loader import stack_batches
+    from gmonet_jax.data.loader import repad_batch, stack_batches
+    from gmonet_jax.data.pyramid import choose_budget
 
     pending: dict[tuple, list] = {}
+    arrival = 0
     for meta, b in items:
         key = b.budget()
-        pending.setdefault(key, []).append((meta, b))
+        pending.setdefault(key, []).append((arrival, meta, b))
+        arrival += 1
         if len(pending[key]) == batch_size:
             group = pending.pop(key)
-            yield [m for m, _ in group], stack_batches([x for _, x in group])
+            yield [m for _, m, _ in group], stack_batches([x for _, _, x in group])
+    if ladder is None or batch_size == 1:
+        return
+    rest = sorted((x for g in pending.values() for x in g), key=lambda x: x[0])
+    for i in range(0, len(rest) - batch_size + 1, batch_size):
+        group = rest[i:i + batch_size]
+        levels = choose_budget([row for _, _, b in group for row in b.lengths], ladder)
+        budget = tuple(levels) + (levels[-1], group[0][2].budget()[-1])
+        yield [m for _, m, _ in group], stack_batches([repad_batch(b, budget, fine_level) for _, _, b in group])
 
 
 def validate(params, cfg: Config, loader, *, max_pairs: int = 0, rr_samples=None, rr_pairs: int = 0,
@@ -404,13 +420,17 @@ def train_and_evaluate(
             ckpt.save(step, state, meta_dict())
             saved["step"] = step
 
-    with open(log_path, "a") as logf:
+    with contextlib.ExitStack() as stack:  # the loaders' workers stop on every way out
+        logf = stack.enter_context(open(log_path, "a"))
+        stack.enter_context(loader)
+        if val_loader is not None:
+            stack.enter_context(val_loader)
         while step < total_steps and loader.epoch < tc.epochs:
             epoch = loader.epoch
             bar = tqdm(total=steps_per_epoch, initial=loader.step // tc.batch_size, disable=not progress,
                        desc=f"epoch {epoch + 1}/{tc.epochs}", unit="step")
             t_prev = time.time()
-            for _, batch in _group(loader.epoch_iter(), tc.batch_size):
+            for _, batch in _group(loader.epoch_iter(), tc.batch_size, ladder, cfg.data.fine_level):
                 shapes.add(batch.budget())
                 state, (m, extra) = train_step(state, shard_batch(batch, mesh), cfg, steps_per_epoch)
                 step += 1

@@ -135,3 +135,24 @@ def test_nan_guard_skips_update(tiny_synthetic_root):
     assert int(state.bad_steps) == 1 and int(state.step) == 1
     for a, b in zip(jax.tree.leaves(before), jax.tree.leaves(state.params), strict=True):
         np.testing.assert_array_equal(a, np.asarray(b))
+
+
+def test_group_keeps_leftover_pairs_at_a_ladder_class(tiny_synthetic_root):
+    """B = 2 with two budget classes: full groups per class, then the leftovers of both classes in one step
+    re-padded to a ladder class that holds them; a single leftover pair is dropped."""
+    from gmonet_jax.data.loader import repad_batch
+    from tests.data.test_augment_loader import _two_class_batches
+
+    cfg, sample, (small, big) = _two_class_batches(tiny_synthetic_root)
+    a = make_batch(sample, cfg, training=False, ladder=(small, big))
+    b = repad_batch(a, big + (big[-1], a.budget()[-1]), cfg.fine_level)
+    items = [(i, x) for i, x in enumerate([a, b, a, b, a, b])]  # 3 small, 3 big pairs
+    steps = list(train._group(iter(items), 2, (small, big), cfg.fine_level))
+    assert [m for m, _ in steps] == [[0, 2], [1, 3], [4, 5]]  # 4 (small) and 5 (big) share the last step
+    # ... at the first class that holds both (b is a padded copy of a, so that is the small one)
+    assert [s.budget()[: cfg.num_stages] for _, s in steps] == [small, big, small]
+    assert all(s.points[0].shape[0] == 2 for _, s in steps)
+    # without a ladder (the old behaviour) the leftovers 4 and 5 were lost
+    assert [m for m, _ in train._group(iter(items), 2)] == [[0, 2], [1, 3]]
+    # one leftover pair cannot fill a step: dropped
+    assert [m for m, _ in train._group(iter(items[:5]), 2, (small, big), cfg.fine_level)] == [[0, 2], [1, 3]]

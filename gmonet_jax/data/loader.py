@@ -202,6 +202,52 @@ def pad_pair(pyr_ref: CloudPyramid, pyr_src: CloudPyramid, transform: np.ndarray
                  transform=np.asarray(transform, np.float32), **labels)
 
 
+def repad_batch(batch: Batch, budget: Sequence[int], fine_level: int) -> Batch:
+    """One pair's Batch re-padded to another ``budget`` (Batch.budget() form: L level budgets, Nc, C) that still
+    holds its real points; ``fine_level`` = DataConfig.fine_level (the level of fine_overlap and the patches).
+
+    Rows beyond the real counts are padding only, so they can be cut or added: added rows get exactly what
+    :func:`pad_pair` gives them (0 for points and labels, the level's shadow index - the real count, unchanged -
+    for index arrays), and the result equals building the pair at that budget.
+    """
+    budget = tuple(int(b) for b in budget)
+    old = batch.budget()
+    L = batch.num_levels
+    if len(budget) != len(old) or budget[L] != budget[L - 1] or budget[-1] != old[-1]:
+        raise ValueError(f"budget {budget} does not fit the layout of {old} (levels, Nc = last level, same C)")
+    need = np.asarray(batch.lengths).max(0)
+    if any(budget[l] < need[l] for l in range(L)):
+        raise ValueError(f"budget {budget[:L]} cannot hold the pair's real per-level counts {need.tolist()}")
+    f = int(fine_level)
+    if batch.points[f].shape[1] != batch.fine_overlap.shape[1]:
+        raise ValueError(f"fine_level {f} does not match the batch (fine_overlap has {batch.fine_overlap.shape[1]} "
+                         f"rows, level {f} has {batch.points[f].shape[1]})")
+    if budget == old:
+        return batch
+    lengths = batch.lengths
+
+    def rows(a, n, fill):  # a: (2, rows, ...); fill: scalar or per-cloud values
+        k = min(n, a.shape[1])
+        out = np.empty((2, n) + a.shape[2:], a.dtype)
+        out[:, :k] = a[:, :k]
+        for c in range(2):
+            out[c, k:] = fill if np.isscalar(fill) else fill[c]
+        return out
+
+    nc = budget[L - 1]
+    k = min(nc, old[L])
+    po = np.zeros((nc, nc), batch.patch_overlap.dtype)
+    po[:k, :k] = batch.patch_overlap[:k, :k]
+    return batch._replace(
+        points=tuple(rows(batch.points[l], budget[l], 0.0) for l in range(L)),
+        neighbors=tuple(rows(batch.neighbors[l], budget[l], lengths[:, l]) for l in range(L)),
+        subsampling=tuple(rows(batch.subsampling[l], budget[l + 1], lengths[:, l]) for l in range(L - 1)),
+        upsampling=tuple(rows(batch.upsampling[l], budget[l], lengths[:, l + 1]) for l in range(L - 1)),
+        fine_overlap=rows(batch.fine_overlap, budget[f], 0.0),
+        patches=rows(batch.patches, nc, lengths[:, f]),
+        patch_overlap=po)
+
+
 def stack_batches(batches: Sequence[Batch]) -> Batch:
     """B same-shape batches -> one Batch with a leading axis B on every field."""
     shapes = {b.budget() for b in batches}
@@ -340,6 +386,25 @@ class PairLoader:
     def __iter__(self) -> Iterator[Batch]:
         for _, b in self.epoch_iter():
             yield b
+
+    def close(self) -> None:
+        """Stop the workers and release what they prefetched (grain hands batches over in shared memory; blocks
+        still queued at exit would otherwise be reported as leaked by multiprocessing's resource tracker: 92
+        blocks after one epoch of the real pairs without close, ~20 with it - the batch the caller still holds,
+        whose block grain frees asynchronously when it is dropped). The position is kept: iterating again
+        restarts the workers there."""
+        it, self._it = self._it, None
+        if it is not None:
+            it.close()
+            import gc
+
+            gc.collect()  # drop the closed pipeline's arrays now, so their shared memory is unlinked
+
+    def __enter__(self) -> PairLoader:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
 
 def calibrate_budget_ladder(source, cfg: DataConfig, *, training: bool, seed: int = 0, num_pairs: int = 32,

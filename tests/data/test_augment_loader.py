@@ -91,6 +91,13 @@ def test_loader_deterministic_resumable_and_bounded():
     assert nxt != full
     with pytest.raises(ValueError, match="seed"):
         PairLoader(src, cfg, training=True, seed=5).restore(state)
+    # close() mid-epoch stops the workers and keeps the position; iterating again restarts them there
+    with PairLoader(src, cfg, training=True, seed=4, num_workers=2, backend="threads") as loader:
+        it = loader.epoch_iter()
+        head = [(m["ref_id"], _key(b)) for m, b in (next(it), next(it), next(it))]
+        loader.close()
+        assert loader._it is None and loader.state()["step"] == 3
+        assert head + [(m["ref_id"], _key(b)) for m, b in loader.epoch_iter()] == full
 
 
 @pytest.mark.slow
@@ -104,6 +111,7 @@ def test_grain_worker_processes_match_in_process():
     assert [(m["ref_id"], _key(b)) for m, b in loader.epoch_iter()] == want
     loader.restore({"epoch": 0, "step": 4, "seed": 4})
     assert [(m["ref_id"], _key(b)) for m, b in loader.epoch_iter()] == want[4:]
+    loader.close()
 
 
 def test_distinct_shapes_bounded_on_real_pairs(real_3dmatch):
@@ -156,3 +164,39 @@ def test_eval_batches_repeat_across_epochs():
     assert first == second and loader.epoch == 2
     train = PairLoader(src, cfg, training=True, seed=1, num_workers=0)
     assert [_key(b) for b in train] != [_key(b) for b in train]
+
+
+def _two_class_batches(root):
+    """One synthetic pair built at its own (tight) class and at the catch-all class of a 2-class ladder."""
+    from gmonet_jax.data.pyramid import level_counts
+    from gmonet_jax.data.sources import ThreeDMatchSource
+
+    cfg = get_config("test").data
+    sample = ThreeDMatchSource(root, "train")[0]
+    need = np.max([level_counts(sample.src, cfg), level_counts(sample.ref, cfg)], axis=0)
+    small = tuple(int(n) + 8 for n in need)
+    big = tuple(2 * s for s in small)
+    return cfg, sample, (small, big)
+
+
+def test_repad_batch_equals_building_at_the_larger_budget(tiny_synthetic_root):
+    from gmonet_jax.data.loader import repad_batch
+
+    cfg, sample, (small, big) = _two_class_batches(tiny_synthetic_root)
+    a = make_batch(sample, cfg, training=False, ladder=(small, big))
+    b = make_batch(sample, cfg, training=False, ladder=(big,))
+    assert a.budget()[: cfg.num_stages] == small and b.budget()[: cfg.num_stages] == big
+    r = repad_batch(a, b.budget(), cfg.fine_level)
+    assert r.budget() == b.budget()
+    for name, x, y in zip(r._fields, r, b, strict=True):
+        for u, v in zip(x if isinstance(x, tuple) else (x,), y if isinstance(y, tuple) else (y,), strict=True):
+            np.testing.assert_array_equal(u, v, err_msg=name)
+    # and back: cutting padding rows gives the tight build
+    back = repad_batch(b, a.budget(), cfg.fine_level)
+    for name, x, y in zip(back._fields, back, a, strict=True):
+        for u, v in zip(x if isinstance(x, tuple) else (x,), y if isinstance(y, tuple) else (y,), strict=True):
+            np.testing.assert_array_equal(u, v, err_msg=name)
+    with pytest.raises(ValueError, match="real per-level counts"):
+        repad_batch(b, tuple(s // 2 for s in a.budget()[:-1]) + a.budget()[-1:], cfg.fine_level)
+    with pytest.raises(ValueError, match="fine_level"):
+        repad_batch(a, b.budget(), cfg.num_stages - 1 if cfg.fine_level == 0 else 0)
