@@ -1,13 +1,14 @@
 """Cell-list radius search compiled with numba (fast path of :func:`gmonet_jax.data.pyramid.radius_neighbors`).
 
 A uniform grid of cell size ``radius`` over the support (points sorted by cell, so the 3 cells of every (x, y)
-column around a query are one contiguous run). The queries are binned into the same cells (a counting sort); for
-each occupied query cell the 3 x 3 x 3 block of support points is gathered once into contiguous coordinate
-arrays, and each of the cell's queries then computes its distances to the block in one vectorised loop and
-compacts the hits branch-free (every candidate is stored, the count advances only when d^2 < r^2, the exact
-strict test in float64). Rows with more hits than the limit are reduced by an in-place quickselect. Gathering
-per cell instead of scanning the support per query halved the level-0 upsampling search and cut the level-0
-neighbour search by a quarter (docs/benchmarks.md, Pipeline).
+column around a query are one contiguous run). The queries are binned into the same cells (a counting sort; with
+few queries per occupied cell, into cells of 2 x 2 x 2 support cells: ``CellGrid.cell_factor``); for each
+occupied query cell the block of support cells its queries can reach (3 x 3 x 3, or 4 x 4 x 4) is gathered once
+into contiguous coordinate arrays, and each of the cell's queries then computes its distances to the block in
+one vectorised loop and compacts the hits branch-free (every candidate is stored, the count advances only when
+d^2 < r^2, the exact strict test in float64). Gathering per cell instead of scanning the support per query
+halved the level-0 upsampling search and cut the level-0 neighbour search by a quarter (docs/benchmarks.md,
+Data pipeline).
 
 Result per query: the ``limit`` nearest support points strictly within ``radius``, ties broken by the smaller
 support index (a canonical answer, independent of the scan order). Column 0 is always the nearest; the other
