@@ -100,18 +100,19 @@ def _split_program(impl, config, inner: str, devices: tuple):
 def split_batch(impl, batch, config, inner: str, single=None):
     """``impl(batch, config, inner)`` computed with the batch spread over the backend's local devices.
 
-    ``impl`` is a pure batched solver (``inner`` = "map" or "vmap" over the leading axis); ``single(problem,
+    ``impl`` is the module's jitted batched solver (``inner`` = "map" or "vmap" over the leading axis, static),
+    reused as it is, so no second copy of it is compiled; ``single(problem,
     config)`` the jitted single solve. On CPU (when ``single`` is given) each problem goes to device i mod D as
     one asynchronously dispatched ``single`` call - the loop a user would write, spread over the cores, and no
     extra compilation. Elsewhere each device solves a contiguous chunk (shard_map; the batch is padded to a
     multiple of D by repeating its first problem). The result comes back stacked on the first device, unpadded.
-    With one device, or fewer problems than devices, this is one jitted ``impl`` call. Not usable inside jit
+    With one device, or fewer problems than devices, this is one ``impl`` call. Not usable inside jit
     (the training step uses lax.map / vmap directly).
     """
     devices = tuple(jax.local_devices())
     b = jax.tree.leaves(batch)[0].shape[0]
     if len(devices) == 1 or b < len(devices):
-        return _jit_impl(impl, config, inner)(batch)
+        return impl(batch, config, inner)
     if single is not None and jax.default_backend() == "cpu":
         # Measured (docs/benchmarks.md, Solvers): on 2 cores this beats a shard_map of two lax.maps by ~10 %,
         # since a lax.map of solves runs ~15 % slower per problem than separate calls of the same solve.
@@ -126,8 +127,3 @@ def split_batch(impl, batch, config, inner: str, single=None):
     program, sharding = _split_program(impl, config, inner, devices)
     out = jax.device_put(program(jax.device_put(batch, sharding)), devices[0])
     return jax.tree.map(lambda a: a[:b], out) if pad else out
-
-
-@functools.lru_cache(maxsize=32)
-def _jit_impl(impl, config, inner: str):
-    return jax.jit(lambda b: impl(b, config, inner))

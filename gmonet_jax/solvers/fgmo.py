@@ -255,7 +255,7 @@ def solve_batch(problems: FGMOProblem, config: FGMOConfig = _DEFAULT, method: st
     _validate(problems, batched=True)
     method = resolve_batch_method(method or config.batch_method)
     if method == "split":
-        return split_batch(_solve_batch_impl, problems, config, inner_batch_method(), single=_fgmo_solve_jit)
+        return split_batch(_solve_batch_jit, problems, config, inner_batch_method(), single=_fgmo_solve_jit)
     return _solve_batch_jit(problems, config, method)
 
 

@@ -337,7 +337,7 @@ def solve_batch(problems: PGMOProblem, config: PGMOConfig = _DEFAULT, method: st
     _validate(problems, batched=True)
     method = resolve_batch_method(method or config.batch_method)
     if method == "split":
-        return split_batch(_solve_batch_impl, problems, config, inner_batch_method(), single=_pgmo_solve_jit)
+        return split_batch(_solve_batch_jit, problems, config, inner_batch_method(), single=_pgmo_solve_jit)
     return _solve_batch_jit(problems, config, method)
 
 
