@@ -83,16 +83,16 @@ def superpoint_patches(fine: np.ndarray, coarse: np.ndarray, k: int,
     owner = None
     if nearest_bound is not None and _grid_radius_neighbors is not None:
         owner = _grid_radius_neighbors(fine, coarse, 1.0001 * nearest_bound, 1, nearest_bound=nearest_bound)
-        if owner is not None:
-            owner = owner[:, 0].astype(np.int64)
-            miss = owner == nc
-            if miss.any():
-                owner[miss] = cKDTree(coarse).query(fine[miss], k=1)[1]
     if owner is None:
-        _, owner = cKDTree(coarse).query(fine, k=1, workers=_workers(nf))  # (Nf,)
-    # distances in float64 from float32 inputs, as the KD-tree computes them
-    diff = np.asarray(fine, np.float64) - np.asarray(coarse, np.float64)[owner]
-    dist = np.sqrt(np.einsum("ij,ij->i", diff, diff))
+        dist, owner = cKDTree(coarse).query(fine, k=1, workers=_workers(nf))  # (Nf,), (Nf,)
+    else:
+        owner = owner[:, 0].astype(np.int64)
+        miss = owner == nc
+        if miss.any():
+            owner[miss] = cKDTree(coarse).query(fine[miss], k=1)[1]
+        # the grid gives indices only: distances in float64 from the float32 inputs, as the KD-tree computes them
+        diff = np.asarray(fine, np.float64) - np.asarray(coarse, np.float64)[owner]
+        dist = np.sqrt(np.einsum("ij,ij->i", diff, diff))
     if _patch_table is not None:
         return _patch_table(owner, dist, nc, k)
     order = np.lexsort((dist, owner))  # by owner, then distance

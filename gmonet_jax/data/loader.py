@@ -177,6 +177,16 @@ def compute_labels(pyr_ref: CloudPyramid, pyr_src: CloudPyramid, transform: np.n
             "corr": corr, "corr_mask": corr_mask}
 
 
+def _stack_padded(arrays, rows: int, fills, dtype) -> np.ndarray:
+    """The two clouds' arrays stacked to (2, rows, ...): cloud c's rows, then ``fills[c]`` (its shadow or 0)."""
+    out = np.empty((2, rows) + arrays[0].shape[1:], dtype)
+    for c in range(2):
+        k = len(arrays[c])
+        out[c, :k] = arrays[c]
+        out[c, k:] = fills[c]
+    return out
+
+
 def pad_pair(pyr_ref: CloudPyramid, pyr_src: CloudPyramid, transform: np.ndarray, labels: dict[str, np.ndarray],
              cfg: DataConfig, budget: Sequence[int]) -> Batch:
     """Stack the two pyramids (ref, src) padded to ``budget``; index arrays padded with their shadow index."""
@@ -184,19 +194,13 @@ def pad_pair(pyr_ref: CloudPyramid, pyr_src: CloudPyramid, transform: np.ndarray
     lengths = np.array([pyr_ref.lengths, pyr_src.lengths], np.int32)  # (2, L)
     pyrs = (pyr_ref, pyr_src)
 
-    def stack(arrays, rows, shadows, dtype):
-        out = np.empty((2, rows) + arrays[0].shape[1:], dtype)
-        for c in range(2):
-            k = len(arrays[c])
-            out[c, :k] = arrays[c]
-            out[c, k:] = shadows[c]
-        return out
-
-    points = tuple(stack([p.points[l] for p in pyrs], budget[l], (0.0, 0.0), np.float32) for l in range(L))
-    neighbors = tuple(stack([p.neighbors[l] for p in pyrs], budget[l], lengths[:, l], np.int32) for l in range(L))
-    sub = tuple(stack([p.subsampling[l] for p in pyrs], budget[l + 1], lengths[:, l], np.int32)
+    points = tuple(_stack_padded([p.points[l] for p in pyrs], budget[l], (0.0, 0.0), np.float32)
+                   for l in range(L))
+    neighbors = tuple(_stack_padded([p.neighbors[l] for p in pyrs], budget[l], lengths[:, l], np.int32)
+                      for l in range(L))
+    sub = tuple(_stack_padded([p.subsampling[l] for p in pyrs], budget[l + 1], lengths[:, l], np.int32)
                 for l in range(L - 1))
-    up = tuple(stack([p.upsampling[l] for p in pyrs], budget[l], lengths[:, l + 1], np.int32)
+    up = tuple(_stack_padded([p.upsampling[l] for p in pyrs], budget[l], lengths[:, l + 1], np.int32)
                for l in range(L - 1))
     return Batch(points=points, lengths=lengths, neighbors=neighbors, subsampling=sub, upsampling=up,
                  transform=np.asarray(transform, np.float32), **labels)
@@ -226,13 +230,8 @@ def repad_batch(batch: Batch, budget: Sequence[int], fine_level: int) -> Batch:
         return batch
     lengths = batch.lengths
 
-    def rows(a, n, fill):  # a: (2, rows, ...); fill: scalar or per-cloud values
-        k = min(n, a.shape[1])
-        out = np.empty((2, n) + a.shape[2:], a.dtype)
-        out[:, :k] = a[:, :k]
-        for c in range(2):
-            out[c, k:] = fill if np.isscalar(fill) else fill[c]
-        return out
+    def rows(a, n, fill):  # a: (2, rows, ...) -> (2, n, ...); fill: scalar or per-cloud values
+        return _stack_padded([a[0, :n], a[1, :n]], n, (fill, fill) if np.isscalar(fill) else fill, a.dtype)
 
     nc = budget[L - 1]
     k = min(nc, old[L])
