@@ -119,14 +119,9 @@ def _search(queries, sx, sy, sz, order, cell_start, cell_end, origin, h, dims, r
     qorder, qstarts = _bin_queries(queries, origin, h, dims, f)
     qd0, qd1, qd2 = _qdims(dims, f)
     ncell = qd0 * qd1 * qd2
-    cap = max(n, 1)  # a gathered block never holds more than the support (no reallocation in the loop)
-    xs = np.empty(cap)
-    ys = np.empty(cap)
-    zs = np.empty(cap)
-    ids = np.empty(cap, np.int64)
-    d2 = np.empty(cap)
-    bd = np.empty(cap)
-    bi = np.empty(cap, np.int64)
+    xs, ys, zs, ids, d2 = _block_buffers(n)
+    bd = np.empty(max(n, 1))
+    bi = np.empty(max(n, 1), np.int64)
     for u in range(qstarts[ncell], qstarts[ncell + 1]):  # out of reach: no neighbours
         q = qorder[u]
         for j in range(limit):
@@ -267,6 +262,14 @@ def _extent(s):  # pragma: no cover - compiled
 
 
 @nb.njit(nogil=True, cache=True)
+def _block_buffers(n):  # pragma: no cover - compiled
+    """Scratch for one gathered block (x, y, z, support index, squared distance), sized once to the support: a
+    block never holds more, and arrays reallocated inside a numba loop are slow to access."""
+    cap = max(n, 1)
+    return np.empty(cap), np.empty(cap), np.empty(cap), np.empty(cap, np.int64), np.empty(cap)
+
+
+@nb.njit(nogil=True, cache=True)
 def _gather(c, qd1, qd2, f, sx, sy, sz, order, cell_start, cell_end, dims, xs, ys, zs, ids):  # pragma: no cover
     """Copy the support points that any query of query cell ``c`` (see _bin_queries) can reach - support cells
     Q f - 2 .. Q f + f - 1 on each axis - into xs/ys/zs/ids; returns the count."""
@@ -296,12 +299,7 @@ def _pairs_pass(write, queries, sx, sy, sz, order, cell_start, cell_end, dims, f
     n = sx.shape[0]
     qd0, qd1, qd2 = _qdims(dims, f)
     ncell = qd0 * qd1 * qd2
-    cap = max(n, 1)
-    xs = np.empty(cap)
-    ys = np.empty(cap)
-    zs = np.empty(cap)
-    ids = np.empty(cap, np.int64)
-    d2 = np.empty(cap)
+    xs, ys, zs, ids, d2 = _block_buffers(n)
     for c in range(ncell):
         u0, u1 = qstarts[c], qstarts[c + 1]
         if u0 == u1:
