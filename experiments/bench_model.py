@@ -19,6 +19,8 @@ import sys
 import time
 from pathlib import Path
 
+from experiments.common import add_verbose_arg, command, positive_int
+
 REFERENCE = {"forward_s": 6.76, "backbone_s": 2.21, "transformer_s": 4.35, "train_step_s": 17.2,
              "peak_rss_gb": 5.3, "param_count": 9_829_377}
 DEFAULT_PAIR = "3dmatch/7-scenes-redkitchen__0__1.npz"
@@ -136,14 +138,16 @@ def run(preset: str, pair_path: Path, repeats: int, tight: bool = True) -> dict:
     return res
 
 
+@command
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--preset", default="3dmatch")
     ap.add_argument("--pair", type=Path, default=None, help=f"npz pair (default: shared/data/{DEFAULT_PAIR})")
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=positive_int, default=3)
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--default-ladder", action="store_true",
                     help="pad to the preset's default budget ladder instead of a ladder calibrated on the pair")
+    add_verbose_arg(ap)
     args = ap.parse_args(argv)
     pair = args.pair
     if pair is None:

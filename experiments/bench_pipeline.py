@@ -21,16 +21,20 @@ import sys
 import time
 from pathlib import Path
 
+from experiments.common import add_verbose_arg, command, nonneg_int, positive_int
 
+
+@command
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", type=Path, default=None, help="write the results here")
-    ap.add_argument("--repeats", type=int, default=15)
+    ap.add_argument("--repeats", type=positive_int, default=15)
     ap.add_argument("--pair", default="7-scenes-redkitchen__0__1")
     ap.add_argument("--preset", default="3dmatch")
-    ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--loader-epochs", type=int, default=2)
+    ap.add_argument("--workers", type=nonneg_int, default=2)
+    ap.add_argument("--loader-epochs", type=positive_int, default=2)
     ap.add_argument("--backend", default="grain", choices=("grain", "threads"))
+    add_verbose_arg(ap)
     args = ap.parse_args(argv)
 
     from gmonet_jax.config import get_config

@@ -22,6 +22,8 @@ import sys
 import time
 from pathlib import Path
 
+from experiments.common import add_verbose_arg, command, nonneg_int, positive_int
+
 _CPU_MS: dict = {}  # label -> median process CPU ms of the last timing (robust to other load on the machine)
 
 
@@ -54,17 +56,19 @@ def _host_time(fn, repeats: int, label: str | None = None) -> float:
     return 1e3 * statistics.median(ts)
 
 
+@command
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", type=Path, default=None, help="write the results here")
     ap.add_argument("--plots", type=Path, default=None, help="folder for the PNG plots")
     ap.add_argument("--device", default=None, help="JAX platform (cpu, gpu, ...); default: JAX's default")
-    ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--repeats", type=positive_int, default=7)
     ap.add_argument("--sizes", default="64,128,256,512,1024", help="scaling table sizes")
     ap.add_argument("--quick", action="store_true", help="fewer repeats and sizes (smoke run)")
-    ap.add_argument("--cpu-devices", type=int, default=0,
+    ap.add_argument("--cpu-devices", type=nonneg_int, default=0,
                     help="XLA host devices on a CPU backend (default 0: one per core, so that solve_batch's "
                          "'split' runs one chunk per core; 1: plain JAX's single device)")
+    add_verbose_arg(ap)
     args = ap.parse_args(argv)
     if args.cpu_devices < 0:
         ap.error(f"argument --cpu-devices must be >= 0, got {args.cpu_devices}")

@@ -19,6 +19,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from experiments.common import add_verbose_arg, command, positive_int
 from gmonet_jax.paths import shared_data_dir
 
 
@@ -52,14 +53,16 @@ def time_variant(cfg, batch, repeats: int) -> dict[str, float]:
             "step_cpu_s": float(np.median(cpus[1:])), "loss": float(np.asarray(m.loss)[0])}
 
 
+@command
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m experiments.bench_train", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", default="3dmatch", help="config preset (default 3dmatch)")
     p.add_argument("--pair", type=Path, default=None,
                    help="npz pair file (default ../shared/data/3dmatch/7-scenes-redkitchen__0__1.npz)")
-    p.add_argument("--repeats", type=int, default=3, help="timed steps per variant (median; default 3)")
+    p.add_argument("--repeats", type=positive_int, default=3, help="timed steps per variant (median; default 3)")
     p.add_argument("--json", type=Path, default=None, help="write the results as JSON")
+    add_verbose_arg(p)
     args = p.parse_args(argv)
     from gmonet_jax.config import get_config
     from gmonet_jax.data.loader import calibrate_budget_ladder, make_batch

@@ -3,15 +3,21 @@
 from __future__ import annotations
 
 import argparse
-import ast
-import dataclasses
+import functools
+import math
+import os
+import sys
+import traceback
+import zipfile
 from pathlib import Path
 
-from gmonet_jax.config import Config, get_config
+from gmonet_jax.config import Config, apply_override, get_config, validate_config
+from gmonet_jax.errors import InputError
 
 
-def comma_list(cast, what: str):
-    """argparse type: a comma-separated list of ``cast`` values (e.g. ``comma_list(int, "integers")``)."""
+def comma_list(cast, what: str, minimum=None):
+    """argparse type: a comma-separated list of ``cast`` values (e.g. ``comma_list(int, "integers", 1)``);
+    ``minimum``: every value must be >= it."""
 
     def parse(text: str) -> tuple:
         try:
@@ -20,39 +26,141 @@ def comma_list(cast, what: str):
             raise argparse.ArgumentTypeError(f"expected comma-separated {what}, got {text!r}") from None
         if not vals:
             raise argparse.ArgumentTypeError("empty list")
+        if minimum is not None and any(v < minimum for v in vals):
+            raise argparse.ArgumentTypeError(f"every value must be >= {minimum}, got {text!r}")
         return vals
 
     return parse
 
 
+def number(cast=float, *, minimum=None, maximum=None, exclusive_min: bool = False):
+    """argparse type: a finite ``cast`` (int or float) in [minimum, maximum] ((minimum, ...] if exclusive_min).
+
+    argparse puts the option's name in front of the message, e.g. ``argument --voxel: must be > 0, got 0``."""
+
+    def parse(text: str):
+        try:
+            value = cast(text)
+        except ValueError:
+            kind = "an integer" if cast is int else "a number"
+            raise argparse.ArgumentTypeError(f"expected {kind}, got {text!r}") from None
+        if isinstance(value, float) and not math.isfinite(value):
+            raise argparse.ArgumentTypeError(f"must be a finite number, got {text!r}")
+        if minimum is not None and (value <= minimum if exclusive_min else value < minimum):
+            raise argparse.ArgumentTypeError(f"must be {'>' if exclusive_min else '>='} {minimum}, got {text}")
+        if maximum is not None and value > maximum:
+            raise argparse.ArgumentTypeError(f"must be <= {maximum}, got {text}")
+        return value
+
+    return parse
+
+
+positive_float = number(float, minimum=0, exclusive_min=True)
+nonneg_float = number(float, minimum=0)
+positive_int = number(int, minimum=1)
+nonneg_int = number(int, minimum=0)
+probability = number(float, minimum=0, maximum=1, exclusive_min=True)
+
+
+def add_verbose_arg(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("-v", "--verbose", action="store_true",
+                        help="show the full traceback of an error (by default a bad file or option prints one "
+                             "line and exits with status 2)")
+
+
+#: exceptions that mean bad input or environment (a file, an option, a folder), not a bug in gmonet_jax
+USER_ERRORS = (InputError, OSError, zipfile.BadZipFile)
+
+
+def _user_error_types():
+    from gmonet_jax.data.io import UnsafePickleError
+
+    return (*USER_ERRORS, UnsafePickleError)
+
+
+def command(main):
+    """Decorate a command's ``main(argv)``: a user error (``InputError``, ``OSError``, a refused pickle, a
+    broken archive, ``SystemExit("message")``) prints ``prog: error: message`` on stderr and exits with status 2;
+    ``-v``/``--verbose`` shows the traceback instead. Other exceptions are bugs and keep their traceback."""
+    @functools.wraps(main)
+    def run(argv=None):
+        module = main.__module__ if main.__module__ != "__main__" else Path(sys.argv[0]).stem
+        prog = "python -m experiments." + module.rsplit(".", 1)[-1]
+        args = list(sys.argv[1:] if argv is None else argv)
+        verbose = "-v" in args or "--verbose" in args
+        try:
+            return main(argv)
+        except SystemExit as e:
+            if not isinstance(e.code, str):
+                raise
+            message = e.code
+        except _user_error_types() as e:
+            if verbose:
+                raise
+            message = str(e) or type(e).__name__
+            if isinstance(e, OSError) and e.filename is not None and str(e.filename) not in message:
+                message = f"{e.filename}: {message}"
+        if verbose:
+            traceback.print_exc()
+        message = message[len("error: "):] if message.startswith("error: ") else message
+        print(f"{prog}: error: {message}", file=sys.stderr)
+        raise SystemExit(2)
+
+    return run
+
+
+def check_output_file(path: Path | None, option: str) -> None:
+    """Fail before any work when ``path`` cannot be written as a file (a folder, a parent that is a file, a
+    read-only place); creates the parent folder."""
+    if path is None:
+        return
+    path = Path(path)
+    if path.is_dir():
+        raise SystemExit(f"{option} {path}: is a folder; give a file path")
+    parent = path.parent if str(path.parent) else Path(".")
+    for p in (parent, *parent.parents):
+        if p.exists():
+            if not p.is_dir():
+                raise SystemExit(f"{option} {path}: {p} is a file, not a folder")
+            break
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise SystemExit(f"{option} {path}: cannot create the folder {parent} ({e.strerror or e})") from None
+    if not os.access(parent, os.W_OK):
+        raise SystemExit(f"{option} {path}: the folder {parent} is not writable")
+
+
+def check_output_dir(path: Path, option: str) -> None:
+    """Fail before any work when ``path`` cannot be a writable folder (a file on the way, read-only)."""
+    path = Path(path)
+    for p in (path, *path.parents):
+        if p.exists():
+            if not p.is_dir():
+                raise SystemExit(f"{option} {path}: {p} is a file, not a folder")
+            break
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        probe = path / f".write-test-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise SystemExit(f"{option} {path}: not a writable folder ({e.strerror or e})") from None
+
+
 def add_override_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--set", dest="overrides", action="append", default=[], metavar="SECTION.FIELD=VALUE",
-        help="override a config field, e.g. --set train.learning_rate=1e-3 --set loss.use_pgm=False "
-             "--set model.fine_dim=32 (repeatable; values are Python literals)")
+        help="override a config field, e.g. --set train.learning_rate=1e-3 --set loss.use_pgm=false "
+             "--set eval.samples=1000,250 (repeatable). The value is parsed to the field's type: booleans "
+             "true/false/1/0, integers, finite numbers, comma lists for tuples, none where the field allows it; "
+             "it is checked (e.g. a positive voxel, batch size >= 1) before any work starts")
 
 
 def apply_overrides(cfg: Config, overrides: list[str]) -> Config:
-    """Apply ``section.field=value`` strings to a Config; errors name the bad override."""
+    """Apply ``section.field=value`` strings, each parsed to the field's declared type (errors name the option)."""
     for item in overrides:
-        if "=" not in item or "." not in item.split("=", 1)[0]:
-            raise SystemExit(f"--set {item!r}: expected SECTION.FIELD=VALUE, e.g. train.learning_rate=1e-3")
-        key, raw = item.split("=", 1)
-        section, name = key.split(".", 1)
-        if not hasattr(cfg, section) or not dataclasses.is_dataclass(getattr(cfg, section)):
-            sections = [f.name for f in dataclasses.fields(cfg) if dataclasses.is_dataclass(getattr(cfg, f.name))]
-            raise SystemExit(f"--set {item!r}: unknown section {section!r}; choose one of {sections}")
-        sub = getattr(cfg, section)
-        names = [f.name for f in dataclasses.fields(sub)]
-        if name not in names:
-            raise SystemExit(f"--set {item!r}: {section} has no field {name!r}; fields: {', '.join(names)}")
-        try:
-            value = ast.literal_eval(raw)
-        except (ValueError, SyntaxError):
-            value = raw  # a bare string
-        if isinstance(value, list):
-            value = tuple(value)
-        cfg = cfg.replace(**{section: sub.replace(**{name: value})})
+        cfg = apply_override(cfg, item)
     return cfg
 
 
@@ -69,7 +177,7 @@ def build_config(preset: str, overrides: list[str], epochs: int | None = None, e
         if epochs < 1:
             raise SystemExit(f"--epochs must be >= 1, got {epochs}")
         cfg = cfg.replace(train=cfg.train.replace(epochs=epochs))
-    return cfg
+    return validate_config(cfg, source=f"--preset {cfg.name}" + (" with --set" if overrides else ""))
 
 
 def looks_like_3dmatch(root: Path) -> bool:
@@ -83,3 +191,26 @@ def shout(lines: list[str], log=print) -> None:
     for line in lines:
         log(f"| {line.ljust(width - 4)} |")
     log("=" * width)
+
+
+def add_workdir_args(parser: argparse.ArgumentParser) -> None:
+    """--resume / --overwrite, shared by the training commands."""
+    parser.add_argument("--resume", action="store_true",
+                        help="continue from the newest intact checkpoint in --workdir (same preset and model "
+                             "options; a broken newest step is skipped with a message)")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="delete an earlier run in --workdir (its checkpoints and metrics) and start afresh; "
+                             "without it (or --resume) such a workdir is refused")
+
+
+def check_workdir(args) -> None:
+    """Before any work: the workdir is writable, and an earlier run in it is neither mixed nor lost."""
+    if args.resume and args.overwrite:
+        raise SystemExit("--resume and --overwrite exclude each other")
+    check_output_dir(args.workdir, "--workdir")
+    from gmonet_jax.checkpoint import previous_run
+
+    old = previous_run(args.workdir)
+    if old and not (args.resume or args.overwrite):
+        raise SystemExit(f"--workdir {args.workdir} holds an earlier run ({', '.join(old)}); pass --resume to "
+                         "continue it, --overwrite to delete it and start afresh, or choose another --workdir")

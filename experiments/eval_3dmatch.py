@@ -22,7 +22,7 @@ import math
 import sys
 from pathlib import Path
 
-from experiments.common import comma_list
+from experiments.common import add_verbose_arg, comma_list, command, positive_float, positive_int, probability
 from gmonet_jax.config import Config, get_config
 from gmonet_jax.paths import shared_data_dir
 
@@ -35,7 +35,8 @@ def default_gt_info_root() -> Path | None:
     return root if root is not None and root.is_dir() else None
 
 
-_int_list = comma_list(int, "integers")
+_int_list = comma_list(int, "integers", minimum=1)
+_nonneg_list = comma_list(int, "integers", minimum=0)
 
 
 def add_feature_args(p: argparse.ArgumentParser, *, voxel_default: float, checkpoint_note: str) -> None:
@@ -49,7 +50,7 @@ def add_feature_args(p: argparse.ArgumentParser, *, voxel_default: float, checkp
     feat.add_argument("--provider", default=DEFAULT_MODEL_PROVIDER,
                       help="MODULE:FUNC of the model feature-provider factory (params, cfg) -> describe_fn "
                            f"(default {DEFAULT_MODEL_PROVIDER})")
-    feat.add_argument("--voxel", type=float, default=voxel_default,
+    feat.add_argument("--voxel", type=positive_float, default=voxel_default,
                       help=f"FPFH voxel in metres (normals within 2x, features within 5x; default {voxel_default})")
 
 
@@ -57,10 +58,11 @@ def add_ransac_args(proto, *, samples_default: str) -> None:
     """Sampling / RANSAC options shared by the evaluation commands (None = the preset's value)."""
     proto.add_argument("--samples", type=_int_list, default=None,
                        help=f"comma-separated sample counts per cloud (default: the preset's, {samples_default})")
-    proto.add_argument("--seeds", type=_int_list, default=(0,),
+    proto.add_argument("--seeds", type=_nonneg_list, default=(0,),
                        help="comma-separated seeds; each changes sampling and RANSAC (default 0)")
-    proto.add_argument("--ransac-iterations", type=int, default=None, help="RANSAC max iterations (default 50000)")
-    proto.add_argument("--ransac-confidence", type=float, default=None,
+    proto.add_argument("--ransac-iterations", type=positive_int, default=None,
+                       help="RANSAC max iterations (default 50000)")
+    proto.add_argument("--ransac-confidence", type=probability, default=None,
                        help="RANSAC confidence for early stopping (Open3D >= 0.12 meaning; default 0.999)")
     proto.add_argument("--mutual", action="store_true", help="keep only mutual nearest-neighbour matches")
 
@@ -69,6 +71,7 @@ def add_output_args(p: argparse.ArgumentParser) -> None:
     out = p.add_argument_group("output")
     out.add_argument("--json", type=Path, help="write the results JSON here")
     out.add_argument("--no-progress", action="store_true", help="hide progress bars")
+    add_verbose_arg(p)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -82,7 +85,7 @@ def build_parser() -> argparse.ArgumentParser:
                      "(data/test/<scene>/cloud_bin_N.pth + metadata/<benchmark>.pkl)")
     src.add_argument("--benchmark", default="3DMatch", choices=["3DMatch", "3DLoMatch"],
                      help="which benchmark's pairs and gt.info files to use (default 3DMatch)")
-    src.add_argument("--limit", type=int, default=None, help="evaluate only the first N pairs (smoke runs)")
+    src.add_argument("--limit", type=positive_int, default=None, help="evaluate only the first N pairs (smoke runs)")
     add_feature_args(p, voxel_default=0.025, checkpoint_note="its stored config must match --preset")
     proto = p.add_argument_group("protocol")
     proto.add_argument("--preset", default="3dmatch", help="config preset giving the RANSAC / metric settings "
@@ -163,6 +166,7 @@ def load_pairs(args):
     return SubsetSource(source, range(n))
 
 
+@command
 def main(argv: list[str] | None = None) -> dict:
     args = build_parser().parse_args(argv)
     from gmonet_jax.registration import FPFHDescriber, GtInfoLookup, GtInfoMissingError, evaluate

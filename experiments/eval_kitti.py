@@ -27,9 +27,10 @@ import json
 import sys
 from pathlib import Path
 
+from experiments.common import command, nonneg_float, number, positive_float, positive_int
 from experiments.eval_3dmatch import (
     _clean,
-    _int_list,
+    _nonneg_list,
     add_feature_args,
     add_output_args,
     add_ransac_args,
@@ -52,9 +53,9 @@ def build_parser() -> argparse.ArgumentParser:
                           "when absent)")
     src.add_argument("--split", default="test", choices=["train", "val", "test"],
                      help="split of --data-root / --synthetic (default test: sequences 08-10)")
-    src.add_argument("--sequences", type=_int_list, default=None,
+    src.add_argument("--sequences", type=_nonneg_list, default=None,
                      help="comma-separated sequence numbers instead of the split's (raw layout)")
-    src.add_argument("--limit", type=int, default=None, help="evaluate only the first N pairs (smoke runs)")
+    src.add_argument("--limit", type=positive_int, default=None, help="evaluate only the first N pairs (smoke runs)")
     add_feature_args(p, voxel_default=0.3,
                      checkpoint_note="its stored config must match --preset in the model fields")
     proto = p.add_argument_group("protocol")
@@ -62,12 +63,14 @@ def build_parser() -> argparse.ArgumentParser:
                        help="config preset giving the input voxel and the RANSAC settings (default: kitti for "
                             "fpfh; the checkpoint's stored config with --checkpoint, which must otherwise match "
                             "the preset's model fields; calibrated neighbour limits come from the checkpoint)")
-    proto.add_argument("--input-voxel", type=float, default=None,
+    proto.add_argument("--input-voxel", type=nonneg_float, default=None,
                        help="grid-subsample the raw clouds at this voxel (m) before describing them (default: the "
                             "preset's data.voxel_size, 0.3 for kitti; 0 keeps the clouds as stored)")
     add_ransac_args(proto, samples_default="5000 for kitti")
-    proto.add_argument("--ransac-distance", type=float, default=None, help="RANSAC inlier distance (m; default 0.3)")
-    proto.add_argument("--ransac-n", type=int, default=None, help="correspondences per RANSAC hypothesis (default 4)")
+    proto.add_argument("--ransac-distance", type=positive_float, default=None,
+                       help="RANSAC inlier distance (m; default 0.3)")
+    proto.add_argument("--ransac-n", type=number(int, minimum=3), default=None,
+                       help="correspondences per RANSAC hypothesis (default 4)")
     add_output_args(p)
     return p
 
@@ -185,6 +188,7 @@ def _preset(name: str):
         raise SystemExit(f"--preset: {e}") from None
 
 
+@command
 def main(argv: list[str] | None = None) -> dict:
     args = build_parser().parse_args(argv)
     from gmonet_jax.registration import FPFHDescriber, evaluate

@@ -15,12 +15,16 @@ import argparse
 import sys
 from pathlib import Path
 
+from experiments.common import add_verbose_arg, command
 
+
+@command
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m experiments.export_numpy", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("checkpoint", type=Path, help="workdir, checkpoints/{best,latest} folder or step folder")
     p.add_argument("out", type=Path, help="output .npz file (written atomically)")
+    add_verbose_arg(p)
     args = p.parse_args(argv)
     from gmonet_jax import checkpoint
 

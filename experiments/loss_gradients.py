@@ -18,7 +18,16 @@ import argparse
 import json
 from pathlib import Path
 
-from experiments.common import add_override_args, apply_overrides, build_config, comma_list
+from experiments.common import (
+    add_override_args,
+    add_verbose_arg,
+    apply_overrides,
+    build_config,
+    comma_list,
+    command,
+    nonneg_int,
+    positive_int,
+)
 
 TERMS = ("circle", "pgm", "mbm", "overlap")
 
@@ -38,14 +47,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", default="cpu_demo", help="config preset (default cpu_demo)")
     p.add_argument("--checkpoint", type=Path, help="measure at these parameters instead of the initialisation, "
                    "with the checkpoint's stored config (--set overrides applied; --preset ignored)")
-    p.add_argument("--num-pairs", type=int, default=2, help="pairs spread over the source (default 2)")
+    p.add_argument("--num-pairs", type=positive_int, default=2, help="pairs spread over the source (default 2)")
     p.add_argument("--pgmo-eps", type=_positive_list, default=None,
                    help="comma-separated PGMO epsilons to compare (default: the preset's)")
     p.add_argument("--fgmo-eps", type=_positive_list, default=None,
                    help="comma-separated FGMO epsilons to compare (default: the preset's)")
-    p.add_argument("--seed", type=int, default=0, help="initialisation and FGMO subset seed (default 0)")
+    p.add_argument("--seed", type=nonneg_int, default=0, help="initialisation and FGMO subset seed (default 0)")
     p.add_argument("--json", type=Path, help="write the rows as JSON here")
     add_override_args(p)
+    add_verbose_arg(p)
     return p
 
 
@@ -80,6 +90,7 @@ def gradient_rows(params, batch, cfg, key, pgmo_eps, fgmo_eps) -> list[dict]:
     return rows
 
 
+@command
 def main(argv: list[str] | None = None) -> list[dict]:
     args = build_parser().parse_args(argv)
     if args.num_pairs < 1:

@@ -8,7 +8,9 @@ Examples::
     python -m experiments.make_synthetic --out /tmp/synth --preview synth.png --stats stats.json
     python -m experiments.make_synthetic --out /tmp/synth --fpfh-check 20
 
-An existing complete dataset at ``--out`` is reused (not regenerated) for --preview / --stats / --fpfh-check.
+An existing complete dataset at ``--out`` is reused (not regenerated) for --preview / --stats / --fpfh-check
+when it was made with the same settings; made with others (e.g. another --seed) it is refused (exit 2) unless
+--overwrite, which regenerates it. A killed run leaves no dataset; its temporary folder is removed by the next.
 Read the result with ``gmonet_jax.data.sources.ThreeDMatchSource(<out>, split=...)``.
 """
 
@@ -22,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from experiments.common import add_verbose_arg, command, nonneg_float, nonneg_int, positive_int
 from gmonet_jax.data import synthetic as syn
 
 
@@ -33,18 +36,18 @@ def parse_args(argv=None) -> argparse.Namespace:
                    "complete synthetic dataset, which is then reused)")
     p.add_argument("--default", action="store_true", help="generate/reuse the default dataset in the user cache "
                    "($GMONET_CACHE or ~/.cache/gmonet_jax) - what train_3dmatch uses; ignores the size options")
-    p.add_argument("--seed", type=int, default=d.seed, help="master seed; same seed -> byte-identical files")
-    p.add_argument("--scenes", type=int, default=d.train_scenes, help="number of training scenes")
-    p.add_argument("--val-scenes", type=int, default=d.val_scenes, help="number of validation scenes")
-    p.add_argument("--test-scenes", type=int, default=d.test_scenes,
+    p.add_argument("--seed", type=nonneg_int, default=d.seed, help="master seed; same seed -> byte-identical files")
+    p.add_argument("--scenes", type=positive_int, default=d.train_scenes, help="number of training scenes")
+    p.add_argument("--val-scenes", type=nonneg_int, default=d.val_scenes, help="number of validation scenes")
+    p.add_argument("--test-scenes", type=nonneg_int, default=d.test_scenes,
                    help="number of test scenes (3DMatch / 3DLoMatch benchmark pairs with gt.log / gt.info)")
-    p.add_argument("--fragments", type=int, default=d.fragments_per_scene, help="fragments per scene")
-    p.add_argument("--frames", type=int, default=d.frames_per_fragment, help="depth frames fused per fragment")
-    p.add_argument("--image-size", type=int, nargs=2, metavar=("W", "H"),
+    p.add_argument("--fragments", type=positive_int, default=d.fragments_per_scene, help="fragments per scene")
+    p.add_argument("--frames", type=positive_int, default=d.frames_per_fragment, help="depth frames fused per fragment")
+    p.add_argument("--image-size", type=positive_int, nargs=2, metavar=("W", "H"),
                    default=(d.image_width, d.image_height), help="depth image width and height (pixels)")
-    p.add_argument("--max-pairs", type=int, default=d.max_pairs_per_band,
+    p.add_argument("--max-pairs", type=positive_int, default=d.max_pairs_per_band,
                    help="at most this many pairs per scene and overlap band")
-    p.add_argument("--noise-scale", type=float, default=1.0,
+    p.add_argument("--noise-scale", type=nonneg_float, default=1.0,
                    help=f"multiply the depth noise model sigma(z) = {d.noise_sigma0} + {d.noise_sigma_quad} "
                    "(z - 0.4)^2 m by this")
     p.add_argument("--preview", type=Path, metavar="PNG", help="save a picture of a scene and two pairs")
@@ -52,10 +55,14 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--stats", type=Path, metavar="JSON", nargs="?", const=Path("-"),
                    help="realism statistics of the test split beside the real 3DMatch pairs in shared/data "
                    "(when present); written to JSON (or printed when no file is given)")
-    p.add_argument("--fpfh-check", type=int, metavar="N", default=0,
+    p.add_argument("--fpfh-check", type=nonneg_int, metavar="N", default=0,
                    help="register N non-consecutive test pairs per benchmark with FPFH + RANSAC (the evaluation "
                    "harness, 5000 samples) and report registration recall, RRE, RTE, IR, FMR")
+    p.add_argument("--overwrite", action="store_true",
+                   help="regenerate an existing dataset at --out made with other settings (replaced only once the "
+                        "new one is complete)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_verbose_arg(p)
     return p.parse_args(argv)
 
 
@@ -83,6 +90,7 @@ def fpfh_check(root: Path, num_pairs: int, seed: int = 0, samples: int = 5000) -
     return out
 
 
+@command
 def main(argv=None) -> int:
     args = parse_args(argv)
     if args.default:
@@ -105,16 +113,21 @@ def main(argv=None) -> int:
         except (TypeError, ValueError) as e:
             print(f"error: {e}", file=sys.stderr)
             return 2
-        if syn.is_complete(root):
+        old = json.loads((root / syn.INFO_FILE).read_text())["config"] if syn.is_complete(root) else None
+        if old is not None and old == cfg.to_dict():
             print(f"reusing the existing synthetic dataset at {root}")
-            old = json.loads((root / syn.INFO_FILE).read_text())["config"]
-            if old != cfg.to_dict():
-                changed = sorted(k for k in old if old[k] != cfg.to_dict().get(k))
-                print(f"warning: it was generated with different settings ({', '.join(changed)}); remove it to "
-                      "regenerate", file=sys.stderr)
+        elif old is not None and not args.overwrite:
+            changed = sorted(k for k in old if old[k] != cfg.to_dict().get(k))
+            raise SystemExit(f"--out {root} holds a synthetic dataset generated with other settings "
+                             f"({', '.join(f'{k}: {old[k]!r} there, {cfg.to_dict().get(k)!r} asked' for k in changed)})"
+                             "; pass --overwrite to regenerate it, or choose another --out")
         else:
+            if root.exists() and old is None and any(root.iterdir()):
+                raise SystemExit(f"--out {root} exists and is not a synthetic dataset; choose another --out")
+            if root.exists() and old is None:
+                root.rmdir()
             t0 = time.perf_counter()
-            syn.generate_dataset(root, cfg, progress=not args.quiet)
+            syn.generate_dataset(root, cfg, progress=not args.quiet, replace=old is not None)
             print(f"wrote {root} in {time.perf_counter() - t0:.1f} s")
     info = json.loads((root / syn.INFO_FILE).read_text())
     print("pairs:", info["pairs"])

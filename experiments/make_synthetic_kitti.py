@@ -18,6 +18,7 @@ import sys
 import time
 from pathlib import Path
 
+from experiments.common import add_verbose_arg, command, nonneg_float, nonneg_int, positive_float, positive_int
 from gmonet_jax.data import synthetic_lidar as L
 
 
@@ -35,23 +36,25 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--out", type=Path, help="dataset root to create (must not exist)")
     p.add_argument("--default", action="store_true", help="generate/reuse the default dataset in the user cache "
                    "($GMONET_CACHE or ~/.cache/gmonet_jax) - what train_kitti uses; ignores the size options")
-    p.add_argument("--seed", type=int, default=d.seed, help="master seed; same seed -> byte-identical files")
+    p.add_argument("--seed", type=nonneg_int, default=d.seed, help="master seed; same seed -> byte-identical files")
     p.add_argument("--train", type=_seqs, default=d.train_sequences, help="training sequences (KITTI 0-5)")
     p.add_argument("--val", type=_seqs, default=d.val_sequences, help="validation sequences (KITTI 6-7)")
     p.add_argument("--test", type=_seqs, default=d.test_sequences, help="test sequences (KITTI 8-10)")
-    p.add_argument("--length", type=float, default=d.sequence_length, help="metres driven per sequence")
-    p.add_argument("--spacing", type=float, default=d.frame_spacing, help="metres between frames (KITTI ~1)")
-    p.add_argument("--azimuth-res", type=float, default=dl.azimuth_resolution_deg,
+    p.add_argument("--length", type=positive_float, default=d.sequence_length, help="metres driven per sequence")
+    p.add_argument("--spacing", type=positive_float, default=d.frame_spacing, help="metres between frames (KITTI ~1)")
+    p.add_argument("--azimuth-res", type=positive_float, default=dl.azimuth_resolution_deg,
                    help="horizontal resolution in degrees (0.2-0.4 gives ~30-90k points per scan)")
-    p.add_argument("--beams", type=int, default=dl.num_beams, help="number of lasers (rings)")
-    p.add_argument("--max-range", type=float, default=dl.max_range, help="maximum range (m)")
-    p.add_argument("--range-noise", type=float, default=dl.range_noise, help="range noise sigma (m)")
+    p.add_argument("--beams", type=positive_int, default=dl.num_beams, help="number of lasers (rings)")
+    p.add_argument("--max-range", type=positive_float, default=dl.max_range, help="maximum range (m)")
+    p.add_argument("--range-noise", type=nonneg_float, default=dl.range_noise, help="range noise sigma (m)")
     p.add_argument("--all-frames", action="store_true",
                    help="write every frame's scan, not only those in a standard pair")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_verbose_arg(p)
     return p.parse_args(argv)
 
 
+@command
 def main(argv=None) -> int:
     args = parse_args(argv)
     if args.default == (args.out is not None):

@@ -2,7 +2,14 @@
 
 Reads .ply / .pcd / .xyz (text x y z [...]) / .npy / .bin (KITTI float32 x y z i) / .pth. Without
 --checkpoint it uses the FPFH baseline (Open3D) and says so. Scale mismatches between the clouds (e.g. one in
-millimetres) or a voxel that does not fit the data are detected and reported before any registration.
+millimetres) or a voxel that does not fit the data are detected and reported before any registration. The
+clouds are read in float64 and centred on a common offset before the float32 computation, so georeferenced
+coordinates (UTM, 5e6 m) keep their precision; the transform is given in the original frame. Points farther than
+100x the cloud's 99th-percentile radius from its median are dropped as outliers, with a warning.
+
+Exit status: 0 registered; 2 bad input or option (one message on stderr); 3 registration failed - RANSAC found
+no hypothesis, fewer than --min-inliers feature matches agree with it, or under --min-fitness of SRC lies on
+REF after it. A failed registration prints why and writes no --out file (--plot is still drawn, titled FAILED).
 
 Example::
 
@@ -17,53 +24,71 @@ from pathlib import Path
 
 import numpy as np
 
+from experiments.common import (
+    add_verbose_arg,
+    check_output_file,
+    command,
+    nonneg_int,
+    number,
+    positive_float,
+    positive_int,
+)
+
+#: exit status of a registration that ran but failed (no hypothesis, too few inliers, too low fitness)
+EXIT_FAILED = 3
+#: fewest points per cloud worth registering
+MIN_POINTS = 10
+
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m experiments.register", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("src", type=Path, help="source cloud (moved onto REF)")
     p.add_argument("ref", type=Path, help="reference cloud")
-    p.add_argument("--checkpoint", type=Path, help="trained GMONet checkpoint; without it FPFH is used")
+    p.add_argument("--checkpoint", type=Path, help="trained GMONet checkpoint (orbax folder or .npz export); "
+                   "without it FPFH is used")
     p.add_argument("--provider", default=None, help="MODULE:FUNC model feature-provider factory "
                    "(default: experiments.eval_3dmatch.DEFAULT_MODEL_PROVIDER)")
     p.add_argument("--preset", default="3dmatch",
                    help="config preset for RANSAC settings and the checkpoint check (3dmatch, kitti; default 3dmatch)")
-    p.add_argument("--voxel", type=float, default=0.025, help="FPFH voxel size in the clouds' unit (default 0.025 m)")
-    p.add_argument("--samples", type=int, default=0,
+    p.add_argument("--voxel", type=positive_float, default=0.025,
+                   help="FPFH voxel size in the clouds' unit (> 0; default 0.025 m)")
+    p.add_argument("--samples", type=nonneg_int, default=0,
                    help="interest points per cloud before matching (0: all described points; default 0)")
     p.add_argument("--mutual", action="store_true", help="keep only mutual nearest-neighbour feature matches")
-    p.add_argument("--distance", type=float, default=None,
-                   help="RANSAC inlier distance (default: the preset's, 0.05 m for 3dmatch, 0.3 m for kitti)")
-    p.add_argument("--iterations", type=int, default=None, help="RANSAC iterations (default: the preset's, 50000)")
-    p.add_argument("--ransac-n", type=int, default=None,
-                   help="correspondences per RANSAC hypothesis (default: the preset's, 3 for 3dmatch, 4 for kitti)")
+    p.add_argument("--distance", type=positive_float, default=None,
+                   help="RANSAC inlier distance (> 0; default: the preset's, 0.05 m for 3dmatch, 0.3 m for kitti)")
+    p.add_argument("--iterations", type=positive_int, default=None,
+                   help="RANSAC iterations (>= 1; default: the preset's, 50000)")
+    p.add_argument("--ransac-n", type=number(int, minimum=3), default=None,
+                   help="correspondences per RANSAC hypothesis (>= 3; default: the preset's, 3 for 3dmatch, 4 for "
+                        "kitti)")
+    p.add_argument("--min-inliers", type=positive_int, default=10,
+                   help="fewest feature matches that must agree with the transform for success (default 10; a "
+                        "hypothesis always agrees with its own --ransac-n matches)")
+    p.add_argument("--min-fitness", type=number(float, minimum=0, maximum=1), default=0.05,
+                   help="smallest fraction of SRC points within --distance of REF after registration for success "
+                        "(0..1; default 0.05)")
     p.add_argument("--icp", action="store_true", help="refine with point-to-point ICP on the full clouds")
-    p.add_argument("--seed", type=int, default=0, help="seed of sampling and RANSAC (default 0)")
-    p.add_argument("--src-scale", type=float, default=1.0, help="multiply SRC coordinates by this (e.g. 0.001 for mm)")
-    p.add_argument("--ref-scale", type=float, default=1.0, help="multiply REF coordinates by this")
+    p.add_argument("--seed", type=nonneg_int, default=0, help="seed of sampling and RANSAC (default 0)")
+    p.add_argument("--src-scale", type=positive_float, default=1.0,
+                   help="multiply SRC coordinates by this (e.g. 0.001 for mm)")
+    p.add_argument("--ref-scale", type=positive_float, default=1.0, help="multiply REF coordinates by this")
     p.add_argument("--ignore-scale-mismatch", action="store_true",
                    help="register even when the two clouds' extents differ by more than 5x")
-    p.add_argument("--out", type=Path, help="save the 4x4 transform as text (numpy.savetxt)")
+    p.add_argument("--out", type=Path, help="save the 4x4 transform as text (numpy.savetxt); not written when the "
+                   "registration fails")
     p.add_argument("--plot", type=Path, help="save a before/after picture (PNG)")
+    add_verbose_arg(p)
     return p
 
 
 def read_cloud(path: Path) -> np.ndarray:
-    """(N, 3) float32 points from any supported file; errors name the file."""
-    from gmonet_jax.data.io import check_points, load_points
+    """(N, 3) float64 points from any supported file (float64 keeps georeferenced coordinates); errors name
+    the file."""
+    from gmonet_jax.data.io import load_points
 
-    if path.suffix.lower() == ".xyz":
-        if not path.is_file():
-            raise FileNotFoundError(f"point cloud file not found: {path}")
-        text = path.read_text(errors="replace")
-        if not any(ln.strip() and not ln.lstrip().startswith("#") for ln in text.splitlines()):
-            raise ValueError(f"{path}: empty point cloud file")
-        try:
-            pts = np.loadtxt(path, dtype=np.float64, ndmin=2, comments="#")
-        except ValueError as e:
-            raise ValueError(f"{path}: unreadable .xyz text ({e})") from None
-        return check_points(pts, name=str(path))
-    return load_points(path)
+    return load_points(path, dtype=np.float64)
 
 
 def plot_before_after(src, ref, transform, path: Path, title: str = "") -> None:
@@ -99,6 +124,33 @@ def plot_before_after(src, ref, transform, path: Path, title: str = "") -> None:
     plt.close(fig)
 
 
+def load_inputs(args) -> tuple[np.ndarray, np.ndarray]:
+    """Both clouds in float64, scaled, outliers dropped, checked for size and scale (errors name the problem)."""
+    from gmonet_jax.registration.units import drop_far_outliers, scale_mismatch
+
+    clouds = []
+    for name, path, scale in (("SRC", args.src, args.src_scale), ("REF", args.ref, args.ref_scale)):
+        pts = read_cloud(path) * scale
+        pts, message = drop_far_outliers(pts, f"{name} {path}")
+        if message:
+            print("warning: " + message, file=sys.stderr)
+        if len(pts) < MIN_POINTS:
+            raise SystemExit(f"{name} {path} has {len(pts)} valid point(s); registration needs at least {MIN_POINTS} "
+                             "per cloud")
+        clouds.append(pts)
+    src, ref = clouds
+    print(f"src {args.src}: {len(src)} points, ref {args.ref}: {len(ref)} points")
+    factor = scale_mismatch(src, ref)
+    if factor is not None:
+        msg = (f"scale mismatch: SRC is about {1 / factor:g}x the size of REF (e.g. millimetres vs metres); "
+               f"rigid registration cannot fix this - rerun with --src-scale {factor * args.src_scale:g}")
+        if not args.ignore_scale_mismatch:
+            raise SystemExit(msg)
+        print("warning: " + msg, file=sys.stderr)
+    return src, ref
+
+
+@command
 def main(argv: list[str] | None = None) -> np.ndarray:
     args = build_parser().parse_args(argv)
     from gmonet_jax.config import get_config
@@ -106,30 +158,28 @@ def main(argv: list[str] | None = None) -> np.ndarray:
     from gmonet_jax.registration import FPFHDescriber, RansacSettings, alignment_fitness, register_description
     from gmonet_jax.registration.evaluate import check_description
     from gmonet_jax.registration.ransac import refine_icp
-    from gmonet_jax.registration.units import scale_mismatch, voxel_problems
+    from gmonet_jax.registration.units import common_offset, robust_extent, uncentre_transform, voxel_problems
 
+    check_output_file(args.out, "--out")
+    check_output_file(args.plot, "--plot")
     try:
         cfg = get_config(args.preset)
     except ValueError as e:
         raise SystemExit(f"--preset: {e}") from None
-    try:
-        src = read_cloud(args.src) * np.float32(args.src_scale)
-        ref = read_cloud(args.ref) * np.float32(args.ref_scale)
-    except (FileNotFoundError, ValueError) as e:
-        raise SystemExit(f"error: {e}") from None
-    print(f"src {args.src}: {len(src)} points, ref {args.ref}: {len(ref)} points")
-
-    factor = scale_mismatch(src, ref)
-    if factor is not None:
-        msg = (f"scale mismatch: SRC is about {1 / factor:g}x the size of REF (e.g. millimetres vs metres); "
-               f"rigid registration cannot fix this - rerun with --src-scale {factor * args.src_scale:g}")
-        if not args.ignore_scale_mismatch:
-            raise SystemExit("error: " + msg)
-        print("warning: " + msg, file=sys.stderr)
+    src64, ref64 = load_inputs(args)
+    offset = common_offset(ref64, src64)
+    src, ref = (src64 - offset).astype(np.float32), (ref64 - offset).astype(np.float32)
+    if np.abs(offset).max() > 1e4:
+        print(f"note: coordinates centred on ({', '.join(f'{v:.3f}' for v in offset)}) in float64 before the float32 "
+              "computation; the transform is given in the original frame")
     if args.checkpoint is None:
         for name, pts in (("src", src), ("ref", ref)):
             for m in voxel_problems(pts, args.voxel, name):
                 print("warning: " + m, file=sys.stderr)
+            cells = float(np.ptp(pts, axis=0).max()) / args.voxel
+            if cells > 1e6:
+                raise SystemExit(f"--voxel {args.voxel:g} is too small for {name} (extent {robust_extent(pts):.4g}, "
+                                 f"{cells:.3g} voxels across); give the voxel in the clouds' unit")
 
     if args.checkpoint is not None:
         from experiments.eval_3dmatch import DEFAULT_MODEL_PROVIDER, model_describer
@@ -154,34 +204,45 @@ def main(argv: list[str] | None = None) -> np.ndarray:
         desc = check_description(describe(sample), "input clouds")
         reg = register_description(desc, args.samples or None, settings, mutual=args.mutual, seed=args.seed)
     except ValueError as e:
-        raise SystemExit(f"error: {e}") from None
-    transform = reg.ransac.transform
+        raise SystemExit(str(e)) from None
+    centred = reg.ransac.transform
+    if args.icp and reg.ransac.found:
+        centred = refine_icp(src, ref, centred, settings.distance)
+    fitness, rmse = alignment_fitness(src, ref, centred, settings.distance)
+    transform = uncentre_transform(centred, offset)
+
+    failures = []
     if not reg.ransac.found:
-        print(f"warning: RANSAC found no hypothesis passing its checks in {settings.iterations} iterations "
-              f"(ransac_n {settings.ransac_n}); the identity below is not an estimate. Too few correct feature "
-              "matches: try --mutual, --ransac-n 3, more --iterations, or a trained --checkpoint", file=sys.stderr)
-    if args.icp:
-        transform = refine_icp(src, ref, transform, settings.distance)
-    fitness, rmse = alignment_fitness(src, ref, transform, settings.distance)
+        failures.append(f"RANSAC found no hypothesis passing its checks in {settings.iterations} iterations "
+                        f"(ransac_n {settings.ransac_n})")
+    else:
+        if reg.ransac.num_inliers < args.min_inliers:
+            failures.append(f"only {reg.ransac.num_inliers} feature matches agree with the best hypothesis "
+                            f"(--min-inliers {args.min_inliers})")
+        if fitness < args.min_fitness:
+            failures.append(f"only {100 * fitness:.1f}% of SRC lies within {settings.distance:g} of REF after it "
+                            f"(--min-fitness {args.min_fitness:g})")
 
     np.set_printoptions(precision=6, suppress=True)
-    print("transform (src -> ref):")
+    print("transform (src -> ref):" if not failures else "best hypothesis (src -> ref; NOT a registration):")
     print(transform)
     print(f"RANSAC: {reg.ransac.num_inliers} / {reg.ransac.num_correspondences} feature matches agree with the "
           f"transform within {settings.distance:g} "
           f"({100 * reg.ransac.num_inliers / max(reg.ransac.num_correspondences, 1):.1f}%)")
     print(f"full clouds{' after ICP' if args.icp else ''}: {100 * fitness:.1f}% of src points within "
           f"{settings.distance:g} of ref (inlier RMSE {rmse:.4f})")
-    if fitness < 0.05:
-        print("warning: very few points agree after registration; the result is probably wrong "
-              "(little overlap, wrong units or voxel)", file=sys.stderr)
-    if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        np.savetxt(args.out, transform, fmt="%.8f")
-        print(f"wrote {args.out}")
     if args.plot is not None:
-        plot_before_after(src, ref, transform, args.plot, title=f"{args.src.name} -> {args.ref.name}")
+        title = f"{args.src.name} -> {args.ref.name}" + ("   FAILED" if failures else "")
+        plot_before_after(src, ref, centred, args.plot, title=title)
         print(f"wrote {args.plot}")
+    if failures:
+        print("registration FAILED: " + "; ".join(failures) + ". Too few correct feature matches: little overlap, "
+              "wrong units or voxel; try --mutual, more --iterations or a trained --checkpoint"
+              + (f". --out {args.out} was not written" if args.out is not None else ""), file=sys.stderr)
+        raise SystemExit(EXIT_FAILED)
+    if args.out is not None:
+        np.savetxt(args.out, transform, fmt="%.17g")  # exact float64: georeferenced translations are large
+        print(f"wrote {args.out}")
     return transform
 
 

@@ -15,18 +15,22 @@ import json
 import time
 from pathlib import Path
 
+from experiments.common import add_verbose_arg, command, nonneg_float, positive_int
 
+
+@command
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--n", type=int, default=64, help="points per graph")
-    ap.add_argument("--trials", type=int, default=8, help="problems per setting (one batched solve)")
+    ap.add_argument("--n", type=positive_int, default=64, help="points per graph")
+    ap.add_argument("--trials", type=positive_int, default=8, help="problems per setting (one batched solve)")
     ap.add_argument("--noise", default="0.3,0.6,1.0,1.5,2.0,2.5", help="feature noise levels")
     ap.add_argument("--outliers", default="0.0,0.2,0.4,0.6", help="outlier ratios")
-    ap.add_argument("--base-noise", type=float, default=1.0, help="feature noise of the outlier sweep")
-    ap.add_argument("--alpha", type=float, default=0.5, help="geometric weight in the intra costs")
+    ap.add_argument("--base-noise", type=nonneg_float, default=1.0, help="feature noise of the outlier sweep")
+    ap.add_argument("--alpha", type=nonneg_float, default=0.5, help="geometric weight in the intra costs")
     ap.add_argument("--geometry-intra", action="store_true", help="intra costs from positions only")
     ap.add_argument("--out", type=Path, default=Path("results/solver_experiments"))
     ap.add_argument("--device", default=None, help="JAX platform (cpu, gpu, ...)")
+    add_verbose_arg(ap)
     args = ap.parse_args(argv)
     if args.device:
         import os

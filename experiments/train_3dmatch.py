@@ -24,7 +24,18 @@ import signal
 import sys
 from pathlib import Path
 
-from experiments.common import add_override_args, build_config, looks_like_3dmatch, shout
+from experiments.common import (
+    add_override_args,
+    add_verbose_arg,
+    add_workdir_args,
+    build_config,
+    check_workdir,
+    command,
+    looks_like_3dmatch,
+    nonneg_int,
+    positive_int,
+    shout,
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -38,24 +49,26 @@ def build_parser() -> argparse.ArgumentParser:
                    help="output folder: metrics, curves, checkpoints (default runs/train_3dmatch)")
     p.add_argument("--preset", default=None,
                    help="3dmatch | cpu_demo | test (default: 3dmatch with --data-root, cpu_demo otherwise)")
-    p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in --workdir")
-    p.add_argument("--max-steps", type=int, default=None, help="stop after this many optimizer steps in total")
-    p.add_argument("--epochs", type=int, default=None, help="override train.epochs")
-    p.add_argument("--max-train-pairs", type=int, default=None,
+    add_workdir_args(p)
+    p.add_argument("--max-steps", type=positive_int, default=None,
+                   help="stop after this many optimizer steps in total")
+    p.add_argument("--epochs", type=positive_int, default=None, help="override train.epochs")
+    p.add_argument("--max-train-pairs", type=positive_int, default=None,
                    help="train on N pairs spread over the training split (= --set train.train_pairs=N; "
                         "cpu_demo: 150)")
-    p.add_argument("--val-pairs", type=int, default=None,
+    p.add_argument("--val-pairs", type=nonneg_int, default=None,
                    help="validate on N pairs each epoch (= --set train.val_pairs=N; cpu_demo: 16, else all)")
-    p.add_argument("--val-rr-pairs", type=int, default=4,
+    p.add_argument("--val-rr-pairs", type=nonneg_int, default=4,
                    help="also register N validation pairs each epoch and report their recall (RANSAC, "
                         "the smallest sample count of the preset; default 4, 0 to skip)")
-    p.add_argument("--eval-pairs", type=int, default=50,
+    p.add_argument("--eval-pairs", type=nonneg_int, default=50,
                    help="synthetic runs: evaluate on N test pairs per benchmark (default 50; 0: all)")
     p.add_argument("--no-eval", action="store_true", help="skip the final test-split evaluation")
-    p.add_argument("--workers", type=int, default=2, help="data loader workers (default 2)")
+    p.add_argument("--workers", type=nonneg_int, default=2, help="data loader workers (default 2; 0: in-process)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--kill-after-step", type=int, default=None, help=argparse.SUPPRESS)  # tests: SIGKILL self
     add_override_args(p)
+    add_verbose_arg(p)
     return p
 
 
@@ -118,16 +131,24 @@ def evaluate_synthetic(params, cfg, root: Path, max_pairs, progress: bool, ladde
     return results
 
 
+def default_preset(args) -> str:
+    """The preset a run gets without --preset: the paper's with real data, the CPU demo on synthetic data."""
+    return "3dmatch" if (args.pairs is not None or args.data_root is not None) else "cpu_demo"
+
+
+@command
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    from gmonet_jax.train import TrainingStopped, train_and_evaluate
-
-    train_src, val_src, syn_root, default_preset = select_sources(args)
-    cfg = build_config(args.preset or default_preset, args.overrides, args.epochs)
+    # every option is parsed and checked before any work (data generation, loading, compiling)
+    cfg = build_config(args.preset or default_preset(args), args.overrides, args.epochs)
     if args.max_train_pairs is not None:
         cfg = cfg.replace(train=cfg.train.replace(train_pairs=args.max_train_pairs))
     if args.val_pairs is not None:
         cfg = cfg.replace(train=cfg.train.replace(val_pairs=args.val_pairs))
+    check_workdir(args)
+    from gmonet_jax.train import TrainingStopped, train_and_evaluate
+
+    train_src, val_src, syn_root, _ = select_sources(args)
     n_train = min(len(train_src), cfg.train.train_pairs or len(train_src))
     n_val = min(len(val_src), cfg.train.val_pairs or len(val_src))
     print(f"[train] preset {cfg.name}: {n_train} of {len(train_src)} training pairs, {n_val} validation pairs, "
@@ -144,7 +165,7 @@ def main(argv=None) -> int:
         summary = train_and_evaluate(
             cfg, args.workdir, train_src, val_src, resume=args.resume, max_steps=args.max_steps,
             num_workers=args.workers, val_rr_pairs=args.val_rr_pairs,
-            progress=not args.no_progress, on_step=on_step)
+            progress=not args.no_progress, on_step=on_step, overwrite=args.overwrite)
     except TrainingStopped as e:
         print(f"[train] stopped: {e}", file=sys.stderr)
         return 2

@@ -29,7 +29,17 @@ import json
 import sys
 from pathlib import Path
 
-from experiments.common import add_override_args, build_config, shout
+from experiments.common import (
+    add_override_args,
+    add_verbose_arg,
+    add_workdir_args,
+    build_config,
+    check_workdir,
+    command,
+    nonneg_int,
+    positive_int,
+    shout,
+)
 from experiments.eval_3dmatch import _clean
 from gmonet_jax.config import Config, get_config
 
@@ -95,21 +105,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", default=None,
                    help="kitti | kitti_cpu | kitti_tiny | any gmonet_jax.config preset (default: kitti with "
                         "--data-root or --pairs, kitti_cpu otherwise)")
-    p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in --workdir")
-    p.add_argument("--max-steps", type=int, default=None, help="stop after this many optimizer steps in total")
-    p.add_argument("--epochs", type=int, default=None, help="override train.epochs")
-    p.add_argument("--max-train-pairs", type=int, default=None, help="use only the first N training pairs")
-    p.add_argument("--val-pairs", type=int, default=None, help="validate on at most N pairs (default: all)")
-    p.add_argument("--val-rr-pairs", type=int, default=0,
+    add_workdir_args(p)
+    p.add_argument("--max-steps", type=positive_int, default=None,
+                   help="stop after this many optimizer steps in total")
+    p.add_argument("--epochs", type=positive_int, default=None, help="override train.epochs")
+    p.add_argument("--max-train-pairs", type=positive_int, default=None, help="use only the first N training pairs")
+    p.add_argument("--val-pairs", type=nonneg_int, default=None, help="validate on at most N pairs (default: all)")
+    p.add_argument("--val-rr-pairs", type=nonneg_int, default=0,
                    help="also register N validation pairs each epoch and report their recall (RANSAC; slow)")
-    p.add_argument("--calibration-pairs", type=int, default=20,
+    p.add_argument("--calibration-pairs", type=positive_int, default=20,
                    help="training pairs used to calibrate empty data.neighbor_limits (default 20)")
-    p.add_argument("--eval-pairs", type=int, default=None,
+    p.add_argument("--eval-pairs", type=positive_int, default=None,
                    help="synthetic runs: evaluate on at most N test pairs (default: all)")
     p.add_argument("--no-eval", action="store_true", help="skip the final test-split evaluation")
-    p.add_argument("--workers", type=int, default=2, help="data loader workers (default 2)")
+    p.add_argument("--workers", type=nonneg_int, default=2, help="data loader workers (default 2; 0: in-process)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     add_override_args(p)
+    add_verbose_arg(p)
     return p
 
 
@@ -201,13 +213,17 @@ def evaluate_synthetic(params, cfg: Config, sources: _Sources, max_pairs, progre
     return out
 
 
+@command
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    # every option is parsed and checked before any work (data generation, calibration, compiling)
+    real = args.pairs is not None or args.data_root is not None
+    cfg = build_kitti_config(args.preset or ("kitti" if real else "kitti_cpu"), args.overrides, args.epochs)
+    check_workdir(args)
     from gmonet_jax.data.sources import SubsetSource
     from gmonet_jax.train import TrainingStopped, train_and_evaluate
 
-    sources, default_preset = select_sources(args)
-    cfg = build_kitti_config(args.preset or default_preset, args.overrides, args.epochs)
+    sources, _ = select_sources(args)
     voxel = cfg.data.voxel_size
     train_src = sources.get("train", voxel)
     val_src = train_src if sources.kind == "pairs" else sources.get("val", voxel)
@@ -222,7 +238,7 @@ def main(argv=None) -> int:
         summary = train_and_evaluate(
             cfg, args.workdir, train_src, val_src if len(val_src) else None, resume=args.resume,
             max_steps=args.max_steps, num_workers=args.workers, val_pairs=args.val_pairs,
-            val_rr_pairs=args.val_rr_pairs, progress=not args.no_progress)
+            val_rr_pairs=args.val_rr_pairs, progress=not args.no_progress, overwrite=args.overwrite)
     except TrainingStopped as e:
         print(f"[train] stopped: {e}", file=sys.stderr)
         return 2

@@ -16,6 +16,8 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+import zipfile
+import zlib
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +26,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from gmonet_jax.config import Config, config_from_dict, config_to_dict
+from gmonet_jax.errors import InputError
 
 CONFIG_KEY = "__config_json__"
 
@@ -33,6 +36,7 @@ class Checkpointer:
 
     def __init__(self, workdir: str | Path, max_to_keep: int = 3, best_mode: str = "max"):
         root = Path(workdir).resolve() / "checkpoints"
+        self.root = root
         self.latest = ocp.CheckpointManager(
             root / "latest", options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True)
         )
@@ -62,16 +66,37 @@ class Checkpointer:
     def latest_step(self) -> int | None:
         return self.latest.latest_step()
 
-    def restore_latest(self, abstract_state: Any) -> tuple[Any, dict[str, Any]] | None:
-        """(state, meta) of the newest periodic checkpoint, or None when there is none."""
-        step = self.latest.latest_step()
-        if step is None:
+    def restore_latest(self, abstract_state: Any, log=print) -> tuple[Any, dict[str, Any]] | None:
+        """(state, meta) of the newest periodic checkpoint that restores, or None when there is none.
+
+        A step that fails to restore (truncated, deleted or garbled files) is skipped with a message naming the
+        step and the reason, and the next older step is tried; :class:`InputError` when every step is broken."""
+        steps = sorted(self.latest.all_steps(), reverse=True)
+        if not steps:
             return None
         target = jax.tree.map(ocp.utils.to_shape_dtype_struct, abstract_state)
-        out = self.latest.restore(
-            step, args=ocp.args.Composite(state=ocp.args.StandardRestore(target), meta=ocp.args.JsonRestore())
-        )
-        return out.state, out.meta
+        reasons = []
+        for step in steps:
+            try:
+                out = self.latest.restore(step, args=ocp.args.Composite(
+                    state=ocp.args.StandardRestore(target), meta=ocp.args.JsonRestore()))
+            except Exception as e:  # noqa: BLE001 - any failure of a step's files means "corrupt step"
+                reasons.append(f"step {step}: {_first_line(e)}")
+                log(f"[checkpoint] skipping step {step} in {self.root / 'latest'}: it does not restore "
+                    f"({_first_line(e)})")
+                continue
+            return out.state, dict(out.meta)
+        raise InputError(f"{self.root / 'latest'}: no periodic checkpoint restores ({'; '.join(reasons)})")
+
+    def read_meta(self, step: int | None = None) -> dict[str, Any] | None:
+        """The JSON meta of a periodic step (default the newest whose meta reads), without the state."""
+        steps = [step] if step is not None else sorted(self.latest.all_steps(), reverse=True)
+        for s in steps:
+            try:
+                return dict(self.latest.restore(s, args=ocp.args.Composite(meta=ocp.args.JsonRestore())).meta)
+            except Exception:  # noqa: BLE001 - unreadable meta: try the next older step
+                continue
+        return None
 
     def close(self) -> None:
         self.wait()
@@ -79,37 +104,74 @@ class Checkpointer:
         self.best.close()
 
 
-def _find_step_dir(path: Path) -> Path:
-    """Accept a workdir, a ``checkpoints/{latest,best}`` folder or a step folder; return the step folder."""
+def _first_line(e: BaseException, limit: int = 240) -> str:
+    text = (str(e).strip().splitlines() or [type(e).__name__])[0]
+    return text if len(text) <= limit else text[:limit] + " ..."
+
+
+def _step_dirs(path: Path) -> list[Path]:
+    """Candidate step folders of a workdir / manager folder / step folder, most preferred first (a workdir's
+    best checkpoint, then its periodic ones; newest first within each)."""
     path = Path(path).resolve()
     if not path.exists():
         raise FileNotFoundError(f"checkpoint not found: {path}")
-    if (path / "state").is_dir() and (path / "meta").exists():
-        return path
+    if path.is_file():
+        raise InputError(f"{path}: a file, not an orbax checkpoint folder (a .npz export ends in .npz; a torch "
+                         "file must be converted first)")
+    if (path / "state").is_dir():
+        return [path]
+    out = []
     for sub in ("checkpoints/best", "checkpoints/latest", "best", "latest", ""):
         d = path / sub if sub else path
         if d.is_dir():
-            steps = sorted(int(p.name) for p in d.iterdir() if p.name.isdigit() and (p / "state").is_dir())
-            if steps:
-                return d / str(steps[-1])
-    raise FileNotFoundError(
-        f"{path}: no orbax checkpoint found (expected <workdir>/checkpoints/{{best,latest}}/<step>/state)"
-    )
+            steps = sorted((int(p.name) for p in d.iterdir() if p.name.isdigit() and (p / "state").is_dir()),
+                           reverse=True)
+            out += [d / str(s) for s in steps]
+    if not out:
+        raise InputError(
+            f"{path}: no orbax checkpoint found (expected <workdir>/checkpoints/{{best,latest}}/<step>/state)")
+    return list(dict.fromkeys(out))
+
+
+def _find_step_dir(path: Path) -> Path:
+    """Accept a workdir, a ``checkpoints/{latest,best}`` folder or a step folder; return the step folder."""
+    return _step_dirs(path)[0]
+
+
+def _restore_step(step_dir: Path) -> tuple[Any, dict[str, Any]]:
+    ckptr = ocp.Checkpointer(ocp.CompositeCheckpointHandler())
+    out = ckptr.restore(step_dir, args=ocp.args.Composite(state=ocp.args.StandardRestore(),
+                                                           meta=ocp.args.JsonRestore()))
+    return out.state, dict(out.meta)
 
 
 def load_checkpoint_params(path: str | Path) -> tuple[Any, Config, dict[str, Any]]:
     """Params, config and meta from an orbax checkpoint (workdir, manager folder or step folder).
 
-    Prefers ``checkpoints/best`` over ``checkpoints/latest`` when given a workdir.
+    Prefers ``checkpoints/best`` over ``checkpoints/latest`` when given a workdir. A step that does not restore
+    is not silently replaced by another: :class:`InputError` names the broken step, why, and the newest intact
+    step that can be passed instead.
     """
-    step_dir = _find_step_dir(Path(path))
-    ckptr = ocp.Checkpointer(ocp.CompositeCheckpointHandler())
-    out = ckptr.restore(step_dir, args=ocp.args.Composite(state=ocp.args.StandardRestore(),
-                                                           meta=ocp.args.JsonRestore()))
-    meta = dict(out.meta)
+    candidates = _step_dirs(Path(path))
+    step_dir = candidates[0]
+    try:
+        state, meta = _restore_step(step_dir)
+    except Exception as e:  # noqa: BLE001 - any failure of the step's files
+        intact = None
+        for other in candidates[1:]:
+            try:
+                _restore_step(other)
+            except Exception:  # noqa: BLE001
+                continue
+            intact = other
+            break
+        hint = (f"the intact step {intact.name} can be used: pass {intact}" if intact is not None
+                else "no other intact step was found")
+        raise InputError(f"checkpoint step {step_dir.name} at {step_dir} is corrupt or incomplete "
+                         f"({_first_line(e)}); {hint}") from None
     if "config" not in meta:
-        raise ValueError(f"{step_dir}: checkpoint meta has no 'config' (not written by gmonet_jax?)")
-    return out.state["params"], config_from_dict(meta["config"]), meta
+        raise InputError(f"{step_dir}: checkpoint meta has no 'config' (not written by gmonet_jax?)")
+    return state["params"], config_from_dict(meta["config"]), meta
 
 
 def _leaf_name(path) -> str:
@@ -127,13 +189,46 @@ def flatten_params(params: Any) -> dict[str, np.ndarray]:
     for path, leaf in jax.tree_util.tree_flatten_with_path(params)[0]:
         name = _leaf_name(path)
         if name in flat or name == CONFIG_KEY:
-            raise ValueError(f"parameter name collision: {name}")
+            raise InputError(f"parameter name collision: {name}")
         flat[name] = np.asarray(leaf)
     return flat
 
 
-def unflatten_params(flat: dict[str, np.ndarray]) -> dict[str, Any]:
-    """{'a/b/c': array} -> nested dicts (the layout flax params use)."""
+def tree_skeleton(tree: Any) -> Any:
+    """JSON description of a pytree's containers: ``{"dict": {key: ...}}``, ``{"list": [...]}``,
+    ``{"tuple": [...]}``, ``null`` for a leaf. Stored in an export so lists come back as lists."""
+    if isinstance(tree, dict):
+        return {"dict": {str(k): tree_skeleton(v) for k, v in tree.items()}}
+    if isinstance(tree, list | tuple):
+        return {type(tree).__name__ if type(tree) in (list, tuple) else "tuple": [tree_skeleton(v) for v in tree]}
+    return None
+
+
+def unflatten_params(flat: dict[str, np.ndarray], skeleton: Any = None) -> Any:
+    """{'a/b/c': array} -> the nested params. With ``skeleton`` (:func:`tree_skeleton`) the containers are
+    rebuilt exactly (lists stay lists); without it every level is a dict (exports older than the skeleton are
+    rebuilt against the model's own structure by :func:`load_numpy`)."""
+    if skeleton is not None:
+        used = set()
+
+        def build(node, prefix):
+            if node is None:
+                if prefix not in flat:
+                    raise InputError(f"export is missing the array {prefix!r} its structure lists")
+                used.add(prefix)
+                return flat[prefix]
+            (kind, body), = node.items()
+            join = (lambda k: f"{prefix}/{k}" if prefix else str(k))
+            if kind == "dict":
+                return {k: build(v, join(k)) for k, v in body.items()}
+            items = [build(v, join(i)) for i, v in enumerate(body)]
+            return items if kind == "list" else tuple(items)
+
+        tree = build(skeleton, "")
+        extra = sorted(set(flat) - used)
+        if extra:
+            raise InputError(f"export holds arrays its structure does not list: {extra[:5]}")
+        return tree
     tree: dict[str, Any] = {}
     for name, value in flat.items():
         node = tree
@@ -142,6 +237,17 @@ def unflatten_params(flat: dict[str, np.ndarray]) -> dict[str, Any]:
             node = node.setdefault(p, {})
         node[last] = value
     return tree
+
+
+def _like(reference: Any, flat: dict[str, np.ndarray], source: str) -> Any:
+    """Arrange ``flat`` in the pytree structure of ``reference`` (matched by leaf name)."""
+    paths, treedef = jax.tree_util.tree_flatten_with_path(reference)
+    names = [_leaf_name(p) for p, _ in paths]
+    missing, extra = sorted(set(names) - set(flat)), sorted(set(flat) - set(names))
+    if missing or extra:
+        raise InputError(f"{source}: parameters do not match the model its config builds: missing {missing[:5]}, "
+                         f"unexpected {extra[:5]}")
+    return jax.tree_util.tree_unflatten(treedef, [flat[n] for n in names])
 
 
 def _atomic_savez(path: Path, arrays: dict[str, np.ndarray]) -> None:
@@ -161,25 +267,132 @@ def export_numpy(params: Any, cfg: Config, path: str | Path, extra_meta: dict[st
     """Write flat ``name -> array`` params plus the config JSON to ``path`` (.npz), atomically."""
     path = Path(path)
     if path.suffix != ".npz":
-        raise ValueError(f"{path}: the export must be a .npz file")
+        raise InputError(f"{path}: the export must be a .npz file")
     arrays = flatten_params(params)
-    meta = {"config": config_to_dict(cfg), **(extra_meta or {})}
+    meta = {"config": config_to_dict(cfg), "tree": tree_skeleton(params), **(extra_meta or {})}
     arrays[CONFIG_KEY] = np.array(json.dumps(meta, sort_keys=True))
     _atomic_savez(path, arrays)
     return path
 
 
-def load_numpy(path: str | Path) -> tuple[dict[str, Any], Config]:
-    """Inverse of :func:`export_numpy`: (nested params of numpy arrays, Config). Never unpickles."""
+def load_numpy(path: str | Path) -> tuple[Any, Config]:
+    """Inverse of :func:`export_numpy`: (params of numpy arrays in the model's own structure, Config).
+
+    Never unpickles. A truncated or damaged file, a foreign ``.npz`` or a config this version cannot read gives
+    :class:`InputError` naming the file."""
     path = Path(path)
+    if path.is_dir():
+        raise InputError(f"{path}: a folder, not a .npz export (an orbax checkpoint folder is read without .npz)")
     if not path.is_file():
         raise FileNotFoundError(f"exported params not found: {path}")
     try:
         with np.load(path, allow_pickle=False) as z:
             flat = {k: z[k] for k in z.files}
-    except (ValueError, OSError) as e:
-        raise ValueError(f"{path}: not a readable .npz export ({e})") from None
+    except (ValueError, OSError, EOFError, KeyError, zipfile.BadZipFile, zlib.error) as e:
+        raise InputError(f"{path}: not a readable .npz export ({type(e).__name__}: {_first_line(e)})") from None
     if CONFIG_KEY not in flat:
-        raise ValueError(f"{path}: no embedded config ({CONFIG_KEY}); not written by export_numpy")
-    meta = json.loads(str(flat.pop(CONFIG_KEY)))
-    return unflatten_params(flat), config_from_dict(meta["config"])
+        raise InputError(f"{path}: no embedded config ({CONFIG_KEY}); not written by export_numpy")
+    try:
+        meta = json.loads(str(flat.pop(CONFIG_KEY)))
+        cfg = config_from_dict(meta["config"])
+    except (ValueError, KeyError, TypeError) as e:
+        raise InputError(f"{path}: unreadable embedded config ({_first_line(e)})") from None
+    if meta.get("tree") is not None:
+        try:
+            return unflatten_params(flat, meta["tree"]), cfg
+        except InputError as e:
+            raise InputError(f"{path}: {e}") from None
+        except (ValueError, AttributeError, TypeError) as e:
+            raise InputError(f"{path}: unreadable parameter structure ({_first_line(e)})") from None
+    # an export written before the structure was stored: arrange it like the model the config builds
+    from gmonet_jax.model import gmonet
+
+    reference = jax.eval_shape(lambda: gmonet.init_params(jax.random.PRNGKey(0), cfg.model))
+    return _like(reference, flat, str(path)), cfg
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Training workdirs: one run at a time, never two runs mixed
+# ----------------------------------------------------------------------------------------------------------
+
+#: files a training run writes at the top of its workdir (besides ``checkpoints/``)
+RUN_FILES = ("metrics.jsonl", "curves.png", "config.json", "eval.json", "summary.json")
+LOCK_FILE = ".lock"
+
+
+class WorkdirLock:
+    """An exclusive lock on a training workdir (``<workdir>/.lock``, a POSIX record lock).
+
+    The kernel releases it when the process exits in any way (kill -9 included), so a lock is never stale; it
+    is not inherited by worker processes. The file holds the owner's pid and command line for the message a
+    second run gets."""
+
+    def __init__(self, workdir: str | Path):
+        self.path = Path(workdir) / LOCK_FILE
+        self._fh = None
+
+    def acquire(self) -> WorkdirLock:
+        import fcntl
+        import sys
+        import time
+
+        fh = open(self.path, "a+")  # noqa: SIM115 - held open for the lock's lifetime
+        try:
+            fcntl.lockf(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            fh.seek(0)
+            owner = fh.read().strip() or "unknown process"
+            fh.close()
+            raise InputError(f"workdir {self.path.parent} is in use by another run ({owner}); wait for it to "
+                             "finish or choose another --workdir") from None
+        fh.seek(0)
+        fh.truncate()
+        fh.write(f"pid {os.getpid()}, started {time.strftime('%Y-%m-%d %H:%M:%S')}: {' '.join(sys.argv)}\n")
+        fh.flush()
+        self._fh = fh
+        return self
+
+    def release(self) -> None:
+        if self._fh is not None:
+            import fcntl
+
+            fcntl.lockf(self._fh, fcntl.LOCK_UN)
+            self._fh.close()
+            self._fh = None
+
+    def __enter__(self) -> WorkdirLock:
+        return self.acquire()
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
+
+def previous_run(workdir: str | Path) -> list[str]:
+    """What an earlier run left in ``workdir`` (checkpoint steps, run files); empty for a fresh folder."""
+    workdir = Path(workdir)
+    found = []
+    for kind in ("latest", "best"):
+        d = workdir / "checkpoints" / kind
+        steps = sorted(int(p.name) for p in d.iterdir() if p.name.isdigit()) if d.is_dir() else []
+        if steps:
+            found.append(f"{len(steps)} {kind} checkpoint(s), newest step {steps[-1]}")
+    found += [name for name in RUN_FILES if (workdir / name).exists()]
+    return found
+
+
+def prepare_workdir(workdir: str | Path, *, resume: bool, overwrite: bool, log=print) -> None:
+    """Refuse to start a fresh run over an earlier one unless ``overwrite`` (which deletes its checkpoints and
+    run files first); ``resume`` continues it. Call with the workdir locked."""
+    import shutil
+
+    workdir = Path(workdir)
+    old = previous_run(workdir)
+    if not old or resume:
+        return
+    if not overwrite:
+        raise InputError(f"workdir {workdir} holds an earlier run ({', '.join(old)}); pass --resume to continue "
+                         "it, --overwrite to delete it and start afresh, or choose another --workdir")
+    log(f"[train] --overwrite: deleting the earlier run in {workdir} ({', '.join(old)})")
+    shutil.rmtree(workdir / "checkpoints", ignore_errors=True)
+    for name in RUN_FILES:
+        (workdir / name).unlink(missing_ok=True)

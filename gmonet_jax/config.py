@@ -14,8 +14,15 @@ GMONet paper Sec. IV-A; deviations are documented in ``docs/interpretation.md``.
 
 from __future__ import annotations
 
+import ast
 import dataclasses
+import math
+import types
+import typing
 from dataclasses import dataclass, field
+from typing import Any
+
+from gmonet_jax.errors import InputError
 
 
 class _Replace:
@@ -354,3 +361,210 @@ _SECTIONS = {
     "train": TrainConfig,
     "eval": EvalConfig,
 }
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Typed overrides ("section.field=value" from the command line) and validation
+# ----------------------------------------------------------------------------------------------------------
+
+_TRUE, _FALSE = ("true", "1", "yes", "on"), ("false", "0", "no", "off")
+
+
+def _field_types(cls) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+def _literal(text: str):
+    try:
+        return ast.literal_eval(text)
+    except (ValueError, SyntaxError, MemoryError, RecursionError):
+        return text
+
+
+def convert_value(value: Any, hint: Any, what: str) -> Any:
+    """``value`` (a string from the command line or a parsed Python literal) as the declared type ``hint``.
+
+    bool: true/false/yes/no/on/off in any case, 1/0; int: integers only; float: finite numbers; str: as given;
+    ``tuple[X, ...]``: "1,2,3", "(1, 2, 3)", "[1, 2, 3]" or a single value; ``X | None``: "none"/"null" too.
+    Raises :class:`InputError` naming ``what`` (e.g. ``--set train.learning_rate=abc``) and the expected type.
+    """
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        members = [a for a in args if a is not type(None)]
+        if type(None) in args and (value is None or (isinstance(value, str) and value.strip().lower()
+                                                     in ("none", "null"))):
+            return None
+        errors = []
+        for m in members:
+            try:
+                return convert_value(value, m, what)
+            except InputError as e:
+                errors.append(str(e))
+        raise InputError(errors[0] if len(errors) == 1 else f"{what}: expected one of {hint}, got {value!r}")
+    if origin is tuple:
+        if isinstance(value, str):
+            text = value.strip()
+            if text in ("", "()", "[]"):
+                value = ()
+            elif text[0] in "([":
+                value = _literal(text)
+                if isinstance(value, str):
+                    raise InputError(f"{what}: cannot read {text!r} as a tuple")
+            else:
+                value = [_literal(v.strip()) for v in text.split(",") if v.strip()]
+        if not isinstance(value, list | tuple):
+            value = (value,)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(convert_value(v, args[0], f"{what} (element {i})") for i, v in enumerate(value))
+        if len(value) != len(args):
+            raise InputError(f"{what}: expected {len(args)} values, got {len(value)} ({value!r})")
+        return tuple(convert_value(v, a, f"{what} (element {i})") for i, (v, a) in enumerate(zip(value, args,
+                                                                                                 strict=True)))
+    if hint is bool:
+        if isinstance(value, bool):
+            return value
+        text = str(value).strip().lower()
+        if text in _TRUE:
+            return True
+        if text in _FALSE:
+            return False
+        raise InputError(f"{what}: expected a boolean (true/false, 1/0), got {value!r}")
+    if hint is int:
+        if isinstance(value, str):
+            value = _literal(value.strip())
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        raise InputError(f"{what}: expected an integer, got {value!r}")
+    if hint is float:
+        if isinstance(value, str):
+            try:
+                value = float(value.strip())
+            except ValueError:
+                raise InputError(f"{what}: expected a number, got {value!r}") from None
+        if isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value):
+            return float(value)
+        raise InputError(f"{what}: expected a finite number, got {value!r}")
+    if hint is str:
+        text = str(value)
+        if len(text) >= 2 and text[0] == text[-1] and text[0] in "'\"":
+            text = text[1:-1]
+        return text
+    raise InputError(f"{what}: fields of type {hint} cannot be set from the command line")
+
+
+def apply_override(cfg: Config, item: str) -> Config:
+    """``cfg`` with one ``section.field=value`` applied, the value parsed to the field's declared type."""
+    what = f"--set {item}"
+    if "=" not in item or "." not in item.split("=", 1)[0]:
+        raise InputError(f"{what}: expected SECTION.FIELD=VALUE, e.g. train.learning_rate=1e-3")
+    key, raw = item.split("=", 1)
+    section, name = (s.strip() for s in key.split(".", 1))
+    if section not in _SECTIONS:
+        raise InputError(f"{what}: unknown section {section!r}; choose one of {list(_SECTIONS)}")
+    sub = getattr(cfg, section)
+    hints = _field_types(type(sub))
+    if name not in hints:
+        raise InputError(f"{what}: {section} has no field {name!r}; fields: {', '.join(hints)}")
+    value = convert_value(raw, hints[name], what)
+    return cfg.replace(**{section: sub.replace(**{name: value})})
+
+
+def _rule(pred, text):
+    return pred, text
+
+
+_POS = _rule(lambda v: v > 0, "must be > 0")
+_NONNEG = _rule(lambda v: v >= 0, "must be >= 0")
+_GE1 = _rule(lambda v: v >= 1, "must be >= 1")
+_UNIT = _rule(lambda v: 0 < v <= 1, "must be in (0, 1]")
+_ALL_GE1 = _rule(lambda v: all(x >= 1 for x in v), "every entry must be >= 1")
+_ALL_POS = _rule(lambda v: all(x > 0 for x in v), "every entry must be > 0")
+
+
+def _one_of(*names):
+    return _rule(lambda v: v in names, f"must be one of {list(names)}")
+
+
+#: (section, field) -> (predicate, what it requires); checked by :func:`check_config`.
+FIELD_RULES: dict[tuple[str, str], tuple] = {
+    ("data", "dataset"): _one_of("3dmatch", "kitti", "npz", "synthetic"),
+    ("data", "voxel_size"): _POS, ("data", "num_stages"): _GE1, ("data", "base_radius"): _POS,
+    ("data", "neighbor_limits"): _ALL_GE1, ("data", "point_limit"): _GE1, ("data", "fine_level"): _NONNEG,
+    ("data", "matching_radius"): _POS, ("data", "overlap_radius"): _POS, ("data", "patch_k"): _GE1,
+    ("data", "positive_overlap"): _UNIT, ("data", "max_correspondences"): _GE1, ("data", "upsampling_limit"): _GE1,
+    ("data", "budget_steps"): _ALL_POS, ("data", "budget_ratios"): _ALL_POS, ("data", "budget_multiple"): _GE1,
+    ("data", "ladder_classes"): _GE1, ("data", "augment_noise"): _NONNEG,
+    ("data", "augment_scale"): _rule(lambda v: v is None or 0 < v[0] <= v[1], "must be None or 0 < low <= high"),
+    ("data", "augment_shift"): _rule(lambda v: v is None or v >= 0, "must be None or >= 0"),
+    ("model", "num_stages"): _GE1, ("model", "input_dim"): _GE1, ("model", "init_dim"): _GE1,
+    ("model", "kernel_size"): _GE1, ("model", "init_radius"): _POS, ("model", "init_sigma"): _POS,
+    ("model", "group_norm"): _GE1, ("model", "encoder_channels"): _ALL_GE1, ("model", "fine_dim"): _GE1,
+    ("model", "transformer_input_dim"): _GE1, ("model", "hidden_dim"): _GE1, ("model", "output_dim"): _GE1,
+    ("model", "num_heads"): _GE1,
+    ("model", "blocks"): _rule(lambda v: len(v) > 0 and all(b in ("self", "cross") for b in v),
+                               "must be a non-empty list of 'self' / 'cross'"),
+    ("model", "sigma_d"): _POS, ("model", "sigma_a"): _POS, ("model", "angle_k"): _GE1,
+    ("model", "reduction_a"): _one_of("max", "mean"), ("model", "fine_level"): _NONNEG,
+    ("model", "embed_chunk"): _GE1, ("model", "embed_method"): _one_of("chebyshev", "exact"),
+    ("model", "embed_nodes_d"): _GE1, ("model", "embed_nodes_a"): _GE1,
+    ("loss", "lambda_c"): _NONNEG, ("loss", "lambda_f"): _NONNEG, ("loss", "circle_log_scale"): _POS,
+    ("loss", "circle_pos_radius"): _POS, ("loss", "circle_neg_radius"): _POS,
+    ("loss", "circle_pos_threshold"): _UNIT,
+    ("train", "learning_rate"): _POS, ("train", "weight_decay"): _NONNEG, ("train", "lr_decay"): _UNIT,
+    ("train", "lr_decay_epochs"): _GE1, ("train", "grad_clip"): _NONNEG, ("train", "epochs"): _GE1,
+    ("train", "batch_size"): _GE1, ("train", "max_bad_steps"): _GE1, ("train", "checkpoint_every"): _GE1,
+    ("train", "max_to_keep"): _GE1, ("train", "val_pairs"): _NONNEG, ("train", "train_pairs"): _NONNEG,
+    ("eval", "samples"): _rule(lambda v: len(v) > 0 and all(x >= 1 for x in v), "must be non-empty, entries >= 1"),
+    ("eval", "ransac_distance"): _POS, ("eval", "ransac_n"): _rule(lambda v: v >= 3, "must be >= 3"),
+    ("eval", "ransac_iterations"): _GE1, ("eval", "ransac_confidence"): _UNIT, ("eval", "rr_threshold"): _POS,
+    ("eval", "inlier_threshold"): _POS, ("eval", "fmr_threshold"): _POS,
+}
+for _sec in ("pgmo", "fgmo"):
+    FIELD_RULES.update({
+        (_sec, "alpha"): _NONNEG, (_sec, "epsilon"): _POS, (_sec, "num_outer"): _GE1, (_sec, "num_inner"): _GE1,
+        (_sec, "epsilon_start"): _rule(lambda v: v is None or v > 0, "must be None or > 0"),
+        (_sec, "batch_method"): _one_of("auto", "vmap", "map", "split"),
+    })
+FIELD_RULES.update({
+    ("pgmo", "gw_weight"): _NONNEG, ("pgmo", "min_mass"): _UNIT,
+    ("fgmo", "subset_size"): _rule(lambda v: v >= 2, "must be >= 2"), ("fgmo", "num_subsets"): _GE1,
+    ("fgmo", "quad_weight"): _NONNEG, ("fgmo", "proximal_mix"): _rule(lambda v: 0 <= v <= 1, "must be in [0, 1]"),
+    ("fgmo", "num_final"): _NONNEG, ("fgmo", "polytope"): _one_of("full", "sub"), ("fgmo", "min_pairs"): _GE1,
+})
+
+
+def check_config(cfg: Config) -> list[str]:
+    """Every problem with ``cfg``, one ``section.field = value: requirement`` line each (empty when valid)."""
+    problems = []
+    for (sec, name), (pred, text) in FIELD_RULES.items():
+        value = getattr(getattr(cfg, sec), name)
+        try:
+            ok = bool(pred(value))
+        except TypeError:
+            ok = False
+        if not ok:
+            problems.append(f"{sec}.{name} = {value!r}: {text}")
+    d, m = cfg.data, cfg.model
+    if m.num_stages != d.num_stages:
+        problems.append(f"model.num_stages = {m.num_stages} and data.num_stages = {d.num_stages} must be equal")
+    if m.fine_level != d.fine_level:
+        problems.append(f"model.fine_level = {m.fine_level} and data.fine_level = {d.fine_level} must be equal")
+    if not 0 <= d.fine_level < d.num_stages:
+        problems.append(f"data.fine_level = {d.fine_level}: must be a level of the pyramid, 0..{d.num_stages - 1}")
+    if len(m.encoder_channels) != m.num_stages:
+        problems.append(f"model.encoder_channels has {len(m.encoder_channels)} entries, model.num_stages is "
+                        f"{m.num_stages}")
+    if d.neighbor_limits and len(d.neighbor_limits) != d.num_stages:
+        problems.append(f"data.neighbor_limits has {len(d.neighbor_limits)} entries, data.num_stages is "
+                        f"{d.num_stages} (or give () to calibrate them)")
+    if m.num_heads >= 1 and m.hidden_dim % m.num_heads:
+        problems.append(f"model.hidden_dim = {m.hidden_dim} must be divisible by model.num_heads = {m.num_heads}")
+    return problems
+
+
+def validate_config(cfg: Config, source: str = "config") -> Config:
+    """``cfg`` when :func:`check_config` finds nothing; else :class:`InputError` listing every problem."""
+    problems = check_config(cfg)
+    if problems:
+        raise InputError(f"{source}: invalid configuration: " + "; ".join(problems))
+    return cfg

@@ -339,6 +339,7 @@ def train_and_evaluate(
     progress: bool = True,
     on_step=None,
     log=print,
+    overwrite: bool = False,
 ) -> dict[str, Any]:
     """Train GMONet on ``train_source`` (any source of PairSamples), validating on ``val_source`` each epoch.
 
@@ -347,7 +348,57 @@ def train_and_evaluate(
     newest periodic checkpoint, exactly (same data order, augmentation and solver sampling as an uninterrupted
     run). ``on_step(step, checkpointer)``: called after every step (tests use it to kill the process).
     Returns a summary dict (steps, epochs, wall time, compiled shapes, last/best validation metrics).
+
+    The workdir is locked for the run (a second run on it is refused; the lock goes with the process). A
+    workdir holding an earlier run is refused unless ``resume`` (continue it, with the same model config) or
+    ``overwrite`` (delete it first): two runs' checkpoints are never mixed.
     """
+    from gmonet_jax.checkpoint import WorkdirLock, prepare_workdir
+    from gmonet_jax.errors import InputError
+
+    workdir = Path(workdir)
+    try:
+        workdir.mkdir(parents=True, exist_ok=True)
+        lock = WorkdirLock(workdir).acquire()
+    except (FileExistsError, NotADirectoryError, PermissionError, OSError) as e:
+        raise InputError(f"workdir {workdir}: cannot create or write it ({e.strerror or e})") from None
+    try:
+        prepare_workdir(workdir, resume=resume, overwrite=overwrite, log=log)
+        return _train_locked(cfg, workdir, train_source, val_source, resume=resume, max_steps=max_steps,
+                             num_workers=num_workers, val_pairs=val_pairs, val_rr_pairs=val_rr_pairs,
+                             progress=progress, on_step=on_step, log=log)
+    finally:
+        lock.release()
+
+
+def _config_conflicts(stored: dict, cfg: Config) -> tuple[list[str], list[str]]:
+    """(model-field differences, other differences) between a checkpoint's stored config and ``cfg``."""
+    from gmonet_jax.config import config_to_dict
+
+    now = json_ready(config_to_dict(cfg))
+    stored = json_ready(stored)
+    model, other = [], []
+    for sec, fields in now.items():
+        if not isinstance(fields, dict):
+            continue
+        for name, value in fields.items():
+            old = stored.get(sec, {}).get(name, "<absent>") if isinstance(stored.get(sec), dict) else "<absent>"
+            if old != value:
+                (model if sec == "model" else other).append(f"{sec}.{name}: checkpoint {old!r}, now {value!r}")
+    return model, other
+
+
+def json_ready(obj):
+    """Tuples as lists, recursively (what a config looks like after a JSON round trip)."""
+    if isinstance(obj, dict):
+        return {k: json_ready(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [json_ready(v) for v in obj]
+    return obj
+
+
+def _train_locked(cfg, workdir: Path, train_source, val_source, *, resume, max_steps, num_workers, val_pairs,
+                  val_rr_pairs, progress, on_step, log) -> dict[str, Any]:
     import json
     import time
 
@@ -357,9 +408,8 @@ def train_and_evaluate(
     from gmonet_jax.config import config_to_dict
     from gmonet_jax.data.loader import PairLoader, calibrate_budget_ladder, make_batch
     from gmonet_jax.data.pyramid import budget_ladder
+    from gmonet_jax.errors import InputError
 
-    workdir = Path(workdir)
-    workdir.mkdir(parents=True, exist_ok=True)
     tc = cfg.train
     train_source = spread_subset(train_source, tc.train_pairs)
     if val_source is not None:
@@ -385,9 +435,23 @@ def train_and_evaluate(
     state = init_state(cfg, first, tx)
     history: dict[str, Any] = {"best": None}
     if resume:
-        restored = ckpt.restore_latest(state)
+        stored = ckpt.read_meta()
+        if stored is not None and "config" in stored:
+            model_diffs, other_diffs = _config_conflicts(stored["config"], cfg)
+            if model_diffs:
+                ckpt.close()
+                raise InputError(
+                    f"--resume: the checkpoint in {workdir} is preset {stored['config'].get('name')!r} with another "
+                    f"model than this run's (preset {cfg.name!r}): {'; '.join(model_diffs[:3])}"
+                    f"{' ...' if len(model_diffs) > 3 else ''}. Resume with the same --preset and --set options, "
+                    "or choose another --workdir")
+            if other_diffs:
+                log(f"[train] --resume: config differs from the checkpoint's in {'; '.join(other_diffs[:4])}"
+                    f"{' ...' if len(other_diffs) > 4 else ''}")
+        restored = ckpt.restore_latest(state, log=log)
         if restored is None:
             log(f"[train] --resume: no checkpoint in {workdir / 'checkpoints'}; starting from scratch")
+            log_path.unlink(missing_ok=True)
         else:
             state, meta = restored
             loader.restore(meta["loader"])

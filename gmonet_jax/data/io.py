@@ -16,6 +16,8 @@ from typing import Any
 
 import numpy as np
 
+from gmonet_jax.errors import InputError
+
 # (module, name) pairs a metadata pickle or a legacy torch.save of numpy arrays may reference.
 _ALLOWED_GLOBALS = {
     ("numpy", "ndarray"),
@@ -87,9 +89,9 @@ def restricted_load(path: str | Path, *, max_objects: int = 1) -> list[Any]:
         except UnsafePickleError:
             raise
         except Exception as e:  # truncated / corrupt
-            raise ValueError(f"{path}: corrupt or unreadable pickle ({type(e).__name__}: {e})") from None
+            raise InputError(f"{path}: corrupt or unreadable pickle ({type(e).__name__}: {e})") from None
     if not out:
-        raise ValueError(f"{path}: empty pickle file")
+        raise InputError(f"{path}: empty pickle file")
     return out
 
 
@@ -107,14 +109,14 @@ def load_pth(path: str | Path) -> np.ndarray:
     """
     path = Path(path)
     if path.is_file() and path.read_bytes()[:2] == b"PK":
-        raise ValueError(
+        raise InputError(
             f"{path}: zip-format torch file (torch >= 1.6 default); only legacy torch.save pickles of numpy "
             "arrays can be read without torch - re-save with _use_new_zipfile_serialization=False or as .npy"
         )
     objs = restricted_load(path, max_objects=4)
     arrays = [o for o in objs if isinstance(o, np.ndarray)]
     if not arrays:
-        raise ValueError(f"{path}: no numpy array found in the torch pickle (objects: "
+        raise InputError(f"{path}: no numpy array found in the torch pickle (objects: "
                          f"{[type(o).__name__ for o in objs]})")
     return arrays[-1]
 
@@ -126,56 +128,79 @@ def load_kitti_bin(path: str | Path) -> np.ndarray:
         raise FileNotFoundError(f"KITTI velodyne file not found: {path}")
     raw = np.fromfile(path, dtype=np.float32)
     if raw.size == 0 or raw.size % 4:
-        raise ValueError(f"{path}: size {raw.size * 4} bytes is not a multiple of 16 (x, y, z, intensity float32)")
+        raise InputError(f"{path}: size {raw.size * 4} bytes is not a multiple of 16 (x, y, z, intensity float32)")
     return raw.reshape(-1, 4)[:, :3].copy()
 
 
-def load_points(path: str | Path) -> np.ndarray:
-    """Read an (N, 3) point cloud from ``.pth`` (legacy torch pickle), ``.npy``, ``.ply``/``.pcd`` or KITTI ``.bin``.
+POINT_FILE_TYPES = (".ply", ".pcd", ".xyz", ".npy", ".bin", ".pth")
 
-    Returns float32 (N, 3) with non-finite rows dropped (with a warning). Errors name the file.
+
+def load_xyz(path: str | Path) -> np.ndarray:
+    """Text points: one ``x y z [...]`` row per line (``#`` comments), float64."""
+    path = Path(path)
+    text = path.read_text(errors="replace")
+    if not any(ln.strip() and not ln.lstrip().startswith("#") for ln in text.splitlines()):
+        raise InputError(f"{path}: empty point cloud file")
+    try:
+        return np.loadtxt(path, dtype=np.float64, ndmin=2, comments="#")
+    except ValueError as e:
+        raise InputError(f"{path}: unreadable .xyz text ({e})") from None
+
+
+def load_points(path: str | Path, dtype=np.float32) -> np.ndarray:
+    """Read an (N, 3) point cloud from ``.ply``/``.pcd``, ``.xyz`` (text), ``.npy``, KITTI ``.bin`` or ``.pth``
+    (legacy torch pickle).
+
+    Returns (N, 3) ``dtype`` (float32; float64 keeps georeferenced coordinates exact) with non-finite rows
+    dropped (with a warning). Errors name the file.
     """
     path = Path(path)
+    if path.is_dir():
+        raise InputError(f"{path}: is a folder; expected a point cloud file ({', '.join(POINT_FILE_TYPES)})")
     if not path.is_file():
         raise FileNotFoundError(f"point cloud file not found: {path}")
     suffix = path.suffix.lower()
+    if path.stat().st_size == 0:
+        raise InputError(f"{path}: empty file (0 bytes)")
     try:
         if suffix == ".pth":
             pts = load_pth(path)
         elif suffix == ".npy":
             pts = np.load(path, allow_pickle=False)
+        elif suffix == ".xyz":
+            pts = load_xyz(path)
         elif suffix in (".ply", ".pcd"):
             import open3d as o3d  # lazy: open3d is slow to import
 
             pcd = o3d.io.read_point_cloud(str(path))
             pts = np.asarray(pcd.points)
             if pts.size == 0:
-                raise ValueError("no points read (empty or unreadable file)")
+                raise InputError("no points read (empty or unreadable file)")
         elif suffix == ".bin":
             pts = load_kitti_bin(path)
         else:
-            raise ValueError(f"unsupported point cloud extension {suffix!r} (use .pth, .npy, .ply, .pcd, .bin)")
+            raise InputError(f"unsupported point cloud extension {suffix!r} (use {', '.join(POINT_FILE_TYPES)})")
     except (UnsafePickleError, FileNotFoundError):
         raise
-    except ValueError as e:
-        msg = str(e)
-        raise ValueError(msg if str(path) in msg else f"{path}: {msg}") from None
-    return check_points(pts, name=str(path))
+    except (ValueError, EOFError, OSError) as e:
+        msg = str(e) or type(e).__name__
+        raise InputError(msg if str(path) in msg else f"{path}: {msg}") from None
+    return check_points(pts, name=str(path), dtype=dtype)
 
 
-def check_points(points: Any, name: str = "points", min_points: int = 1) -> np.ndarray:
-    """Validate an (N, 3+) array; returns float32 (N, 3) xyz with NaN/Inf rows dropped (warns when any are)."""
+def check_points(points: Any, name: str = "points", min_points: int = 1, dtype=np.float32) -> np.ndarray:
+    """Validate an (N, 3+) array; returns ``dtype`` (N, 3) xyz with NaN/Inf rows dropped (warns when any are)."""
     pts = np.asarray(points)
     if pts.ndim != 2 or pts.shape[1] < 3:
-        raise ValueError(f"{name}: expected an (N, 3) point array, got shape {pts.shape}")
+        raise InputError(f"{name}: expected an (N, 3) point array, got shape {pts.shape}")
     if not np.issubdtype(pts.dtype, np.number):
-        raise ValueError(f"{name}: expected numeric coordinates, got dtype {pts.dtype}")
-    pts = pts[:, :3].astype(np.float32, copy=False)
+        raise InputError(f"{name}: expected numeric coordinates, got dtype {pts.dtype}")
+    pts = pts[:, :3].astype(dtype, copy=False)
     finite = np.isfinite(pts).all(axis=1)
     if not finite.all():
         bad = int((~finite).sum())
         warnings.warn(f"{name}: dropped {bad} of {len(pts)} points with NaN/Inf coordinates", stacklevel=2)
         pts = pts[finite]
     if len(pts) < min_points:
-        raise ValueError(f"{name}: {len(pts)} valid points, need at least {min_points}")
+        raise InputError(f"{name}: {len(pts)} valid points, need at least {min_points}")
     return np.ascontiguousarray(pts)

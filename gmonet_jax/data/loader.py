@@ -271,6 +271,25 @@ def epoch_order(n: int, seed: int, epoch: int, shuffle: bool) -> np.ndarray:
     return np.random.default_rng(np.random.SeedSequence([seed, epoch, 7])).permutation(n)
 
 
+def _exit_with_parent(worker_index: int = 0, worker_count: int = 0, poll_s: float = 0.5) -> None:
+    """Worker-process initialiser: exit as soon as the process that started this worker is gone.
+
+    A SIGKILLed training run cannot stop its loader workers itself; without this they (and the
+    multiprocessing resource tracker they keep open) would live on, each holding a few hundred MB."""
+    import os
+    import threading
+
+    parent = os.getppid()
+
+    def watch():
+        while True:
+            time.sleep(poll_s)
+            if os.getppid() != parent:
+                os._exit(0)
+
+    threading.Thread(target=watch, name="gmonet-exit-with-parent", daemon=True).start()
+
+
 class _LoadAt:
     """Picklable map (global position k = epoch * n + step -> Batch) for worker processes."""
 
@@ -344,7 +363,8 @@ class PairLoader:
 
             ds = gp.MapDataset.range(start, stop).map(load)
             yield from ds.to_iter_dataset(gp.ReadOptions(num_threads=0, prefetch_buffer_size=0)).mp_prefetch(
-                gp.MultiprocessingOptions(num_workers=self.num_workers, per_worker_buffer_size=self.prefetch))
+                gp.MultiprocessingOptions(num_workers=self.num_workers, per_worker_buffer_size=self.prefetch),
+                worker_init_fn=_exit_with_parent)
         else:
             from concurrent.futures import ThreadPoolExecutor
 

@@ -26,6 +26,7 @@ import numpy as np
 
 from gmonet_jax.data.batch import PairSample
 from gmonet_jax.data.io import check_points, load_pickle, load_points
+from gmonet_jax.errors import InputError
 from gmonet_jax.geometry import check_rigid, inverse_transform, make_transform
 
 BENCHMARKS = ("3DMatch", "3DLoMatch")
@@ -62,7 +63,7 @@ def _read_numbers(path: Path) -> list[list[str]]:
 def _read_blocks(path: Path, rows: int, cols: int) -> tuple[dict[tuple[int, int], np.ndarray], int]:
     lines = _read_numbers(path)
     if len(lines) % (rows + 1):
-        raise ValueError(f"{path}: {len(lines)} non-empty lines is not a multiple of {rows + 1} "
+        raise InputError(f"{path}: {len(lines)} non-empty lines is not a multiple of {rows + 1} "
                          f"(a header 'i j n' and a {rows}x{cols} matrix per pair)")
     out: dict[tuple[int, int], np.ndarray] = {}
     num_fragments = 0
@@ -72,9 +73,9 @@ def _read_blocks(path: Path, rows: int, cols: int) -> tuple[dict[tuple[int, int]
             i, j, n = int(head[0]), int(head[1]), int(head[2])
             mat = np.array([[float(v) for v in lines[b + 1 + r][:cols]] for r in range(rows)])
         except (ValueError, IndexError):
-            raise ValueError(f"{path}: malformed block at non-empty line {b + 1}: {head}") from None
+            raise InputError(f"{path}: malformed block at non-empty line {b + 1}: {head}") from None
         if mat.shape != (rows, cols):
-            raise ValueError(f"{path}: block for pair ({i}, {j}) is not {rows}x{cols}")
+            raise InputError(f"{path}: block for pair ({i}, {j}) is not {rows}x{cols}")
         out[(i, j)] = mat
         num_fragments = n
     return out, num_fragments
@@ -98,7 +99,7 @@ def read_gt_overlap(path: str | Path) -> dict[tuple[int, int], float]:
         try:
             out[(int(row[0]), int(row[1]))] = float(row[2])
         except (ValueError, IndexError):
-            raise ValueError(f"{path}: malformed line {k + 1}: {row} (expected 'i,j,overlap')") from None
+            raise InputError(f"{path}: malformed line {k + 1}: {row} (expected 'i,j,overlap')") from None
     return out
 
 
@@ -132,7 +133,7 @@ def read_benchmark_scene(scene_dir: str | Path) -> BenchmarkScene:
 def read_benchmark(benchmarks_dir: str | Path, benchmark: str) -> dict[str, BenchmarkScene]:
     """All scenes of one benchmark: ``benchmarks_dir/<benchmark>/<scene>/`` -> {scene: BenchmarkScene}."""
     if benchmark not in BENCHMARKS:
-        raise ValueError(f"unknown benchmark {benchmark!r}; choose one of {BENCHMARKS}")
+        raise InputError(f"unknown benchmark {benchmark!r}; choose one of {BENCHMARKS}")
     root = Path(benchmarks_dir) / benchmark
     if not root.is_dir():
         raise FileNotFoundError(f"benchmark folder not found: {root}\n{THREEDMATCH_LAYOUT}")
@@ -188,13 +189,13 @@ class NpzPairSource:
         else:
             files = [Path(f) for f in root]
         if benchmark is not None and benchmark not in BENCHMARKS:
-            raise ValueError(f"unknown benchmark {benchmark!r}; choose one of {BENCHMARKS} or None")
+            raise InputError(f"unknown benchmark {benchmark!r}; choose one of {BENCHMARKS} or None")
         self.files: list[Path] = []
         self._meta: list[dict[str, Any]] = []
         for f in files:
             m = _NPZ_NAME.match(f.name)
             if m is None:
-                raise ValueError(f"{f}: pair file name must be <scene>__<ref_id>__<src_id>.npz")
+                raise InputError(f"{f}: pair file name must be <scene>__<ref_id>__<src_id>.npz")
             meta = {"scene": m["scene"], "ref_id": int(m["ref"]), "src_id": int(m["src"]), "path": str(f)}
             if benchmark is not None:
                 with self._open(f) as z:
@@ -212,7 +213,7 @@ class NpzPairSource:
         try:
             return np.load(path, allow_pickle=False)
         except Exception as e:
-            raise ValueError(f"{path}: not a readable .npz file ({type(e).__name__}: {e})") from None
+            raise InputError(f"{path}: not a readable .npz file ({type(e).__name__}: {e})") from None
 
     def __len__(self) -> int:
         return len(self.files)
@@ -227,12 +228,12 @@ class NpzPairSource:
         with self._open(path) as z:
             missing = {"src", "ref", "transform"} - set(z.files)
             if missing:
-                raise ValueError(f"{path}: missing keys {sorted(missing)} (have {sorted(z.files)})")
+                raise InputError(f"{path}: missing keys {sorted(missing)} (have {sorted(z.files)})")
             try:
                 src, ref, t = z["src"], z["ref"], z["transform"]
                 extra = {k: z[k].item() for k in ("overlap", "overlap_benchmark", "benchmark") if k in z.files}
             except Exception as e:
-                raise ValueError(f"{path}: corrupt array data ({type(e).__name__}: {e})") from None
+                raise InputError(f"{path}: corrupt array data ({type(e).__name__}: {e})") from None
         meta = self.describe(index)
         meta.update({k: (float(v) if k.startswith("overlap") else str(v)) for k, v in extra.items()})
         return _sample(src, ref, t, str(path), **meta)
@@ -264,18 +265,18 @@ def parse_3dmatch_metadata(obj: Any, source: str = "<metadata>") -> list[dict[st
                     "overlap": float(d.get("overlap", np.nan)),
                 })
             except (KeyError, TypeError, ValueError) as e:
-                raise ValueError(f"{source}: entry {k} is not a GeoTransformer metadata record ({e!r})") from None
+                raise InputError(f"{source}: entry {k} is not a GeoTransformer metadata record ({e!r})") from None
     elif isinstance(obj, dict):
         need = {"src", "tgt", "rot", "trans"}
         if not need <= set(obj):
-            raise ValueError(f"{source}: Predator metadata needs keys {sorted(need)}, has {sorted(obj)}")
+            raise InputError(f"{source}: Predator metadata needs keys {sorted(need)}, has {sorted(obj)}")
         n = len(obj["src"])
         overlaps = obj.get("overlap", [np.nan] * n)
         for k in range(n):
             src_path, ref_path = str(obj["src"][k]), str(obj["tgt"][k])
             ms, mr = _FRAG.search(src_path), _FRAG.search(ref_path)
             if ms is None or mr is None:
-                raise ValueError(f"{source}: entry {k} paths {src_path!r}/{ref_path!r} lack cloud_bin_<N>")
+                raise InputError(f"{source}: entry {k} paths {src_path!r}/{ref_path!r} lack cloud_bin_<N>")
             records.append({
                 "scene": Path(ref_path).parent.name, "ref_id": int(mr.group(1)), "src_id": int(ms.group(1)),
                 "ref_path": ref_path, "src_path": src_path,
@@ -284,7 +285,7 @@ def parse_3dmatch_metadata(obj: Any, source: str = "<metadata>") -> list[dict[st
                 "overlap": float(overlaps[k]),
             })
     else:
-        raise ValueError(f"{source}: expected a list of dicts (GeoTransformer) or a dict of lists (Predator), "
+        raise InputError(f"{source}: expected a list of dicts (GeoTransformer) or a dict of lists (Predator), "
                          f"got {type(obj).__name__}")
     return records
 
@@ -316,9 +317,9 @@ class ThreeDMatchSource:
                  metadata: str | Path | None = None, min_overlap: float | None = None):
         valid = ("train", "val", "test", *BENCHMARKS)
         if split not in valid:
-            raise ValueError(f"unknown 3DMatch split {split!r}; choose one of {valid}")
+            raise InputError(f"unknown 3DMatch split {split!r}; choose one of {valid}")
         if benchmark not in BENCHMARKS:
-            raise ValueError(f"unknown benchmark {benchmark!r}; choose one of {BENCHMARKS}")
+            raise InputError(f"unknown benchmark {benchmark!r}; choose one of {BENCHMARKS}")
         self.root = Path(root)
         if not self.root.is_dir():
             raise FileNotFoundError(f"3DMatch root not found: {self.root}\n{THREEDMATCH_LAYOUT}")
@@ -382,9 +383,9 @@ def read_kitti_poses(path: str | Path) -> np.ndarray:
     try:
         vals = np.array([[float(v) for v in r[-12:]] for r in rows if len(r) in (12, 13)])
     except ValueError:
-        raise ValueError(f"{path}: non-numeric pose values") from None
+        raise InputError(f"{path}: non-numeric pose values") from None
     if len(vals) != len(rows) or len(vals) == 0:
-        raise ValueError(f"{path}: every line must hold 12 pose values (3x4 row-major)")
+        raise InputError(f"{path}: every line must hold 12 pose values (3x4 row-major)")
     poses = np.tile(np.eye(4), (len(vals), 1, 1))
     poses[:, :3, :4] = vals.reshape(-1, 3, 4)
     return poses
@@ -399,11 +400,11 @@ def read_kitti_calib(path: str | Path) -> np.ndarray:
         if ln.startswith("Tr:") or ln.startswith("Tr_velo_to_cam:"):
             vals = [float(v) for v in ln.split(":", 1)[1].split()]
             if len(vals) != 12:
-                raise ValueError(f"{path}: Tr line has {len(vals)} values, expected 12")
+                raise InputError(f"{path}: Tr line has {len(vals)} values, expected 12")
             tr = np.eye(4)
             tr[:3] = np.reshape(vals, (3, 4))
             return tr
-    raise ValueError(f"{path}: no 'Tr:' (velodyne -> cam0) line")
+    raise InputError(f"{path}: no 'Tr:' (velodyne -> cam0) line")
 
 
 def kitti_relative_transform(pose_src: np.ndarray, pose_ref: np.ndarray, tr: np.ndarray) -> np.ndarray:
@@ -450,9 +451,9 @@ class KittiSource:
                  voxel_size: float | None = 0.3, sequences: Sequence[int] | None = None,
                  min_distance: float = 10.0):
         if split not in KITTI_SPLITS:
-            raise ValueError(f"unknown KITTI split {split!r}; choose one of {tuple(KITTI_SPLITS)}")
+            raise InputError(f"unknown KITTI split {split!r}; choose one of {tuple(KITTI_SPLITS)}")
         if layout not in ("raw", "downsampled"):
-            raise ValueError(f"unknown KITTI layout {layout!r}; choose 'raw' or 'downsampled'")
+            raise InputError(f"unknown KITTI layout {layout!r}; choose 'raw' or 'downsampled'")
         self.root = Path(root)
         if not self.root.is_dir():
             raise FileNotFoundError(f"KITTI root not found: {self.root}\n{KITTI_LAYOUT}")
@@ -464,7 +465,7 @@ class KittiSource:
                 raise FileNotFoundError(f"KITTI metadata not found: {meta_path}\n{KITTI_LAYOUT}")
             meta = load_pickle(meta_path)
             if not isinstance(meta, list):
-                raise ValueError(f"{meta_path}: expected a list of dicts (GeoTransformer KITTI metadata)")
+                raise InputError(f"{meta_path}: expected a list of dicts (GeoTransformer KITTI metadata)")
             for k, d in enumerate(meta):
                 try:
                     self.records.append({
@@ -472,7 +473,7 @@ class KittiSource:
                         "ref_path": self.root / str(d["pcd0"]), "src_path": self.root / str(d["pcd1"]),
                         "transform": np.asarray(d["transform"], np.float64)})
                 except (KeyError, TypeError, ValueError) as e:
-                    raise ValueError(f"{meta_path}: entry {k} is not a KITTI metadata record ({e!r})") from None
+                    raise InputError(f"{meta_path}: entry {k} is not a KITTI metadata record ({e!r})") from None
         else:
             for seq in sequences if sequences is not None else KITTI_SPLITS[split]:
                 seq_dir = self.root / "sequences" / f"{seq:02d}"

@@ -47,6 +47,7 @@ import pickle
 import shutil
 import sys
 import tempfile
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -818,31 +819,72 @@ def generate_scene(cfg: SyntheticConfig, split: str, index: int):
     return scene, poses, fragments, pairs, info_rng
 
 
-def generate_dataset(out: str | Path, cfg: SyntheticConfig = DEFAULT_CONFIG, *, progress: bool = True) -> Path:
+def generate_dataset(out: str | Path, cfg: SyntheticConfig = DEFAULT_CONFIG, *, progress: bool = True,
+                     replace: bool = False) -> Path:
     """Generate the dataset described by ``cfg`` into the new directory ``out`` (atomically) and return it.
 
     The files are written to a temporary sibling directory that is renamed to ``out`` at the end, so an
-    interrupted run never leaves a partial dataset. Raises FileExistsError when ``out`` already exists.
+    interrupted run never leaves a partial dataset. Raises FileExistsError when ``out`` already exists, unless
+    ``replace`` (the old dataset is replaced once the new one is complete).
     """
     if not isinstance(cfg, SyntheticConfig):
         raise TypeError(f"cfg must be a SyntheticConfig, got {type(cfg).__name__}")
-    return write_directory_atomically(out, lambda tmp: _generate_into(tmp, cfg, progress))
+    return write_directory_atomically(out, lambda tmp: _generate_into(tmp, cfg, progress), replace=replace)
 
 
-def write_directory_atomically(out: str | Path, fill) -> Path:
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def remove_stale_partials(out: str | Path, log=None) -> list[Path]:
+    """Delete the temporary ``.<name>.partial-<pid>-*`` siblings of ``out`` left by killed generator runs (their
+    process is gone; folders of the older, pid-less naming when over an hour old). Returns what was removed."""
+    out = Path(out)
+    removed = []
+    if not out.parent.is_dir():
+        return removed
+    for p in out.parent.glob(f".{out.name}.partial-*"):
+        if not p.is_dir():
+            continue
+        tag = p.name[len(f".{out.name}.partial-"):].split("-", 1)[0]
+        stale = (not _pid_alive(int(tag))) if tag.isdigit() else (time.time() - p.stat().st_mtime > 3600)
+        if stale:
+            shutil.rmtree(p, ignore_errors=True)
+            removed.append(p)
+            if log is not None:
+                log(f"removed {p}, left by an interrupted run")
+    return removed
+
+
+def write_directory_atomically(out: str | Path, fill, *, replace: bool = False) -> Path:
     """Create the new directory ``out`` by ``fill(tmp)`` into a temporary sibling that is renamed at the end.
 
-    An interrupted or failing ``fill`` leaves nothing behind. Raises FileExistsError when ``out`` exists.
+    An interrupted or failing ``fill`` leaves nothing behind (a kill -9 leaves the temporary folder, which the
+    next call removes: it is named after its process). Raises FileExistsError when ``out`` exists, unless
+    ``replace`` (the old directory is then swapped out only once the new one is complete, and deleted).
     """
     out = Path(out)
-    if out.exists():
+    if out.exists() and not replace:
         raise FileExistsError(f"generate_dataset: output directory already exists: {out} (remove it or choose "
                               "another --out)")
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+    remove_stale_partials(out, log=lambda m: print(f"gmonet_jax: {m}", file=sys.stderr))
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-{os.getpid()}-", dir=out.parent))
     try:
         fill(tmp)
-        os.replace(tmp, out)
+        if out.exists():
+            old = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-{os.getpid()}-old-", dir=out.parent))
+            os.replace(out, old / "data")
+            os.replace(tmp, out)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

@@ -42,3 +42,43 @@ def voxel_problems(points: np.ndarray, voxel: float, name: str) -> list[str]:
         msgs.append(f"{name}: extent {extent:.4g} is only {cells:.1f} voxels of {voxel:g}; the voxel is too "
                     "large for this cloud (or its units are kilometres)")
     return msgs
+
+
+def drop_far_outliers(points: np.ndarray, name: str, factor: float = 100.0) -> tuple[np.ndarray, str | None]:
+    """Remove points farther from the cloud's median than ``factor`` x its 99th-percentile distance (a stray
+    point at 1e30 would otherwise make every voxel grid and KD-tree degenerate). Returns (kept points, message
+    or None). The computation is float64, so huge finite coordinates do not overflow."""
+    p = np.asarray(points, dtype=np.float64)
+    if len(p) < 10:
+        return points, None
+    d = np.linalg.norm(p - np.median(p, axis=0), axis=1)
+    scale = float(np.percentile(d, 99))
+    if not np.isfinite(d).all():
+        keep = np.isfinite(d)
+    elif scale <= 0:
+        return points, None
+    else:
+        keep = d <= factor * scale
+    if keep.all():
+        return points, None
+    far = int((~keep).sum())
+    message = (f"{name}: dropped {far} of {len(p)} points farther than {factor:g}x the cloud's 99th-percentile "
+               f"radius ({scale:.4g}) from its median (outliers; the farthest at {np.nanmax(d):.3g})")
+    return np.asarray(points)[keep], message
+
+
+def common_offset(*clouds: np.ndarray) -> np.ndarray:
+    """A float64 point to subtract from every cloud before a float32 cast: the centre of the first cloud's
+    bounding box. Georeferenced coordinates (e.g. UTM, 5e6 m) lose ~0.5 m of precision in float32; centred
+    they keep it. Register ``p - offset`` and map the transform back with :func:`uncentre_transform`."""
+    p = np.asarray(clouds[0], dtype=np.float64)
+    return (p.min(axis=0) + p.max(axis=0)) / 2.0
+
+
+def uncentre_transform(transform: np.ndarray, offset: np.ndarray) -> np.ndarray:
+    """The transform in the original frame from one estimated on clouds centred by ``offset``:
+    ref - o = R (src - o) + t  =>  ref = R src + (t + o - R o)."""
+    t = np.asarray(transform, dtype=np.float64).copy()
+    o = np.asarray(offset, dtype=np.float64)
+    t[:3, 3] = t[:3, 3] + o - t[:3, :3] @ o
+    return t
