@@ -78,6 +78,17 @@ def _user_error_types():
     return (*USER_ERRORS, UnsafePickleError)
 
 
+class UserExit(SystemExit):
+    """Exit status 2 after a user error; ``str()`` is the message (what the command printed on stderr)."""
+
+    def __init__(self, message: str):
+        super().__init__(2)
+        self.message = message
+
+    def __str__(self) -> str:
+        return self.message
+
+
 def command(main):
     """Decorate a command's ``main(argv)``: a user error (``InputError``, ``OSError``, a refused pickle, a
     broken archive, ``SystemExit("message")``) prints ``prog: error: message`` on stderr and exits with status 2;
@@ -90,6 +101,8 @@ def command(main):
         verbose = "-v" in args or "--verbose" in args
         try:
             return main(argv)
+        except UserExit:
+            raise
         except SystemExit as e:
             if not isinstance(e.code, str):
                 raise
@@ -104,7 +117,7 @@ def command(main):
             traceback.print_exc()
         message = message[len("error: "):] if message.startswith("error: ") else message
         print(f"{prog}: error: {message}", file=sys.stderr)
-        raise SystemExit(2)
+        raise UserExit(message) from None
 
     return run
 

@@ -22,7 +22,15 @@ import math
 import sys
 from pathlib import Path
 
-from experiments.common import add_verbose_arg, comma_list, command, positive_float, positive_int, probability
+from experiments.common import (
+    add_verbose_arg,
+    check_output_file,
+    comma_list,
+    command,
+    positive_float,
+    positive_int,
+    probability,
+)
 from gmonet_jax.config import Config, get_config
 from gmonet_jax.paths import shared_data_dir
 
@@ -169,6 +177,7 @@ def load_pairs(args):
 @command
 def main(argv: list[str] | None = None) -> dict:
     args = build_parser().parse_args(argv)
+    check_output_file(args.json, "--json")  # before the evaluation, not after it
     from gmonet_jax.registration import FPFHDescriber, GtInfoLookup, GtInfoMissingError, evaluate
 
     try:

@@ -27,7 +27,7 @@ import json
 import sys
 from pathlib import Path
 
-from experiments.common import command, nonneg_float, number, positive_float, positive_int
+from experiments.common import check_output_file, command, nonneg_float, number, positive_float, positive_int
 from experiments.eval_3dmatch import (
     _clean,
     _nonneg_list,
@@ -191,6 +191,7 @@ def _preset(name: str):
 @command
 def main(argv: list[str] | None = None) -> dict:
     args = build_parser().parse_args(argv)
+    check_output_file(args.json, "--json")  # before the evaluation, not after it
     from gmonet_jax.registration import FPFHDescriber, evaluate
 
     features = args.features or ("model" if args.checkpoint is not None else "fpfh")

@@ -15,7 +15,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from experiments.common import add_verbose_arg, command
+from experiments.common import add_verbose_arg, check_output_file, command
 
 
 @command
@@ -26,18 +26,11 @@ def main(argv=None) -> int:
     p.add_argument("out", type=Path, help="output .npz file (written atomically)")
     add_verbose_arg(p)
     args = p.parse_args(argv)
+    check_output_file(args.out, "OUT")
     from gmonet_jax import checkpoint
 
-    try:
-        params, cfg, meta = checkpoint.load_checkpoint_params(args.checkpoint)
-    except (FileNotFoundError, ValueError) as e:
-        print(f"export_numpy: {e}", file=sys.stderr)
-        return 2
-    try:
-        path = checkpoint.export_numpy(params, cfg, args.out, extra_meta={"step": meta.get("step")})
-    except ValueError as e:
-        print(f"export_numpy: {e}", file=sys.stderr)
-        return 2
+    params, cfg, meta = checkpoint.load_checkpoint_params(args.checkpoint)  # errors: one line, exit 2 (@command)
+    path = checkpoint.export_numpy(params, cfg, args.out, extra_meta={"step": meta.get("step")})
     n = sum(v.size for v in checkpoint.flatten_params(params).values())
     print(f"wrote {path}: {len(checkpoint.flatten_params(params))} arrays, {n:,} parameters, preset {cfg.name!r}, "
           f"step {meta.get('step')}")

@@ -80,14 +80,18 @@ def select_sources(args, log=print):
         if not args.pairs.is_dir():
             raise SystemExit(f"--pairs {args.pairs}: folder not found")
         src = NpzPairSource(args.pairs)
+        if len(src) == 0:
+            raise SystemExit(f"--pairs {args.pairs}: no pair files")
         return src, src, None, "3dmatch"
     if args.data_root is not None:
         if not looks_like_3dmatch(args.data_root):
             from gmonet_jax.data.sources import THREEDMATCH_LAYOUT
 
             raise SystemExit(f"--data-root {args.data_root}: not a 3DMatch root.\n{THREEDMATCH_LAYOUT}")
-        return (ThreeDMatchSource(args.data_root, "train"), ThreeDMatchSource(args.data_root, "val"), None,
-                "3dmatch")
+        train = ThreeDMatchSource(args.data_root, "train")
+        if len(train) == 0:
+            raise SystemExit(f"--data-root {args.data_root}: metadata/train.pkl lists no training pairs")
+        return train, ThreeDMatchSource(args.data_root, "val"), None, "3dmatch"
     from gmonet_jax.data import synthetic
 
     shout(["No 3DMatch dataset given (--data-root): training on the SYNTHETIC indoor dataset",

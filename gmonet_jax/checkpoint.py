@@ -13,6 +13,7 @@ paths) plus the config as JSON in one ``.npz`` (also atomically); ``load_numpy``
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import tempfile
@@ -78,8 +79,9 @@ class Checkpointer:
         reasons = []
         for step in steps:
             try:
-                out = self.latest.restore(step, args=ocp.args.Composite(
-                    state=ocp.args.StandardRestore(target), meta=ocp.args.JsonRestore()))
+                with _stderr_kept_on_success():
+                    out = self.latest.restore(step, args=ocp.args.Composite(
+                        state=ocp.args.StandardRestore(target), meta=ocp.args.JsonRestore()))
             except Exception as e:  # noqa: BLE001 - any failure of a step's files means "corrupt step"
                 reasons.append(f"step {step}: {_first_line(e)}")
                 log(f"[checkpoint] skipping step {step} in {self.root / 'latest'}: it does not restore "
@@ -88,20 +90,54 @@ class Checkpointer:
             return out.state, dict(out.meta)
         raise InputError(f"{self.root / 'latest'}: no periodic checkpoint restores ({'; '.join(reasons)})")
 
-    def read_meta(self, step: int | None = None) -> dict[str, Any] | None:
-        """The JSON meta of a periodic step (default the newest whose meta reads), without the state."""
-        steps = [step] if step is not None else sorted(self.latest.all_steps(), reverse=True)
-        for s in steps:
-            try:
-                return dict(self.latest.restore(s, args=ocp.args.Composite(meta=ocp.args.JsonRestore())).meta)
-            except Exception:  # noqa: BLE001 - unreadable meta: try the next older step
-                continue
-        return None
-
     def close(self) -> None:
         self.wait()
         self.latest.close()
         self.best.close()
+
+
+def _drop_closed_loop_noise(hook):
+    """An unraisable-exception hook that drops TensorStore's late callbacks into orbax's closed asyncio loop
+    (``RuntimeError('Event loop is closed')`` after a failed restore) and passes everything else to ``hook``."""
+
+    def filtered(unraisable):
+        exc = unraisable.exc_value
+        if isinstance(exc, RuntimeError) and str(exc) == "Event loop is closed":
+            return
+        hook(unraisable)
+
+    return filtered
+
+
+@contextlib.contextmanager
+def _stderr_kept_on_success():
+    """Hold what is written to file descriptor 2 meanwhile (TensorStore prints C-level asyncio tracebacks when
+    a broken checkpoint fails to restore); replay it when the block succeeds, drop it when it raises - the
+    caller then reports the failure in one line."""
+    import sys
+    import time
+
+    sys.stderr.flush()
+    saved_fd, saved_hook = os.dup(2), sys.unraisablehook
+    sys.unraisablehook = _drop_closed_loop_noise(saved_hook)
+    with tempfile.TemporaryFile() as buf:
+        os.dup2(buf.fileno(), 2)
+        ok = False
+        try:
+            yield
+            ok = True
+        finally:
+            if not ok:
+                time.sleep(0.5)  # the failed restore's straggling callbacks arrive a moment later
+            sys.stderr.flush()
+            os.dup2(saved_fd, 2)
+            os.close(saved_fd)
+            sys.unraisablehook = saved_hook
+            if ok:
+                buf.seek(0)
+                data = buf.read()
+                if data:
+                    os.write(2, data)
 
 
 def _first_line(e: BaseException, limit: int = 240) -> str:
@@ -128,7 +164,7 @@ def _step_dirs(path: Path) -> list[Path]:
                            reverse=True)
             out += [d / str(s) for s in steps]
     if not out:
-        raise InputError(
+        raise FileNotFoundError(
             f"{path}: no orbax checkpoint found (expected <workdir>/checkpoints/{{best,latest}}/<step>/state)")
     return list(dict.fromkeys(out))
 
@@ -138,10 +174,25 @@ def _find_step_dir(path: Path) -> Path:
     return _step_dirs(path)[0]
 
 
+def read_newest_meta(workdir: str | Path) -> dict[str, Any] | None:
+    """The JSON meta of the newest periodic checkpoint of a workdir whose meta reads (None when none does)."""
+    d = Path(workdir) / "checkpoints" / "latest"
+    steps = sorted((int(p.name) for p in d.iterdir() if p.name.isdigit()), reverse=True) if d.is_dir() else []
+    for step in steps:
+        try:
+            out = ocp.Checkpointer(ocp.CompositeCheckpointHandler()).restore(
+                d / str(step), args=ocp.args.Composite(meta=ocp.args.JsonRestore()))
+            return dict(out.meta)
+        except Exception:  # noqa: BLE001 - unreadable: try the next older step
+            continue
+    return None
+
+
 def _restore_step(step_dir: Path) -> tuple[Any, dict[str, Any]]:
-    ckptr = ocp.Checkpointer(ocp.CompositeCheckpointHandler())
-    out = ckptr.restore(step_dir, args=ocp.args.Composite(state=ocp.args.StandardRestore(),
-                                                           meta=ocp.args.JsonRestore()))
+    with _stderr_kept_on_success():
+        ckptr = ocp.Checkpointer(ocp.CompositeCheckpointHandler())
+        out = ckptr.restore(step_dir, args=ocp.args.Composite(state=ocp.args.StandardRestore(),
+                                                               meta=ocp.args.JsonRestore()))
     return out.state, dict(out.meta)
 
 
@@ -286,7 +337,7 @@ def load_numpy(path: str | Path) -> tuple[Any, Config]:
     if not path.is_file():
         raise FileNotFoundError(f"exported params not found: {path}")
     try:
-        with np.load(path, allow_pickle=False) as z:
+        with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as z:  # our handle: closed on any error
             flat = {k: z[k] for k in z.files}
     except (ValueError, OSError, EOFError, KeyError, zipfile.BadZipFile, zlib.error) as e:
         raise InputError(f"{path}: not a readable .npz export ({type(e).__name__}: {_first_line(e)})") from None

@@ -364,11 +364,34 @@ def train_and_evaluate(
         raise InputError(f"workdir {workdir}: cannot create or write it ({e.strerror or e})") from None
     try:
         prepare_workdir(workdir, resume=resume, overwrite=overwrite, log=log)
+        if resume:
+            check_resume_config(workdir, cfg, log=log)
         return _train_locked(cfg, workdir, train_source, val_source, resume=resume, max_steps=max_steps,
                              num_workers=num_workers, val_pairs=val_pairs, val_rr_pairs=val_rr_pairs,
                              progress=progress, on_step=on_step, log=log)
     finally:
         lock.release()
+
+
+def check_resume_config(workdir: Path, cfg: Config, log=print) -> None:
+    """Refuse to resume a checkpoint made with another model (it would not restore into this one's params);
+    note other config differences (e.g. more epochs) and go on."""
+    from gmonet_jax.checkpoint import read_newest_meta
+    from gmonet_jax.errors import InputError
+
+    stored = read_newest_meta(workdir)
+    if stored is None or "config" not in stored:
+        return
+    model_diffs, other_diffs = _config_conflicts(stored["config"], cfg)
+    if model_diffs:
+        raise InputError(
+            f"--resume: the checkpoint in {workdir} is preset {stored['config'].get('name')!r} with another model "
+            f"than this run's (preset {cfg.name!r}): {'; '.join(model_diffs[:3])}"
+            f"{' ...' if len(model_diffs) > 3 else ''}. Resume with the same --preset and --set options, or "
+            "choose another --workdir")
+    if other_diffs:
+        log(f"[train] --resume: config differs from the checkpoint's in {'; '.join(other_diffs[:4])}"
+            f"{' ...' if len(other_diffs) > 4 else ''}")
 
 
 def _config_conflicts(stored: dict, cfg: Config) -> tuple[list[str], list[str]]:
@@ -408,7 +431,6 @@ def _train_locked(cfg, workdir: Path, train_source, val_source, *, resume, max_s
     from gmonet_jax.config import config_to_dict
     from gmonet_jax.data.loader import PairLoader, calibrate_budget_ladder, make_batch
     from gmonet_jax.data.pyramid import budget_ladder
-    from gmonet_jax.errors import InputError
 
     tc = cfg.train
     train_source = spread_subset(train_source, tc.train_pairs)
@@ -435,19 +457,6 @@ def _train_locked(cfg, workdir: Path, train_source, val_source, *, resume, max_s
     state = init_state(cfg, first, tx)
     history: dict[str, Any] = {"best": None}
     if resume:
-        stored = ckpt.read_meta()
-        if stored is not None and "config" in stored:
-            model_diffs, other_diffs = _config_conflicts(stored["config"], cfg)
-            if model_diffs:
-                ckpt.close()
-                raise InputError(
-                    f"--resume: the checkpoint in {workdir} is preset {stored['config'].get('name')!r} with another "
-                    f"model than this run's (preset {cfg.name!r}): {'; '.join(model_diffs[:3])}"
-                    f"{' ...' if len(model_diffs) > 3 else ''}. Resume with the same --preset and --set options, "
-                    "or choose another --workdir")
-            if other_diffs:
-                log(f"[train] --resume: config differs from the checkpoint's in {'; '.join(other_diffs[:4])}"
-                    f"{' ...' if len(other_diffs) > 4 else ''}")
         restored = ckpt.restore_latest(state, log=log)
         if restored is None:
             log(f"[train] --resume: no checkpoint in {workdir / 'checkpoints'}; starting from scratch")

@@ -170,7 +170,9 @@ def test_bad_types_and_targets(tiny_root, tmp_path):
         syn.ensure_default_dataset(junk)
     from experiments.make_synthetic import main
 
-    assert main(["--out", str(tmp_path / "x"), "--scenes", "-3", "--quiet"]) == 2
+    with pytest.raises(SystemExit) as e:
+        main(["--out", str(tmp_path / "x"), "--scenes", "-3", "--quiet"])
+    assert e.value.code == 2
     assert not (tmp_path / "x").exists()
 
 

@@ -98,7 +98,7 @@ def test_register_bad_input(tmp_path):
     with pytest.raises(SystemExit, match="not found"):
         register.main([str(tmp_path / "nope.ply"), str(tmp_path / "ref.npy")])
     np.save(tmp_path / "two.npy", ref[:2])
-    with pytest.raises(SystemExit, match="only 2 points left|fewer|ransac_n"):
+    with pytest.raises(SystemExit, match="two.npy has 2 valid point.*needs at least 10"):
         register.main([str(tmp_path / "two.npy"), str(tmp_path / "ref.npy"), "--ignore-scale-mismatch"])
 
 
