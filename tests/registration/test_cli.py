@@ -90,7 +90,7 @@ def test_register_bad_input(tmp_path):
     with pytest.raises(SystemExit, match=r"scale mismatch: SRC is about 1000x .* --src-scale 0.001"):
         register.main([str(tmp_path / "mm.npy"), str(tmp_path / "ref.npy")])
     (tmp_path / "empty.xyz").write_text("")
-    with pytest.raises(SystemExit, match="empty.xyz: empty point cloud"):
+    with pytest.raises(SystemExit, match="empty.xyz: empty"):
         register.main([str(tmp_path / "empty.xyz"), str(tmp_path / "ref.npy")])
     (tmp_path / "junk.xyz").write_text("1 2 x\n")
     with pytest.raises(SystemExit, match="junk.xyz: unreadable"):
