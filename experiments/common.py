@@ -130,35 +130,26 @@ def check_output_file(path: Path | None, option: str) -> None:
     path = Path(path)
     if path.is_dir():
         raise SystemExit(f"{option} {path}: is a folder; give a file path")
-    parent = path.parent if str(path.parent) else Path(".")
-    for p in (parent, *parent.parents):
-        if p.exists():
-            if not p.is_dir():
-                raise SystemExit(f"{option} {path}: {p} is a file, not a folder")
-            break
-    try:
-        parent.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise SystemExit(f"{option} {path}: cannot create the folder {parent} ({e.strerror or e})") from None
-    if not os.access(parent, os.W_OK):
-        raise SystemExit(f"{option} {path}: the folder {parent} is not writable")
+    check_output_dir(path.parent if str(path.parent) else Path("."), option, shown=path)
 
 
-def check_output_dir(path: Path, option: str) -> None:
-    """Fail before any work when ``path`` cannot be a writable folder (a file on the way, read-only)."""
+def check_output_dir(path: Path, option: str, shown: Path | None = None) -> None:
+    """Fail before any work when ``path`` cannot be a writable folder (a file on the way, read-only); creates it.
+    Messages name ``option`` and ``shown`` (default ``path``)."""
     path = Path(path)
+    shown = path if shown is None else shown
     for p in (path, *path.parents):
         if p.exists():
             if not p.is_dir():
-                raise SystemExit(f"{option} {path}: {p} is a file, not a folder")
+                raise SystemExit(f"{option} {shown}: {p} is a file, not a folder")
             break
     try:
         path.mkdir(parents=True, exist_ok=True)
-        probe = path / f".write-test-{os.getpid()}"
+        probe = path / f".write-test-{os.getpid()}"  # os.access says yes to root on a read-only filesystem
         probe.write_bytes(b"")
         probe.unlink()
     except OSError as e:
-        raise SystemExit(f"{option} {path}: not a writable folder ({e.strerror or e})") from None
+        raise SystemExit(f"{option} {shown}: {path} is not a writable folder ({e.strerror or e})") from None
 
 
 def add_override_args(parser: argparse.ArgumentParser) -> None:

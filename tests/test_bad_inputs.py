@@ -430,6 +430,10 @@ def test_workdir_under_a_file(tmp_path, capsys):
     code, err = run_main(train_3dmatch.main, ["--preset", "test", "--workdir", tmp_path / "file" / "run"], capsys)
     assert code == 2
     one_error_line(err, "--workdir", "is a file")
+    if Path("/sys/kernel").is_dir():  # sysfs: read-only for root too
+        code, err = run_main(train_3dmatch.main, ["--preset", "test", "--workdir", "/sys/gmonet_run"], capsys)
+        assert code == 2
+        one_error_line(err, "--workdir", "not a writable folder")
 
 
 def test_resume_with_another_preset_is_one_line(tmp_path, test_checkpoint):
