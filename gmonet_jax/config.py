@@ -96,6 +96,18 @@ class ModelConfig(_Replace):
     embed_method: str = "chebyshev"
     embed_nodes_d: int = 48  # distance range t = delta / sigma_d up to ~50 (3DMatch: ~10 m)
     embed_nodes_a: int = 20  # angle range t = rho / sigma_a in [0, 180 / sigma_a] (12 for 15 deg)
+    # "gmonet": the decoder starts from [transformer output | sigmoid(coarse overlap)] and ends in fine_dim + 1
+    # channels (fine features + fine overlap logit), with the coarse overlap head (paper Fig. 1);
+    # "geotransformer": the reference implementation's layout - the decoder starts from the backbone's coarse
+    # features and ends in fine_dim channels, no overlap heads (overlap scores are then 1)
+    layout: str = "gmonet"
+    # "masked": KPConv divides by the number of valid neighbours and max-pooling ignores padding;
+    # "reference": as GeoTransformer's code - KPConv divides by the neighbours whose input features sum to > 0,
+    # and a max-pool row with a padding (shadow) neighbour also takes the max with 0 (docs/interpretation.md)
+    conventions: str = "masked"
+    # per encoder layer (order of backbone.layer_names) the (kernel_size, 3) kernel points in metres, e.g.
+    # imported from a GeoTransformer checkpoint; () = generated (kpconv.kernel_points). Fixed, never trained.
+    kernel_points: tuple = ()
 
 
 @dataclass(frozen=True)
@@ -330,6 +342,11 @@ def config_to_dict(cfg: Config) -> dict:
     return dataclasses.asdict(cfg)
 
 
+def _tuples(value):
+    """Lists as tuples, recursively (configs are hashable: nested tuples, e.g. ladders or kernel points)."""
+    return tuple(_tuples(v) for v in value) if isinstance(value, list | tuple) else value
+
+
 def config_from_dict(d: dict) -> Config:
     """Inverse of :func:`config_to_dict`; unknown keys raise ValueError naming them (stale checkpoints)."""
 
@@ -344,7 +361,7 @@ def config_from_dict(d: dict) -> Config:
             if sub is not None:
                 kwargs[name] = build(sub, value)
             elif isinstance(value, list):
-                kwargs[name] = tuple(tuple(v) if isinstance(v, list) else v for v in value)
+                kwargs[name] = _tuples(value)
             else:
                 kwargs[name] = value
         return cls(**kwargs)
@@ -507,6 +524,7 @@ FIELD_RULES: dict[tuple[str, str], tuple] = {
     ("model", "reduction_a"): _one_of("max", "mean"), ("model", "fine_level"): _NONNEG,
     ("model", "embed_chunk"): _GE1, ("model", "embed_method"): _one_of("chebyshev", "exact"),
     ("model", "embed_nodes_d"): _GE1, ("model", "embed_nodes_a"): _GE1,
+    ("model", "layout"): _one_of("gmonet", "geotransformer"), ("model", "conventions"): _one_of("masked", "reference"),
     ("loss", "lambda_c"): _NONNEG, ("loss", "lambda_f"): _NONNEG, ("loss", "circle_log_scale"): _POS,
     ("loss", "circle_pos_radius"): _POS, ("loss", "circle_neg_radius"): _POS,
     ("loss", "circle_pos_threshold"): _UNIT,
@@ -557,6 +575,11 @@ def check_config(cfg: Config) -> list[str]:
     if d.neighbor_limits and len(d.neighbor_limits) != d.num_stages:
         problems.append(f"data.neighbor_limits has {len(d.neighbor_limits)} entries, data.num_stages is "
                         f"{d.num_stages} (or give () to calibrate them)")
+    if m.kernel_points and len(m.kernel_points) != 2 + 3 * (m.num_stages - 1):
+        problems.append(f"model.kernel_points has {len(m.kernel_points)} layers, the encoder has "
+                        f"{2 + 3 * (m.num_stages - 1)}")
+    if m.layout == "geotransformer" and cfg.loss.use_overlap:
+        problems.append("model.layout = 'geotransformer' has no overlap heads: set loss.use_overlap = false")
     if m.num_heads >= 1 and m.hidden_dim % m.num_heads:
         problems.append(f"model.hidden_dim = {m.hidden_dim} must be divisible by model.num_heads = {m.num_heads}")
     return problems

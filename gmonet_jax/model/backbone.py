@@ -37,6 +37,27 @@ def _stage_layers(cfg: ModelConfig):
     return layers
 
 
+def reference_block_name(name: str) -> str:
+    """Our encoder layer name -> GeoTransformer's block name: conv0 -> encoder1_1, res{s}_{b} ->
+    encoder{s+1}_{b+1} (res0_1 -> encoder1_2; res{s}_0 are the strided blocks encoder{s+1}_1)."""
+    if name == "conv0":
+        return "encoder1_1"
+    stage, block = name[3:].split("_")
+    return f"encoder{int(stage) + 1}_{int(block) + 1}"
+
+
+def layer_names(cfg: ModelConfig) -> list[str]:
+    """The encoder's layer names in order (the order of ``ModelConfig.kernel_points``)."""
+    return [name for name, *_ in _stage_layers(cfg)]
+
+
+def layer_kernel_points(cfg: ModelConfig, index: int, radius: float) -> jax.Array:
+    """(K, 3) kernel points of encoder layer ``index``: the configured (imported) ones, else generated."""
+    if cfg.kernel_points:
+        return jnp.asarray(cfg.kernel_points[index], jnp.float32)
+    return jnp.asarray(kp.kernel_points(cfg.kernel_size, radius, cfg.kernel_seed))
+
+
 def init_encoder(key, cfg: ModelConfig) -> dict:
     if len(cfg.encoder_channels) != cfg.num_stages:
         raise ValueError(f"encoder_channels {cfg.encoder_channels} must have num_stages={cfg.num_stages} entries")
@@ -51,38 +72,54 @@ def init_encoder(key, cfg: ModelConfig) -> dict:
     return params
 
 
-def encoder(params: dict, batch, cfg: ModelConfig) -> list[jax.Array]:
-    """Pyramid -> per-level features [(2, N_l, ch[l])] for l = 0..num_stages-1 (padded rows 0)."""
+def encoder(params: dict, batch, cfg: ModelConfig, taps: dict | None = None) -> list[jax.Array]:
+    """Pyramid -> per-level features [(2, N_l, ch[l])] for l = 0..num_stages-1 (padded rows 0).
+
+    ``taps``: when a dict, every layer's output is stored in it under the layer's name (comparisons)."""
     if batch.num_levels != cfg.num_stages:
         raise ValueError(f"batch has {batch.num_levels} levels, model expects num_stages={cfg.num_stages}")
     masks = level_masks(batch)
     pts = batch.points
     feats = jnp.where(masks[0][..., None], jnp.ones(pts[0].shape[:2] + (cfg.input_dim,), jnp.float32), 0.0)
     outs = []
-    for name, _, _, s, strided in _stage_layers(cfg):
+    for index, (name, _, _, s, strided) in enumerate(_stage_layers(cfg)):
         # a strided block at stage s convolves with the previous stage's radius on the subsampling indices
         r_stage = s - 1 if strided else s
         radius = cfg.init_radius * 2.0**r_stage
         sigma = cfg.init_sigma * 2.0**r_stage
-        kpts = jnp.asarray(kp.kernel_points(cfg.kernel_size, radius, cfg.kernel_seed))
+        kpts = layer_kernel_points(cfg, index, radius)
         src = s - 1 if strided else s  # support level
         nb = batch.subsampling[s - 1] if strided else batch.neighbors[s]
         q, sp, sl, sm, qm = pts[s], pts[src], batch.lengths[:, src], masks[src], masks[s]
         if name == "conv0":
-            feats = kp.conv_block(params[name], kpts, sigma, cfg.group_norm, q, sp, nb, sl, qm, feats)
+            feats = kp.conv_block(params[name], kpts, sigma, cfg.group_norm, q, sp, nb, sl, qm, feats,
+                                  cfg.conventions)
         else:
             feats = kp.residual_block(params[name], kpts, sigma, cfg.group_norm, q, sp, nb, sl, sm, qm, feats,
-                                      strided)
+                                      strided, cfg.conventions)
+        if taps is not None:
+            taps[name] = feats
         if name in ("res0_1", f"res{s}_2"):  # last block of the stage
             outs.append(feats)
     return outs
 
 
-def init_decoder(key, cfg: ModelConfig, coarse_dim: int) -> dict:
-    """Decoder from ``coarse_dim`` superpoint features to fine_dim + 1 channels at ``fine_level``."""
+def decoder_dims(cfg: ModelConfig) -> tuple[int, int]:
+    """(input channels, output channels) of the decoder for ``cfg.layout``: GMONet's decoder reads the
+    transformer output + the coarse overlap score and writes fine features + a fine overlap logit; the
+    reference's reads the backbone's coarse features and writes fine features only."""
+    if cfg.layout == "geotransformer":
+        return cfg.encoder_channels[-1], cfg.fine_dim
+    return cfg.output_dim + 1, cfg.fine_dim + 1
+
+
+def init_decoder(key, cfg: ModelConfig, coarse_dim: int | None = None) -> dict:
+    """Decoder from ``coarse_dim`` superpoint features (default: :func:`decoder_dims`) to the layout's output
+    channels at ``fine_level``."""
     ch = cfg.encoder_channels
     params = {}
-    cin = coarse_dim
+    cin, cout = decoder_dims(cfg)
+    cin = cin if coarse_dim is None else coarse_dim
     levels = list(range(cfg.num_stages - 2, cfg.fine_level - 1, -1))
     keys = jax.random.split(key, len(levels))
     for k, l in zip(keys, levels, strict=True):
@@ -90,7 +127,7 @@ def init_decoder(key, cfg: ModelConfig, coarse_dim: int) -> dict:
             params[f"dec{l}"] = kp.init_unary(k, cin + ch[l], ch[l], cfg.group_norm)
             cin = ch[l]
         else:
-            params[f"dec{l}"] = kp.init_unary(k, cin + ch[l], cfg.fine_dim + 1, None)
+            params[f"dec{l}"] = kp.init_unary(k, cin + ch[l], cout, None)
     return params
 
 
@@ -101,12 +138,16 @@ def nearest_upsample(x: jax.Array, upsampling: jax.Array, c_length: jax.Array) -
     return jnp.where((idx < c_length)[:, None], y, 0.0)
 
 
-def decoder(params: dict, coarse: jax.Array, skips: list[jax.Array], batch, cfg: ModelConfig) -> jax.Array:
-    """(2, Nc, coarse_dim) -> (2, Nf, fine_dim + 1) at ``fine_level`` (padded rows 0)."""
+def decoder(params: dict, coarse: jax.Array, skips: list[jax.Array], batch, cfg: ModelConfig,
+            taps: dict | None = None) -> jax.Array:
+    """(2, Nc, coarse_dim) -> (2, Nf, out) at ``fine_level`` (padded rows 0; out from :func:`decoder_dims`).
+    ``taps``: when a dict, each level's output is stored under ``dec{l}``."""
     masks = level_masks(batch)
     x = coarse
     for l in range(cfg.num_stages - 2, cfg.fine_level - 1, -1):
         x = jax.vmap(nearest_upsample)(x, batch.upsampling[l], batch.lengths[:, l + 1])  # (2, N_l, C)
         x = jnp.concatenate([x, skips[l]], axis=-1)
         x = kp.unary(params[f"dec{l}"], x, masks[l], cfg.group_norm, relu=l > cfg.fine_level)
+        if taps is not None:
+            taps[f"dec{l}"] = x
     return x

@@ -81,12 +81,15 @@ def init(key: jax.Array, batch, config: ModelConfig) -> dict:
 def init_params(key: jax.Array, config: ModelConfig) -> dict:
     """Parameters for ``config`` without a batch (the same pytree ``init`` returns)."""
     ke, kt, ko, kd = jax.random.split(key, 4)
-    return {
+    params = {
         "encoder": backbone.init_encoder(ke, config),
         "transformer": attention.init_transformer(kt, config),
         "coarse_overlap": kp.init_linear(ko, config.output_dim, 1),
-        "decoder": backbone.init_decoder(kd, config, config.output_dim + 1),
+        "decoder": backbone.init_decoder(kd, config),
     }
+    if config.layout == "geotransformer":  # the reference's layout has no overlap heads
+        del params["coarse_overlap"]
+    return params
 
 
 def param_count(params_or_config) -> int:
@@ -96,27 +99,41 @@ def param_count(params_or_config) -> int:
     return int(sum(x.size for x in jax.tree_util.tree_leaves(params_or_config)))
 
 
-def apply(params: dict, batch, config: ModelConfig) -> Outputs:
-    """Forward pass for one pair; pure, deterministic, jit-able with ``config`` static."""
+def apply(params: dict, batch, config: ModelConfig, taps: dict | None = None) -> Outputs:
+    """Forward pass for one pair; pure, deterministic, jit-able with ``config`` static.
+
+    ``config.layout == "geotransformer"`` (the reference's layout): the decoder reads the backbone's coarse
+    features, there are no overlap heads, and the overlap logits are 0 with overlap scores 1 (uniform).
+    ``taps``: when a dict, the encoder layers' (``conv0``, ``res*``), decoder levels' (``dec*``) and the
+    transformer's un-normalised output (``transformer``) are stored in it (comparisons; eager use)."""
     _check(batch, config)
     cfg = config
     fl, cl = cfg.fine_level, cfg.num_stages - 1
     masks = backbone.level_masks(batch)
-    skips = backbone.encoder(params["encoder"], batch, cfg)  # [(2, N_l, ch[l])]
+    skips = backbone.encoder(params["encoder"], batch, cfg, taps)  # [(2, N_l, ch[l])]
     coarse = attention.transformer(params["transformer"], batch.points[cl], skips[cl], batch.lengths[:, cl], cfg)
-    c_logit = kp.linear(params["coarse_overlap"], coarse)[..., 0]  # (2, Nc)
-    c_mask = masks[cl]
-    c_logit = jnp.where(c_mask, c_logit, 0.0)
-    c_score = jax.nn.sigmoid(c_logit)  # (2, Nc)
-    dec_in = jnp.concatenate([coarse, jnp.where(c_mask, c_score, 0.0)[..., None]], axis=-1)  # (2, Nc, D + 1)
-    fine = backbone.decoder(params["decoder"], dec_in, skips, batch, cfg)  # (2, Nf, Df + 1)
-    f_mask = masks[fl]
-    f_logit = jnp.where(f_mask, fine[..., -1], 0.0)  # (2, Nf)
+    if taps is not None:
+        taps["transformer"] = coarse
+    c_mask, f_mask = masks[cl], masks[fl]
+    if cfg.layout == "geotransformer":
+        fine = backbone.decoder(params["decoder"], skips[cl], skips, batch, cfg, taps)  # (2, Nf, Df)
+        c_logit, f_logit = jnp.zeros(c_mask.shape, jnp.float32), jnp.zeros(f_mask.shape, jnp.float32)
+        c_score, f_score = c_mask.astype(jnp.float32), f_mask.astype(jnp.float32)
+        fine_feats = fine
+    else:
+        c_logit = kp.linear(params["coarse_overlap"], coarse)[..., 0]  # (2, Nc)
+        c_logit = jnp.where(c_mask, c_logit, 0.0)
+        c_score = jax.nn.sigmoid(c_logit)  # (2, Nc)
+        dec_in = jnp.concatenate([coarse, jnp.where(c_mask, c_score, 0.0)[..., None]], axis=-1)  # (2, Nc, D + 1)
+        fine = backbone.decoder(params["decoder"], dec_in, skips, batch, cfg, taps)  # (2, Nf, Df + 1)
+        f_logit = jnp.where(f_mask, fine[..., -1], 0.0)  # (2, Nf)
+        f_score = jax.nn.sigmoid(f_logit)
+        fine_feats = fine[..., :-1]
     return Outputs(
         fine_points=batch.points[fl],
-        fine_feats=l2_normalize(fine[..., :-1]),
+        fine_feats=l2_normalize(fine_feats),
         fine_overlap_logits=f_logit,
-        fine_overlap=jax.nn.sigmoid(f_logit),
+        fine_overlap=f_score,
         fine_mask=f_mask,
         coarse_points=batch.points[cl],
         coarse_feats=l2_normalize(coarse),

@@ -165,11 +165,14 @@ def kpconv(
     neighbors: jax.Array,
     s_length: jax.Array,
     s_feats: jax.Array,
+    conventions: str = "masked",
 ) -> jax.Array:
     """Rigid KPConv with linear influence for one cloud.
 
     out_i = (1 / n_i) sum_k sum_{j in N(i)} max(0, 1 - |p_j - q_i - x_k| / sigma) f_j W_k,
-    with n_i the number of valid neighbours (from indices, at least 1).
+    with n_i (at least 1) the number of valid neighbours (``conventions="masked"``, from indices) or, as
+    GeoTransformer computes it, the number of neighbours whose input features sum to > 0 (``"reference"``;
+    padding rows have zero features there, so they never count).
 
     Args:
       weights: (K, Cin, Cout); kpoints: (K, 3) kernel points (already scaled by the radius).
@@ -187,15 +190,21 @@ def kpconv(
     wf = jnp.einsum("mhk,mhc->mkc", infl, nb_feats)  # (M, K, Cin)
     m, k, cin = wf.shape
     out = wf.reshape(m, k * cin) @ weights.reshape(k * cin, -1)  # (M, Cout)
-    count = jnp.maximum(jnp.sum(valid, axis=-1), 1).astype(out.dtype)  # (M,)
+    counted = valid if conventions == "masked" else valid & (jnp.sum(nb_feats, axis=-1) > 0)  # (M, H)
+    count = jnp.maximum(jnp.sum(counted, axis=-1), 1).astype(out.dtype)  # (M,)
     return out / count[:, None]
 
 
-def max_pool(s_feats: jax.Array, neighbors: jax.Array, s_length: jax.Array) -> jax.Array:
-    """Max over valid neighbours: s_feats (N, C), neighbors (M, H) -> (M, C); rows with none valid -> 0."""
+def max_pool(s_feats: jax.Array, neighbors: jax.Array, s_length: jax.Array, conventions: str = "masked"
+             ) -> jax.Array:
+    """Max over valid neighbours: s_feats (N, C), neighbors (M, H) -> (M, C); rows with none valid -> 0.
+
+    ``conventions="reference"``: a row with any padding neighbour also takes the max with 0 (GeoTransformer pads
+    the support with a zero row and maxes over all H columns)."""
     valid = neighbors < s_length  # (M, H)
     nb = gather_rows(s_feats, neighbors)  # (M, H, C)
-    nb = jnp.where(valid[..., None], nb, jnp.finfo(nb.dtype).min)
+    pad = 0.0 if conventions == "reference" else jnp.finfo(nb.dtype).min
+    nb = jnp.where(valid[..., None], nb, pad)
     out = jnp.max(nb, axis=1)  # (M, C)
     return jnp.where(jnp.any(valid, axis=1)[:, None], out, 0.0)
 
@@ -253,23 +262,25 @@ def init_residual_block(key, kernel_size: int, cin: int, cout: int, groups: int)
     return p
 
 
-def _kpconv2(p, kpoints, sigma, q_points, s_points, neighbors, s_lengths, feats):
+def _kpconv2(p, kpoints, sigma, q_points, s_points, neighbors, s_lengths, feats, conventions="masked"):
     """KPConv (+ bias) vmapped over the cloud axis: (2, M, 3), (2, N, 3), (2, M, H), (2,), (2, N, C) -> (2, M, Cout)."""
     # Rematerialised in the backward pass: the (M, H, Cin) gathered features and (M, H, K) influences are
     # the largest activations of the backbone; recomputing them is cheaper than keeping them (peak memory).
-    f = jax.checkpoint(lambda w, q, sp, nb, sl, x: kpconv(w, kpoints, sigma, q, sp, nb, sl, x))
+    f = jax.checkpoint(lambda w, q, sp, nb, sl, x: kpconv(w, kpoints, sigma, q, sp, nb, sl, x, conventions))
     y = jax.vmap(f, in_axes=(None, 0, 0, 0, 0, 0))(p["w"], q_points, s_points, neighbors, s_lengths, feats)
     return y + p["b"] if "b" in p else y
 
 
-def conv_block(p, kpoints, sigma, groups, q_points, s_points, neighbors, s_lengths, q_mask, feats):
+def conv_block(p, kpoints, sigma, groups, q_points, s_points, neighbors, s_lengths, q_mask, feats,
+               conventions="masked"):
     """(2, N, Cin) support features -> (2, M, Cout) query features (KPConv + GN + LeakyReLU)."""
-    y = _kpconv2(p["kpconv"], kpoints, sigma, q_points, s_points, neighbors, s_lengths, feats)
+    y = _kpconv2(p["kpconv"], kpoints, sigma, q_points, s_points, neighbors, s_lengths, feats, conventions)
     return leaky_relu(group_norm(p["norm"], y, q_mask, groups))
 
 
 def residual_block(
-    p, kpoints, sigma, groups, q_points, s_points, neighbors, s_lengths, s_mask, q_mask, feats, strided
+    p, kpoints, sigma, groups, q_points, s_points, neighbors, s_lengths, s_mask, q_mask, feats, strided,
+    conventions="masked",
 ):
     """Residual block; ``strided`` uses max-pooled support features as the shortcut.
 
@@ -279,11 +290,11 @@ def residual_block(
     Returns (2, M, Cout), padded rows 0.
     """
     x = unary(p["unary1"], feats, s_mask, groups) if "unary1" in p else feats  # (2, N, mid)
-    x = _kpconv2(p["kpconv"], kpoints, sigma, q_points, s_points, neighbors, s_lengths, x)  # (2, M, mid)
+    x = _kpconv2(p["kpconv"], kpoints, sigma, q_points, s_points, neighbors, s_lengths, x, conventions)  # (2, M, mid)
     x = leaky_relu(group_norm(p["norm"], x, q_mask, groups))
     x = unary(p["unary2"], x, q_mask, groups, relu=False)  # (2, M, Cout)
     if strided:
-        sc = jax.vmap(max_pool)(feats, neighbors, s_lengths)  # (2, M, Cin)
+        sc = jax.vmap(functools.partial(max_pool, conventions=conventions))(feats, neighbors, s_lengths)  # (2, M, Cin)
     else:
         sc = feats
     if "shortcut" in p:
