@@ -130,44 +130,46 @@ def _kernel_points(sd, model, source) -> list[tuple]:
 
 
 # ------------------------------------------------------------------------------------------ state_dict -> params
+def _linear(ref: str, path: tuple) -> list[tuple[str, tuple, str]]:
+    """A torch Linear ``ref`` (weight (out, in), bias) onto our linear at ``path`` (w (in, out), b)."""
+    return [(f"{ref}.weight", path + ("w",), "T"), (f"{ref}.bias", path + ("b",), "")]
+
+
+def _norm(ref: str, path: tuple) -> list[tuple[str, tuple, str]]:
+    """A torch GroupNorm / LayerNorm ``ref`` (weight, bias) onto our norm at ``path`` (scale, bias)."""
+    return [(f"{ref}.weight", path + ("scale",), ""), (f"{ref}.bias", path + ("bias",), "")]
+
+
 def _mapping(cfg: Config) -> list[tuple[str, tuple, str]]:
-    """(reference tensor, our path, how) for every parameter our model takes; ``how`` is "T" (torch Linear
-    (out, in) -> (in, out)) or "" (as is)."""
+    """(reference tensor, our path, how) for every parameter our model may take; ``how`` is "T" (torch Linear
+    (out, in) -> (in, out)) or "" (as is). Entries for parameters our model omits are skipped by the caller."""
     from gmonet_jax.model.backbone import layer_names, reference_block_name
 
     m = cfg.model
     rows = []
     for name in layer_names(m):
-        ref = f"backbone.{reference_block_name(name)}"
-        enc = ("encoder", name)
-        rows += [(f"{ref}.KPConv.weights", enc + ("kpconv", "w"), ""), (f"{ref}.KPConv.bias", enc + ("kpconv", "b"), "")]
-        norm = "norm" if name == "conv0" else "norm_conv"
-        rows += [(f"{ref}.{norm}.norm.weight", enc + ("norm", "scale"), ""),
-                 (f"{ref}.{norm}.norm.bias", enc + ("norm", "bias"), "")]
+        ref, enc = f"backbone.{reference_block_name(name)}", ("encoder", name)
+        rows += [(f"{ref}.KPConv.weights", enc + ("kpconv", "w"), ""),
+                 (f"{ref}.KPConv.bias", enc + ("kpconv", "b"), "")]
+        rows += _norm(f"{ref}.{'norm' if name == 'conv0' else 'norm_conv'}.norm", enc + ("norm",))
         for ours, theirs in (("unary1", "unary1"), ("unary2", "unary2"), ("shortcut", "unary_shortcut")):
-            rows += [(f"{ref}.{theirs}.mlp.weight", enc + (ours, "linear", "w"), "T"),
-                     (f"{ref}.{theirs}.mlp.bias", enc + (ours, "linear", "b"), ""),
-                     (f"{ref}.{theirs}.norm.norm.weight", enc + (ours, "norm", "scale"), ""),
-                     (f"{ref}.{theirs}.norm.norm.bias", enc + (ours, "norm", "bias"), "")]
+            rows += _linear(f"{ref}.{theirs}.mlp", enc + (ours, "linear")) + _norm(f"{ref}.{theirs}.norm.norm",
+                                                                                   enc + (ours, "norm"))
     if m.layout == "geotransformer":
         for level in range(m.num_stages - 2, m.fine_level - 1, -1):
             ref, dec = f"backbone.decoder{level + 1}", ("decoder", f"dec{level}")
-            rows += [(f"{ref}.mlp.weight", dec + ("linear", "w"), "T"), (f"{ref}.mlp.bias", dec + ("linear", "b"), ""),
-                     (f"{ref}.norm.norm.weight", dec + ("norm", "scale"), ""),
-                     (f"{ref}.norm.norm.bias", dec + ("norm", "bias"), "")]
+            rows += _linear(f"{ref}.mlp", dec + ("linear",)) + _norm(f"{ref}.norm.norm", dec + ("norm",))
     t = ("transformer",)
-    rows += [("transformer.embedding.proj_d.weight", t + ("embedding", "proj_d", "w"), "T"),
-             ("transformer.embedding.proj_a.weight", t + ("embedding", "proj_a", "w"), "T")]
-    for ours, theirs in (("in_proj", "in_proj"), ("out_proj", "out_proj")):
-        rows += [(f"transformer.{theirs}.weight", t + (ours, "w"), "T"), (f"transformer.{theirs}.bias", t + (ours, "b"), "")]
+    rows += _linear("transformer.embedding.proj_d", t + ("embedding", "proj_d"))
+    rows += _linear("transformer.embedding.proj_a", t + ("embedding", "proj_a"))
+    rows += _linear("transformer.in_proj", t + ("in_proj",)) + _linear("transformer.out_proj", t + ("out_proj",))
     for i, _ in enumerate(m.blocks):
         ref, blk = f"transformer.transformer.layers.{i}", t + ("blocks", i)
         for ours, theirs in (("q", "attention.attention.proj_q"), ("k", "attention.attention.proj_k"),
                              ("v", "attention.attention.proj_v"), ("g", "attention.attention.proj_p"),
                              ("out", "attention.linear"), ("ff1", "output.expand"), ("ff2", "output.squeeze")):
-            rows += [(f"{ref}.{theirs}.weight", blk + (ours, "w"), "T"), (f"{ref}.{theirs}.bias", blk + (ours, "b"), "")]
-        for ours, theirs in (("norm1", "attention.norm"), ("norm2", "output.norm")):
-            rows += [(f"{ref}.{theirs}.weight", blk + (ours, "scale"), ""), (f"{ref}.{theirs}.bias", blk + (ours, "bias"), "")]
+            rows += _linear(f"{ref}.{theirs}", blk + (ours,))
+        rows += _norm(f"{ref}.attention.norm", blk + ("norm1",)) + _norm(f"{ref}.output.norm", blk + ("norm2",))
     return rows
 
 
@@ -248,7 +250,7 @@ def _check_div_term(sd, cfg: Config, report: ImportReport) -> None:
         report.notes.append(f"{name} equals our sinusoid frequencies (max error {err:.1e})")
 
 
-def preset_from_meta(meta: Mapping[str, Any]) -> Config:
+def preset_from_meta(meta: Mapping[str, Any], inputs: Mapping[str, np.ndarray] | None = None) -> Config:
     """Our config for a reference folder's ``meta.json`` (backbone / geotransformer / model_cfg sections): the
     3DMatch preset for 4 stages, KITTI's for 5, with the fixture's voxel, radii, sigmas, groups, heads,
     neighbour limits, patch size and matching radius; widths are then read off the state_dict."""
@@ -262,8 +264,11 @@ def preset_from_meta(meta: Mapping[str, Any]) -> Config:
         voxel_size=float(bb["init_voxel_size"]), num_stages=stages, base_radius=float(bb["base_radius"]),
         neighbor_limits=tuple(int(v) for v in meta["neighbor_limits"]),
         matching_radius=float(mc.get("ground_truth_matching_radius", base.data.matching_radius)),
-        patch_k=int(mc.get("num_points_in_patch", base.data.patch_k)), point_limit=10**7, augment=False,
-        voxelize_input=False)
+        patch_k=int(mc.get("num_points_in_patch", base.data.patch_k)), augment=False, voxelize_input=False)
+    if inputs is not None:  # budgets that fit the fixture's pyramid (ours may differ by a few points per level)
+        n0 = int(max(len(inputs["ref_points"]), len(inputs["src_points"])))
+        tight = tuple(-(-int(np.max(inputs[f"lengths_{i}"]) * 5 // 4) // 64) * 64 for i in range(stages))
+        data = data.replace(point_limit=n0, budget_ladder=(tight, (-(-n0 // 64) * 64,) * stages))
     model = base.model.replace(
         num_stages=stages, kernel_size=int(bb["kernel_size"]), init_radius=float(bb["init_radius"]),
         init_sigma=float(bb["init_sigma"]), group_norm=int(bb["group_norm"]), input_dim=int(bb["input_dim"]),
@@ -367,3 +372,285 @@ def reference_embedding(params: dict, points: np.ndarray, cfg, rows: int, state_
 
 __all__ = ["ImportReport", "batch_from_stacked", "coarse_matching", "config_from_state_dict", "import_state_dict",
            "preset_from_meta", "reference_embedding", "stacked_rows", "UNUSED_REASONS"]
+
+
+# ------------------------------------------------------------------------------------------ folder comparison
+def _rel(ours: np.ndarray, ref: np.ndarray) -> dict[str, float]:
+    ours, ref = np.asarray(ours, np.float64), np.asarray(ref, np.float64)
+    if ours.shape != ref.shape:
+        raise InputError(f"shape {ours.shape} vs the reference's {ref.shape}")
+    err = float(np.max(np.abs(ours - ref))) if ours.size else 0.0
+    scale = float(np.max(np.abs(ref))) if ref.size else 0.0
+    return {"max_abs": err, "rel": err / scale if scale > 0 else err}
+
+
+def row_permutation(ours: np.ndarray, ref: np.ndarray, tol: float = 1e-5) -> tuple[np.ndarray, float]:
+    """For each reference row its row in ``ours`` (the same points in another order) and the largest
+    distance between matched points. Raises InputError when the point sets differ (not a bijection within
+    ``tol``)."""
+    from scipy.spatial import cKDTree
+
+    if len(ours) != len(ref):
+        raise InputError(f"{len(ours)} points vs the reference's {len(ref)}")
+    dist, idx = cKDTree(np.asarray(ours, np.float64)).query(np.asarray(ref, np.float64))
+    worst = float(dist.max()) if len(dist) else 0.0
+    if worst > tol or len(np.unique(idx)) != len(idx):
+        raise InputError(f"point sets differ (largest nearest distance {worst:.3g}, {len(idx) - len(np.unique(idx))} "
+                         "duplicates)")
+    return idx, worst
+
+
+def _row_sets_equal(ours_rows, ref_rows, q_pts, s_pts, n_ours, n_ref) -> tuple[int, int, int]:
+    """(equal rows, rows that differ only in points tied at the row's cut-off distance, other rows)."""
+    equal = tied = other = 0
+    for i, (a, b) in enumerate(zip(ours_rows, ref_rows, strict=True)):
+        sa, sb = set(a[a < n_ours].tolist()), set(b[b < n_ref].tolist())
+        if sa == sb:
+            equal += 1
+            continue
+        da = {j: float(np.linalg.norm(s_pts[j] - q_pts[i])) for j in sa}
+        db = {j: float(np.linalg.norm(s_pts[j] - q_pts[i])) for j in sb}
+        cut = min(max(da.values(), default=0.0), max(db.values(), default=0.0))
+        below_a = {j for j, dj in da.items() if dj < cut - 1e-6}
+        below_b = {j for j, dj in db.items() if dj < cut - 1e-6}
+        if below_a == below_b:
+            tied += 1
+        else:
+            other += 1
+    return equal, tied, other
+
+
+def compare_pyramid(batch, inputs: Mapping[str, np.ndarray], num_stages: int) -> tuple[dict, list[list[np.ndarray]]]:
+    """Our pyramid (``batch``) against the reference's stacked one: per level and cloud the point-set match
+    and the neighbour / subsampling / upsampling rows compared as sets (in reference indices).
+    Returns (report, perms) with perms[l][c] = our row of each reference row."""
+    ref = batch_from_stacked(inputs, num_stages)
+    report: dict[str, Any] = {"levels": []}
+    perms: list[list[np.ndarray]] = []
+    for lvl in range(num_stages):
+        row = {"level": lvl, "points": [], "max_point_error": 0.0}
+        perms.append([])
+        for c in range(2):
+            n_ours, n_ref = int(batch.lengths[c, lvl]), int(ref.lengths[c, lvl])
+            if n_ours != n_ref:
+                raise InputError(f"level {lvl} cloud {c}: {n_ours} points, the reference has {n_ref}")
+            perm, worst = row_permutation(batch.points[lvl][c, :n_ours], ref.points[lvl][c, :n_ref])
+            perms[lvl].append(perm)
+            row["points"].append(n_ref)
+            row["max_point_error"] = max(row["max_point_error"], worst)
+        report["levels"].append(row)
+    inverse = [[np.argsort(p) for p in lv] for lv in perms]  # our row -> reference row
+
+    def to_ref(idx, into, c):
+        n = int(ref.lengths[c, into])
+        inv = inverse[into][c]
+        return np.where(idx < n, inv[np.minimum(idx, n - 1)], n)
+
+    for kind, pairs in (("neighbors", [(l, l) for l in range(num_stages)]),
+                        ("subsampling", [(l + 1, l) for l in range(num_stages - 1)]),
+                        ("upsampling", [(l, l + 1) for l in range(num_stages - 1)])):
+        for k, (rows, into) in enumerate(pairs):
+            ours_arr, ref_arr = getattr(batch, kind)[k], getattr(ref, kind)[k]
+            tot = {"equal": 0, "tied": 0, "other": 0}
+            for c in range(2):
+                n_rows, n_into = int(ref.lengths[c, rows]), int(ref.lengths[c, into])
+                ours_rows = to_ref(ours_arr[c, :n_rows][perms[rows][c]], into, c)
+                if kind == "upsampling":  # only column 0 (the nearest) is used by the network
+                    a, b = ours_rows[:, 0], ref_arr[c, :n_rows, 0]
+                    q, sp = ref.points[rows][c, :n_rows], ref.points[into][c]
+                    da = np.linalg.norm(sp[np.minimum(a, n_into - 1)] - q, axis=1)
+                    db = np.linalg.norm(sp[np.minimum(b, n_into - 1)] - q, axis=1)
+                    eq = a == b
+                    tie = ~eq & (np.abs(da - db) < 1e-6)
+                    tot["equal"] += int(eq.sum())
+                    tot["tied"] += int(tie.sum())
+                    tot["other"] += int((~eq & ~tie).sum())
+                    continue
+                e, t, o = _row_sets_equal(ours_rows, ref_arr[c, :n_rows], ref.points[rows][c],
+                                          ref.points[into][c], n_into, n_into)
+                tot["equal"] += e
+                tot["tied"] += t
+                tot["other"] += o
+            report["levels"][rows].setdefault(kind, tot)
+    return report, perms
+
+
+def compare_folder(folder, *, tolerance: float = 1e-4, pipeline: bool = True, log=print) -> dict[str, Any]:
+    """Everything ``experiments.compare_reference`` reports for one reference folder (layout of
+    ``shared/reference/*``: ``snapshot.pth.tar``, ``inputs.npz``, ``taps.npz``, ``meta.json``)."""
+    import json
+    import time
+    from pathlib import Path
+
+    import jax.numpy as jnp
+
+    from gmonet_jax.data.batch import PairSample
+    from gmonet_jax.data.loader import make_batch
+    from gmonet_jax.model.backbone import _stage_layers, reference_block_name
+    from gmonet_jax.torch_checkpoint import load_state_dict
+
+    folder = Path(folder)
+    for name in ("snapshot.pth.tar", "inputs.npz", "taps.npz", "meta.json"):
+        if not (folder / name).is_file():
+            raise InputError(f"{folder}: no {name} (a reference folder holds snapshot.pth.tar, inputs.npz, taps.npz, "
+                             "meta.json)")
+    meta = json.loads((folder / "meta.json").read_text())
+    with np.load(folder / "inputs.npz", allow_pickle=False) as z:
+        inputs = {k: z[k] for k in z.files}
+    with np.load(folder / "taps.npz", allow_pickle=False) as z:
+        taps = {k: z[k] for k in z.files}
+    sd = load_state_dict(folder / "snapshot.pth.tar")
+    preset = preset_from_meta(meta, inputs)
+    cfg, params, report = import_state_dict(sd, preset, source=str(folder / "snapshot.pth.tar"))
+    m = cfg.model
+    L, cl, fl = m.num_stages, m.num_stages - 1, m.fine_level
+    params_j = jax.tree.map(jnp.asarray, params)
+    run = jax.jit(lambda p, b: _apply_with_taps(p, b, m))
+
+    def network_taps(batch, perms=None):
+        """Our values of every reference tap, in the reference's stacked row order."""
+        t0 = time.perf_counter()
+        out, ours = run(params_j, jax.tree.map(jnp.asarray, batch))
+        out, ours = jax.device_get((out, ours))
+        seconds = time.perf_counter() - t0
+        lengths = np.asarray(batch.lengths)
+
+        def rows(x, level):
+            per = [np.asarray(x[c, : lengths[c, level]]) for c in range(2)]
+            if perms is not None:
+                per = [per[c][perms[level][c]] for c in range(2)]
+            return np.concatenate(per, axis=0), per
+
+        values = {}
+        for name, _, _, level, _ in _stage_layers(m):
+            values[f"backbone.{reference_block_name(name)}"] = rows(ours[name], level)[0]
+        for level in range(L - 2, fl - 1, -1):
+            values[f"backbone.decoder{level + 1}"] = rows(ours[f"dec{level}"], level)[0]
+        _, tr = rows(ours["transformer"], cl)
+        values["transformer.0"], values["transformer.1"] = tr[0][None], tr[1][None]
+        _, cf = rows(out.coarse_feats, cl)
+        values["out.ref_feats_c"], values["out.src_feats_c"] = cf
+        _, ff = rows(ours[f"dec{fl}"], fl)
+        values["out.ref_feats_f"], values["out.src_feats_f"] = ff
+        return values, cf, seconds
+
+    result: dict[str, Any] = {"reference": str(folder), "config": {"preset": preset.name, "stages": L,
+                                                                   "init_dim": m.init_dim, "hidden_dim": m.hidden_dim},
+                              "import": {"mapped": len(report.mapped), "unused": report.unused,
+                                         "fresh": report.fresh}}
+    ref_batch = batch_from_stacked(inputs, L, inputs.get("transform"))
+    values, coarse, seconds = network_taps(ref_batch)
+    result["seconds_reference_pyramid"] = seconds
+    # the embedding as the reference computes it (with the biases our attention omits because they cancel)
+    for c, side in enumerate(("ref", "src")):
+        key = f"embedding_{side}_rows16"
+        if key in taps:
+            n = int(ref_batch.lengths[c, cl])
+            values[key] = reference_embedding(params, ref_batch.points[cl][c, :n], m, taps[key].shape[0], sd)
+    result["taps"] = {}
+    for key, value in values.items():
+        if key in taps:
+            result["taps"][key] = _rel(value, taps[key])
+    result["max_rel"] = max(v["rel"] for v in result["taps"].values())
+    if "out.ref_node_corr_indices" in taps:
+        k = len(taps["out.ref_node_corr_indices"])
+        cm = meta.get("coarse_matching", {})
+        ri, si, sc = coarse_matching(coarse[0], coarse[1], k, bool(cm.get("dual_normalization", True)))
+        result["coarse_matching"] = _set_agreement(
+            np.stack([ri, si], 1), np.stack([taps["out.ref_node_corr_indices"], taps["out.src_node_corr_indices"]], 1),
+            sc)
+    if pipeline:
+        sample = PairSample(src=inputs["src_points"], ref=inputs["ref_points"], transform=inputs["transform"],
+                            meta={"scene": "reference", "src_id": 1, "ref_id": 0})
+        ours_batch = make_batch(sample, cfg.data, training=False)
+        pyr, perms = compare_pyramid(ours_batch, inputs, L)
+        pvalues, _, _ = network_taps(ours_batch, perms)
+        pyr["taps"] = {k: _rel(v, taps[k]) for k, v in pvalues.items() if k in taps}
+        pyr["max_rel"] = max(v["rel"] for v in pyr["taps"].values())
+        result["pipeline"] = pyr
+        if "out.gt_node_corr_indices" in taps:
+            result["gt_node_corr"] = _gt_node_corr(ours_batch, perms, taps, fl, cfg.data.matching_radius)
+    result["tolerance"] = tolerance
+    checks = {"taps": result["max_rel"] <= tolerance,
+              "coarse_matching": result.get("coarse_matching", {}).get("ok", True)}
+    if pipeline:
+        checks["pyramid"] = all(lv.get(kind, {}).get("other", 0) == 0 and lv["max_point_error"] <= 1e-6
+                                for lv in result["pipeline"]["levels"]
+                                for kind in ("neighbors", "subsampling", "upsampling"))
+        checks["gt_node_corr"] = result.get("gt_node_corr", {}).get("ok", True)
+    result["checks"] = checks
+    result["ok"] = all(checks.values())
+    return result
+
+
+def _apply_with_taps(params, batch, model_cfg):
+    from gmonet_jax.model import gmonet
+
+    taps: dict = {}
+    out = gmonet.apply(params, batch, model_cfg, taps=taps)
+    return out, taps
+
+
+def _set_agreement(ours: np.ndarray, ref: np.ndarray, scores: np.ndarray) -> dict[str, Any]:
+    """Two top-k lists of index pairs as sets: equal, or differing only in entries tied with the k-th score."""
+    a, b = set(map(tuple, ours.tolist())), set(map(tuple, ref.tolist()))
+    common = len(a & b)
+    kth = float(scores[-1]) if len(scores) else 0.0
+    # entries of ours not in the reference's list must sit at the cut-off score (a tie), else it is a real mismatch
+    extra = [float(s) for (i, j), s in zip(ours.tolist(), scores, strict=True) if (i, j) not in b]
+    ties = all(abs(s - kth) <= 1e-5 * max(abs(kth), 1e-30) for s in extra)
+    return {"k": len(ref), "common": common, "only_ours": len(a - b), "only_reference": len(b - a),
+            "ok": bool(common == len(b) or ties)}
+
+
+def _tie_nodes(batch, fine_level: int, radius: float, tol: float = 1e-4) -> list[set[int]]:
+    """Per cloud, our superpoints whose patch holds a fine point at a float32 tie of the GT patch overlap: a
+    point about equally near two superpoints, or a point whose distance to a point of the other cloud (GT
+    transform applied) is within ``tol`` of ``radius``. The reference decides both with float32
+    |a|^2 - 2ab + |b|^2 on coordinates of a few metres, whose rounding (~1e-6 m^2) moves a distance near 5 cm
+    by up to ~5e-5 m: ``tol`` = 1e-4 m covers it."""
+    from scipy.spatial import cKDTree
+
+    from gmonet_jax.geometry import apply_transform
+
+    lengths, cl = np.asarray(batch.lengths), len(batch.points) - 1
+    fine = [np.asarray(batch.points[fine_level][c, : lengths[c, fine_level]], np.float64) for c in range(2)]
+    nodes = [np.asarray(batch.points[cl][c, : lengths[c, cl]], np.float64) for c in range(2)]
+    fine[1] = apply_transform(fine[1], np.asarray(batch.transform, np.float64))
+    nodes_moved = [nodes[0], apply_transform(nodes[1], np.asarray(batch.transform, np.float64))]
+    out = []
+    for c in range(2):
+        d, i = cKDTree(nodes_moved[c]).query(fine[c], k=2)
+        tied = set(i[d[:, 1] - d[:, 0] < tol].ravel().tolist())
+        other = cKDTree(fine[1 - c])
+        near = other.query_ball_point(fine[c], radius + tol)
+        for p, cand in enumerate(near):
+            if cand and np.any(np.abs(np.linalg.norm(fine[1 - c][cand] - fine[c][p], axis=1) - radius) < tol):
+                tied.add(int(i[p, 0]))
+        out.append(tied)
+    return out
+
+
+def _gt_node_corr(batch, perms: list[list[np.ndarray]], taps: Mapping[str, np.ndarray], fine_level: int,
+                  radius: float) -> dict[str, Any]:
+    """Our GT superpoint-patch overlaps (``batch.patch_overlap``) against the reference's list, in reference
+    superpoint indices: the index pairs as sets and the overlaps on the common pairs. Pairs that differ must
+    involve a superpoint at a float32 tie (:func:`_tie_nodes`: the reference decides those by rounding)."""
+    cl = len(batch.points) - 1
+    perm_c = perms[cl]
+    po = np.asarray(batch.patch_overlap)
+    n0, n1 = len(perm_c[0]), len(perm_c[1])
+    ours = po[:n0, :n1][np.ix_(perm_c[0], perm_c[1])]  # reference superpoint order
+    ref_idx, ref_ov = taps["out.gt_node_corr_indices"], taps["out.gt_node_corr_overlaps"]
+    ref_value = {tuple(p): float(v) for p, v in zip(ref_idx.tolist(), ref_ov, strict=True)}
+    a = set(map(tuple, np.argwhere(ours > 0).tolist()))
+    differing = sorted((a ^ set(ref_value)) | {p for p in a & set(ref_value) if abs(ours[p] - ref_value[p]) > 1e-6})
+    ties = _tie_nodes(batch, fine_level, radius)
+    inv = [np.argsort(perm_c[c]) for c in range(2)]  # our superpoint -> reference superpoint
+    ties_ref = [{int(inv[c][t]) for t in ties[c]} for c in range(2)]
+    unexplained = [p for p in differing if p[0] not in ties_ref[0] and p[1] not in ties_ref[1]]
+    common = a & set(ref_value)
+    err = max((abs(float(ours[p]) - ref_value[p]) for p in common), default=0.0)
+    return {"ours": len(a), "reference": len(ref_value), "common": len(common), "differing": len(differing),
+            "differing_at_ties": len(differing) - len(unexplained), "max_overlap_error": err,
+            "tie_superpoints": [len(t) for t in ties], "ok": not unexplained}

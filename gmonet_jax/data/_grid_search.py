@@ -514,7 +514,9 @@ def grid_close_pairs(queries: np.ndarray, support: np.ndarray, radius: float, ce
 @nb.njit(nogil=True, cache=True)
 def _voxel_means(p, origin, v, max_cells):  # pragma: no cover - compiled
     """Voxel barycenters of float32 points p (voxel keys in float32 arithmetic, exactly as numpy's
-    ``floor((p - origin) / v)``), ascending voxel key; sums in float64 in point order (as ``np.bincount``).
+    ``floor((p - origin) / v)``), ascending voxel key; float32 sums in point order times float32(1 / count), as
+    the reference's C++ grid subsampling computes them (a float64 mean differs by ~5e-7, enough to move a
+    boundary point into another voxel one level up).
     Returns an empty (0, 3) array when the dense voxel table would exceed ``max_cells`` (caller falls back)."""
     n = p.shape[0]
     flat, dims = _flat_cell_keys(p, origin, v)
@@ -529,17 +531,18 @@ def _voxel_means(p, origin, v, max_cells):  # pragma: no cover - compiled
         if rank[c]:
             rank[c] = m
             m += 1
-    sums = np.zeros((m, 3), np.float64)
+    sums = np.zeros((m, 3), np.float32)
     counts = np.zeros(m, np.int64)
     for t in range(n):
         r = rank[flat[t]]
         counts[r] += 1
         for d in range(3):
-            sums[r, d] += np.float64(p[t, d])
+            sums[r, d] += p[t, d]
     out = np.empty((m, 3), np.float32)
     for r in range(m):
+        inv = np.float32(1.0 / counts[r])
         for d in range(3):
-            out[r, d] = np.float32(sums[r, d] / counts[r])
+            out[r, d] = sums[r, d] * inv
     return out
 
 

@@ -57,7 +57,8 @@ except ImportError:  # pragma: no cover - numba missing: cKDTree only
 def grid_subsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
     """Voxel-barycenter subsampling: (N, 3) -> (M, 3) float32, one point (the mean) per occupied voxel.
 
-    Voxel of p = floor((p - origin) / v) with origin = floor(min / v) * v. Output sorted by voxel key.
+    Voxel of p = floor((p - origin) / v) with origin = floor(min / v) * v; the mean is a float32 sum in point
+    order times float32(1 / count), as the reference computes it. Output sorted by voxel key.
     """
     if voxel_size <= 0:
         raise ValueError(f"voxel_size must be positive, got {voxel_size}")
@@ -76,13 +77,11 @@ def grid_subsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
     keys = np.maximum(keys, 0)
     dims = keys.max(0) + 1
     flat = (keys[:, 0] * dims[1] + keys[:, 1]) * dims[2] + keys[:, 2]
-    pts = p32.astype(np.float64)
     _, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
     m = len(counts)
-    out = np.empty((m, 3), np.float64)
-    for d in range(3):  # three bincounts: vectorised over points
-        out[:, d] = np.bincount(inverse, weights=pts[:, d], minlength=m)
-    return (out / counts[:, None]).astype(np.float32)
+    out = np.zeros((m, 3), np.float32)
+    np.add.at(out, inverse.ravel(), p32)  # float32 sums in point order, as the reference's C++ (and the kernel)
+    return out * (np.float32(1.0) / counts.astype(np.float64)).astype(np.float32)[:, None]
 
 
 def radius_neighbors(queries: np.ndarray, support: np.ndarray | cKDTree, radius: float, limit: int,

@@ -49,7 +49,11 @@ def geometry_indices(points: jax.Array, length: jax.Array, cfg: ModelConfig):
     k = cfg.angle_k
     valid = jnp.arange(n) < length  # (N,)
     diff = points[None, :, :] - points[:, None, :]  # (N, N, 3) p_j - p_i
-    sq = jnp.sum(jnp.square(diff), axis=-1)  # (N, N)
+    if cfg.conventions == "reference":  # GeoTransformer's |p_i|^2 - 2 p_i.p_j + |p_j|^2 (diagonal not exactly 0)
+        n2 = jnp.sum(jnp.square(points), axis=-1)
+        sq = jnp.maximum(n2[:, None] - 2.0 * points @ points.T + n2[None, :], 0.0)
+    else:
+        sq = jnp.sum(jnp.square(diff), axis=-1)  # (N, N)
     d_idx = jnp.sqrt(jnp.maximum(sq, 0.0)) / cfg.sigma_d  # (N, N)
     # k nearest real neighbours of each anchor, itself excluded
     cand = valid[None, :] & ~jnp.eye(n, dtype=bool)  # (N, N)
