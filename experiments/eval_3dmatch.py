@@ -97,7 +97,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_feature_args(p, voxel_default=0.025, checkpoint_note="its stored config must match --preset")
     proto = p.add_argument_group("protocol")
     proto.add_argument("--preset", default="3dmatch", help="config preset giving the RANSAC / metric settings "
-                       "(3dmatch, kitti, cpu_demo, test; default 3dmatch)")
+                       "(3dmatch, kitti, cpu_demo, test, geotransformer_3dmatch, geotransformer_kitti; default "
+                       "3dmatch); the --checkpoint must match it. 'checkpoint': use the checkpoint's own stored "
+                       "config (e.g. an imported GeoTransformer model of another width)")
     add_ransac_args(proto, samples_default="5000,2500,1000,500,250")
     proto.add_argument("--gt-info-root", type=Path, default=None,
                        help="folder holding <benchmark>/<scene>/gt.info (default: <data-root>/metadata/benchmarks "
@@ -113,6 +115,10 @@ def build_parser() -> argparse.ArgumentParser:
 # Data fields that change what the network sees (training-only fields such as point_limit or augmentation may
 # legitimately differ between the training run and the evaluation preset).
 NETWORK_DATA_FIELDS = ("voxel_size", "num_stages", "base_radius", "neighbor_limits", "fine_level")
+# Model fields that belong to the weights, not to the preset (imported kernel points).
+WEIGHT_FIELDS = ("kernel_points",)
+#: ``--preset checkpoint``: take the model, data and protocol settings stored in the checkpoint itself
+CHECKPOINT_PRESET = "checkpoint"
 
 
 def config_mismatches(ckpt: Config, preset: Config) -> list[str]:
@@ -121,12 +127,36 @@ def config_mismatches(ckpt: Config, preset: Config) -> list[str]:
     for sec, names in (("model", None), ("data", NETWORK_DATA_FIELDS)):
         a, b = getattr(ckpt, sec), getattr(preset, sec)
         for f in dataclasses.fields(a):
-            if names is not None and f.name not in names:
+            if (names is not None and f.name not in names) or f.name in WEIGHT_FIELDS:
                 continue
             va, vb = getattr(a, f.name), getattr(b, f.name)
             if va != vb:
                 diffs.append(f"{sec}.{f.name}: checkpoint {va!r} vs preset {vb!r}")
     return diffs
+
+
+def stored_config(checkpoint: Path) -> Config:
+    """The config stored in a checkpoint (orbax folder or ``.npz`` export)."""
+    from gmonet_jax import checkpoint as ckpt_mod
+
+    if checkpoint.suffix == ".npz":
+        return ckpt_mod.load_numpy(checkpoint)[1]
+    return ckpt_mod.load_checkpoint_params(checkpoint)[1]
+
+
+def resolve_preset(name: str, checkpoint: Path | None) -> tuple[Config, bool]:
+    """(config, whether a checkpoint must match it): a named preset, or ``checkpoint`` = the checkpoint's own
+    stored config (an imported GeoTransformer model of any width, say)."""
+    if name == CHECKPOINT_PRESET:
+        if checkpoint is None:
+            raise SystemExit("--preset checkpoint needs --checkpoint CKPT")
+        if not checkpoint.exists():
+            raise SystemExit(f"--checkpoint {checkpoint}: no such file or folder")
+        return stored_config(checkpoint), False
+    try:
+        return get_config(name), True
+    except ValueError as e:
+        raise SystemExit(f"--preset: {e}") from None
 
 
 def load_provider_factory(spec: str):
@@ -142,8 +172,9 @@ def load_provider_factory(spec: str):
             "or run the baseline with --features fpfh") from None
 
 
-def model_describer(checkpoint: Path, cfg: Config, provider: str):
-    """Load a checkpoint, check its config against the preset, and build the network's describe_fn."""
+def model_describer(checkpoint: Path, cfg: Config | None, provider: str):
+    """Load a checkpoint, check its config against the preset (None: ``--preset checkpoint``, no check), and
+    build the network's describe_fn."""
     from gmonet_jax import checkpoint as ckpt_mod
 
     if not checkpoint.exists():
@@ -152,7 +183,7 @@ def model_describer(checkpoint: Path, cfg: Config, provider: str):
         params, ckpt_cfg = ckpt_mod.load_numpy(checkpoint)
     else:
         params, ckpt_cfg, _ = ckpt_mod.load_checkpoint_params(checkpoint)
-    diffs = config_mismatches(ckpt_cfg, cfg)
+    diffs = config_mismatches(ckpt_cfg, cfg) if cfg is not None else []
     if diffs:
         raise SystemExit(f"--checkpoint {checkpoint} does not match --preset {cfg.name}:\n  " + "\n  ".join(diffs))
     return load_provider_factory(provider)(params, ckpt_cfg)
@@ -180,10 +211,7 @@ def main(argv: list[str] | None = None) -> dict:
     check_output_file(args.json, "--json")  # before the evaluation, not after it
     from gmonet_jax.registration import FPFHDescriber, GtInfoLookup, GtInfoMissingError, evaluate
 
-    try:
-        cfg = get_config(args.preset)
-    except ValueError as e:
-        raise SystemExit(f"--preset: {e}") from None
+    cfg, check = resolve_preset(args.preset, args.checkpoint)
     ev = cfg.eval
     if args.samples is not None:
         ev = ev.replace(samples=args.samples)
@@ -197,7 +225,7 @@ def main(argv: list[str] | None = None) -> dict:
     if features == "model":
         if args.checkpoint is None:
             raise SystemExit("--features model needs --checkpoint CKPT (or use --features fpfh)")
-        describe = model_describer(args.checkpoint, cfg, args.provider)
+        describe = model_describer(args.checkpoint, cfg if check else None, args.provider)
     else:
         if args.checkpoint is not None:
             print("note: --features fpfh ignores --checkpoint", file=sys.stderr)

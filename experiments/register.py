@@ -50,7 +50,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--provider", default=None, help="MODULE:FUNC model feature-provider factory "
                    "(default: experiments.eval_3dmatch.DEFAULT_MODEL_PROVIDER)")
     p.add_argument("--preset", default="3dmatch",
-                   help="config preset for RANSAC settings and the checkpoint check (3dmatch, kitti; default 3dmatch)")
+                   help="config preset for RANSAC settings and the checkpoint check (3dmatch, kitti, "
+                        "geotransformer_3dmatch, ...; default 3dmatch); 'checkpoint': the checkpoint's own config")
     p.add_argument("--voxel", type=positive_float, default=0.025,
                    help="FPFH voxel size in the clouds' unit (> 0; default 0.025 m)")
     p.add_argument("--samples", type=nonneg_int, default=0,
@@ -153,7 +154,6 @@ def load_inputs(args) -> tuple[np.ndarray, np.ndarray]:
 @command
 def main(argv: list[str] | None = None) -> np.ndarray:
     args = build_parser().parse_args(argv)
-    from gmonet_jax.config import get_config
     from gmonet_jax.data.batch import PairSample
     from gmonet_jax.registration import FPFHDescriber, RansacSettings, alignment_fitness, register_description
     from gmonet_jax.registration.evaluate import check_description
@@ -162,10 +162,9 @@ def main(argv: list[str] | None = None) -> np.ndarray:
 
     check_output_file(args.out, "--out")
     check_output_file(args.plot, "--plot")
-    try:
-        cfg = get_config(args.preset)
-    except ValueError as e:
-        raise SystemExit(f"--preset: {e}") from None
+    from experiments.eval_3dmatch import resolve_preset
+
+    cfg, check = resolve_preset(args.preset, args.checkpoint)
     src64, ref64 = load_inputs(args)
     offset = common_offset(ref64, src64)
     src, ref = (src64 - offset).astype(np.float32), (ref64 - offset).astype(np.float32)
@@ -184,7 +183,7 @@ def main(argv: list[str] | None = None) -> np.ndarray:
     if args.checkpoint is not None:
         from experiments.eval_3dmatch import DEFAULT_MODEL_PROVIDER, model_describer
 
-        describe = model_describer(args.checkpoint, cfg, args.provider or DEFAULT_MODEL_PROVIDER)
+        describe = model_describer(args.checkpoint, cfg if check else None, args.provider or DEFAULT_MODEL_PROVIDER)
         print(f"features: GMONet checkpoint {args.checkpoint}")
     else:
         describe = FPFHDescriber(args.voxel)

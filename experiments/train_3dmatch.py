@@ -50,6 +50,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", default=None,
                    help="3dmatch | cpu_demo | test (default: 3dmatch with --data-root, cpu_demo otherwise)")
     add_workdir_args(p)
+    p.add_argument("--init-from", type=Path, default=None, metavar="PARAMS.npz",
+                   help="fine-tune from these parameters: an export_numpy / import_geotransformer .npz; its stored "
+                        "config is the run's config (--set still applies; --preset not allowed)")
     p.add_argument("--max-steps", type=positive_int, default=None,
                    help="stop after this many optimizer steps in total")
     p.add_argument("--epochs", type=positive_int, default=None, help="override train.epochs")
@@ -144,7 +147,16 @@ def default_preset(args) -> str:
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     # every option is parsed and checked before any work (data generation, loading, compiling)
-    cfg = build_config(args.preset or default_preset(args), args.overrides, args.epochs)
+    init_params = None
+    if args.init_from is not None:
+        if args.preset is not None:
+            raise SystemExit("--init-from uses the config stored in the export; drop --preset (use --set to change it)")
+        from gmonet_jax.checkpoint import load_numpy
+
+        init_params, stored = load_numpy(args.init_from)
+        cfg = build_config("checkpoint", args.overrides, args.epochs, extra_presets={"checkpoint": lambda: stored})
+    else:
+        cfg = build_config(args.preset or default_preset(args), args.overrides, args.epochs)
     if args.max_train_pairs is not None:
         cfg = cfg.replace(train=cfg.train.replace(train_pairs=args.max_train_pairs))
     if args.val_pairs is not None:
@@ -169,7 +181,7 @@ def main(argv=None) -> int:
         summary = train_and_evaluate(
             cfg, args.workdir, train_src, val_src, resume=args.resume, max_steps=args.max_steps,
             num_workers=args.workers, val_rr_pairs=args.val_rr_pairs,
-            progress=not args.no_progress, on_step=on_step, overwrite=args.overwrite)
+            progress=not args.no_progress, on_step=on_step, overwrite=args.overwrite, init_params=init_params)
     except TrainingStopped as e:
         print(f"[train] stopped: {e}", file=sys.stderr)
         return 2

@@ -7,6 +7,9 @@ Change a field with ``dataclasses.replace(cfg, field=value)`` (or ``cfg.replace(
 * ``kitti``    - the outdoor settings (5 stages, 0.3 m voxel).
 * ``cpu_demo`` - a reduced 3DMatch-like model that trains in minutes on a laptop CPU.
 * ``test``     - a tiny model for unit tests.
+* ``geotransformer_3dmatch`` / ``geotransformer_kitti`` - the reference implementation's own network
+  (``ModelConfig.layout = "geotransformer"``: no overlap heads, decoder from the backbone's coarse features), the
+  layout GeoTransformer's released weights import into.
 
 The numbers come from ``shared/docs/reference-notes.md`` section 1 (reference implementations) and the
 GMONet paper Sec. IV-A; deviations are documented in ``docs/interpretation.md``.
@@ -326,7 +329,17 @@ def _test() -> Config:
     )
 
 
-PRESETS = {"3dmatch": _3dmatch, "kitti": _kitti, "cpu_demo": _cpu_demo, "test": _test}
+def _reference_layout(base: Config, name: str) -> Config:
+    """GeoTransformer's own network (the reference implementation's released model): the preset's backbone and
+    transformer, the decoder from the backbone's coarse features, no overlap heads, the reference's KPConv
+    conventions. What ``experiments.import_geotransformer`` converts the released weights into."""
+    return base.replace(name=name, model=base.model.replace(layout="geotransformer", conventions="reference"),
+                        loss=base.loss.replace(use_overlap=False))
+
+
+PRESETS = {"3dmatch": _3dmatch, "kitti": _kitti, "cpu_demo": _cpu_demo, "test": _test,
+           "geotransformer_3dmatch": lambda: _reference_layout(_3dmatch(), "geotransformer_3dmatch"),
+           "geotransformer_kitti": lambda: _reference_layout(_kitti(), "geotransformer_kitti")}
 
 
 def get_config(name: str) -> Config:

@@ -422,7 +422,9 @@ def _row_sets_equal(ours_rows, ref_rows, q_pts, s_pts, n_ours, n_ref) -> tuple[i
 
 def compare_pyramid(batch, inputs: Mapping[str, np.ndarray], num_stages: int) -> tuple[dict, list[list[np.ndarray]]]:
     """Our pyramid (``batch``) against the reference's stacked one: per level and cloud the point-set match
-    and the neighbour / subsampling / upsampling rows compared as sets (in reference indices).
+    (``max_point_error`` in metres, ``max_point_error_rel`` relative to the largest coordinate: float32
+    barycenters summed in another order differ by an ulp) and the neighbour / subsampling / upsampling rows
+    compared as sets (in reference indices).
     Returns (report, perms) with perms[l][c] = our row of each reference row."""
     ref = batch_from_stacked(inputs, num_stages)
     report: dict[str, Any] = {"levels": []}
@@ -434,10 +436,13 @@ def compare_pyramid(batch, inputs: Mapping[str, np.ndarray], num_stages: int) ->
             n_ours, n_ref = int(batch.lengths[c, lvl]), int(ref.lengths[c, lvl])
             if n_ours != n_ref:
                 raise InputError(f"level {lvl} cloud {c}: {n_ours} points, the reference has {n_ref}")
-            perm, worst = row_permutation(batch.points[lvl][c, :n_ours], ref.points[lvl][c, :n_ref])
+            # float32 barycenters summed in another order differ by an ulp of the coordinates (~8e-6 at 80 m)
+            scale = max(1.0, float(np.abs(ref.points[lvl][c, :n_ref]).max(initial=0.0)))
+            perm, worst = row_permutation(batch.points[lvl][c, :n_ours], ref.points[lvl][c, :n_ref], tol=1e-5 * scale)
             perms[lvl].append(perm)
             row["points"].append(n_ref)
             row["max_point_error"] = max(row["max_point_error"], worst)
+            row["max_point_error_rel"] = max(row.get("max_point_error_rel", 0.0), worst / scale)
         report["levels"].append(row)
     inverse = [[np.argsort(p) for p in lv] for lv in perms]  # our row -> reference row
 
@@ -574,7 +579,7 @@ def compare_folder(folder, *, tolerance: float = 1e-4, pipeline: bool = True, lo
     checks = {"taps": result["max_rel"] <= tolerance,
               "coarse_matching": result.get("coarse_matching", {}).get("ok", True)}
     if pipeline:
-        checks["pyramid"] = all(lv.get(kind, {}).get("other", 0) == 0 and lv["max_point_error"] <= 1e-6
+        checks["pyramid"] = all(lv.get(kind, {}).get("other", 0) == 0 and lv["max_point_error_rel"] <= 1e-6
                                 for lv in result["pipeline"]["levels"]
                                 for kind in ("neighbors", "subsampling", "upsampling"))
         checks["gt_node_corr"] = result.get("gt_node_corr", {}).get("ok", True)

@@ -340,13 +340,16 @@ def train_and_evaluate(
     on_step=None,
     log=print,
     overwrite: bool = False,
+    init_params: Any = None,
 ) -> dict[str, Any]:
     """Train GMONet on ``train_source`` (any source of PairSamples), validating on ``val_source`` each epoch.
 
     Writes ``<workdir>/metrics.jsonl`` (one JSON row per step and per validation), ``<workdir>/curves.png``,
     ``<workdir>/config.json`` and orbax checkpoints (``<workdir>/checkpoints``). ``resume``: continue from the
     newest periodic checkpoint, exactly (same data order, augmentation and solver sampling as an uninterrupted
-    run). ``on_step(step, checkpointer)``: called after every step (tests use it to kill the process).
+    run). ``init_params``: start from these parameters (fine-tuning, e.g. imported GeoTransformer weights; they
+    must match ``cfg.model``) instead of a fresh initialisation; a resumed run ignores them.
+    ``on_step(step, checkpointer)``: called after every step (tests use it to kill the process).
     Returns a summary dict (steps, epochs, wall time, compiled shapes, last/best validation metrics).
 
     The workdir is locked for the run (a second run on it is refused; the lock goes with the process). A
@@ -366,9 +369,13 @@ def train_and_evaluate(
         prepare_workdir(workdir, resume=resume, overwrite=overwrite, log=log)
         if resume:
             check_resume_config(workdir, cfg, log=log)
+        if init_params is not None:
+            from gmonet_jax.inference import check_params_match
+
+            check_params_match(init_params, cfg, source="initial parameters")
         return _train_locked(cfg, workdir, train_source, val_source, resume=resume, max_steps=max_steps,
                              num_workers=num_workers, val_pairs=val_pairs, val_rr_pairs=val_rr_pairs,
-                             progress=progress, on_step=on_step, log=log)
+                             progress=progress, on_step=on_step, log=log, init_params=init_params)
     finally:
         lock.release()
 
@@ -421,7 +428,7 @@ def json_ready(obj):
 
 
 def _train_locked(cfg, workdir: Path, train_source, val_source, *, resume, max_steps, num_workers, val_pairs,
-                  val_rr_pairs, progress, on_step, log) -> dict[str, Any]:
+                  val_rr_pairs, progress, on_step, log, init_params=None) -> dict[str, Any]:
     import json
     import time
 
@@ -455,6 +462,10 @@ def _train_locked(cfg, workdir: Path, train_source, val_source, *, resume, max_s
     first = make_batch(train_source[0], cfg.data, training=False, ladder=ladder)  # shapes for init only
     tx = make_optimizer(tc, steps_per_epoch)
     state = init_state(cfg, first, tx)
+    if init_params is not None:
+        params = jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), init_params)
+        state = state.replace(params=params, opt_state=tx.init(params))
+        log("[train] starting from the given initial parameters")
     history: dict[str, Any] = {"best": None}
     if resume:
         restored = ckpt.restore_latest(state, log=log)

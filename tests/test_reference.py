@@ -1,0 +1,148 @@
+"""Number-for-number equivalence with the PyTorch reference (GeoTransformer) on the shared fixtures, and the
+state_dict converter. Skips when ../shared/reference is absent."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gmonet_jax import reference as R
+from gmonet_jax.config import get_config
+from gmonet_jax.errors import InputError
+from gmonet_jax.paths import shared_data_dir
+
+FIXTURES = ("geotransformer_3dmatch_small", "geotransformer_kitti_small")
+
+
+def _folder(name: str) -> Path:
+    shared = shared_data_dir()
+    folder = shared.parent / "reference" / name if shared is not None else None
+    if folder is None or not (folder / "snapshot.pth.tar").is_file():
+        pytest.skip(f"shared reference fixture {name} not present")
+    return folder
+
+
+@pytest.fixture(scope="module", params=FIXTURES)
+def comparison(request):
+    folder = _folder(request.param)
+    return folder, R.compare_folder(folder)
+
+
+def test_every_tap_matches_the_reference(comparison):
+    _, result = comparison
+    expected = {"backbone.encoder1_1", "backbone.encoder4_3", "backbone.decoder2", "transformer.0", "transformer.1",
+                "embedding_ref_rows16", "embedding_src_rows16", "out.ref_feats_c", "out.src_feats_f"}
+    assert expected <= set(result["taps"])
+    for name, v in result["taps"].items():
+        assert v["rel"] < 1e-4, (name, v)
+    assert result["max_rel"] < 1e-5  # float32 gives ~1e-6
+
+
+def test_our_pyramid_equals_the_reference(comparison):
+    _, result = comparison
+    for level in result["pipeline"]["levels"]:
+        assert level["max_point_error_rel"] <= 1e-6, level
+        for kind in ("neighbors", "subsampling", "upsampling"):
+            if kind in level:
+                rows = level[kind]
+                assert rows["other"] == 0, (level["level"], kind, rows)
+                assert rows["tied"] <= 0.01 * (rows["equal"] + rows["tied"]), (level["level"], kind, rows)
+
+
+def test_gt_patch_overlaps_and_coarse_matching(comparison):
+    _, result = comparison
+    g = result["gt_node_corr"]
+    assert g["common"] == g["reference"] and g["ok"], g
+    assert g["differing"] <= 0.02 * g["reference"], g  # only pairs at float32 ties of the reference's arithmetic
+    assert result["coarse_matching"]["ok"], result["coarse_matching"]
+    assert result["ok"]
+
+
+def test_omitted_biases_cancel_on_the_fixture():
+    """Biases our model leaves out (before a one-channel-per-group GroupNorm; the key projection, which only
+    shifts each softmax row) change nothing when put back with the reference's values."""
+    folder = _folder(FIXTURES[0])
+    sd = dict(np.load(folder / "state_dict.npz"))
+    meta = json.loads((folder / "meta.json").read_text())
+    inputs = dict(np.load(folder / "inputs.npz"))
+    cfg, params, report = R.import_state_dict(sd, R.preset_from_meta(meta, inputs))
+    assert any("GroupNorm" in why for why in report.unused.values())
+    with_bias = jax.tree.map(lambda a: a, params)
+    added = 0
+    for name, why in report.unused.items():
+        if name.endswith(".KPConv.bias") and "GroupNorm" in why:
+            from gmonet_jax.model.backbone import layer_names, reference_block_name
+
+            ours = {reference_block_name(n): n for n in layer_names(cfg.model)}[name.split(".")[1]]
+            with_bias["encoder"][ours]["kpconv"]["b"] = sd[name]
+            added += 1
+        if name.endswith("proj_k.bias"):
+            i = int(name.split(".")[3])
+            with_bias["transformer"]["blocks"][i]["k"]["b"] = sd[name]
+            added += 1
+    assert added >= 4
+    batch = jax.tree.map(jnp.asarray, R.batch_from_stacked(inputs, cfg.model.num_stages))
+    from gmonet_jax.model import gmonet
+
+    run = jax.jit(lambda p: gmonet.apply(p, batch, cfg.model).coarse_feats)
+    a, b = np.asarray(run(jax.tree.map(jnp.asarray, params))), np.asarray(run(jax.tree.map(jnp.asarray, with_bias)))
+    assert np.max(np.abs(a - b)) < 1e-5
+
+
+def _state_dict(name):
+    return dict(np.load(_folder(name) / "state_dict.npz"))
+
+
+def test_converter_refuses_another_layout():
+    preset = get_config("geotransformer_3dmatch")
+    with pytest.raises(InputError, match=r"'backbone.encoder5_1.KPConv.weights' says the backbone has 5 stages"):
+        R.import_state_dict(_state_dict(FIXTURES[1]), preset)
+    sd = _state_dict(FIXTURES[0])
+    meta = json.loads((_folder(FIXTURES[0]) / "meta.json").read_text())
+    small = R.preset_from_meta(meta)
+    broken = dict(sd)
+    del broken["transformer.transformer.layers.2.attention.attention.proj_v.weight"]
+    with pytest.raises(InputError, match="missing tensor 'transformer.transformer.layers.2.attention.attention.proj_v"):
+        R.import_state_dict(broken, small)
+    broken = dict(sd, **{"backbone.encoder2_2.unary1.mlp.weight": np.zeros((16, 31), np.float32)})
+    with pytest.raises(InputError, match=r"'backbone.encoder2_2.unary1.mlp.weight' has shape \(16, 31\)"):
+        R.import_state_dict(broken, small)
+    broken = dict(sd, **{"backbone.encoder9_9.extra.weight": np.zeros(3, np.float32)})
+    with pytest.raises(InputError, match="unexpected tensor 'backbone.encoder9_9.extra.weight'"):
+        R.import_state_dict(broken, small)
+
+
+def test_import_into_gmonet_layout_keeps_encoder_and_transformer():
+    from gmonet_jax.model import gmonet
+
+    folder = _folder(FIXTURES[0])
+    meta = json.loads((folder / "meta.json").read_text())
+    preset = R.preset_from_meta(meta).replace(model=R.preset_from_meta(meta).model.replace(layout="gmonet"))
+    sd = _state_dict(FIXTURES[0])
+    cfg, params, report = R.import_state_dict(sd, preset, layout="gmonet")
+    assert cfg.model.layout == "gmonet" and report.fresh == ["coarse_overlap", "decoder"]
+    assert all("decoder" in why for name, why in report.unused.items() if name.startswith("backbone.decoder"))
+    expected = jax.eval_shape(lambda: gmonet.init_params(jax.random.PRNGKey(0), cfg.model))
+    assert jax.tree.structure(expected) == jax.tree.structure(params)
+    np.testing.assert_array_equal(params["encoder"]["res3_2"]["unary2"]["linear"]["w"],
+                                  sd["backbone.encoder4_3.unary2.mlp.weight"].T)
+
+
+def test_import_command_evaluates_end_to_end(tmp_path, capsys, real_3dmatch):
+    from experiments import eval_3dmatch, import_geotransformer
+
+    folder = _folder(FIXTURES[0])
+    out = tmp_path / "gt.npz"
+    assert import_geotransformer.main([str(folder / "snapshot.pth.tar"), str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "layout 'geotransformer'" in text and "--preset checkpoint" in text and "optimal_transport.alpha" in text
+    result = eval_3dmatch.main(["--checkpoint", str(out), "--preset", "checkpoint", "--pairs", str(real_3dmatch),
+                                "--limit", "1", "--samples", "250", "--ransac-iterations", "2000", "--no-progress",
+                                "--missing-gt-info", "rmse", "--json", str(tmp_path / "eval.json")])
+    assert (tmp_path / "eval.json").is_file()
+    assert result["benchmark"] == "3DMatch" and "250" in json.dumps(result)
