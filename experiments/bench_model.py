@@ -81,7 +81,9 @@ def simple_loss(out, batch):
             + bce(out.coarse_overlap_logits, c_lab.astype(jnp.float32), out.coarse_mask) + feat + fine)
 
 
-def run(preset: str, pair_path: Path, repeats: int, tight: bool = True) -> dict:
+def run(preset: str, pair_path: Path, repeats: int, tight: bool = True, import_state_dict: bool = False) -> dict:
+    """Forward / train-step timings of ``preset`` on one pair. ``import_state_dict``: the params come from a
+    GeoTransformer state_dict with the real key names and shapes (random values) through the converter."""
     import jax
     import optax
 
@@ -95,7 +97,18 @@ def run(preset: str, pair_path: Path, repeats: int, tight: bool = True) -> dict:
     data_s = time.perf_counter() - t
     batch = jax.device_put(batch)
     params = gmonet.init(jax.random.key(0), batch, mc)
-    res = {"preset": preset, "pair": pair_path.stem, "lengths": batch.lengths.tolist(),
+    imported = {}
+    if import_state_dict:
+        from gmonet_jax import reference
+
+        sd = reference.synthetic_state_dict(cfg)
+        t = time.perf_counter()
+        cfg_i, params, report = reference.import_state_dict(sd, cfg)
+        imported = {"state_dict_tensors": len(sd), "import_s": time.perf_counter() - t,
+                    "mapped": len(report.mapped), "unused": len(report.unused)}
+        mc = cfg_i.model
+        params = jax.device_put(params)
+    res = {"preset": preset, "pair": pair_path.stem, "lengths": batch.lengths.tolist(), **imported,
            "budget": [int(p.shape[1]) for p in batch.points], "tight_budget": tight,
            "param_count": gmonet.param_count(params),
            "data_s": data_s}
@@ -145,6 +158,10 @@ def main(argv=None) -> int:
     ap.add_argument("--pair", type=Path, default=None, help=f"npz pair (default: shared/data/{DEFAULT_PAIR})")
     ap.add_argument("--repeats", type=positive_int, default=3)
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--import-state-dict", action="store_true",
+                    help="take the params from a GeoTransformer state_dict with the real key names and shapes "
+                         "(random values) through gmonet_jax.reference.import_state_dict (use with --preset "
+                         "geotransformer_3dmatch: the reference's own network at full width)")
     ap.add_argument("--default-ladder", action="store_true",
                     help="pad to the preset's default budget ladder instead of a ladder calibrated on the pair")
     add_verbose_arg(ap)
@@ -158,8 +175,12 @@ def main(argv=None) -> int:
             print("no --pair given and the shared 3DMatch sample is absent", file=sys.stderr)
             return 2
         pair = root / DEFAULT_PAIR
-    res = run(args.preset, pair, args.repeats, tight=not args.default_ladder)
+    res = run(args.preset, pair, args.repeats, tight=not args.default_ladder,
+              import_state_dict=args.import_state_dict)
     print(f"pair {res['pair']}  preset {res['preset']}  lengths {res['lengths']}  budget {res['budget']}")
+    if "import_s" in res:
+        print(f"params imported from a {res['state_dict_tensors']}-tensor GeoTransformer state_dict in "
+              f"{res['import_s']:.2f} s ({res['mapped']} mapped, {res['unused']} unused)")
     print(f"{'metric':<22}{'gmonet_jax':>12}{'reference':>12}")
     for key in ("compile_s", "compile_cpu_s", "train_compile_s", "train_compile_cpu_s", "forward_s",
                 "backbone_encoder_s", "transformer_s", "train_step_s", "peak_rss_gb", "param_count", "load_average"):

@@ -184,13 +184,13 @@ def _why_unused(name: str, cfg: Config) -> str | None:
         return UNUSED_REASONS[name]
     if name.endswith(".KPConv.kernel_points"):
         return "kernel points: imported into model.kernel_points (fixed, not a parameter)"
+    if name.startswith("backbone.decoder") and cfg.model.layout != "geotransformer":
+        return "the reference's decoder (GMONet's layout decodes [transformer output | overlap]; freshly initialised)"
     if name.endswith(("proj_k.bias", "proj_p.bias")) or name in ("transformer.embedding.proj_d.bias",
                                                                  "transformer.embedding.proj_a.bias"):
         return _CANCEL_SOFTMAX
     if name.endswith((".KPConv.bias", ".mlp.bias")):
         return _CANCEL_GN
-    if name.startswith("backbone.decoder") and cfg.model.layout != "geotransformer":
-        return "the reference's decoder (GMONet's layout decodes [transformer output | overlap]; freshly initialised)"
     return None
 
 
@@ -278,6 +278,49 @@ def preset_from_meta(meta: Mapping[str, Any], inputs: Mapping[str, np.ndarray] |
         transformer_input_dim=int(gt["input_dim"]), init_dim=int(bb["init_dim"]), fine_dim=int(bb["output_dim"]),
         encoder_channels=tuple(int(bb["init_dim"]) * 2 ** (i + 1) for i in range(stages)))
     return base.replace(name=f"reference_{base.name}", data=data, model=model)
+
+
+def synthetic_state_dict(cfg: Config, seed: int = 0) -> dict[str, np.ndarray]:
+    """A GeoTransformer state_dict with the real key names and shapes for ``cfg`` (reference layout), random
+    values: what the released checkpoints look like at that width, for benchmarks and round-trip tests.
+    Includes what our model does not take (cancelling biases, kernel points, ``div_term``,
+    ``optimal_transport.alpha``)."""
+    from gmonet_jax.model import gmonet
+
+    m = cfg.model.replace(layout="geotransformer", kernel_points=())
+    params = jax.tree.map(np.asarray, gmonet.init_params(jax.random.PRNGKey(seed), m))
+    rng = np.random.default_rng(seed)
+    sd: dict[str, np.ndarray] = {}
+    rows = _mapping(cfg.replace(model=m))
+    weights = {}
+    for name, path, how in rows:
+        node = params
+        for p in path:
+            node = node.get(p) if isinstance(node, dict) else (node[p] if p < len(node) else None)
+            if node is None:
+                break
+        if node is not None:
+            sd[name] = np.ascontiguousarray(node.T if how == "T" else node, np.float32)
+            weights[name] = sd[name]
+    for name, _, _ in rows:  # the biases our model omits: shaped like their layer's output
+        if name in sd or not name.endswith(".bias"):
+            continue
+        stem = name[: -len(".bias")]
+        w = weights.get(stem + ".weight", weights.get(stem + ".weights"))
+        if w is not None:  # KPConv weights are (K, in, out), torch Linear weights (out, in)
+            out = w.shape[-1] if stem.endswith("KPConv") else w.shape[0]
+            sd[name] = rng.uniform(-0.1, 0.1, out).astype(np.float32)
+    from gmonet_jax.model.backbone import _stage_layers, layer_kernel_points, reference_block_name
+
+    for i, (name, _, _, stage, strided) in enumerate(_stage_layers(m)):
+        radius = m.init_radius * 2.0 ** (stage - 1 if strided else stage)
+        key = f"backbone.{reference_block_name(name)}.KPConv.kernel_points"
+        sd[key] = np.asarray(layer_kernel_points(m, i, radius))
+    d = m.hidden_dim
+    sd["transformer.embedding.embedding.div_term"] = np.exp(np.arange(0, d, 2, dtype=np.float32)
+                                                            * (-np.log(10000.0) / d)).astype(np.float32)
+    sd["optimal_transport.alpha"] = np.asarray(1.0, np.float32)
+    return sd
 
 
 # ------------------------------------------------------------------------------------------ pyramid

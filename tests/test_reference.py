@@ -138,7 +138,7 @@ def test_import_command_evaluates_end_to_end(tmp_path, capsys, real_3dmatch):
 
     folder = _folder(FIXTURES[0])
     out = tmp_path / "gt.npz"
-    assert import_geotransformer.main([str(folder / "snapshot.pth.tar"), str(out)]) == 0
+    assert import_geotransformer.main([str(folder / "snapshot.pth.tar"), str(out), "--set", "model.group_norm=8"]) == 0
     text = capsys.readouterr().out
     assert "layout 'geotransformer'" in text and "--preset checkpoint" in text and "optimal_transport.alpha" in text
     result = eval_3dmatch.main(["--checkpoint", str(out), "--preset", "checkpoint", "--pairs", str(real_3dmatch),
@@ -146,3 +146,21 @@ def test_import_command_evaluates_end_to_end(tmp_path, capsys, real_3dmatch):
                                 "--missing-gt-info", "rmse", "--json", str(tmp_path / "eval.json")])
     assert (tmp_path / "eval.json").is_file()
     assert result["benchmark"] == "3DMatch" and "250" in json.dumps(result)
+
+
+@pytest.mark.parametrize("preset", ["geotransformer_3dmatch", "geotransformer_kitti"])
+def test_full_width_state_dict_imports_into_its_preset(preset):
+    """A state_dict with the released models' key names and shapes (random values) imports into the preset with
+    no config difference, and the imported params are its tensors (torch Linear weights transposed)."""
+    from experiments.eval_3dmatch import config_mismatches
+
+    cfg = get_config(preset)
+    sd = R.synthetic_state_dict(cfg, seed=1)
+    assert len(sd) == (269 if preset.endswith("3dmatch") else 316)  # the released 3DMatch model has 269 tensors
+    imported, params, report = R.import_state_dict(sd, cfg)
+    assert config_mismatches(imported, cfg) == []
+    assert len(report.mapped) + len(report.unused) == len(sd) and not report.fresh
+    np.testing.assert_array_equal(params["transformer"]["blocks"][1]["v"]["w"],
+                                  sd["transformer.transformer.layers.1.attention.attention.proj_v.weight"].T)
+    np.testing.assert_array_equal(np.asarray(imported.model.kernel_points[3]),
+                                  sd["backbone.encoder2_2.KPConv.kernel_points"].astype(np.float64))
