@@ -65,9 +65,13 @@ def table(result: dict) -> str:
                      "differ; informative, not checked)")
     if "gt_node_corr" in result:
         g = result["gt_node_corr"]
-        lines.append(f"GT patch overlaps: {g['common']} of {g['reference']} pairs common, ours {g['ours']}, "
-                     f"{g['differing']} differ ({g['differing_at_ties']} at float32 ties), max overlap error on "
-                     f"common pairs {g['max_overlap_error']:.2e} ({'ok' if g['ok'] else 'MISMATCH'})")
+        ra = g["reference_arithmetic"]
+        lines.append(f"GT patch overlaps, the reference's float32 arithmetic on our pyramid: {ra['common']} of "
+                     f"{g['reference']} pairs common, {ra['pairs']} found, max overlap error "
+                     f"{ra['max_overlap_error']:.1e} ({'ok' if ra['ok'] else 'MISMATCH'})")
+        lines.append(f"GT patch overlaps, our labels (exact distances): {g['common']} of {g['reference']} pairs "
+                     f"common, ours {g['ours']}, {g['differing']} differ ({g['differing_at_ties']} at float32 ties "
+                     f"of the reference's arithmetic) ({'ok' if g['ok'] else 'MISMATCH'})")
     checks = ", ".join(f"{k} {'ok' if v else 'FAILED'}" for k, v in result["checks"].items())
     lines.append(f"max relative error {result['max_rel']:.2e} (tolerance {tol:g}); checks: {checks}")
     return "\n".join(lines)

@@ -617,7 +617,8 @@ def compare_folder(folder, *, tolerance: float = 1e-4, pipeline: bool = True, lo
         pyr["max_rel"] = max(v["rel"] for v in pyr["taps"].values())
         result["pipeline"] = pyr
         if "out.gt_node_corr_indices" in taps:
-            result["gt_node_corr"] = _gt_node_corr(ours_batch, perms, taps, fl, cfg.data.matching_radius)
+            result["gt_node_corr"] = _gt_node_corr(ours_batch, perms, taps, fl, cfg.data.matching_radius,
+                                                   cfg.data.patch_k)
     result["tolerance"] = tolerance
     checks = {"taps": result["max_rel"] <= tolerance,
               "coarse_matching": result.get("coarse_matching", {}).get("ok", True)}
@@ -680,10 +681,13 @@ def _tie_nodes(batch, fine_level: int, radius: float, tol: float = 1e-4) -> list
 
 
 def _gt_node_corr(batch, perms: list[list[np.ndarray]], taps: Mapping[str, np.ndarray], fine_level: int,
-                  radius: float) -> dict[str, Any]:
-    """Our GT superpoint-patch overlaps (``batch.patch_overlap``) against the reference's list, in reference
-    superpoint indices: the index pairs as sets and the overlaps on the common pairs. Pairs that differ must
-    involve a superpoint at a float32 tie (:func:`_tie_nodes`: the reference decides those by rounding)."""
+                  radius: float, patch_k: int) -> dict[str, Any]:
+    """Our GT superpoint-patch overlaps against the reference's list, in reference superpoint indices.
+
+    Two checks: (1) the reference's own float32 arithmetic (:func:`patch_overlaps_reference_arithmetic`) on *our*
+    pyramid gives exactly its list (pairs as a set, overlaps to 1e-6) - our pyramid and definition are the
+    reference's; (2) our labels (``batch.patch_overlap``, exact distances) differ from it only in pairs that
+    involve a superpoint at a float32 tie (:func:`_tie_nodes`), which the reference decides by rounding."""
     cl = len(batch.points) - 1
     perm_c = perms[cl]
     po = np.asarray(batch.patch_overlap)
@@ -699,6 +703,63 @@ def _gt_node_corr(batch, perms: list[list[np.ndarray]], taps: Mapping[str, np.nd
     unexplained = [p for p in differing if p[0] not in ties_ref[0] and p[1] not in ties_ref[1]]
     common = a & set(ref_value)
     err = max((abs(float(ours[p]) - ref_value[p]) for p in common), default=0.0)
+    # the reference's own arithmetic on our pyramid (reference row order) must give exactly its list
+    lengths = np.asarray(batch.lengths)
+    pf, pc = perms[fine_level], perms[cl]
+    fine = [np.asarray(batch.points[fine_level][c, : lengths[c, fine_level]])[pf[c]] for c in range(2)]
+    nodes = [np.asarray(batch.points[cl][c, : lengths[c, cl]])[pc[c]] for c in range(2)]
+    oracle = patch_overlaps_reference_arithmetic(fine, nodes, np.asarray(batch.transform), patch_k, radius)
+    oracle_err = max((abs(oracle[p] - ref_value[p]) for p in set(oracle) & set(ref_value)), default=0.0)
+    oracle_ok = set(oracle) == set(ref_value) and oracle_err <= 1e-6
     return {"ours": len(a), "reference": len(ref_value), "common": len(common), "differing": len(differing),
             "differing_at_ties": len(differing) - len(unexplained), "max_overlap_error": err,
-            "tie_superpoints": [len(t) for t in ties], "ok": not unexplained}
+            "tie_superpoints": [len(t) for t in ties],
+            "reference_arithmetic": {"pairs": len(oracle), "common": len(set(oracle) & set(ref_value)),
+                                     "max_overlap_error": oracle_err, "ok": oracle_ok},
+            "ok": oracle_ok and not unexplained}
+
+
+def _sq_expansion(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The reference's float32 squared distances |a|^2 - 2 a.b + |b|^2, clamped at 0: (..., N, 3), (..., M, 3)."""
+    a, b = np.asarray(a, np.float32), np.asarray(b, np.float32)
+    sq = (a * a).sum(-1)[..., :, None] - 2.0 * (a @ np.swapaxes(b, -1, -2)) + (b * b).sum(-1)[..., None, :]
+    return np.maximum(sq, np.float32(0.0))
+
+
+def patch_overlaps_reference_arithmetic(fine: list[np.ndarray], nodes: list[np.ndarray], transform: np.ndarray,
+                                        patch_k: int, radius: float) -> dict[tuple[int, int], float]:
+    """GT superpoint-patch overlaps computed the way the reference computes them, in float32 with its distance
+    formula: each fine point to its nearest superpoint, patches of the ``patch_k`` nearest assigned points,
+    pairs whose enclosing spheres (+ radius) intersect, overlap = mean of the two patches' fractions of points with
+    a partner closer than ``radius``. ``fine`` / ``nodes``: per cloud (ref, src), src in its own frame. An oracle
+    for :func:`_gt_node_corr`: on the reference's own points it must reproduce its list."""
+    t = np.asarray(transform, np.float32)
+    fine = [np.asarray(fine[0], np.float32), np.asarray(fine[1], np.float32) @ t[:3, :3].T + t[:3, 3]]
+    nodes = [np.asarray(nodes[0], np.float32), np.asarray(nodes[1], np.float32) @ t[:3, :3].T + t[:3, 3]]
+    patches, masks, max_d = [], [], []
+    for f, n in zip(fine, nodes, strict=True):
+        sq = _sq_expansion(n, f)  # (M, N)
+        owner = np.argmin(sq, axis=0)  # (N,) first index among equal values, as torch
+        masked = np.where(owner[None, :] == np.arange(len(n))[:, None], sq, np.float32(1e12))
+        k = min(patch_k, f.shape[0])
+        idx = np.argsort(masked, axis=1, kind="stable")[:, :k]  # (M, k)
+        mask = owner[idx] == np.arange(len(n))[:, None]
+        d = np.linalg.norm(f[idx] - n[:, None, :], axis=-1)
+        patches.append(f[idx])
+        masks.append(mask)
+        max_d.append(np.where(mask, d, 0.0).max(axis=1))
+    centre = np.sqrt(_sq_expansion(nodes[0], nodes[1]))
+    cand = np.argwhere(max_d[0][:, None] + max_d[1][None, :] + np.float32(radius) - centre > 0)
+    out = {}
+    r2 = np.float32(radius) ** 2
+    for i, j in cand:
+        d = _sq_expansion(patches[0][i], patches[1][j])
+        both = masks[0][i][:, None] & masks[1][j][None, :]
+        hit = (d < r2) & both
+        n0, n1 = masks[0][i].sum(), masks[1][j].sum()
+        if n0 == 0 or n1 == 0:  # an empty patch: the reference's 0 / 0 is NaN, never > 0
+            continue
+        ov = 0.5 * (hit.any(1).sum() / n0 + hit.any(0).sum() / n1)
+        if ov > 0:
+            out[(int(i), int(j))] = float(ov)
+    return out

@@ -62,7 +62,9 @@ def test_smoke_main_command_three_steps(tiny_synthetic_root, tmp_path):
     assert flat.keys() == ref_flat.keys()
     for k in flat:
         np.testing.assert_array_equal(flat[k], ref_flat[k])
-    assert export_numpy.main([str(tmp_path / "nothing"), str(tmp_path / "q.npz")]) == 2
+    with pytest.raises(SystemExit) as e:
+        export_numpy.main([str(tmp_path / "nothing"), str(tmp_path / "q.npz")])
+    assert e.value.code == 2
 
 
 def test_resume_after_sigkill_matches_uninterrupted(tiny_synthetic_root, tmp_path, compile_cache):
