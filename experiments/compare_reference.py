@@ -66,7 +66,7 @@ def table(result: dict) -> str:
     if "gt_node_corr" in result:
         g = result["gt_node_corr"]
         ra = g["reference_arithmetic"]
-        lines.append(f"GT patch overlaps, the reference's float32 arithmetic on our pyramid: {ra['common']} of "
+        lines.append(f"GT patch overlaps, the reference's float32 arithmetic on its pyramid: {ra['common']} of "
                      f"{g['reference']} pairs common, {ra['pairs']} found, max overlap error "
                      f"{ra['max_overlap_error']:.1e} ({'ok' if ra['ok'] else 'MISMATCH'})")
         lines.append(f"GT patch overlaps, our labels (exact distances): {g['common']} of {g['reference']} pairs "

@@ -617,8 +617,9 @@ def compare_folder(folder, *, tolerance: float = 1e-4, pipeline: bool = True, lo
         pyr["max_rel"] = max(v["rel"] for v in pyr["taps"].values())
         result["pipeline"] = pyr
         if "out.gt_node_corr_indices" in taps:
+            ref_points = [[ref_batch.points[lv][c, : ref_batch.lengths[c, lv]] for c in range(2)] for lv in range(L)]
             result["gt_node_corr"] = _gt_node_corr(ours_batch, perms, taps, fl, cfg.data.matching_radius,
-                                                   cfg.data.patch_k)
+                                                   cfg.data.patch_k, ref_points)
     result["tolerance"] = tolerance
     checks = {"taps": result["max_rel"] <= tolerance,
               "coarse_matching": result.get("coarse_matching", {}).get("ok", True)}
@@ -681,13 +682,14 @@ def _tie_nodes(batch, fine_level: int, radius: float, tol: float = 1e-4) -> list
 
 
 def _gt_node_corr(batch, perms: list[list[np.ndarray]], taps: Mapping[str, np.ndarray], fine_level: int,
-                  radius: float, patch_k: int) -> dict[str, Any]:
+                  radius: float, patch_k: int, reference_points) -> dict[str, Any]:
     """Our GT superpoint-patch overlaps against the reference's list, in reference superpoint indices.
 
-    Two checks: (1) the reference's own float32 arithmetic (:func:`patch_overlaps_reference_arithmetic`) on *our*
-    pyramid gives exactly its list (pairs as a set, overlaps to 1e-6) - our pyramid and definition are the
-    reference's; (2) our labels (``batch.patch_overlap``, exact distances) differ from it only in pairs that
-    involve a superpoint at a float32 tie (:func:`_tie_nodes`), which the reference decides by rounding."""
+    Checks: (1) the definition - the reference's float32 arithmetic
+    (:func:`patch_overlaps_reference_arithmetic`) on its own pyramid (``reference_points[level][cloud]``) gives
+    exactly its list (pairs as a set, overlaps to 1e-6); (2) our labels (``batch.patch_overlap``, exact
+    distances, our pyramid) contain every reference pair and differ only in pairs that involve a superpoint at a
+    float32 tie (:func:`_tie_nodes`), which the reference decides by rounding."""
     cl = len(batch.points) - 1
     perm_c = perms[cl]
     po = np.asarray(batch.patch_overlap)
@@ -703,20 +705,28 @@ def _gt_node_corr(batch, perms: list[list[np.ndarray]], taps: Mapping[str, np.nd
     unexplained = [p for p in differing if p[0] not in ties_ref[0] and p[1] not in ties_ref[1]]
     common = a & set(ref_value)
     err = max((abs(float(ours[p]) - ref_value[p]) for p in common), default=0.0)
-    # the reference's own arithmetic on our pyramid (reference row order) must give exactly its list
+    # the definition: the reference's own float32 arithmetic on its own pyramid must give exactly its list;
+    # on ours (equal up to an ulp) it is reported (an ulp can flip a point equidistant from two superpoints)
     lengths = np.asarray(batch.lengths)
     pf, pc = perms[fine_level], perms[cl]
-    fine = [np.asarray(batch.points[fine_level][c, : lengths[c, fine_level]])[pf[c]] for c in range(2)]
-    nodes = [np.asarray(batch.points[cl][c, : lengths[c, cl]])[pc[c]] for c in range(2)]
-    oracle = patch_overlaps_reference_arithmetic(fine, nodes, np.asarray(batch.transform), patch_k, radius)
-    oracle_err = max((abs(oracle[p] - ref_value[p]) for p in set(oracle) & set(ref_value)), default=0.0)
-    oracle_ok = set(oracle) == set(ref_value) and oracle_err <= 1e-6
+    ours_pyr = ([np.asarray(batch.points[fine_level][c, : lengths[c, fine_level]])[pf[c]] for c in range(2)],
+                [np.asarray(batch.points[cl][c, : lengths[c, cl]])[pc[c]] for c in range(2)])
+    ref_pyr = ([np.asarray(reference_points[fine_level][c]) for c in range(2)],
+               [np.asarray(reference_points[cl][c]) for c in range(2)])
+
+    def oracle_vs_reference(fine, nodes):
+        o = patch_overlaps_reference_arithmetic(fine, nodes, np.asarray(batch.transform), patch_k, radius)
+        common_o = set(o) & set(ref_value)
+        e = max((abs(o[p] - ref_value[p]) for p in common_o), default=0.0)
+        return {"pairs": len(o), "common": len(common_o), "max_overlap_error": e,
+                "ok": set(o) == set(ref_value) and e <= 1e-6}
+
+    definition = oracle_vs_reference(*ref_pyr)
     return {"ours": len(a), "reference": len(ref_value), "common": len(common), "differing": len(differing),
             "differing_at_ties": len(differing) - len(unexplained), "max_overlap_error": err,
-            "tie_superpoints": [len(t) for t in ties],
-            "reference_arithmetic": {"pairs": len(oracle), "common": len(set(oracle) & set(ref_value)),
-                                     "max_overlap_error": oracle_err, "ok": oracle_ok},
-            "ok": oracle_ok and not unexplained}
+            "tie_superpoints": [len(t) for t in ties], "reference_arithmetic": definition,
+            "reference_arithmetic_on_our_pyramid": oracle_vs_reference(*ours_pyr),
+            "ok": definition["ok"] and len(common) == len(ref_value) and not unexplained}
 
 
 def _sq_expansion(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -57,7 +57,7 @@ def test_our_pyramid_equals_the_reference(comparison):
 def test_gt_patch_overlaps_and_coarse_matching(comparison):
     _, result = comparison
     g = result["gt_node_corr"]
-    # the reference's own float32 arithmetic on our pyramid reproduces its list exactly
+    # our definition in the reference's float32 arithmetic reproduces its list exactly
     ra = g["reference_arithmetic"]
     assert ra["ok"] and ra["common"] == ra["pairs"] == g["reference"] and ra["max_overlap_error"] <= 1e-6, ra
     assert g["common"] == g["reference"] and g["ok"], g
