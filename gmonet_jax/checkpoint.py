@@ -27,7 +27,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from gmonet_jax.config import Config, config_from_dict, config_to_dict
-from gmonet_jax.errors import InputError
+from gmonet_jax.errors import InputError, require_file
 
 CONFIG_KEY = "__config_json__"
 
@@ -331,11 +331,7 @@ def load_numpy(path: str | Path) -> tuple[Any, Config]:
 
     Never unpickles. A truncated or damaged file, a foreign ``.npz`` or a config this version cannot read gives
     :class:`InputError` naming the file."""
-    path = Path(path)
-    if path.is_dir():
-        raise InputError(f"{path}: a folder, not a .npz export (an orbax checkpoint folder is read without .npz)")
-    if not path.is_file():
-        raise FileNotFoundError(f"exported params not found: {path}")
+    path = require_file(path, "a .npz params export", " (an orbax checkpoint folder is read without .npz)")
     try:
         with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as z:  # our handle: closed on any error
             flat = {k: z[k] for k in z.files}

@@ -10,3 +10,16 @@ from __future__ import annotations
 
 class InputError(ValueError):
     """Bad input named in the message (file, command-line option, config field); not a bug in gmonet_jax."""
+
+
+def require_file(path, what: str, folder_hint: str = ""):
+    """``Path(path)`` when it is a file; a folder -> :class:`InputError`, missing -> ``FileNotFoundError``, both
+    naming ``what`` and the path (``folder_hint`` says what to give instead of a folder)."""
+    from pathlib import Path
+
+    path = Path(path)
+    if path.is_dir():
+        raise InputError(f"{path}: is a folder, expected {what}{folder_hint}")
+    if not path.is_file():
+        raise FileNotFoundError(f"{what} not found: {path}")
+    return path

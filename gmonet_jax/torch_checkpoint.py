@@ -45,7 +45,7 @@ from typing import Any
 import numpy as np
 
 from gmonet_jax.data.io import _ALLOWED_GLOBALS, RestrictedUnpickler, UnsafePickleError
-from gmonet_jax.errors import InputError
+from gmonet_jax.errors import InputError, require_file
 
 __all__ = ["TorchDType", "load_state_dict", "load_torch_checkpoint"]
 
@@ -509,11 +509,7 @@ def load_torch_checkpoint(path: str | Path) -> Any:
     outside the allow-list (nothing from the file is run), :class:`InputError` (naming the file) for a damaged,
     truncated or unsupported file.
     """
-    path = Path(path)
-    if path.is_dir():
-        raise InputError(f"{path}: is a folder, expected a torch checkpoint file")
-    if not path.is_file():
-        raise FileNotFoundError(f"torch checkpoint not found: {path}")
+    path = require_file(path, "a torch checkpoint file")
     try:
         with path.open("rb") as f:
             head = f.read(512)

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from gmonet_jax.errors import InputError
+from gmonet_jax.errors import InputError, require_file
 
 # (module, name) pairs a metadata pickle or a legacy torch.save of numpy arrays may reference.
 _ALLOWED_GLOBALS = {
@@ -154,11 +154,7 @@ def load_points(path: str | Path, dtype=np.float32) -> np.ndarray:
     Returns (N, 3) ``dtype`` (float32; float64 keeps georeferenced coordinates exact) with non-finite rows
     dropped (with a warning). Errors name the file.
     """
-    path = Path(path)
-    if path.is_dir():
-        raise InputError(f"{path}: is a folder; expected a point cloud file ({', '.join(POINT_FILE_TYPES)})")
-    if not path.is_file():
-        raise FileNotFoundError(f"point cloud file not found: {path}")
+    path = require_file(path, f"a point cloud file ({', '.join(POINT_FILE_TYPES)})")
     suffix = path.suffix.lower()
     if path.stat().st_size == 0:
         raise InputError(f"{path}: empty file (0 bytes)")
