@@ -368,10 +368,12 @@ def test_loader_workers_exit_when_the_parent_is_killed(tmp_path, tiny_synthetic_
         proc.send_signal(signal.SIGKILL)
         proc.wait()
         proc.stdout.close()
-    deadline = time.time() + 15
+    deadline = time.time() + 30  # workers still starting under load notice the dead parent once they run
     while _session_pids(proc.pid) and time.time() < deadline:
         time.sleep(0.25)
-    assert _session_pids(proc.pid) == []
+    left = {p: Path(f"/proc/{p}/cmdline").read_bytes().replace(b"\0", b" ")[:120] for p in _session_pids(proc.pid)
+            if Path(f"/proc/{p}/cmdline").exists()}
+    assert left == {}
 
 
 # 10. numeric options are validated at parse time ------------------------------------------------------------

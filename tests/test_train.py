@@ -158,3 +158,30 @@ def test_group_keeps_leftover_pairs_at_a_ladder_class(tiny_synthetic_root):
     assert [m for m, _ in train._group(iter(items), 2)] == [[0, 2], [1, 3]]
     # one leftover pair cannot fill a step: dropped
     assert [m for m, _ in train._group(iter(items[:5]), 2, (small, big), cfg.fine_level)] == [[0, 2], [1, 3]]
+
+
+def test_init_from_an_export_fine_tunes_those_parameters(tiny_synthetic_root, tmp_path):
+    """``train_3dmatch --init-from P.npz`` trains the exported model (its stored config, its parameters), not a
+    fresh one: after one step every parameter is within a few learning rates of the export."""
+    import jax
+
+    from experiments import train_3dmatch
+    from gmonet_jax import checkpoint
+    from gmonet_jax.model import gmonet
+
+    cfg = get_config("test")
+    start = jax.tree.map(np.asarray, gmonet.init_params(jax.random.PRNGKey(5), cfg.model))
+    checkpoint.export_numpy(start, cfg, tmp_path / "start.npz")
+    wd = tmp_path / "wd"
+    rc = train_3dmatch.main(["--init-from", str(tmp_path / "start.npz"), "--max-steps", "1", "--data-root",
+                             str(tiny_synthetic_root), "--workdir", str(wd), "--no-progress", "--workers", "0",
+                             "--no-eval", "--val-rr-pairs", "0"])
+    assert rc == 0
+    assert json.loads((wd / "config.json").read_text())["name"] == "test"
+    trained, _, _ = checkpoint.load_checkpoint_params(wd)
+    moved = max(float(np.max(np.abs(np.asarray(a) - b))) for a, b in
+                zip(jax.tree.leaves(trained), jax.tree.leaves(start), strict=True))
+    assert 0 < moved < 10 * cfg.train.learning_rate
+    with pytest.raises(SystemExit, match="drop --preset"):
+        train_3dmatch.main(["--init-from", str(tmp_path / "start.npz"), "--preset", "test", "--workdir",
+                            str(tmp_path / "w2")])

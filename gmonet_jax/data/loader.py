@@ -7,6 +7,8 @@ then pads everything to the smallest class of the budget ladder that fits.
 
 from __future__ import annotations
 
+import functools
+import os
 import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
@@ -271,21 +273,22 @@ def epoch_order(n: int, seed: int, epoch: int, shuffle: bool) -> np.ndarray:
     return np.random.default_rng(np.random.SeedSequence([seed, epoch, 7])).permutation(n)
 
 
-def _exit_with_parent(worker_index: int = 0, worker_count: int = 0, poll_s: float = 0.5) -> None:
-    """Worker-process initialiser: exit as soon as the process that started this worker is gone.
+def _exit_with_parent(worker_index: int = 0, worker_count: int = 0, *, parent_pid: int | None = None,
+                      poll_s: float = 0.5) -> None:
+    """Worker-process initialiser: exit as soon as the process that started this worker (``parent_pid``, passed
+    in by the parent, so a parent that died while this worker was still starting is noticed too) is gone.
 
     A SIGKILLed training run cannot stop its loader workers itself; without this they (and the
     multiprocessing resource tracker they keep open) would live on, each holding a few hundred MB."""
     import os
     import threading
 
-    parent = os.getppid()
+    parent = os.getppid() if parent_pid is None else parent_pid
 
     def watch():
-        while True:
+        while os.getppid() == parent:
             time.sleep(poll_s)
-            if os.getppid() != parent:
-                os._exit(0)
+        os._exit(0)
 
     threading.Thread(target=watch, name="gmonet-exit-with-parent", daemon=True).start()
 
@@ -364,7 +367,7 @@ class PairLoader:
             ds = gp.MapDataset.range(start, stop).map(load)
             yield from ds.to_iter_dataset(gp.ReadOptions(num_threads=0, prefetch_buffer_size=0)).mp_prefetch(
                 gp.MultiprocessingOptions(num_workers=self.num_workers, per_worker_buffer_size=self.prefetch),
-                worker_init_fn=_exit_with_parent)
+                worker_init_fn=functools.partial(_exit_with_parent, parent_pid=os.getpid()))
         else:
             from concurrent.futures import ThreadPoolExecutor
 
