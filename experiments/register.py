@@ -9,7 +9,8 @@ coordinates (UTM, 5e6 m) keep their precision; the transform is given in the ori
 
 Exit status: 0 registered; 2 bad input or option (one message on stderr); 3 registration failed - RANSAC found
 no hypothesis, fewer than --min-inliers feature matches agree with it, or under --min-fitness of SRC lies on
-REF after it. A failed registration prints why and writes no --out file (--plot is still drawn, titled FAILED).
+REF after it. A failed registration prints why and writes no --out / --save-aligned file (--plot and --json are
+still written, marked FAILED / "found": false). The same registration from Python: ``gmonet_jax.register(src, ref)``.
 
 Example::
 
@@ -49,9 +50,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "without it FPFH is used")
     p.add_argument("--provider", default=None, help="MODULE:FUNC model feature-provider factory "
                    "(default: experiments.eval_3dmatch.DEFAULT_MODEL_PROVIDER)")
-    p.add_argument("--preset", default="3dmatch",
-                   help="config preset for RANSAC settings and the checkpoint check (3dmatch, kitti, "
-                        "geotransformer_3dmatch, ...; default 3dmatch); 'checkpoint': the checkpoint's own config")
+    p.add_argument("--preset", default=None,
+                   help="config preset for the RANSAC settings and the checkpoint check (3dmatch, kitti, "
+                        "geotransformer_3dmatch, ...). Default: the checkpoint's own stored config with "
+                        "--checkpoint, else 3dmatch")
     p.add_argument("--voxel", type=positive_float, default=0.025,
                    help="FPFH voxel size in the clouds' unit (> 0; default 0.025 m)")
     p.add_argument("--samples", type=nonneg_int, default=0,
@@ -80,6 +82,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, help="save the 4x4 transform as text (numpy.savetxt); not written when the "
                    "registration fails")
     p.add_argument("--plot", type=Path, help="save a before/after picture (PNG)")
+    p.add_argument("--json", type=Path, help="write the result as JSON: transformation, found / failure, fitness, "
+                   "inlier RMSE, inliers, per-stage seconds, versions")
+    p.add_argument("--save-aligned", type=Path, metavar="PATH.ply",
+                   help="save both clouds in one coloured PLY (ref blue, src orange and moved); not written when "
+                        "the registration fails")
     add_verbose_arg(p)
     return p
 
@@ -125,123 +132,101 @@ def plot_before_after(src, ref, transform, path: Path, title: str = "") -> None:
     plt.close(fig)
 
 
-def load_inputs(args) -> tuple[np.ndarray, np.ndarray]:
-    """Both clouds in float64, scaled, outliers dropped, checked for size and scale (errors name the problem)."""
-    from gmonet_jax.registration.units import drop_far_outliers, scale_mismatch
+def save_aligned(path: Path, src: np.ndarray, ref: np.ndarray, transform: np.ndarray) -> None:
+    """One PLY with both clouds: the reference in blue, the source (moved by ``transform``) in orange."""
+    import open3d as o3d
 
-    clouds = []
-    for name, path, scale in (("SRC", args.src, args.src_scale), ("REF", args.ref, args.ref_scale)):
-        pts = read_cloud(path) * scale
-        pts, message = drop_far_outliers(pts, f"{name} {path}")
-        if message:
-            print("warning: " + message, file=sys.stderr)
-        if len(pts) < MIN_POINTS:
-            raise SystemExit(f"{name} {path} has {len(pts)} valid point(s); registration needs at least {MIN_POINTS} "
-                             "per cloud")
-        clouds.append(pts)
-    src, ref = clouds
-    print(f"src {args.src}: {len(src)} points, ref {args.ref}: {len(ref)} points")
-    factor = scale_mismatch(src, ref)
-    if factor is not None:
-        msg = (f"scale mismatch: SRC is about {1 / factor:g}x the size of REF (e.g. millimetres vs metres); "
-               f"rigid registration cannot fix this - rerun with --src-scale {factor * args.src_scale:g}")
-        if not args.ignore_scale_mismatch:
-            raise SystemExit(msg)
-        print("warning: " + msg, file=sys.stderr)
-    return src, ref
+    moved = src @ transform[:3, :3].T + transform[:3, 3]
+    pts = np.concatenate([ref, moved]).astype(np.float64)
+    colours = np.concatenate([np.tile([0.12, 0.47, 0.71], (len(ref), 1)), np.tile([1.0, 0.5, 0.05], (len(src), 1))])
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    cloud.colors = o3d.utility.Vector3dVector(colours)
+    if not o3d.io.write_point_cloud(str(path), cloud):
+        raise SystemExit(f"--save-aligned {path}: open3d could not write the file")
 
 
 @command
 def main(argv: list[str] | None = None) -> np.ndarray:
     args = build_parser().parse_args(argv)
-    from gmonet_jax.data.batch import PairSample
-    from gmonet_jax.registration import FPFHDescriber, RansacSettings, alignment_fitness, register_description
-    from gmonet_jax.registration.evaluate import check_description
-    from gmonet_jax.registration.ransac import refine_icp
-    from gmonet_jax.registration.units import common_offset, robust_extent, uncentre_transform, voxel_problems
+    import json
 
-    check_output_file(args.out, "--out")
-    check_output_file(args.plot, "--plot")
-    from experiments.eval_3dmatch import resolve_preset
+    import gmonet_jax
 
-    cfg, check = resolve_preset(args.preset, args.checkpoint)
-    src64, ref64 = load_inputs(args)
-    offset = common_offset(ref64, src64)
-    src, ref = (src64 - offset).astype(np.float32), (ref64 - offset).astype(np.float32)
-    if np.abs(offset).max() > 1e4:
-        print(f"note: coordinates centred on ({', '.join(f'{v:.3f}' for v in offset)}) in float64 before the float32 "
-              "computation; the transform is given in the original frame")
+    for path, option in ((args.out, "--out"), (args.plot, "--plot"), (args.json, "--json"),
+                         (args.save_aligned, "--save-aligned")):
+        check_output_file(path, option)
+    if args.save_aligned is not None and args.save_aligned.suffix.lower() not in (".ply", ".pcd"):
+        raise SystemExit(f"--save-aligned {args.save_aligned}: give a .ply or .pcd file")
+    src = read_cloud(args.src) * args.src_scale
+    ref = read_cloud(args.ref) * args.ref_scale
+    print(f"src {args.src}: {len(src)} points, ref {args.ref}: {len(ref)} points")
+    print("features: " + (f"GMONet checkpoint {args.checkpoint}" if args.checkpoint is not None
+                          else f"FPFH baseline (no --checkpoint given), voxel {args.voxel:g}"))
     if args.checkpoint is None:
+        from gmonet_jax.registration.units import voxel_problems
+
         for name, pts in (("src", src), ("ref", ref)):
-            for m in voxel_problems(pts, args.voxel, name):
+            for m in voxel_problems(pts - pts.mean(axis=0), args.voxel, name):
                 print("warning: " + m, file=sys.stderr)
             cells = float(np.ptp(pts, axis=0).max()) / args.voxel
             if cells > 1e6:
-                raise SystemExit(f"--voxel {args.voxel:g} is too small for {name} (extent {robust_extent(pts):.4g}, "
-                                 f"{cells:.3g} voxels across); give the voxel in the clouds' unit")
+                from gmonet_jax.registration.units import drop_far_outliers, robust_extent
 
-    if args.checkpoint is not None:
-        from experiments.eval_3dmatch import DEFAULT_MODEL_PROVIDER, model_describer
-
-        describe = model_describer(args.checkpoint, cfg if check else None, args.provider or DEFAULT_MODEL_PROVIDER)
-        print(f"features: GMONet checkpoint {args.checkpoint}")
-    else:
-        describe = FPFHDescriber(args.voxel)
-        print(f"features: FPFH baseline (no --checkpoint given), voxel {args.voxel:g}")
-
-    sample = PairSample(src=src, ref=ref, transform=np.eye(4), meta={"scene": "", "src_id": -1, "ref_id": -1,
-                                                                     "path": f"{args.src} -> {args.ref}"})
-    overrides = {}
-    if args.distance is not None:
-        overrides["distance"] = args.distance
-    if args.iterations is not None:
-        overrides["iterations"] = args.iterations
-    if args.ransac_n is not None:
-        overrides["ransac_n"] = args.ransac_n
-    settings = RansacSettings.from_eval(cfg.eval, **overrides)
+                kept, _ = drop_far_outliers(pts, name)
+                if float(np.ptp(kept, axis=0).max()) / args.voxel > 1e6:
+                    raise SystemExit(f"--voxel {args.voxel:g} is too small for {name} (extent "
+                                     f"{robust_extent(kept):.4g}); give the voxel in the clouds' unit")
+    if args.checkpoint is not None and not args.checkpoint.exists():
+        raise SystemExit(f"--checkpoint {args.checkpoint}: no such file or folder")
     try:
-        desc = check_description(describe(sample), "input clouds")
-        reg = register_description(desc, args.samples or None, settings, mutual=args.mutual, seed=args.seed)
+        res = gmonet_jax.register(
+            src, ref, checkpoint=args.checkpoint, voxel=args.voxel, samples=args.samples or None, icp=args.icp,
+            seed=args.seed, preset=args.preset, distance=args.distance, iterations=args.iterations,
+            ransac_n=args.ransac_n, mutual=args.mutual, min_inliers=args.min_inliers, min_fitness=args.min_fitness,
+            ignore_scale_mismatch=args.ignore_scale_mismatch, names=(f"SRC {args.src}", f"REF {args.ref}"))
     except ValueError as e:
-        raise SystemExit(str(e)) from None
-    centred = reg.ransac.transform
-    if args.icp and reg.ransac.found:
-        centred = refine_icp(src, ref, centred, settings.distance)
-    fitness, rmse = alignment_fitness(src, ref, centred, settings.distance)
-    transform = uncentre_transform(centred, offset)
-
-    failures = []
-    if not reg.ransac.found:
-        failures.append(f"RANSAC found no hypothesis passing its checks in {settings.iterations} iterations "
-                        f"(ransac_n {settings.ransac_n})")
-    else:
-        if reg.ransac.num_inliers < args.min_inliers:
-            failures.append(f"only {reg.ransac.num_inliers} feature matches agree with the best hypothesis "
-                            f"(--min-inliers {args.min_inliers})")
-        if fitness < args.min_fitness:
-            failures.append(f"only {100 * fitness:.1f}% of SRC lies within {settings.distance:g} of REF after it "
-                            f"(--min-fitness {args.min_fitness:g})")
-
+        message = str(e)
+        if message.startswith("scale mismatch"):
+            factor = message.rsplit(" ", 1)[-1]
+            message += f" - rerun with --src-scale {float(factor) * args.src_scale:g}"
+        raise SystemExit(message.replace("the source", "SRC").replace("the target", "REF")) from None
+    for note in res.notes:
+        print("warning: " + note, file=sys.stderr)
+    if np.abs(src).max() > 1e4 or np.abs(ref).max() > 1e4:
+        print("note: coordinates centred in float64 before the float32 computation; the transform is given in "
+              "the original frame")
+    transform = res.transformation
     np.set_printoptions(precision=6, suppress=True)
-    print("transform (src -> ref):" if not failures else "best hypothesis (src -> ref; NOT a registration):")
+    print("transform (src -> ref):" if res.found else "best hypothesis (src -> ref; NOT a registration):")
     print(transform)
-    print(f"RANSAC: {reg.ransac.num_inliers} / {reg.ransac.num_correspondences} feature matches agree with the "
-          f"transform within {settings.distance:g} "
-          f"({100 * reg.ransac.num_inliers / max(reg.ransac.num_correspondences, 1):.1f}%)")
-    print(f"full clouds{' after ICP' if args.icp else ''}: {100 * fitness:.1f}% of src points within "
-          f"{settings.distance:g} of ref (inlier RMSE {rmse:.4f})")
+    print(f"RANSAC: {res.num_inliers} / {res.num_correspondences} feature matches agree with the transform within "
+          f"{res.distance:g} ({100 * res.num_inliers / max(res.num_correspondences, 1):.1f}%)")
+    print(f"full clouds{' after ICP' if args.icp else ''}: {100 * res.fitness:.1f}% of src points within "
+          f"{res.distance:g} of ref (inlier RMSE {res.inlier_rmse:.4f})")
+    if args.json is not None:
+        args.json.write_text(json.dumps({**res.to_json(), "src": str(args.src), "ref": str(args.ref)}, indent=1))
+        print(f"wrote {args.json}")
     if args.plot is not None:
-        title = f"{args.src.name} -> {args.ref.name}" + ("   FAILED" if failures else "")
-        plot_before_after(src, ref, centred, args.plot, title=title)
+        offset = ref.mean(axis=0)
+        centred = transform.copy()
+        centred[:3, 3] = transform[:3, 3] + transform[:3, :3] @ offset - offset
+        title = f"{args.src.name} -> {args.ref.name}" + ("" if res.found else "   FAILED")
+        plot_before_after((src - offset).astype(np.float32), (ref - offset).astype(np.float32), centred, args.plot,
+                          title=title)
         print(f"wrote {args.plot}")
-    if failures:
-        print("registration FAILED: " + "; ".join(failures) + ". Too few correct feature matches: little overlap, "
-              "wrong units or voxel; try --mutual, more --iterations or a trained --checkpoint"
-              + (f". --out {args.out} was not written" if args.out is not None else ""), file=sys.stderr)
+    if not res.found:
+        unwritten = [f"{o} {p}" for o, p in (("--out", args.out), ("--save-aligned", args.save_aligned))
+                     if p is not None]
+        print(f"registration FAILED: {res.failure}. Too few correct feature matches: little overlap, wrong units or "
+              "voxel; try --mutual, more --iterations or a trained --checkpoint"
+              + (f". Not written: {', '.join(unwritten)}" if unwritten else ""), file=sys.stderr)
         raise SystemExit(EXIT_FAILED)
     if args.out is not None:
         np.savetxt(args.out, transform, fmt="%.17g")  # exact float64: georeferenced translations are large
         print(f"wrote {args.out}")
+    if args.save_aligned is not None:
+        save_aligned(args.save_aligned, src, ref, transform)
+        print(f"wrote {args.save_aligned}")
     return transform
 
 

@@ -192,7 +192,7 @@ def test_register_unrelated_clouds_fails_with_status_3(tmp_path, capsys):
     code, err = run_main(register.main, [tmp_path / "a.npy", tmp_path / "b.npy", "--voxel", "0.05",
                                          "--iterations", "2000", "--out", out], capsys)
     assert code == register.EXIT_FAILED
-    assert "registration FAILED" in err and "was not written" in err
+    assert "registration FAILED" in err and "Not written: --out" in err
     assert not out.exists()
 
 

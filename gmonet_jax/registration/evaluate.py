@@ -114,6 +114,8 @@ class Registration(NamedTuple):
     ransac: RansacResult
     src_corr: np.ndarray  # (K, 3) source points of the correspondences
     ref_corr: np.ndarray  # (K, 3)
+    src_index: np.ndarray  # (K,) their rows in the description's src_points
+    ref_index: np.ndarray  # (K,) rows in ref_points
 
 
 def register_description(desc: Description, num_samples: int | None, settings: RansacSettings, *,
@@ -140,7 +142,7 @@ def register_description(desc: Description, num_samples: int | None, settings: R
     timing.matching += t2 - t1
     timing.ransac += t3 - t2
     timing.calls += 1
-    return Registration(result, src_pts[corr[:, 0]], ref_pts[corr[:, 1]])
+    return Registration(result, src_pts[corr[:, 0]], ref_pts[corr[:, 1]], src_idx[corr[:, 0]], ref_idx[corr[:, 1]])
 
 
 def _overlap_points(sample: PairSample, radius: float) -> np.ndarray:

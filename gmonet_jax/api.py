@@ -1,0 +1,266 @@
+"""The library's entry points: register two point clouds, describe one.
+
+    import gmonet_jax
+    result = gmonet_jax.register(source, target)                    # FPFH + RANSAC (no checkpoint)
+    result = gmonet_jax.register("a.ply", "b.ply", checkpoint="model.npz", icp=True)
+    if result.found:
+        moved = source @ result.transformation[:3, :3].T + result.transformation[:3, 3]
+
+``source`` / ``target`` are (N, 3) arrays, ``open3d.geometry.PointCloud`` or ``open3d.t.geometry.PointCloud``, or
+paths to any file :func:`gmonet_jax.data.io.load_points` reads. The result uses Open3D's names where Open3D has them
+(``transformation`` maps source into target, ``fitness``, ``inlier_rmse``, ``correspondence_set``) and says
+``found=False`` with a ``failure`` reason instead of returning a silent identity. Coordinates are handled in float64
+and centred before the float32 computation (georeferenced data keep their precision); far outliers are dropped
+with a note.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from gmonet_jax.errors import InputError
+
+logger = logging.getLogger(__name__)
+
+#: fewest points per cloud worth registering
+MIN_POINTS = 10
+
+
+@dataclasses.dataclass
+class RegistrationResult:
+    """What :func:`register` found. ``transformation`` (4, 4) float64 maps source into target (original frame).
+
+    ``fitness`` / ``inlier_rmse``: Open3D's evaluation on the full clouds (fraction of source points with a target
+    point within ``distance`` after the transform, and their RMSE). ``correspondence_set`` (K, 2) int: the feature
+    matches that agree with the transform, as [source keypoint, target keypoint] rows into ``source_keypoints`` /
+    ``target_keypoints`` (the described points, original frame). ``found`` is False when RANSAC found no hypothesis
+    or the result is below ``min_inliers`` / ``min_fitness``; ``failure`` then says why. ``seconds``: per stage.
+    """
+
+    transformation: np.ndarray
+    fitness: float
+    inlier_rmse: float
+    correspondence_set: np.ndarray
+    found: bool
+    failure: str | None
+    num_correspondences: int
+    source_keypoints: np.ndarray
+    target_keypoints: np.ndarray
+    features: str
+    distance: float
+    seconds: dict[str, float]
+    notes: list[str]
+
+    @property
+    def num_inliers(self) -> int:
+        return int(len(self.correspondence_set))
+
+    def to_json(self) -> dict[str, Any]:
+        """JSON-ready summary (no point arrays): the transformation, scores, counts, timings, versions."""
+        from gmonet_jax import __version__
+
+        versions = {"gmonet_jax": __version__}
+        for mod in ("jax", "numpy", "open3d"):
+            try:
+                versions[mod] = __import__(mod).__version__
+            except Exception:  # noqa: BLE001 - a version is informative only
+                versions[mod] = None
+        return {"transformation": self.transformation.tolist(), "found": self.found, "failure": self.failure,
+                "fitness": self.fitness, "inlier_rmse": self.inlier_rmse, "inliers": self.num_inliers,
+                "correspondences": self.num_correspondences, "distance": self.distance, "features": self.features,
+                "seconds": self.seconds, "notes": self.notes, "versions": versions}
+
+
+@dataclasses.dataclass
+class CloudDescription:
+    """Per-point output of :func:`describe`: ``points`` (N, 3) float64 (original frame), ``features`` (N, D)
+    float32, ``scores`` (N,) sampling weights (FPFH: ones)."""
+
+    points: np.ndarray
+    features: np.ndarray
+    scores: np.ndarray
+
+    def to_open3d_feature(self):
+        """The features as an ``open3d.pipelines.registration.Feature`` (D x N), for Open3D's own RANSAC / FGR."""
+        import open3d as o3d
+
+        f = o3d.pipelines.registration.Feature()
+        f.data = np.ascontiguousarray(self.features.T, dtype=np.float64)
+        return f
+
+    def to_open3d_cloud(self):
+        import open3d as o3d
+
+        return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(self.points, np.float64)))
+
+
+def as_points(cloud: Any, name: str = "cloud") -> np.ndarray:
+    """(N, 3) float64 points from an array, an Open3D legacy or tensor point cloud, or a file path; NaN/Inf rows
+    dropped (with a warning). Errors name ``name`` and what was given."""
+    from gmonet_jax.data.io import check_points, load_points
+
+    if isinstance(cloud, str | Path):
+        return load_points(cloud, dtype=np.float64)
+    mod = type(cloud).__module__ or ""
+    if mod.startswith("open3d"):
+        if hasattr(cloud, "points") and not hasattr(cloud, "point"):  # open3d.geometry.PointCloud
+            pts = np.asarray(cloud.points)
+        elif hasattr(cloud, "point"):  # open3d.t.geometry.PointCloud
+            if "positions" not in cloud.point:
+                raise InputError(f"{name}: the open3d tensor point cloud has no 'positions'")
+            pts = cloud.point.positions.numpy()
+        else:
+            raise InputError(f"{name}: unsupported open3d object {type(cloud).__name__} (give a PointCloud)")
+        return check_points(pts, name=name, dtype=np.float64)
+    return check_points(np.asarray(cloud), name=name, dtype=np.float64)
+
+
+def _prepare(points: np.ndarray, name: str, notes: list[str]) -> np.ndarray:
+    from gmonet_jax.registration.units import drop_far_outliers
+
+    points, message = drop_far_outliers(points, name)
+    if message:
+        notes.append(message)
+        logger.warning(message)
+    if len(points) < MIN_POINTS:
+        raise InputError(f"{name} has {len(points)} valid point(s); registration needs at least {MIN_POINTS} per cloud")
+    return points
+
+
+def _settings(preset: str | None, checkpoint, distance, iterations, ransac_n):
+    from gmonet_jax.registration import RansacSettings
+
+    cfg = _preset(preset, checkpoint)
+    overrides = {k: v for k, v in (("distance", distance), ("iterations", iterations), ("ransac_n", ransac_n))
+                 if v is not None}
+    return cfg, RansacSettings.from_eval(cfg.eval, **overrides)
+
+
+def _preset(preset: str | None, checkpoint):
+    """The config for the protocol: a named preset, else the checkpoint's own stored config, else 3dmatch."""
+    from gmonet_jax.config import get_config
+
+    if preset is not None and preset != "checkpoint":
+        return get_config(preset)
+    if checkpoint is not None:
+        from gmonet_jax import checkpoint as ckpt
+
+        path = Path(checkpoint)
+        return ckpt.load_numpy(path)[1] if path.suffix == ".npz" else ckpt.load_checkpoint_params(path)[1]
+    return get_config("3dmatch")
+
+
+def _describer(checkpoint, voxel: float, preset: str | None):
+    from gmonet_jax.registration import FPFHDescriber
+
+    if checkpoint is None:
+        return FPFHDescriber(voxel), "fpfh"
+    from gmonet_jax.inference import from_checkpoint
+
+    named = None if preset in (None, "checkpoint") else _preset(preset, None)
+    return from_checkpoint(checkpoint, named), f"gmonet checkpoint {checkpoint}"
+
+
+def register(source: Any, target: Any, *, checkpoint: str | Path | None = None, voxel: float = 0.025,
+             samples: int | None = None, icp: bool = False, seed: int = 0, preset: str | None = None,
+             distance: float | None = None, iterations: int | None = None, ransac_n: int | None = None,
+             mutual: bool = False, min_inliers: int = 10, min_fitness: float = 0.05,
+             ignore_scale_mismatch: bool = False, names: tuple[str, str] = ("source", "target")
+             ) -> RegistrationResult:
+    """Estimate the rigid transform that maps ``source`` onto ``target``.
+
+    Features: FPFH at ``voxel`` when no ``checkpoint`` is given, else the network (an orbax checkpoint or a
+    ``.npz`` export; its stored config is used unless ``preset`` names one it must match). ``samples``: interest
+    points per cloud before matching (None: all). RANSAC settings default to the preset's (3DMatch: 5 cm,
+    n = 3, 50,000 iterations). ``icp``: point-to-point ICP refinement on the full clouds.
+    ``found`` is False (with ``failure``) when RANSAC finds no hypothesis, fewer than ``min_inliers`` matches agree,
+    or ``fitness < min_fitness``. Raises :class:`InputError` for unusable input (too few points, a unit mismatch
+    between the clouds unless ``ignore_scale_mismatch``); ``names`` label the clouds in messages."""
+    from gmonet_jax.data.batch import PairSample
+    from gmonet_jax.registration import alignment_fitness, register_description
+    from gmonet_jax.registration.evaluate import check_description
+    from gmonet_jax.registration.ransac import refine_icp
+    from gmonet_jax.registration.units import common_offset, scale_mismatch, uncentre_transform
+
+    seconds: dict[str, float] = {}
+    notes: list[str] = []
+    t0 = time.perf_counter()
+    src64 = _prepare(as_points(source, names[0]), names[0], notes)
+    ref64 = _prepare(as_points(target, names[1]), names[1], notes)
+    factor = scale_mismatch(src64, ref64)
+    if factor is not None:
+        message = (f"scale mismatch: the source is about {1 / factor:g}x the size of the target (e.g. millimetres "
+                   f"vs metres); multiply the source by {factor:g}")
+        if not ignore_scale_mismatch:
+            raise InputError(message)
+        notes.append(message)
+    offset = common_offset(ref64, src64)
+    src, ref = (src64 - offset).astype(np.float32), (ref64 - offset).astype(np.float32)
+    seconds["load"] = time.perf_counter() - t0
+    cfg, settings = _settings(preset, checkpoint, distance, iterations, ransac_n)
+    describe_fn, features = _describer(checkpoint, voxel, preset)
+    t0 = time.perf_counter()
+    sample = PairSample(src=src, ref=ref, transform=np.eye(4), meta={"scene": "", "src_id": -1, "ref_id": -1,
+                                                                     "path": "source -> target"})
+    desc = check_description(describe_fn(sample), "input clouds")
+    seconds["describe"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    reg = register_description(desc, samples, settings, mutual=mutual, seed=seed)
+    seconds["match_ransac"] = time.perf_counter() - t0
+    centred = reg.ransac.transform
+    t0 = time.perf_counter()
+    if icp and reg.ransac.found:
+        centred = refine_icp(src, ref, centred, settings.distance)
+    fitness, rmse = alignment_fitness(src, ref, centred, settings.distance)
+    seconds["refine_evaluate"] = time.perf_counter() - t0
+    moved = reg.src_corr.astype(np.float64) @ centred[:3, :3].T + centred[:3, 3]
+    agree = np.linalg.norm(moved - reg.ref_corr, axis=1) < settings.distance
+    corr = np.stack([reg.src_index[agree], reg.ref_index[agree]], axis=1).astype(np.int64)
+    failure = None
+    if not reg.ransac.found:
+        failure = (f"RANSAC found no hypothesis passing its checks in {settings.iterations} iterations "
+                   f"(ransac_n {settings.ransac_n})")
+    elif int(agree.sum()) < min_inliers:
+        failure = f"only {int(agree.sum())} feature matches agree with the best hypothesis (min_inliers {min_inliers})"
+    elif fitness < min_fitness:
+        failure = (f"only {100 * fitness:.1f}% of the source lies within {settings.distance:g} of the target "
+                   f"(min_fitness {min_fitness:g})")
+    return RegistrationResult(
+        transformation=uncentre_transform(centred, offset), fitness=float(fitness), inlier_rmse=float(rmse),
+        correspondence_set=corr, found=failure is None, failure=failure,
+        num_correspondences=int(len(reg.src_corr)), source_keypoints=desc.src_points.astype(np.float64) + offset,
+        target_keypoints=desc.ref_points.astype(np.float64) + offset, features=features,
+        distance=float(settings.distance), seconds=seconds, notes=notes)
+
+
+def describe(cloud: Any, checkpoint: str | Path | None = None, *, voxel: float = 0.025, partner: Any = None,
+             preset: str | None = None) -> CloudDescription:
+    """Per-point features of ``cloud``: FPFH at ``voxel`` without a checkpoint; with one, the network's fine
+    features and sampling scores (matching x overlap). The network's features depend on the other cloud (cross
+    attention), so a checkpoint needs ``partner``, the cloud it will be matched with."""
+    points = as_points(cloud, "cloud")
+    if checkpoint is None:
+        from gmonet_jax.registration.fpfh import compute_fpfh
+
+        offset = points.mean(axis=0)
+        pts, feats = compute_fpfh((points - offset).astype(np.float32), voxel, name="cloud")
+        return CloudDescription(pts.astype(np.float64) + offset, np.asarray(feats, np.float32), np.ones(len(pts)))
+    if partner is None:
+        raise InputError("describe(..., checkpoint=...): the network's features depend on the cloud they are "
+                         "matched with; give partner=the other cloud")
+    from gmonet_jax.data.batch import PairSample
+
+    other = as_points(partner, "partner")
+    offset = np.concatenate([points, other]).mean(axis=0)
+    describe_fn, _ = _describer(checkpoint, voxel, preset)
+    sample = PairSample(src=(points - offset).astype(np.float32), ref=(other - offset).astype(np.float32),
+                        transform=np.eye(4), meta={"scene": "", "src_id": -1, "ref_id": -1, "path": "cloud"})
+    desc = describe_fn(sample)
+    return CloudDescription(np.asarray(desc.src_points, np.float64) + offset, np.asarray(desc.src_feats, np.float32),
+                            np.asarray(desc.src_scores, np.float64))

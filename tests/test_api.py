@@ -1,0 +1,97 @@
+"""The Python API: gmonet_jax.register / describe, and the register command's output contract."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+import gmonet_jax
+from gmonet_jax.errors import InputError
+
+
+def _rre(a: np.ndarray, b: np.ndarray) -> float:
+    r = a[:3, :3].T @ b[:3, :3]
+    return float(np.degrees(np.arccos(np.clip((np.trace(r) - 1) / 2, -1, 1))))
+
+
+@pytest.fixture(scope="module")
+def real_pair(real_3dmatch):
+    z = np.load(real_3dmatch / "7-scenes-redkitchen__0__1.npz")
+    return z["src"], z["ref"], z["transform"]
+
+
+def test_register_arrays_open3d_clouds_and_paths_agree(real_pair, tmp_path):
+    import open3d as o3d
+
+    src, ref, gt = real_pair
+    base = gmonet_jax.register(src, ref, iterations=20000, seed=3)
+    assert base.found and base.failure is None
+    assert _rre(base.transformation, gt) < 5 and np.linalg.norm(base.transformation[:3, 3] - gt[:3, 3]) < 0.2
+    assert base.fitness > 0.5 and base.num_inliers >= 10 and base.correspondence_set.shape == (base.num_inliers, 2)
+    # the inlier set agrees with the transform on the described keypoints
+    s = base.source_keypoints[base.correspondence_set[:, 0]]
+    t = base.target_keypoints[base.correspondence_set[:, 1]]
+    moved = s @ base.transformation[:3, :3].T + base.transformation[:3, 3]
+    assert np.all(np.linalg.norm(moved - t, axis=1) < base.distance + 1e-6)
+    legacy = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(src.astype(np.float64)))
+    tensor = o3d.t.geometry.PointCloud(o3d.core.Tensor(ref.astype(np.float32)))
+    np.save(tmp_path / "src.npy", src)
+    o3d.io.write_point_cloud(str(tmp_path / "ref.ply"), o3d.geometry.PointCloud(
+        o3d.utility.Vector3dVector(ref.astype(np.float64))))
+    for a, b in ((legacy, tensor), (tmp_path / "src.npy", str(tmp_path / "ref.ply"))):
+        other = gmonet_jax.register(a, b, iterations=20000, seed=3)
+        np.testing.assert_allclose(other.transformation, base.transformation, atol=1e-6)
+    assert set(base.to_json()) >= {"transformation", "found", "fitness", "inlier_rmse", "inliers", "seconds",
+                                   "versions"}
+
+
+def test_unrelated_clouds_are_not_found():
+    rng = np.random.default_rng(0)
+    res = gmonet_jax.register(rng.normal(size=(3000, 3)), rng.normal(size=(3000, 3)), voxel=0.05, iterations=2000)
+    assert not res.found and res.failure
+    assert res.to_json()["found"] is False
+
+
+def test_bad_inputs_raise_clear_errors():
+    with pytest.raises(InputError, match="source has 2 valid point"):
+        gmonet_jax.register(np.zeros((2, 3)), np.random.default_rng(0).normal(size=(100, 3)))
+    with pytest.raises(InputError, match=r"target: expected an \(N, 3\) point array"):
+        gmonet_jax.register(np.zeros((100, 3)), np.zeros((100,)))
+    with pytest.raises(InputError, match="partner"):
+        gmonet_jax.describe(np.zeros((100, 3)), checkpoint="model.npz")
+
+
+def test_describe_plugs_into_open3d_ransac(real_pair):
+    import open3d as o3d
+
+    src, ref, gt = real_pair
+    ds, dr = gmonet_jax.describe(src), gmonet_jax.describe(ref)
+    fs, fr = ds.to_open3d_feature(), dr.to_open3d_feature()
+    assert fs.dimension() == 33 and fs.num() == len(ds.points)
+    reg = o3d.pipelines.registration
+    result = reg.registration_ransac_based_on_feature_matching(
+        ds.to_open3d_cloud(), dr.to_open3d_cloud(), fs, fr, True, 0.05,
+        reg.TransformationEstimationPointToPoint(False), 3, [],
+        reg.RANSACConvergenceCriteria(20000, 0.999))
+    assert result.fitness > 0.3 and _rre(np.asarray(result.transformation), gt) < 10
+
+
+def test_register_command_json_and_aligned_ply(real_pair, tmp_path, capsys):
+    import open3d as o3d
+
+    from experiments import register
+
+    src, ref, _ = real_pair
+    np.save(tmp_path / "src.npy", src)
+    np.save(tmp_path / "ref.npy", ref)
+    out = tmp_path / "res.json"
+    register.main([str(tmp_path / "src.npy"), str(tmp_path / "ref.npy"), "--iterations", "20000", "--json",
+                   str(out), "--save-aligned", str(tmp_path / "aligned.ply")])
+    data = json.loads(out.read_text())
+    assert data["found"] is True and len(data["transformation"]) == 4 and data["inliers"] >= 10
+    assert set(data["seconds"]) >= {"describe", "match_ransac"} and data["versions"]["gmonet_jax"]
+    cloud = o3d.io.read_point_cloud(str(tmp_path / "aligned.ply"))
+    assert len(cloud.points) == len(src) + len(ref) and cloud.has_colors()
+    capsys.readouterr()
