@@ -94,12 +94,14 @@ def build_parser() -> argparse.ArgumentParser:
     src.add_argument("--benchmark", default="3DMatch", choices=["3DMatch", "3DLoMatch"],
                      help="which benchmark's pairs and gt.info files to use (default 3DMatch)")
     src.add_argument("--limit", type=positive_int, default=None, help="evaluate only the first N pairs (smoke runs)")
-    add_feature_args(p, voxel_default=0.025, checkpoint_note="its stored config must match --preset")
+    add_feature_args(p, voxel_default=0.025, checkpoint_note="its stored config is the model's; with --preset "
+                     "it must match that preset")
     proto = p.add_argument_group("protocol")
-    proto.add_argument("--preset", default="3dmatch", help="config preset giving the RANSAC / metric settings "
-                       "(3dmatch, kitti, cpu_demo, test, geotransformer_3dmatch, geotransformer_kitti; default "
-                       "3dmatch); the --checkpoint must match it. 'checkpoint': use the checkpoint's own stored "
-                       "config (e.g. an imported GeoTransformer model of another width)")
+    proto.add_argument("--preset", default=None, help="config preset giving the RANSAC / metric settings and the "
+                       "model a --checkpoint must match (3dmatch, kitti, cpu_demo, test, geotransformer_3dmatch, "
+                       "geotransformer_kitti). Default: the checkpoint's own stored config for the model and the "
+                       "3dmatch protocol (RANSAC, metrics); 3dmatch without a checkpoint. 'checkpoint': the "
+                       "checkpoint's stored config for both")
     add_ransac_args(proto, samples_default="5000,2500,1000,500,250")
     proto.add_argument("--gt-info-root", type=Path, default=None,
                        help="folder holding <benchmark>/<scene>/gt.info (default: <data-root>/metadata/benchmarks "
@@ -144,9 +146,16 @@ def stored_config(checkpoint: Path) -> Config:
     return ckpt_mod.load_checkpoint_params(checkpoint)[1]
 
 
-def resolve_preset(name: str, checkpoint: Path | None) -> tuple[Config, bool]:
-    """(config, whether a checkpoint must match it): a named preset, or ``checkpoint`` = the checkpoint's own
-    stored config (an imported GeoTransformer model of any width, say)."""
+def resolve_preset(name: str | None, checkpoint: Path | None, protocol: str = "3dmatch") -> tuple[Config, bool]:
+    """(config, whether a checkpoint must match it): a named preset; ``checkpoint`` = the checkpoint's own
+    stored config (an imported GeoTransformer model of any width, say); None = the checkpoint's config with the
+    ``protocol`` preset's evaluation settings (the benchmark's RANSAC and metrics), or ``protocol`` itself
+    without a checkpoint."""
+    if name is None:
+        if checkpoint is None:
+            return get_config(protocol), True
+        cfg, _ = resolve_preset(CHECKPOINT_PRESET, checkpoint)
+        return cfg.replace(eval=get_config(protocol).eval), False
     if name == CHECKPOINT_PRESET:
         if checkpoint is None:
             raise SystemExit("--preset checkpoint needs --checkpoint CKPT")

@@ -95,3 +95,19 @@ def test_register_command_json_and_aligned_ply(real_pair, tmp_path, capsys):
     cloud = o3d.io.read_point_cloud(str(tmp_path / "aligned.ply"))
     assert len(cloud.points) == len(src) + len(ref) and cloud.has_colors()
     capsys.readouterr()
+
+
+def test_readme_python_block_runs(real_3dmatch, monkeypatch):
+    """The README's "Use it from Python" code, run as written (from the repository root)."""
+    import re
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    text = (root / "README.md").read_text()
+    block = re.search(r"## Use it from Python\n\n```python\n(.*?)```", text, re.S).group(1)
+    data = real_3dmatch / "7-scenes-redkitchen__0__1.npz"
+    block = block.replace("../shared/data/3dmatch/7-scenes-redkitchen__0__1.npz", str(data))
+    namespace: dict = {}
+    exec(compile(block, "README.md", "exec"), namespace)  # noqa: S102 - our own documentation
+    assert namespace["result"].found and namespace["moved"].shape == (len(namespace["pair"]["src"]), 3)
+    assert namespace["feature"].dimension() == 33

@@ -109,7 +109,7 @@ def test_checkpoint_preset_mismatch_end_to_end(tmp_path):
     write_pairs(tmp_path / "pairs", [(0, 2, "3DMatch")])
     args = ["--checkpoint", str(ckpt), "--pairs", str(tmp_path / "pairs"), "--no-progress"]
     with pytest.raises(SystemExit, match=r"does not match --preset 3dmatch:(.|\n)*model.init_dim: checkpoint 32"):
-        eval_3dmatch.main(args)
+        eval_3dmatch.main([*args, "--preset", "3dmatch"])
     with pytest.raises(SystemExit, match="provider 'gmonet_jax.registration:missing' is not available"):
         eval_3dmatch.main([*args, "--preset", "cpu_demo", "--provider", "gmonet_jax.registration:missing"])
 
