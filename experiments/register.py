@@ -1,6 +1,7 @@
 """Register your own two point clouds: SRC is moved onto REF; prints the 4x4 transform (src -> ref).
 
-Reads .ply / .pcd / .xyz (text x y z [...]) / .npy / .bin (KITTI float32 x y z i) / .pth. Without
+Reads .ply / .pcd / .xyz (text x y z [...]) / .xyzn / .xyzrgb / .pts / .npy / .bin (KITTI float32 x y z i) /
+.pth / .las / .laz (with the optional laspy). Without
 --checkpoint it uses the FPFH baseline (Open3D) and says so. Scale mismatches between the clouds (e.g. one in
 millimetres) or a voxel that does not fit the data are detected and reported before any registration. The
 clouds are read in float64 and centred on a common offset before the float32 computation, so georeferenced

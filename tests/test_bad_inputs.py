@@ -481,8 +481,8 @@ def test_messages_name_the_real_problem(tmp_path, capsys):
     code, err = run_main(register.main, [tmp_path, tmp_path / "ref.npy"], capsys)
     assert code == 2
     one_error_line(err, "is a folder", ".xyz")
-    (tmp_path / "cloud.las").write_text("x")
-    code, err = run_main(register.main, [tmp_path / "cloud.las", tmp_path / "ref.npy"], capsys)
+    (tmp_path / "cloud.e57").write_text("x")
+    code, err = run_main(register.main, [tmp_path / "cloud.e57", tmp_path / "ref.npy"], capsys)
     assert code == 2
     one_error_line(err, "unsupported point cloud extension", ".xyz")
 

@@ -132,7 +132,24 @@ def load_kitti_bin(path: str | Path) -> np.ndarray:
     return raw.reshape(-1, 4)[:, :3].copy()
 
 
-POINT_FILE_TYPES = (".ply", ".pcd", ".xyz", ".npy", ".bin", ".pth")
+POINT_FILE_TYPES = (".ply", ".pcd", ".xyz", ".xyzn", ".xyzrgb", ".pts", ".npy", ".bin", ".pth", ".las", ".laz")
+_OPEN3D_TYPES = (".ply", ".pcd", ".xyzn", ".xyzrgb", ".pts")
+
+
+def load_las(path: Path) -> np.ndarray:
+    """LAS / LAZ points (float64, scaled and offset) through the optional ``laspy`` (``pip install
+    gmonet_jax[las]``; .laz also needs a LAZ backend such as ``lazrs``)."""
+    try:
+        import laspy
+    except ImportError:
+        raise InputError(f"{path}: reading .las / .laz needs the optional laspy package (pip install "
+                         "'gmonet_jax[las]')") from None
+    try:
+        las = laspy.read(str(path))
+    except Exception as e:  # noqa: BLE001 - laspy raises many types for bad or unsupported files
+        raise InputError(f"{path}: unreadable LAS/LAZ file ({type(e).__name__}: {e})") from None
+    return np.stack([np.asarray(las.x, np.float64), np.asarray(las.y, np.float64),
+                     np.asarray(las.z, np.float64)], axis=1)
 
 
 def load_xyz(path: str | Path) -> np.ndarray:
@@ -148,8 +165,8 @@ def load_xyz(path: str | Path) -> np.ndarray:
 
 
 def load_points(path: str | Path, dtype=np.float32) -> np.ndarray:
-    """Read an (N, 3) point cloud from ``.ply``/``.pcd``, ``.xyz`` (text), ``.npy``, KITTI ``.bin`` or ``.pth``
-    (legacy torch pickle).
+    """Read an (N, 3) point cloud from ``.ply``/``.pcd``/``.xyzn``/``.xyzrgb``/``.pts`` (Open3D), ``.xyz`` (text),
+    ``.npy``, KITTI ``.bin``, ``.pth`` (legacy torch pickle) or ``.las``/``.laz`` (optional laspy).
 
     Returns (N, 3) ``dtype`` (float32; float64 keeps georeferenced coordinates exact) with non-finite rows
     dropped (with a warning). Errors name the file.
@@ -165,7 +182,9 @@ def load_points(path: str | Path, dtype=np.float32) -> np.ndarray:
             pts = np.load(path, allow_pickle=False)
         elif suffix == ".xyz":
             pts = load_xyz(path)
-        elif suffix in (".ply", ".pcd"):
+        elif suffix in (".las", ".laz"):
+            pts = load_las(path)
+        elif suffix in _OPEN3D_TYPES:
             import open3d as o3d  # lazy: open3d is slow to import
 
             pcd = o3d.io.read_point_cloud(str(path))

@@ -175,3 +175,39 @@ def test_bad_inputs(tmp_path):
     np.savez(pick, src=np.array([object()], dtype=object), ref=pts[4:], transform=np.eye(4))
     with pytest.raises(ValueError, match="s__0__4.npz"):
         S.NpzPairSource([pick])[0]
+
+
+@pytest.mark.parametrize("suffix", [".xyzn", ".xyzrgb", ".pts", ".ply", ".pcd", ".xyz", ".npy"])
+def test_load_points_reads_every_advertised_text_and_open3d_format(tmp_path, suffix):
+    import open3d as o3d
+
+    from gmonet_jax.data.io import load_points
+
+    pts = np.random.default_rng(0).uniform(-2, 2, (50, 3)).round(3)
+    path = tmp_path / f"cloud{suffix}"
+    if suffix == ".npy":
+        np.save(path, pts)
+    elif suffix == ".xyz":
+        np.savetxt(path, pts)
+    else:
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+        cloud.normals = o3d.utility.Vector3dVector(np.tile([0.0, 0.0, 1.0], (50, 1)))
+        cloud.colors = o3d.utility.Vector3dVector(np.full((50, 3), 0.5))
+        assert o3d.io.write_point_cloud(str(path), cloud)
+    np.testing.assert_allclose(load_points(path, dtype=np.float64), pts, atol=1e-5)
+
+
+def test_load_points_las(tmp_path):
+    laspy = pytest.importorskip("laspy")
+    from gmonet_jax.data.io import load_points
+
+    header = laspy.LasHeader(point_format=3, version="1.2")
+    header.offsets, header.scales = np.array([4.5e5, 5.4e6, 0.0]), np.array([0.001, 0.001, 0.001])
+    las = laspy.LasData(header)
+    pts = np.array([[450001.5, 5400002.25, 10.0], [450003.0, 5400001.0, 12.5]] * 10)
+    las.x, las.y, las.z = pts[:, 0], pts[:, 1], pts[:, 2]
+    las.write(str(tmp_path / "c.las"))
+    np.testing.assert_allclose(load_points(tmp_path / "c.las", dtype=np.float64), pts, atol=1e-6)
+    (tmp_path / "bad.las").write_text("not las")
+    with pytest.raises(ValueError, match="bad.las: unreadable LAS"):
+        load_points(tmp_path / "bad.las")
