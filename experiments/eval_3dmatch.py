@@ -24,6 +24,7 @@ from pathlib import Path
 
 from experiments.common import (
     add_verbose_arg,
+    check_output_dir,
     check_output_file,
     comma_list,
     command,
@@ -75,9 +76,13 @@ def add_ransac_args(proto, *, samples_default: str) -> None:
     proto.add_argument("--mutual", action="store_true", help="keep only mutual nearest-neighbour matches")
 
 
-def add_output_args(p: argparse.ArgumentParser) -> None:
+def add_output_args(p: argparse.ArgumentParser, est_log: bool = False) -> None:
     out = p.add_argument_group("output")
-    out.add_argument("--json", type=Path, help="write the results JSON here")
+    out.add_argument("--json", type=Path, help="write the results JSON here (with every pair's estimated transform)")
+    if est_log:
+        out.add_argument("--est-log", type=Path, metavar="DIR",
+                         help="write DIR/<scene>/est.log (the format of gt.log) with the estimated transforms of the "
+                              "largest sample count and the first seed, for the official evaluation scripts")
     out.add_argument("--no-progress", action="store_true", help="hide progress bars")
     add_verbose_arg(p)
 
@@ -110,7 +115,7 @@ def build_parser() -> argparse.ArgumentParser:
                        help="a pair without a gt.info entry: 'error' stops naming the pair and file; 'rmse' "
                             "judges it by the correspondence RMSE (< 0.2 m) over its GT-overlapping points and "
                             "lists it in the output (use for synthetic pairs)")
-    add_output_args(p)
+    add_output_args(p, est_log=True)
     return p
 
 
@@ -218,6 +223,8 @@ def load_pairs(args):
 def main(argv: list[str] | None = None) -> dict:
     args = build_parser().parse_args(argv)
     check_output_file(args.json, "--json")  # before the evaluation, not after it
+    if args.est_log is not None:
+        check_output_dir(args.est_log, "--est-log")
     from gmonet_jax.registration import FPFHDescriber, GtInfoLookup, GtInfoMissingError, evaluate
 
     cfg, check = resolve_preset(args.preset, args.checkpoint)
@@ -256,6 +263,10 @@ def main(argv: list[str] | None = None) -> dict:
     except (GtInfoMissingError, FileNotFoundError, ValueError) as e:  # bad files / pairs: one clear line
         raise SystemExit(f"error: {e}") from None
     print(report.table())
+    if args.est_log is not None:
+        fragments = _fragment_counts(gt_root, args.benchmark) if gt_root is not None else None
+        files = report.write_est_logs(args.est_log, max(ev.samples), args.seeds[0], fragments)
+        print(f"wrote {len(files)} est.log file(s) under {args.est_log}")
     if report.missing_info:
         print(f"{len(report.missing_info)} pair(s) had no gt.info entry and were judged by correspondence RMSE:",
               *report.missing_info, sep="\n  ")
@@ -265,6 +276,19 @@ def main(argv: list[str] | None = None) -> dict:
         args.json.write_text(json.dumps(_clean(result), indent=2))
         print(f"wrote {args.json}")
     return result
+
+
+def _fragment_counts(gt_root: Path, benchmark: str) -> dict[str, int]:
+    """{scene: fragment count} from the gt.log headers under ``gt_root/benchmark`` (empty when absent)."""
+    from gmonet_jax.data.sources import read_gt_log
+
+    out = {}
+    folder = Path(gt_root) / benchmark
+    if folder.is_dir():
+        for d in folder.iterdir():
+            if (d / "gt.log").is_file():
+                out[d.name] = read_gt_log(d / "gt.log")[1]
+    return out
 
 
 def _clean(obj):

@@ -111,3 +111,23 @@ def test_readme_python_block_runs(real_3dmatch, monkeypatch):
     exec(compile(block, "README.md", "exec"), namespace)  # noqa: S102 - our own documentation
     assert namespace["result"].found and namespace["moved"].shape == (len(namespace["pair"]["src"]), 3)
     assert namespace["feature"].dimension() == 33
+
+
+def test_eval_json_has_per_pair_transforms_and_est_log_round_trips(real_3dmatch, tmp_path, capsys):
+    from experiments import eval_3dmatch
+    from gmonet_jax.data.sources import read_gt_log
+
+    result = eval_3dmatch.main(["--features", "fpfh", "--pairs", str(real_3dmatch), "--limit", "2", "--samples",
+                                "500", "--ransac-iterations", "5000", "--no-progress", "--missing-gt-info", "rmse",
+                                "--est-log", str(tmp_path / "est"), "--json", str(tmp_path / "e.json")])
+    rows = result["per_pair"]
+    assert len(rows) == 2 and all(np.asarray(r["transform"]).shape == (4, 4) for r in rows)
+    logs = sorted((tmp_path / "est").rglob("est.log"))
+    assert logs
+    est, n = read_gt_log(logs[0])
+    assert n >= 2 and len(est) == 2
+    for r in rows:
+        np.testing.assert_allclose(est[(r["ref_id"], r["src_id"])], np.asarray(r["transform"]), atol=1e-12)
+    saved = json.loads((tmp_path / "e.json").read_text())
+    assert len(saved["per_pair"][0]["transform"]) == 4
+    capsys.readouterr()

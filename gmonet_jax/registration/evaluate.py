@@ -182,6 +182,29 @@ class EvalReport:
         out["per_seed"] = per_seed
         return out
 
+    def write_est_logs(self, folder, num_samples: int, seed: int, fragments: dict[str, int] | None = None) -> list:
+        """The estimated transforms of one sample count and seed as the benchmark's ``<folder>/<scene>/est.log``
+        (the format of gt.log: ``ref_id src_id n_fragments`` then the 4x4 transform src -> ref), readable by the
+        official evaluation scripts and by ``gmonet_jax.data.sources.read_gt_log``. ``fragments``: the
+        fragment count per scene (default: the largest id seen + 1). Returns the files written."""
+        from pathlib import Path
+
+        by_scene: dict[str, list] = {}
+        for r in self.records[(num_samples, seed)]:
+            by_scene.setdefault(r.scene or "unknown", []).append(r)
+        written = []
+        for scene, rows in sorted(by_scene.items()):
+            n = (fragments or {}).get(scene, 1 + max(max(r.ref_id, r.src_id) for r in rows))
+            lines = []
+            for r in rows:
+                lines.append(f"{r.ref_id}\t{r.src_id}\t{n}")
+                lines += ["\t".join(f"{v:.17g}" for v in row) for row in r.transform]
+            path = Path(folder) / scene / "est.log"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text("\n".join(lines) + "\n")
+            written.append(path)
+        return written
+
     def to_json(self) -> dict[str, Any]:
         results = {str(n): self.summary(n) for n in self.samples}
         top = results[str(max(self.samples))]
@@ -328,7 +351,8 @@ def evaluate(
                     rre=relative_rotation_error(est[:3, :3], gt[:3, :3]),
                     rte=relative_translation_error(est[:3, 3], gt[:3, 3]),
                     inlier_ratio=inlier_ratio(reg.src_corr, reg.ref_corr, gt, eval_cfg.inlier_threshold),
-                    criterion=crit, error=float(err), ransac_found=reg.ransac.found))
+                    criterion=crit, error=float(err), ransac_found=reg.ransac.found,
+                    transform=tuple(tuple(float(v) for v in row) for row in np.asarray(est, np.float64))))
                 bar.update(1)
     bar.close()
     return EvalReport(benchmark, features_name, nums, seeds, names, records, timing, describe_time, missing,

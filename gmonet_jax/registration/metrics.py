@@ -129,6 +129,7 @@ class PairResult:
     criterion: str  # "gt.info" | "rmse" | "kitti"
     error: float  # gt.info error (m^2), RMSE (m) or nan for KITTI
     ransac_found: bool = True  # False: no RANSAC hypothesis passed the checkers (identity returned)
+    transform: tuple = ()  # the estimated (4, 4) transform src -> ref, as nested tuples (JSON: lists)
 
 
 def _mean(values: Sequence[float]) -> float:
