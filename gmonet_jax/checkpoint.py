@@ -188,10 +188,21 @@ def read_newest_meta(workdir: str | Path) -> dict[str, Any] | None:
     return None
 
 
+def _local_target(step_dir: Path) -> Any:
+    """The stored state's shapes and dtypes as a restore target on this process's first device, so a checkpoint
+    written on several devices (or a GPU) restores on a 1-device CPU (orbax refuses a topology change without)."""
+    meta = ocp.StandardCheckpointer().metadata(step_dir / "state")
+    tree = getattr(meta, "tree", None)
+    tree = getattr(meta, "item_metadata", meta) if tree is None else tree
+    sharding = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+    return jax.tree.map(lambda m: jax.ShapeDtypeStruct(tuple(m.shape), m.dtype, sharding=sharding), tree)
+
+
 def _restore_step(step_dir: Path) -> tuple[Any, dict[str, Any]]:
     with _stderr_kept_on_success():
+        target = _local_target(step_dir)
         ckptr = ocp.Checkpointer(ocp.CompositeCheckpointHandler())
-        out = ckptr.restore(step_dir, args=ocp.args.Composite(state=ocp.args.StandardRestore(),
+        out = ckptr.restore(step_dir, args=ocp.args.Composite(state=ocp.args.StandardRestore(target),
                                                                meta=ocp.args.JsonRestore()))
     return out.state, dict(out.meta)
 

@@ -1,5 +1,7 @@
 """Checkpoint save/restore, best-by-validation, numpy export round trip, and clear errors."""
 
+import os
+
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -59,3 +61,45 @@ def test_checkpointer_latest_and_best(tmp_path):
 def test_load_checkpoint_missing(tmp_path):
     with pytest.raises(FileNotFoundError, match="no orbax checkpoint"):
         checkpoint.load_checkpoint_params(tmp_path)
+
+
+def test_checkpoint_written_on_two_devices_loads_on_one(tmp_path):
+    """Inference restores against this process's devices: a state saved replicated over 2 devices (a data-parallel
+    run, or a GPU box) loads in a 1-device process."""
+    import subprocess
+    import sys
+    import textwrap
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    save = textwrap.dedent(f"""
+        import os
+        os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+        import jax, jax.numpy as jnp, numpy as np
+        from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+        from gmonet_jax import checkpoint
+        from gmonet_jax.config import config_to_dict, get_config
+        assert len(jax.devices()) == 2
+        mesh = Mesh(np.array(jax.devices()), ("data",))
+        state = {{"step": jnp.array(3), "params": {{"w": jnp.arange(8.0), "blocks": [{{"a": jnp.ones((4, 2))}}]}}}}
+        state = jax.device_put(state, NamedSharding(mesh, P()))
+        ck = checkpoint.Checkpointer({str(tmp_path)!r})
+        ck.save(3, state, {{"config": config_to_dict(get_config("test")), "step": 3}})
+        ck.close()
+    """)
+    load = textwrap.dedent(f"""
+        import os
+        os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=1"
+        import jax
+        from gmonet_jax import checkpoint
+        assert len(jax.devices()) == 1
+        params, cfg, meta = checkpoint.load_checkpoint_params({str(tmp_path)!r})
+        assert float(params["w"].sum()) == 28.0 and isinstance(params["blocks"], list) and meta["step"] == 3
+        print("ok")
+    """)
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    for code in (save, load):
+        out = subprocess.run([sys.executable, "-c", code], cwd=root, env=env, capture_output=True, text=True,
+                             timeout=300)
+        assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip().endswith("ok")
