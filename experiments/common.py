@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import functools
+import logging
 import math
 import os
 import sys
@@ -63,9 +64,58 @@ probability = number(float, minimum=0, maximum=1, exclusive_min=True)
 
 
 def add_verbose_arg(parser: argparse.ArgumentParser) -> None:
+    """-v/--verbose (tracebacks, debug messages) and -q (warnings and errors only; also --quiet where the command
+    does not define its own)."""
     parser.add_argument("-v", "--verbose", action="store_true",
-                        help="show the full traceback of an error (by default a bad file or option prints one "
-                             "line and exits with status 2)")
+                        help="show debug messages and the full traceback of an error (by default a bad file or option "
+                             "prints one line and exits with status 2)")
+    flags = ["-q"] if "--quiet" in parser._option_string_actions else ["-q", "--quiet"]
+    parser.add_argument(*flags, dest="log_quiet", action="store_true",
+                        help="print only warnings and errors (the library's informational messages are hidden)")
+
+
+class _BelowWarning(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        return record.levelno < logging.WARNING
+
+
+class _CurrentStream(logging.StreamHandler):
+    """A handler writing to whatever ``sys.stdout`` / ``sys.stderr`` is at the time of the record (redirections and
+    test captures made after the set-up are honoured)."""
+
+    def __init__(self, name: str):
+        super().__init__()
+        self._name = name
+
+    @property
+    def stream(self):
+        return getattr(sys, self._name)
+
+    @stream.setter
+    def stream(self, value):  # StreamHandler.__init__ assigns it; the current stream is always used
+        pass
+
+
+class _LowerLevel(logging.Formatter):
+    def format(self, record: logging.LogRecord) -> str:
+        return f"{record.levelname.lower()}: {record.getMessage()}"
+
+
+def setup_logging(verbose: bool = False, quiet: bool = False) -> None:
+    """The library logs through ``logging`` (one logger per module); a command shows its records as plain lines:
+    information on stdout, ``warning: ...`` on stderr; -q keeps warnings only, -v adds debug messages."""
+    out = _CurrentStream("stdout")
+    out.addFilter(_BelowWarning())
+    out.setFormatter(logging.Formatter("%(message)s"))
+    err = _CurrentStream("stderr")
+    err.setLevel(logging.WARNING)
+    err.setFormatter(_LowerLevel())
+    root = logging.getLogger("gmonet_jax")
+    for h in list(root.handlers):
+        root.removeHandler(h)
+    root.addHandler(out)
+    root.addHandler(err)
+    root.setLevel(logging.DEBUG if verbose else logging.WARNING if quiet else logging.INFO)
 
 
 #: exceptions that mean bad input or environment (a file, an option, a folder), not a bug in gmonet_jax
@@ -99,6 +149,7 @@ def command(main):
         prog = "python -m experiments." + module.rsplit(".", 1)[-1]
         args = list(sys.argv[1:] if argv is None else argv)
         verbose = "-v" in args or "--verbose" in args
+        setup_logging(verbose, quiet="-q" in args or "--quiet" in args)
         try:
             return main(argv)
         except UserExit:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import os
 import tempfile
 import zipfile
@@ -30,6 +31,8 @@ from gmonet_jax.config import Config, config_from_dict, config_to_dict
 from gmonet_jax.errors import InputError, require_file
 
 CONFIG_KEY = "__config_json__"
+
+logger = logging.getLogger(__name__)
 
 
 class Checkpointer:
@@ -67,11 +70,12 @@ class Checkpointer:
     def latest_step(self) -> int | None:
         return self.latest.latest_step()
 
-    def restore_latest(self, abstract_state: Any, log=print) -> tuple[Any, dict[str, Any]] | None:
+    def restore_latest(self, abstract_state: Any, log=None) -> tuple[Any, dict[str, Any]] | None:
         """(state, meta) of the newest periodic checkpoint that restores, or None when there is none.
 
         A step that fails to restore (truncated, deleted or garbled files) is skipped with a message naming the
         step and the reason, and the next older step is tried; :class:`InputError` when every step is broken."""
+        log = log or logger.info
         steps = sorted(self.latest.all_steps(), reverse=True)
         if not steps:
             return None
@@ -438,9 +442,10 @@ def previous_run(workdir: str | Path) -> list[str]:
     return found
 
 
-def prepare_workdir(workdir: str | Path, *, resume: bool, overwrite: bool, log=print) -> None:
+def prepare_workdir(workdir: str | Path, *, resume: bool, overwrite: bool, log=None) -> None:
     """Refuse to start a fresh run over an earlier one unless ``overwrite`` (which deletes its checkpoints and
     run files first); ``resume`` continues it. Call with the workdir locked."""
+    log = log or logger.info
     import shutil
 
     workdir = Path(workdir)

@@ -23,6 +23,7 @@ max-pool padding), ``kernel_points`` (the imported per-layer kernel points).
 from __future__ import annotations
 
 import dataclasses
+import logging
 from collections.abc import Mapping
 from typing import Any
 
@@ -40,6 +41,8 @@ UNUSED_REASONS = {
 }
 _CANCEL_SOFTMAX = "adds a constant to every attention score of a row; cancels in the softmax"
 _CANCEL_GN = "per-channel bias before a GroupNorm with one channel per group; cancels in the normalisation"
+
+logger = logging.getLogger(__name__)
 
 
 @dataclasses.dataclass
@@ -523,9 +526,10 @@ def compare_pyramid(batch, inputs: Mapping[str, np.ndarray], num_stages: int) ->
     return report, perms
 
 
-def compare_folder(folder, *, tolerance: float = 1e-4, pipeline: bool = True, log=print) -> dict[str, Any]:
+def compare_folder(folder, *, tolerance: float = 1e-4, pipeline: bool = True, log=None) -> dict[str, Any]:
     """Everything ``experiments.compare_reference`` reports for one reference folder (layout of
     ``shared/reference/*``: ``snapshot.pth.tar``, ``inputs.npz``, ``taps.npz``, ``meta.json``)."""
+    log = log or logger.info
     import json
     import time
     from pathlib import Path

@@ -18,6 +18,7 @@ gradient all-reduce, so the same code runs on 1 CPU, several GPUs, or several ho
 from __future__ import annotations
 
 import contextlib
+import logging
 import math
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -35,6 +36,8 @@ from gmonet_jax.config import Config, TrainConfig
 from gmonet_jax.data.sources import spread_subset
 from gmonet_jax.model import gmonet
 from gmonet_jax.solvers import fgmo, pgmo
+
+logger = logging.getLogger(__name__)
 
 
 @flax.struct.dataclass
@@ -338,7 +341,7 @@ def train_and_evaluate(
     val_rr_pairs: int = 0,
     progress: bool = True,
     on_step=None,
-    log=print,
+    log=None,
     overwrite: bool = False,
     init_params: Any = None,
 ) -> dict[str, Any]:
@@ -356,6 +359,7 @@ def train_and_evaluate(
     workdir holding an earlier run is refused unless ``resume`` (continue it, with the same model config) or
     ``overwrite`` (delete it first): two runs' checkpoints are never mixed.
     """
+    log = log or logger.info
     from gmonet_jax.checkpoint import WorkdirLock, prepare_workdir
     from gmonet_jax.errors import InputError
 
@@ -380,9 +384,10 @@ def train_and_evaluate(
         lock.release()
 
 
-def check_resume_config(workdir: Path, cfg: Config, log=print) -> None:
+def check_resume_config(workdir: Path, cfg: Config, log=None) -> None:
     """Refuse to resume a checkpoint made with another model (it would not restore into this one's params);
     note other config differences (e.g. more epochs) and go on."""
+    log = log or logger.info
     from gmonet_jax.checkpoint import read_newest_meta
     from gmonet_jax.errors import InputError
 

@@ -42,10 +42,10 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import os
 import pickle
 import shutil
-import sys
 import tempfile
 import time
 from dataclasses import dataclass
@@ -57,6 +57,8 @@ from scipy.spatial import cKDTree
 
 from gmonet_jax.data.labels import overlap_ratio
 from gmonet_jax.geometry import apply_transform, inverse_transform
+
+logger = logging.getLogger(__name__)
 
 SYNTHETIC_VERSION = "v1"
 PICKLE_PROTOCOL = 4
@@ -874,7 +876,7 @@ def write_directory_atomically(out: str | Path, fill, *, replace: bool = False) 
         raise FileExistsError(f"generate_dataset: output directory already exists: {out} (remove it or choose "
                               "another --out)")
     out.parent.mkdir(parents=True, exist_ok=True)
-    remove_stale_partials(out, log=lambda m: print(f"gmonet_jax: {m}", file=sys.stderr))
+    remove_stale_partials(out, log=logger.warning)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-{os.getpid()}-", dir=out.parent))
     try:
         fill(tmp)
@@ -965,8 +967,8 @@ def ensure_default_dataset(root: Path | None = None, *, seed: int = 0, progress:
     if root.exists():
         root.rmdir()
     cfg = (DEFAULT_CONFIG if config is None else config).replace(seed=seed)
-    print(f"gmonet_jax: generating the synthetic 3DMatch-layout dataset ({_size(cfg)}) into {root}; this runs once "
-          "and is reused afterwards", file=sys.stderr, flush=True)
+    logger.warning(f"generating the synthetic 3DMatch-layout dataset ({_size(cfg)}) into {root}; this runs once "
+                   "and is reused afterwards")
     try:
         return generate_dataset(root, cfg, progress=progress)
     except (FileExistsError, OSError):

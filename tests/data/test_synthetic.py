@@ -201,9 +201,9 @@ def test_ensure_default_dataset_reuses_a_complete_root(tiny_root, monkeypatch, t
     assert syn.default_cache_dir(3) == tmp_path / "cache" / f"synthetic3dmatch-{syn.SYNTHETIC_VERSION}-seed3"
 
 
-def test_ensure_default_dataset_generates_once(tmp_path, capsys):
+def test_ensure_default_dataset_generates_once(tmp_path, capsys, caplog):
     root = syn.ensure_default_dataset(tmp_path / "cache" / "ds", seed=2, progress=False, config=TINY)
-    assert syn.is_complete(root) and "generating the synthetic" in capsys.readouterr().err
+    assert syn.is_complete(root) and "generating the synthetic" in capsys.readouterr().err + caplog.text
     info = json.loads((root / syn.INFO_FILE).read_text())
     assert info["config"]["seed"] == 2 and info["config"]["fragments_per_scene"] == TINY.fragments_per_scene
     assert [p.name for p in (tmp_path / "cache").iterdir()] == ["ds"]  # no temporary directory left behind
