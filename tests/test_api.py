@@ -131,3 +131,23 @@ def test_eval_json_has_per_pair_transforms_and_est_log_round_trips(real_3dmatch,
     saved = json.loads((tmp_path / "e.json").read_text())
     assert len(saved["per_pair"][0]["transform"]) == 4
     capsys.readouterr()
+
+
+def test_quiet_and_verbose_logging(tmp_path, capsys):
+    """Commands show the library's log records as plain lines; -q keeps warnings only."""
+    import logging
+
+    from experiments.common import setup_logging
+
+    log = logging.getLogger("gmonet_jax.train")
+    setup_logging()
+    log.info("an info line")
+    log.warning("a warning line")
+    out, err = capsys.readouterr()
+    assert "an info line" in out and "warning: a warning line" in err
+    setup_logging(quiet=True)
+    log.info("hidden")
+    log.warning("shown")
+    out, err = capsys.readouterr()
+    assert "hidden" not in out and "warning: shown" in err
+    setup_logging()

@@ -144,7 +144,8 @@ def test_import_command_evaluates_end_to_end(tmp_path, capsys, real_3dmatch):
     assert import_geotransformer.main([str(folder / "snapshot.pth.tar"), str(out), "--set", "model.group_norm=8"]) == 0
     text = capsys.readouterr().out
     assert "layout 'geotransformer'" in text and "--preset checkpoint" in text and "optimal_transport.alpha" in text
-    result = eval_3dmatch.main(["--checkpoint", str(out), "--preset", "checkpoint", "--pairs", str(real_3dmatch),
+    # no --preset: the checkpoint brings its own model config, the protocol is 3DMatch's
+    result = eval_3dmatch.main(["--checkpoint", str(out), "--pairs", str(real_3dmatch),
                                 "--limit", "1", "--samples", "250", "--ransac-iterations", "2000", "--no-progress",
                                 "--missing-gt-info", "rmse", "--json", str(tmp_path / "eval.json")])
     assert (tmp_path / "eval.json").is_file()
