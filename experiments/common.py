@@ -115,6 +115,7 @@ def setup_logging(verbose: bool = False, quiet: bool = False) -> None:
         root.removeHandler(h)
     root.addHandler(out)
     root.addHandler(err)
+    root.propagate = False  # other libraries (absl) configure the root logger: no second copy of each line
     root.setLevel(logging.DEBUG if verbose else logging.WARNING if quiet else logging.INFO)
 
 
