@@ -195,7 +195,13 @@ def read_newest_meta(workdir: str | Path) -> dict[str, Any] | None:
 def _local_target(step_dir: Path) -> Any:
     """The stored state's shapes and dtypes as a restore target on this process's first device, so a checkpoint
     written on several devices (or a GPU) restores on a 1-device CPU (orbax refuses a topology change without)."""
-    meta = ocp.StandardCheckpointer().metadata(step_dir / "state")
+    absl = logging.getLogger("absl")  # orbax warns that the item folder has no step metadata file (it is one up)
+    level = absl.level
+    absl.setLevel(logging.ERROR)
+    try:
+        meta = ocp.StandardCheckpointer().metadata(step_dir / "state")
+    finally:
+        absl.setLevel(level)
     tree = getattr(meta, "tree", None)
     tree = getattr(meta, "item_metadata", meta) if tree is None else tree
     sharding = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
