@@ -142,33 +142,27 @@ def config_mismatches(ckpt: Config, preset: Config) -> list[str]:
     return diffs
 
 
-def stored_config(checkpoint: Path) -> Config:
-    """The config stored in a checkpoint (orbax folder or ``.npz`` export)."""
-    from gmonet_jax import checkpoint as ckpt_mod
+def resolve_preset(name: str | None, checkpoint: Path | None, protocol: str = "3dmatch"):
+    """(config, whether a checkpoint must match it, the loaded checkpoint (params, config) or None).
 
-    if checkpoint.suffix == ".npz":
-        return ckpt_mod.load_numpy(checkpoint)[1]
-    return ckpt_mod.load_checkpoint_params(checkpoint)[1]
-
-
-def resolve_preset(name: str | None, checkpoint: Path | None, protocol: str = "3dmatch") -> tuple[Config, bool]:
-    """(config, whether a checkpoint must match it): a named preset; ``checkpoint`` = the checkpoint's own
-    stored config (an imported GeoTransformer model of any width, say); None = the checkpoint's config with the
-    ``protocol`` preset's evaluation settings (the benchmark's RANSAC and metrics), or ``protocol`` itself
-    without a checkpoint."""
-    if name is None:
-        if checkpoint is None:
-            return get_config(protocol), True
-        cfg, _ = resolve_preset(CHECKPOINT_PRESET, checkpoint)
-        return cfg.replace(eval=get_config(protocol).eval), False
-    if name == CHECKPOINT_PRESET:
+    ``name``: a named preset; ``checkpoint`` = the checkpoint's own stored config (an imported GeoTransformer
+    model of any width, say); None = the checkpoint's config with the ``protocol`` preset's evaluation settings
+    (the benchmark's RANSAC and metrics), or ``protocol`` itself without a checkpoint. The checkpoint is read
+    once here and handed on to :func:`model_describer`."""
+    if name is None and checkpoint is None:
+        return get_config(protocol), True, None
+    if name is None or name == CHECKPOINT_PRESET:
         if checkpoint is None:
             raise SystemExit("--preset checkpoint needs --checkpoint CKPT")
         if not checkpoint.exists():
             raise SystemExit(f"--checkpoint {checkpoint}: no such file or folder")
-        return stored_config(checkpoint), False
+        from gmonet_jax.checkpoint import load_params
+
+        loaded = load_params(checkpoint)
+        cfg = loaded[1] if name is not None else loaded[1].replace(eval=get_config(protocol).eval)
+        return cfg, False, loaded
     try:
-        return get_config(name), True
+        return get_config(name), True, None
     except ValueError as e:
         raise SystemExit(f"--preset: {e}") from None
 
@@ -186,17 +180,16 @@ def load_provider_factory(spec: str):
             "or run the baseline with --features fpfh") from None
 
 
-def model_describer(checkpoint: Path, cfg: Config | None, provider: str):
-    """Load a checkpoint, check its config against the preset (None: ``--preset checkpoint``, no check), and
-    build the network's describe_fn."""
-    from gmonet_jax import checkpoint as ckpt_mod
+def model_describer(checkpoint: Path, cfg: Config | None, provider: str, loaded=None):
+    """Load a checkpoint (or take ``loaded`` = its (params, config), already read), check its config against the
+    preset (None: no check), and build the network's describe_fn."""
+    from gmonet_jax.checkpoint import load_params
 
-    if not checkpoint.exists():
-        raise SystemExit(f"--checkpoint {checkpoint}: no such file or folder")
-    if checkpoint.suffix == ".npz":
-        params, ckpt_cfg = ckpt_mod.load_numpy(checkpoint)
-    else:
-        params, ckpt_cfg, _ = ckpt_mod.load_checkpoint_params(checkpoint)
+    if loaded is None:
+        if not checkpoint.exists():
+            raise SystemExit(f"--checkpoint {checkpoint}: no such file or folder")
+        loaded = load_params(checkpoint)
+    params, ckpt_cfg = loaded
     diffs = config_mismatches(ckpt_cfg, cfg) if cfg is not None else []
     if diffs:
         raise SystemExit(f"--checkpoint {checkpoint} does not match --preset {cfg.name}:\n  " + "\n  ".join(diffs))
@@ -227,7 +220,7 @@ def main(argv: list[str] | None = None) -> dict:
         check_output_dir(args.est_log, "--est-log")
     from gmonet_jax.registration import FPFHDescriber, GtInfoLookup, GtInfoMissingError, evaluate
 
-    cfg, check = resolve_preset(args.preset, args.checkpoint)
+    cfg, check, loaded = resolve_preset(args.preset, args.checkpoint)
     ev = cfg.eval
     if args.samples is not None:
         ev = ev.replace(samples=args.samples)
@@ -241,7 +234,7 @@ def main(argv: list[str] | None = None) -> dict:
     if features == "model":
         if args.checkpoint is None:
             raise SystemExit("--features model needs --checkpoint CKPT (or use --features fpfh)")
-        describe = model_describer(args.checkpoint, cfg if check else None, args.provider)
+        describe = model_describer(args.checkpoint, cfg if check else None, args.provider, loaded)
     else:
         if args.checkpoint is not None:
             print("note: --features fpfh ignores --checkpoint", file=sys.stderr)

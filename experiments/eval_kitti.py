@@ -162,14 +162,11 @@ def kitti_table(report) -> str:
 
 def load_model(checkpoint: Path, preset: str | None):
     """(params, config) of a checkpoint; with ``preset``, the checkpoint must match it (network fields)."""
-    from gmonet_jax import checkpoint as ckpt_mod
+    from gmonet_jax.checkpoint import load_params
 
     if not checkpoint.exists():
         raise SystemExit(f"--checkpoint {checkpoint}: no such file or folder")
-    if checkpoint.suffix == ".npz":
-        params, ckpt_cfg = ckpt_mod.load_numpy(checkpoint)
-    else:
-        params, ckpt_cfg, _ = ckpt_mod.load_checkpoint_params(checkpoint)
+    params, ckpt_cfg = load_params(checkpoint)
     if preset is None:
         return params, ckpt_cfg
     cfg = _preset(preset)

@@ -38,8 +38,6 @@ from experiments.common import (
 
 #: exit status of a registration that ran but failed (no hypothesis, too few inliers, too low fitness)
 EXIT_FAILED = 3
-#: fewest points per cloud worth registering
-MIN_POINTS = 10
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -163,20 +161,6 @@ def main(argv: list[str] | None = None) -> np.ndarray:
     print(f"src {args.src}: {len(src)} points, ref {args.ref}: {len(ref)} points")
     print("features: " + (f"GMONet checkpoint {args.checkpoint}" if args.checkpoint is not None
                           else f"FPFH baseline (no --checkpoint given), voxel {args.voxel:g}"))
-    if args.checkpoint is None:
-        from gmonet_jax.registration.units import voxel_problems
-
-        for name, pts in (("src", src), ("ref", ref)):
-            for m in voxel_problems(pts - pts.mean(axis=0), args.voxel, name):
-                print("warning: " + m, file=sys.stderr)
-            cells = float(np.ptp(pts, axis=0).max()) / args.voxel
-            if cells > 1e6:
-                from gmonet_jax.registration.units import drop_far_outliers, robust_extent
-
-                kept, _ = drop_far_outliers(pts, name)
-                if float(np.ptp(kept, axis=0).max()) / args.voxel > 1e6:
-                    raise SystemExit(f"--voxel {args.voxel:g} is too small for {name} (extent "
-                                     f"{robust_extent(kept):.4g}); give the voxel in the clouds' unit")
     if args.checkpoint is not None and not args.checkpoint.exists():
         raise SystemExit(f"--checkpoint {args.checkpoint}: no such file or folder")
     try:
@@ -191,8 +175,7 @@ def main(argv: list[str] | None = None) -> np.ndarray:
             factor = message.rsplit(" ", 1)[-1]
             message += f" - rerun with --src-scale {float(factor) * args.src_scale:g}"
         raise SystemExit(message.replace("the source", "SRC").replace("the target", "REF")) from None
-    for note in res.notes:
-        print("warning: " + note, file=sys.stderr)
+    # res.notes (outliers dropped, implausible voxel) were logged as warnings by the library already
     if np.abs(src).max() > 1e4 or np.abs(ref).max() > 1e4:
         print("note: coordinates centred in float64 before the float32 computation; the transform is given in "
               "the original frame")

@@ -133,38 +133,36 @@ def _prepare(points: np.ndarray, name: str, notes: list[str]) -> np.ndarray:
     return points
 
 
-def _settings(preset: str | None, checkpoint, distance, iterations, ransac_n):
-    from gmonet_jax.registration import RansacSettings
-
-    cfg = _preset(preset, checkpoint)
-    overrides = {k: v for k, v in (("distance", distance), ("iterations", iterations), ("ransac_n", ransac_n))
-                 if v is not None}
-    return cfg, RansacSettings.from_eval(cfg.eval, **overrides)
-
-
-def _preset(preset: str | None, checkpoint):
-    """The config for the protocol: a named preset, else the checkpoint's own stored config, else 3dmatch."""
+def _features(checkpoint, voxel: float, preset: str | None):
+    """(describe_fn, its name, the config of the protocol and model): FPFH at ``voxel`` with ``preset``'s protocol
+    (default 3dmatch) without a checkpoint; else the network, read once, under ``preset`` (it must match) or its
+    own stored config."""
     from gmonet_jax.config import get_config
 
-    if preset is not None and preset != "checkpoint":
-        return get_config(preset)
-    if checkpoint is not None:
-        from gmonet_jax import checkpoint as ckpt
-
-        path = Path(checkpoint)
-        return ckpt.load_numpy(path)[1] if path.suffix == ".npz" else ckpt.load_checkpoint_params(path)[1]
-    return get_config("3dmatch")
-
-
-def _describer(checkpoint, voxel: float, preset: str | None):
-    from gmonet_jax.registration import FPFHDescriber
-
+    named = preset not in (None, "checkpoint")
     if checkpoint is None:
-        return FPFHDescriber(voxel), "fpfh"
-    from gmonet_jax.inference import from_checkpoint
+        from gmonet_jax.registration import FPFHDescriber
 
-    named = None if preset in (None, "checkpoint") else _preset(preset, None)
-    return from_checkpoint(checkpoint, named), f"gmonet checkpoint {checkpoint}"
+        return FPFHDescriber(voxel), "fpfh", get_config(preset if named else "3dmatch")
+    from gmonet_jax.checkpoint import load_params
+    from gmonet_jax.inference import NetworkDescriber, check_params_match
+
+    params, cfg = load_params(checkpoint)
+    cfg = get_config(preset) if named else cfg
+    check_params_match(params, cfg, source=str(checkpoint))
+    return NetworkDescriber(params, cfg), f"gmonet checkpoint {checkpoint}", cfg
+
+
+def _check_voxel(points: np.ndarray, voxel: float, name: str, notes: list[str]) -> None:
+    """FPFH's voxel against the cloud's extent: implausible ones are noted, a grid too fine to build refused."""
+    from gmonet_jax.registration.units import robust_extent, voxel_problems
+
+    for message in voxel_problems(points, voxel, name):
+        notes.append(message)
+        logger.warning(message)
+    if float(np.ptp(points, axis=0).max()) / voxel > 1e6:
+        raise InputError(f"voxel {voxel:g} is too small for {name} (extent {robust_extent(points):.4g}); give the "
+                         "voxel in the clouds' unit")
 
 
 def register(source: Any, target: Any, *, checkpoint: str | Path | None = None, voxel: float = 0.025,
@@ -183,7 +181,7 @@ def register(source: Any, target: Any, *, checkpoint: str | Path | None = None, 
     or ``fitness < min_fitness``. Raises :class:`InputError` for unusable input (too few points, a unit mismatch
     between the clouds unless ``ignore_scale_mismatch``); ``names`` label the clouds in messages."""
     from gmonet_jax.data.batch import PairSample
-    from gmonet_jax.registration import alignment_fitness, register_description
+    from gmonet_jax.registration import RansacSettings, alignment_fitness, register_description
     from gmonet_jax.registration.evaluate import check_description
     from gmonet_jax.registration.ransac import refine_icp
     from gmonet_jax.registration.units import common_offset, scale_mismatch, uncentre_transform
@@ -200,11 +198,17 @@ def register(source: Any, target: Any, *, checkpoint: str | Path | None = None, 
         if not ignore_scale_mismatch:
             raise InputError(message)
         notes.append(message)
+        logger.warning(message)
     offset = common_offset(ref64, src64)
     src, ref = (src64 - offset).astype(np.float32), (ref64 - offset).astype(np.float32)
+    if checkpoint is None:
+        for name, pts in zip(names, (src, ref), strict=True):
+            _check_voxel(pts, voxel, name, notes)
+    describe_fn, features, cfg = _features(checkpoint, voxel, preset)
+    overrides = {k: v for k, v in (("distance", distance), ("iterations", iterations), ("ransac_n", ransac_n))
+                 if v is not None}
+    settings = RansacSettings.from_eval(cfg.eval, **overrides)
     seconds["load"] = time.perf_counter() - t0
-    cfg, settings = _settings(preset, checkpoint, distance, iterations, ransac_n)
-    describe_fn, features = _describer(checkpoint, voxel, preset)
     t0 = time.perf_counter()
     sample = PairSample(src=src, ref=ref, transform=np.eye(4), meta={"scene": "", "src_id": -1, "ref_id": -1,
                                                                      "path": "source -> target"})
@@ -258,7 +262,7 @@ def describe(cloud: Any, checkpoint: str | Path | None = None, *, voxel: float =
 
     other = as_points(partner, "partner")
     offset = np.concatenate([points, other]).mean(axis=0)
-    describe_fn, _ = _describer(checkpoint, voxel, preset)
+    describe_fn, _, _ = _features(checkpoint, voxel, preset)
     sample = PairSample(src=(points - offset).astype(np.float32), ref=(other - offset).astype(np.float32),
                         transform=np.eye(4), meta={"scene": "", "src_id": -1, "ref_id": -1, "path": "cloud"})
     desc = describe_fn(sample)

@@ -246,6 +246,15 @@ def load_checkpoint_params(path: str | Path) -> tuple[Any, Config, dict[str, Any
     return state["params"], config_from_dict(meta["config"]), meta
 
 
+def load_params(path: str | Path) -> tuple[Any, Config]:
+    """(params, config) from either kind of checkpoint: a ``.npz`` export or an orbax workdir / step folder."""
+    path = Path(path)
+    if path.suffix == ".npz":
+        return load_numpy(path)
+    params, cfg, _ = load_checkpoint_params(path)
+    return params, cfg
+
+
 def _leaf_name(path) -> str:
     return "/".join(str(getattr(k, "key", getattr(k, "idx", getattr(k, "name", k)))) for k in path)
 

@@ -70,13 +70,9 @@ def from_checkpoint(path: str | Path, preset: Config | None = None) -> NetworkDe
     ``preset``: when given, the checkpoint must match it (clear error naming the mismatching parameter);
     otherwise the config stored in the checkpoint is used.
     """
-    from gmonet_jax import checkpoint
+    from gmonet_jax.checkpoint import load_params
 
-    path = Path(path)
-    if path.suffix == ".npz":
-        params, cfg = checkpoint.load_numpy(path)
-    else:
-        params, cfg, _ = checkpoint.load_checkpoint_params(path)
+    params, cfg = load_params(path)
     cfg = preset or cfg
     check_params_match(params, cfg, source=str(path))
     return NetworkDescriber(params, cfg)
