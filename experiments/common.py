@@ -13,6 +13,7 @@ import zipfile
 from pathlib import Path
 
 from gmonet_jax.config import Config, apply_override, get_config, validate_config
+from gmonet_jax.data.io import UnsafePickleError
 from gmonet_jax.errors import InputError
 
 
@@ -120,13 +121,7 @@ def setup_logging(verbose: bool = False, quiet: bool = False) -> None:
 
 
 #: exceptions that mean bad input or environment (a file, an option, a folder), not a bug in gmonet_jax
-USER_ERRORS = (InputError, OSError, zipfile.BadZipFile)
-
-
-def _user_error_types():
-    from gmonet_jax.data.io import UnsafePickleError
-
-    return (*USER_ERRORS, UnsafePickleError)
+USER_ERRORS = (InputError, OSError, zipfile.BadZipFile, UnsafePickleError)
 
 
 class UserExit(SystemExit):
@@ -159,7 +154,7 @@ def command(main):
             if not isinstance(e.code, str):
                 raise
             message = e.code
-        except _user_error_types() as e:
+        except USER_ERRORS as e:
             if verbose:
                 raise
             message = str(e) or type(e).__name__
@@ -260,13 +255,12 @@ def add_workdir_args(parser: argparse.ArgumentParser) -> None:
 
 
 def check_workdir(args) -> None:
-    """Before any work: the workdir is writable, and an earlier run in it is neither mixed nor lost."""
+    """Before any work: the workdir is writable, and an earlier run in it is neither mixed nor lost (the same
+    refusal ``train_and_evaluate`` makes, made before data generation and compilation)."""
     if args.resume and args.overwrite:
         raise SystemExit("--resume and --overwrite exclude each other")
     check_output_dir(args.workdir, "--workdir")
-    from gmonet_jax.checkpoint import previous_run
+    if not args.overwrite:
+        from gmonet_jax.checkpoint import prepare_workdir
 
-    old = previous_run(args.workdir)
-    if old and not (args.resume or args.overwrite):
-        raise SystemExit(f"--workdir {args.workdir} holds an earlier run ({', '.join(old)}); pass --resume to "
-                         "continue it, --overwrite to delete it and start afresh, or choose another --workdir")
+        prepare_workdir(args.workdir, resume=args.resume, overwrite=False)

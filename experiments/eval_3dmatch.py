@@ -15,7 +15,6 @@ factory ``make(params, cfg) -> describe_fn`` named with ``--provider MODULE:FUNC
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import importlib
 import json
 import math
@@ -130,16 +129,11 @@ CHECKPOINT_PRESET = "checkpoint"
 
 def config_mismatches(ckpt: Config, preset: Config) -> list[str]:
     """``section.field: checkpoint vs preset`` for every differing model field and network-relevant data field."""
-    diffs = []
-    for sec, names in (("model", None), ("data", NETWORK_DATA_FIELDS)):
-        a, b = getattr(ckpt, sec), getattr(preset, sec)
-        for f in dataclasses.fields(a):
-            if (names is not None and f.name not in names) or f.name in WEIGHT_FIELDS:
-                continue
-            va, vb = getattr(a, f.name), getattr(b, f.name)
-            if va != vb:
-                diffs.append(f"{sec}.{f.name}: checkpoint {va!r} vs preset {vb!r}")
-    return diffs
+    from gmonet_jax.config import config_differences
+
+    return [f"{sec}.{name}: checkpoint {va!r} vs preset {vb!r}"
+            for sec, name, va, vb in config_differences(ckpt, preset)
+            if (sec == "model" and name not in WEIGHT_FIELDS) or (sec == "data" and name in NETWORK_DATA_FIELDS)]
 
 
 def resolve_preset(name: str | None, checkpoint: Path | None, protocol: str = "3dmatch"):

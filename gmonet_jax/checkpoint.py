@@ -281,7 +281,7 @@ def tree_skeleton(tree: Any) -> Any:
     if isinstance(tree, dict):
         return {"dict": {str(k): tree_skeleton(v) for k, v in tree.items()}}
     if isinstance(tree, list | tuple):
-        return {type(tree).__name__ if type(tree) in (list, tuple) else "tuple": [tree_skeleton(v) for v in tree]}
+        return {"list" if isinstance(tree, list) else "tuple": [tree_skeleton(v) for v in tree]}
     return None
 
 

@@ -355,6 +355,18 @@ def config_to_dict(cfg: Config) -> dict:
     return dataclasses.asdict(cfg)
 
 
+def config_differences(a: Config, b: Config) -> list[tuple[str, str, Any, Any]]:
+    """``(section, field, a's value, b's value)`` for every field in which two configs differ."""
+    out = []
+    for sec in _SECTIONS:
+        sa, sb = getattr(a, sec), getattr(b, sec)
+        for f in dataclasses.fields(sa):
+            va, vb = getattr(sa, f.name), getattr(sb, f.name)
+            if va != vb:
+                out.append((sec, f.name, va, vb))
+    return out
+
+
 def _tuples(value):
     """Lists as tuples, recursively (configs are hashable: nested tuples, e.g. ladders or kernel points)."""
     return tuple(_tuples(v) for v in value) if isinstance(value, list | tuple) else value

@@ -367,7 +367,7 @@ def train_and_evaluate(
     try:
         workdir.mkdir(parents=True, exist_ok=True)
         lock = WorkdirLock(workdir).acquire()
-    except (FileExistsError, NotADirectoryError, PermissionError, OSError) as e:
+    except OSError as e:
         raise InputError(f"workdir {workdir}: cannot create or write it ({e.strerror or e})") from None
     try:
         prepare_workdir(workdir, resume=resume, overwrite=overwrite, log=log)
@@ -408,28 +408,17 @@ def check_resume_config(workdir: Path, cfg: Config, log=None) -> None:
 
 def _config_conflicts(stored: dict, cfg: Config) -> tuple[list[str], list[str]]:
     """(model-field differences, other differences) between a checkpoint's stored config and ``cfg``."""
-    from gmonet_jax.config import config_to_dict
+    from gmonet_jax.config import config_differences, config_from_dict
+    from gmonet_jax.errors import InputError
 
-    now = json_ready(config_to_dict(cfg))
-    stored = json_ready(stored)
+    try:
+        old = config_from_dict(stored)
+    except (ValueError, TypeError) as e:
+        raise InputError(f"--resume: the checkpoint's stored config is not one this version reads ({e})") from None
     model, other = [], []
-    for sec, fields in now.items():
-        if not isinstance(fields, dict):
-            continue
-        for name, value in fields.items():
-            old = stored.get(sec, {}).get(name, "<absent>") if isinstance(stored.get(sec), dict) else "<absent>"
-            if old != value:
-                (model if sec == "model" else other).append(f"{sec}.{name}: checkpoint {old!r}, now {value!r}")
+    for sec, name, va, vb in config_differences(old, cfg):
+        (model if sec == "model" else other).append(f"{sec}.{name}: checkpoint {va!r}, now {vb!r}")
     return model, other
-
-
-def json_ready(obj):
-    """Tuples as lists, recursively (what a config looks like after a JSON round trip)."""
-    if isinstance(obj, dict):
-        return {k: json_ready(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [json_ready(v) for v in obj]
-    return obj
 
 
 def _train_locked(cfg, workdir: Path, train_source, val_source, *, resume, max_steps, num_workers, val_pairs,
