@@ -113,13 +113,12 @@ def decoder_dims(cfg: ModelConfig) -> tuple[int, int]:
     return cfg.output_dim + 1, cfg.fine_dim + 1
 
 
-def init_decoder(key, cfg: ModelConfig, coarse_dim: int | None = None) -> dict:
-    """Decoder from ``coarse_dim`` superpoint features (default: :func:`decoder_dims`) to the layout's output
-    channels at ``fine_level``."""
+def init_decoder(key, cfg: ModelConfig) -> dict:
+    """Decoder from the layout's superpoint features to its output channels at ``fine_level``
+    (:func:`decoder_dims`)."""
     ch = cfg.encoder_channels
     params = {}
     cin, cout = decoder_dims(cfg)
-    cin = cin if coarse_dim is None else coarse_dim
     levels = list(range(cfg.num_stages - 2, cfg.fine_level - 1, -1))
     keys = jax.random.split(key, len(levels))
     for k, l in zip(keys, levels, strict=True):
