@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 
 from experiments.common import add_verbose_arg, command, positive_int
+from gmonet_jax.model import gmonet
 
 REFERENCE = {"forward_s": 6.76, "backbone_s": 2.21, "transformer_s": 4.35, "train_step_s": 17.2,
              "peak_rss_gb": 5.3, "param_count": 9_829_377}
@@ -81,6 +82,44 @@ def simple_loss(out, batch):
             + bce(out.coarse_overlap_logits, c_lab.astype(jnp.float32), out.coarse_mask) + feat + fine)
 
 
+def _decoder_timings(params, batch, mc, repeats: int) -> dict:
+    """The decoder's forward time from its own input (``decoder_s``) and that of its last layer alone
+    (``decoder_last_layer_s``: nearest upsampling to the fine level + skip concat + unary; with the paper's
+    layout the level-0 layer)."""
+    import jax
+    import jax.numpy as jnp
+
+    from gmonet_jax.model import backbone
+    from gmonet_jax.model import kpconv as kp
+
+    def with_taps(p, b):
+        taps: dict = {}
+        return gmonet.apply(p, b, mc, taps=taps), taps
+
+    out, taps = jax.jit(with_taps)(params, batch)  # every layer's output
+    skips = [taps[n] for n in backbone.layer_names(mc) if n == "res0_1" or n.endswith("_2")]
+    cl, fl = mc.num_stages - 1, mc.fine_level
+    if mc.layout == "geotransformer":
+        dec_in = skips[cl]
+    else:
+        dec_in = jnp.concatenate([taps["transformer"], jnp.where(out.coarse_mask, out.coarse_overlap, 0.0)[..., None]],
+                                 axis=-1)
+    dec = jax.jit(lambda p, x, s, b: backbone.decoder(p["decoder"], x, s, b, mc))
+    dec(params, dec_in, skips, batch)
+    prev = taps[f"dec{fl + 1}"] if fl + 1 < cl else dec_in
+    masks = backbone.level_masks(batch)
+
+    def last(p, x, skip, b):
+        x = jax.vmap(backbone.nearest_upsample)(x, b.upsampling[fl], b.lengths[:, fl + 1])
+        return kp.unary(p["decoder"][f"dec{fl}"], jnp.concatenate([x, skip], -1), masks[fl], mc.group_norm,
+                        relu=False)
+
+    last_j = jax.jit(last)
+    last_j(params, prev, skips[fl], batch)
+    return {"decoder_s": _timed(dec, params, dec_in, skips, batch, repeats=repeats),
+            "decoder_last_layer_s": _timed(last_j, params, prev, skips[fl], batch, repeats=repeats)}
+
+
 def run(preset: str, pair_path: Path, repeats: int, tight: bool = True, import_state_dict: bool = False) -> dict:
     """Forward / train-step timings of ``preset`` on one pair. ``import_state_dict``: the params come from a
     GeoTransformer state_dict with the real key names and shapes (random values) through the converter."""
@@ -88,7 +127,7 @@ def run(preset: str, pair_path: Path, repeats: int, tight: bool = True, import_s
     import optax
 
     from gmonet_jax.config import get_config
-    from gmonet_jax.model import attention, backbone, gmonet
+    from gmonet_jax.model import attention, backbone
 
     cfg = get_config(preset)
     mc = cfg.model
@@ -108,7 +147,9 @@ def run(preset: str, pair_path: Path, repeats: int, tight: bool = True, import_s
                     "mapped": len(report.mapped), "unused": len(report.unused)}
         mc = cfg_i.model
         params = jax.device_put(params)
+    fl = mc.fine_level
     res = {"preset": preset, "pair": pair_path.stem, "lengths": batch.lengths.tolist(), **imported,
+           "fine_level": fl, "fine_points": int(batch.lengths[0, fl]), "fine_dim": mc.fine_dim,
            "budget": [int(p.shape[1]) for p in batch.points], "tight_budget": tight,
            "param_count": gmonet.param_count(params),
            "data_s": data_s}
@@ -126,6 +167,8 @@ def run(preset: str, pair_path: Path, repeats: int, tight: bool = True, import_s
     tr = jax.jit(lambda p, b, f: attention.transformer(p["transformer"], b.points[cl], f, b.lengths[:, cl], mc))
     tr(params, batch, feats[cl])
     res["transformer_s"] = _timed(tr, params, batch, feats[cl], repeats=repeats)
+
+    res.update(_decoder_timings(params, batch, mc, repeats))
 
     opt = optax.adam(cfg.train.learning_rate)
     opt_state = opt.init(params)
@@ -183,7 +226,8 @@ def main(argv=None) -> int:
               f"{res['import_s']:.2f} s ({res['mapped']} mapped, {res['unused']} unused)")
     print(f"{'metric':<22}{'gmonet_jax':>12}{'reference':>12}")
     for key in ("compile_s", "compile_cpu_s", "train_compile_s", "train_compile_cpu_s", "forward_s",
-                "backbone_encoder_s", "transformer_s", "train_step_s", "peak_rss_gb", "param_count", "load_average"):
+                "backbone_encoder_s", "transformer_s", "decoder_s", "decoder_last_layer_s", "train_step_s",
+                "peak_rss_gb", "param_count", "fine_level", "fine_points", "fine_dim", "load_average"):
         ref = {"backbone_encoder_s": REFERENCE["backbone_s"]}.get(key, REFERENCE.get(key, ""))
         val = res[key]
         print(f"{key:<22}{val:>12.3f}{ref!s:>12}" if isinstance(val, float) else f"{key:<22}{val:>12}{ref!s:>12}")

@@ -62,6 +62,9 @@ def main(argv=None) -> int:
                    help="npz pair file (default ../shared/data/3dmatch/7-scenes-redkitchen__0__1.npz)")
     p.add_argument("--repeats", type=positive_int, default=3, help="timed steps per variant (median; default 3)")
     p.add_argument("--json", type=Path, default=None, help="write the results as JSON")
+    p.add_argument("--per-solver", action="store_true",
+                   help="also time the step without PGMO and without FGMO alone (two more compiles): pgmo_s and "
+                        "fgmo_s = full step minus the step without that solver (forward + backward)")
     add_verbose_arg(p)
     args = p.parse_args(argv)
     from gmonet_jax.config import get_config
@@ -79,11 +82,18 @@ def main(argv=None) -> int:
     lengths = batch.lengths
     results = {"preset": cfg.name, "pair": pair.name, "points_per_level_ref": lengths[0].tolist(),
                "budget": list(batch.budget()), "devices": str(jax.devices()[0].device_kind), "variants": {}}
-    for name, c in (("full", cfg),
-                    ("no_solvers", cfg.replace(loss=cfg.loss.replace(use_pgm=False, use_mbm=False)))):
+    variants = [("full", cfg), ("no_solvers", cfg.replace(loss=cfg.loss.replace(use_pgm=False, use_mbm=False)))]
+    if args.per_solver:
+        variants += [("no_pgmo", cfg.replace(loss=cfg.loss.replace(use_pgm=False))),
+                     ("no_fgmo", cfg.replace(loss=cfg.loss.replace(use_mbm=False)))]
+    for name, c in variants:
         results["variants"][name] = time_variant(c, batch, args.repeats)
-    full, base = results["variants"]["full"], results["variants"]["no_solvers"]
+    v = results["variants"]
+    full, base = v["full"], v["no_solvers"]
     results["solver_share"] = max(0.0, (full["step_s"] - base["step_s"]) / full["step_s"])
+    if args.per_solver:
+        results["pgmo_s"] = max(0.0, full["step_s"] - v["no_pgmo"]["step_s"])
+        results["fgmo_s"] = max(0.0, full["step_s"] - v["no_fgmo"]["step_s"])
     results["peak_rss_gb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
     print(f"train step on {pair.name} ({cfg.name} preset), ref points per level {lengths[0].tolist()}, "
           f"budget {list(batch.budget())}")
@@ -92,6 +102,9 @@ def main(argv=None) -> int:
         print(f"{name:<12}{r['compile_s']:>11.1f}{r['step_s']:>9.2f}{r['step_cpu_s']:>12.2f}{r['loss']:>9.3f}")
     print(f"share of the step in PGMO + FGMO: {100 * results['solver_share']:.1f}%   "
           f"peak RSS {results['peak_rss_gb']:.2f} GB")
+    if args.per_solver:
+        print(f"PGMO {1000 * results['pgmo_s']:.0f} ms, FGMO {1000 * results['fgmo_s']:.0f} ms per step "
+              "(forward + backward; paper Table IV, TITAN RTX: PGMO 150 ms, FGMO 90 ms)")
     if args.json:
         args.json.write_text(json.dumps(results, indent=1))
     return 0

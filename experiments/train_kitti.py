@@ -49,20 +49,19 @@ def kitti_cpu() -> Config:
 
     Input voxel 0.6 m (twice KITTI's) on at most 6000 points per scan, about 1/4 of the channels, two attention
     block pairs. Every length scales with the voxel as in the kitti preset: r = 4.25 v 2^i, sigma = 2 v 2^i,
-    matching radius 2 v, circle radii 0.7 v / 2.5 v, sigma_d = 16 v.
+    matching radius v, sigma_d = 16 v.
     """
     base = get_config("kitti")
     v = 0.6
     return base.replace(
         name="kitti_cpu",
-        data=base.data.replace(voxel_size=v, point_limit=6000, matching_radius=2 * v, overlap_radius=1.5 * v,
-                               patch_k=64, max_correspondences=2048),
+        data=base.data.replace(voxel_size=v, point_limit=6000, matching_radius=v, overlap_radius=1.5 * v,
+                               patch_k=128, max_correspondences=2048),
         model=base.model.replace(
             init_dim=32, init_radius=4.25 * v, init_sigma=2.0 * v, group_norm=8,
             encoder_channels=(64, 128, 256, 256, 256), transformer_input_dim=256, hidden_dim=64, output_dim=128,
-            fine_dim=64, sigma_d=4.8 * v / 0.3, blocks=("self", "cross", "self", "cross")),
+            sigma_d=4.8 * v / 0.3, blocks=("self", "cross", "self", "cross")),
         fgmo=base.fgmo.replace(subset_size=64, num_subsets=4),
-        loss=base.loss.replace(circle_pos_radius=0.7 * v, circle_neg_radius=2.5 * v),
         train=base.train.replace(epochs=4, lr_decay_epochs=1, checkpoint_every=100),
         eval=base.eval.replace(ransac_distance=0.5 * v),
     )
@@ -75,7 +74,7 @@ def kitti_tiny() -> Config:
     return base.replace(
         name="kitti_tiny",
         data=base.data.replace(voxel_size=v, num_stages=3, point_limit=1500, matching_radius=2 * v,
-                               overlap_radius=1.5 * v, patch_k=16, max_correspondences=512,
+                               overlap_radius=1.5 * v, patch_k=32, max_correspondences=512,
                                budget_ratios=(1.0, 0.5, 0.22)),
         model=base.model.replace(
             num_stages=3, init_dim=8, init_radius=4.25 * v, init_sigma=2.0 * v, group_norm=4,
@@ -83,7 +82,6 @@ def kitti_tiny() -> Config:
             fine_dim=16, sigma_d=4.8 * v / 0.3, blocks=("self", "cross")),
         pgmo=base.pgmo.replace(num_outer=5),
         fgmo=base.fgmo.replace(subset_size=16, num_subsets=2, num_outer=5),
-        loss=base.loss.replace(circle_pos_radius=0.7 * v, circle_neg_radius=2.5 * v),
         train=base.train.replace(epochs=1, checkpoint_every=2),
         eval=base.eval.replace(samples=(250,), ransac_iterations=1000, ransac_distance=0.5 * v),
     )

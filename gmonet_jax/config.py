@@ -43,10 +43,12 @@ class DataConfig(_Replace):
     base_radius: float = 2.5  # r_i = base_radius * voxel_size * 2**i
     neighbor_limits: tuple[int, ...] = (38, 36, 36, 38)
     point_limit: int = 30000  # random subsample per cloud above this (training)
-    fine_level: int = 1  # pyramid level carrying the fine features (the second level)
+    fine_level: int = 0  # pyramid level carrying the fine features: the input points (paper Fig. 1; the
+    # reference layout: 1, the second level)
     matching_radius: float = 0.05  # GT fine correspondences / patch overlap radius (m)
     overlap_radius: float = 0.0375  # fine overlap label radius (m)
-    patch_k: int = 64  # fine points per superpoint patch
+    patch_k: int = 128  # fine points per superpoint patch (reference: 64 at level 1; at level 0 a 3DMatch superpoint
+    # owns 46 points on average, 106 at the 99th percentile, 149 at most: docs/interpretation.md)
     positive_overlap: float = 0.1  # patch overlap above which a superpoint pair is positive
     max_correspondences: int = 4096  # GT fine correspondences kept per pair (padded)
     upsampling_limit: int = 1  # columns of the upsampling indices (the decoder uses column 0, the nearest)
@@ -80,7 +82,7 @@ class ModelConfig(_Replace):
     init_sigma: float = 0.05  # 2 * voxel_size (KPConv linear influence extent)
     group_norm: int = 32
     encoder_channels: tuple[int, ...] = (128, 256, 512, 1024)
-    fine_dim: int = 256  # output fine feature dim (paper Fig. 1 says 32; reference 256)
+    fine_dim: int = 32  # output fine feature dim (paper Sec. III-A: N x 32; the reference layout: 256)
     # geometric transformer
     transformer_input_dim: int = 1024
     hidden_dim: int = 256
@@ -92,7 +94,7 @@ class ModelConfig(_Replace):
     angle_k: int = 3
     reduction_a: str = "max"
     kernel_seed: int = 0
-    fine_level: int = 1  # decoder output level (must equal DataConfig.fine_level)
+    fine_level: int = 0  # decoder output level (must equal DataConfig.fine_level); 0: three upsampling layers
     embed_chunk: int = 64  # superpoint rows per chunk when building the geometric embedding (memory bound)
     # "chebyshev": the projected sinusoid W^T sin(t) is evaluated through its Chebyshev interpolant on the
     # range of t (exact to float32 for t_max <= ~(nodes - 16) / 0.6); "exact": sinusoid then matmul.
@@ -164,9 +166,13 @@ class LossConfig(_Replace):
     circle_pos_optimal: float = 0.1
     circle_neg_optimal: float = 1.4
     circle_log_scale: float = 24.0
-    circle_pos_radius: float = 0.0375
-    circle_neg_radius: float = 0.1
     circle_pos_threshold: float = 0.1
+    # the paper's radius sets (Sec. III-G): positives also within r_p of the anchor, negatives also beyond r_n
+    # (superpoint distances under the GT transform, metres); None: no radius condition (GeoTransformer's loss,
+    # the default: docs/interpretation.md). n_p: anchors sampled per side and step (0: every anchor).
+    circle_pos_radius: float | None = None
+    circle_neg_radius: float | None = None
+    circle_anchors: int = 0
 
 
 @dataclass(frozen=True)
@@ -175,6 +181,12 @@ class TrainConfig(_Replace):
 
     learning_rate: float = 1e-4
     weight_decay: float = 1e-6
+    # "adam" (the paper and the reference) | "sgd" (with ``momentum``: Predator's recipe, where the paper's
+    # "momentum 0.98" and KITTI's lr 5e-2 come from; docs/interpretation.md)
+    optimizer: str = "adam"
+    adam_b1: float = 0.9  # PyTorch's default, as the reference
+    adam_b2: float = 0.999
+    momentum: float = 0.98  # SGD only
     lr_decay: float = 0.95  # per `lr_decay_epochs` epochs
     lr_decay_epochs: int = 1
     grad_clip: float = 1.0
@@ -238,9 +250,9 @@ def _kitti() -> Config:
             base_radius=4.25,
             # calibrated from data (80th percentile), see data.pyramid.calibrate_neighbor_limits
             neighbor_limits=(),
-            matching_radius=0.6,
+            matching_radius=0.3,  # the paper's 30 cm: one fine-level voxel (the reference: 0.6 m at its level 1)
             overlap_radius=0.45,
-            patch_k=128,
+            patch_k=256,  # the reference: 128 at level 1; level 0 holds ~4x the points per superpoint
             augment_noise=0.01,
             augment_scale=(0.8, 1.2),
             augment_shift=2.0,
@@ -255,7 +267,7 @@ def _kitti() -> Config:
             hidden_dim=128,
             sigma_d=4.8,
         ),
-        loss=LossConfig(circle_log_scale=40.0, circle_pos_radius=0.21, circle_neg_radius=0.75),
+        loss=LossConfig(circle_log_scale=40.0),
         # the paper's 5e-2 is not used: with Adam every weight moves ~lr per step, and a short check on the
         # synthetic streets threw the overlap head far off (docs/interpretation.md, KITTI); the reference's 1e-4
         train=TrainConfig(learning_rate=1e-4, lr_decay_epochs=4, epochs=150),
@@ -277,7 +289,7 @@ def _cpu_demo() -> Config:
         # one compiled shape; no rotation augmentation: 300 steps cannot learn rotation invariance (the fragments
         # keep their camera frames, as the test pairs; docs/interpretation.md, "cpu_demo preset")
         data=base.data.replace(point_limit=5000, voxel_size=v, matching_radius=2 * v, overlap_radius=1.5 * v,
-                               patch_k=32, max_correspondences=2048, ladder_classes=1, augment_rotation=False),
+                               patch_k=128, max_correspondences=2048, ladder_classes=1, augment_rotation=False),
         model=base.model.replace(
             init_dim=32,
             init_radius=2.5 * v,
@@ -287,7 +299,6 @@ def _cpu_demo() -> Config:
             transformer_input_dim=256,
             hidden_dim=128,
             output_dim=128,
-            fine_dim=64,
             sigma_d=0.2 * v / 0.025,
             blocks=("self", "cross", "self", "cross"),
         ),
@@ -304,7 +315,7 @@ def _test() -> Config:
     return base.replace(
         name="test",
         data=base.data.replace(num_stages=3, voxel_size=v, neighbor_limits=(16, 16, 16), point_limit=1500,
-                               patch_k=16, matching_radius=2 * v, overlap_radius=1.5 * v, max_correspondences=512,
+                               patch_k=32, matching_radius=2 * v, overlap_radius=1.5 * v, max_correspondences=512,
                                # one tight class + the catch-all: tests compile the step once
                                budget_ladder=((1536, 1024, 384), (1536, 1536, 1536))),
         model=base.model.replace(
@@ -329,17 +340,28 @@ def _test() -> Config:
     )
 
 
-def _reference_layout(base: Config, name: str) -> Config:
+#: The reference implementation's fine level: its decoder stops at the second level (two upsampling layers),
+#: 256 channels, GT patches of 64 (3DMatch) / 128 (KITTI) points there.
+REFERENCE_FINE_LEVEL = 1
+REFERENCE_FINE_DIM = 256
+
+
+def _reference_layout(base: Config, name: str, **data_changes) -> Config:
     """GeoTransformer's own network (the reference implementation's released model): the preset's backbone and
-    transformer, the decoder from the backbone's coarse features, no overlap heads, the reference's KPConv
-    conventions. What ``experiments.import_geotransformer`` converts the released weights into."""
-    return base.replace(name=name, model=base.model.replace(layout="geotransformer", conventions="reference"),
+    transformer, the decoder from the backbone's coarse features to the second level (256 channels), no overlap
+    heads, the reference's KPConv conventions. What ``experiments.import_geotransformer`` converts the released
+    weights into."""
+    fl = REFERENCE_FINE_LEVEL
+    return base.replace(name=name, data=base.data.replace(fine_level=fl, **data_changes),
+                        model=base.model.replace(layout="geotransformer", conventions="reference", fine_level=fl,
+                                                 fine_dim=REFERENCE_FINE_DIM),
                         loss=base.loss.replace(use_overlap=False))
 
 
 PRESETS = {"3dmatch": _3dmatch, "kitti": _kitti, "cpu_demo": _cpu_demo, "test": _test,
-           "geotransformer_3dmatch": lambda: _reference_layout(_3dmatch(), "geotransformer_3dmatch"),
-           "geotransformer_kitti": lambda: _reference_layout(_kitti(), "geotransformer_kitti")}
+           "geotransformer_3dmatch": lambda: _reference_layout(_3dmatch(), "geotransformer_3dmatch", patch_k=64),
+           "geotransformer_kitti": lambda: _reference_layout(_kitti(), "geotransformer_kitti", patch_k=128,
+                                                             matching_radius=0.6)}
 
 
 def get_config(name: str) -> Config:
@@ -551,9 +573,15 @@ FIELD_RULES: dict[tuple[str, str], tuple] = {
     ("model", "embed_nodes_d"): _GE1, ("model", "embed_nodes_a"): _GE1,
     ("model", "layout"): _one_of("gmonet", "geotransformer"), ("model", "conventions"): _one_of("masked", "reference"),
     ("loss", "lambda_c"): _NONNEG, ("loss", "lambda_f"): _NONNEG, ("loss", "circle_log_scale"): _POS,
-    ("loss", "circle_pos_radius"): _POS, ("loss", "circle_neg_radius"): _POS,
+    ("loss", "circle_pos_radius"): _rule(lambda v: v is None or v > 0, "must be None or > 0"),
+    ("loss", "circle_neg_radius"): _rule(lambda v: v is None or v > 0, "must be None or > 0"),
+    ("loss", "circle_anchors"): _NONNEG,
     ("loss", "circle_pos_threshold"): _UNIT,
-    ("train", "learning_rate"): _POS, ("train", "weight_decay"): _NONNEG, ("train", "lr_decay"): _UNIT,
+    ("train", "learning_rate"): _POS, ("train", "weight_decay"): _NONNEG,
+    ("train", "optimizer"): _one_of("adam", "sgd"),
+    ("train", "adam_b1"): _rule(lambda v: 0 <= v < 1, "must be in [0, 1)"),
+    ("train", "adam_b2"): _rule(lambda v: 0 <= v < 1, "must be in [0, 1)"),
+    ("train", "momentum"): _rule(lambda v: 0 <= v < 1, "must be in [0, 1)"), ("train", "lr_decay"): _UNIT,
     ("train", "lr_decay_epochs"): _GE1, ("train", "grad_clip"): _NONNEG, ("train", "epochs"): _GE1,
     ("train", "batch_size"): _GE1, ("train", "max_bad_steps"): _GE1, ("train", "checkpoint_every"): _GE1,
     ("train", "max_to_keep"): _GE1, ("train", "val_pairs"): _NONNEG, ("train", "train_pairs"): _NONNEG,
@@ -594,6 +622,11 @@ def check_config(cfg: Config) -> list[str]:
         problems.append(f"model.fine_level = {m.fine_level} and data.fine_level = {d.fine_level} must be equal")
     if not 0 <= d.fine_level < d.num_stages:
         problems.append(f"data.fine_level = {d.fine_level}: must be a level of the pyramid, 0..{d.num_stages - 1}")
+    lc = cfg.loss
+    if lc.circle_pos_radius is not None and lc.circle_neg_radius is not None \
+            and lc.circle_neg_radius < lc.circle_pos_radius:
+        problems.append(f"loss.circle_neg_radius = {lc.circle_neg_radius} is below loss.circle_pos_radius = "
+                        f"{lc.circle_pos_radius} (negatives lie beyond the positives' radius)")
     if len(m.encoder_channels) != m.num_stages:
         problems.append(f"model.encoder_channels has {len(m.encoder_channels)} entries, model.num_stages is "
                         f"{m.num_stages}")

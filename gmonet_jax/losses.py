@@ -38,24 +38,44 @@ def overlap_aware_circle_loss(
     ref_mask: jax.Array,
     src_mask: jax.Array,
     cfg: LossConfig,
+    ref_points: jax.Array | None = None,
+    src_points_in_ref: jax.Array | None = None,
+    key: jax.Array | None = None,
 ) -> tuple[jax.Array, jax.Array]:
     """Coarse overlap-aware circle loss L_coc (paper Sec. III-G, first equation).
 
     Pairs with patch overlap > ``circle_pos_threshold`` are positives, weighted by sqrt(overlap); pairs with
-    zero overlap are negatives; the rest are ignored. Per anchor (rows: ref superpoints, columns: src
-    superpoints) the loss is ``softplus(LSE_pos + LSE_neg) / log_scale`` with circle-loss self-paced weights
-    (held constant in the gradient), averaged over anchors that have both a positive and a negative; rows and
-    columns are averaged.
+    zero overlap are negatives; the rest are ignored. With ``cfg.circle_pos_radius`` (r_p) a positive must also
+    lie within r_p of its anchor, with ``cfg.circle_neg_radius`` (r_n) a negative beyond r_n (the paper's
+    xi_p, xi_n; distances of the superpoints under the GT transform). Per anchor (rows: ref superpoints,
+    columns: src superpoints) the loss is ``softplus(LSE_pos + LSE_neg) / log_scale`` with circle-loss
+    self-paced weights (held constant in the gradient), averaged over anchors that have both a positive and a
+    negative - all of them, or ``cfg.circle_anchors`` (n_p) drawn at random per side; rows and columns are
+    averaged.
 
     Args:
       ref_feats: (Nr, D) superpoint features of the ref cloud. src_feats: (Ns, D).
       patch_overlap: (Nr, Ns) GT patch overlap ratios.
       ref_mask: (Nr,) bool, src_mask: (Ns,) bool real superpoints.
+      ref_points: (Nr, 3), src_points_in_ref: (Ns, 3) superpoints in the ref frame (needed for r_p, r_n).
+      key: PRNG key (needed for n_p > 0).
     Returns: (loss, number of anchors used).
     """
     valid = ref_mask[:, None] & src_mask[None, :]
     pos = valid & (patch_overlap > cfg.circle_pos_threshold)
     neg = valid & (patch_overlap <= 0.0)
+    if cfg.circle_pos_radius is not None or cfg.circle_neg_radius is not None:
+        if ref_points is None or src_points_in_ref is None:
+            raise ValueError("loss.circle_pos_radius / circle_neg_radius need the superpoints (ref_points, "
+                             "src_points_in_ref)")
+        xyz = pairwise_feature_distance(ref_points, src_points_in_ref)  # (Nr, Ns) metres
+        if cfg.circle_pos_radius is not None:
+            pos = pos & (xyz < cfg.circle_pos_radius)
+        if cfg.circle_neg_radius is not None:
+            neg = neg & (xyz > cfg.circle_neg_radius)
+    if cfg.circle_anchors and key is None:
+        raise ValueError("loss.circle_anchors > 0 needs a PRNG key")
+    keys = jax.random.split(key, 2) if cfg.circle_anchors else (None, None)
     dist = pairwise_feature_distance(ref_feats, src_feats)  # (Nr, Ns)
     pos_scale = jnp.sqrt(jnp.where(pos, patch_overlap, 0.0))
     pos_w = jax.lax.stop_gradient(jnp.maximum(dist - cfg.circle_pos_optimal, 0.0) * pos_scale)
@@ -65,19 +85,29 @@ def overlap_aware_circle_loss(
     pos_logits = jnp.where(pos, gamma * (dist - cfg.circle_pos_margin) * pos_w, neg_inf)
     neg_logits = jnp.where(neg, gamma * (cfg.circle_neg_margin - dist) * neg_w, neg_inf)
 
-    def one_side(pl, nl, pm, nm):
+    def one_side(pl, nl, pm, nm, k):
         anchors = jnp.any(pm, -1) & jnp.any(nm, -1)
+        if cfg.circle_anchors and cfg.circle_anchors < anchors.shape[0]:
+            anchors = anchors & _random_subset(k, anchors, cfg.circle_anchors)
         lse_p = jax.nn.logsumexp(jnp.where(anchors[:, None], pl, 0.0), axis=-1)
         lse_n = jax.nn.logsumexp(jnp.where(anchors[:, None], nl, 0.0), axis=-1)
         per_anchor = jax.nn.softplus(lse_p + lse_n) / gamma
         return _masked_mean(per_anchor, anchors)
 
-    row, n_row = one_side(pos_logits, neg_logits, pos, neg)
-    col, n_col = one_side(pos_logits.T, neg_logits.T, pos.T, neg.T)
+    row, n_row = one_side(pos_logits, neg_logits, pos, neg, keys[0])
+    col, n_col = one_side(pos_logits.T, neg_logits.T, pos.T, neg.T, keys[1])
     n = n_row + n_col
     both = (n_row > 0) & (n_col > 0)
     loss = jnp.where(both, 0.5 * (row + col), row + col)  # one empty side contributes 0
     return loss, n
+
+
+def _random_subset(key: jax.Array, candidates: jax.Array, num: int) -> jax.Array:
+    """(N,) bool: ``num`` of the True entries of ``candidates`` drawn uniformly without replacement (all of
+    them when there are fewer)."""
+    u = jnp.where(candidates, jax.random.uniform(key, candidates.shape), -1.0)
+    thresh = jax.lax.top_k(u, num)[0][-1]
+    return candidates & (u >= thresh)
 
 
 def superpoint_match_labels(

@@ -104,14 +104,22 @@ def config_from_state_dict(sd: Mapping[str, np.ndarray], preset: Config, *, layo
         blocks.append("self" if f"transformer.transformer.layers.{i}.attention.attention.proj_p.weight" in sd
                       else "cross")
         i += 1
-    fine_level = preset.model.fine_level
-    fine_dim = _shape(sd, f"backbone.decoder{fine_level + 1}.mlp.weight", source)[0]
-    model = preset.model.replace(
+    if layout == "geotransformer":  # the reference's decoder: its last layer names the fine level and width
+        decoders = sorted(int(k[len("backbone.decoder"):].split(".")[0]) for k in sd
+                          if k.startswith("backbone.decoder") and k.endswith(".mlp.weight"))
+        if not decoders:
+            raise InputError(f"{source}: no tensor 'backbone.decoder<N>.mlp.weight' (the reference's decoder)")
+        fine_level = decoders[0] - 1
+        fine_dim = _shape(sd, f"backbone.decoder{decoders[0]}.mlp.weight", source)[0]
+    else:  # GMONet's decoder is initialised afresh: the preset's fine level and width
+        fine_level, fine_dim = preset.model.fine_level, preset.model.fine_dim
+    model = preset.model.replace(fine_level=fine_level,
         num_stages=stages, input_dim=cin, init_dim=init_dim, kernel_size=k, encoder_channels=tuple(channels),
         transformer_input_dim=t_in, hidden_dim=hidden, output_dim=out_dim, blocks=tuple(blocks),
         fine_dim=fine_dim, layout=layout, conventions="reference",
         kernel_points=tuple(_kernel_points(sd, preset.model.replace(num_stages=stages), source)))
-    cfg = preset.replace(model=model, loss=preset.loss.replace(use_overlap=layout != "geotransformer"))
+    cfg = preset.replace(data=preset.data.replace(fine_level=fine_level), model=model,
+                         loss=preset.loss.replace(use_overlap=layout != "geotransformer"))
     for c in (init_dim, *channels, *[c // 4 for c in channels]):
         if c % model.group_norm:
             raise InputError(f"{source}: {c} channels are not divisible by the preset's group_norm = "
@@ -261,7 +269,8 @@ def preset_from_meta(meta: Mapping[str, Any], inputs: Mapping[str, np.ndarray] |
 
     bb, gt = meta["backbone"], meta["geotransformer"]
     stages = int(bb["num_stages"])
-    base = get_config("3dmatch" if stages == 4 else "kitti")
+    base = get_config("geotransformer_3dmatch" if stages == 4 else "geotransformer_kitti")  # the reference's
+    # fine level (the second), its decoder and KPConv conventions; named after the benchmark below
     mc = meta.get("model_cfg", {})
     data = base.data.replace(
         voxel_size=float(bb["init_voxel_size"]), num_stages=stages, base_radius=float(bb["base_radius"]),
@@ -280,7 +289,7 @@ def preset_from_meta(meta: Mapping[str, Any], inputs: Mapping[str, np.ndarray] |
         hidden_dim=int(gt["hidden_dim"]), output_dim=int(gt["output_dim"]),
         transformer_input_dim=int(gt["input_dim"]), init_dim=int(bb["init_dim"]), fine_dim=int(bb["output_dim"]),
         encoder_channels=tuple(int(bb["init_dim"]) * 2 ** (i + 1) for i in range(stages)))
-    return base.replace(name=f"reference_{base.name}", data=data, model=model)
+    return base.replace(name="reference_" + ("3dmatch" if stages == 4 else "kitti"), data=data, model=model)
 
 
 def synthetic_state_dict(cfg: Config, seed: int = 0) -> dict[str, np.ndarray]:

@@ -52,7 +52,8 @@ class TrainState:
 
 
 def make_optimizer(cfg: TrainConfig, steps_per_epoch: int) -> optax.GradientTransformation:
-    """Clipped Adam with L2 weight decay (PyTorch Adam semantics) and per-epoch exponential decay."""
+    """Clipped Adam (``cfg.optimizer = "sgd"``: SGD with heavy-ball momentum) with L2 weight decay, both with
+    PyTorch's semantics, and per-epoch exponential learning-rate decay."""
     schedule = optax.exponential_decay(
         init_value=cfg.learning_rate,
         transition_steps=max(1, steps_per_epoch * cfg.lr_decay_epochs),
@@ -64,7 +65,11 @@ def make_optimizer(cfg: TrainConfig, steps_per_epoch: int) -> optax.GradientTran
         parts.append(optax.clip_by_global_norm(cfg.grad_clip))
     if cfg.weight_decay:
         parts.append(optax.add_decayed_weights(cfg.weight_decay))
-    parts += [optax.scale_by_adam(), optax.scale_by_learning_rate(schedule)]
+    if cfg.optimizer == "sgd":  # PyTorch SGD: heavy-ball momentum on the (decayed) gradient
+        parts.append(optax.trace(decay=cfg.momentum))
+    else:
+        parts.append(optax.scale_by_adam(b1=cfg.adam_b1, b2=cfg.adam_b2))
+    parts.append(optax.scale_by_learning_rate(schedule))
     return optax.chain(*parts)
 
 
@@ -103,8 +108,11 @@ def pair_loss(params, batch, key: jax.Array, cfg: Config) -> tuple[jax.Array, Pa
     izero = jnp.zeros((), jnp.int32)
     cref, csrc = out.coarse_mask[0], out.coarse_mask[1]
 
+    key_circle = jax.random.fold_in(key, 1)  # FGMO's subsets keep ``key`` itself
+    src_in_ref = out.coarse_points[1] @ batch.transform[:3, :3].T + batch.transform[:3, 3]
     circle, circle_n = losses.overlap_aware_circle_loss(
-        out.coarse_feats[0], out.coarse_feats[1], batch.patch_overlap, cref, csrc, lc)
+        out.coarse_feats[0], out.coarse_feats[1], batch.patch_overlap, cref, csrc, lc,
+        ref_points=out.coarse_points[0], src_points_in_ref=src_in_ref, key=key_circle)
 
     mass = losses.transported_mass(batch.patch_overlap, cref, csrc, lc.circle_pos_threshold)
     if lc.use_pgm:

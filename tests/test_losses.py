@@ -13,11 +13,15 @@ from gmonet_jax.config import LossConfig
 CFG = LossConfig()
 
 
-def _naive_circle(fr, fs, ov, mr, ms, cfg):
-    """Per-anchor loops, written from the circle-loss formula with the reference's self-paced weights."""
+def _naive_circle(fr, fs, ov, mr, ms, cfg, xyz=None):
+    """Per-anchor loops, written from the circle-loss formula with the reference's self-paced weights;
+    ``xyz`` (Nr, Ns) superpoint distances for the paper's radius sets r_p, r_n."""
     g = cfg.circle_log_scale
+    xyz = np.zeros(ov.shape) if xyz is None else xyz
+    rp = np.inf if cfg.circle_pos_radius is None else cfg.circle_pos_radius
+    rn = -np.inf if cfg.circle_neg_radius is None else cfg.circle_neg_radius
 
-    def side(a, b, o, ma, mb):
+    def side(a, b, o, ma, mb, x):
         vals = []
         for i in range(len(a)):
             if not ma[i]:
@@ -27,10 +31,10 @@ def _naive_circle(fr, fs, ov, mr, ms, cfg):
                 if not mb[j]:
                     continue
                 d = np.linalg.norm(a[i] - b[j])
-                if o[i, j] > cfg.circle_pos_threshold:
+                if o[i, j] > cfg.circle_pos_threshold and x[i, j] < rp:
                     w = max(d - cfg.circle_pos_optimal, 0.0) * math.sqrt(o[i, j])
                     pos_terms.append(g * (d - cfg.circle_pos_margin) * w)
-                elif o[i, j] <= 0:
+                elif o[i, j] <= 0 and x[i, j] > rn:
                     w = max(cfg.circle_neg_optimal - d, 0.0)
                     neg_terms.append(g * (cfg.circle_neg_margin - d) * w)
             if pos_terms and neg_terms:
@@ -38,7 +42,7 @@ def _naive_circle(fr, fs, ov, mr, ms, cfg):
                 vals.append(np.log1p(np.exp(lse)) / g)
         return np.mean(vals) if vals else 0.0
 
-    return 0.5 * (side(fr, fs, ov, mr, ms) + side(fs, fr, ov.T, ms, mr))
+    return 0.5 * (side(fr, fs, ov, mr, ms, xyz) + side(fs, fr, ov.T, ms, mr, xyz.T))
 
 
 def test_circle_loss_matches_naive_loop():
@@ -60,6 +64,55 @@ def test_circle_loss_matches_naive_loop():
     want = _naive_circle(fr, fs, ov, mr, ms, CFG)
     assert float(got) == pytest.approx(want, rel=1e-4)
     assert int(n) > 0
+
+
+def _circle_problem(seed, nr=9, ns=8):
+    rng = np.random.default_rng(seed)
+    fr = rng.normal(size=(nr, 4))
+    fs = rng.normal(size=(ns, 4))
+    fr /= np.linalg.norm(fr, axis=1, keepdims=True)
+    fs /= np.linalg.norm(fs, axis=1, keepdims=True)
+    ov = np.where(rng.uniform(size=(nr, ns)) < 0.5, rng.uniform(0.0, 0.9, size=(nr, ns)), 0.0)
+    pr, ps = rng.uniform(0, 2, size=(nr, 3)), rng.uniform(0, 2, size=(ns, 3))
+    return fr, fs, ov, np.ones(nr, bool), np.ones(ns, bool), pr, ps
+
+
+def test_circle_loss_radius_sets_match_naive_loop():
+    """The paper's xi_p (within r_p) and xi_n (beyond r_n) against the loop; each radius changes the loss."""
+    fr, fs, ov, mr, ms, pr, ps = _circle_problem(1)
+    xyz = np.linalg.norm(pr[:, None] - ps[None], axis=-1)
+    j = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    values = set()
+    for rp, rn in ((None, None), (1.2, None), (None, 0.8), (1.2, 1.5)):
+        cfg = CFG.replace(circle_pos_radius=rp, circle_neg_radius=rn)
+        got, _ = losses.overlap_aware_circle_loss(j(fr), j(fs), j(ov), jnp.asarray(mr), jnp.asarray(ms), cfg,
+                                                  ref_points=j(pr), src_points_in_ref=j(ps))
+        want = _naive_circle(fr, fs, ov, mr, ms, cfg, xyz)
+        assert float(got) == pytest.approx(want, rel=1e-4)
+        values.add(round(float(got), 5))
+    assert len(values) == 4
+    with pytest.raises(ValueError, match="superpoints"):
+        losses.overlap_aware_circle_loss(j(fr), j(fs), j(ov), jnp.asarray(mr), jnp.asarray(ms),
+                                         CFG.replace(circle_pos_radius=1.0))
+
+
+def test_circle_loss_sampled_anchors():
+    """n_p anchors per side: exactly n_p count, the draw changes with the key; n_p above the count: all."""
+    fr, fs, ov, mr, ms, _, _ = _circle_problem(2)
+    j = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    full, n_full = losses.overlap_aware_circle_loss(j(fr), j(fs), j(ov), jnp.asarray(mr), jnp.asarray(ms), CFG)
+    cfg = CFG.replace(circle_anchors=3)
+    outs = {}
+    for seed in range(6):
+        got, n = losses.overlap_aware_circle_loss(j(fr), j(fs), j(ov), jnp.asarray(mr), jnp.asarray(ms), cfg,
+                                                  key=jax.random.key(seed))
+        assert int(n) == 6  # 3 per side (both sides have more anchors than that)
+        outs[seed] = float(got)
+    assert int(n_full) > 6 and len(set(outs.values())) > 1
+    big = CFG.replace(circle_anchors=100)  # more than the superpoints: every anchor, the full loss
+    got, _ = losses.overlap_aware_circle_loss(j(fr), j(fs), j(ov), jnp.asarray(mr), jnp.asarray(ms), big,
+                                              key=jax.random.key(0))
+    assert float(got) == pytest.approx(float(full), rel=1e-6)
 
 
 def test_circle_loss_no_positives_is_zero_not_nan():

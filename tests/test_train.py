@@ -11,6 +11,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from gmonet_jax import train
@@ -185,3 +186,29 @@ def test_init_from_an_export_fine_tunes_those_parameters(tiny_synthetic_root, tm
     with pytest.raises(SystemExit, match="drop --preset"):
         train_3dmatch.main(["--init-from", str(tmp_path / "start.npz"), "--preset", "test", "--workdir",
                             str(tmp_path / "w2")])
+
+
+@pytest.mark.parametrize("optimizer", ["sgd", "adam"])
+def test_optimizer_matches_pytorch_update_rule(optimizer):
+    """Three steps on a toy quadratic against the update rule of torch.optim.SGD(momentum, weight_decay) /
+    torch.optim.Adam(betas, weight_decay) written out by hand (clipping off, constant learning rate)."""
+    tc = get_config("test").train.replace(optimizer=optimizer, learning_rate=0.1, weight_decay=0.01, grad_clip=0.0,
+                                          momentum=0.9, adam_b1=0.8, adam_b2=0.99, lr_decay=1.0)
+    tx = train.make_optimizer(tc, 10)
+    target = np.array([1.0, -2.0, 0.5])
+    grad_fn = jax.grad(lambda p: 0.5 * jnp.sum((p["w"] - target) ** 2))
+    p = {"w": jnp.zeros(3)}
+    state = tx.init(p)
+    w, buf, m, v = np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3)
+    for t in range(1, 4):
+        upd, state = tx.update(grad_fn(p), state, p)
+        p = optax.apply_updates(p, upd)
+        g = (w - target) + tc.weight_decay * w  # L2 decay added to the gradient, as PyTorch
+        if optimizer == "sgd":
+            buf = tc.momentum * buf + g
+            w = w - tc.learning_rate * buf
+        else:
+            m = tc.adam_b1 * m + (1 - tc.adam_b1) * g
+            v = tc.adam_b2 * v + (1 - tc.adam_b2) * g * g
+            w = w - tc.learning_rate * (m / (1 - tc.adam_b1**t)) / (np.sqrt(v / (1 - tc.adam_b2**t)) + 1e-8)
+        np.testing.assert_allclose(np.asarray(p["w"]), w, rtol=1e-5, atol=1e-6)

@@ -424,6 +424,53 @@ def _pair_incidences(po, qo, pi, qj, ncs, num_ref, num_src):  # pragma: no cover
     return keys[: g + 1], rc[: g + 1], sc[: g + 1]
 
 
+@nb.njit(nogil=True, cache=True)
+def _counting_order(values, n):  # pragma: no cover - compiled
+    """A stable order of ``values`` (ints in [0, n]) by value: a counting sort, O(len + n)."""
+    start = np.zeros(n + 2, np.int64)
+    for v in values:
+        start[v + 1] += 1
+    for c in range(n + 1):
+        start[c + 1] += start[c]
+    order = np.empty(values.shape[0], np.int64)
+    for t in range(values.shape[0]):
+        order[start[values[t]]] = t
+        start[values[t]] += 1
+    return order
+
+
+@nb.njit(nogil=True, cache=True)
+def _pair_incidences_dense(ref_owner, src_owner, pi, qj, ncr, ncs):  # pragma: no cover - compiled
+    """Distinct ref / src points per superpoint pair (patch(p), patch(q)) over the close pairs (pi, qj), with a
+    dense (ncr x ncs) table instead of a sort by key: the pairs are visited grouped by ref point (then by src
+    point), and a point counts once per superpoint pair (the table remembers the last point that counted).
+    Pairs with a point in no patch (owner -1) are skipped. O(pairs + points + ncr * ncs)."""
+    size = ncr * ncs
+    rc = np.zeros(size, np.int64)
+    sc = np.zeros(size, np.int64)
+    last = np.full(size, -1, np.int64)
+    for t in _counting_order(pi, ref_owner.shape[0]):
+        a, b = ref_owner[pi[t]], src_owner[qj[t]]
+        if a >= 0 and b >= 0:
+            k = a * ncs + b
+            if last[k] != pi[t]:
+                last[k] = pi[t]
+                rc[k] += 1
+    last[:] = -1
+    for t in _counting_order(qj, src_owner.shape[0]):
+        a, b = ref_owner[pi[t]], src_owner[qj[t]]
+        if a >= 0 and b >= 0:
+            k = a * ncs + b
+            if last[k] != qj[t]:
+                last[k] = qj[t]
+                sc[k] += 1
+    keys = np.flatnonzero(rc)
+    return keys, rc[keys], sc[keys]
+
+
+DENSE_PAIR_TABLE = 1 << 24  # superpoint pairs up to which the dense incidence table is used
+
+
 def superpoint_patch_table(owner: np.ndarray, dist: np.ndarray, num_superpoints: int, k: int) -> np.ndarray:
     """Compiled :func:`gmonet_jax.data.labels.superpoint_patches` core (owner/dist of every fine point)."""
     return _patches(np.ascontiguousarray(owner, np.int64), np.ascontiguousarray(dist, np.float64),
@@ -434,6 +481,15 @@ def pair_incidences(po, qo, pi, qj, ncs: int, num_ref: int, num_src: int):
     """Compiled core of :func:`gmonet_jax.data.labels.patch_overlap_from_pairs`."""
     c = lambda a: np.ascontiguousarray(a, np.int64)  # noqa: E731
     return _pair_incidences(c(po), c(qo), c(pi), c(qj), int(ncs), int(num_ref), int(num_src))
+
+
+def dense_pair_incidences(ref_owner, src_owner, pi, qj, ncr: int, ncs: int):
+    """Compiled core of :func:`gmonet_jax.data.labels.patch_overlap_from_pairs` for ncr x ncs up to
+    :data:`DENSE_PAIR_TABLE` (owners: patch of each fine point, -1 for none); None above it."""
+    if ncr * ncs > DENSE_PAIR_TABLE:
+        return None
+    c = lambda a: np.ascontiguousarray(a, np.int64)  # noqa: E731
+    return _pair_incidences_dense(c(ref_owner), c(src_owner), c(pi), c(qj), int(ncr), int(ncs))
 
 
 class CellGrid:
@@ -497,18 +553,31 @@ def grid_radius_neighbors(queries: np.ndarray, support: np.ndarray, radius: floa
     return CellGrid(support, h).query(queries, radius, limit, sort=sort, nearest_bound=nearest_bound)
 
 
-def grid_close_pairs(queries: np.ndarray, support: np.ndarray, radius: float, cell_factor: int | None = None
-                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+def grid_close_pairs(queries: np.ndarray, support: np.ndarray, radius: float, cell_factor: int | None = None,
+                     executor=None) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """All (query i, support j) with |q_i - s_j| < radius as (i, j, squared distance) int64/int64/float64,
-    sorted by (i, j); None when the grid would be too large (caller falls back to a KD-tree)."""
+    sorted by (i, j); None when the grid would be too large (caller falls back to a KD-tree).
+
+    ``executor``: a ``concurrent.futures`` executor; the second half of a large query set (> 8192) is then
+    searched on it while this thread searches the first (the kernel releases the GIL)."""
     if len(queries) == 0 or len(support) == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.float64)
     if not CellGrid.fits(support, radius):
         return None
     g = CellGrid(support, radius)
     q = np.ascontiguousarray(queries, dtype=np.float64)
-    return _pairs(q, g.sx, g.sy, g.sz, g.order, g.start, g.end, g.origin, g.h, g.dims, float(radius),
-                  int(cell_factor or g.cell_factor(len(q))))
+
+    def search(part):
+        return _pairs(part, g.sx, g.sy, g.sz, g.order, g.start, g.end, g.origin, g.h, g.dims, float(radius),
+                      int(cell_factor or g.cell_factor(len(part))))
+
+    if executor is None or len(q) <= 8192:
+        return search(q)
+    half = len(q) // 2
+    later = executor.submit(search, q[half:])
+    i0, j0, d0 = search(q[:half])
+    i1, j1, d1 = later.result()
+    return np.concatenate([i0, i1 + half]), np.concatenate([j0, j1]), np.concatenate([d0, d1])
 
 
 @nb.njit(nogil=True, cache=True)

@@ -17,12 +17,13 @@ from scipy.spatial import cKDTree
 from gmonet_jax.geometry import apply_transform
 
 try:  # optional numba kernels (pyramid's fast path)
+    from gmonet_jax.data._grid_search import dense_pair_incidences as _dense_pair_incidences
     from gmonet_jax.data._grid_search import grid_close_pairs as _grid_close_pairs
     from gmonet_jax.data._grid_search import grid_radius_neighbors as _grid_radius_neighbors
     from gmonet_jax.data._grid_search import pair_incidences as _pair_incidences
     from gmonet_jax.data._grid_search import superpoint_patch_table as _patch_table
 except ImportError:  # pragma: no cover - numba missing: cKDTree and numpy only
-    _grid_close_pairs = _grid_radius_neighbors = _pair_incidences = _patch_table = None
+    _grid_close_pairs = _grid_radius_neighbors = _pair_incidences = _dense_pair_incidences = _patch_table = None
 
 
 def _workers(num_queries: int) -> int:
@@ -129,39 +130,44 @@ def patch_overlap_from_pairs(pi: np.ndarray, qj: np.ndarray, ref_patches: np.nda
     ref_size = np.maximum((ref_patches < num_ref).sum(1), 1)
     src_size = np.maximum((src_patches < num_src).sum(1), 1)
     pi, qj = np.asarray(pi, np.int64), np.asarray(qj, np.int64)
-    po, qo = ref_owner[pi], src_owner[qj]
-    valid = (po >= 0) & (qo >= 0)
-    pi, qj, po, qo = pi[valid], qj[valid], po[valid], qo[valid]
-    if len(pi) == 0:
-        return empty
-    if _pair_incidences is not None:  # compiled: one sort by pair, distinct points counted with marks
-        keys, ref_count, src_count = _pair_incidences(po, qo, pi, qj, ncs, num_ref, num_src)
+    res = _dense_pair_incidences and _dense_pair_incidences(ref_owner, src_owner, pi, qj, ncr, ncs)
+    if res is not None:  # compiled, one pass per side over a dense superpoint-pair table
+        keys, ref_count, src_count = res
     else:
-        key = po * ncs + qo  # superpoint pair id
-        # distinct (pair, ref point) and (pair, src point) incidences, counted per pair
-        keys, ref_count = np.unique(np.unique(key * (num_ref + 1) + pi) // (num_ref + 1), return_counts=True)
-        keys_s, src_count = np.unique(np.unique(key * (num_src + 1) + qj) // (num_src + 1), return_counts=True)
-        assert np.array_equal(keys, keys_s)
+        po, qo = ref_owner[pi], src_owner[qj]
+        valid = (po >= 0) & (qo >= 0)
+        pi, qj, po, qo = pi[valid], qj[valid], po[valid], qo[valid]
+        if _pair_incidences is not None:  # compiled: one sort by pair, distinct points counted with marks
+            keys, ref_count, src_count = _pair_incidences(po, qo, pi, qj, ncs, num_ref, num_src)
+        else:
+            key = po * ncs + qo  # superpoint pair id
+            # distinct (pair, ref point) and (pair, src point) incidences, counted per pair
+            keys, ref_count = np.unique(np.unique(key * (num_ref + 1) + pi) // (num_ref + 1), return_counts=True)
+            keys_s, src_count = np.unique(np.unique(key * (num_src + 1) + qj) // (num_src + 1), return_counts=True)
+            assert np.array_equal(keys, keys_s)
+    if len(keys) == 0:
+        return empty
     ri, sj = keys // ncs, keys % ncs
     ov = 0.5 * (ref_count / ref_size[ri] + src_count / src_size[sj])
     return np.stack([ri, sj], axis=1), ov
 
 
 def close_pairs(ref_fine: np.ndarray, src_fine_in_ref: np.ndarray, radius: float,
-                ref_tree: cKDTree | None = None, src_tree: cKDTree | None = None
+                ref_tree: cKDTree | None = None, src_tree: cKDTree | None = None, executor=None
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """All (ref i, src j) with |ref_i - src_j| < radius: (i (P,), j (P,), distance (P,)), sorted by (i, j).
 
     The numba cell list (one pass over the ref points, the src points binned in cells of size ``radius``) when
     available and no trees are given; otherwise one cKDTree dual-tree pass (then sorted the same way).
+    ``executor``: a thread pool that searches half of a large ref cloud (the cell-list path).
     """
     if _grid_close_pairs is not None and ref_tree is None and src_tree is None:
-        res = _grid_close_pairs(ref_fine, src_fine_in_ref, radius)
+        res = _grid_close_pairs(ref_fine, src_fine_in_ref, radius, executor=executor)
         if res is not None:
             i, j, d2 = res
             d = np.sqrt(d2)
             keep = d < radius  # the same strict test on the Euclidean distance as the KD-tree path
-            return i[keep], j[keep], d[keep]
+            return (i, j, d) if keep.all() else (i[keep], j[keep], d[keep])
     ref_tree = ref_tree or cKDTree(np.asarray(ref_fine, np.float64))
     src_tree = src_tree or cKDTree(np.asarray(src_fine_in_ref, np.float64))
     sp = ref_tree.sparse_distance_matrix(src_tree, radius, output_type="ndarray")

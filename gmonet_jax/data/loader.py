@@ -120,7 +120,7 @@ def make_batch(sample: PairSample, cfg: DataConfig, *, training: bool, seed: int
     ladder = budget_ladder(cfg) if ladder is None else ladder
     budget = choose_budget([pyr_ref.lengths, pyr_src.lengths], ladder)
     labels = compute_labels(pyr_ref, pyr_src, sample.transform, cfg, budget, rng,
-                            patches=(ref_patches, src_patches))
+                            patches=(ref_patches, src_patches), executor=_executor() if threads else None)
     t3, c3 = time.perf_counter(), time.process_time()
     batch = pad_pair(pyr_ref, pyr_src, sample.transform, labels, cfg, budget)
     t4, c4 = time.perf_counter(), time.process_time()
@@ -140,31 +140,37 @@ def cloud_patches(pyr: CloudPyramid, cfg: DataConfig) -> np.ndarray:
 
 def compute_labels(pyr_ref: CloudPyramid, pyr_src: CloudPyramid, transform: np.ndarray, cfg: DataConfig,
                    budget: Sequence[int], rng: np.random.Generator,
-                   patches: tuple[np.ndarray, np.ndarray] | None = None) -> dict[str, np.ndarray]:
+                   patches: tuple[np.ndarray, np.ndarray] | None = None, executor=None) -> dict[str, np.ndarray]:
     """Padded labels (see Batch): fine_overlap (2, Nf), patches (2, Nc, k), patch_overlap (Nc, Nc), corr (C, 2),
     corr_mask (C,). One pass over the fine level gives every close pair; the three labels use it. ``patches``:
-    the two clouds' :func:`cloud_patches` when already computed (make_batch builds them beside each pyramid)."""
+    the two clouds' :func:`cloud_patches` when already computed (make_batch builds them beside each pyramid).
+    ``executor``: a thread pool for half of the close-pair search (single-pair latency)."""
     f, c = cfg.fine_level, cfg.num_stages - 1
     ref_f, src_f = pyr_ref.points[f], pyr_src.points[f]
     m, n = len(ref_f), len(src_f)
     src_f_in_ref = apply_transform(src_f.astype(np.float64), transform)
     radius = max(cfg.matching_radius, cfg.overlap_radius)
-    pi, qj, d = lab.close_pairs(ref_f, src_f_in_ref, radius)
+    pi, qj, d = lab.close_pairs(ref_f, src_f_in_ref, radius, executor=executor)
     # fine overlap labels (nearest partner within overlap_radius <=> any partner within it)
-    close = d < cfg.overlap_radius
+    def within(r):  # the close pairs closer than r (no copy when that is all of them)
+        if r >= radius:
+            return pi, qj
+        keep = d < r
+        return pi[keep], qj[keep]
+
     ref_ov = np.zeros(budget[f], np.float32)
     src_ov = np.zeros(budget[f], np.float32)
-    ref_ov[pi[close]] = 1.0
-    src_ov[qj[close]] = 1.0
+    oi, oj = within(cfg.overlap_radius)
+    ref_ov[oi] = 1.0
+    src_ov[oj] = 1.0
     # patches (distances are frame-invariant: each cloud in its own frame)
     ref_patches, src_patches = patches or (cloud_patches(pyr_ref, cfg), cloud_patches(pyr_src, cfg))
-    match = d < cfg.matching_radius
-    pairs, ov = lab.patch_overlap_from_pairs(pi[match], qj[match], ref_patches, src_patches, m, n)
+    ci, cj = within(cfg.matching_radius)
+    pairs, ov = lab.patch_overlap_from_pairs(ci, cj, ref_patches, src_patches, m, n)
     nc = budget[c]
     dense = np.zeros((nc, nc), np.float32)
     dense[pairs[:, 0], pairs[:, 1]] = ov
     # GT fine correspondences: all matches, a random subset when above the budget
-    ci, cj = pi[match], qj[match]
     cap = cfg.max_correspondences
     if len(ci) > cap:
         keep = np.sort(rng.choice(len(ci), size=cap, replace=False))

@@ -125,6 +125,16 @@ def test_close_pairs_grid_and_kdtree_vs_brute_force():
         i, j, d2 = grid_close_pairs(a, b, 0.07, cell_factor=f)
         np.testing.assert_array_equal(i, wi)
         np.testing.assert_array_equal(j, wj)
+    # a large query set split over two threads: the same pairs in the same order
+    from concurrent.futures import ThreadPoolExecutor
+
+    big = rng.random((9000, 3)) * [2.0, 1.0, 0.3]
+    single = lab.close_pairs(big, b, 0.07)
+    with ThreadPoolExecutor(1) as pool:
+        split = lab.close_pairs(big, b, 0.07, executor=pool)
+    assert len(single[0]) > 1000
+    for x, y in zip(single, split, strict=True):
+        np.testing.assert_array_equal(x, y)
     # a spread-out support (grid too large) falls back to the KD-tree; empty inputs
     far = np.concatenate([b, b[:5] + 1e5])
     i, j, _ = lab.close_pairs(a, far, 0.07)
@@ -168,11 +178,15 @@ def test_patch_overlap_compiled_and_numpy_paths_agree(monkeypatch):
     rp = lab.superpoint_patches(ref, ref[::20], 12)
     sp = lab.superpoint_patches(src, src[::25], 12)  # k below some patch sizes: points in no patch
     pi, qj, _ = lab.close_pairs(ref, src, 0.08)
-    got = lab.patch_overlap_from_pairs(pi, qj, rp, sp, len(ref), len(src))
+    shuffle = rng.permutation(len(pi))  # the pairs in any order
+    got = lab.patch_overlap_from_pairs(pi[shuffle], qj[shuffle], rp, sp, len(ref), len(src))  # dense table
+    monkeypatch.setattr(lab, "_dense_pair_incidences", None)
+    by_sort = lab.patch_overlap_from_pairs(pi, qj, rp, sp, len(ref), len(src))  # compiled sort by pair
     monkeypatch.setattr(lab, "_pair_incidences", None)
-    want = lab.patch_overlap_from_pairs(pi, qj, rp, sp, len(ref), len(src))
-    np.testing.assert_array_equal(got[0], want[0])
-    np.testing.assert_allclose(got[1], want[1], rtol=1e-12)
+    want = lab.patch_overlap_from_pairs(pi, qj, rp, sp, len(ref), len(src))  # numpy
+    for other in (by_sort, got):
+        np.testing.assert_array_equal(other[0], want[0])
+        np.testing.assert_allclose(other[1], want[1], rtol=1e-12)
     dense = np.zeros((len(rp), len(sp)))
     dense[got[0][:, 0], got[0][:, 1]] = got[1]
     np.testing.assert_allclose(dense, _brute_patch_overlap(ref, src, rp, sp, 0.08), atol=1e-12)

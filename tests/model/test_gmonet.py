@@ -46,13 +46,13 @@ def test_outputs_contract(pair):
     assert set(out._fields) == {
         "fine_points", "fine_feats", "fine_overlap_logits", "fine_overlap", "fine_mask",
         "coarse_points", "coarse_feats", "coarse_overlap_logits", "coarse_overlap", "coarse_mask"}
-    nf, nc = batch.points[1].shape[1], batch.points[-1].shape[1]
+    nf, nc = batch.points[CFG.fine_level].shape[1], batch.points[-1].shape[1]
     assert out.fine_feats.shape == (2, nf, CFG.fine_dim)
     assert out.coarse_feats.shape == (2, nc, CFG.output_dim)
     assert out.fine_overlap.shape == out.fine_mask.shape == (2, nf)
     assert out.coarse_overlap.shape == out.coarse_mask.shape == (2, nc)
     assert out.fine_mask.dtype == jnp.bool_
-    np.testing.assert_array_equal(np.asarray(out.fine_mask.sum(1)), batch.lengths[:, 1])
+    np.testing.assert_array_equal(np.asarray(out.fine_mask.sum(1)), batch.lengths[:, CFG.fine_level])
     np.testing.assert_array_equal(np.asarray(out.coarse_mask.sum(1)), batch.lengths[:, -1])
     for f, m in ((out.fine_feats, out.fine_mask), (out.coarse_feats, out.coarse_mask)):
         norms = np.linalg.norm(np.asarray(f), axis=-1)
@@ -150,8 +150,10 @@ def test_3dmatch_param_count_accounted():
     # Differences to the reference, item by item:
     dec_ref = 1536 * 512 + 512 + 2 * 512  # reference decoder3: [backbone 1024 | skip 512] -> 512 + GN
     dec_ours = (256 + 1 + 512) * 512 + 512 + 2 * 512  # ours: [transformer 256 | overlap 1 | skip 512] -> 512
-    last_ref = 768 * 256 + 256  # reference decoder2 -> 256
-    last_ours = 768 * 257 + 257  # ours -> 256 features + 1 fine overlap logit
+    last_ref = 768 * 256 + 256  # reference decoder2 -> 256 (its last layer: the fine level is level 1)
+    # ours goes on to the input points (paper Fig. 1, three upsampling layers): [512 | skip 256] -> 256 with GN,
+    # then [256 | skip 128] -> 32 features + 1 fine overlap logit
+    last_ours = (768 * 256 + 256 + 2 * 256) + (384 * 33 + 33)
     coarse_head = 256 + 1  # GMONet's coarse overlap projection
     w_g_bias = 3 * 256  # the 3 self-attention W^g biases (cancel in the softmax) are omitted
     key_bias = 6 * 256  # so are the 6 key-projection biases (q_i . b_k is constant over keys j)
