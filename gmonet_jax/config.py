@@ -413,6 +413,10 @@ def config_from_dict(d: dict) -> Config:
                 kwargs[name] = value
         return cls(**kwargs)
 
+    loss = d.get("loss")
+    if isinstance(loss, dict) and "circle_anchors" not in loss:  # written before the radius sets were read:
+        d = {**d, "loss": {k: v for k, v in loss.items()  # its radii (Predator's point-level values) were
+                           if k not in ("circle_pos_radius", "circle_neg_radius")}}  # inert; keep them so
     return build(Config, d)
 
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from gmonet_jax import geometry
-from gmonet_jax.config import PRESETS, get_config
+from gmonet_jax.config import PRESETS, check_config, config_from_dict, config_to_dict, get_config
 
 
 def test_presets_are_hashable_and_replaceable():
@@ -25,6 +25,33 @@ def test_every_training_preset_uses_the_training_solver_temperature():
         cfg = make()
         assert cfg.pgmo.epsilon == TRAIN_PGMO_EPSILON and cfg.fgmo.epsilon == TRAIN_FGMO_EPSILON, name
     assert PGMOConfig().epsilon != TRAIN_PGMO_EPSILON and FGMOConfig().epsilon != TRAIN_FGMO_EPSILON
+
+
+def test_presets_follow_the_papers_decoder_and_the_reference_layout_its_own():
+    """3dmatch / kitti / cpu_demo decode to the input points with 32 channels (paper Fig. 1); the
+    geotransformer_* presets stop at the second level with 256, as the reference; data and model agree."""
+    for name in ("3dmatch", "kitti", "cpu_demo"):
+        cfg = get_config(name)
+        assert (cfg.data.fine_level, cfg.model.fine_level, cfg.model.fine_dim) == (0, 0, 32), name
+        assert check_config(cfg) == []
+    for name, k, radius in (("geotransformer_3dmatch", 64, 0.05), ("geotransformer_kitti", 128, 0.6)):
+        cfg = get_config(name)
+        assert (cfg.data.fine_level, cfg.model.fine_level, cfg.model.fine_dim) == (1, 1, 256), name
+        assert (cfg.data.patch_k, cfg.data.matching_radius) == (k, radius)
+    assert get_config("kitti").data.matching_radius == 0.3  # the paper's 30 cm at its level 0
+
+
+def test_old_configs_load_with_their_inert_circle_radii_dropped():
+    """Configs written before the circle radius sets were read carried Predator's point-level radii, which
+    nothing read; loading them must not switch the radius sets on. A new config round-trips them."""
+    old = config_to_dict(get_config("3dmatch"))
+    del old["loss"]["circle_anchors"]
+    old["loss"]["circle_pos_radius"], old["loss"]["circle_neg_radius"] = 0.0375, 0.1
+    cfg = config_from_dict(old)
+    assert cfg.loss.circle_pos_radius is None and cfg.loss.circle_neg_radius is None
+    new = get_config("3dmatch")
+    new = new.replace(loss=new.loss.replace(circle_pos_radius=0.5, circle_neg_radius=1.0, circle_anchors=64))
+    assert config_from_dict(config_to_dict(new)) == new
 
 
 def test_unknown_preset_names_choices():

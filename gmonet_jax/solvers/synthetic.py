@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["make_pfgw_problem", "recovered_fraction"]
+__all__ = ["make_pfgw_problem", "make_symmetric_problem", "recovered_fraction"]
 
 
 def _cdist(a, b):
@@ -51,6 +51,40 @@ def make_pfgw_problem(n=256, outlier_frac=0.3, feat_noise=0.6, pos_noise=0.02, d
     f32 = lambda a: np.asarray(a, np.float32)
     return {
         "C1": f32(c1 / scale), "C2": f32(c2 / scale), "CPQ": f32(cpq / cpq.max()),
+        "p": np.full(n, 1.0 / n, np.float32), "q": np.full(n, 1.0 / n, np.float32),
+        "s": np.float32(n_in / n), "alpha": np.float32(alpha), "match_of_col": match,
+        "X": f32(x), "Y": f32(y), "FX": f32(fx), "FY": f32(fy),
+    }
+
+
+def make_symmetric_problem(n=64, group_size=8, outlier_frac=0.2, feat_noise=0.05, pos_noise=0.02, dim=32,
+                           alpha=1.0, seed=0):
+    """A partial FGW problem whose features are ambiguous: nodes come in groups of ``group_size`` that share one
+    feature (as on walls, floors, repeated furniture), so C^PQ cannot tell the nodes of a group apart and only
+    the geometric term ``alpha ||x_i - x_j||`` of the intra costs can. Same keys as :func:`make_pfgw_problem`
+    (outliers get features of random groups, so they look like inliers)."""
+    rng = np.random.default_rng(seed)
+    groups = max(1, n // group_size)
+    centers = rng.normal(size=(groups, dim))
+    centers /= np.linalg.norm(centers, axis=1, keepdims=True)
+    x = rng.normal(size=(n, 3))
+    fx = centers[np.arange(n) % groups]
+    n_in = int(round(n * (1 - outlier_frac)))
+    rows = rng.permutation(n)[:n_in]
+    y = np.concatenate([x[rows] + pos_noise * rng.normal(size=(n_in, 3)), 1.5 * rng.normal(size=(n - n_in, 3))])
+    fy = np.concatenate([fx[rows], centers[rng.integers(0, groups, n - n_in)]])
+    fy = fy + feat_noise / np.sqrt(dim) * rng.normal(size=fy.shape)
+    fy /= np.linalg.norm(fy, axis=1, keepdims=True)
+    match = np.concatenate([rows, -np.ones(n - n_in, np.int64)])
+    perm = rng.permutation(n)
+    y, fy, match = y[perm], fy[perm], match[perm]
+    c1 = _cdist(fx, fx) + alpha * _cdist(x, x)
+    c2 = _cdist(fy, fy) + alpha * _cdist(y, y)
+    scale = max(c1.max(), c2.max())
+    cpq = _cdist(fx, fy)
+    f32 = lambda a: np.asarray(a, np.float32)
+    return {
+        "C1": f32(c1 / scale), "C2": f32(c2 / scale), "CPQ": f32(cpq / max(cpq.max(), 1e-12)),
         "p": np.full(n, 1.0 / n, np.float32), "q": np.full(n, 1.0 / n, np.float32),
         "s": np.float32(n_in / n), "alpha": np.float32(alpha), "match_of_col": match,
         "X": f32(x), "Y": f32(y), "FX": f32(fx), "FY": f32(fy),

@@ -1,0 +1,123 @@
+"""Registration recall against the number of sampled points (paper Table I), one line per method, from
+``eval_3dmatch --json`` files.
+
+    python -m experiments.plot_samples --run "GMONet=gm_3dmatch.json" --run "FPFH=fpfh_3dmatch.json" \\
+        --run "GMONet=gm_3dlomatch.json" --run "FPFH=fpfh_3dlomatch.json" --png docs/rr_vs_samples.png
+
+Each ``--run LABEL=PATH`` is one evaluation (one method on one benchmark, any sample counts and seeds); runs
+of the same benchmark share a panel. Prints the RR table (mean over seeds, with the spread over seeds when
+there are several) and, with ``--json``, writes it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from experiments.common import add_verbose_arg, check_output_file, command
+from gmonet_jax.errors import InputError, require_file
+
+
+def _run(text: str) -> tuple[str, Path]:
+    label, sep, path = text.partition("=")
+    if not sep or not label or not path:
+        raise argparse.ArgumentTypeError(f"expected LABEL=PATH.json, got {text!r}")
+    return label, Path(path)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m experiments.plot_samples", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--run", type=_run, action="append", required=True, metavar="LABEL=PATH",
+                   help="an eval_3dmatch --json file and its legend label (repeat; same label = same colour)")
+    p.add_argument("--png", type=Path, help="write the figure here")
+    p.add_argument("--title", default="", help="figure title (default: none)")
+    p.add_argument("--json", type=Path, help="write the table as JSON here")
+    add_verbose_arg(p)
+    return p
+
+
+def load_rows(runs: list[tuple[str, Path]]) -> list[dict]:
+    """One row per run: label, benchmark, pairs, seeds, samples, RR (mean over seeds) and per-seed RR."""
+    rows = []
+    for label, path in runs:
+        require_file(path, "--run")
+        try:
+            data = json.loads(path.read_text())
+            results = data["results"]
+        except (json.JSONDecodeError, KeyError, TypeError) as e:
+            raise InputError(f"--run {path}: not an eval_3dmatch --json file ({e})") from None
+        samples = sorted((int(n) for n in results), reverse=True)
+        rows.append({"label": label, "path": str(path), "benchmark": data.get("benchmark", "?"),
+                     "pairs": data.get("pairs"), "seeds": data.get("seeds"), "samples": samples,
+                     "RR": [results[str(n)]["RR"] for n in samples],
+                     "RR_per_seed": [[s["RR"] for s in results[str(n)].get("per_seed", [])] for n in samples]})
+    return rows
+
+
+def table(rows: list[dict]) -> str:
+    counts = sorted({n for r in rows for n in r["samples"]}, reverse=True)
+    lines = [f"{'benchmark':<11}{'method':<22}{'pairs':>6}" + "".join(f"{n:>12}" for n in counts)]
+    for r in rows:
+        cells = []
+        for n in counts:
+            if n not in r["samples"]:
+                cells.append(f"{'-':>12}")
+                continue
+            i = r["samples"].index(n)
+            per = r["RR_per_seed"][i]
+            spread = f"+-{50 * (max(per) - min(per)):.1f}" if len(per) > 1 else ""
+            cells.append(f"{100 * r['RR'][i]:>7.1f}{spread:>5}")
+        lines.append(f"{r['benchmark']:<11}{r['label']:<22}{r['pairs']!s:>6}" + "".join(cells))
+    return "\n".join(lines)
+
+
+def plot(rows: list[dict], png: Path, title: str = "") -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    benches = list(dict.fromkeys(r["benchmark"] for r in rows))
+    labels = list(dict.fromkeys(r["label"] for r in rows))
+    colours = {lab: f"C{i}" for i, lab in enumerate(labels)}
+    fig, axes = plt.subplots(1, len(benches), figsize=(4.8 * len(benches), 3.8), squeeze=False)
+    for ax, bench in zip(axes[0], benches, strict=True):
+        for r in (r for r in rows if r["benchmark"] == bench):
+            ax.plot(r["samples"], [100 * v for v in r["RR"]], "o-", color=colours[r["label"]],
+                    label=f"{r['label']} ({r['pairs']} pairs, {len(r['seeds'] or [0])} seeds)")
+        ax.set_xscale("log")
+        ax.set_xticks(r["samples"], [str(n) for n in r["samples"]])
+        ax.minorticks_off()
+        ax.set_xlabel("sampled points per cloud")
+        ax.set_ylabel("registration recall (%)")
+        ax.set_ylim(0, 100)
+        ax.set_title(bench)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(png, dpi=120)
+    plt.close(fig)
+    return png
+
+
+@command
+def main(argv: list[str] | None = None) -> list[dict]:
+    args = build_parser().parse_args(argv)
+    check_output_file(args.png, "--png")
+    check_output_file(args.json, "--json")
+    rows = load_rows(args.run)
+    print(table(rows))
+    if args.png:
+        print(f"wrote {plot(rows, args.png, args.title)}")
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=1))
+    return rows
+
+
+if __name__ == "__main__":
+    main()
