@@ -1,0 +1,107 @@
+"""Weighted Kabsch and local-to-global registration against closed forms, SciPy and known transforms."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from gmonet_jax.registration.lgr import lgr, weighted_kabsch
+
+
+def _rigid(seed):
+    rng = np.random.default_rng(seed)
+    return Rotation.random(random_state=seed).as_matrix(), rng.normal(size=3)
+
+
+def test_kabsch_closed_form_quarter_turn():
+    src = np.array([[1.0, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 1]])
+    rz = np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])  # 90 degrees about z
+    ref = src @ rz.T + [1.0, 2.0, 3.0]
+    rot, t, ok = weighted_kabsch(jnp.asarray(src), jnp.asarray(ref), jnp.ones(4))
+    assert bool(ok)
+    np.testing.assert_allclose(np.asarray(rot), rz, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(t), [1.0, 2.0, 3.0], atol=1e-5)
+
+
+def test_kabsch_matches_scipy_align_vectors_with_weights():
+    rng = np.random.default_rng(0)
+    rot_true, t_true = _rigid(1)
+    src = rng.normal(size=(40, 3))
+    ref = src @ rot_true.T + t_true + 0.05 * rng.normal(size=(40, 3))
+    w = rng.uniform(0.1, 2.0, size=40)
+    rot, t, ok = weighted_kabsch(jnp.asarray(src, jnp.float32), jnp.asarray(ref, jnp.float32),
+                                 jnp.asarray(w, jnp.float32))
+    # SciPy's Wahba solver on the weighted-centred vectors (its rotation maps b -> a)
+    cs, cr = np.average(src, axis=0, weights=w), np.average(ref, axis=0, weights=w)
+    want, _ = Rotation.align_vectors(ref - cr, src - cs, weights=w)
+    np.testing.assert_allclose(np.asarray(rot), want.as_matrix(), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(t), cr - want.as_matrix() @ cs, atol=1e-5)
+    assert bool(ok)
+
+
+def test_kabsch_never_returns_a_reflection_and_flags_degenerate_sets():
+    rng = np.random.default_rng(2)
+    src = rng.normal(size=(10, 3))
+    mirrored = src * [1.0, 1.0, -1.0]  # the best orthogonal map is a reflection
+    rot, t, ok = weighted_kabsch(jnp.asarray(src), jnp.asarray(mirrored), jnp.ones(10))
+    assert np.linalg.det(np.asarray(rot)) == pytest.approx(1.0, abs=1e-5) and bool(ok)
+    line = np.outer(np.linspace(0, 1, 8), [1.0, 2.0, 3.0])  # collinear: rotation about the line is free
+    for s, r, w in ((line, line + 1.0, np.ones(8)),  # collinear
+                    (src, src, np.r_[1.0, 1.0, np.zeros(8)]),  # two weighted rows
+                    (src, src, np.zeros(10)),  # nothing
+                    (np.zeros((5, 3)), np.zeros((5, 3)), np.ones(5))):  # coincident
+        rot, t, ok = weighted_kabsch(jnp.asarray(s), jnp.asarray(r), jnp.asarray(w))
+        assert not bool(ok)
+        assert np.all(np.isfinite(np.asarray(rot))) and np.all(np.isfinite(np.asarray(t)))
+
+
+def _grouped_problem(seed, groups=30, per=8, inlier_groups=6, noise=0.0):
+    """Groups of correspondences: ``inlier_groups`` follow the true transform, the rest are random (80 %
+    outliers with the defaults)."""
+    rng = np.random.default_rng(seed)
+    rot, t = _rigid(seed + 10)
+    src = rng.uniform(-2, 2, size=(groups, per, 3))
+    ref = rng.uniform(-2, 2, size=(groups, per, 3)) @ rot.T + t  # outliers
+    good = rng.choice(groups, inlier_groups, replace=False)
+    ref[good] = src[good] @ rot.T + t + noise * rng.normal(size=(inlier_groups, per, 3))
+    w = np.ones((groups, per))
+    w[:, per - 2:] = 0.0  # padding rows
+    transform = np.eye(4)
+    transform[:3, :3], transform[:3, 3] = rot, t
+    f = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    return f(src), f(ref), f(w), transform, good
+
+
+def test_lgr_recovers_a_rigid_transform_with_80_percent_outliers():
+    src, ref, w, transform, good = _grouped_problem(0)
+    res = lgr(src, ref, w, acceptance_radius=0.05)
+    assert bool(res.ok) and int(res.best_group) in set(good.tolist())
+    np.testing.assert_allclose(np.asarray(res.transform), transform, atol=1e-4)
+    assert int(res.num_inliers) == len(good) * 6  # every inlier, no padding row
+    # with noise the refinement still lands close
+    src, ref, w, transform, _ = _grouped_problem(1, noise=0.01)
+    res = lgr(src, ref, w, acceptance_radius=0.05)
+    assert bool(res.ok) and np.abs(np.asarray(res.transform) - transform).max() < 0.02
+
+
+def test_lgr_fails_cleanly_without_a_hypothesis():
+    src, ref, w, _, _ = _grouped_problem(2)
+    res = lgr(src, ref, jnp.zeros_like(w))  # all padding
+    assert not bool(res.ok) and np.allclose(np.asarray(res.transform), np.eye(4)) and int(res.num_inliers) == 0
+    line = jnp.broadcast_to(jnp.linspace(0.0, 1.0, 8)[:, None] * jnp.array([1.0, 0.0, 0.0]), src.shape)
+    res = lgr(line, line + 1.0, w)  # every group collinear
+    assert not bool(res.ok) and np.all(np.isfinite(np.asarray(res.transform)))
+
+
+def test_lgr_jit_equals_eager_and_vmap_equals_loop():
+    probs = [_grouped_problem(s, noise=0.01)[:3] for s in range(3)]
+    loop = [lgr(*p, acceptance_radius=0.05) for p in probs]
+    with jax.disable_jit():
+        eager = lgr(*probs[0], acceptance_radius=0.05)
+    np.testing.assert_allclose(np.asarray(eager.transform), np.asarray(loop[0].transform), atol=1e-5)
+    stacked = [jnp.stack(x) for x in zip(*probs, strict=True)]
+    batched = jax.vmap(lambda s, r, w: lgr(s, r, w, acceptance_radius=0.05))(*stacked)
+    for i, one in enumerate(loop):
+        np.testing.assert_allclose(np.asarray(batched.transform[i]), np.asarray(one.transform), atol=1e-5)
+        assert int(batched.num_inliers[i]) == int(one.num_inliers)
