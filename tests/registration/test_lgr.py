@@ -105,3 +105,62 @@ def test_lgr_jit_equals_eager_and_vmap_equals_loop():
     for i, one in enumerate(loop):
         np.testing.assert_allclose(np.asarray(batched.transform[i]), np.asarray(one.transform), atol=1e-5)
         assert int(batched.num_inliers[i]) == int(one.num_inliers)
+
+
+def _perfect_outputs(seed=0):
+    """A real pyramid (test preset) of a room pair, with 'perfect' network outputs: each point's feature is the
+    code of its GT partner (the nearest ref point under the GT transform), so every feature match is right."""
+    from scipy.spatial import cKDTree
+
+    from gmonet_jax.config import get_config
+    from gmonet_jax.data.batch import PairSample
+    from gmonet_jax.data.loader import make_batch
+    from gmonet_jax.geometry import apply_transform
+    from gmonet_jax.model.gmonet import Outputs
+    from tests.registration.conftest import make_pair
+
+    src, ref, t = make_pair(seed, n=3000)
+    cfg = get_config("test")
+    batch = make_batch(PairSample(src, ref, t, {"index": 0}), cfg.data, training=False)
+    rng = np.random.default_rng(seed)
+
+    def codes(level, dim):
+        n_ref, n_src = batch.lengths[0, level], batch.lengths[1, level]
+        pr, ps = batch.points[level][0], batch.points[level][1]
+        code = rng.normal(size=(pr.shape[0], dim))
+        code /= np.linalg.norm(code, axis=1, keepdims=True)
+        moved = apply_transform(ps[:n_src].astype(np.float64), t)
+        nearest = cKDTree(pr[:n_ref]).query(moved)[1]
+        feats = np.zeros((2,) + code.shape)
+        feats[0, :n_ref], feats[1, :n_src] = code[:n_ref], code[nearest]
+        mask = np.arange(pr.shape[0])[None] < batch.lengths[:, level][:, None]
+        return jnp.asarray(feats, jnp.float32), jnp.asarray(mask)
+
+    fl, cl = cfg.data.fine_level, cfg.data.num_stages - 1
+    ff, fm = codes(fl, 16)
+    cf, cm = codes(cl, 16)
+    out = Outputs(fine_points=jnp.asarray(batch.points[fl]), fine_feats=ff, fine_overlap_logits=jnp.zeros(fm.shape),
+                  fine_overlap=fm.astype(jnp.float32), fine_mask=fm, coarse_points=jnp.asarray(batch.points[cl]),
+                  coarse_feats=cf, coarse_overlap_logits=jnp.zeros(cm.shape), coarse_overlap=cm.astype(jnp.float32),
+                  coarse_mask=cm)
+    return out, batch, t, cfg
+
+
+def test_gmonet_outputs_to_lgr_recover_the_pair():
+    """Coarse matches -> per-patch mutual matches by entropic OT -> LGR, on perfect features: the GT transform."""
+    from gmonet_jax.registration.lgr import register_outputs
+
+    out, batch, t, cfg = _perfect_outputs(0)
+    res, corr = register_outputs(out, jnp.asarray(batch.patches), jnp.asarray(batch.lengths), cfg.data.fine_level,
+                                 num_coarse=32, acceptance_radius=0.1)
+    assert bool(res.ok) and int(res.num_inliers) > 50
+    est = np.asarray(res.transform)
+    rot_err = np.degrees(np.arccos(np.clip((np.trace(est[:3, :3].T @ t[:3, :3]) - 1) / 2, -1, 1)))
+    assert rot_err < 2.0 and np.linalg.norm(est[:3, 3] - t[:3, 3]) < 0.05
+    assert corr.weights.shape == (32, batch.patches.shape[2]) and float(corr.weights.max()) > 0
+    # under vmap over pairs: the same estimate
+    stack = lambda x: jax.tree.map(lambda a: jnp.stack([a, a]), x)  # noqa: E731
+    res2, _ = jax.vmap(lambda o, p, n: register_outputs(o, p, n, cfg.data.fine_level, num_coarse=32,
+                                                        acceptance_radius=0.1))(
+        stack(out), stack(jnp.asarray(batch.patches)), stack(jnp.asarray(batch.lengths)))
+    np.testing.assert_allclose(np.asarray(res2.transform[1]), est, atol=1e-5)
