@@ -73,6 +73,10 @@ def add_ransac_args(proto, *, samples_default: str) -> None:
     proto.add_argument("--ransac-confidence", type=probability, default=None,
                        help="RANSAC confidence for early stopping (Open3D >= 0.12 meaning; default 0.999)")
     proto.add_argument("--mutual", action="store_true", help="keep only mutual nearest-neighbour matches")
+    proto.add_argument("--estimator", choices=("ransac", "lgr"), default=None,
+                       help="ransac: the paper's protocol (N sampled points, Open3D RANSAC; the default); lgr: "
+                            "local-to-global registration on the device from every superpoint match, no sampling, "
+                            "reported once under 'all' (needs --checkpoint; eval.lgr_* settings)")
 
 
 def add_output_args(p: argparse.ArgumentParser, est_log: bool = False) -> None:
@@ -224,7 +228,11 @@ def main(argv: list[str] | None = None) -> dict:
         ev = ev.replace(ransac_confidence=args.ransac_confidence)
     if args.mutual:
         ev = ev.replace(mutual=True)
+    if args.estimator is not None:
+        ev = ev.replace(estimator=args.estimator)
     features = args.features or ("model" if args.checkpoint is not None else "fpfh")
+    if ev.estimator == "lgr" and features != "model":
+        raise SystemExit("--estimator lgr needs the network (--checkpoint CKPT): FPFH has no superpoints")
     if features == "model":
         if args.checkpoint is None:
             raise SystemExit("--features model needs --checkpoint CKPT (or use --features fpfh)")
@@ -252,7 +260,7 @@ def main(argv: list[str] | None = None) -> dict:
     print(report.table())
     if args.est_log is not None:
         fragments = _fragment_counts(gt_root, args.benchmark) if gt_root is not None else None
-        files = report.write_est_logs(args.est_log, max(ev.samples), args.seeds[0], fragments)
+        files = report.write_est_logs(args.est_log, max(report.samples), report.seeds[0], fragments)
         print(f"wrote {len(files)} est.log file(s) under {args.est_log}")
     if report.missing_info:
         print(f"{len(report.missing_info)} pair(s) had no gt.info entry and were judged by correspondence RMSE:",

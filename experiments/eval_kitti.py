@@ -149,12 +149,15 @@ def kitti_results(report) -> dict:
 
 def kitti_table(report) -> str:
     """Paper Table III layout: RR (%), RRE (deg), RTE (cm) per sample count, plus IR and FMR."""
-    cols = [str(n) for n in report.samples]
-    s = {n: report.summary(int(n)) for n in cols}
+    from gmonet_jax.registration.evaluate import samples_label
+
+    cols = [samples_label(n) for n in report.samples]
+    s = {samples_label(n): report.summary(n) for n in report.samples}
     rows = [("RR (%)", "RR_pairs", 100.0), ("RRE (deg)", "RRE", 1.0), ("RTE (cm)", "RTE", 100.0),
             ("IR (%)", "IR", 100.0), ("FMR (%)", "FMR", 100.0)]
     lines = [f"{report.benchmark} | features {report.features} | {len(report.pair_names)} pairs | "
-             f"seeds {list(report.seeds)}", f"{'# samples':<12}" + "".join(f"{c:>10}" for c in cols)]
+             f"seeds {list(report.seeds)} | estimator {report.estimator}",
+             f"{'# samples':<12}" + "".join(f"{c:>10}" for c in cols)]
     for label, key, scale in rows:
         lines.append(f"{label:<12}" + "".join(f"{s[c][key] * scale:>10.2f}" for c in cols))
     return "\n".join(lines)
@@ -208,6 +211,10 @@ def main(argv: list[str] | None = None) -> dict:
             ev = ev.replace(**{name: getattr(args, name)})
     if args.mutual:
         ev = ev.replace(mutual=True)
+    if args.estimator is not None:
+        ev = ev.replace(estimator=args.estimator)
+    if ev.estimator == "lgr" and features != "model":
+        raise SystemExit("--estimator lgr needs the network (--checkpoint CKPT): FPFH has no superpoints")
     voxel = cfg.data.voxel_size if args.input_voxel is None else args.input_voxel
     if voxel < 0:
         raise SystemExit(f"--input-voxel must be >= 0, got {voxel}")

@@ -72,6 +72,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="smallest fraction of SRC points within --distance of REF after registration for success "
                         "(0..1; default 0.05)")
     p.add_argument("--icp", action="store_true", help="refine with point-to-point ICP on the full clouds")
+    p.add_argument("--estimator", choices=("ransac", "lgr"), default="ransac",
+                   help="ransac (default): sampled interest points + Open3D RANSAC; lgr: local-to-global "
+                        "registration on the device from every superpoint match (needs --checkpoint)")
     p.add_argument("--seed", type=nonneg_int, default=0, help="seed of sampling and RANSAC (default 0)")
     p.add_argument("--src-scale", type=positive_float, default=1.0,
                    help="multiply SRC coordinates by this (e.g. 0.001 for mm)")
@@ -168,7 +171,8 @@ def main(argv: list[str] | None = None) -> np.ndarray:
             src, ref, checkpoint=args.checkpoint, voxel=args.voxel, samples=args.samples or None, icp=args.icp,
             seed=args.seed, preset=args.preset, distance=args.distance, iterations=args.iterations,
             ransac_n=args.ransac_n, mutual=args.mutual, min_inliers=args.min_inliers, min_fitness=args.min_fitness,
-            ignore_scale_mismatch=args.ignore_scale_mismatch, names=(f"SRC {args.src}", f"REF {args.ref}"))
+            ignore_scale_mismatch=args.ignore_scale_mismatch, names=(f"SRC {args.src}", f"REF {args.ref}"),
+            estimator=args.estimator)
     except ValueError as e:
         message = str(e)
         if message.startswith("scale mismatch"):
@@ -183,8 +187,8 @@ def main(argv: list[str] | None = None) -> np.ndarray:
     np.set_printoptions(precision=6, suppress=True)
     print("transform (src -> ref):" if res.found else "best hypothesis (src -> ref; NOT a registration):")
     print(transform)
-    print(f"RANSAC: {res.num_inliers} / {res.num_correspondences} feature matches agree with the transform within "
-          f"{res.distance:g} ({100 * res.num_inliers / max(res.num_correspondences, 1):.1f}%)")
+    print(f"{args.estimator.upper()}: {res.num_inliers} / {res.num_correspondences} feature matches agree with the "
+          f"transform within {res.distance:g} ({100 * res.num_inliers / max(res.num_correspondences, 1):.1f}%)")
     print(f"full clouds{' after ICP' if args.icp else ''}: {100 * res.fitness:.1f}% of src points within "
           f"{res.distance:g} of ref (inlier RMSE {res.inlier_rmse:.4f})")
     if args.json is not None:

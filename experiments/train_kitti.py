@@ -63,7 +63,7 @@ def kitti_cpu() -> Config:
             sigma_d=4.8 * v / 0.3, blocks=("self", "cross", "self", "cross")),
         fgmo=base.fgmo.replace(subset_size=64, num_subsets=4),
         train=base.train.replace(epochs=4, lr_decay_epochs=1, checkpoint_every=100),
-        eval=base.eval.replace(ransac_distance=0.5 * v),
+        eval=base.eval.replace(ransac_distance=0.5 * v, lgr_acceptance_radius=2 * v),
     )
 
 
@@ -83,7 +83,8 @@ def kitti_tiny() -> Config:
         pgmo=base.pgmo.replace(num_outer=5),
         fgmo=base.fgmo.replace(subset_size=16, num_subsets=2, num_outer=5),
         train=base.train.replace(epochs=1, checkpoint_every=2),
-        eval=base.eval.replace(samples=(250,), ransac_iterations=1000, ransac_distance=0.5 * v),
+        eval=base.eval.replace(samples=(250,), ransac_iterations=1000, ransac_distance=0.5 * v,
+                               lgr_acceptance_radius=2 * v, lgr_num_coarse=64),
     )
 
 

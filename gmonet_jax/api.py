@@ -169,8 +169,8 @@ def register(source: Any, target: Any, *, checkpoint: str | Path | None = None, 
              samples: int | None = None, icp: bool = False, seed: int = 0, preset: str | None = None,
              distance: float | None = None, iterations: int | None = None, ransac_n: int | None = None,
              mutual: bool = False, min_inliers: int = 10, min_fitness: float = 0.05,
-             ignore_scale_mismatch: bool = False, names: tuple[str, str] = ("source", "target")
-             ) -> RegistrationResult:
+             ignore_scale_mismatch: bool = False, names: tuple[str, str] = ("source", "target"),
+             estimator: str = "ransac") -> RegistrationResult:
     """Estimate the rigid transform that maps ``source`` onto ``target``.
 
     Features: FPFH at ``voxel`` when no ``checkpoint`` is given, else the network (an orbax checkpoint or a
@@ -178,14 +178,21 @@ def register(source: Any, target: Any, *, checkpoint: str | Path | None = None, 
     points per cloud before matching (None: all). RANSAC settings default to the preset's (3DMatch: 5 cm,
     n = 3, 50,000 iterations). ``icp``: point-to-point ICP refinement on the full clouds.
     ``found`` is False (with ``failure``) when RANSAC finds no hypothesis, fewer than ``min_inliers`` matches agree,
-    or ``fitness < min_fitness``. Raises :class:`InputError` for unusable input (too few points, a unit mismatch
-    between the clouds unless ``ignore_scale_mismatch``); ``names`` label the clouds in messages."""
+    or ``fitness < min_fitness``. ``estimator="lgr"``: local-to-global registration on the device from every
+    superpoint match instead of sampling + RANSAC (needs a checkpoint; ``samples``, ``mutual`` and the RANSAC
+    settings then do not apply; the preset's ``eval.lgr_*`` settings do). Raises :class:`InputError` for
+    unusable input (too few points, a unit mismatch between the clouds unless ``ignore_scale_mismatch``);
+    ``names`` label the clouds in messages."""
     from gmonet_jax.data.batch import PairSample
     from gmonet_jax.registration import RansacSettings, alignment_fitness, register_description
     from gmonet_jax.registration.evaluate import check_description
     from gmonet_jax.registration.ransac import refine_icp
     from gmonet_jax.registration.units import common_offset, scale_mismatch, uncentre_transform
 
+    if estimator not in ("ransac", "lgr"):
+        raise InputError(f"estimator must be 'ransac' or 'lgr', got {estimator!r}")
+    if estimator == "lgr" and checkpoint is None:
+        raise InputError("estimator 'lgr' needs a checkpoint (the network's superpoints and patches); FPFH has none")
     seconds: dict[str, float] = {}
     notes: list[str] = []
     t0 = time.perf_counter()
@@ -212,11 +219,19 @@ def register(source: Any, target: Any, *, checkpoint: str | Path | None = None, 
     t0 = time.perf_counter()
     sample = PairSample(src=src, ref=ref, transform=np.eye(4), meta={"scene": "", "src_id": -1, "ref_id": -1,
                                                                      "path": "source -> target"})
-    desc = check_description(describe_fn(sample), "input clouds")
-    seconds["describe"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    reg = register_description(desc, samples, settings, mutual=mutual, seed=seed)
-    seconds["match_ransac"] = time.perf_counter() - t0
+    if estimator == "lgr":
+        if not callable(getattr(describe_fn, "register_lgr", None)):
+            raise InputError("estimator 'lgr' needs the network's describer; this checkpoint's provider has none")
+        reg, seconds["describe"], seconds["lgr"] = describe_fn.register_lgr(sample, cfg.eval)
+        settings = RansacSettings.from_eval(cfg.eval, distance=cfg.eval.lgr_acceptance_radius)
+        key_src, key_ref = reg.src_corr.astype(np.float32), reg.ref_corr.astype(np.float32)
+    else:
+        desc = check_description(describe_fn(sample), "input clouds")
+        seconds["describe"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        reg = register_description(desc, samples, settings, mutual=mutual, seed=seed)
+        seconds["match_ransac"] = time.perf_counter() - t0
+        key_src, key_ref = desc.src_points, desc.ref_points
     centred = reg.ransac.transform
     t0 = time.perf_counter()
     if icp and reg.ransac.found:
@@ -227,7 +242,9 @@ def register(source: Any, target: Any, *, checkpoint: str | Path | None = None, 
     agree = np.linalg.norm(moved - reg.ref_corr, axis=1) < settings.distance
     corr = np.stack([reg.src_index[agree], reg.ref_index[agree]], axis=1).astype(np.int64)
     failure = None
-    if not reg.ransac.found:
+    if not reg.ransac.found and estimator == "lgr":
+        failure = "LGR found no superpoint match whose hypothesis explains at least 3 fine matches"
+    elif not reg.ransac.found:
         failure = (f"RANSAC found no hypothesis passing its checks in {settings.iterations} iterations "
                    f"(ransac_n {settings.ransac_n})")
     elif int(agree.sum()) < min_inliers:
@@ -238,8 +255,8 @@ def register(source: Any, target: Any, *, checkpoint: str | Path | None = None, 
     return RegistrationResult(
         transformation=uncentre_transform(centred, offset), fitness=float(fitness), inlier_rmse=float(rmse),
         correspondence_set=corr, found=failure is None, failure=failure,
-        num_correspondences=int(len(reg.src_corr)), source_keypoints=desc.src_points.astype(np.float64) + offset,
-        target_keypoints=desc.ref_points.astype(np.float64) + offset, features=features,
+        num_correspondences=int(len(reg.src_corr)), source_keypoints=key_src.astype(np.float64) + offset,
+        target_keypoints=key_ref.astype(np.float64) + offset, features=features,
         distance=float(settings.distance), seconds=seconds, notes=notes)
 
 

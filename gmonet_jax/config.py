@@ -213,6 +213,14 @@ class EvalConfig(_Replace):
     rr_threshold: float = 0.2  # gt.info criterion: error < threshold**2
     inlier_threshold: float = 0.1  # IR residual threshold (m)
     fmr_threshold: float = 0.05
+    # "ransac" (the paper's protocol: N sampled points, Open3D RANSAC) | "lgr" (local-to-global registration on
+    # device, registration.lgr: every superpoint match, no sampling; the network's describer only)
+    estimator: str = "ransac"
+    lgr_num_coarse: int = 256  # superpoint matches feeding LGR (the reference's num_correspondences)
+    lgr_acceptance_radius: float = 0.1  # inlier radius of the hypotheses (m; the reference: 0.1, KITTI 0.6)
+    lgr_temperature: float = 0.1  # per-patch entropic OT on cosine similarities
+    lgr_sinkhorn_iters: int = 10
+    lgr_refinements: int = 5
 
 
 # Solver temperatures used in training (every preset). The solvers' own defaults (PGMOConfig() eps 0.03,
@@ -271,7 +279,7 @@ def _kitti() -> Config:
         # the paper's 5e-2 is not used: with Adam every weight moves ~lr per step, and a short check on the
         # synthetic streets threw the overlap head far off (docs/interpretation.md, KITTI); the reference's 1e-4
         train=TrainConfig(learning_rate=1e-4, lr_decay_epochs=4, epochs=150),
-        eval=EvalConfig(ransac_distance=0.3, ransac_n=4, samples=(5000,)),
+        eval=EvalConfig(ransac_distance=0.3, ransac_n=4, samples=(5000,), lgr_acceptance_radius=0.6),
     )
 
 
@@ -336,7 +344,8 @@ def _test() -> Config:
         pgmo=base.pgmo.replace(num_outer=5),
         fgmo=base.fgmo.replace(subset_size=16, num_subsets=2, num_outer=5),
         train=base.train.replace(epochs=1, checkpoint_every=2),
-        eval=base.eval.replace(samples=(250,), ransac_iterations=1000, ransac_distance=2 * v),
+        eval=base.eval.replace(samples=(250,), ransac_iterations=1000, ransac_distance=2 * v,
+                               lgr_acceptance_radius=2 * v, lgr_num_coarse=64),
     )
 
 
@@ -593,6 +602,9 @@ FIELD_RULES: dict[tuple[str, str], tuple] = {
     ("eval", "ransac_distance"): _POS, ("eval", "ransac_n"): _rule(lambda v: v >= 3, "must be >= 3"),
     ("eval", "ransac_iterations"): _GE1, ("eval", "ransac_confidence"): _UNIT, ("eval", "rr_threshold"): _POS,
     ("eval", "inlier_threshold"): _POS, ("eval", "fmr_threshold"): _POS,
+    ("eval", "estimator"): _one_of("ransac", "lgr"), ("eval", "lgr_num_coarse"): _GE1,
+    ("eval", "lgr_acceptance_radius"): _POS, ("eval", "lgr_temperature"): _POS, ("eval", "lgr_sinkhorn_iters"): _GE1,
+    ("eval", "lgr_refinements"): _NONNEG,
 }
 for _sec in ("pgmo", "fgmo"):
     FIELD_RULES.update({

@@ -18,7 +18,8 @@ from gmonet_jax.config import Config
 from gmonet_jax.data.batch import PairSample
 from gmonet_jax.data.loader import make_batch
 from gmonet_jax.model import gmonet
-from gmonet_jax.registration.evaluate import Description, network_description
+from gmonet_jax.registration.evaluate import Description, Registration, lgr_registration, network_description
+from gmonet_jax.registration.lgr import register_outputs
 
 _apply = jax.jit(gmonet.apply, static_argnames=("config",))
 
@@ -32,9 +33,30 @@ class NetworkDescriber:
         self.ladder = ladder
 
     def outputs(self, sample: PairSample):
-        batch = make_batch(sample, self.cfg.data, training=False, seed=0, epoch=0, ladder=self.ladder)
-        out = _apply(self.params, jax.tree.map(jnp.asarray, batch), self.cfg.model)
-        return jax.device_get(out)
+        return jax.device_get(self._device_outputs(sample)[0])
+
+    def _device_outputs(self, sample: PairSample):
+        batch = jax.tree.map(jnp.asarray, make_batch(sample, self.cfg.data, training=False, seed=0, epoch=0,
+                                                     ladder=self.ladder))
+        return _apply(self.params, batch, self.cfg.model), batch
+
+    def register_lgr(self, sample: PairSample, eval_cfg=None) -> tuple[Registration, float, float]:
+        """Network + local-to-global registration (``registration.lgr.register_outputs``, on device) for one
+        pair: (registration, seconds of the network incl. the batch, seconds of LGR). ``eval_cfg``: the
+        ``lgr_*`` settings (default: the describer's config)."""
+        import time
+
+        ec = eval_cfg or self.cfg.eval
+        t0 = time.perf_counter()
+        out, batch = self._device_outputs(sample)
+        jax.block_until_ready(out)
+        t1 = time.perf_counter()
+        res, corr = register_outputs(out, batch.patches, batch.lengths, self.cfg.model.fine_level,
+                                     num_coarse=ec.lgr_num_coarse, acceptance_radius=ec.lgr_acceptance_radius,
+                                     temperature=ec.lgr_temperature, iters=ec.lgr_sinkhorn_iters,
+                                     num_refinements=ec.lgr_refinements)
+        res, corr = jax.device_get((res, corr))
+        return lgr_registration(res, corr), t1 - t0, time.perf_counter() - t1
 
     def __call__(self, sample: PairSample) -> Description:
         out = self.outputs(sample)

@@ -151,3 +151,43 @@ def test_quiet_and_verbose_logging(tmp_path, capsys):
     out, err = capsys.readouterr()
     assert "hidden" not in out and "warning: shown" in err
     setup_logging()
+
+
+def test_register_with_the_lgr_estimator(tmp_path, capsys):
+    """estimator='lgr' runs the network and LGR on the device (an untrained test-preset export: the contract,
+    not the accuracy); without a checkpoint it is refused; the command takes --estimator."""
+    import jax
+
+    from experiments import register as register_cmd
+    from gmonet_jax.checkpoint import export_numpy
+    from gmonet_jax.config import get_config
+    from gmonet_jax.model import gmonet
+    from tests.registration.conftest import make_pair
+
+    cfg = get_config("test")
+    npz = export_numpy(gmonet.init_params(jax.random.PRNGKey(0), cfg.model), cfg, tmp_path / "m.npz")
+    src, ref, _ = make_pair(0, n=3000)
+    res = gmonet_jax.register(src, ref, checkpoint=npz, estimator="lgr")
+    assert res.transformation.shape == (4, 4) and np.all(np.isfinite(res.transformation))
+    assert "lgr" in res.seconds and res.num_correspondences == len(res.source_keypoints)
+    assert res.found or res.failure
+    with pytest.raises(InputError, match="needs a checkpoint"):
+        gmonet_jax.register(src, ref, estimator="lgr")
+    np.save(tmp_path / "src.npy", src)
+    np.save(tmp_path / "ref.npy", ref)
+    argv = [str(tmp_path / "src.npy"), str(tmp_path / "ref.npy"), "--checkpoint", str(npz), "--estimator", "lgr",
+            "--json", str(tmp_path / "r.json")]
+    try:
+        register_cmd.main(argv)
+    except SystemExit as e:  # an untrained network may fail to register: exit 3, never a crash
+        assert e.code == register_cmd.EXIT_FAILED
+    assert json.loads((tmp_path / "r.json").read_text())["transformation"]
+    assert "LGR:" in capsys.readouterr().out
+
+
+def test_eval_refuses_lgr_without_the_network(real_3dmatch, capsys):
+    from experiments import eval_3dmatch
+
+    with pytest.raises(SystemExit) as e:
+        eval_3dmatch.main(["--pairs", str(real_3dmatch), "--features", "fpfh", "--estimator", "lgr", "--limit", "1"])
+    assert e.value.code == 2 and "--estimator lgr needs the network" in capsys.readouterr().err

@@ -157,6 +157,28 @@ def _overlap_points(sample: PairSample, radius: float) -> np.ndarray:
     return pts if len(pts) else sample.src
 
 
+def lgr_registration(result, corr) -> Registration:
+    """A :class:`Registration` from ``registration.lgr`` outputs (numpy: ``LGRResult``, ``PatchCorrespondences``
+    of one pair): the correspondences are the weighted fine matches, found = the estimate's ``ok``."""
+    w = np.asarray(corr.weights).reshape(-1)
+    keep = w > 0
+    src = np.asarray(corr.src, np.float64).reshape(-1, 3)[keep]
+    ref = np.asarray(corr.ref, np.float64).reshape(-1, 3)[keep]
+    est = RansacResult(np.asarray(result.transform, np.float64), float("nan"), float("nan"),
+                       int(result.num_inliers), int(keep.sum()), bool(result.ok))
+    idx = np.arange(len(src))
+    return Registration(est, src, ref, idx, idx)
+
+
+#: the sample count under which an estimator without sampling (LGR: every superpoint match) is reported
+ALL_POINTS = 0
+
+
+def samples_label(num: int) -> str:
+    """"all" for :data:`ALL_POINTS`, else the count."""
+    return "all" if num == ALL_POINTS else str(num)
+
+
 @dataclass
 class EvalReport:
     """All pair results plus the aggregates; ``to_json()`` gives the documented layout."""
@@ -171,6 +193,9 @@ class EvalReport:
     describe_time: float
     missing_info: list[str] = field(default_factory=list)
     fmr_threshold: float = 0.05
+    estimator: str = "ransac"
+    describe_times: list[float] = field(default_factory=list)  # seconds per pair
+    estimator_times: list[float] = field(default_factory=list)  # seconds per registration
 
     def summary(self, num: int) -> dict[str, Any]:
         per_seed = [summarize(self.records[(num, s)], self.fmr_threshold) for s in self.seeds]
@@ -206,8 +231,8 @@ class EvalReport:
         return written
 
     def to_json(self) -> dict[str, Any]:
-        results = {str(n): self.summary(n) for n in self.samples}
-        top = results[str(max(self.samples))]
+        results = {samples_label(n): self.summary(n) for n in self.samples}
+        top = results[samples_label(max(self.samples))]
         n_pairs = len(self.pair_names)
         return {
             "benchmark": self.benchmark,
@@ -219,7 +244,8 @@ class EvalReport:
             "results": results,
             "FMR": top["FMR"],
             "IR": top["IR"],
-            "IR_FMR_samples": max(self.samples),
+            "IR_FMR_samples": samples_label(max(self.samples)),
+            "estimator": self.estimator,
             "pairs_without_gt_info": self.missing_info,
             "per_pair": [
                 {"pair": self.pair_names[k], "samples": n, "seed": s, **asdict(r)}
@@ -227,18 +253,22 @@ class EvalReport:
             ],
             "timing_per_pair_s": {
                 "describe": self.describe_time / max(n_pairs, 1),
-                **{str(n): self.timing[n].per_call() for n in self.samples},
+                **{samples_label(n): self.timing[n].per_call() for n in self.samples},
+            },
+            "timing": {  # medians, whichever estimator ran
+                "describe_s_per_pair": _median(self.describe_times),
+                "estimator_s_per_pair": _median(self.estimator_times),
             },
         }
 
     def table(self) -> str:
         """The paper's Table I layout (RR / RRE / RTE per sample count) plus IR and FMR."""
-        cols = [str(n) for n in self.samples]
+        cols = [samples_label(n) for n in self.samples]
         rows = [("RR (%)", "RR", 100.0), ("RR pair-weighted (%)", "RR_pairs", 100.0), ("RRE (deg)", "RRE", 1.0),
                 ("RTE (m)", "RTE", 1.0), ("IR (%)", "IR", 100.0), ("FMR (%)", "FMR", 100.0)]
-        s = {n: self.summary(int(n)) for n in cols}
+        s = {samples_label(n): self.summary(n) for n in self.samples}
         head = (f"{self.benchmark} | features {self.features} | {len(self.pair_names)} pairs | "
-                f"seeds {list(self.seeds)}")
+                f"seeds {list(self.seeds)} | estimator {self.estimator}")
         lines = [head, f"{'# samples':<22}" + "".join(f"{c:>10}" for c in cols)]
         for label, key, scale in rows:
             lines.append(f"{label:<22}" + "".join(f"{s[c][key] * scale:>10.2f}" for c in cols))
@@ -258,8 +288,10 @@ def evaluate(
     features_name: str = "custom",
     progress: bool = True,
     settings: RansacSettings | None = None,
+    estimator: str | None = None,
 ) -> EvalReport:
-    """Run the N-sample protocol on ``samples`` for every ``eval_cfg.samples`` count and seed.
+    """Run the N-sample protocol on ``samples`` for every ``eval_cfg.samples`` count and seed (RANSAC), or
+    local-to-global registration on every pair once (``estimator="lgr"``).
 
     Args:
       samples: the pairs (``meta`` needs scene, ref_id, src_id): a list of PairSample or a source object
@@ -274,6 +306,10 @@ def evaluate(
         pair by the correspondence RMSE over its GT-overlapping source points (< ``rr_threshold``) and lists it.
       features_name: label stored in the report.
       settings: RANSAC settings (default: from ``eval_cfg``).
+      estimator: "ransac" or "lgr" (default ``eval_cfg.estimator``). "lgr" needs a describer with a
+        ``register_lgr(sample, eval_cfg) -> (Registration, describe_s, estimator_s)`` method (the network's,
+        :class:`gmonet_jax.inference.NetworkDescriber`); it samples nothing and is deterministic, so it is
+        reported once, under the sample count "all" (:data:`ALL_POINTS`) and seed 0.
     """
     if criterion not in ("3dmatch", "kitti"):
         raise ValueError(f"criterion must be '3dmatch' or 'kitti', got {criterion!r}")
@@ -284,12 +320,21 @@ def evaluate(
     if len(samples) == 0:
         raise ValueError("no pairs to evaluate")
     eval_cfg = eval_cfg or EvalConfig()
+    estimator = estimator or eval_cfg.estimator
+    if estimator not in ("ransac", "lgr"):
+        raise ValueError(f"estimator must be 'ransac' or 'lgr', got {estimator!r}")
+    if estimator == "lgr" and not callable(getattr(describe_fn, "register_lgr", None)):
+        raise ValueError("estimator 'lgr' needs the network's superpoints and patches (a describer with "
+                         "register_lgr, e.g. gmonet_jax.inference.NetworkDescriber); this feature provider has none "
+                         "- use estimator 'ransac'")
     settings = settings or RansacSettings.from_eval(eval_cfg)
-    nums = tuple(int(n) for n in eval_cfg.samples)
-    seeds = tuple(int(s) for s in seeds)
+    nums = tuple(int(n) for n in eval_cfg.samples) if estimator == "ransac" else (ALL_POINTS,)
+    seeds = tuple(int(s) for s in seeds) if estimator == "ransac" else (0,)
     records: dict[tuple[int, int], list[PairResult]] = {(n, s): [] for n in nums for s in seeds}
     timing = {n: Timing() for n in nums}
     describe_time = 0.0
+    describe_times: list[float] = []
+    estimator_times: list[float] = []
     missing: list[str] = []
     names: list[str] = []
 
@@ -318,10 +363,18 @@ def evaluate(
         for name, pts in (("src", sample.src), ("ref", sample.ref)):
             if not np.all(np.isfinite(pts)):
                 raise ValueError(f"{label}: {name} cloud has NaN/Inf coordinates")
+        lgr_reg = None
         t0 = time.perf_counter()
-        desc = check_description(describe_fn(sample), label)
-        describe_time += time.perf_counter() - t0
-        if k == 0:  # compile the matching kernel for every sample count outside the timed region
+        if estimator == "lgr":
+            lgr_reg, d_s, e_s = describe_fn.register_lgr(sample, eval_cfg)
+            describe_times.append(d_s)
+            estimator_times.append(e_s)
+            desc = None
+        else:
+            desc = check_description(describe_fn(sample), label)
+            describe_times.append(time.perf_counter() - t0)
+        describe_time += describe_times[-1]
+        if k == 0 and desc is not None:  # compile the matching kernel for every sample count outside the timing
             for num in nums:
                 dummy = np.zeros((num, desc.src_feats.shape[1]), np.float32)
                 feature_correspondences(dummy, dummy, mutual=eval_cfg.mutual)
@@ -333,9 +386,14 @@ def evaluate(
         overlap_pts = _overlap_points(sample, 0.0375) if (criterion == "3dmatch" and info is None) else None
         for num in nums:
             for seed in seeds:
-                pair_seed = np.random.SeedSequence([seed, k, num]).generate_state(1)[0]
-                reg = register_description(desc, num, settings, mutual=eval_cfg.mutual, seed=int(pair_seed),
-                                           timing=timing[num])
+                if lgr_reg is not None:
+                    reg = lgr_reg
+                else:
+                    pair_seed = np.random.SeedSequence([seed, k, num]).generate_state(1)[0]
+                    t0 = time.perf_counter()
+                    reg = register_description(desc, num, settings, mutual=eval_cfg.mutual, seed=int(pair_seed),
+                                               timing=timing[num])
+                    estimator_times.append(time.perf_counter() - t0)
                 est = reg.ransac.transform
                 if criterion == "kitti":
                     ok, err, crit = kitti_success(est, gt), float("nan"), "kitti"
@@ -356,7 +414,11 @@ def evaluate(
                 bar.update(1)
     bar.close()
     return EvalReport(benchmark, features_name, nums, seeds, names, records, timing, describe_time, missing,
-                      eval_cfg.fmr_threshold)
+                      eval_cfg.fmr_threshold, estimator, describe_times, estimator_times)
+
+
+def _median(values: list[float]) -> float:
+    return float(np.median(values)) if values else float("nan")
 
 
 def _meta(samples, k: int) -> dict:

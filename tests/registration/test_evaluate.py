@@ -132,3 +132,57 @@ def test_network_description_scores_are_matching_times_overlap():
     # ref 0 best cosine 1 -> 1.0; ref 1 best cosine 0 -> 0.5. src: 1 -> 1, -1 vs [0,1] cos 0 -> 0.5, [0,-1] -> 0.5
     np.testing.assert_allclose(d.ref_scores, [0.5 * 1.0, 1.0 * 0.5])
     np.testing.assert_allclose(d.src_scores, [1.0, 0.2 * 0.5, 0.0])
+
+
+class _PerfectLGRDescriber:
+    """register_lgr from the perfect network outputs of test_lgr (GT-coded features): LGR must register."""
+
+    def register_lgr(self, s: PairSample, eval_cfg):
+        import jax
+        import jax.numpy as jnp
+
+        from gmonet_jax.registration.evaluate import lgr_registration
+        from gmonet_jax.registration.lgr import register_outputs
+        from tests.registration.test_lgr import _perfect_outputs
+
+        out, batch, _, cfg = _perfect_outputs(int(s.meta["index"]))
+        res, corr = register_outputs(out, jnp.asarray(batch.patches), jnp.asarray(batch.lengths),
+                                     cfg.data.fine_level, num_coarse=32, acceptance_radius=0.1)
+        return lgr_registration(*jax.device_get((res, corr))), 0.01, 0.02
+
+
+def test_lgr_estimator_in_the_harness(tmp_path):
+    pairs = [PairSample(*make_pair(seed, n=3000), {"scene": "scene_a", "ref_id": seed, "src_id": seed + 5,
+                                                   "benchmark": "3DMatch", "index": seed}) for seed in (0, 1)]
+    lookup = write_info(tmp_path, "scene_a", [(0, 5), (1, 6)])
+    rep = evaluate(pairs, _PerfectLGRDescriber(), CFG, gt_info=lookup, seeds=(0, 1, 2), estimator="lgr",
+                   progress=False)
+    js = rep.to_json()
+    assert js["estimator"] == "lgr" and list(js["results"]) == ["all"] and js["seeds"] == [0]
+    assert js["results"]["all"]["RR"] == 1.0 and js["results"]["all"]["IR"] > 0.5
+    assert js["timing"] == {"describe_s_per_pair": 0.01, "estimator_s_per_pair": 0.02}
+    assert "all" in rep.table()
+    # the RANSAC path reports its medians too; FPFH cannot feed LGR
+    rep = evaluate(pairs[:1], perfect_describe, CFG, gt_info=lookup, progress=False)
+    t = rep.to_json()["timing"]
+    assert t["describe_s_per_pair"] >= 0 and t["estimator_s_per_pair"] > 0
+    with pytest.raises(ValueError, match="register_lgr"):
+        evaluate(pairs[:1], FPFHDescriber(voxel=0.05), CFG, gt_info=lookup, estimator="lgr", progress=False)
+
+
+def test_network_describer_register_lgr_runs_on_device():
+    """The real describer: network + LGR on a test-preset pair give a finite estimate, timings and matches."""
+    import jax
+
+    from gmonet_jax.config import get_config
+    from gmonet_jax.inference import NetworkDescriber
+    from gmonet_jax.model import gmonet
+
+    cfg = get_config("test")
+    params = gmonet.init_params(jax.random.PRNGKey(0), cfg.model)
+    s = PairSample(*make_pair(3, n=3000), {"scene": "s", "ref_id": 0, "src_id": 1, "index": 0})
+    reg, d_s, e_s = NetworkDescriber(params, cfg).register_lgr(s, cfg.eval)
+    assert reg.ransac.transform.shape == (4, 4) and np.all(np.isfinite(reg.ransac.transform))
+    assert d_s > 0 and e_s > 0 and len(reg.src_corr) == len(reg.ref_corr) == reg.ransac.num_correspondences
+    if not reg.ransac.found:
+        np.testing.assert_allclose(reg.ransac.transform, np.eye(4))
