@@ -54,6 +54,12 @@ def table(result: dict) -> str:
         cm = result["coarse_matching"]
         lines.append(f"coarse matching: {cm['common']} of {cm['k']} correspondences common "
                      f"({'ok' if cm['ok'] else 'MISMATCH'})")
+    if "fine_matching" in result:
+        f = result["fine_matching"]
+        lines.append(f"fine matching (learnable OT with dustbin, top-k, LGR) on the reference's patches: log "
+                     f"assignment {f['log_assignment']['rel']:.1e} relative, {f['correspondences']} of "
+                     f"{f['reference_correspondences']} correspondences (Jaccard {f['jaccard']:.3f}), estimated "
+                     f"transform {f['estimated_transform']['rel']:.1e} relative ({'ok' if f['ok'] else 'MISMATCH'})")
     if "pipeline" in result:
         pyr = result["pipeline"]
         for lv in pyr["levels"]:

@@ -633,9 +633,15 @@ def compare_folder(folder, *, tolerance: float = 1e-4, pipeline: bool = True, lo
             ref_points = [[ref_batch.points[lv][c, : ref_batch.lengths[c, lv]] for c in range(2)] for lv in range(L)]
             result["gt_node_corr"] = _gt_node_corr(ours_batch, perms, taps, fl, cfg.data.matching_radius,
                                                    cfg.data.patch_k, ref_points)
+    if "out.matching_scores" in taps and "fine_matching" in meta:
+        fine = compare_fine_matching(folder)
+        fine["ok"] = bool(fine["log_assignment"]["rel"] <= tolerance and fine["jaccard"] >= 0.99
+                          and fine["estimated_transform"]["rel"] <= 10 * tolerance)
+        result["fine_matching"] = fine
     result["tolerance"] = tolerance
     checks = {"taps": result["max_rel"] <= tolerance,
-              "coarse_matching": result.get("coarse_matching", {}).get("ok", True)}
+              "coarse_matching": result.get("coarse_matching", {}).get("ok", True),
+              "fine_matching": result.get("fine_matching", {}).get("ok", True)}
     if pipeline:
         checks["pyramid"] = all(lv.get(kind, {}).get("other", 0) == 0 and lv["max_point_error_rel"] <= 1e-6
                                 for lv in result["pipeline"]["levels"]
@@ -785,4 +791,77 @@ def patch_overlaps_reference_arithmetic(fine: list[np.ndarray], nodes: list[np.n
         ov = 0.5 * (hit.any(1).sum() / n0 + hit.any(0).sum() / n1)
         if ov > 0:
             out[(int(i), int(j))] = float(ov)
+    return out
+
+
+def compare_fine_matching(folder) -> dict[str, Any]:
+    """The reference's fine matching and LGR (``registration.lgr``: log-domain OT with dustbin, top-k selection,
+    count-scored LGR) on a reference folder's own coarse matches, patches and fine features, against its taps.
+
+    The inputs are the reference's (``out.*_node_corr_knn_points/masks``, the fine features ``out.*_feats_f``
+    gathered at the patch points, ``optimal_transport.alpha``, the ``fine_matching`` settings of ``meta.json``),
+    so this checks the matching stage alone. Returns the relative error of the log assignment on real entries,
+    the agreement of the selected correspondences (``jaccard``; ties in the top-k may differ), the relative errors
+    of their points and scores when the sets are equal, and of the estimated transform."""
+    import json
+    from pathlib import Path
+
+    import jax.numpy as jnp
+    from scipy.spatial import cKDTree
+
+    from gmonet_jax.registration.lgr import lgr, log_optimal_transport, topk_correspondences
+
+    folder = Path(folder)
+    meta = json.loads((folder / "meta.json").read_text())
+    fm = meta["fine_matching"]
+    iters = int(meta.get("model_cfg", {}).get("num_sinkhorn_iterations", 100))
+    with np.load(folder / "taps.npz", allow_pickle=False) as z:
+        taps = {k: z[k] for k in z.files}
+    with np.load(folder / "inputs.npz", allow_pickle=False) as z:
+        fine_level = 1  # the reference's fine level
+        pts, lengths = z[f"points_{fine_level}"], z[f"lengths_{fine_level}"]
+    with np.load(folder / "state_dict.npz", allow_pickle=False) as z:
+        alpha = float(z["optimal_transport.alpha"])
+    clouds = {"ref": pts[: lengths[0]], "src": pts[lengths[0]: lengths[0] + lengths[1]]}
+    feats = {}
+    for side in ("ref", "src"):
+        knn, mask = taps[f"out.{side}_node_corr_knn_points"], taps[f"out.{side}_node_corr_knn_masks"]
+        d, idx = cKDTree(clouds[side]).query(knn.reshape(-1, 3))
+        rows = taps[f"out.{side}_feats_f"][idx].reshape(knn.shape[:2] + (-1,))
+        if not np.all(d.reshape(mask.shape)[mask] < 1e-6):
+            raise InputError(f"{folder}: a {side} patch point is not a fine point of inputs.npz")
+        feats[side] = np.where(mask[..., None], rows, 0.0).astype(np.float32)
+    rm, sm = (jnp.asarray(taps[f"out.{s}_node_corr_knn_masks"]) for s in ("ref", "src"))
+    scores = jnp.einsum("bnd,bmd->bnm", feats["ref"], feats["src"]) / np.sqrt(feats["ref"].shape[-1])
+    log_assign = np.asarray(log_optimal_transport(scores, rm, sm, jnp.float32(alpha), iters))
+    want = taps["out.matching_scores"]
+    real = np.concatenate([np.concatenate([np.asarray(rm), np.ones((len(want), 1), bool)], 1)], 0)
+    real = real[:, :, None] & np.concatenate([np.asarray(sm), np.ones((len(want), 1), bool)], 1)[:, None, :]
+    ot_err = _rel(log_assign[real], want[real])
+    prob = jnp.exp(jnp.asarray(log_assign)[:, :-1, :-1])
+    corr = np.asarray(topk_correspondences(prob, rm, sm, int(fm["topk"]), float(fm["confidence_threshold"]),
+                                           bool(fm["mutual"])))
+    b, i, j = np.nonzero(corr)
+    knn_r, knn_s = taps["out.ref_node_corr_knn_points"], taps["out.src_node_corr_knn_points"]
+    ours_ref, ours_src, ours_w = knn_r[b, i], knn_s[b, j], np.asarray(prob)[b, i, j]
+    key = lambda r, s: {tuple(np.round(np.r_[a, c], 5)) for a, c in zip(r, s, strict=True)}  # noqa: E731
+    a, c = key(ours_ref, ours_src), key(taps["out.ref_corr_points"], taps["out.src_corr_points"])
+    out = {"reference": str(folder), "log_assignment": ot_err, "correspondences": int(len(b)),
+           "reference_correspondences": int(len(taps["out.ref_corr_points"])),
+           "jaccard": len(a & c) / max(len(a | c), 1)}
+    if len(b) == len(taps["out.ref_corr_points"]):
+        out["ref_corr_points"] = _rel(ours_ref, taps["out.ref_corr_points"])
+        out["src_corr_points"] = _rel(ours_src, taps["out.src_corr_points"])
+        out["corr_scores"] = _rel(ours_w, taps["out.corr_scores"])
+    # LGR on the selected correspondences, one group per patch pair (the reference's chunks)
+    per = max(int(np.bincount(b, minlength=len(corr)).max()), 1)
+    gs, gr, gw = (np.zeros((len(corr), per, 3), np.float32), np.zeros((len(corr), per, 3), np.float32),
+                  np.zeros((len(corr), per), np.float32))
+    slot = np.arange(len(b)) - np.searchsorted(b, b)  # position inside its patch (nonzero is row-major)
+    gs[b, slot], gr[b, slot], gw[b, slot] = ours_src, ours_ref, ours_w
+    res = lgr(jnp.asarray(gs), jnp.asarray(gr), jnp.asarray(gw), acceptance_radius=float(fm["acceptance_radius"]),
+              num_refinements=int(fm["num_refinement_steps"]), min_inliers=1)
+    est = np.asarray(res.transform)
+    out["estimated_transform"] = _rel(est, taps["out.estimated_transform"])
+    out["lgr_ok"] = bool(res.ok)
     return out

@@ -66,6 +66,20 @@ def test_gt_patch_overlaps_and_coarse_matching(comparison):
     assert result["ok"]
 
 
+def test_fine_matching_and_lgr_match_the_reference(comparison):
+    """The reference layout's fine matching (log-domain OT with dustbin, mutual top-k with a confidence
+    threshold) and count-scored LGR on the fixture's own patches: the log assignment, the selected
+    correspondences and the estimated transform equal the reference's taps."""
+    _, result = comparison
+    f = result["fine_matching"]
+    assert f["log_assignment"]["rel"] < 1e-5
+    assert f["jaccard"] >= 0.99  # ties in the top-k may swap a few
+    if "corr_scores" in f:
+        assert f["corr_scores"]["rel"] < 1e-5 and f["ref_corr_points"]["rel"] < 1e-6
+    assert f["lgr_ok"] and f["estimated_transform"]["rel"] < 1e-3
+    assert result["checks"]["fine_matching"]
+
+
 def test_omitted_biases_cancel_on_the_fixture():
     """Biases our model leaves out (before a one-channel-per-group GroupNorm; the key projection, which only
     shifts each softmax row) change nothing when put back with the reference's values."""

@@ -75,9 +75,9 @@ def weighted_kabsch(src: jax.Array, ref: jax.Array, weights: jax.Array, rank_tol
     return rot, jnp.where(jnp.isfinite(t), t, 0.0), ok
 
 
-@partial(jax.jit, static_argnames=("num_refinements", "min_inliers"))
+@partial(jax.jit, static_argnames=("num_refinements", "min_inliers", "score"))
 def lgr(src: jax.Array, ref: jax.Array, weights: jax.Array, acceptance_radius: float = 0.1,
-        num_refinements: int = 5, min_inliers: int = 3) -> LGRResult:
+        num_refinements: int = 5, min_inliers: int = 3, score: str = "count") -> LGRResult:
     """Local-to-global registration of grouped correspondences.
 
     Args:
@@ -87,8 +87,11 @@ def lgr(src: jax.Array, ref: jax.Array, weights: jax.Array, acceptance_radius: f
       acceptance_radius: a correspondence is an inlier of (R, t) when |R s + t - r| < radius (metres).
       num_refinements: re-weighted SVD steps on the best hypothesis' inliers (static).
       min_inliers: fewer inliers than this -> ``ok`` False (static).
+      score: a hypothesis' score, "count" (its inliers, the reference's) or "weight" (their summed weights).
     Returns: :class:`LGRResult`.
     """
+    if score not in ("count", "weight"):
+        raise ValueError(f"score must be 'count' or 'weight', got {score!r}")
     g, p = weights.shape
     flat_s, flat_r, flat_w = src.reshape(g * p, 3), ref.reshape(g * p, 3), weights.reshape(g * p)
     valid = flat_w > 0
@@ -99,7 +102,8 @@ def lgr(src: jax.Array, ref: jax.Array, weights: jax.Array, acceptance_radius: f
         return valid & (res < r2)
 
     rots, ts, oks = jax.vmap(weighted_kabsch)(src, ref, weights)  # one hypothesis per group
-    scores = jax.vmap(lambda r, t: jnp.sum(jnp.where(inliers(r, t), flat_w, 0.0)))(rots, ts)
+    credit = flat_w if score == "weight" else jnp.ones_like(flat_w)
+    scores = jax.vmap(lambda r, t: jnp.sum(jnp.where(inliers(r, t), credit, 0.0)))(rots, ts)
     scores = jnp.where(oks, scores, -1.0)
     best = jnp.argmax(scores).astype(jnp.int32)
     rot, t, ok = rots[best], ts[best], oks[best]
@@ -211,3 +215,57 @@ def register_outputs(outputs, patches: jax.Array, lengths: jax.Array, fine_level
     res = lgr(corr.src, corr.ref, corr.weights, acceptance_radius=acceptance_radius,
               num_refinements=num_refinements)
     return res, corr
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The reference layout's fine matching (GeoTransformer): learnable log-domain OT with a dustbin on every patch
+# pair, top-k selection with a confidence threshold, then LGR scored by inlier counts.
+
+_MASKED = -1e12  # the reference's fill for masked score entries (finite: -inf would give inf - inf = NaN)
+
+
+def log_optimal_transport(scores: jax.Array, row_masks: jax.Array, col_masks: jax.Array, alpha: jax.Array,
+                          num_iters: int = 100) -> jax.Array:
+    """Log-domain optimal transport with a dustbin row and column (SuperGlue / GeoTransformer), per patch pair.
+
+    scores (B, N, M) similarities, masks (B, N), (B, M) real points, alpha () the learnable dustbin score ->
+    (B, N + 1, M + 1) log assignment: marginals 1 on each real point, M_valid (N_valid) on the dustbin row
+    (column), normalised by N_valid + M_valid and the normaliser added back; masked entries are -1e12."""
+    b, n, m = scores.shape
+    row_pad = jnp.concatenate([~row_masks, jnp.zeros((b, 1), bool)], axis=1)  # True = masked
+    col_pad = jnp.concatenate([~col_masks, jnp.zeros((b, 1), bool)], axis=1)
+    full = jnp.concatenate([jnp.concatenate([scores, jnp.broadcast_to(alpha, (b, n, 1))], axis=2),
+                            jnp.broadcast_to(alpha, (b, 1, m + 1))], axis=1).astype(scores.dtype)
+    full = jnp.where(row_pad[:, :, None] | col_pad[:, None, :], _MASKED, full)
+    nr = jnp.sum(row_masks, axis=1).astype(scores.dtype)
+    nc = jnp.sum(col_masks, axis=1).astype(scores.dtype)
+    norm = -jnp.log(nr + nc)  # (B,)
+    log_mu = jnp.concatenate([jnp.broadcast_to(norm[:, None], (b, n)), (jnp.log(nc) + norm)[:, None]], axis=1)
+    log_nu = jnp.concatenate([jnp.broadcast_to(norm[:, None], (b, m)), (jnp.log(nr) + norm)[:, None]], axis=1)
+    log_mu = jnp.where(row_pad, _MASKED, log_mu)
+    log_nu = jnp.where(col_pad, _MASKED, log_nu)
+
+    def body(_, uv):
+        u, v = uv
+        u = log_mu - jax.nn.logsumexp(full + v[:, None, :], axis=2)
+        v = log_nu - jax.nn.logsumexp(full + u[:, :, None], axis=1)
+        return u, v
+
+    u, v = jax.lax.fori_loop(0, num_iters, body, (jnp.zeros((b, n + 1), scores.dtype),
+                                                 jnp.zeros((b, m + 1), scores.dtype)))
+    return full + u[:, :, None] + v[:, None, :] - norm[:, None, None]
+
+
+def topk_correspondences(score: jax.Array, row_masks: jax.Array, col_masks: jax.Array, k: int,
+                         threshold: float, mutual: bool) -> jax.Array:
+    """(B, N, M) bool: entries among the k best of their row (and, ``mutual``, of their column; otherwise of
+    either) with score > ``threshold``, on real points (GeoTransformer's fine-matching selection).
+    ``score``: (B, N, M) probabilities (exp of the log assignment without its dustbin)."""
+    def best_of_rows(s):  # (B, N, M) -> in the top k of its row
+        kth = jax.lax.top_k(s, k)[0][..., -1:]
+        return s >= kth
+
+    row = best_of_rows(score) & (score > threshold)
+    col = jnp.swapaxes(best_of_rows(jnp.swapaxes(score, 1, 2)), 1, 2) & (score > threshold)
+    corr = (row & col) if mutual else (row | col)
+    return corr & row_masks[:, :, None] & col_masks[:, None, :]
