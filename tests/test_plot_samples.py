@@ -36,3 +36,14 @@ def test_bad_runs_are_named(tmp_path, capsys):
     assert e.value.code == 2 and "bad.json" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         plot_samples.main(["--run", "no-equals-sign"])
+
+
+def test_lgr_runs_are_one_value(tmp_path):
+    a = _eval_json(tmp_path / "a.json", "3DMatch", {5000: [0.5], 250: [0.25]})
+    lg = tmp_path / "l.json"
+    lg.write_text(json.dumps({"benchmark": "3DMatch", "pairs": 4, "seeds": [0],
+                              "results": {"all": {"RR": 0.75, "RR_pairs": 0.7, "per_seed": [{"RR": 0.75}]}}}))
+    rows = plot_samples.main(["--run", f"RANSAC={a}", "--run", f"LGR={lg}", "--png", str(tmp_path / "f.png"),
+                              "--metric", "RR"])
+    assert rows[1]["samples"] == [] and rows[1]["RR_all"] == 0.75
+    assert "all points" in plot_samples.table(rows) and (tmp_path / "f.png").is_file()

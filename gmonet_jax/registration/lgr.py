@@ -75,9 +75,10 @@ def weighted_kabsch(src: jax.Array, ref: jax.Array, weights: jax.Array, rank_tol
     return rot, jnp.where(jnp.isfinite(t), t, 0.0), ok
 
 
-@partial(jax.jit, static_argnames=("num_refinements", "min_inliers", "score"))
+@partial(jax.jit, static_argnames=("num_refinements", "min_inliers", "score", "verification"))
 def lgr(src: jax.Array, ref: jax.Array, weights: jax.Array, acceptance_radius: float = 0.1,
-        num_refinements: int = 5, min_inliers: int = 3, score: str = "count") -> LGRResult:
+        num_refinements: int = 5, min_inliers: int = 3, score: str = "count",
+        verification: int | None = None) -> LGRResult:
     """Local-to-global registration of grouped correspondences.
 
     Args:
@@ -88,12 +89,17 @@ def lgr(src: jax.Array, ref: jax.Array, weights: jax.Array, acceptance_radius: f
       num_refinements: re-weighted SVD steps on the best hypothesis' inliers (static).
       min_inliers: fewer inliers than this -> ``ok`` False (static).
       score: a hypothesis' score, "count" (its inliers, the reference's) or "weight" (their summed weights).
-    Returns: :class:`LGRResult`.
+      verification: score and refine on the ``verification`` correspondences of largest weight only (static;
+        None: all G x P). Hypotheses x correspondences is the cost that grows fastest.
+    Returns: :class:`LGRResult` (``inlier_mask`` over the verification set when it is given).
     """
     if score not in ("count", "weight"):
         raise ValueError(f"score must be 'count' or 'weight', got {score!r}")
     g, p = weights.shape
     flat_s, flat_r, flat_w = src.reshape(g * p, 3), ref.reshape(g * p, 3), weights.reshape(g * p)
+    if verification is not None and verification < g * p:
+        flat_w, keep = jax.lax.top_k(flat_w, verification)
+        flat_s, flat_r = flat_s[keep], flat_r[keep]
     valid = flat_w > 0
     r2 = acceptance_radius * acceptance_radius
 
@@ -197,10 +203,11 @@ def patch_correspondences(ref_points: jax.Array, ref_feats: jax.Array, ref_overl
     return PatchCorrespondences(src, ref, w, ref_nodes, src_nodes, coarse_scores)
 
 
-@partial(jax.jit, static_argnames=("num_coarse", "num_refinements", "iters"))
+@partial(jax.jit, static_argnames=("num_coarse", "num_refinements", "iters", "verification"))
 def register_outputs(outputs, patches: jax.Array, lengths: jax.Array, fine_level: int | jax.Array,
                      num_coarse: int = 128, acceptance_radius: float = 0.1, temperature: float = 0.1,
-                     iters: int = 10, num_refinements: int = 5) -> tuple[LGRResult, PatchCorrespondences]:
+                     iters: int = 10, num_refinements: int = 5, verification: int | None = 4096
+                     ) -> tuple[LGRResult, PatchCorrespondences]:
     """GMONet's outputs for one pair -> LGR estimate (device only; vmap over pairs).
 
     outputs: ``model.gmonet.Outputs`` of the pair; patches: (2, Nc, k) the batch's superpoint patches; lengths:
@@ -213,7 +220,7 @@ def register_outputs(outputs, patches: jax.Array, lengths: jax.Array, fine_level
         outputs.fine_points[1], outputs.fine_feats[1], outputs.fine_overlap[1], patches[1],
         ref_nodes, src_nodes, scores, lengths[0, fine_level], lengths[1, fine_level], temperature, iters)
     res = lgr(corr.src, corr.ref, corr.weights, acceptance_radius=acceptance_radius,
-              num_refinements=num_refinements)
+              num_refinements=num_refinements, verification=verification)
     return res, corr
 
 

@@ -1,0 +1,105 @@
+"""Local-to-global registration on the device: seconds per pair one at a time vs batched (vmap) over B pairs.
+
+    python -m experiments.bench_lgr --checkpoint runs/train_3dmatch [--pairs DIR | --data-root DIR] [--batch 32]
+
+The network outputs of ``--batch`` pairs (padded to one budget) are computed first; then
+``registration.lgr.register_outputs`` (coarse matches -> per-patch OT -> LGR) is timed per pair in a loop of
+jitted calls and as one ``jax.vmap`` over the stacked pairs. Prints a table; ``--json`` writes it. RR of LGR
+against RANSAC comes from ``eval_3dmatch --estimator lgr|ransac`` (docs/benchmarks.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+from pathlib import Path
+
+from experiments.common import add_verbose_arg, check_output_file, command, positive_int
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m experiments.bench_lgr", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--checkpoint", type=Path, required=True, help="orbax workdir / step folder or .npz export")
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--pairs", type=Path, help="folder of npz pair files (default: the synthetic test split)")
+    src.add_argument("--data-root", type=Path, help="3DMatch root in the GeoTransformer layout (test split)")
+    p.add_argument("--batch", type=positive_int, default=32, help="pairs per batched call (default 32)")
+    p.add_argument("--repeats", type=positive_int, default=3, help="timed repetitions (median; default 3)")
+    p.add_argument("--json", type=Path, help="write the results here")
+    add_verbose_arg(p)
+    return p
+
+
+def _source(args):
+    from gmonet_jax.data.sources import NpzPairSource, ThreeDMatchSource
+
+    if args.pairs is not None:
+        return NpzPairSource(args.pairs)
+    if args.data_root is not None:
+        return ThreeDMatchSource(args.data_root, "test", benchmark="3DMatch")
+    from gmonet_jax.data import synthetic
+
+    return ThreeDMatchSource(synthetic.ensure_default_dataset(), "test", benchmark="3DMatch")
+
+
+@command
+def main(argv: list[str] | None = None) -> dict:
+    args = build_parser().parse_args(argv)
+    check_output_file(args.json, "--json")
+    import jax
+    import jax.numpy as jnp
+
+    from gmonet_jax.checkpoint import load_params
+    from gmonet_jax.data.loader import calibrate_budget_ladder, make_batch, repad_batch, stack_batches
+    from gmonet_jax.data.sources import SubsetSource
+    from gmonet_jax.model import gmonet
+    from gmonet_jax.registration.lgr import register_outputs
+
+    params, cfg = load_params(args.checkpoint)
+    source = _source(args)
+    source = SubsetSource(source, range(min(args.batch, len(source))))
+    n = len(source)
+    ladder = calibrate_budget_ladder(source, cfg.data, training=False, num_pairs=n, num_classes=1, margin=1.0)
+    batches = [make_batch(source[i], cfg.data, training=False, ladder=ladder) for i in range(n)]
+    budget = tuple(max(v) for v in zip(*(b.budget() for b in batches), strict=True))  # one shape for all
+    batches = [repad_batch(b, budget, cfg.data.fine_level) for b in batches]
+    stacked = jax.tree.map(jnp.asarray, stack_batches(batches))
+    apply = jax.jit(jax.vmap(lambda b: gmonet.apply(params, b, cfg.model)))
+    outs = jax.block_until_ready(apply(stacked))
+    ec, fl = cfg.eval, cfg.model.fine_level
+    kw = dict(num_coarse=ec.lgr_num_coarse, acceptance_radius=ec.lgr_acceptance_radius,
+              temperature=ec.lgr_temperature, iters=ec.lgr_sinkhorn_iters, num_refinements=ec.lgr_refinements)
+    single = jax.jit(lambda o, p, ln: register_outputs(o, p, ln, fl, **kw)[0].transform)
+    batched = jax.jit(jax.vmap(lambda o, p, ln: register_outputs(o, p, ln, fl, **kw)[0].transform))
+    pick = lambda i: jax.tree.map(lambda x: x[i], (outs, stacked.patches, stacked.lengths))  # noqa: E731
+    parts = [pick(i) for i in range(n)]
+    jax.block_until_ready(single(*parts[0]))
+    jax.block_until_ready(batched(outs, stacked.patches, stacked.lengths))
+    loop_t, batch_t = [], []
+    for _ in range(args.repeats):
+        t = time.perf_counter()
+        for part in parts:
+            jax.block_until_ready(single(*part))
+        loop_t.append((time.perf_counter() - t) / n)
+        t = time.perf_counter()
+        jax.block_until_ready(batched(outs, stacked.patches, stacked.lengths))
+        batch_t.append((time.perf_counter() - t) / n)
+    dev = jax.devices()[0]
+    res = {"checkpoint": str(args.checkpoint), "preset": cfg.name, "pairs": n, "budget": list(budget),
+           "num_coarse": ec.lgr_num_coarse, "patch_k": cfg.data.patch_k, "device": dev.device_kind,
+           "loop_s_per_pair": statistics.median(loop_t), "vmap_s_per_pair": statistics.median(batch_t)}
+    res["speedup"] = res["loop_s_per_pair"] / res["vmap_s_per_pair"]
+    print(f"LGR on {n} pairs ({cfg.name}, {ec.lgr_num_coarse} superpoint matches x patches of "
+          f"{cfg.data.patch_k}, budget {list(budget)}, {dev.device_kind}):")
+    print(f"  one pair at a time  {1000 * res['loop_s_per_pair']:8.1f} ms per pair")
+    print(f"  vmap over {n:<3} pairs {1000 * res['vmap_s_per_pair']:8.1f} ms per pair  ({res['speedup']:.2f}x)")
+    if args.json:
+        args.json.write_text(json.dumps(res, indent=1))
+    return res
+
+
+if __name__ == "__main__":
+    main()
