@@ -446,26 +446,26 @@ def _pair_incidences_dense(ref_owner, src_owner, pi, qj, ncr, ncs):  # pragma: n
     point), and a point counts once per superpoint pair (the table remembers the last point that counted).
     Pairs with a point in no patch (owner -1) are skipped. O(pairs + points + ncr * ncs)."""
     size = ncr * ncs
-    rc = np.zeros(size, np.int64)
-    sc = np.zeros(size, np.int64)
-    last = np.full(size, -1, np.int64)
-    for t in _counting_order(pi, ref_owner.shape[0]):
-        a, b = ref_owner[pi[t]], src_owner[qj[t]]
-        if a >= 0 and b >= 0:
-            k = a * ncs + b
-            if last[k] != pi[t]:
-                last[k] = pi[t]
-                rc[k] += 1
-    last[:] = -1
-    for t in _counting_order(qj, src_owner.shape[0]):
-        a, b = ref_owner[pi[t]], src_owner[qj[t]]
-        if a >= 0 and b >= 0:
-            k = a * ncs + b
-            if last[k] != qj[t]:
-                last[k] = qj[t]
-                sc[k] += 1
+    rc = _distinct_per_pair(_counting_order(pi, ref_owner.shape[0]), pi, ref_owner, src_owner, pi, qj, ncs, size)
+    sc = _distinct_per_pair(_counting_order(qj, src_owner.shape[0]), qj, ref_owner, src_owner, pi, qj, ncs, size)
     keys = np.flatnonzero(rc)
     return keys, rc[keys], sc[keys]
+
+
+@nb.njit(nogil=True, cache=True)
+def _distinct_per_pair(order, point, ref_owner, src_owner, pi, qj, ncs, size):  # pragma: no cover - compiled
+    """Per superpoint pair, the number of distinct ``point[t]`` over the close pairs t (visited in ``order``,
+    grouped by that point, so a repeat is always the last one counted)."""
+    counts = np.zeros(size, np.int64)
+    last = np.full(size, -1, np.int64)
+    for t in order:
+        a, b = ref_owner[pi[t]], src_owner[qj[t]]
+        if a >= 0 and b >= 0:
+            k = a * ncs + b
+            if last[k] != point[t]:
+                last[k] = point[t]
+                counts[k] += 1
+    return counts
 
 
 DENSE_PAIR_TABLE = 1 << 24  # superpoint pairs up to which the dense incidence table is used

@@ -38,6 +38,12 @@ def make_pfgw_problem(n=256, outlier_frac=0.3, feat_noise=0.6, pos_noise=0.02, d
     fy = np.concatenate([fx[rows] + feat_noise / np.sqrt(dim) * rng.normal(size=(n_in, dim)),
                          rng.normal(size=(n - n_in, dim))])
     fy /= np.linalg.norm(fy, axis=1, keepdims=True)
+    return _problem(rng, x, fx, y, fy, rows, alpha, geometry_only_intra)
+
+
+def _problem(rng, x, fx, y, fy, rows, alpha, geometry_only_intra=False) -> dict:
+    """Permute Y (its first len(rows) points are the inliers of ``rows``), build the normalised costs."""
+    n, n_in = len(y), len(rows)
     match = np.concatenate([rows, -np.ones(n - n_in, np.int64)])
     perm = rng.permutation(n)
     y, fy, match = y[perm], fy[perm], match[perm]
@@ -50,8 +56,8 @@ def make_pfgw_problem(n=256, outlier_frac=0.3, feat_noise=0.6, pos_noise=0.02, d
     cpq = _cdist(fx, fy)
     f32 = lambda a: np.asarray(a, np.float32)
     return {
-        "C1": f32(c1 / scale), "C2": f32(c2 / scale), "CPQ": f32(cpq / cpq.max()),
-        "p": np.full(n, 1.0 / n, np.float32), "q": np.full(n, 1.0 / n, np.float32),
+        "C1": f32(c1 / scale), "C2": f32(c2 / scale), "CPQ": f32(cpq / max(cpq.max(), 1e-12)),
+        "p": np.full(len(x), 1.0 / len(x), np.float32), "q": np.full(n, 1.0 / n, np.float32),
         "s": np.float32(n_in / n), "alpha": np.float32(alpha), "match_of_col": match,
         "X": f32(x), "Y": f32(y), "FX": f32(fx), "FY": f32(fy),
     }
@@ -75,20 +81,7 @@ def make_symmetric_problem(n=64, group_size=8, outlier_frac=0.2, feat_noise=0.05
     fy = np.concatenate([fx[rows], centers[rng.integers(0, groups, n - n_in)]])
     fy = fy + feat_noise / np.sqrt(dim) * rng.normal(size=fy.shape)
     fy /= np.linalg.norm(fy, axis=1, keepdims=True)
-    match = np.concatenate([rows, -np.ones(n - n_in, np.int64)])
-    perm = rng.permutation(n)
-    y, fy, match = y[perm], fy[perm], match[perm]
-    c1 = _cdist(fx, fx) + alpha * _cdist(x, x)
-    c2 = _cdist(fy, fy) + alpha * _cdist(y, y)
-    scale = max(c1.max(), c2.max())
-    cpq = _cdist(fx, fy)
-    f32 = lambda a: np.asarray(a, np.float32)
-    return {
-        "C1": f32(c1 / scale), "C2": f32(c2 / scale), "CPQ": f32(cpq / max(cpq.max(), 1e-12)),
-        "p": np.full(n, 1.0 / n, np.float32), "q": np.full(n, 1.0 / n, np.float32),
-        "s": np.float32(n_in / n), "alpha": np.float32(alpha), "match_of_col": match,
-        "X": f32(x), "Y": f32(y), "FX": f32(fx), "FY": f32(fy),
-    }
+    return _problem(rng, x, fx, y, fy, rows, alpha)
 
 
 def recovered_fraction(plan, match_of_col) -> float:
