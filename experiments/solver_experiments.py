@@ -339,12 +339,7 @@ def study_scaling(n: int, trials: int, seed: int, quick: bool) -> tuple[dict, ob
     cfg = PGMOConfig(gw_weight=1.0)
     sizes = [16, 32] if quick else [64, 128, 256, 512, 1024, 2048]
     pot_max = 32 if quick else 512
-    try:
-        import ott  # noqa: F401
-
-        have_ott = True
-    except ImportError:
-        have_ott = False
+    have_ott = _ott_gw_seconds(None) is not None  # optional (the bench extra)
     by_n = {"N": sizes, "pgmo_s": [], "pot_partial_s": [], "ott_gw_s": []}
     for size in sizes:
         d = make_pfgw_problem(size, 0.3, seed=seed + size)
@@ -394,16 +389,23 @@ def study_scaling(n: int, trials: int, seed: int, quick: bool) -> tuple[dict, ob
 
 
 def _ott_gw_seconds(d) -> float | None:
-    """ott-jax's entropic (balanced) GW on the problem's intra costs, seconds per solve after compilation."""
+    """ott-jax's entropic (balanced) GW on the problem's intra costs, seconds per solve after compilation; None
+    when ott-jax is not installed or does not import (``d`` None: only that check, 0.0 when it imports)."""
+    import warnings
+
     try:
-        import jax
-        import jax.numpy as jnp
-        from ott.geometry import geometry
-        from ott.problems.quadratic import quadratic_problem
-        from ott.solvers.linear import sinkhorn as ott_sinkhorn
-        from ott.solvers.quadratic import gromov_wasserstein
-    except ImportError:
+        with warnings.catch_warnings():  # ott's jaxopt dependency warns that it is unmaintained
+            warnings.simplefilter("ignore", DeprecationWarning)
+            import jax
+            import jax.numpy as jnp
+            from ott.geometry import geometry
+            from ott.problems.quadratic import quadratic_problem
+            from ott.solvers.linear import sinkhorn as ott_sinkhorn
+            from ott.solvers.quadratic import gromov_wasserstein
+    except Exception:  # noqa: BLE001 - any import failure of an optional dependency means "not available"
         return None
+    if d is None:
+        return 0.0
     geom_x, geom_y = geometry.Geometry(cost_matrix=jnp.asarray(d["C1"])), geometry.Geometry(
         cost_matrix=jnp.asarray(d["C2"]))
     solver = gromov_wasserstein.GromovWasserstein(ott_sinkhorn.Sinkhorn(), epsilon=0.03, max_iterations=20)

@@ -244,7 +244,7 @@ class EvalReport:
             "results": results,
             "FMR": top["FMR"],
             "IR": top["IR"],
-            "IR_FMR_samples": samples_label(max(self.samples)),
+            "IR_FMR_samples": "all" if max(self.samples) == ALL_POINTS else max(self.samples),
             "estimator": self.estimator,
             "pairs_without_gt_info": self.missing_info,
             "per_pair": [
