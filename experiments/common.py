@@ -215,6 +215,18 @@ def apply_overrides(cfg: Config, overrides: list[str]) -> Config:
     return cfg
 
 
+def checkpoint_or_preset(checkpoint, preset: str, overrides: list[str]):
+    """(params, config) of ``checkpoint`` (its stored config, with the ``--set`` overrides) when one is given,
+    else (None, the preset's config with the overrides): the "measure at trained or initial parameters" choice
+    of the analysis commands."""
+    if checkpoint is None:
+        return None, build_config(preset, overrides)
+    from gmonet_jax.checkpoint import load_checkpoint_params
+
+    params, stored, _ = load_checkpoint_params(checkpoint)
+    return params, apply_overrides(stored, overrides)
+
+
 def build_config(preset: str, overrides: list[str], epochs: int | None = None, extra_presets=None) -> Config:
     """Preset (``extra_presets``: command-specific name -> factory, tried first) + overrides + epochs."""
     extra = extra_presets or {}

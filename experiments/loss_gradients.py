@@ -21,8 +21,7 @@ from pathlib import Path
 from experiments.common import (
     add_override_args,
     add_verbose_arg,
-    apply_overrides,
-    build_config,
+    checkpoint_or_preset,
     comma_list,
     command,
     nonneg_int,
@@ -95,14 +94,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     args = build_parser().parse_args(argv)
     if args.num_pairs < 1:
         raise SystemExit(f"--num-pairs must be >= 1, got {args.num_pairs}")
-    params = None
-    if args.checkpoint is not None:
-        from gmonet_jax.checkpoint import load_checkpoint_params
-
-        params, stored, _ = load_checkpoint_params(args.checkpoint)
-        cfg = apply_overrides(stored, args.overrides)
-    else:
-        cfg = build_config(args.preset, args.overrides)
+    params, cfg = checkpoint_or_preset(args.checkpoint, args.preset, args.overrides)
     import jax
     import jax.numpy as jnp
 
