@@ -1,0 +1,144 @@
+"""JAX's multi-process runtime for gmonet_jax: start-up with clear errors, and a local launcher.
+
+* :func:`initialize` - ``jax.distributed.initialize`` from ``--coordinator HOST:PORT --num-processes N
+  --process-id I`` (all three, or none: then a cluster JAX recognises by itself, e.g. SLURM, or a single
+  process). On CPU it switches JAX's multi-process collectives on (the gloo implementation,
+  ``jax_cpu_collectives_implementation``), which must happen before the runtime starts.
+* :func:`launch_local` - ``--local-processes N``: run N copies of a command on this machine wired to a local
+  coordinator; when one copy fails the others are stopped within ``grace_s`` seconds (no hang).
+
+The training and evaluation commands do not use these yet: a multi-process training run also needs every
+process to build only its share of each global batch and only process 0 to write (see docs/architecture.md).
+``python -m experiments.distributed_check`` exercises this module end to end.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+
+from gmonet_jax.errors import InputError
+
+__all__ = ["initialize", "launch_local", "parse_coordinator", "free_port"]
+
+#: environment variables by which a cluster JAX detects by itself announces several processes
+_CLUSTER_ENV = {"SLURM_NTASKS": "SLURM", "OMPI_COMM_WORLD_SIZE": "Open MPI", "JAX_COORDINATOR_ADDRESS": "JAX"}
+
+
+def parse_coordinator(text: str) -> tuple[str, int]:
+    """``HOST:PORT`` -> (host, port); InputError naming ``--coordinator`` otherwise."""
+    host, sep, port = str(text).rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise InputError(f"--coordinator {text!r}: expected HOST:PORT (e.g. 10.0.0.1:29500)")
+    return host, int(port)
+
+
+def _cluster() -> str | None:
+    for var, name in _CLUSTER_ENV.items():
+        value = os.environ.get(var, "")
+        if var == "JAX_COORDINATOR_ADDRESS" and value:
+            return name
+        if value.isdigit() and int(value) > 1:
+            return name
+    return None
+
+
+def initialize(coordinator: str | None = None, num_processes: int | None = None, process_id: int | None = None,
+               *, timeout_s: int = 300, heartbeat_timeout_s: int = 100, shutdown_timeout_s: int = 10
+               ) -> tuple[int, int]:
+    """Start JAX's multi-process runtime; returns (process index, process count).
+
+    Give all of ``coordinator`` / ``num_processes`` / ``process_id`` or none. None on a cluster JAX recognises
+    (SLURM, Open MPI, ``JAX_COORDINATOR_ADDRESS``): ``jax.distributed.initialize()`` detects them; none
+    elsewhere: a single process, nothing started. Errors name the option: a partial set, a process id outside
+    [0, N), N < 1, a malformed address. A process that cannot reach the coordinator within ``timeout_s`` fails;
+    one that stops answering is declared dead by the others after ``heartbeat_timeout_s``; a process that exits
+    waits at most ``shutdown_timeout_s`` for the others at the shutdown barrier.
+    """
+    import jax
+
+    given = {"--coordinator": coordinator, "--num-processes": num_processes, "--process-id": process_id}
+    if any(v is not None for v in given.values()) and any(v is None for v in given.values()):
+        missing = ", ".join(k for k, v in given.items() if v is None)
+        raise InputError(f"multi-process start-up needs --coordinator, --num-processes and --process-id together; "
+                         f"missing {missing}")
+    if coordinator is None:
+        cluster = _cluster()
+        if cluster is None:
+            return 0, 1
+        _cpu_collectives(jax)
+        jax.distributed.initialize(initialization_timeout=timeout_s, heartbeat_timeout_seconds=heartbeat_timeout_s,
+                                   shutdown_timeout_seconds=shutdown_timeout_s)
+        return jax.process_index(), jax.process_count()
+    parse_coordinator(coordinator)
+    if int(num_processes) < 1:
+        raise InputError(f"--num-processes {num_processes}: must be >= 1")
+    if not 0 <= int(process_id) < int(num_processes):
+        raise InputError(f"--process-id {process_id}: must be in [0, --num-processes = {num_processes})")
+    _cpu_collectives(jax)
+    jax.distributed.initialize(coordinator_address=coordinator, num_processes=int(num_processes),
+                               process_id=int(process_id), initialization_timeout=timeout_s,
+                               heartbeat_timeout_seconds=heartbeat_timeout_s,
+                               shutdown_timeout_seconds=shutdown_timeout_s)
+    return jax.process_index(), jax.process_count()
+
+
+def _cpu_collectives(jax) -> None:
+    """Cross-process collectives on CPU need an implementation chosen before the backend starts (gloo ships with
+    jaxlib); accelerators bring their own."""
+    if os.environ.get("JAX_PLATFORMS", "cpu").split(",")[0] in ("", "cpu"):
+        jax.config.update("jax_cpu_collectives_implementation", "gloo")
+
+
+def free_port() -> int:
+    """A TCP port that is free on this machine now (for a local coordinator)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def launch_local(num: int, module: str, argv: Sequence[str], *, grace_s: float = 20.0, env: dict | None = None,
+                 log=print) -> int:
+    """Run ``python -m module argv --coordinator 127.0.0.1:PORT --num-processes num --process-id i`` for i < num
+    and wait. Returns 0 when all succeed, else the first failing copy's exit status; after a failure the other
+    copies get SIGTERM, and SIGKILL ``grace_s`` seconds later, so nothing waits forever on a dead peer.
+    Each copy sees one CPU device (a forced host device count in ``XLA_FLAGS`` is dropped)."""
+    if num < 1:
+        raise InputError(f"--local-processes {num}: must be >= 1")
+    port = free_port()
+    child_env = dict(os.environ if env is None else env)
+    flags = [f for f in child_env.get("XLA_FLAGS", "").split() if "host_platform_device_count" not in f]
+    child_env["XLA_FLAGS"] = " ".join(flags)
+    procs = []
+    for i in range(num):
+        cmd = [sys.executable, "-m", module, *argv, "--coordinator", f"127.0.0.1:{port}", "--num-processes", str(num),
+               "--process-id", str(i)]
+        procs.append(subprocess.Popen(cmd, env=child_env))
+    log(f"[distributed] started {num} local processes of {module}, coordinator 127.0.0.1:{port}")
+    failed = None
+    while any(p.poll() is None for p in procs):
+        for i, p in enumerate(procs):
+            if p.poll() not in (None, 0) and failed is None:
+                failed = (i, p.returncode)
+                log(f"[distributed] process {i} exited with status {p.returncode}; stopping the others")
+                for q in procs:
+                    if q.poll() is None:
+                        q.terminate()
+                deadline = time.monotonic() + grace_s
+                while any(q.poll() is None for q in procs) and time.monotonic() < deadline:
+                    time.sleep(0.1)
+                for q in procs:
+                    if q.poll() is None:
+                        q.kill()
+        time.sleep(0.1)
+    if failed is None:
+        bad = [(i, p.returncode) for i, p in enumerate(procs) if p.returncode != 0]
+        failed = bad[0] if bad else None
+    if failed is None:
+        return 0
+    code = int(failed[1])
+    return code if code > 0 else 128 - code  # killed by signal k: 128 + k, as a shell reports it
