@@ -82,42 +82,29 @@ def simple_loss(out, batch):
             + bce(out.coarse_overlap_logits, c_lab.astype(jnp.float32), out.coarse_mask) + feat + fine)
 
 
-def _decoder_timings(params, batch, mc, repeats: int) -> dict:
+def _decoder_timings(params, batch, mc, skips, coarse, repeats: int) -> dict:
     """The decoder's forward time from its own input (``decoder_s``) and that of its last layer alone
     (``decoder_last_layer_s``: nearest upsampling to the fine level + skip concat + unary; with the paper's
-    layout the level-0 layer)."""
+    layout the level-0 layer). ``skips``, ``coarse``: the encoder's and the transformer's outputs."""
     import jax
-    import jax.numpy as jnp
 
     from gmonet_jax.model import backbone
-    from gmonet_jax.model import kpconv as kp
 
-    def with_taps(p, b):
-        taps: dict = {}
-        return gmonet.apply(p, b, mc, taps=taps), taps
-
-    out, taps = jax.jit(with_taps)(params, batch)  # every layer's output
-    skips = [taps[n] for n in backbone.layer_names(mc) if n == "res0_1" or n.endswith("_2")]
     cl, fl = mc.num_stages - 1, mc.fine_level
-    if mc.layout == "geotransformer":
-        dec_in = skips[cl]
-    else:
-        dec_in = jnp.concatenate([taps["transformer"], jnp.where(out.coarse_mask, out.coarse_overlap, 0.0)[..., None]],
-                                 axis=-1)
-    dec = jax.jit(lambda p, x, s, b: backbone.decoder(p["decoder"], x, s, b, mc))
-    dec(params, dec_in, skips, batch)
-    prev = taps[f"dec{fl + 1}"] if fl + 1 < cl else dec_in
-    masks = backbone.level_masks(batch)
+    c_mask = backbone.level_masks(batch)[cl]
+    dec_in = jax.jit(lambda p, c, s: gmonet.decoder_input(p, c, s, c_mask, mc)[0])(params, coarse, skips)
 
-    def last(p, x, skip, b):
-        x = jax.vmap(backbone.nearest_upsample)(x, b.upsampling[fl], b.lengths[:, fl + 1])
-        return kp.unary(p["decoder"][f"dec{fl}"], jnp.concatenate([x, skip], -1), masks[fl], mc.group_norm,
-                        relu=False)
+    def with_taps(p, x, s, b):
+        taps: dict = {}
+        return backbone.decoder(p["decoder"], x, s, b, mc, taps), taps
 
-    last_j = jax.jit(last)
-    last_j(params, prev, skips[fl], batch)
+    dec = jax.jit(with_taps)
+    taps = dec(params, dec_in, skips, batch)[1]
+    prev = taps[f"dec{fl + 1}"] if fl + 1 < cl else dec_in  # the last layer's input
+    last = jax.jit(lambda p, x, s, b: backbone.decoder_layer(p["decoder"][f"dec{fl}"], x, s, b, fl, mc, relu=False))
+    last(params, prev, skips[fl], batch)
     return {"decoder_s": _timed(dec, params, dec_in, skips, batch, repeats=repeats),
-            "decoder_last_layer_s": _timed(last_j, params, prev, skips[fl], batch, repeats=repeats)}
+            "decoder_last_layer_s": _timed(last, params, prev, skips[fl], batch, repeats=repeats)}
 
 
 def run(preset: str, pair_path: Path, repeats: int, tight: bool = True, import_state_dict: bool = False) -> dict:
@@ -165,10 +152,10 @@ def run(preset: str, pair_path: Path, repeats: int, tight: bool = True, import_s
     res["backbone_encoder_s"] = _timed(enc, params, batch, repeats=repeats)
     cl = mc.num_stages - 1
     tr = jax.jit(lambda p, b, f: attention.transformer(p["transformer"], b.points[cl], f, b.lengths[:, cl], mc))
-    tr(params, batch, feats[cl])
+    coarse = tr(params, batch, feats[cl])
     res["transformer_s"] = _timed(tr, params, batch, feats[cl], repeats=repeats)
 
-    res.update(_decoder_timings(params, batch, mc, repeats))
+    res.update(_decoder_timings(params, batch, mc, feats, coarse, repeats))
 
     opt = optax.adam(cfg.train.learning_rate)
     opt_state = opt.init(params)

@@ -31,6 +31,7 @@ solver API only (``pgmo.solve`` / ``pgmo.solve_batch`` / ``pgmo.pgmo_solve``, ``
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import statistics
 import time
@@ -91,15 +92,21 @@ def _stack_fgmo(problems):
     return fgmo.FGMOProblem(st("CPQ"), st("C1"), st("C2"), ones, jnp.ones((b, problems[0]["CPQ"].shape[1]), bool))
 
 
-def _sinkhorn_batch(problems, epsilon=0.01, iters=300):
+@functools.cache
+def _batched_sinkhorn(epsilon: float, iters: int):
+    """One jitted, vmapped balanced Sinkhorn per setting (compiled once per batch shape, not per call)."""
     import jax
-    import jax.numpy as jnp
-    import numpy as np
 
     from gmonet_jax.solvers.sinkhorn import sinkhorn
 
-    run = jax.jit(jax.vmap(lambda c: sinkhorn(c, epsilon=epsilon, num_iters=iters).plan))
-    return np.asarray(run(jnp.asarray(np.stack([d["CPQ"] for d in problems]))))
+    return jax.jit(jax.vmap(lambda c: sinkhorn(c, epsilon=epsilon, num_iters=iters).plan))
+
+
+def _sinkhorn_batch(problems, epsilon=0.01, iters=300):
+    import jax.numpy as jnp
+    import numpy as np
+
+    return np.asarray(_batched_sinkhorn(epsilon, iters)(jnp.asarray(np.stack([d["CPQ"] for d in problems]))))
 
 
 def _pot_partial(d, mass=None):

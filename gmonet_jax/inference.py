@@ -7,6 +7,7 @@ Sec. IV-B) of both clouds with padding removed. Construct it from a checkpoint w
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 from typing import Any
 
@@ -44,8 +45,6 @@ class NetworkDescriber:
         """Network + local-to-global registration (``registration.lgr.register_outputs``, on device) for one
         pair: (registration, seconds of the network incl. the batch, seconds of LGR). ``eval_cfg``: the
         ``lgr_*`` settings (default: the describer's config)."""
-        import time
-
         ec = eval_cfg or self.cfg.eval
         t0 = time.perf_counter()
         out, batch = self._device_outputs(sample)

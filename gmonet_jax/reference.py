@@ -392,19 +392,17 @@ def stacked_rows(x: np.ndarray, lengths: np.ndarray) -> np.ndarray:
 # ------------------------------------------------------------------------------------------ coarse matching
 def coarse_matching(ref_feats: np.ndarray, src_feats: np.ndarray, num_correspondences: int,
                     dual_normalization: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The reference's eval-mode superpoint matching on L2-normalised features: scores
-    ``exp(-|f_i - f_j|^2)``, optionally dual-normalised (``s / sum_j s * s / sum_i s``), the top
-    ``num_correspondences`` entries. Returns (ref indices, src indices, scores), best first (float64)."""
-    r, s = np.asarray(ref_feats, np.float64), np.asarray(src_feats, np.float64)
-    d2 = np.maximum((r**2).sum(1)[:, None] + (s**2).sum(1)[None, :] - 2.0 * r @ s.T, 0.0)
-    scores = np.exp(-d2)
-    if dual_normalization:
-        scores = (scores / scores.sum(1, keepdims=True)) * (scores / scores.sum(0, keepdims=True))
-    k = min(num_correspondences, scores.size)
-    flat = np.argpartition(-scores.ravel(), k - 1)[:k]
-    flat = flat[np.argsort(-scores.ravel()[flat], kind="stable")]
-    ri, si = np.unravel_index(flat, scores.shape)
-    return ri, si, scores.ravel()[flat]
+    """The reference's eval-mode superpoint matching (``registration.lgr.coarse_matches``) evaluated in float64
+    on all superpoints: (ref indices, src indices, scores), best first."""
+    import jax.numpy as jnp
+
+    from gmonet_jax.registration.lgr import coarse_matches
+
+    with jax.enable_x64(True):
+        r, s = jnp.asarray(ref_feats, jnp.float64), jnp.asarray(src_feats, jnp.float64)
+        ri, si, sc = coarse_matches(r, s, jnp.ones(len(r), bool), jnp.ones(len(s), bool), num_correspondences,
+                                    dual_normalization)
+        return np.asarray(ri, np.int64), np.asarray(si, np.int64), np.asarray(sc, np.float64)
 
 
 def reference_embedding(params: dict, points: np.ndarray, cfg, rows: int, state_dict=None) -> np.ndarray:
@@ -835,8 +833,8 @@ def compare_fine_matching(folder) -> dict[str, Any]:
     scores = jnp.einsum("bnd,bmd->bnm", feats["ref"], feats["src"]) / np.sqrt(feats["ref"].shape[-1])
     log_assign = np.asarray(log_optimal_transport(scores, rm, sm, jnp.float32(alpha), iters))
     want = taps["out.matching_scores"]
-    real = np.concatenate([np.concatenate([np.asarray(rm), np.ones((len(want), 1), bool)], 1)], 0)
-    real = real[:, :, None] & np.concatenate([np.asarray(sm), np.ones((len(want), 1), bool)], 1)[:, None, :]
+    with_bin = lambda m: np.concatenate([np.asarray(m), np.ones((len(want), 1), bool)], 1)  # noqa: E731
+    real = with_bin(rm)[:, :, None] & with_bin(sm)[:, None, :]  # real points and the dustbins
     ot_err = _rel(log_assign[real], want[real])
     prob = jnp.exp(jnp.asarray(log_assign)[:, :-1, :-1])
     corr = np.asarray(topk_correspondences(prob, rm, sm, int(fm["topk"]), float(fm["confidence_threshold"]),

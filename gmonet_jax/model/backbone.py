@@ -137,16 +137,22 @@ def nearest_upsample(x: jax.Array, upsampling: jax.Array, c_length: jax.Array) -
     return jnp.where((idx < c_length)[:, None], y, 0.0)
 
 
+def decoder_layer(params: dict, x: jax.Array, skip: jax.Array, batch, level: int, cfg: ModelConfig,
+                  relu: bool) -> jax.Array:
+    """One decoder step: (2, N_{l+1}, C) -> nearest upsampling to level ``level``, concat the encoder skip
+    (2, N_l, C_skip), unary (GN + LeakyReLU when ``relu``; the last layer is linear) -> (2, N_l, out)."""
+    x = jax.vmap(nearest_upsample)(x, batch.upsampling[level], batch.lengths[:, level + 1])  # (2, N_l, C)
+    x = jnp.concatenate([x, skip], axis=-1)
+    return kp.unary(params, x, level_masks(batch)[level], cfg.group_norm, relu=relu)
+
+
 def decoder(params: dict, coarse: jax.Array, skips: list[jax.Array], batch, cfg: ModelConfig,
             taps: dict | None = None) -> jax.Array:
     """(2, Nc, coarse_dim) -> (2, Nf, out) at ``fine_level`` (padded rows 0; out from :func:`decoder_dims`).
     ``taps``: when a dict, each level's output is stored under ``dec{l}``."""
-    masks = level_masks(batch)
     x = coarse
     for l in range(cfg.num_stages - 2, cfg.fine_level - 1, -1):
-        x = jax.vmap(nearest_upsample)(x, batch.upsampling[l], batch.lengths[:, l + 1])  # (2, N_l, C)
-        x = jnp.concatenate([x, skips[l]], axis=-1)
-        x = kp.unary(params[f"dec{l}"], x, masks[l], cfg.group_norm, relu=l > cfg.fine_level)
+        x = decoder_layer(params[f"dec{l}"], x, skips[l], batch, l, cfg, relu=l > cfg.fine_level)
         if taps is not None:
             taps[f"dec{l}"] = x
     return x

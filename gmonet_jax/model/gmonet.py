@@ -99,6 +99,20 @@ def param_count(params_or_config) -> int:
     return int(sum(x.size for x in jax.tree_util.tree_leaves(params_or_config)))
 
 
+def decoder_input(params: dict, coarse: jax.Array, skips: list[jax.Array], coarse_mask: jax.Array,
+                  cfg: ModelConfig) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """(decoder input, coarse overlap logits (2, Nc), coarse overlap scores (2, Nc)) from the transformer output
+    ``coarse`` (2, Nc, D): GMONet's layout decodes [coarse | sigmoid(coarse overlap)] (D + 1 channels); the
+    reference's decodes the backbone's coarse features ``skips[-1]`` and has no overlap head (logits 0, scores
+    1 on real superpoints)."""
+    if cfg.layout == "geotransformer":
+        return (skips[-1], jnp.zeros(coarse_mask.shape, jnp.float32), coarse_mask.astype(jnp.float32))
+    c_logit = jnp.where(coarse_mask, kp.linear(params["coarse_overlap"], coarse)[..., 0], 0.0)  # (2, Nc)
+    c_score = jax.nn.sigmoid(c_logit)
+    dec_in = jnp.concatenate([coarse, jnp.where(coarse_mask, c_score, 0.0)[..., None]], axis=-1)  # (2, Nc, D + 1)
+    return dec_in, c_logit, c_score
+
+
 def apply(params: dict, batch, config: ModelConfig, taps: dict | None = None) -> Outputs:
     """Forward pass for one pair; pure, deterministic, jit-able with ``config`` static.
 
@@ -115,17 +129,12 @@ def apply(params: dict, batch, config: ModelConfig, taps: dict | None = None) ->
     if taps is not None:
         taps["transformer"] = coarse
     c_mask, f_mask = masks[cl], masks[fl]
+    dec_in, c_logit, c_score = decoder_input(params, coarse, skips, c_mask, cfg)
+    fine = backbone.decoder(params["decoder"], dec_in, skips, batch, cfg, taps)  # (2, Nf, out)
     if cfg.layout == "geotransformer":
-        fine = backbone.decoder(params["decoder"], skips[cl], skips, batch, cfg, taps)  # (2, Nf, Df)
-        c_logit, f_logit = jnp.zeros(c_mask.shape, jnp.float32), jnp.zeros(f_mask.shape, jnp.float32)
-        c_score, f_score = c_mask.astype(jnp.float32), f_mask.astype(jnp.float32)
+        f_logit, f_score = jnp.zeros(f_mask.shape, jnp.float32), f_mask.astype(jnp.float32)
         fine_feats = fine
     else:
-        c_logit = kp.linear(params["coarse_overlap"], coarse)[..., 0]  # (2, Nc)
-        c_logit = jnp.where(c_mask, c_logit, 0.0)
-        c_score = jax.nn.sigmoid(c_logit)  # (2, Nc)
-        dec_in = jnp.concatenate([coarse, jnp.where(c_mask, c_score, 0.0)[..., None]], axis=-1)  # (2, Nc, D + 1)
-        fine = backbone.decoder(params["decoder"], dec_in, skips, batch, cfg, taps)  # (2, Nf, Df + 1)
         f_logit = jnp.where(f_mask, fine[..., -1], 0.0)  # (2, Nf)
         f_score = jax.nn.sigmoid(f_logit)
         fine_feats = fine[..., :-1]

@@ -332,7 +332,6 @@ def evaluate(
     seeds = tuple(int(s) for s in seeds) if estimator == "ransac" else (0,)
     records: dict[tuple[int, int], list[PairResult]] = {(n, s): [] for n in nums for s in seeds}
     timing = {n: Timing() for n in nums}
-    describe_time = 0.0
     describe_times: list[float] = []
     estimator_times: list[float] = []
     missing: list[str] = []
@@ -373,7 +372,6 @@ def evaluate(
         else:
             desc = check_description(describe_fn(sample), label)
             describe_times.append(time.perf_counter() - t0)
-        describe_time += describe_times[-1]
         if k == 0 and desc is not None:  # compile the matching kernel for every sample count outside the timing
             for num in nums:
                 dummy = np.zeros((num, desc.src_feats.shape[1]), np.float32)
@@ -413,7 +411,7 @@ def evaluate(
                     transform=tuple(tuple(float(v) for v in row) for row in np.asarray(est, np.float64))))
                 bar.update(1)
     bar.close()
-    return EvalReport(benchmark, features_name, nums, seeds, names, records, timing, describe_time, missing,
+    return EvalReport(benchmark, features_name, nums, seeds, names, records, timing, sum(describe_times), missing,
                       eval_cfg.fmr_threshold, estimator, describe_times, estimator_times)
 
 

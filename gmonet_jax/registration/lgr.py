@@ -19,6 +19,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from gmonet_jax.solvers.sinkhorn import sinkhorn
+
 __all__ = ["LGRResult", "PatchCorrespondences", "coarse_matches", "lgr", "patch_correspondences", "register_outputs",
            "to_transform", "weighted_kabsch"]
 
@@ -145,16 +147,20 @@ class PatchCorrespondences(NamedTuple):
 
 
 def coarse_matches(ref_feats: jax.Array, src_feats: jax.Array, ref_mask: jax.Array, src_mask: jax.Array,
-                   num: int) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """The ``num`` best superpoint matches by dual-normalised feature affinity (GeoTransformer's coarse
-    matching): S = exp(-|f_i - f_j|^2) over real superpoints, score = S / row sum x S / column sum.
+                   num: int, dual_normalization: bool = True) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """The ``num`` best superpoint matches by feature affinity (GeoTransformer's coarse matching):
+    S = exp(-|f_i - f_j|^2) over real superpoints, dual-normalised (S / row sum x S / column sum) unless
+    ``dual_normalization`` is False.
 
-    (Nr, D), (Ns, D) L2-normalised, masks (Nr,), (Ns,) -> (ref index (num,), src index (num,), score (num,));
-    scores of pairs with a padded superpoint are 0."""
+    (Nr, D), (Ns, D), masks (Nr,), (Ns,) -> (ref index (num,), src index (num,), score (num,)), best first (ties:
+    the smaller flat index first); scores of pairs with a padded superpoint are 0."""
     valid = ref_mask[:, None] & src_mask[None, :]
-    d2 = jnp.maximum(2.0 - 2.0 * ref_feats @ src_feats.T, 0.0)  # unit features: |a - b|^2
-    s = jnp.where(valid, jnp.exp(-d2), 0.0)
-    score = s / jnp.maximum(s.sum(1, keepdims=True), 1e-12) * (s / jnp.maximum(s.sum(0, keepdims=True), 1e-12))
+    d2 = jnp.maximum(jnp.sum(jnp.square(ref_feats), 1)[:, None] + jnp.sum(jnp.square(src_feats), 1)[None, :]
+                     - 2.0 * ref_feats @ src_feats.T, 0.0)
+    score = jnp.where(valid, jnp.exp(-d2), 0.0)
+    if dual_normalization:
+        score = (score / jnp.maximum(score.sum(1, keepdims=True), 1e-12)
+                 * (score / jnp.maximum(score.sum(0, keepdims=True), 1e-12)))
     num = min(num, score.size)
     top, flat = jax.lax.top_k(score.reshape(-1), num)
     return (flat // score.shape[1]).astype(jnp.int32), (flat % score.shape[1]).astype(jnp.int32), top
@@ -162,8 +168,6 @@ def coarse_matches(ref_feats: jax.Array, src_feats: jax.Array, ref_mask: jax.Arr
 
 def _patch_plan(sim: jax.Array, rmask: jax.Array, cmask: jax.Array, temperature: float, iters: int) -> jax.Array:
     """Entropic OT on one patch pair: plan ~ exp(sim / T) with uniform marginals on the real points."""
-    from gmonet_jax.solvers.sinkhorn import sinkhorn
-
     p = rmask / jnp.maximum(rmask.sum(), 1.0)
     q = cmask / jnp.maximum(cmask.sum(), 1.0)
     return sinkhorn(-sim / temperature, p.astype(sim.dtype), q.astype(sim.dtype), epsilon=1.0, num_iters=iters).plan
