@@ -276,3 +276,61 @@ def check_workdir(args) -> None:
         from gmonet_jax.checkpoint import prepare_workdir
 
         prepare_workdir(args.workdir, resume=args.resume, overwrite=False)
+
+
+def add_distributed_args(p: argparse.ArgumentParser) -> None:
+    """The multi-process options (all three of --coordinator / --num-processes / --process-id, or none)."""
+    g = p.add_argument_group(
+        "several processes (JAX's multi-process runtime; docs: README 'Several GPUs / several hosts')")
+    g.add_argument("--coordinator", metavar="HOST:PORT",
+                   help="address of process 0's coordinator; with --num-processes and --process-id. Without them, "
+                        "a cluster JAX recognises (SLURM, Open MPI) is detected, else one process runs")
+    g.add_argument("--num-processes", type=positive_int, metavar="N", help="number of processes in the run")
+    g.add_argument("--process-id", type=nonneg_int, metavar="I", help="this process's index, 0 .. N-1")
+    g.add_argument("--local-processes", type=positive_int, metavar="N",
+                   help="start N copies of this command on this machine, wired to a local coordinator (one CPU "
+                        "device or GPU each); when one fails, the others are stopped")
+
+
+def start_distributed(args, module: str, argv: list[str] | None, timeout_s: int = 300) -> int | None:
+    """Join JAX's multi-process runtime as the options say. ``--local-processes N``: launch N copies of
+    ``module`` with the same options and return their exit status (the caller returns it); otherwise start the
+    runtime (or stay one process) and return None."""
+    from gmonet_jax import distributed
+
+    if args.local_processes is not None:
+        if args.coordinator is not None or args.process_id is not None or args.num_processes is not None:
+            raise SystemExit("--local-processes starts its own coordinator; drop --coordinator, --num-processes "
+                             "and --process-id")
+        argv = list(sys.argv[1:] if argv is None else argv)
+        return distributed.launch_local(args.local_processes, module, distributed.without_local_option(argv))
+    distributed.initialize(args.coordinator, args.num_processes, args.process_id, timeout_s=timeout_s)
+    return None
+
+
+def quiet(*_args, **_kwargs) -> None:
+    """The console of every process but process 0 of a multi-process run."""
+
+
+def first_on_primary(fn):
+    """``fn()`` on process 0, then on the others (e.g. generating a dataset cache that the others then find)."""
+    from gmonet_jax import distributed
+
+    out = fn() if distributed.is_primary() else None
+    distributed.barrier("gmonet-first-on-primary")
+    return out if distributed.is_primary() else fn()
+
+
+def kill_hook(args, process_index: int):
+    """The tests' hidden ``--kill-after-step N [--kill-process I]``: an ``on_step`` that SIGKILLs this process
+    (only process I, when given) after step N's checkpoint has landed, like a killed job; None without it."""
+    if args.kill_after_step is None or (args.kill_process is not None and args.kill_process != process_index):
+        return None
+    import signal
+
+    def on_step(step, ckpt):
+        if step == args.kill_after_step:
+            ckpt.wait()
+            os.kill(os.getpid(), signal.SIGKILL)
+
+    return on_step

@@ -17,17 +17,14 @@ from __future__ import annotations
 import argparse
 import sys
 
-from experiments.common import add_verbose_arg, command, nonneg_int, positive_int
-
-
-def add_distributed_args(p: argparse.ArgumentParser) -> None:
-    """The multi-process options (all three of --coordinator / --num-processes / --process-id, or none)."""
-    g = p.add_argument_group("several processes (JAX's multi-process runtime)")
-    g.add_argument("--coordinator", metavar="HOST:PORT", help="address of process 0's coordinator")
-    g.add_argument("--num-processes", type=positive_int, help="number of processes in the run")
-    g.add_argument("--process-id", type=nonneg_int, help="this process's index, 0 .. N-1")
-    g.add_argument("--local-processes", type=positive_int, metavar="N",
-                   help="start N copies of this command on this machine, wired to a local coordinator")
+from experiments.common import (
+    add_distributed_args,
+    add_verbose_arg,
+    command,
+    nonneg_int,
+    positive_int,
+    start_distributed,
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -42,36 +39,18 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _without_local(argv: list[str]) -> list[str]:
-    out, skip = [], False
-    for a in argv:
-        if skip:
-            skip = False
-            continue
-        if a == "--local-processes":
-            skip = True
-            continue
-        if a.startswith("--local-processes="):
-            continue
-        out.append(a)
-    return out
-
-
 @command
 def main(argv: list[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
-    from gmonet_jax import distributed
 
-    if args.local_processes is not None:
-        if args.coordinator is not None:
-            raise SystemExit("--local-processes starts its own coordinator; drop --coordinator")
-        code = distributed.launch_local(args.local_processes, "experiments.distributed_check", _without_local(argv))
+    code = start_distributed(args, "experiments.distributed_check", argv, timeout_s=args.timeout)
+    if code is not None:
         if code:
             raise SystemExit(code)
         return 0
-    index, count = distributed.initialize(args.coordinator, args.num_processes, args.process_id,
-                                          timeout_s=args.timeout)
+    from gmonet_jax import distributed
+
+    index, count = distributed.process_index(), distributed.process_count()
     if args.fail_process is not None and args.fail_process == index:
         print(f"process {index}: failing on purpose (--fail-process)", file=sys.stderr, flush=True)
         raise SystemExit(1)

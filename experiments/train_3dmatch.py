@@ -19,22 +19,25 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import signal
 import sys
 from pathlib import Path
 
 from experiments.common import (
+    add_distributed_args,
     add_override_args,
     add_verbose_arg,
     add_workdir_args,
     build_config,
     check_workdir,
     command,
+    first_on_primary,
+    kill_hook,
     looks_like_3dmatch,
     nonneg_int,
     positive_int,
+    quiet,
     shout,
+    start_distributed,
 )
 
 
@@ -70,6 +73,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=nonneg_int, default=2, help="data loader workers (default 2; 0: in-process)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--kill-after-step", type=int, default=None, help=argparse.SUPPRESS)  # tests: SIGKILL self
+    p.add_argument("--kill-process", type=int, default=None, help=argparse.SUPPRESS)  # tests: only this process
+    add_distributed_args(p)
     add_override_args(p)
     add_verbose_arg(p)
     return p
@@ -146,6 +151,12 @@ def default_preset(args) -> str:
 @command
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    code = start_distributed(args, "experiments.train_3dmatch", argv)
+    if code is not None:
+        return code
+    from gmonet_jax import distributed
+
+    primary = distributed.is_primary()
     # every option is parsed and checked before any work (data generation, loading, compiling)
     init_params = None
     if args.init_from is not None:
@@ -164,18 +175,15 @@ def main(argv=None) -> int:
     check_workdir(args)
     from gmonet_jax.train import TrainingStopped, train_and_evaluate
 
-    train_src, val_src, syn_root, _ = select_sources(args)
+    train_src, val_src, syn_root, _ = first_on_primary(  # process 0 writes the synthetic data
+        lambda: select_sources(args, log=print if primary else quiet))
     n_train = min(len(train_src), cfg.train.train_pairs or len(train_src))
     n_val = min(len(val_src), cfg.train.val_pairs or len(val_src))
-    print(f"[train] preset {cfg.name}: {n_train} of {len(train_src)} training pairs, {n_val} validation pairs, "
-          f"{cfg.train.epochs} epochs, workdir {args.workdir}")
-
-    on_step = None
-    if args.kill_after_step is not None:
-        def on_step(step, ckpt):  # noqa: F811 - test hook: die like a killed job, after the checkpoint lands
-            if step == args.kill_after_step:
-                ckpt.wait()
-                os.kill(os.getpid(), signal.SIGKILL)
+    if primary:
+        print(f"[train] preset {cfg.name}: {n_train} of {len(train_src)} training pairs, {n_val} validation pairs, "
+              f"{cfg.train.epochs} epochs, workdir {args.workdir}"
+              + (f", {distributed.process_count()} processes" if distributed.process_count() > 1 else ""))
+    on_step = kill_hook(args, distributed.process_index())
 
     try:
         summary = train_and_evaluate(
@@ -190,10 +198,13 @@ def main(argv=None) -> int:
 
         params, _, _ = load_checkpoint_params(args.workdir)
         ladder = tuple(tuple(c) for c in summary["ladder"])  # the training shapes: no new compiles
-        summary["eval"] = evaluate_synthetic(params, cfg, syn_root, args.eval_pairs or None, not args.no_progress,
-                                             ladder)
-        (args.workdir / "eval.json").write_text(json.dumps(summary["eval"], indent=1))
-    (args.workdir / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
+        summary["eval"] = evaluate_synthetic(params, cfg, syn_root, args.eval_pairs or None,
+                                             not args.no_progress and primary, ladder,
+                                             log=print if primary else quiet)
+        if primary:
+            (args.workdir / "eval.json").write_text(json.dumps(summary["eval"], indent=1))
+    if primary:
+        (args.workdir / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
     return 0
 
 

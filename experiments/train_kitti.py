@@ -30,15 +30,20 @@ import sys
 from pathlib import Path
 
 from experiments.common import (
+    add_distributed_args,
     add_override_args,
     add_verbose_arg,
     add_workdir_args,
     build_config,
     check_workdir,
     command,
+    first_on_primary,
+    kill_hook,
     nonneg_int,
     positive_int,
+    quiet,
     shout,
+    start_distributed,
 )
 from experiments.eval_3dmatch import _clean
 from gmonet_jax.config import Config, get_config
@@ -118,6 +123,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="synthetic runs: evaluate on at most N test pairs (default: all)")
     p.add_argument("--no-eval", action="store_true", help="skip the final test-split evaluation")
     p.add_argument("--workers", type=nonneg_int, default=2, help="data loader workers (default 2; 0: in-process)")
+    p.add_argument("--kill-after-step", type=int, default=None, help=argparse.SUPPRESS)  # tests: SIGKILL self
+    p.add_argument("--kill-process", type=int, default=None, help=argparse.SUPPRESS)  # tests: only this process
+    add_distributed_args(p)
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     add_override_args(p)
     add_verbose_arg(p)
@@ -215,6 +223,13 @@ def evaluate_synthetic(params, cfg: Config, sources: _Sources, max_pairs, progre
 @command
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    code = start_distributed(args, "experiments.train_kitti", argv)
+    if code is not None:
+        return code
+    from gmonet_jax import distributed
+
+    primary = distributed.is_primary()
+    say = print if primary else quiet
     # every option is parsed and checked before any work (data generation, calibration, compiling)
     real = args.pairs is not None or args.data_root is not None
     cfg = build_kitti_config(args.preset or ("kitti" if real else "kitti_cpu"), args.overrides, args.epochs)
@@ -222,7 +237,7 @@ def main(argv=None) -> int:
     from gmonet_jax.data.sources import SubsetSource
     from gmonet_jax.train import TrainingStopped, train_and_evaluate
 
-    sources, _ = select_sources(args)
+    sources, _ = first_on_primary(lambda: select_sources(args, log=say))  # process 0 writes the synthetic data
     voxel = cfg.data.voxel_size
     train_src = sources.get("train", voxel)
     val_src = train_src if sources.kind == "pairs" else sources.get("val", voxel)
@@ -230,14 +245,15 @@ def main(argv=None) -> int:
         raise SystemExit("no training pairs found")
     if args.max_train_pairs is not None:
         train_src = SubsetSource(train_src, range(min(args.max_train_pairs, len(train_src))))  # lazy
-    cfg = calibrate_limits(cfg, train_src, args.calibration_pairs)
-    print(f"[train] preset {cfg.name}: {len(train_src)} training pairs, {len(val_src)} validation pairs, "
+    cfg = calibrate_limits(cfg, train_src, args.calibration_pairs, log=say)
+    say(f"[train] preset {cfg.name}: {len(train_src)} training pairs, {len(val_src)} validation pairs, "
           f"{cfg.train.epochs} epochs, lr {cfg.train.learning_rate:g}, workdir {args.workdir}")
     try:
         summary = train_and_evaluate(
             cfg, args.workdir, train_src, val_src if len(val_src) else None, resume=args.resume,
             max_steps=args.max_steps, num_workers=args.workers, val_pairs=args.val_pairs,
-            val_rr_pairs=args.val_rr_pairs, progress=not args.no_progress, overwrite=args.overwrite)
+            val_rr_pairs=args.val_rr_pairs, progress=not args.no_progress, overwrite=args.overwrite,
+            on_step=kill_hook(args, distributed.process_index()))
     except TrainingStopped as e:
         print(f"[train] stopped: {e}", file=sys.stderr)
         return 2
@@ -245,9 +261,12 @@ def main(argv=None) -> int:
         from gmonet_jax.checkpoint import load_checkpoint_params
 
         params, _, _ = load_checkpoint_params(args.workdir)
-        summary["eval"] = evaluate_synthetic(params, cfg, sources, args.eval_pairs, not args.no_progress)
-        (args.workdir / "eval.json").write_text(json.dumps(_clean(summary["eval"]), indent=1, default=str))
-    (args.workdir / "summary.json").write_text(json.dumps(_clean(summary), indent=1, default=str))
+        summary["eval"] = evaluate_synthetic(params, cfg, sources, args.eval_pairs, not args.no_progress and primary,
+                                             log=say)
+        if primary:
+            (args.workdir / "eval.json").write_text(json.dumps(_clean(summary["eval"]), indent=1, default=str))
+    if primary:
+        (args.workdir / "summary.json").write_text(json.dumps(_clean(summary), indent=1, default=str))
     return 0
 
 

@@ -191,7 +191,12 @@ class TrainConfig(_Replace):
     lr_decay_epochs: int = 1
     grad_clip: float = 1.0
     epochs: int = 30
-    batch_size: int = 1  # pairs per step (split over the data mesh axis)
+    batch_size: int = 1  # pairs per step (split over the data mesh axis, and over the processes of a run)
+    # How the loader's pairs become steps of batch_size: "class" collects pairs of one padding budget class
+    # (least padding; one process only), "sequential" takes them in order and pads each step to the smallest
+    # class that holds all its pairs - the rule that gives the same global batches on any number of processes
+    # (a multi-process run uses it). Identical for batch_size 1.
+    grouping: str = "class"
     seed: int = 0
     max_bad_steps: int = 5  # consecutive NaN/Inf steps before stopping
     checkpoint_every: int = 1000  # steps
@@ -592,6 +597,7 @@ FIELD_RULES: dict[tuple[str, str], tuple] = {
     ("loss", "circle_pos_threshold"): _UNIT,
     ("train", "learning_rate"): _POS, ("train", "weight_decay"): _NONNEG,
     ("train", "optimizer"): _one_of("adam", "sgd"),
+    ("train", "grouping"): _one_of("class", "sequential"),
     ("train", "adam_b1"): _rule(lambda v: 0 <= v < 1, "must be in [0, 1)"),
     ("train", "adam_b2"): _rule(lambda v: 0 <= v < 1, "must be in [0, 1)"),
     ("train", "momentum"): _rule(lambda v: 0 <= v < 1, "must be in [0, 1)"), ("train", "lr_decay"): _UNIT,

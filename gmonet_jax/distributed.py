@@ -7,13 +7,18 @@
 * :func:`launch_local` - ``--local-processes N``: run N copies of a command on this machine wired to a local
   coordinator; when one copy fails the others are stopped within ``grace_s`` seconds (no hang).
 
-The training and evaluation commands do not use these yet: a multi-process training run also needs every
-process to build only its share of each global batch and only process 0 to write (see docs/architecture.md).
-``python -m experiments.distributed_check`` exercises this module end to end.
+* Helpers the training and evaluation code uses so that the same code runs on one process or many:
+  :func:`process_share` (which rows of a global batch this process builds), :func:`is_primary` (only process 0
+  writes run files), :func:`gather_objects` (every process's JSON-able result, in process order),
+  :func:`barrier`, and :func:`without_local_option` (the argv a launched copy gets).
+
+``python -m experiments.distributed_check`` exercises the runtime end to end; ``tests/test_distributed.py`` runs
+training and evaluation on two real processes.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import socket
 import subprocess
@@ -23,7 +28,8 @@ from collections.abc import Sequence
 
 from gmonet_jax.errors import InputError
 
-__all__ = ["initialize", "launch_local", "parse_coordinator", "free_port"]
+__all__ = ["initialize", "launch_local", "parse_coordinator", "free_port", "process_index", "process_count",
+           "is_primary", "process_share", "gather_objects", "barrier", "without_local_option"]
 
 #: environment variables by which a cluster JAX detects by itself announces several processes
 _CLUSTER_ENV = {"SLURM_NTASKS": "SLURM", "OMPI_COMM_WORLD_SIZE": "Open MPI", "JAX_COORDINATOR_ADDRESS": "JAX"}
@@ -84,6 +90,9 @@ def initialize(coordinator: str | None = None, num_processes: int | None = None,
                                process_id=int(process_id), initialization_timeout=timeout_s,
                                heartbeat_timeout_seconds=heartbeat_timeout_s,
                                shutdown_timeout_seconds=shutdown_timeout_s)
+    if jax.process_count() != int(num_processes):  # the coordinator's count wins; a disagreement is a user error
+        raise InputError(f"--num-processes {num_processes}: the coordinator at {coordinator} runs "
+                         f"{jax.process_count()} processes; give every process the same --num-processes")
     return jax.process_index(), jax.process_count()
 
 
@@ -142,3 +151,73 @@ def launch_local(num: int, module: str, argv: Sequence[str], *, grace_s: float =
         return 0
     code = int(failed[1])
     return code if code > 0 else 128 - code  # killed by signal k: 128 + k, as a shell reports it
+
+
+def without_local_option(argv: Sequence[str]) -> list[str]:
+    """``argv`` without ``--local-processes N`` (what each launched copy is given)."""
+    out, skip = [], False
+    for a in argv:
+        if skip:
+            skip = False
+        elif a == "--local-processes":
+            skip = True
+        elif not a.startswith("--local-processes="):
+            out.append(a)
+    return out
+
+
+# ----------------------------------------------------------------------------------------------------------
+# What the training and evaluation code asks of the runtime (one process: trivial answers, no communication)
+
+
+def process_index() -> int:
+    import jax
+
+    return jax.process_index()
+
+
+def process_count() -> int:
+    import jax
+
+    return jax.process_count()
+
+
+def is_primary() -> bool:
+    """True on process 0, the only one that writes run files (metrics, curves, config, eval results)."""
+    return process_index() == 0
+
+
+def process_share(batch_size: int, index: int | None = None, count: int | None = None) -> tuple[int, int]:
+    """Rows [start, stop) of a global batch of ``batch_size`` pairs that process ``index`` of ``count`` builds
+    (contiguous blocks in process order, as ``jax.make_array_from_process_local_data`` assembles them)."""
+    index = process_index() if index is None else index
+    count = process_count() if count is None else count
+    if batch_size % count:
+        raise InputError(f"train.batch_size={batch_size} must be a multiple of the number of processes ({count}): "
+                         "every process builds an equal share of each global batch")
+    share = batch_size // count
+    return index * share, (index + 1) * share
+
+
+def barrier(name: str) -> None:
+    """Wait until every process has reached this point (no-op for one process)."""
+    if process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices(name)
+
+
+def gather_objects(obj) -> list:
+    """Every process's ``obj`` (JSON-able), in process order; ``[obj]`` for one process. Floats round-trip
+    exactly (JSON writes the shortest repr), NaN included."""
+    if process_count() == 1:
+        return [obj]
+    import numpy as np
+    from jax.experimental import multihost_utils
+
+    data = np.frombuffer(json.dumps(obj).encode(), np.uint8)
+    sizes = np.asarray(multihost_utils.process_allgather(np.array([data.size], np.int64))).reshape(-1)
+    padded = np.zeros(int(sizes.max()), np.uint8)
+    padded[:data.size] = data
+    rows = np.asarray(multihost_utils.process_allgather(padded)).reshape(len(sizes), -1)
+    return [json.loads(bytes(row[:n]).decode()) for row, n in zip(rows, sizes, strict=True)]

@@ -12,7 +12,10 @@ The step is pure: ``train_step(state, batch) -> (state, metrics)``, compiled onc
 non-finite loss or gradient skips the update (params and optimizer state unchanged) and increments
 ``state.bad_steps``; the host loop stops after ``TrainConfig.max_bad_steps`` in a row. Data parallelism:
 the pair axis B of the batch is sharded over a ``data`` mesh axis, params are replicated; XLA inserts the
-gradient all-reduce, so the same code runs on 1 CPU, several GPUs, or several hosts.
+gradient all-reduce, so the same code runs on 1 CPU, several GPUs, or several hosts. On several processes
+(``gmonet_jax.distributed``) each one builds only its share of every global batch (``train.grouping =
+"sequential"``), the global batch is assembled with ``jax.make_array_from_process_local_data``, only process 0
+writes run files, and orbax checkpoints with every process taking part.
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import math
+import os
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -28,10 +32,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from gmonet_jax import losses
+from gmonet_jax import distributed, losses
 from gmonet_jax.config import Config, TrainConfig
 from gmonet_jax.data.sources import spread_subset
 from gmonet_jax.model import gmonet
@@ -195,26 +200,50 @@ eval_step = jax.jit(_eval_step, static_argnames=("cfg",))
 
 
 def data_mesh(batch_size: int, devices=None) -> Mesh:
-    """A 1-D ``data`` mesh over as many local devices as divide ``batch_size``."""
-    devices = list(devices if devices is not None else jax.devices())
-    n = math.gcd(batch_size, len(devices)) or 1
-    return Mesh(np.array(devices[:n]), ("data",))
+    """A 1-D ``data`` mesh: on each process, as many of its local devices as divide its share of ``batch_size``
+    (one process: as many devices as divide ``batch_size``), in process order."""
+    count = distributed.process_count()
+    share = batch_size // count if batch_size % count == 0 else batch_size
+    if devices is None:
+        devices = [d for p in range(count) for d in
+                   [d for d in jax.devices() if d.process_index == p][:math.gcd(share, jax.local_device_count())]]
+    else:
+        devices = list(devices)[:math.gcd(batch_size, len(devices)) or 1]
+    return Mesh(np.array(devices), ("data",))
 
 
 def shard_batch(batch, mesh: Mesh):
-    """Put a host batch (leading B axis) on the mesh, split along ``data``."""
+    """One global batch on the mesh, split along ``data``, from this process's rows of it (the whole batch for
+    one process; :func:`gmonet_jax.distributed.process_share` rows otherwise)."""
     sharding = NamedSharding(mesh, P("data"))
-    return jax.tree.map(lambda x: jax.device_put(np.asarray(x), sharding), batch)
+    return jax.tree.map(lambda x: jax.make_array_from_process_local_data(sharding, np.asarray(x)), batch)
 
 
 def replicate(tree, mesh: Mesh):
-    """Replicate a pytree (params, optimizer state) on every device of the mesh."""
+    """Replicate a pytree (params, optimizer state) on every device of the mesh (every process must pass the
+    same values)."""
     return jax.device_put(tree, NamedSharding(mesh, P()))
 
 
+def host_copy(tree):
+    """A replicated (possibly multi-process) pytree as numpy arrays on this host."""
+    return jax.tree.map(lambda x: np.asarray(x.addressable_data(0)) if isinstance(x, jax.Array) else x, tree)
+
+
+def metrics_to_host_local(metrics: PairMetrics) -> dict[str, float]:
+    """:func:`metrics_to_host` of metrics computed on this process alone (no gathering)."""
+    return _metric_means(jax.device_get(metrics), {})
+
+
 def metrics_to_host(metrics: PairMetrics, extra: dict) -> dict[str, float]:
-    """Batch-mean floats for logging (count-weighted terms are averaged over pairs that had support)."""
-    m = jax.device_get(metrics)
+    """Batch-mean floats for logging (count-weighted terms are averaged over pairs that had support); the
+    per-pair values of every process are gathered first."""
+    if distributed.process_count() > 1:
+        metrics = multihost_utils.process_allgather(metrics, tiled=True)
+    return _metric_means(jax.device_get(metrics), jax.device_get(extra))
+
+
+def _metric_means(m: PairMetrics, extra: dict) -> dict[str, float]:
     out = {}
     for name in PairMetrics._fields:
         v = np.asarray(getattr(m, name), np.float64)
@@ -223,7 +252,7 @@ def metrics_to_host(metrics: PairMetrics, extra: dict) -> dict[str, float]:
             out[name] = float(v[cnt > 0].mean()) if np.any(cnt > 0) else 0.0
         else:
             out[name] = float(v.mean())
-    for k, v in jax.device_get(extra).items():
+    for k, v in extra.items():
         out[k] = float(v)
     return out
 
@@ -231,6 +260,10 @@ def metrics_to_host(metrics: PairMetrics, extra: dict) -> dict[str, float]:
 # ----------------------------------------------------------------------------------------------------------
 # The host loop
 # ----------------------------------------------------------------------------------------------------------
+
+
+def _quiet(*_args, **_kwargs) -> None:
+    """The log of every process but process 0."""
 
 
 class TrainingStopped(RuntimeError):
@@ -305,24 +338,53 @@ def _group(items, batch_size: int, ladder=None, fine_level: int = 0):
         yield [m for _, m, _ in group], stack_batches([repad_batch(b, budget, fine_level) for _, _, b in group])
 
 
+def _group_sequential(items, share: int, ladder, fine_level: int = 0):
+    """Steps of consecutive pairs: every ``share`` items (this process's rows of one global batch) are padded to
+    the first ladder class that holds every pair of the global batch - the per-level counts of the other
+    processes' rows are gathered - and stacked. The steps do not depend on the number of processes."""
+    from gmonet_jax.data.loader import repad_batch, stack_batches
+    from gmonet_jax.data.pyramid import choose_budget
+
+    group = []
+    for meta, b in items:
+        group.append((meta, b))
+        if len(group) < share:
+            continue
+        lengths = np.concatenate([np.asarray(b.lengths) for _, b in group])  # (2 * share, L)
+        if distributed.process_count() > 1:
+            lengths = np.asarray(multihost_utils.process_allgather(lengths)).reshape(-1, lengths.shape[-1])
+        levels = choose_budget(list(lengths), ladder)
+        budget = tuple(levels) + (levels[-1], group[0][1].budget()[-1])
+        yield [m for m, _ in group], stack_batches([repad_batch(b, budget, fine_level) for _, b in group])
+        group = []
+
+
 def validate(params, cfg: Config, loader, *, max_pairs: int = 0, rr_samples=None, rr_pairs: int = 0,
              progress: bool = False) -> dict[str, float]:
     """Mean validation losses and coarse precision over ``loader`` (+ a quick registration recall).
 
+    On several processes each one evaluates the pairs its loader builds (``rows = (count, index, index + 1)``,
+    ``keep_tail``: every count-th pair) and the per-pair rows are gathered, in pair order, before the means.
     rr_pairs > 0: register that many validation pairs with the network (RANSAC, ``rr_samples`` interest
-    points) and report their recall (RMSE criterion of the evaluation module when no gt.info applies).
+    points, split over the processes) and report their recall (RMSE criterion of the evaluation module when no
+    gt.info applies).
     """
     from gmonet_jax.data.loader import stack_batches
 
+    local_params = jax.tree.map(jnp.asarray, host_copy(params))  # this process's own copy: local work only
     rows = []
     key = jax.random.PRNGKey(1234)
-    for i, (_, b) in enumerate(loader.epoch_iter()):
+    block = loader.positions.block
+    for _, b in loader.epoch_iter():
+        i = loader.step - 1  # the pair's position in the epoch (the same whatever the number of processes)
         if max_pairs and i >= max_pairs:
             break
-        m = eval_step(params, jax.tree.map(jnp.asarray, stack_batches([b])), jax.random.fold_in(key, i), cfg)
-        rows.append(metrics_to_host(m, {}))
+        m = eval_step(local_params, jax.tree.map(jnp.asarray, stack_batches([b])), jax.random.fold_in(key, i), cfg)
+        rows.append((i, metrics_to_host_local(m)))
     loader.restore({"epoch": 0, "step": 0, "seed": loader.seed})
-    out = {k: float(np.mean([r[k] for r in rows])) for k in rows[0]} if rows else {}
+    if block > 1:
+        rows = sorted((tuple(r) for part in distributed.gather_objects(rows) for r in part), key=lambda r: r[0])
+    out = {k: float(np.mean([r[k] for _, r in rows])) for k in rows[0][1]} if rows else {}
     if rr_pairs > 0:
         from gmonet_jax.inference import NetworkDescriber
         from gmonet_jax.registration.evaluate import evaluate
@@ -330,8 +392,9 @@ def validate(params, cfg: Config, loader, *, max_pairs: int = 0, rr_samples=None
         n = min(rr_pairs, len(loader.source))
         samples = [loader.source[i] for i in range(n)]
         eval_cfg = cfg.eval.replace(samples=tuple(rr_samples or (min(cfg.eval.samples),)))
-        report = evaluate(samples, NetworkDescriber(params, cfg, ladder=loader.ladder), eval_cfg,
-                          benchmark="val", on_missing_info="rmse", features_name="gmonet", progress=progress)
+        report = evaluate(samples, NetworkDescriber(local_params, cfg, ladder=loader.ladder), eval_cfg,
+                          benchmark="val", on_missing_info="rmse", features_name="gmonet",
+                          progress=progress and distributed.is_primary())
         out["rr"] = float(report.summary(int(eval_cfg.samples[0]))["RR_pairs"])
     return out
 
@@ -372,13 +435,24 @@ def train_and_evaluate(
     from gmonet_jax.errors import InputError
 
     workdir = Path(workdir)
+    primary = distributed.is_primary()  # several processes: process 0 owns the workdir's files and its lock
+    log = log if primary else _quiet
+    if distributed.process_count() > 1 and cfg.train.grouping != "sequential":
+        log(f"[train] {distributed.process_count()} processes: train.grouping 'sequential' (each process builds its "
+            "share of every global batch; the batches do not depend on the number of processes)")
+        cfg = cfg.replace(train=cfg.train.replace(grouping="sequential"))
+    distributed.process_share(cfg.train.batch_size)  # batch_size must split evenly over the processes
+    lock = None
     try:
         workdir.mkdir(parents=True, exist_ok=True)
-        lock = WorkdirLock(workdir).acquire()
+        if primary:
+            lock = WorkdirLock(workdir).acquire()
     except OSError as e:
         raise InputError(f"workdir {workdir}: cannot create or write it ({e.strerror or e})") from None
     try:
-        prepare_workdir(workdir, resume=resume, overwrite=overwrite, log=log)
+        if primary:
+            prepare_workdir(workdir, resume=resume, overwrite=overwrite, log=log)
+        distributed.barrier("gmonet-train-workdir-ready")
         if resume:
             check_resume_config(workdir, cfg, log=log)
         if init_params is not None:
@@ -389,7 +463,8 @@ def train_and_evaluate(
                              num_workers=num_workers, val_pairs=val_pairs, val_rr_pairs=val_rr_pairs,
                              progress=progress, on_step=on_step, log=log, init_params=init_params)
     finally:
-        lock.release()
+        if lock is not None:
+            lock.release()
 
 
 def check_resume_config(workdir: Path, cfg: Config, log=None) -> None:
@@ -451,15 +526,23 @@ def _train_locked(cfg, workdir: Path, train_source, val_source, *, resume, max_s
     ladder = (budget_ladder(cfg.data) if cfg.data.budget_ladder
               else calibrate_budget_ladder(train_source, cfg.data, training=True, seed=tc.seed,
                                    num_classes=cfg.data.ladder_classes))
-    loader = PairLoader(train_source, cfg.data, training=True, seed=tc.seed, num_workers=num_workers, ladder=ladder)
+    index, count = distributed.process_index(), distributed.process_count()
+    primary = index == 0
+    start, stop = distributed.process_share(tc.batch_size)
+    sequential = tc.grouping == "sequential"
+    loader = PairLoader(train_source, cfg.data, training=True, seed=tc.seed, num_workers=num_workers, ladder=ladder,
+                        rows=(tc.batch_size, start, stop) if sequential else None)
     val_loader = None
     if val_source is not None and len(val_source):
         val_loader = PairLoader(val_source, cfg.data, training=False, seed=tc.seed, num_workers=num_workers,
-                                ladder=ladder)
+                                ladder=ladder, rows=(count, index, index + 1), keep_tail=True)
     steps_per_epoch = max(1, len(loader) // tc.batch_size)
     mesh = data_mesh(tc.batch_size)
     ckpt = Checkpointer(workdir, max_to_keep=tc.max_to_keep, best_mode="max")
     log_path = workdir / "metrics.jsonl"
+    if not primary:
+        log = _quiet
+        progress = False
 
     first = make_batch(train_source[0], cfg.data, training=False, ladder=ladder)  # shapes for init only
     tx = make_optimizer(tc, steps_per_epoch)
@@ -469,25 +552,27 @@ def _train_locked(cfg, workdir: Path, train_source, val_source, *, resume, max_s
         state = state.replace(params=params, opt_state=tx.init(params))
         log("[train] starting from the given initial parameters")
     history: dict[str, Any] = {"best": None}
+    state = replicate(state, mesh)  # restored in place: the checkpoint lands with the mesh's sharding
     if resume:
         restored = ckpt.restore_latest(state, log=log)
         if restored is None:
             log(f"[train] --resume: no checkpoint in {workdir / 'checkpoints'}; starting from scratch")
-            log_path.unlink(missing_ok=True)
+            if primary:
+                log_path.unlink(missing_ok=True)
         else:
             state, meta = restored
             loader.restore(meta["loader"])
             history = meta.get("history", history)
             log(f"[train] resumed from step {int(state.step)} (epoch {loader.epoch}, pair {loader.step})")
             # drop log rows written after the checkpoint so the log matches the resumed run
-            if log_path.exists():
+            if primary and log_path.exists():
                 keep = [r for r in log_path.read_text().splitlines()
                         if r.strip() and json.loads(r).get("step", 0) <= int(state.step)]
                 log_path.write_text("".join(k + "\n" for k in keep))
-    elif log_path.exists():
+    elif primary and log_path.exists():
         log_path.unlink()
-    (workdir / "config.json").write_text(json.dumps(config_to_dict(cfg), indent=1, sort_keys=True))
-    state = replicate(state, mesh)
+    if primary:
+        (workdir / "config.json").write_text(json.dumps(config_to_dict(cfg), indent=1, sort_keys=True))
 
     shapes: set[tuple] = set()
     total_steps = tc.epochs * steps_per_epoch if max_steps is None else max_steps
@@ -507,7 +592,7 @@ def _train_locked(cfg, workdir: Path, train_source, val_source, *, resume, max_s
             saved["step"] = step
 
     with contextlib.ExitStack() as stack:  # the loaders' workers stop on every way out
-        logf = stack.enter_context(open(log_path, "a"))
+        logf = stack.enter_context(open(log_path if primary else os.devnull, "a"))  # noqa: SIM115
         stack.enter_context(loader)
         if val_loader is not None:
             stack.enter_context(val_loader)
@@ -516,7 +601,9 @@ def _train_locked(cfg, workdir: Path, train_source, val_source, *, resume, max_s
             bar = tqdm(total=steps_per_epoch, initial=loader.step // tc.batch_size, disable=not progress,
                        desc=f"epoch {epoch + 1}/{tc.epochs}", unit="step")
             t_prev = time.time()
-            for _, batch in _group(loader.epoch_iter(), tc.batch_size, ladder, cfg.data.fine_level):
+            steps = (_group_sequential(loader.epoch_iter(), stop - start, ladder, cfg.data.fine_level) if sequential
+                     else _group(loader.epoch_iter(), tc.batch_size, ladder, cfg.data.fine_level))
+            for _, batch in steps:
                 shapes.add(batch.budget())
                 state, (m, extra) = train_step(state, shard_batch(batch, mesh), cfg, steps_per_epoch)
                 step += 1
@@ -559,7 +646,8 @@ def _train_locked(cfg, workdir: Path, train_source, val_source, *, resume, max_s
             save_periodic()
     save_periodic()
     ckpt.close()
-    plot_curves(log_path, workdir / "curves.png")
+    if primary:
+        plot_curves(log_path, workdir / "curves.png")
     summary = {"steps": step, "epochs_done": loader.epoch, "wall_s": time.time() - t_start,
                "compiled_shapes": len(shapes), "budgets": sorted(shapes), "last_val": last_val,
                "best": history["best"], "workdir": str(workdir), "ladder": [list(c) for c in ladder]}

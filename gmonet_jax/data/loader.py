@@ -302,9 +302,11 @@ def _exit_with_parent(worker_index: int = 0, worker_count: int = 0, *, parent_pi
 class _LoadAt:
     """Picklable map (global position k = epoch * n + step -> Batch) for worker processes."""
 
-    def __init__(self, source, cfg: DataConfig, training: bool, seed: int, shuffle: bool, ladder):
+    def __init__(self, source, cfg: DataConfig, training: bool, seed: int, shuffle: bool, ladder,
+                 positions: _Positions | None = None):
         self.source, self.cfg, self.training, self.seed, self.shuffle, self.ladder = (
             source, cfg, training, seed, shuffle, ladder)
+        self.positions = positions
         self._order: tuple[int, np.ndarray] | None = None
 
     def index_at(self, k: int) -> tuple[int, int]:
@@ -315,11 +317,38 @@ class _LoadAt:
         return epoch, int(self._order[1][pos])
 
     def __call__(self, k: int) -> Batch:
+        if self.positions is not None:  # k is a local ordinal
+            k = self.positions.position(k)
         epoch, index = self.index_at(k)
         sample = self.source[index]
         sample = sample._replace(meta=dict(sample.meta, index=index))
         return make_batch(sample, self.cfg, training=self.training, seed=self.seed, epoch=epoch,
                           ladder=self.ladder)
+
+
+class _Positions:
+    """Which positions of each epoch a loader builds: within every block of ``block`` consecutive positions,
+    offsets ``start .. stop-1``; a last incomplete block is skipped unless ``keep_tail``. (1, 0, 1): every
+    position. Local ordinal j -> global position k = epoch * n + step, and back."""
+
+    def __init__(self, n: int, block: int = 1, start: int = 0, stop: int = 1, keep_tail: bool = False):
+        if not (block >= 1 and 0 <= start < stop <= block):
+            raise ValueError(f"rows ({block}, {start}, {stop}): need 0 <= start < stop <= block")
+        self.n, self.block, self.start, self.stop = int(n), int(block), int(start), int(stop)
+        self.blocks = self.n // self.block
+        tail = min(max(self.n % self.block - self.start, 0), self.stop - self.start) if keep_tail else 0
+        self.per_epoch = self.blocks * (self.stop - self.start) + tail
+
+    def position(self, j: int) -> int:
+        epoch, r = divmod(int(j), self.per_epoch)
+        b, o = divmod(r, self.stop - self.start)
+        return epoch * self.n + b * self.block + self.start + o
+
+    def ordinal(self, epoch: int, step: int) -> int:
+        """The first local ordinal at or after position ``step`` of ``epoch``."""
+        b, r = divmod(int(step), self.block)
+        local = b * (self.stop - self.start) + min(max(r - self.start, 0), self.stop - self.start)
+        return int(epoch) * self.per_epoch + min(local, self.per_epoch)
 
 
 class PairLoader:
@@ -332,11 +361,18 @@ class PairLoader:
     ``num_workers > 0``), "threads" (a thread pool; the neighbour search releases the GIL, numpy only partly),
     or in-process when ``num_workers == 0``. Each item is one pair's Batch (B = 1); group same-budget items with
     :func:`stack_batches` for B > 1.
+
+    ``rows = (block, start, stop)``: build only this process's share of every global batch - of each block of
+    ``block`` consecutive pairs (one global batch), the pairs ``start .. stop-1``; an incomplete last block is
+    skipped (``keep_tail``: its share is kept, e.g. to split validation pairs over processes). The position
+    stays global (``state()`` rounds it up to the next block), so every process saves and restores the same
+    state.
     """
 
     def __init__(self, source, cfg: DataConfig, *, training: bool, seed: int = 0, shuffle: bool | None = None,
                  num_workers: int = 2, prefetch: int = 4, ladder: Sequence[Sequence[int]] | None = None,
-                 backend: str = "grain", max_epochs: int = 1000):
+                 backend: str = "grain", max_epochs: int = 1000, rows: tuple[int, int, int] | None = None,
+                 keep_tail: bool = False):
         if backend not in ("grain", "threads"):
             raise ValueError(f"unknown loader backend {backend!r}; choose 'grain' or 'threads'")
         self.source, self.cfg, self.training, self.seed = source, cfg, training, seed
@@ -345,6 +381,7 @@ class PairLoader:
         self.backend = backend
         self.ladder = tuple(tuple(c) for c in (budget_ladder(cfg) if ladder is None else ladder))
         self.max_epochs = int(max_epochs)
+        self.positions = _Positions(len(source), *(rows or (1, 0, 1)), keep_tail=keep_tail)
         self.epoch, self.step = 0, 0
         self._it: Iterator[Batch] | None = None
         self._it_pos = -1
@@ -356,7 +393,8 @@ class PairLoader:
         return epoch_order(len(self.source), self.seed, epoch, self.shuffle)
 
     def state(self) -> dict[str, int]:
-        return {"epoch": self.epoch, "step": self.step, "seed": self.seed}
+        block = self.positions.block
+        return {"epoch": self.epoch, "step": -(-self.step // block) * block, "seed": self.seed}
 
     def restore(self, state: dict[str, Any]) -> None:
         if int(state.get("seed", self.seed)) != self.seed:
@@ -364,7 +402,7 @@ class PairLoader:
         self.epoch, self.step = int(state["epoch"]), int(state["step"])
 
     def _stream(self, start: int, stop: int, load: _LoadAt) -> Iterator[Batch]:
-        """Batches of global positions start..stop-1 (k = epoch * n + step)."""
+        """Batches of local ordinals start..stop-1 (:class:`_Positions`)."""
         if self.num_workers == 0:
             yield from (load(k) for k in range(start, stop))
         elif self.backend == "grain":
@@ -397,17 +435,18 @@ class PairLoader:
         The worker pipeline persists across epochs (workers start once) as long as the position is not changed
         by ``restore``; it covers ``max_epochs`` epochs from where it was started.
         """
-        n = len(self.source)
-        start = self.epoch * n + self.step
+        n, pos = len(self.source), self.positions
+        start = pos.ordinal(self.epoch, self.step)
         if self._it is None or self._it_pos != start:
-            load = _LoadAt(self.source, self.cfg, self.training, self.seed, self.shuffle, self.ladder)
-            self._it, self._it_pos = self._stream(start, (self.epoch + self.max_epochs) * n, load), start
+            load = _LoadAt(self.source, self.cfg, self.training, self.seed, self.shuffle, self.ladder, pos)
+            self._it = self._stream(start, (self.epoch + self.max_epochs) * pos.per_epoch, load)
+            self._it_pos = start
         locate = _LoadAt(self.source, self.cfg, self.training, self.seed, self.shuffle, self.ladder)
-        while self.step < n:
-            k = self.epoch * n + self.step
+        for j in range(start, (self.epoch + 1) * pos.per_epoch):
+            k = pos.position(j)
             batch = next(self._it)
-            self._it_pos = k + 1
-            self.step += 1
+            self._it_pos = j + 1
+            self.step = k - self.epoch * n + 1
             yield self.source.describe(locate.index_at(k)[1]), batch
         self.epoch, self.step = self.epoch + 1, 0
 

@@ -16,6 +16,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from gmonet_jax import distributed
 from gmonet_jax.config import EvalConfig
 from gmonet_jax.data.batch import PairSample
 from gmonet_jax.geometry import relative_rotation_error, relative_translation_error
@@ -289,6 +290,7 @@ def evaluate(
     progress: bool = True,
     settings: RansacSettings | None = None,
     estimator: str | None = None,
+    split: tuple[int, int] | None = None,
 ) -> EvalReport:
     """Run the N-sample protocol on ``samples`` for every ``eval_cfg.samples`` count and seed (RANSAC), or
     local-to-global registration on every pair once (``estimator="lgr"``).
@@ -310,6 +312,10 @@ def evaluate(
         ``register_lgr(sample, eval_cfg) -> (Registration, describe_s, estimator_s)`` method (the network's,
         :class:`gmonet_jax.inference.NetworkDescriber`); it samples nothing and is deterministic, so it is
         reported once, under the sample count "all" (:data:`ALL_POINTS`) and seed 0.
+      split: (index, count): register only the pairs k with k % count == index and gather every process's
+        results, so each process returns the whole report (default: this process of JAX's multi-process
+        runtime - one process registers everything). Every random choice depends on (seed, k, samples) only, so
+        the report does not depend on the split (the timings aside).
     """
     if criterion not in ("3dmatch", "kitti"):
         raise ValueError(f"criterion must be '3dmatch' or 'kitti', got {criterion!r}")
@@ -355,8 +361,13 @@ def evaluate(
                 missing.append(label)
         infos.append(info)
 
-    bar = _progress(len(samples) * len(seeds) * len(nums), progress, desc=f"{benchmark} {features_name}")
-    for k, info in enumerate(infos):
+    index, count = split if split is not None else (distributed.process_index(), distributed.process_count())
+    mine = [k for k in range(len(infos)) if k % count == index]
+    bar = _progress(len(mine) * len(seeds) * len(nums), progress, desc=f"{benchmark} {features_name}")
+    results: list[tuple[int, int, int, PairResult]] = []  # (pair, samples, seed, result)
+    times: list[tuple[int, float, list[float]]] = []  # (pair, describe s, estimator s per registration)
+    for k in mine:
+        info = infos[k]
         sample = samples[k]  # loaded once, here (a source object reads its files lazily)
         label = names[k]
         for name, pts in (("src", sample.src), ("ref", sample.ref)):
@@ -364,15 +375,15 @@ def evaluate(
                 raise ValueError(f"{label}: {name} cloud has NaN/Inf coordinates")
         lgr_reg = None
         t0 = time.perf_counter()
+        pair_estimator_s: list[float] = []
         if estimator == "lgr":
-            lgr_reg, d_s, e_s = describe_fn.register_lgr(sample, eval_cfg)
-            describe_times.append(d_s)
-            estimator_times.append(e_s)
+            lgr_reg, describe_s, e_s = describe_fn.register_lgr(sample, eval_cfg)
+            pair_estimator_s.append(e_s)
             desc = None
         else:
             desc = check_description(describe_fn(sample), label)
-            describe_times.append(time.perf_counter() - t0)
-        if k == 0 and desc is not None:  # compile the matching kernel for every sample count outside the timing
+            describe_s = time.perf_counter() - t0
+        if k == mine[0] and desc is not None:  # compile the matching kernel for every sample count outside the timing
             for num in nums:
                 dummy = np.zeros((num, desc.src_feats.shape[1]), np.float32)
                 feature_correspondences(dummy, dummy, mutual=eval_cfg.mutual)
@@ -391,7 +402,7 @@ def evaluate(
                     t0 = time.perf_counter()
                     reg = register_description(desc, num, settings, mutual=eval_cfg.mutual, seed=int(pair_seed),
                                                timing=timing[num])
-                    estimator_times.append(time.perf_counter() - t0)
+                    pair_estimator_s.append(time.perf_counter() - t0)
                 est = reg.ransac.transform
                 if criterion == "kitti":
                     ok, err, crit = kitti_success(est, gt), float("nan"), "kitti"
@@ -401,18 +412,41 @@ def evaluate(
                 else:
                     err = correspondence_rmse(est, gt, overlap_pts)
                     ok, crit = err < eval_cfg.rr_threshold, "rmse"
-                records[(num, seed)].append(PairResult(
+                results.append((k, num, seed, PairResult(
                     scene=str(sample.meta.get("scene", "")), ref_id=int(sample.meta.get("ref_id", -1)),
                     src_id=int(sample.meta.get("src_id", -1)), success=bool(ok), counted=counted,
                     rre=relative_rotation_error(est[:3, :3], gt[:3, :3]),
                     rte=relative_translation_error(est[:3, 3], gt[:3, 3]),
                     inlier_ratio=inlier_ratio(reg.src_corr, reg.ref_corr, gt, eval_cfg.inlier_threshold),
                     criterion=crit, error=float(err), ransac_found=reg.ransac.found,
-                    transform=tuple(tuple(float(v) for v in row) for row in np.asarray(est, np.float64))))
+                    transform=tuple(tuple(float(v) for v in row) for row in np.asarray(est, np.float64)))))
                 bar.update(1)
+        times.append((k, describe_s, pair_estimator_s))
     bar.close()
+    results, times = _gather_results(results, times, timing, count)
+    for _, num, seed, r in results:
+        records[(num, seed)].append(r)
+    for _, d_s, e_s in times:
+        describe_times.append(d_s)
+        estimator_times.extend(e_s)
     return EvalReport(benchmark, features_name, nums, seeds, names, records, timing, sum(describe_times), missing,
                       eval_cfg.fmr_threshold, estimator, describe_times, estimator_times)
+
+
+def _gather_results(results: list, times: list, timing: dict[int, Timing], count: int) -> tuple[list, list]:
+    """Every process's (pair, samples, seed, PairResult) rows and per-pair times, in pair order; the stage
+    timings of ``timing`` summed over the processes (in place)."""
+    if count > 1:
+        payload = {"results": [(k, n, s, asdict(r)) for k, n, s, r in results], "times": times,
+                   "timing": {str(n): asdict(t) for n, t in timing.items()}}
+        parts = distributed.gather_objects(payload)
+        results = [(k, n, s, PairResult(**{**r, "transform": tuple(tuple(row) for row in r["transform"])}))
+                   for part in parts for k, n, s, r in part["results"]]
+        times = [tuple(t) for part in parts for t in part["times"]]
+        for n, t in timing.items():
+            for f in asdict(t):
+                setattr(t, f, sum(part["timing"][str(n)][f] for part in parts))
+    return sorted(results, key=lambda x: x[0]), sorted(times, key=lambda x: x[0])  # stable: per-pair order kept
 
 
 def _median(values: list[float]) -> float:
