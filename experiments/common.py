@@ -138,7 +138,9 @@ class UserExit(SystemExit):
 def command(main):
     """Decorate a command's ``main(argv)``: a user error (``InputError``, ``OSError``, a refused pickle, a
     broken archive, ``SystemExit("message")``) prints ``prog: error: message`` on stderr and exits with status 2;
-    ``-v``/``--verbose`` shows the traceback instead. Other exceptions are bugs and keep their traceback."""
+    ``-v``/``--verbose`` shows the traceback instead. In a multi-process run, a collective that failed because
+    another process died prints one line and exits 3 at once. Other exceptions are bugs and keep their
+    traceback."""
     @functools.wraps(main)
     def run(argv=None):
         module = main.__module__ if main.__module__ != "__main__" else Path(sys.argv[0]).stem
@@ -158,6 +160,11 @@ def command(main):
             if verbose:
                 raise
             message = str(e) or type(e).__name__
+        except Exception as e:
+            from gmonet_jax import distributed
+
+            distributed.exit_if_peer_lost(e, prog)  # another process of a multi-process run died: say so, exit 3
+            raise
             if isinstance(e, OSError) and e.filename is not None and str(e.filename) not in message:
                 message = f"{e.filename}: {message}"
         if verbose:

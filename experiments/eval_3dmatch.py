@@ -22,6 +22,7 @@ import sys
 from pathlib import Path
 
 from experiments.common import (
+    add_distributed_args,
     add_verbose_arg,
     check_output_dir,
     check_output_file,
@@ -30,6 +31,7 @@ from experiments.common import (
     positive_float,
     positive_int,
     probability,
+    start_distributed,
 )
 from gmonet_jax.config import Config, get_config
 from gmonet_jax.paths import shared_data_dir
@@ -119,6 +121,7 @@ def build_parser() -> argparse.ArgumentParser:
                             "judges it by the correspondence RMSE (< 0.2 m) over its GT-overlapping points and "
                             "lists it in the output (use for synthetic pairs)")
     add_output_args(p, est_log=True)
+    add_distributed_args(p)
     return p
 
 
@@ -216,6 +219,7 @@ def main(argv: list[str] | None = None) -> dict:
     check_output_file(args.json, "--json")  # before the evaluation, not after it
     if args.est_log is not None:
         check_output_dir(args.est_log, "--est-log")
+    primary = joined_run(args, "experiments.eval_3dmatch", argv)
     from gmonet_jax.registration import FPFHDescriber, GtInfoLookup, GtInfoMissingError, evaluate
 
     cfg, check, loaded = resolve_preset(args.preset, args.checkpoint)
@@ -254,9 +258,12 @@ def main(argv: list[str] | None = None) -> dict:
         pairs = load_pairs(args)
         report = evaluate(pairs, describe, ev, benchmark=args.benchmark, gt_info=GtInfoLookup(gt_root),
                           seeds=args.seeds, on_missing_info=args.missing_gt_info, features_name=features,
-                          progress=not args.no_progress)
+                          progress=not args.no_progress and primary)
     except (GtInfoMissingError, FileNotFoundError, ValueError) as e:  # bad files / pairs: one clear line
         raise SystemExit(f"error: {e}") from None
+    result = report.to_json()
+    if not primary:  # the pairs were split over the processes; process 0 reports and writes
+        return result
     print(report.table())
     if args.est_log is not None:
         fragments = _fragment_counts(gt_root, args.benchmark) if gt_root is not None else None
@@ -265,12 +272,22 @@ def main(argv: list[str] | None = None) -> dict:
     if report.missing_info:
         print(f"{len(report.missing_info)} pair(s) had no gt.info entry and were judged by correspondence RMSE:",
               *report.missing_info, sep="\n  ")
-    result = report.to_json()
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(_clean(result), indent=2))
         print(f"wrote {args.json}")
     return result
+
+
+def joined_run(args, module: str, argv) -> bool:
+    """Join the multi-process runtime as the options say; True on the process that reports (process 0). With
+    ``--local-processes N`` this process only launches the N copies and exits with their status (SystemExit)."""
+    code = start_distributed(args, module, argv)
+    if code is not None:
+        raise SystemExit(code)
+    from gmonet_jax import distributed
+
+    return distributed.is_primary()
 
 
 def _fragment_counts(gt_root: Path, benchmark: str) -> dict[str, int]:

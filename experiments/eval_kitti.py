@@ -27,7 +27,15 @@ import json
 import sys
 from pathlib import Path
 
-from experiments.common import check_output_file, command, nonneg_float, number, positive_float, positive_int
+from experiments.common import (
+    add_distributed_args,
+    check_output_file,
+    command,
+    nonneg_float,
+    number,
+    positive_float,
+    positive_int,
+)
 from experiments.eval_3dmatch import (
     _clean,
     _nonneg_list,
@@ -35,6 +43,7 @@ from experiments.eval_3dmatch import (
     add_output_args,
     add_ransac_args,
     config_mismatches,
+    joined_run,
     load_provider_factory,
 )
 from gmonet_jax.config import get_config
@@ -72,6 +81,7 @@ def build_parser() -> argparse.ArgumentParser:
     proto.add_argument("--ransac-n", type=number(int, minimum=3), default=None,
                        help="correspondences per RANSAC hypothesis (default 4)")
     add_output_args(p)
+    add_distributed_args(p)
     return p
 
 
@@ -192,6 +202,7 @@ def _preset(name: str):
 def main(argv: list[str] | None = None) -> dict:
     args = build_parser().parse_args(argv)
     check_output_file(args.json, "--json")  # before the evaluation, not after it
+    primary = joined_run(args, "experiments.eval_kitti", argv)
     from gmonet_jax.registration import FPFHDescriber, evaluate
 
     features = args.features or ("model" if args.checkpoint is not None else "fpfh")
@@ -224,11 +235,13 @@ def main(argv: list[str] | None = None) -> dict:
     try:
         pairs, label = load_pairs(args, voxel)
         report = evaluate(pairs, describe, ev, benchmark=label, criterion="kitti", seeds=args.seeds,
-                          features_name=features, progress=not args.no_progress)
+                          features_name=features, progress=not args.no_progress and primary)
     except (FileNotFoundError, ValueError) as e:  # bad files / pairs: one clear line
         raise SystemExit(f"error: {e}") from None
-    print(kitti_table(report))
     result = kitti_results(report)
+    if not primary:  # the pairs were split over the processes; process 0 reports and writes
+        return result
+    print(kitti_table(report))
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(_clean(result), indent=2))

@@ -29,7 +29,8 @@ from collections.abc import Sequence
 from gmonet_jax.errors import InputError
 
 __all__ = ["initialize", "launch_local", "parse_coordinator", "free_port", "process_index", "process_count",
-           "is_primary", "process_share", "gather_objects", "barrier", "without_local_option"]
+           "is_primary", "process_share", "gather_objects", "barrier", "without_local_option", "peer_lost",
+           "exit_if_peer_lost", "PEER_LOST_EXIT"]
 
 #: environment variables by which a cluster JAX detects by itself announces several processes
 _CLUSTER_ENV = {"SLURM_NTASKS": "SLURM", "OMPI_COMM_WORLD_SIZE": "Open MPI", "JAX_COORDINATOR_ADDRESS": "JAX"}
@@ -221,3 +222,30 @@ def gather_objects(obj) -> list:
     padded[:data.size] = data
     rows = np.asarray(multihost_utils.process_allgather(padded)).reshape(len(sizes), -1)
     return [json.loads(bytes(row[:n]).decode()) for row, n in zip(rows, sizes, strict=True)]
+
+
+#: exit status of a process that stops because another process of its run died
+PEER_LOST_EXIT = 3
+_PEER_LOST_SIGNS = ("gloo", "connection closed", "connection reset", "coordination service", "deadline_exceeded",
+                    "unavailable:", "heartbeat", "barrier timed out", "broken pipe")
+
+
+def peer_lost(error: BaseException) -> bool:
+    """Whether ``error`` is a collective or coordination failure of a multi-process run (a peer died or is
+    unreachable), as opposed to a bug or bad input."""
+    text = f"{type(error).__name__}: {error}".lower()
+    return process_count() > 1 and any(sign in text for sign in _PEER_LOST_SIGNS)
+
+
+def exit_if_peer_lost(error: BaseException, prog: str = "gmonet_jax") -> None:
+    """When ``error`` means another process died: one line on stderr and exit :data:`PEER_LOST_EXIT` now -
+    without the runtime's shutdown barrier, which would wait for the dead process and then abort. Checkpoints
+    already written stay intact (they are committed atomically), so the run resumes with ``--resume``."""
+    if not peer_lost(error):
+        return
+    first = (str(error).strip().splitlines() or [type(error).__name__])[0][:300]
+    print(f"{prog}: error: process {process_index()} of {process_count()}: another process of this run stopped or "
+          f"is unreachable ({first}). Stopping; restart every process with --resume to continue from the last "
+          "checkpoint.", file=sys.stderr, flush=True)
+    sys.stdout.flush()
+    os._exit(PEER_LOST_EXIT)
