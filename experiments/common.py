@@ -171,6 +171,9 @@ def command(main):
             traceback.print_exc()
         message = message[len("error: "):] if message.startswith("error: ") else message
         print(f"{prog}: error: {message}", file=sys.stderr)
+        from gmonet_jax import distributed
+
+        distributed.exit_now(2)  # several processes: no shutdown barrier with peers that may not come
         raise UserExit(message) from None
 
     return run

@@ -32,6 +32,14 @@ __all__ = ["initialize", "launch_local", "parse_coordinator", "free_port", "proc
            "is_primary", "process_share", "gather_objects", "barrier", "without_local_option", "peer_lost",
            "exit_if_peer_lost", "PEER_LOST_EXIT"]
 
+_started = False  # jax.distributed.initialize ran in this process
+
+
+def started() -> bool:
+    """Whether this process joined a multi-process runtime (without touching JAX's backends)."""
+    return _started
+
+
 #: environment variables by which a cluster JAX detects by itself announces several processes
 _CLUSTER_ENV = {"SLURM_NTASKS": "SLURM", "OMPI_COMM_WORLD_SIZE": "Open MPI", "JAX_COORDINATOR_ADDRESS": "JAX"}
 
@@ -80,6 +88,7 @@ def initialize(coordinator: str | None = None, num_processes: int | None = None,
         _cpu_collectives(jax)
         jax.distributed.initialize(initialization_timeout=timeout_s, heartbeat_timeout_seconds=heartbeat_timeout_s,
                                    shutdown_timeout_seconds=shutdown_timeout_s)
+        _mark_started()
         return jax.process_index(), jax.process_count()
     parse_coordinator(coordinator)
     if int(num_processes) < 1:
@@ -91,10 +100,16 @@ def initialize(coordinator: str | None = None, num_processes: int | None = None,
                                process_id=int(process_id), initialization_timeout=timeout_s,
                                heartbeat_timeout_seconds=heartbeat_timeout_s,
                                shutdown_timeout_seconds=shutdown_timeout_s)
+    _mark_started()
     if jax.process_count() != int(num_processes):  # the coordinator's count wins; a disagreement is a user error
         raise InputError(f"--num-processes {num_processes}: the coordinator at {coordinator} runs "
                          f"{jax.process_count()} processes; give every process the same --num-processes")
     return jax.process_index(), jax.process_count()
+
+
+def _mark_started() -> None:
+    global _started
+    _started = True
 
 
 def _cpu_collectives(jax) -> None:
@@ -234,7 +249,7 @@ def peer_lost(error: BaseException) -> bool:
     """Whether ``error`` is a collective or coordination failure of a multi-process run (a peer died or is
     unreachable), as opposed to a bug or bad input."""
     text = f"{type(error).__name__}: {error}".lower()
-    return process_count() > 1 and any(sign in text for sign in _PEER_LOST_SIGNS)
+    return started() and process_count() > 1 and any(sign in text for sign in _PEER_LOST_SIGNS)
 
 
 def exit_if_peer_lost(error: BaseException, prog: str = "gmonet_jax") -> None:
@@ -249,3 +264,12 @@ def exit_if_peer_lost(error: BaseException, prog: str = "gmonet_jax") -> None:
           "checkpoint.", file=sys.stderr, flush=True)
     sys.stdout.flush()
     os._exit(PEER_LOST_EXIT)
+
+
+def exit_now(code: int) -> None:
+    """In a multi-process run, exit with ``code`` at once, skipping the runtime's shutdown barrier (which waits
+    for every other process, then aborts when one is busy or gone); elsewhere, return."""
+    if started():
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
