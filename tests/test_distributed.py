@@ -166,3 +166,13 @@ def test_mismatched_num_processes_is_named():
     first.communicate(timeout=60)
     assert second.returncode == 2, second.stderr[-2000:]
     assert "--num-processes 3: the coordinator" in second.stderr and "runs 2 processes" in second.stderr
+
+
+def test_bench_distributed_times_the_allreduce(tmp_path):
+    out = tmp_path / "d.json"
+    p = subprocess.run([sys.executable, "-m", "experiments.bench_distributed", "--no-train", "--params", "100000",
+                        "--repeats", "2", "--json", str(out)], cwd=REPO, capture_output=True, text=True, timeout=180)
+    assert p.returncode == 0, p.stderr[-2000:]
+    ar = json.loads(out.read_text())["allreduce"]
+    assert ar["processes"] == 2 and ar["values"] == 100000 and 0 < ar["allreduce_s"] < 10
+    assert "all-reduce of 100,000 float32" in p.stdout

@@ -8,7 +8,7 @@ import pytest
 from gmonet_jax.config import get_config
 from gmonet_jax.data.augment import augment_pair, sample_rng
 from gmonet_jax.data.batch import PairSample
-from gmonet_jax.data.loader import PairLoader, make_batch, stack_batches
+from gmonet_jax.data.loader import PairLoader, _Positions, make_batch, stack_batches
 from gmonet_jax.data.sources import ListSource
 from gmonet_jax.geometry import apply_transform, check_rigid, inverse_transform, make_transform, random_rotation
 
@@ -200,3 +200,22 @@ def test_repad_batch_equals_building_at_the_larger_budget(tiny_synthetic_root):
         repad_batch(b, tuple(s // 2 for s in a.budget()[:-1]) + a.budget()[-1:], cfg.fine_level)
     with pytest.raises(ValueError, match="fine_level"):
         repad_batch(a, b.budget(), cfg.num_stages - 1 if cfg.fine_level == 0 else 0)
+
+
+def test_process_shares_cover_every_batch_once_and_round_trip():
+    """PairLoader(rows=...): the shares of P processes tile each epoch's full global batches exactly (and, with
+    keep_tail, the incomplete last one too); ordinal <-> position round-trips, so a restored position resumes
+    at the right pair on every process."""
+    for n in (7, 8, 9):
+        for batch in (1, 2, 3, 4):
+            for procs in (p for p in range(1, batch + 1) if batch % p == 0):
+                share = batch // procs
+                for keep_tail in (False, True):
+                    seen = []
+                    for p in range(procs):
+                        pos = _Positions(n, batch, p * share, (p + 1) * share, keep_tail)
+                        ks = [pos.position(j) for j in range(2 * pos.per_epoch)]
+                        assert all(pos.ordinal(*divmod(k, n)) == j for j, k in enumerate(ks))
+                        seen += ks
+                    per_epoch = n if keep_tail else (n // batch) * batch
+                    assert sorted(seen) == [e * n + i for e in range(2) for i in range(per_epoch)]
