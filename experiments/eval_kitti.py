@@ -15,7 +15,7 @@ dataset (procedural streets, simulated 64-beam LiDAR; generated into the user ca
 
 Protocol (reference-notes sec. 3): interest points sampled by score, feature nearest neighbours, Open3D RANSAC
 with distance 0.3 m, ransac_n 4, 5000 samples (preset ``kitti``). Features come from ``fpfh`` (Open3D FPFH at
-``--voxel``) or the network (``--checkpoint``, through the same provider factory as ``eval_3dmatch``). The JSON
+``--fpfh-voxel``) or the network (``--checkpoint``, through the same provider factory as ``eval_3dmatch``). The JSON
 has the ``eval_3dmatch`` layout (``results.<samples>.{RR, RR_pairs, RRE, RTE}``, RTE in metres as there) plus
 ``RTE_cm`` per sample count; ``RR_pairs`` (over all pairs) is the paper's KITTI RR.
 """
@@ -47,6 +47,7 @@ from experiments.eval_3dmatch import (
     load_provider_factory,
 )
 from gmonet_jax.config import get_config
+from gmonet_jax.registration.benchmarks import kitti_results
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -147,16 +148,6 @@ def load_pairs(args, voxel: float, log=print):
     return SubsetSource(source, range(n)), label
 
 
-def kitti_results(report) -> dict:
-    """``report.to_json()`` with ``RTE_cm`` added next to each RTE (m)."""
-    result = report.to_json()
-    for row in result["results"].values():
-        row["RTE_cm"] = 100.0 * row["RTE"]
-        row["RTE_cm_std"] = 100.0 * row["RTE_std"]
-    result["criterion"] = "kitti: RRE < 5 deg and RTE < 2 m"
-    return result
-
-
 def kitti_table(report) -> str:
     """Paper Table III layout: RR (%), RRE (deg), RTE (cm) per sample count, plus IR and FMR."""
     from gmonet_jax.registration.evaluate import samples_label
@@ -215,7 +206,7 @@ def main(argv: list[str] | None = None) -> dict:
         if args.checkpoint is not None:
             print("note: --features fpfh ignores --checkpoint", file=sys.stderr)
         cfg = _preset(args.preset or "kitti")
-        describe = FPFHDescriber(args.voxel)
+        describe = FPFHDescriber(args.fpfh_voxel)
     ev = cfg.eval
     for name in ("samples", "ransac_distance", "ransac_n", "ransac_iterations", "ransac_confidence"):
         if getattr(args, name) is not None:

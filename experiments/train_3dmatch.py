@@ -39,6 +39,7 @@ from experiments.common import (
     shout,
     start_distributed,
 )
+from gmonet_jax.registration.benchmarks import versus_fpfh_3dmatch
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -111,38 +112,6 @@ def select_sources(args, log=print):
     return ThreeDMatchSource(root, "train"), ThreeDMatchSource(root, "val"), root, "cpu_demo"
 
 
-def evaluate_synthetic(params, cfg, root: Path, max_pairs, progress: bool, ladder=None, log=print) -> dict:
-    """Registration recall of the model and of FPFH + RANSAC on the synthetic test split (same pairs)."""
-    from gmonet_jax.data.sources import ThreeDMatchSource
-    from gmonet_jax.inference import NetworkDescriber
-    from gmonet_jax.registration.evaluate import evaluate
-    from gmonet_jax.registration.fpfh import FPFHDescriber
-    from gmonet_jax.registration.metrics import GtInfoLookup
-
-    results = {}
-    samples_n = 1000 if 1000 in cfg.eval.samples else max(cfg.eval.samples)
-    for bench in ("3DMatch", "3DLoMatch"):
-        source = ThreeDMatchSource(root, "test", benchmark=bench)
-        n = len(source) if max_pairs is None else min(max_pairs, len(source))
-        pairs = [source[i] for i in range(n)]
-        lookup = GtInfoLookup(root / "metadata" / "benchmarks")
-        row = {}
-        for name, describer, ecfg in (
-            ("gmonet", NetworkDescriber(params, cfg, ladder=ladder), cfg.eval.replace(samples=(samples_n,))),
-            ("fpfh", FPFHDescriber(), cfg.eval.replace(samples=(samples_n,), ransac_distance=0.05)),
-        ):
-            rep = evaluate(pairs, describer, ecfg, benchmark=bench, gt_info=lookup, on_missing_info="rmse",
-                           features_name=name, progress=progress)
-            s = rep.summary(samples_n)
-            row[name] = {"RR": s["RR"], "RR_pairs": s["RR_pairs"], "RRE": s["RRE"], "RTE": s["RTE"], "IR": s["IR"],
-                         "FMR": s["FMR"]}
-        results[bench] = {"pairs": n, "samples": samples_n, **row}
-        log(f"[eval] {bench} synthetic test ({n} pairs, {samples_n} samples): "
-            f"GMONet RR {100 * row['gmonet']['RR_pairs']:.1f}%  vs  FPFH+RANSAC RR {100 * row['fpfh']['RR_pairs']:.1f}%"
-            f"   (IR {100 * row['gmonet']['IR']:.1f}% vs {100 * row['fpfh']['IR']:.1f}%)")
-    return results
-
-
 def default_preset(args) -> str:
     """The preset a run gets without --preset: the paper's with real data, the CPU demo on synthetic data."""
     return "3dmatch" if (args.pairs is not None or args.data_root is not None) else "cpu_demo"
@@ -198,9 +167,9 @@ def main(argv=None) -> int:
 
         params, _, _ = load_checkpoint_params(args.workdir)
         ladder = tuple(tuple(c) for c in summary["ladder"])  # the training shapes: no new compiles
-        summary["eval"] = evaluate_synthetic(params, cfg, syn_root, args.eval_pairs or None,
-                                             not args.no_progress and primary, ladder,
-                                             log=print if primary else quiet)
+        summary["eval"] = versus_fpfh_3dmatch(params, cfg, syn_root, args.eval_pairs or None,
+                                              progress=not args.no_progress and primary, ladder=ladder,
+                                              log=print if primary else quiet)
         if primary:
             (args.workdir / "eval.json").write_text(json.dumps(summary["eval"], indent=1))
     if primary:

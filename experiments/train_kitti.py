@@ -13,9 +13,9 @@ With neither, the synthetic outdoor dataset (procedural streets scanned by a sim
 written in the KITTI layout) is generated once into the user cache (or ``--synthetic-root``) and used; after
 training the model is evaluated on its test split beside FPFH + RANSAC on the same pairs (KITTI criterion).
 
-Presets: those of ``gmonet_jax.config`` (``kitti`` = the paper's 5-stage model) plus two reduced KITTI models
-defined here: ``kitti_cpu`` (5 stages, 0.6 m input voxel, ~1/4 of the channels: minutes per epoch on a CPU)
-and ``kitti_tiny`` (3 stages, 1.2 m voxel, a few channels: smoke tests). Empty ``data.neighbor_limits`` (all
+Presets (``gmonet_jax.config``): ``kitti`` = the paper's 5-stage model, and two reduced KITTI models:
+``kitti_cpu`` (5 stages, 0.6 m input voxel, ~1/4 of the channels: minutes per epoch on a CPU) and ``kitti_tiny``
+(3 stages, 1.2 m voxel, a few channels: smoke tests). Empty ``data.neighbor_limits`` (all
 KITTI presets) are calibrated from the training pairs (80th percentile of the radius-neighbour counts).
 
 Outputs in ``--workdir``: metrics.jsonl, curves.png, config.json (with the calibrated limits),
@@ -46,54 +46,9 @@ from experiments.common import (
     start_distributed,
 )
 from experiments.eval_3dmatch import _clean
-from gmonet_jax.config import Config, get_config
-
-
-def kitti_cpu() -> Config:
-    """The KITTI structure (5 stages, KPConv + geometric transformer + both optimizers) at CPU size.
-
-    Input voxel 0.6 m (twice KITTI's) on at most 6000 points per scan, about 1/4 of the channels, two attention
-    block pairs. Every length scales with the voxel as in the kitti preset: r = 4.25 v 2^i, sigma = 2 v 2^i,
-    matching radius v, sigma_d = 16 v.
-    """
-    base = get_config("kitti")
-    v = 0.6
-    return base.replace(
-        name="kitti_cpu",
-        data=base.data.replace(voxel_size=v, point_limit=6000, matching_radius=v, overlap_radius=1.5 * v,
-                               patch_k=128, max_correspondences=2048),
-        model=base.model.replace(
-            init_dim=32, init_radius=4.25 * v, init_sigma=2.0 * v, group_norm=8,
-            encoder_channels=(64, 128, 256, 256, 256), transformer_input_dim=256, hidden_dim=64, output_dim=128,
-            sigma_d=4.8 * v / 0.3, blocks=("self", "cross", "self", "cross")),
-        fgmo=base.fgmo.replace(subset_size=64, num_subsets=4),
-        train=base.train.replace(epochs=4, lr_decay_epochs=1, checkpoint_every=100),
-        eval=base.eval.replace(ransac_distance=0.5 * v, lgr_acceptance_radius=2 * v),
-    )
-
-
-def kitti_tiny() -> Config:
-    """A tiny 3-stage KITTI-like model for smoke tests (1.2 m voxel, <= 1500 points per scan)."""
-    base = get_config("kitti")
-    v = 1.2
-    return base.replace(
-        name="kitti_tiny",
-        data=base.data.replace(voxel_size=v, num_stages=3, point_limit=1500, matching_radius=2 * v,
-                               overlap_radius=1.5 * v, patch_k=32, max_correspondences=512,
-                               budget_ratios=(1.0, 0.5, 0.22)),
-        model=base.model.replace(
-            num_stages=3, init_dim=8, init_radius=4.25 * v, init_sigma=2.0 * v, group_norm=4,
-            encoder_channels=(16, 32, 64), transformer_input_dim=64, hidden_dim=32, output_dim=32, num_heads=2,
-            fine_dim=16, sigma_d=4.8 * v / 0.3, blocks=("self", "cross")),
-        pgmo=base.pgmo.replace(num_outer=5),
-        fgmo=base.fgmo.replace(subset_size=16, num_subsets=2, num_outer=5),
-        train=base.train.replace(epochs=1, checkpoint_every=2),
-        eval=base.eval.replace(samples=(250,), ransac_iterations=1000, ransac_distance=0.5 * v,
-                               lgr_acceptance_radius=2 * v, lgr_num_coarse=64),
-    )
-
-
-LOCAL_PRESETS = {"kitti_cpu": kitti_cpu, "kitti_tiny": kitti_tiny}
+from gmonet_jax.config import Config
+from gmonet_jax.data.pyramid import with_calibrated_limits
+from gmonet_jax.registration.benchmarks import versus_fpfh_kitti
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -113,7 +68,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-steps", type=positive_int, default=None,
                    help="stop after this many optimizer steps in total")
     p.add_argument("--epochs", type=positive_int, default=None, help="override train.epochs")
-    p.add_argument("--max-train-pairs", type=positive_int, default=None, help="use only the first N training pairs")
+    p.add_argument("--max-train-pairs", type=positive_int, default=None,
+                   help="train on N pairs spread over the training split (= --set train.train_pairs=N)")
     p.add_argument("--val-pairs", type=nonneg_int, default=None, help="validate on at most N pairs (default: all)")
     p.add_argument("--val-rr-pairs", type=nonneg_int, default=0,
                    help="also register N validation pairs each epoch and report their recall (RANSAC; slow)")
@@ -133,7 +89,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def build_kitti_config(preset: str, overrides: list[str], epochs: int | None = None) -> Config:
-    return build_config(preset, overrides, epochs, extra_presets=LOCAL_PRESETS)
+    return build_config(preset, overrides, epochs)
 
 
 class _Sources:
@@ -177,49 +133,6 @@ def select_sources(args, log=print) -> tuple[_Sources, str]:
     return _Sources("synthetic", root), "kitti_cpu"
 
 
-def calibrate_limits(cfg: Config, source, num_pairs: int, log=print) -> Config:
-    """Fill empty ``data.neighbor_limits`` from the first ``num_pairs`` training pairs (80th percentile)."""
-    if cfg.data.neighbor_limits:
-        return cfg
-    from gmonet_jax.data.pyramid import calibrate_neighbor_limits
-
-    n = max(1, min(num_pairs, len(source)))
-    limits = calibrate_neighbor_limits((source[i] for i in range(n)), cfg.data)
-    log(f"[data] neighbour limits calibrated on {n} training pairs (80th percentile): {list(limits)}")
-    return cfg.replace(data=cfg.data.replace(neighbor_limits=limits))
-
-
-def evaluate_synthetic(params, cfg: Config, sources: _Sources, max_pairs, progress: bool, log=print) -> dict:
-    """KITTI-criterion recall of the model and of FPFH + RANSAC on the synthetic test split (same pairs; the
-    model reads them at its input voxel, FPFH at the KITTI protocol's 0.3 m voxel and RANSAC settings)."""
-    from experiments.eval_kitti import kitti_results
-    from gmonet_jax.inference import NetworkDescriber
-    from gmonet_jax.registration.evaluate import evaluate
-    from gmonet_jax.registration.fpfh import FPFHDescriber
-
-    kitti = get_config("kitti")
-    out: dict = {"samples": list(cfg.eval.samples)}
-    for name, describer, voxel, ecfg in (
-        ("gmonet", NetworkDescriber(params, cfg), cfg.data.voxel_size, cfg.eval),
-        ("fpfh", FPFHDescriber(kitti.data.voxel_size), kitti.data.voxel_size,
-         kitti.eval.replace(samples=cfg.eval.samples)),
-    ):
-        source = sources.get("test", voxel)
-        n = len(source) if max_pairs is None else min(max_pairs, len(source))
-        out["pairs"] = n
-        rep = evaluate([source[i] for i in range(n)], describer, ecfg, benchmark="synthetic KITTI test",
-                       criterion="kitti",
-                       features_name=name, progress=progress)
-        res = kitti_results(rep)["results"]
-        out[name] = {k: {m: res[k][m] for m in ("RR", "RR_pairs", "RRE", "RTE", "RTE_cm", "IR", "FMR")}
-                     for k in res}
-    top = str(max(cfg.eval.samples))
-    log(f"[eval] synthetic KITTI test ({n} pairs, {top} samples): GMONet RR {100 * out['gmonet'][top]['RR_pairs']:.1f}%"
-        f" vs FPFH+RANSAC RR {100 * out['fpfh'][top]['RR_pairs']:.1f}%   (IR {100 * out['gmonet'][top]['IR']:.1f}% "
-        f"vs {100 * out['fpfh'][top]['IR']:.1f}%)")
-    return out
-
-
 @command
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
@@ -234,7 +147,6 @@ def main(argv=None) -> int:
     real = args.pairs is not None or args.data_root is not None
     cfg = build_kitti_config(args.preset or ("kitti" if real else "kitti_cpu"), args.overrides, args.epochs)
     check_workdir(args)
-    from gmonet_jax.data.sources import SubsetSource
     from gmonet_jax.train import TrainingStopped, train_and_evaluate
 
     sources, _ = first_on_primary(lambda: select_sources(args, log=say))  # process 0 writes the synthetic data
@@ -244,9 +156,10 @@ def main(argv=None) -> int:
     if len(train_src) == 0:
         raise SystemExit("no training pairs found")
     if args.max_train_pairs is not None:
-        train_src = SubsetSource(train_src, range(min(args.max_train_pairs, len(train_src))))  # lazy
-    cfg = calibrate_limits(cfg, train_src, args.calibration_pairs, log=say)
-    say(f"[train] preset {cfg.name}: {len(train_src)} training pairs, {len(val_src)} validation pairs, "
+        cfg = cfg.replace(train=cfg.train.replace(train_pairs=args.max_train_pairs))
+    cfg = with_calibrated_limits(cfg, train_src, args.calibration_pairs, log=say)
+    n_train = min(len(train_src), cfg.train.train_pairs or len(train_src))
+    say(f"[train] preset {cfg.name}: {n_train} of {len(train_src)} training pairs, {len(val_src)} validation pairs, "
           f"{cfg.train.epochs} epochs, lr {cfg.train.learning_rate:g}, workdir {args.workdir}")
     try:
         summary = train_and_evaluate(
@@ -261,8 +174,8 @@ def main(argv=None) -> int:
         from gmonet_jax.checkpoint import load_checkpoint_params
 
         params, _, _ = load_checkpoint_params(args.workdir)
-        summary["eval"] = evaluate_synthetic(params, cfg, sources, args.eval_pairs, not args.no_progress and primary,
-                                             log=say)
+        summary["eval"] = versus_fpfh_kitti(params, cfg, lambda voxel: sources.get("test", voxel), args.eval_pairs,
+                                            progress=not args.no_progress and primary, log=say)
         if primary:
             (args.workdir / "eval.json").write_text(json.dumps(_clean(summary["eval"]), indent=1, default=str))
     if primary:

@@ -288,6 +288,25 @@ def _kitti() -> Config:
     )
 
 
+def at_voxel(base: Config, v: float, *, radius: float, matching: float, ransac: float, overlap: float = 1.5,
+             lgr: float | None = None) -> Config:
+    """``base`` with every length derived from the input voxel ``v`` (the one place a preset's arithmetic lives):
+    KPConv radius ``radius * v`` and sigma ``2 v`` (x 2^i per level, as the reference), matching radius
+    ``matching * v``, overlap radius ``overlap * v``, the geometric embedding's distance scale sigma_d in
+    proportion to the voxel (``base`` sigma_d x v / ``base`` voxel), RANSAC's inlier distance ``ransac * v`` and,
+    when given, LGR's acceptance radius ``lgr * v``."""
+    ev = base.eval.replace(ransac_distance=ransac * v)
+    return base.replace(
+        data=base.data.replace(voxel_size=v, matching_radius=matching * v, overlap_radius=overlap * v),
+        model=base.model.replace(init_radius=radius * v, init_sigma=2.0 * v,
+                                 sigma_d=base.model.sigma_d * v / base.data.voxel_size),
+        eval=ev if lgr is None else ev.replace(lgr_acceptance_radius=lgr * v))
+
+
+#: KPConv's first radius in input voxels: the reference's 3DMatch (2.5) and KITTI (4.25) backbones
+INDOOR_RADIUS, OUTDOOR_RADIUS = 2.5, 4.25
+
+
 def _cpu_demo() -> Config:
     """A reduced 3DMatch-like model for a 10-20 minute CPU run.
 
@@ -295,47 +314,41 @@ def _cpu_demo() -> Config:
     input voxel on at most 5000 points per cloud (~100 superpoints instead of ~400) and about 1/4 of the
     channels. All radii scale with the voxel as in the reference (r = 2.5 v 2^i, sigma = 2 v 2^i).
     """
-    base = _3dmatch()
     v = 0.05
+    base = at_voxel(_3dmatch(), v, radius=INDOOR_RADIUS, matching=2, ransac=2)
     return base.replace(
         name="cpu_demo",
         # one compiled shape; no rotation augmentation: 300 steps cannot learn rotation invariance (the fragments
         # keep their camera frames, as the test pairs; docs/interpretation.md, "cpu_demo preset")
-        data=base.data.replace(point_limit=5000, voxel_size=v, matching_radius=2 * v, overlap_radius=1.5 * v,
-                               patch_k=128, max_correspondences=2048, ladder_classes=1, augment_rotation=False),
+        data=base.data.replace(point_limit=5000, patch_k=128, max_correspondences=2048, ladder_classes=1,
+                               augment_rotation=False),
         model=base.model.replace(
             init_dim=32,
-            init_radius=2.5 * v,
-            init_sigma=2.0 * v,
             group_norm=8,
             encoder_channels=(64, 128, 256, 256),
             transformer_input_dim=256,
             hidden_dim=128,
             output_dim=128,
-            sigma_d=0.2 * v / 0.025,
             blocks=("self", "cross", "self", "cross"),
         ),
         fgmo=base.fgmo.replace(subset_size=64, num_subsets=4),
         train=base.train.replace(epochs=2, train_pairs=150, val_pairs=16, checkpoint_every=50, learning_rate=3e-4),
-        eval=base.eval.replace(ransac_distance=2 * v),
     )
 
 
 def _test() -> Config:
     """Tiny model for unit tests: 3 stages, 8 cm input voxel, <= 1500 points per cloud, a few channels."""
-    base = _3dmatch()
     v = 0.08
+    base = at_voxel(_3dmatch(), v, radius=INDOOR_RADIUS, matching=2, ransac=2, lgr=2)
     return base.replace(
         name="test",
-        data=base.data.replace(num_stages=3, voxel_size=v, neighbor_limits=(16, 16, 16), point_limit=1500,
-                               patch_k=32, matching_radius=2 * v, overlap_radius=1.5 * v, max_correspondences=512,
+        data=base.data.replace(num_stages=3, neighbor_limits=(16, 16, 16), point_limit=1500, patch_k=32,
+                               max_correspondences=512,
                                # one tight class + the catch-all: tests compile the step once
                                budget_ladder=((1536, 1024, 384), (1536, 1536, 1536))),
         model=base.model.replace(
             num_stages=3,
             init_dim=8,
-            init_radius=2.5 * v,
-            init_sigma=2.0 * v,
             group_norm=4,
             encoder_channels=(16, 32, 64),
             transformer_input_dim=64,
@@ -343,14 +356,49 @@ def _test() -> Config:
             output_dim=32,
             num_heads=2,
             fine_dim=16,
-            sigma_d=0.2 * v / 0.025,
             blocks=("self", "cross"),
         ),
         pgmo=base.pgmo.replace(num_outer=5),
         fgmo=base.fgmo.replace(subset_size=16, num_subsets=2, num_outer=5),
         train=base.train.replace(epochs=1, checkpoint_every=2),
-        eval=base.eval.replace(samples=(250,), ransac_iterations=1000, ransac_distance=2 * v,
-                               lgr_acceptance_radius=2 * v, lgr_num_coarse=64),
+        eval=base.eval.replace(samples=(250,), ransac_iterations=1000, lgr_num_coarse=64),
+    )
+
+
+def _kitti_cpu() -> Config:
+    """The KITTI structure (5 stages, KPConv + geometric transformer + both optimizers) at CPU size.
+
+    Input voxel 0.6 m (twice KITTI's) on at most 6000 points per scan, about 1/4 of the channels, two attention
+    block pairs; every length scales with the voxel (:func:`at_voxel`; matching radius one voxel, as kitti's).
+    """
+    v = 0.6
+    base = at_voxel(_kitti(), v, radius=OUTDOOR_RADIUS, matching=1, ransac=0.5, lgr=2)
+    return base.replace(
+        name="kitti_cpu",
+        data=base.data.replace(point_limit=6000, patch_k=128, max_correspondences=2048),
+        model=base.model.replace(
+            init_dim=32, group_norm=8, encoder_channels=(64, 128, 256, 256, 256), transformer_input_dim=256,
+            hidden_dim=64, output_dim=128, blocks=("self", "cross", "self", "cross")),
+        fgmo=base.fgmo.replace(subset_size=64, num_subsets=4),
+        train=base.train.replace(epochs=4, lr_decay_epochs=1, checkpoint_every=100),
+    )
+
+
+def _kitti_tiny() -> Config:
+    """A tiny 3-stage KITTI-like model for smoke tests (1.2 m voxel, <= 1500 points per scan)."""
+    v = 1.2
+    base = at_voxel(_kitti(), v, radius=OUTDOOR_RADIUS, matching=2, ransac=0.5, lgr=2)
+    return base.replace(
+        name="kitti_tiny",
+        data=base.data.replace(num_stages=3, point_limit=1500, patch_k=32, max_correspondences=512,
+                               budget_ratios=(1.0, 0.5, 0.22)),
+        model=base.model.replace(
+            num_stages=3, init_dim=8, group_norm=4, encoder_channels=(16, 32, 64), transformer_input_dim=64,
+            hidden_dim=32, output_dim=32, num_heads=2, fine_dim=16, blocks=("self", "cross")),
+        pgmo=base.pgmo.replace(num_outer=5),
+        fgmo=base.fgmo.replace(subset_size=16, num_subsets=2, num_outer=5),
+        train=base.train.replace(epochs=1, checkpoint_every=2),
+        eval=base.eval.replace(samples=(250,), ransac_iterations=1000, lgr_num_coarse=64),
     )
 
 
@@ -373,6 +421,7 @@ def _reference_layout(base: Config, name: str, **data_changes) -> Config:
 
 
 PRESETS = {"3dmatch": _3dmatch, "kitti": _kitti, "cpu_demo": _cpu_demo, "test": _test,
+           "kitti_cpu": _kitti_cpu, "kitti_tiny": _kitti_tiny,
            "geotransformer_3dmatch": lambda: _reference_layout(_3dmatch(), "geotransformer_3dmatch", patch_k=64),
            "geotransformer_kitti": lambda: _reference_layout(_kitti(), "geotransformer_kitti", patch_k=128,
                                                              matching_radius=0.6)}

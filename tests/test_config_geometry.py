@@ -16,12 +16,11 @@ def test_presets_are_hashable_and_replaceable():
 
 
 def test_every_training_preset_uses_the_training_solver_temperature():
-    """All presets (the package's and the commands' local ones) train PGMO / FGMO at the documented temperature,
+    """All presets train PGMO / FGMO at the documented temperature,
     not at the standalone solvers' accurate-but-sharp defaults (docs/interpretation.md)."""
-    from experiments.train_kitti import LOCAL_PRESETS
     from gmonet_jax.config import TRAIN_FGMO_EPSILON, TRAIN_PGMO_EPSILON, FGMOConfig, PGMOConfig
 
-    for name, make in {**PRESETS, **LOCAL_PRESETS}.items():
+    for name, make in PRESETS.items():
         cfg = make()
         assert cfg.pgmo.epsilon == TRAIN_PGMO_EPSILON and cfg.fgmo.epsilon == TRAIN_FGMO_EPSILON, name
     assert PGMOConfig().epsilon != TRAIN_PGMO_EPSILON and FGMOConfig().epsilon != TRAIN_FGMO_EPSILON

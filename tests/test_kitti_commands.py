@@ -10,6 +10,7 @@ import pytest
 from experiments import eval_kitti, train_kitti
 from gmonet_jax.config import get_config
 from gmonet_jax.data import synthetic_lidar as L
+from gmonet_jax.data.pyramid import with_calibrated_limits
 
 TINY = L.SyntheticLidarConfig(seed=5, train_sequences=(0,), val_sequences=(6,), test_sequences=(8,),
                               sequence_length=30.0, lidar=L.LidarConfig(azimuth_resolution_deg=1.0))
@@ -33,18 +34,18 @@ def test_kitti_preset_matches_reference_notes():
     assert (cfg.eval.ransac_distance, cfg.eval.ransac_n, cfg.eval.samples) == (0.3, 4, (5000,))
     assert cfg.train.learning_rate == 1e-4  # 5e-2 (paper) diverges with Adam: docs/interpretation.md
     # the reduced presets keep the structure and scale every length with the voxel
-    cpu = train_kitti.kitti_cpu()
+    cpu = get_config("kitti_cpu")
     assert cpu.model.num_stages == 5 and cpu.data.voxel_size == 0.6
     assert cpu.model.init_radius == pytest.approx(4.25 * 0.6) and cpu.model.sigma_d == pytest.approx(9.6)
 
 
 def test_calibrate_limits_fills_empty_limits(tiny_root):
-    cfg = train_kitti.kitti_tiny()
+    cfg = get_config("kitti_tiny")
     src = L.kitti_source(tiny_root, "train", voxel_size=cfg.data.voxel_size)
-    out = train_kitti.calibrate_limits(cfg, src, 2, log=lambda *_: None)
+    out = with_calibrated_limits(cfg, src, 2, log=lambda *_: None)
     assert len(out.data.neighbor_limits) == 3 and min(out.data.neighbor_limits) >= 3
     fixed = cfg.replace(data=cfg.data.replace(neighbor_limits=(7, 7, 7)))
-    assert train_kitti.calibrate_limits(fixed, src, 2).data.neighbor_limits == (7, 7, 7)
+    assert with_calibrated_limits(fixed, src, 2).data.neighbor_limits == (7, 7, 7)
 
 
 def test_eval_kitti_fpfh_on_synthetic_split_json_layout(tiny_root, tmp_path):

@@ -22,7 +22,7 @@ from typing import NamedTuple
 import numpy as np
 from scipy.spatial import cKDTree
 
-from gmonet_jax.config import DataConfig
+from gmonet_jax.config import Config, DataConfig
 
 MIN_POINTS = 4  # a cloud needs at least this many points (after dropping NaN rows) to build a pyramid
 
@@ -295,3 +295,14 @@ def ladder_from_counts(need: np.ndarray, cfg: DataConfig, num_classes: int = 4,
     classes.add(tuple(_round_up(P * 2.0**-l, m) for l in range(L)))
     classes.add((_round_up(P, m),) * L)
     return tuple(sorted(classes, key=_class_cost))
+
+
+def with_calibrated_limits(cfg: Config, source, num_pairs: int, log=print) -> Config:
+    """``cfg`` with empty ``data.neighbor_limits`` filled from the first ``num_pairs`` pairs of ``source`` (80th
+    percentile, :func:`calibrate_neighbor_limits`); ``cfg`` itself when the limits are set."""
+    if cfg.data.neighbor_limits:
+        return cfg
+    n = max(1, min(num_pairs, len(source)))
+    limits = calibrate_neighbor_limits((source[i] for i in range(n)), cfg.data)
+    log(f"[data] neighbour limits calibrated on {n} training pairs (80th percentile): {list(limits)}")
+    return cfg.replace(data=cfg.data.replace(neighbor_limits=limits))

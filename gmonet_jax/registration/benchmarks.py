@@ -1,0 +1,101 @@
+"""The trained model beside the FPFH + RANSAC baseline on the same test pairs - what the training commands report
+after a run on the synthetic datasets - and the KITTI protocol's view of a report.
+
+* :func:`versus_fpfh_3dmatch`: registration recall of the model and of FPFH on a 3DMatch-layout test split (both
+  benchmarks, gt.info criterion with the RMSE fallback), at one sample count.
+* :func:`versus_fpfh_kitti`: the same under the KITTI criterion; the model reads the pairs at its input voxel,
+  FPFH at the KITTI protocol's 0.3 m voxel and RANSAC settings.
+* :func:`kitti_results`: an :class:`~gmonet_jax.registration.evaluate.EvalReport`'s JSON with RTE in cm.
+
+On several processes the pairs are split over them and the results gathered (:func:`evaluate`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from gmonet_jax.config import Config, get_config
+from gmonet_jax.registration.evaluate import evaluate
+from gmonet_jax.registration.fpfh import FPFHDescriber
+from gmonet_jax.registration.metrics import GtInfoLookup
+
+__all__ = ["versus_fpfh_3dmatch", "versus_fpfh_kitti", "kitti_results"]
+
+_KEYS_3DMATCH = ("RR", "RR_pairs", "RRE", "RTE", "IR", "FMR")
+_KEYS_KITTI = ("RR", "RR_pairs", "RRE", "RTE", "RTE_cm", "IR", "FMR")
+
+
+def _quiet(*_args, **_kwargs) -> None:
+    pass
+
+
+def versus_fpfh_3dmatch(params, cfg: Config, root: str | Path, max_pairs: int | None = None, *,
+                        progress: bool = False, ladder=None, log: Callable = _quiet) -> dict[str, Any]:
+    """``{benchmark: {"pairs", "samples", "gmonet": {RR, ...}, "fpfh": {...}}}`` on the test split of the
+    3DMatch-layout dataset at ``root`` (the first ``max_pairs`` pairs of each benchmark; None: all), at 1000
+    sample points (the preset's largest count when 1000 is not one of them)."""
+    from gmonet_jax.data.sources import ThreeDMatchSource
+    from gmonet_jax.inference import NetworkDescriber
+
+    root = Path(root)
+    results = {}
+    samples_n = 1000 if 1000 in cfg.eval.samples else max(cfg.eval.samples)
+    lookup = GtInfoLookup(root / "metadata" / "benchmarks")
+    for bench in ("3DMatch", "3DLoMatch"):
+        source = ThreeDMatchSource(root, "test", benchmark=bench)
+        n = len(source) if max_pairs is None else min(max_pairs, len(source))
+        pairs = [source[i] for i in range(n)]
+        row = {}
+        for name, describer, ecfg in (
+            ("gmonet", NetworkDescriber(params, cfg, ladder=ladder), cfg.eval.replace(samples=(samples_n,))),
+            ("fpfh", FPFHDescriber(), cfg.eval.replace(samples=(samples_n,), ransac_distance=0.05)),
+        ):
+            rep = evaluate(pairs, describer, ecfg, benchmark=bench, gt_info=lookup, on_missing_info="rmse",
+                           features_name=name, progress=progress)
+            s = rep.summary(samples_n)
+            row[name] = {k: s[k] for k in _KEYS_3DMATCH}
+        results[bench] = {"pairs": n, "samples": samples_n, **row}
+        log(f"[eval] {bench} synthetic test ({n} pairs, {samples_n} samples): GMONet RR "
+            f"{100 * row['gmonet']['RR_pairs']:.1f}%  vs  FPFH+RANSAC RR {100 * row['fpfh']['RR_pairs']:.1f}%"
+            f"   (IR {100 * row['gmonet']['IR']:.1f}% vs {100 * row['fpfh']['IR']:.1f}%)")
+    return results
+
+
+def versus_fpfh_kitti(params, cfg: Config, test_source: Callable[[float], Any], max_pairs: int | None = None, *,
+                      progress: bool = False, log: Callable = _quiet) -> dict[str, Any]:
+    """``{"samples", "pairs", "gmonet": {samples: {RR, ...}}, "fpfh": {...}}`` under the KITTI criterion;
+    ``test_source(voxel)`` gives the test pairs read at that input voxel."""
+    from gmonet_jax.inference import NetworkDescriber
+
+    kitti = get_config("kitti")
+    out: dict = {"samples": list(cfg.eval.samples)}
+    n = 0
+    for name, describer, voxel, ecfg in (
+        ("gmonet", NetworkDescriber(params, cfg), cfg.data.voxel_size, cfg.eval),
+        ("fpfh", FPFHDescriber(kitti.data.voxel_size), kitti.data.voxel_size,
+         kitti.eval.replace(samples=cfg.eval.samples)),
+    ):
+        source = test_source(voxel)
+        n = len(source) if max_pairs is None else min(max_pairs, len(source))
+        out["pairs"] = n
+        rep = evaluate([source[i] for i in range(n)], describer, ecfg, benchmark="synthetic KITTI test",
+                       criterion="kitti", features_name=name, progress=progress)
+        res = kitti_results(rep)["results"]
+        out[name] = {k: {m: res[k][m] for m in _KEYS_KITTI} for k in res}
+    top = str(max(cfg.eval.samples))
+    log(f"[eval] synthetic KITTI test ({n} pairs, {top} samples): GMONet RR {100 * out['gmonet'][top]['RR_pairs']:.1f}%"
+        f" vs FPFH+RANSAC RR {100 * out['fpfh'][top]['RR_pairs']:.1f}%   (IR {100 * out['gmonet'][top]['IR']:.1f}% "
+        f"vs {100 * out['fpfh'][top]['IR']:.1f}%)")
+    return out
+
+
+def kitti_results(report) -> dict:
+    """``report.to_json()`` with ``RTE_cm`` added next to each RTE (m), and the criterion named."""
+    result = report.to_json()
+    for row in result["results"].values():
+        row["RTE_cm"] = 100.0 * row["RTE"]
+        row["RTE_cm_std"] = 100.0 * row["RTE_std"]
+    result["criterion"] = "kitti: RRE < 5 deg and RTE < 2 m"
+    return result
