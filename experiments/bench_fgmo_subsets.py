@@ -22,11 +22,13 @@ from pathlib import Path
 
 from experiments.common import (
     add_override_args,
+    add_pair_arg,
     add_verbose_arg,
     checkpoint_or_preset,
     comma_list,
     command,
     nonneg_int,
+    pair_file,
     positive_int,
 )
 
@@ -38,7 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", type=Path, help="measure at these parameters (its stored config) instead of "
                    "an initialisation")
     p.add_argument("--pairs", type=Path, help="folder of npz pair files (default: shared/data/3dmatch)")
-    p.add_argument("--pair", default="7-scenes-redkitchen__0__1", help="pair name in --pairs (default %(default)s)")
+    add_pair_arg(p)
     p.add_argument("--subsets", type=comma_list(int, "integers", minimum=1), default=(1, 2, 4, 8, 16, 32),
                    help="values of K (default 1,2,4,8,16,32)")
     p.add_argument("--draws", type=positive_int, default=16, help="independent subset draws per K (default 16)")
@@ -104,21 +106,10 @@ def main(argv: list[str] | None = None) -> list[dict]:
     from gmonet_jax.data.sources import ListSource, NpzPairSource
     from gmonet_jax.errors import InputError
     from gmonet_jax.model import gmonet
-    from gmonet_jax.paths import shared_data_dir
 
-    folder = args.pairs
-    if folder is None:
-        root = shared_data_dir()
-        if root is None or not (root / "3dmatch").is_dir():
-            raise InputError("no --pairs given and shared/data/3dmatch is absent (set GMONET_SHARED_DATA)")
-        folder = root / "3dmatch"
-    if not folder.is_dir():
-        raise InputError(f"--pairs {folder}: folder not found")
-    source = NpzPairSource(folder)
-    names = [f.stem for f in source.files]
-    if args.pair not in names:
-        raise InputError(f"--pair {args.pair!r}: not in {folder} (e.g. {names[0]})")
-    sample = source[names.index(args.pair)]
+    if args.pairs is not None and not args.pairs.is_dir():
+        raise InputError(f"--pairs {args.pairs}: folder not found")
+    sample = NpzPairSource([pair_file(args.pair, args.pairs)])[0]
     ladder = calibrate_budget_ladder(ListSource([sample]), cfg.data, training=False, num_classes=1)
     batch = jax.tree.map(jnp.asarray, make_batch(sample, cfg.data, training=False, ladder=ladder))
     if params is None:

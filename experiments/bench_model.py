@@ -15,16 +15,14 @@ import json
 import os
 import resource
 import statistics
-import sys
 import time
 from pathlib import Path
 
-from experiments.common import add_verbose_arg, command, positive_int
+from experiments.common import add_pair_arg, add_verbose_arg, command, pair_file, positive_int
 from gmonet_jax.model import gmonet
 
 REFERENCE = {"forward_s": 6.76, "backbone_s": 2.21, "transformer_s": 4.35, "train_step_s": 17.2,
              "peak_rss_gb": 5.3, "param_count": 9_829_377}
-DEFAULT_PAIR = "3dmatch/7-scenes-redkitchen__0__1.npz"
 
 
 def _peak_rss_gb() -> float:
@@ -183,11 +181,12 @@ def run(preset: str, pair_path: Path, repeats: int, tight: bool = True, import_s
 
 @command
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--preset", default="3dmatch")
-    ap.add_argument("--pair", type=Path, default=None, help=f"npz pair (default: shared/data/{DEFAULT_PAIR})")
-    ap.add_argument("--repeats", type=positive_int, default=3)
-    ap.add_argument("--json", type=Path, default=None)
+    ap = argparse.ArgumentParser(prog="python -m experiments.bench_model", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--preset", default="3dmatch", help="config preset (default 3dmatch)")
+    add_pair_arg(ap)
+    ap.add_argument("--repeats", type=positive_int, default=3, help="timed calls per measurement (median; default 3)")
+    ap.add_argument("--json", type=Path, default=None, help="write the results here")
     ap.add_argument("--import-state-dict", action="store_true",
                     help="take the params from a GeoTransformer state_dict with the real key names and shapes "
                          "(random values) through gmonet_jax.reference.import_state_dict (use with --preset "
@@ -196,15 +195,7 @@ def main(argv=None) -> int:
                     help="pad to the preset's default budget ladder instead of a ladder calibrated on the pair")
     add_verbose_arg(ap)
     args = ap.parse_args(argv)
-    pair = args.pair
-    if pair is None:
-        from gmonet_jax.paths import shared_data_dir
-
-        root = shared_data_dir()
-        if root is None or not (root / DEFAULT_PAIR).is_file():
-            print("no --pair given and the shared 3DMatch sample is absent", file=sys.stderr)
-            return 2
-        pair = root / DEFAULT_PAIR
+    pair = pair_file(args.pair)
     res = run(args.preset, pair, args.repeats, tight=not args.default_ladder,
               import_state_dict=args.import_state_dict)
     print(f"pair {res['pair']}  preset {res['preset']}  lengths {res['lengths']}  budget {res['budget']}")

@@ -21,19 +21,22 @@ import sys
 import time
 from pathlib import Path
 
-from experiments.common import add_verbose_arg, command, nonneg_int, positive_int
+from experiments.common import add_pair_arg, add_verbose_arg, command, nonneg_int, pair_file, positive_int
 
 
 @command
 def main(argv: list[str] | None = None) -> dict:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m experiments.bench_pipeline", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--json", type=Path, default=None, help="write the results here")
-    ap.add_argument("--repeats", type=positive_int, default=15)
-    ap.add_argument("--pair", default="7-scenes-redkitchen__0__1")
-    ap.add_argument("--preset", default="3dmatch")
-    ap.add_argument("--workers", type=nonneg_int, default=2)
-    ap.add_argument("--loader-epochs", type=positive_int, default=2)
-    ap.add_argument("--backend", default="grain", choices=("grain", "threads"))
+    ap.add_argument("--repeats", type=positive_int, default=15, help="timed builds of the pair (median; default 15)")
+    add_pair_arg(ap)
+    ap.add_argument("--preset", default="3dmatch", help="config preset whose data settings apply (default 3dmatch)")
+    ap.add_argument("--workers", type=nonneg_int, default=2, help="loader workers for the throughput run (default 2)")
+    ap.add_argument("--loader-epochs", type=positive_int, default=2,
+                    help="epochs over the shared pairs for the loader throughput (default 2)")
+    ap.add_argument("--backend", default="grain", choices=("grain", "threads"),
+                    help="loader backend: grain worker processes or a thread pool (default grain)")
     add_verbose_arg(ap)
     args = ap.parse_args(argv)
 
@@ -47,11 +50,8 @@ def main(argv: list[str] | None = None) -> dict:
     if root is None or not (root / "3dmatch").is_dir():
         sys.exit("bench_pipeline: needs shared/data/3dmatch (set GMONET_SHARED_DATA to the shared data folder)")
     cfg = get_config(args.preset).data
-    source = NpzPairSource(root / "3dmatch")
-    names = [f.stem for f in source.files]
-    if args.pair not in names:
-        sys.exit(f"bench_pipeline: pair {args.pair!r} not in {root / '3dmatch'}")
-    sample = source[names.index(args.pair)]
+    source = NpzPairSource(root / "3dmatch")  # the loader's epochs
+    sample = NpzPairSource([pair_file(args.pair)])[0]
 
     # single pair latency (eval mode: no augmentation, so the counts are the reference's)
     make_batch(sample, cfg, training=False, threads=True)  # warm-up (numba compile / cache load)

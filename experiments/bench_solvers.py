@@ -22,7 +22,7 @@ import sys
 import time
 from pathlib import Path
 
-from experiments.common import add_verbose_arg, command, nonneg_int, positive_int
+from experiments.common import add_verbose_arg, comma_list, command, nonneg_int, positive_int
 
 _CPU_MS: dict = {}  # label -> median process CPU ms of the last timing (robust to other load on the machine)
 
@@ -58,12 +58,14 @@ def _host_time(fn, repeats: int, label: str | None = None) -> float:
 
 @command
 def main(argv: list[str] | None = None) -> dict:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m experiments.bench_solvers", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--json", type=Path, default=None, help="write the results here")
     ap.add_argument("--plots", type=Path, default=None, help="folder for the PNG plots")
     ap.add_argument("--device", default=None, help="JAX platform (cpu, gpu, ...); default: JAX's default")
-    ap.add_argument("--repeats", type=positive_int, default=7)
-    ap.add_argument("--sizes", default="64,128,256,512,1024", help="scaling table sizes")
+    ap.add_argument("--repeats", type=positive_int, default=7, help="timed calls per point (median; default 7)")
+    ap.add_argument("--sizes", type=comma_list(int, "sizes", minimum=2), default=(64, 128, 256, 512, 1024),
+                    help="comma-separated problem sizes N of the scaling table (default 64,128,256,512,1024)")
     ap.add_argument("--quick", action="store_true", help="fewer repeats and sizes (smoke run)")
     ap.add_argument("--cpu-devices", type=nonneg_int, default=0,
                     help="XLA host devices on a CPU backend (default 0: one per core, so that solve_batch's "
@@ -89,7 +91,7 @@ def main(argv: list[str] | None = None) -> dict:
     from gmonet_jax.solvers.synthetic import make_pfgw_problem, recovered_fraction
 
     reps = 2 if args.quick else args.repeats
-    sizes = [64, 256] if args.quick else [int(s) for s in args.sizes.split(",")]
+    sizes = [64, 256] if args.quick else list(args.sizes)
     res: dict = {
         "machine": f"{platform.machine()} {os.cpu_count()} cores, backend={jax.default_backend()}, "
                    f"devices={[d.device_kind for d in jax.devices()]}",

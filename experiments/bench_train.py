@@ -19,14 +19,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from experiments.common import add_verbose_arg, command, positive_int
-from gmonet_jax.paths import shared_data_dir
-
-
-def _default_pair() -> Path | None:
-    d = shared_data_dir()
-    p = d / "3dmatch" / "7-scenes-redkitchen__0__1.npz" if d else None
-    return p if p is not None and p.is_file() else None
+from experiments.common import add_pair_arg, add_verbose_arg, command, pair_file, positive_int
 
 
 def time_variant(cfg, batch, repeats: int) -> dict[str, float]:
@@ -58,8 +51,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m experiments.bench_train", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", default="3dmatch", help="config preset (default 3dmatch)")
-    p.add_argument("--pair", type=Path, default=None,
-                   help="npz pair file (default ../shared/data/3dmatch/7-scenes-redkitchen__0__1.npz)")
+    add_pair_arg(p)
     p.add_argument("--repeats", type=positive_int, default=3, help="timed steps per variant (median; default 3)")
     p.add_argument("--json", type=Path, default=None, help="write the results as JSON")
     p.add_argument("--per-solver", action="store_true",
@@ -71,10 +63,7 @@ def main(argv=None) -> int:
     from gmonet_jax.data.loader import calibrate_budget_ladder, make_batch
     from gmonet_jax.data.sources import NpzPairSource
 
-    pair = args.pair or _default_pair()
-    if pair is None or not pair.is_file():
-        print("bench_train: no pair file (pass --pair PATH.npz; the default needs ../shared/data)", file=sys.stderr)
-        return 2
+    pair = pair_file(args.pair)
     cfg = get_config(args.preset)
     source = NpzPairSource([pair])
     ladder = calibrate_budget_ladder(source, cfg.data, training=False, num_classes=1, margin=1.0)

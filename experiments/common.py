@@ -17,16 +17,16 @@ from gmonet_jax.data.io import UnsafePickleError
 from gmonet_jax.errors import InputError
 
 
-def comma_list(cast, what: str, minimum=None):
+def comma_list(cast, what: str, minimum=None, allow_empty: bool = False):
     """argparse type: a comma-separated list of ``cast`` values (e.g. ``comma_list(int, "integers", 1)``);
-    ``minimum``: every value must be >= it."""
+    ``minimum``: every value must be >= it; ``allow_empty``: "" gives ()."""
 
     def parse(text: str) -> tuple:
         try:
             vals = tuple(cast(v) for v in text.split(",") if v.strip())
         except ValueError:
             raise argparse.ArgumentTypeError(f"expected comma-separated {what}, got {text!r}") from None
-        if not vals:
+        if not vals and not allow_empty:
             raise argparse.ArgumentTypeError("empty list")
         if minimum is not None and any(v < minimum for v in vals):
             raise argparse.ArgumentTypeError(f"every value must be >= {minimum}, got {text!r}")
@@ -38,7 +38,7 @@ def comma_list(cast, what: str, minimum=None):
 def number(cast=float, *, minimum=None, maximum=None, exclusive_min: bool = False):
     """argparse type: a finite ``cast`` (int or float) in [minimum, maximum] ((minimum, ...] if exclusive_min).
 
-    argparse puts the option's name in front of the message, e.g. ``argument --voxel: must be > 0, got 0``."""
+    argparse puts the option's name in front of the message, e.g. ``argument --fpfh-voxel: must be > 0, got 0``."""
 
     def parse(text: str):
         try:
@@ -344,3 +344,37 @@ def kill_hook(args, process_index: int):
             os.kill(os.getpid(), signal.SIGKILL)
 
     return on_step
+
+
+#: the real pair the benchmarks measure by default (in ../shared/data/3dmatch)
+DEFAULT_PAIR = "7-scenes-redkitchen__0__1"
+
+
+def add_pair_arg(parser: argparse.ArgumentParser) -> None:
+    """``--pair NAME|PATH.npz``, the same in every benchmark."""
+    parser.add_argument("--pair", default=DEFAULT_PAIR, metavar="NAME|PATH.npz",
+                        help="the pair: an npz pair file, or the name of one in the --pairs folder / "
+                             f"../shared/data/3dmatch (default {DEFAULT_PAIR})")
+
+
+def pair_file(value: str | Path, folder: Path | None = None) -> Path:
+    """``--pair`` as a file: an existing ``.npz`` path, else ``<folder>/<value>.npz`` (folder default: the shared
+    3DMatch sample folder); InputError naming ``--pair`` when neither exists."""
+    from gmonet_jax.paths import shared_data_dir
+
+    path = Path(value)
+    if path.suffix == ".npz" or path.is_file():
+        if not path.is_file():
+            raise InputError(f"--pair {value}: no such file")
+        return path
+    if folder is None:
+        root = shared_data_dir()
+        if root is None or not (root / "3dmatch").is_dir():
+            raise InputError(f"--pair {value}: a name needs --pairs DIR or ../shared/data/3dmatch (set "
+                             "GMONET_SHARED_DATA); or give the path of an npz pair file")
+        folder = root / "3dmatch"
+    path = Path(folder) / f"{value}.npz"
+    if not path.is_file():
+        names = sorted(f.stem for f in Path(folder).glob("*.npz"))[:3]
+        raise InputError(f"--pair {value!r}: not in {folder} (e.g. {', '.join(names) or 'no npz files there'})")
+    return path

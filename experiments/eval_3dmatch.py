@@ -50,7 +50,8 @@ _nonneg_list = comma_list(int, "integers", minimum=0)
 
 
 def add_feature_args(p: argparse.ArgumentParser, *, voxel_default: float, checkpoint_note: str) -> None:
-    """The "features" group shared by eval_3dmatch and eval_kitti: --features, --checkpoint, --provider, --voxel."""
+    """The "features" group shared by eval_3dmatch and eval_kitti: --features, --checkpoint, --provider,
+    --fpfh-voxel."""
     feat = p.add_argument_group("features")
     feat.add_argument("--features", choices=["fpfh", "model"], default=None,
                       help="fpfh: Open3D FPFH baseline; model: the network (needs --checkpoint). "
@@ -60,7 +61,7 @@ def add_feature_args(p: argparse.ArgumentParser, *, voxel_default: float, checkp
     feat.add_argument("--provider", default=DEFAULT_MODEL_PROVIDER,
                       help="MODULE:FUNC of the model feature-provider factory (params, cfg) -> describe_fn "
                            f"(default {DEFAULT_MODEL_PROVIDER})")
-    feat.add_argument("--voxel", type=positive_float, default=voxel_default,
+    feat.add_argument("--fpfh-voxel", type=positive_float, default=voxel_default,
                       help=f"FPFH voxel in metres (normals within 2x, features within 5x; default {voxel_default})")
 
 
@@ -244,7 +245,7 @@ def main(argv: list[str] | None = None) -> dict:
     else:
         if args.checkpoint is not None:
             print("note: --features fpfh ignores --checkpoint", file=sys.stderr)
-        describe = FPFHDescriber(args.voxel)
+        describe = FPFHDescriber(args.fpfh_voxel)
     gt_root = args.gt_info_root
     if gt_root is None and args.data_root is not None and (args.data_root / "metadata" / "benchmarks").is_dir():
         gt_root = args.data_root / "metadata" / "benchmarks"

@@ -61,7 +61,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--overwrite", action="store_true",
                    help="regenerate an existing dataset at --out made with other settings (replaced only once the "
                         "new one is complete)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_verbose_arg(p)
     return p.parse_args(argv)
 
@@ -95,7 +95,7 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     if args.default:
         t0 = time.perf_counter()
-        root = syn.ensure_default_dataset(args.out, seed=args.seed, progress=not args.quiet)
+        root = syn.ensure_default_dataset(args.out, seed=args.seed, progress=not args.no_progress)
         print(f"default synthetic dataset: {root} ({time.perf_counter() - t0:.1f} s)")
     elif args.out is None:
         print("error: give --out DIR (or --default)", file=sys.stderr)
@@ -127,7 +127,7 @@ def main(argv=None) -> int:
             if root.exists() and old is None:
                 root.rmdir()
             t0 = time.perf_counter()
-            syn.generate_dataset(root, cfg, progress=not args.quiet, replace=old is not None)
+            syn.generate_dataset(root, cfg, progress=not args.no_progress, replace=old is not None)
             print(f"wrote {root} in {time.perf_counter() - t0:.1f} s")
     info = json.loads((root / syn.INFO_FILE).read_text())
     print("pairs:", info["pairs"])

@@ -18,15 +18,18 @@ import sys
 import time
 from pathlib import Path
 
-from experiments.common import add_verbose_arg, command, nonneg_float, nonneg_int, positive_float, positive_int
+from experiments.common import (
+    add_verbose_arg,
+    comma_list,
+    command,
+    nonneg_float,
+    nonneg_int,
+    positive_float,
+    positive_int,
+)
 from gmonet_jax.data import synthetic_lidar as L
 
-
-def _seqs(text: str) -> tuple[int, ...]:
-    try:
-        return tuple(int(v) for v in text.split(",") if v.strip())
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated sequence numbers, got {text!r}") from None
+_seqs = comma_list(int, "sequence numbers", minimum=0, allow_empty=True)
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -49,7 +52,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--range-noise", type=nonneg_float, default=dl.range_noise, help="range noise sigma (m)")
     p.add_argument("--all-frames", action="store_true",
                    help="write every frame's scan, not only those in a standard pair")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_verbose_arg(p)
     return p.parse_args(argv)
 
@@ -61,7 +64,7 @@ def main(argv=None) -> int:
         raise SystemExit("give exactly one of --out DIR or --default")
     t0 = time.time()
     if args.default:
-        root = L.ensure_default_dataset(seed=args.seed, progress=not args.quiet)
+        root = L.ensure_default_dataset(seed=args.seed, progress=not args.no_progress)
     else:
         try:
             lidar = L.DEFAULT_CONFIG.lidar.replace(azimuth_resolution_deg=args.azimuth_res, num_beams=args.beams,
@@ -70,7 +73,7 @@ def main(argv=None) -> int:
                                            test_sequences=args.test, sequence_length=args.length,
                                            frame_spacing=args.spacing, write_all_frames=args.all_frames,
                                            lidar=lidar)
-            root = L.generate_dataset(args.out, cfg, progress=not args.quiet)
+            root = L.generate_dataset(args.out, cfg, progress=not args.no_progress)
         except (ValueError, FileExistsError) as e:
             raise SystemExit(f"error: {e}") from None
     info = L.read_info(root)

@@ -15,7 +15,7 @@ still written, marked FAILED / "found": false). The same registration from Pytho
 
 Example::
 
-    python -m experiments.register scan_a.ply scan_b.ply --voxel 0.025 --out T.txt --plot before_after.png
+    python -m experiments.register scan_a.ply scan_b.ply --fpfh-voxel 0.025 --out T.txt --plot before_after.png
 """
 
 from __future__ import annotations
@@ -53,14 +53,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="config preset for the RANSAC settings and the checkpoint check (3dmatch, kitti, "
                         "geotransformer_3dmatch, ...). Default: the checkpoint's own stored config with "
                         "--checkpoint, else 3dmatch")
-    p.add_argument("--voxel", type=positive_float, default=0.025,
+    p.add_argument("--fpfh-voxel", type=positive_float, default=0.025,
                    help="FPFH voxel size in the clouds' unit (> 0; default 0.025 m)")
     p.add_argument("--samples", type=nonneg_int, default=0,
                    help="interest points per cloud before matching (0: all described points; default 0)")
     p.add_argument("--mutual", action="store_true", help="keep only mutual nearest-neighbour feature matches")
-    p.add_argument("--distance", type=positive_float, default=None,
+    p.add_argument("--ransac-distance", type=positive_float, default=None,
                    help="RANSAC inlier distance (> 0; default: the preset's, 0.05 m for 3dmatch, 0.3 m for kitti)")
-    p.add_argument("--iterations", type=positive_int, default=None,
+    p.add_argument("--ransac-iterations", type=positive_int, default=None,
                    help="RANSAC iterations (>= 1; default: the preset's, 50000)")
     p.add_argument("--ransac-n", type=number(int, minimum=3), default=None,
                    help="correspondences per RANSAC hypothesis (>= 3; default: the preset's, 3 for 3dmatch, 4 for "
@@ -69,8 +69,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="fewest feature matches that must agree with the transform for success (default 10; a "
                         "hypothesis always agrees with its own --ransac-n matches)")
     p.add_argument("--min-fitness", type=number(float, minimum=0, maximum=1), default=0.05,
-                   help="smallest fraction of SRC points within --distance of REF after registration for success "
-                        "(0..1; default 0.05)")
+                   help="smallest fraction of SRC points within --ransac-distance of REF after registration for "
+                        "success (0..1; default 0.05)")
     p.add_argument("--icp", action="store_true", help="refine with point-to-point ICP on the full clouds")
     p.add_argument("--estimator", choices=("ransac", "lgr"), default="ransac",
                    help="ransac (default): sampled interest points + Open3D RANSAC; lgr: local-to-global "
@@ -163,13 +163,13 @@ def main(argv: list[str] | None = None) -> np.ndarray:
     ref = read_cloud(args.ref) * args.ref_scale
     print(f"src {args.src}: {len(src)} points, ref {args.ref}: {len(ref)} points")
     print("features: " + (f"GMONet checkpoint {args.checkpoint}" if args.checkpoint is not None
-                          else f"FPFH baseline (no --checkpoint given), voxel {args.voxel:g}"))
+                          else f"FPFH baseline (no --checkpoint given), voxel {args.fpfh_voxel:g}"))
     if args.checkpoint is not None and not args.checkpoint.exists():
         raise SystemExit(f"--checkpoint {args.checkpoint}: no such file or folder")
     try:
         res = gmonet_jax.register(
-            src, ref, checkpoint=args.checkpoint, voxel=args.voxel, samples=args.samples or None, icp=args.icp,
-            seed=args.seed, preset=args.preset, distance=args.distance, iterations=args.iterations,
+            src, ref, checkpoint=args.checkpoint, voxel=args.fpfh_voxel, samples=args.samples or None, icp=args.icp,
+            seed=args.seed, preset=args.preset, distance=args.ransac_distance, iterations=args.ransac_iterations,
             ransac_n=args.ransac_n, mutual=args.mutual, min_inliers=args.min_inliers, min_fitness=args.min_fitness,
             ignore_scale_mismatch=args.ignore_scale_mismatch, names=(f"SRC {args.src}", f"REF {args.ref}"),
             estimator=args.estimator)
@@ -206,7 +206,7 @@ def main(argv: list[str] | None = None) -> np.ndarray:
         unwritten = [f"{o} {p}" for o, p in (("--out", args.out), ("--save-aligned", args.save_aligned))
                      if p is not None]
         print(f"registration FAILED: {res.failure}. Too few correct feature matches: little overlap, wrong units or "
-              "voxel; try --mutual, more --iterations or a trained --checkpoint"
+              "voxel; try --mutual, more --ransac-iterations or a trained --checkpoint"
               + (f". Not written: {', '.join(unwritten)}" if unwritten else ""), file=sys.stderr)
         raise SystemExit(EXIT_FAILED)
     if args.out is not None:

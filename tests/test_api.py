@@ -87,7 +87,7 @@ def test_register_command_json_and_aligned_ply(real_pair, tmp_path, capsys):
     np.save(tmp_path / "src.npy", src)
     np.save(tmp_path / "ref.npy", ref)
     out = tmp_path / "res.json"
-    register.main([str(tmp_path / "src.npy"), str(tmp_path / "ref.npy"), "--iterations", "20000", "--json",
+    register.main([str(tmp_path / "src.npy"), str(tmp_path / "ref.npy"), "--ransac-iterations", "20000", "--json",
                    str(out), "--save-aligned", str(tmp_path / "aligned.ply")])
     data = json.loads(out.read_text())
     assert data["found"] is True and len(data["transformation"]) == 4 and data["inliers"] >= 10

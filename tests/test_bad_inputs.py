@@ -189,8 +189,8 @@ def test_register_unrelated_clouds_fails_with_status_3(tmp_path, capsys):
     np.save(tmp_path / "a.npy", rng.normal(size=(3000, 3)))
     np.save(tmp_path / "b.npy", rng.normal(size=(3000, 3)))
     out = tmp_path / "T.txt"
-    code, err = run_main(register.main, [tmp_path / "a.npy", tmp_path / "b.npy", "--voxel", "0.05",
-                                         "--iterations", "2000", "--out", out], capsys)
+    code, err = run_main(register.main, [tmp_path / "a.npy", tmp_path / "b.npy", "--fpfh-voxel", "0.05",
+                                         "--ransac-iterations", "2000", "--out", out], capsys)
     assert code == register.EXIT_FAILED
     assert "registration FAILED" in err and "Not written: --out" in err
     assert not out.exists()
@@ -306,8 +306,8 @@ def test_register_keeps_utm_precision(tmp_path, capsys):
     shift = make_transform(np.eye(3), offset)
     expected = shift @ t @ np.linalg.inv(shift)  # the same motion in the georeferenced frame
     out = tmp_path / "T.txt"
-    code, err = run_main(register.main, [tmp_path / "src.npy", tmp_path / "ref.npy", "--voxel", "0.05",
-                                         "--iterations", "3000", "--out", out], capsys)
+    code, err = run_main(register.main, [tmp_path / "src.npy", tmp_path / "ref.npy", "--fpfh-voxel", "0.05",
+                                         "--ransac-iterations", "3000", "--out", out], capsys)
     assert code == 0, err
     est = np.loadtxt(out)
     rot_err = np.degrees(np.arccos(np.clip((np.trace(est[:3, :3].T @ expected[:3, :3]) - 1) / 2, -1, 1)))
@@ -323,8 +323,8 @@ def test_register_drops_an_extreme_outlier(tmp_path, capsys):
     src[0] = 1e30
     np.save(tmp_path / "src.npy", src)
     np.save(tmp_path / "ref.npy", ref)
-    code, err = run_main(register.main, [tmp_path / "src.npy", tmp_path / "ref.npy", "--voxel", "0.05",
-                                         "--iterations", "3000"], capsys)
+    code, err = run_main(register.main, [tmp_path / "src.npy", tmp_path / "ref.npy", "--fpfh-voxel", "0.05",
+                                         "--ransac-iterations", "3000"], capsys)
     assert code == 0, err
     assert "dropped 1 of 6000 points" in err and "Traceback" not in err
 
@@ -379,8 +379,10 @@ def test_loader_workers_exit_when_the_parent_is_killed(tmp_path, tiny_synthetic_
 # 10. numeric options are validated at parse time ------------------------------------------------------------
 
 @pytest.mark.parametrize("option,value,needle", [
-    ("--voxel", "0", "argument --voxel: must be > 0"), ("--iterations", "0", "argument --iterations: must be >= 1"),
-    ("--ransac-n", "1", "argument --ransac-n: must be >= 3"), ("--distance", "-1", "argument --distance: must be"),
+    ("--fpfh-voxel", "0", "argument --fpfh-voxel: must be > 0"),
+    ("--ransac-iterations", "0", "argument --ransac-iterations: must be >= 1"),
+    ("--ransac-n", "1", "argument --ransac-n: must be >= 3"),
+    ("--ransac-distance", "-1", "argument --ransac-distance: must be"),
     ("--src-scale", "nan", "argument --src-scale: must be a finite number"),
     ("--min-fitness", "2", "argument --min-fitness: must be <= 1"),
 ])
@@ -490,7 +492,7 @@ def test_messages_name_the_real_problem(tmp_path, capsys):
 # 13. leftovers of a killed generator; a dataset of another seed -----------------------------------------------
 
 TINY = ["--scenes", "1", "--val-scenes", "0", "--test-scenes", "1", "--fragments", "4", "--frames", "2",
-        "--image-size", "48", "32", "--max-pairs", "2", "--quiet"]
+        "--image-size", "48", "32", "--max-pairs", "2", "--no-progress"]
 
 
 def test_make_synthetic_cleans_up_and_refuses_another_seed(tmp_path, capsys):

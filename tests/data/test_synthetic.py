@@ -171,7 +171,7 @@ def test_bad_types_and_targets(tiny_root, tmp_path):
     from experiments.make_synthetic import main
 
     with pytest.raises(SystemExit) as e:
-        main(["--out", str(tmp_path / "x"), "--scenes", "-3", "--quiet"])
+        main(["--out", str(tmp_path / "x"), "--scenes", "-3", "--no-progress"])
     assert e.value.code == 2
     assert not (tmp_path / "x").exists()
 

@@ -157,7 +157,7 @@ def test_make_synthetic_kitti_cli(tmp_path, capsys):
 
     out = tmp_path / "k"
     assert make_synthetic_kitti.main(["--out", str(out), "--train", "1", "--val", "", "--test", "9",
-                                      "--length", "25", "--azimuth-res", "2", "--beams", "32", "--quiet"]) == 0
+                                      "--length", "25", "--azimuth-res", "2", "--beams", "32", "--no-progress"]) == 0
     rep = json.loads(capsys.readouterr().out)
     assert rep["splits"] == {"train": [1], "val": [], "test": [9]} and rep["pairs"]["train"] >= 1
     scan = np.fromfile(next((out / "sequences" / "01" / "velodyne").glob("*.bin")), np.float32).reshape(-1, 4)

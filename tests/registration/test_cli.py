@@ -12,7 +12,7 @@ from gmonet_jax.config import get_config
 
 from .conftest import make_pair
 
-FAST = ["--samples", "400", "--ransac-iterations", "500", "--no-progress", "--voxel", "0.05"]
+FAST = ["--samples", "400", "--ransac-iterations", "500", "--no-progress", "--fpfh-voxel", "0.05"]
 
 
 def write_pairs(folder, specs):
@@ -74,7 +74,7 @@ def test_register_files(tmp_path, capsys):
     src, ref, t = make_pair(5, n=6000)
     np.save(tmp_path / "src.npy", src)
     np.savetxt(tmp_path / "ref.xyz", ref)
-    args = [str(tmp_path / "src.npy"), str(tmp_path / "ref.xyz"), "--voxel", "0.05", "--iterations", "3000",
+    args = [str(tmp_path / "src.npy"), str(tmp_path / "ref.xyz"), "--fpfh-voxel", "0.05", "--ransac-iterations", "3000",
             "--out", str(tmp_path / "T.txt"), "--plot", str(tmp_path / "ba.png")]
     est = register.main(args)
     out = capsys.readouterr().out
@@ -128,7 +128,7 @@ def test_eval_on_synthetic_split(tmp_path):
 
     root = tmp_path / "synth"
     make_synthetic.main(["--out", str(root), "--scenes", "1", "--val-scenes", "0", "--test-scenes", "1",
-                         "--fragments", "8", "--quiet"])
+                         "--fragments", "8", "--no-progress"])
     result = eval_3dmatch.main(["--data-root", str(root), "--limit", "3", "--samples", "250",
                                 "--ransac-iterations", "1000", "--no-progress"])
     assert result["pairs"] == 3 and not result["pairs_without_gt_info"]  # the split writes its own gt.info
