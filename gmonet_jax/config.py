@@ -218,6 +218,9 @@ class EvalConfig(_Replace):
     rr_threshold: float = 0.2  # gt.info criterion: error < threshold**2
     inlier_threshold: float = 0.1  # IR residual threshold (m)
     fmr_threshold: float = 0.05
+    # pairs without a gt.info entry (on_missing_info="rmse"): the RMSE is taken over the source points within this
+    # distance of the reference under the ground truth (m; 3DMatch's overlap radius)
+    rmse_overlap_radius: float = 0.0375
     # "ransac" (the paper's protocol: N sampled points, Open3D RANSAC) | "lgr" (local-to-global registration on
     # device, registration.lgr: every superpoint match, no sampling; the network's describer only)
     estimator: str = "ransac"
@@ -647,6 +650,7 @@ FIELD_RULES: dict[tuple[str, str], tuple] = {
     ("train", "learning_rate"): _POS, ("train", "weight_decay"): _NONNEG,
     ("train", "optimizer"): _one_of("adam", "sgd"),
     ("train", "grouping"): _one_of("class", "sequential"),
+    ("eval", "rmse_overlap_radius"): _POS,
     ("train", "adam_b1"): _rule(lambda v: 0 <= v < 1, "must be in [0, 1)"),
     ("train", "adam_b2"): _rule(lambda v: 0 <= v < 1, "must be in [0, 1)"),
     ("train", "momentum"): _rule(lambda v: 0 <= v < 1, "must be in [0, 1)"), ("train", "lr_decay"): _UNIT,

@@ -336,15 +336,38 @@ def evaluate(
     settings = settings or RansacSettings.from_eval(eval_cfg)
     nums = tuple(int(n) for n in eval_cfg.samples) if estimator == "ransac" else (ALL_POINTS,)
     seeds = tuple(int(s) for s in seeds) if estimator == "ransac" else (0,)
-    records: dict[tuple[int, int], list[PairResult]] = {(n, s): [] for n in nums for s in seeds}
+    names, infos, missing = _resolve_gt_info(samples, criterion, benchmark, gt_info, on_missing_info)
+    index, count = split if split is not None else (distributed.process_index(), distributed.process_count())
+    mine = [k for k in range(len(infos)) if k % count == index]
     timing = {n: Timing() for n in nums}
-    describe_times: list[float] = []
-    estimator_times: list[float] = []
-    missing: list[str] = []
-    names: list[str] = []
+    bar = _progress(len(mine) * len(seeds) * len(nums), progress, desc=f"{benchmark} {features_name}")
+    results: list[tuple[int, int, int, PairResult]] = []  # (pair, samples, seed, result)
+    times: list[tuple[int, float, list[float]]] = []  # (pair, describe s, estimator s per registration)
+    for k in mine:
+        sample = samples[k]  # loaded once, here (a source object reads its files lazily)
+        for name, pts in (("src", sample.src), ("ref", sample.ref)):
+            if not np.all(np.isfinite(pts)):
+                raise ValueError(f"{names[k]}: {name} cloud has NaN/Inf coordinates")
+        rows, describe_s, estimator_s = _evaluate_pair(
+            k, sample, names[k], infos[k], describe_fn, eval_cfg, settings, estimator=estimator, criterion=criterion,
+            nums=nums, seeds=seeds, timing=timing, warm_up=k == mine[0], on_result=lambda: bar.update(1))
+        results += rows
+        times.append((k, describe_s, estimator_s))
+    bar.close()
+    results, times = _gather_results(results, times, timing, count)
+    records: dict[tuple[int, int], list[PairResult]] = {(n, s): [] for n in nums for s in seeds}
+    for _, num, seed, r in results:
+        records[(num, seed)].append(r)
+    describe_times = [d_s for _, d_s, _ in times]
+    estimator_times = [e for _, _, e_s in times for e in e_s]
+    return EvalReport(benchmark, features_name, nums, seeds, names, records, timing, sum(describe_times), missing,
+                      eval_cfg.fmr_threshold, estimator, describe_times, estimator_times)
 
-    # Resolve gt.info for every pair up front so a missing entry fails before any RANSAC time is spent.
-    infos: list[np.ndarray | None] = []
+
+def _resolve_gt_info(samples, criterion: str, benchmark: str, gt_info, on_missing_info: str):
+    """(pair labels, gt.info matrix or None per pair, labels of the pairs without one) - resolved up front, so a
+    missing entry fails before any RANSAC time is spent."""
+    names, infos, missing = [], [], []
     for k in range(len(samples)):
         meta = _meta(samples, k)
         label = pair_label(meta)
@@ -360,77 +383,63 @@ def evaluate(
                                              "to judge such pairs by correspondence RMSE)") from None
                 missing.append(label)
         infos.append(info)
+    return names, infos, missing
 
-    index, count = split if split is not None else (distributed.process_index(), distributed.process_count())
-    mine = [k for k in range(len(infos)) if k % count == index]
-    bar = _progress(len(mine) * len(seeds) * len(nums), progress, desc=f"{benchmark} {features_name}")
-    results: list[tuple[int, int, int, PairResult]] = []  # (pair, samples, seed, result)
-    times: list[tuple[int, float, list[float]]] = []  # (pair, describe s, estimator s per registration)
-    for k in mine:
-        info = infos[k]
-        sample = samples[k]  # loaded once, here (a source object reads its files lazily)
-        label = names[k]
-        for name, pts in (("src", sample.src), ("ref", sample.ref)):
-            if not np.all(np.isfinite(pts)):
-                raise ValueError(f"{label}: {name} cloud has NaN/Inf coordinates")
-        lgr_reg = None
-        t0 = time.perf_counter()
-        pair_estimator_s: list[float] = []
-        if estimator == "lgr":
-            lgr_reg, describe_s, e_s = describe_fn.register_lgr(sample, eval_cfg)
-            pair_estimator_s.append(e_s)
-            desc = None
-        else:
-            desc = check_description(describe_fn(sample), label)
-            describe_s = time.perf_counter() - t0
-        if k == mine[0] and desc is not None:  # compile the matching kernel for every sample count outside the timing
-            for num in nums:
-                dummy = np.zeros((num, desc.src_feats.shape[1]), np.float32)
-                feature_correspondences(dummy, dummy, mutual=eval_cfg.mutual)
-        gt = np.asarray(sample.transform, np.float64)
-        bench_pair = str(sample.meta.get("benchmark", ""))
-        counted = True
-        if criterion == "3dmatch" and any(b in bench_pair for b in BENCHMARKS_3DMATCH):
-            counted = not is_consecutive(sample.meta["ref_id"], sample.meta["src_id"])
-        overlap_pts = _overlap_points(sample, 0.0375) if (criterion == "3dmatch" and info is None) else None
+
+def _evaluate_pair(k: int, sample: PairSample, label: str, info, describe_fn, eval_cfg: EvalConfig,
+                   settings: RansacSettings, *, estimator: str, criterion: str, nums, seeds,
+                   timing: dict[int, Timing], warm_up: bool, on_result) -> tuple[list, float, list[float]]:
+    """Describe pair ``k`` once and register it for every sample count and seed (LGR: once, reused);
+    returns its (k, samples, seed, PairResult) rows, the describe seconds and the estimator seconds."""
+    t0 = time.perf_counter()
+    estimator_s: list[float] = []
+    lgr_reg = desc = None
+    if estimator == "lgr":
+        lgr_reg, describe_s, e_s = describe_fn.register_lgr(sample, eval_cfg)
+        estimator_s.append(e_s)
+    else:
+        desc = check_description(describe_fn(sample), label)
+        describe_s = time.perf_counter() - t0
+    if warm_up and desc is not None:  # compile the matching kernel for every sample count outside the timing
         for num in nums:
-            for seed in seeds:
-                if lgr_reg is not None:
-                    reg = lgr_reg
-                else:
-                    pair_seed = np.random.SeedSequence([seed, k, num]).generate_state(1)[0]
-                    t0 = time.perf_counter()
-                    reg = register_description(desc, num, settings, mutual=eval_cfg.mutual, seed=int(pair_seed),
-                                               timing=timing[num])
-                    pair_estimator_s.append(time.perf_counter() - t0)
-                est = reg.ransac.transform
-                if criterion == "kitti":
-                    ok, err, crit = kitti_success(est, gt), float("nan"), "kitti"
-                elif info is not None:
-                    err = gt_info_error(est, gt, info)
-                    ok, crit = err < eval_cfg.rr_threshold**2, "gt.info"
-                else:
-                    err = correspondence_rmse(est, gt, overlap_pts)
-                    ok, crit = err < eval_cfg.rr_threshold, "rmse"
-                results.append((k, num, seed, PairResult(
-                    scene=str(sample.meta.get("scene", "")), ref_id=int(sample.meta.get("ref_id", -1)),
-                    src_id=int(sample.meta.get("src_id", -1)), success=bool(ok), counted=counted,
-                    rre=relative_rotation_error(est[:3, :3], gt[:3, :3]),
-                    rte=relative_translation_error(est[:3, 3], gt[:3, 3]),
-                    inlier_ratio=inlier_ratio(reg.src_corr, reg.ref_corr, gt, eval_cfg.inlier_threshold),
-                    criterion=crit, error=float(err), ransac_found=reg.ransac.found,
-                    transform=tuple(tuple(float(v) for v in row) for row in np.asarray(est, np.float64)))))
-                bar.update(1)
-        times.append((k, describe_s, pair_estimator_s))
-    bar.close()
-    results, times = _gather_results(results, times, timing, count)
-    for _, num, seed, r in results:
-        records[(num, seed)].append(r)
-    for _, d_s, e_s in times:
-        describe_times.append(d_s)
-        estimator_times.extend(e_s)
-    return EvalReport(benchmark, features_name, nums, seeds, names, records, timing, sum(describe_times), missing,
-                      eval_cfg.fmr_threshold, estimator, describe_times, estimator_times)
+            dummy = np.zeros((num, desc.src_feats.shape[1]), np.float32)
+            feature_correspondences(dummy, dummy, mutual=eval_cfg.mutual)
+    gt = np.asarray(sample.transform, np.float64)
+    counted = True
+    if criterion == "3dmatch" and any(b in str(sample.meta.get("benchmark", "")) for b in BENCHMARKS_3DMATCH):
+        counted = not is_consecutive(sample.meta["ref_id"], sample.meta["src_id"])
+    rmse_fallback = criterion == "3dmatch" and info is None
+    overlap_pts = _overlap_points(sample, eval_cfg.rmse_overlap_radius) if rmse_fallback else None
+    rows = []
+    for num in nums:
+        for seed in seeds:
+            if lgr_reg is not None:
+                reg = lgr_reg
+            else:
+                pair_seed = np.random.SeedSequence([seed, k, num]).generate_state(1)[0]
+                t0 = time.perf_counter()
+                reg = register_description(desc, num, settings, mutual=eval_cfg.mutual, seed=int(pair_seed),
+                                           timing=timing[num])
+                estimator_s.append(time.perf_counter() - t0)
+            est = reg.ransac.transform
+            if criterion == "kitti":
+                ok, err, crit = kitti_success(est, gt), float("nan"), "kitti"
+            elif info is not None:
+                err = gt_info_error(est, gt, info)
+                ok, crit = err < eval_cfg.rr_threshold**2, "gt.info"
+            else:
+                err = correspondence_rmse(est, gt, overlap_pts)
+                ok, crit = err < eval_cfg.rr_threshold, "rmse"
+            rows.append((k, num, seed, PairResult(
+                scene=str(sample.meta.get("scene", "")), ref_id=int(sample.meta.get("ref_id", -1)),
+                src_id=int(sample.meta.get("src_id", -1)), success=bool(ok), counted=counted,
+                rre=relative_rotation_error(est[:3, :3], gt[:3, :3]),
+                rte=relative_translation_error(est[:3, 3], gt[:3, 3]),
+                inlier_ratio=inlier_ratio(reg.src_corr, reg.ref_corr, gt, eval_cfg.inlier_threshold),
+                criterion=crit, error=float(err), ransac_found=reg.ransac.found,
+                transform=tuple(tuple(float(v) for v in row) for row in np.asarray(est, np.float64)))))
+            on_result()
+    return rows, describe_s, estimator_s
 
 
 def _gather_results(results: list, times: list, timing: dict[int, Timing], count: int) -> tuple[list, list]:
