@@ -90,13 +90,13 @@ def encoder(params: dict, batch, cfg: ModelConfig, taps: dict | None = None) -> 
         kpts = layer_kernel_points(cfg, index, radius)
         src = s - 1 if strided else s  # support level
         nb = batch.subsampling[s - 1] if strided else batch.neighbors[s]
-        q, sp, sl, sm, qm = pts[s], pts[src], batch.lengths[:, src], masks[src], masks[s]
+        hood = kp.Neighbourhood(q_points=pts[s], s_points=pts[src], neighbors=nb, s_lengths=batch.lengths[:, src],
+                                s_mask=masks[src], q_mask=masks[s])
+        kernel = kp.Kernel(kpts, sigma)
         if name == "conv0":
-            feats = kp.conv_block(params[name], kpts, sigma, cfg.group_norm, q, sp, nb, sl, qm, feats,
-                                  cfg.conventions)
+            feats = kp.conv_block(params[name], kernel, cfg.group_norm, hood, feats, cfg.conventions)
         else:
-            feats = kp.residual_block(params[name], kpts, sigma, cfg.group_norm, q, sp, nb, sl, sm, qm, feats,
-                                      strided, cfg.conventions)
+            feats = kp.residual_block(params[name], kernel, cfg.group_norm, hood, feats, strided, cfg.conventions)
         if taps is not None:
             taps[name] = feats
         if name in ("res0_1", f"res{s}_2"):  # last block of the stage

@@ -14,6 +14,7 @@ Parameters are nested dicts of float32 arrays; every ``init_*`` returns one, eve
 from __future__ import annotations
 
 import functools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -262,39 +263,54 @@ def init_residual_block(key, kernel_size: int, cin: int, cout: int, groups: int)
     return p
 
 
-def _kpconv2(p, kpoints, sigma, q_points, s_points, neighbors, s_lengths, feats, conventions="masked"):
-    """KPConv (+ bias) vmapped over the cloud axis: (2, M, 3), (2, N, 3), (2, M, H), (2,), (2, N, C) -> (2, M, Cout)."""
+class Kernel(NamedTuple):
+    """One KPConv layer's kernel: points (K, 3) at its radius, and the influence distance sigma."""
+
+    points: jax.Array
+    sigma: float
+
+
+class Neighbourhood(NamedTuple):
+    """One convolution's geometry, both clouds stacked on the leading axis: queries (M rows), support (N rows)
+    and the query -> support neighbour indices (index N = the support's shadow row). For a non-strided layer the
+    queries are the support (M = N)."""
+
+    q_points: jax.Array  # (2, M, 3)
+    s_points: jax.Array  # (2, N, 3)
+    neighbors: jax.Array  # (2, M, H) int32
+    s_lengths: jax.Array  # (2,) real support rows
+    s_mask: jax.Array  # (2, N) bool
+    q_mask: jax.Array  # (2, M) bool
+
+
+def _kpconv2(p, kernel: Kernel, hood: Neighbourhood, feats, conventions="masked"):
+    """KPConv (+ bias) vmapped over the cloud axis: (2, N, C) support features -> (2, M, Cout)."""
     # Rematerialised in the backward pass: the (M, H, Cin) gathered features and (M, H, K) influences are
     # the largest activations of the backbone; recomputing them is cheaper than keeping them (peak memory).
-    f = jax.checkpoint(lambda w, q, sp, nb, sl, x: kpconv(w, kpoints, sigma, q, sp, nb, sl, x, conventions))
-    y = jax.vmap(f, in_axes=(None, 0, 0, 0, 0, 0))(p["w"], q_points, s_points, neighbors, s_lengths, feats)
+    f = jax.checkpoint(lambda w, q, sp, nb, sl, x: kpconv(w, kernel.points, kernel.sigma, q, sp, nb, sl, x,
+                                                          conventions))
+    y = jax.vmap(f, in_axes=(None, 0, 0, 0, 0, 0))(p["w"], hood.q_points, hood.s_points, hood.neighbors,
+                                                   hood.s_lengths, feats)
     return y + p["b"] if "b" in p else y
 
 
-def conv_block(p, kpoints, sigma, groups, q_points, s_points, neighbors, s_lengths, q_mask, feats,
-               conventions="masked"):
+def conv_block(p, kernel: Kernel, groups, hood: Neighbourhood, feats, conventions="masked"):
     """(2, N, Cin) support features -> (2, M, Cout) query features (KPConv + GN + LeakyReLU)."""
-    y = _kpconv2(p["kpconv"], kpoints, sigma, q_points, s_points, neighbors, s_lengths, feats, conventions)
-    return leaky_relu(group_norm(p["norm"], y, q_mask, groups))
+    y = _kpconv2(p["kpconv"], kernel, hood, feats, conventions)
+    return leaky_relu(group_norm(p["norm"], y, hood.q_mask, groups))
 
 
-def residual_block(
-    p, kpoints, sigma, groups, q_points, s_points, neighbors, s_lengths, s_mask, q_mask, feats, strided,
-    conventions="masked",
-):
-    """Residual block; ``strided`` uses max-pooled support features as the shortcut.
-
-    Args:
-      q_points (2, M, 3), s_points (2, N, 3), neighbors (2, M, H) query->support, s_lengths (2,),
-      s_mask (2, N), q_mask (2, M), feats (2, N, Cin). For a non-strided block M = N and queries = support.
-    Returns (2, M, Cout), padded rows 0.
-    """
+def residual_block(p, kernel: Kernel, groups, hood: Neighbourhood, feats, strided: bool, conventions="masked"):
+    """Residual block: (2, N, Cin) support features -> (2, M, Cout), padded rows 0; ``strided`` uses max-pooled
+    support features as the shortcut."""
+    s_mask, q_mask = hood.s_mask, hood.q_mask
     x = unary(p["unary1"], feats, s_mask, groups) if "unary1" in p else feats  # (2, N, mid)
-    x = _kpconv2(p["kpconv"], kpoints, sigma, q_points, s_points, neighbors, s_lengths, x, conventions)  # (2, M, mid)
+    x = _kpconv2(p["kpconv"], kernel, hood, x, conventions)  # (2, M, mid)
     x = leaky_relu(group_norm(p["norm"], x, q_mask, groups))
     x = unary(p["unary2"], x, q_mask, groups, relu=False)  # (2, M, Cout)
     if strided:
-        sc = jax.vmap(functools.partial(max_pool, conventions=conventions))(feats, neighbors, s_lengths)  # (2, M, Cin)
+        pool = functools.partial(max_pool, conventions=conventions)
+        sc = jax.vmap(pool)(feats, hood.neighbors, hood.s_lengths)  # (2, M, Cin)
     else:
         sc = feats
     if "shortcut" in p:
