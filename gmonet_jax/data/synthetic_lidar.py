@@ -38,15 +38,16 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm.auto import tqdm
 
 from gmonet_jax.data.sources import KittiSource, kitti_relative_transform, kitti_standard_pairs
-from gmonet_jax.data.synthetic import _box, _cylinder, _Soup, _sphere
+from gmonet_jax.data.synthetic.cache import cache_base_dir, ensure_dataset, write_directory_atomically
+from gmonet_jax.data.synthetic.mesh import RayCaster, TriangleSoup, box, cylinder, sphere
 from gmonet_jax.geometry import inverse_transform
 
 SYNTHETIC_LIDAR_VERSION = "v1"
@@ -206,10 +207,10 @@ class StreetScene:
 
 
 class _Objects:
-    """_Soup plus a reflectivity per object."""
+    """A TriangleSoup plus a reflectivity per object."""
 
     def __init__(self):
-        self.soup = _Soup()
+        self.soup = TriangleSoup()
         self.refl: list[float] = []
 
     def add(self, parts, yaw, offset, refl):
@@ -232,17 +233,17 @@ def _centerline(rng: np.random.Generator, s0: float, length: float, step: float)
 
 def _building(rng, w, d, h):
     """A block (local frame: facade on y = 0 facing -y, depth into +y) with pilasters and a cornice."""
-    parts = [_box((-w / 2, 0.0, 0.0), (w / 2, d, h))]
+    parts = [box((-w / 2, 0.0, 0.0), (w / 2, d, h))]
     n = int(w // rng.uniform(3.0, 6.0))
     if n >= 2 and rng.random() < 0.8:
         pw, pd = rng.uniform(0.3, 0.6), rng.uniform(0.2, 0.5)
         for x in np.linspace(-w / 2 + pw / 2, w / 2 - pw / 2, n + 1):
-            parts.append(_box((x - pw / 2, -pd, 0.0), (x + pw / 2, 0.0, h)))
+            parts.append(box((x - pw / 2, -pd, 0.0), (x + pw / 2, 0.0, h)))
     if rng.random() < 0.7:
-        parts.append(_box((-w / 2, -0.6, h - 0.5), (w / 2, 0.0, h - 0.1)))  # cornice
+        parts.append(box((-w / 2, -0.6, h - 0.5), (w / 2, 0.0, h - 0.1)))  # cornice
     if rng.random() < 0.4:
         ah = rng.uniform(2.6, 3.4)
-        parts.append(_box((-w / 2 + 0.5, -1.8, ah), (w / 2 - 0.5, 0.0, ah + 0.15)))  # shop awning
+        parts.append(box((-w / 2 + 0.5, -1.8, ah), (w / 2 - 0.5, 0.0, ah + 0.15)))  # shop awning
     return parts
 
 
@@ -251,8 +252,8 @@ def _car(rng):
     body_h = rng.uniform(0.75, 1.0)
     cab_l = length * rng.uniform(0.45, 0.6)
     cab_x = rng.uniform(-0.4, 0.1)
-    return [_box((-length / 2, -width / 2, 0.25), (length / 2, width / 2, 0.25 + body_h)),
-            _box((cab_x - cab_l / 2, -width / 2 + 0.08, 0.25 + body_h),
+    return [box((-length / 2, -width / 2, 0.25), (length / 2, width / 2, 0.25 + body_h)),
+            box((cab_x - cab_l / 2, -width / 2 + 0.08, 0.25 + body_h),
                  (cab_x + cab_l / 2, width / 2 - 0.08, 0.25 + body_h + rng.uniform(0.45, 0.6)))]
 
 
@@ -265,14 +266,14 @@ def build_street(rng: np.random.Generator, length: float, road_half_width: float
                         heading, s0, step)
     objs = _Objects()
     lo, hi = xy.min(0) - 150.0, xy.max(0) + 150.0
-    objs.add([_box((lo[0], lo[1], -1.0), (hi[0], hi[1], 0.0))], 0.0, (0, 0, 0), rng.uniform(0.1, 0.2))  # ground
+    objs.add([box((lo[0], lo[1], -1.0), (hi[0], hi[1], 0.0))], 0.0, (0, 0, 0), rng.uniform(0.1, 0.2))  # ground
     s_end = s0 + (len(heading) - 1) * step
     sidewalk = rng.uniform(2.5, 4.0)
     for side in (-1.0, 1.0):  # -1: right, +1: left of the driving direction
         # kerbs: 8 m segments along the curve, 15 cm high
         for s in np.arange(s0, s_end - 8.0, 8.0):
             (px, py), th = scene.place(s + 4.0, side * (road_half_width + sidewalk / 2))
-            objs.add([_box((-4.05, -sidewalk / 2, 0.0), (4.05, sidewalk / 2, 0.15))], th, (px, py, 0.0), 0.25)
+            objs.add([box((-4.05, -sidewalk / 2, 0.0), (4.05, sidewalk / 2, 0.15))], th, (px, py, 0.0), 0.25)
         # front row: building blocks, gaps (side streets, driveways) and open lots (parking, lawns, hedges)
         s = s0 + rng.uniform(0, 10)
         while s < s_end - 5:
@@ -286,7 +287,7 @@ def build_street(rng: np.random.Generator, length: float, road_half_width: float
                     hl = rng.uniform(4.0, min(lot, 20.0))
                     (px, py), th = scene.place(s + rng.uniform(0, lot - hl) + hl / 2,
                                                side * (road_half_width + sidewalk + rng.uniform(1.0, 20.0)))
-                    objs.add([_box((-hl / 2, -0.4, 0.0), (hl / 2, 0.4, rng.uniform(0.6, 1.8)))], th,
+                    objs.add([box((-hl / 2, -0.4, 0.0), (hl / 2, 0.4, rng.uniform(0.6, 1.8)))], th,
                              (px, py, 0.0), rng.uniform(0.2, 0.5))
                 for _ in range(rng.integers(0, 6)):  # parked cars at random angles
                     (px, py), th = scene.place(s + rng.uniform(0, lot),
@@ -306,7 +307,7 @@ def build_street(rng: np.random.Generator, length: float, road_half_width: float
         while s < s_end - 5:
             w = rng.uniform(10.0, 40.0)
             (px, py), th = scene.place(s + w / 2, side * rng.uniform(35.0, 70.0))
-            objs.add([_box((-w / 2, 0.0, 0.0), (w / 2, rng.uniform(8.0, 20.0), rng.uniform(6.0, 30.0)))],
+            objs.add([box((-w / 2, 0.0, 0.0), (w / 2, rng.uniform(8.0, 20.0), rng.uniform(6.0, 30.0)))],
                      th + np.pi if side < 0 else th, (px, py, 0.0), rng.uniform(0.2, 0.6))
             s += w + rng.uniform(5.0, 30.0)
         # street lights
@@ -314,8 +315,8 @@ def build_street(rng: np.random.Generator, length: float, road_half_width: float
         while s < s_end:
             (px, py), th = scene.place(s, side * (road_half_width + 0.5))
             h = rng.uniform(6.0, 8.5)
-            arm = [_box((-0.06, 0.0, h - 0.15), (0.06, 1.8, h))]
-            objs.add([_cylinder((0.0, 0.0), 0.0, rng.uniform(0.08, 0.14), h, segments=10), *arm],
+            arm = [box((-0.06, 0.0, h - 0.15), (0.06, 1.8, h))]
+            objs.add([cylinder((0.0, 0.0), 0.0, rng.uniform(0.08, 0.14), h, segments=10), *arm],
                      th + (np.pi if side > 0 else 0.0), (px, py, 0.0), rng.uniform(0.5, 0.9))
             s += rng.uniform(18.0, 35.0)
         # trees on the sidewalk
@@ -325,8 +326,8 @@ def build_street(rng: np.random.Generator, length: float, road_half_width: float
                 (px, py), th = scene.place(s, side * (road_half_width + sidewalk * rng.uniform(0.5, 0.8)))
                 th_ = rng.uniform(2.0, 3.5)
                 r = rng.uniform(1.2, 2.8)
-                objs.add([_cylinder((0.0, 0.0), 0.0, rng.uniform(0.12, 0.25), th_ + 0.5 * r, segments=10),
-                          _sphere((0.0, 0.0, th_ + 0.8 * r), r)], 0.0, (px, py, 0.0), rng.uniform(0.3, 0.5))
+                objs.add([cylinder((0.0, 0.0), 0.0, rng.uniform(0.12, 0.25), th_ + 0.5 * r, segments=10),
+                          sphere((0.0, 0.0, th_ + 0.8 * r), r)], 0.0, (px, py, 0.0), rng.uniform(0.3, 0.5))
             s += rng.uniform(8.0, 20.0)
         # parked cars: runs along the kerb with gaps
         s = s0 + rng.uniform(0, 10)
@@ -378,16 +379,12 @@ def vehicle_trajectory(rng: np.random.Generator, street: StreetScene, length: fl
 
 
 class SpinningLidar:
-    """A spinning multi-beam LiDAR over one scene (open3d ``RaycastingScene``)."""
+    """A spinning multi-beam LiDAR over one scene (ray casting through
+    :class:`~gmonet_jax.data.synthetic.mesh.RayCaster`)."""
 
     def __init__(self, scene: StreetScene, cfg: LidarConfig):
-        import open3d as o3d  # lazy: slow import
-
-        self._o3d = o3d
         self.scene, self.cfg = scene, cfg
-        self._rc = o3d.t.geometry.RaycastingScene()
-        self._rc.add_triangles(o3d.core.Tensor(scene.vertices.astype(np.float32)),
-                               o3d.core.Tensor(scene.faces.astype(np.uint32)))
+        self._caster = RayCaster(scene.vertices, scene.faces)
         el = np.radians(cfg.elevations())[:, None]  # (B, 1)
         az = np.radians(cfg.azimuths())[None, :]  # (1, A)
         self.dirs = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az),
@@ -398,13 +395,13 @@ class SpinningLidar:
         cfg = self.cfg
         dirs_w = self.dirs @ pose[:3, :3].T  # (R, 3)
         rays = np.concatenate([np.broadcast_to(pose[:3, 3], dirs_w.shape), dirs_w], 1).astype(np.float32)
-        hit = self._rc.cast_rays(self._o3d.core.Tensor(rays))
-        t = hit["t_hit"].numpy().astype(np.float64)  # unit directions: t is the range
+        hit = self._caster.cast(rays)
+        t = hit["t_hit"].astype(np.float64)  # unit directions: t is the range
         finite = np.isfinite(t)
         r = np.where(finite, t, 0.0) + cfg.range_noise * rng.standard_normal(len(t))
         keep = finite & (r >= cfg.min_range) & (r <= cfg.max_range) & (rng.random(len(t)) >= cfg.dropout)
-        prim = hit["primitive_ids"].numpy()[keep].astype(np.int64)
-        normals = hit["primitive_normals"].numpy()[keep].astype(np.float64)
+        prim = hit["primitive_ids"][keep].astype(np.int64)
+        normals = hit["primitive_normals"][keep].astype(np.float64)
         cos_inc = np.abs((normals * dirs_w[keep]).sum(-1))
         refl = self.scene.reflectivity[self.scene.face_object[prim]]
         intensity = np.clip(refl * (0.25 + 0.75 * cos_inc) * np.exp(-r[keep] / 150.0), 0.0, 0.99)
@@ -496,14 +493,10 @@ def generate_dataset(out: str | Path, cfg: SyntheticLidarConfig = DEFAULT_CONFIG
     """
     if not isinstance(cfg, SyntheticLidarConfig):
         raise TypeError(f"cfg must be a SyntheticLidarConfig, got {type(cfg).__name__}")
-    from gmonet_jax.data.synthetic import write_directory_atomically
-
     return write_directory_atomically(out, lambda tmp: _generate_into(tmp, cfg, progress))
 
 
 def _generate_into(root: Path, cfg: SyntheticLidarConfig, progress: bool) -> None:
-    from tqdm.auto import tqdm
-
     bar = tqdm(total=count_frames(cfg), desc="synthetic KITTI scans", unit="scan", disable=not progress)
     stats: dict[str, Any] = {}
     try:
@@ -523,9 +516,7 @@ def _generate_into(root: Path, cfg: SyntheticLidarConfig, progress: bool) -> Non
 
 def default_cache_dir(seed: int = 0) -> Path:
     """``$GMONET_CACHE/synthetic_kitti-v1-seed<seed>`` (default base: ``~/.cache/gmonet_jax``)."""
-    base = os.environ.get("GMONET_CACHE")
-    base_dir = Path(base).expanduser() if base else Path.home() / ".cache" / "gmonet_jax"
-    return base_dir / f"synthetic_kitti-{SYNTHETIC_LIDAR_VERSION}-seed{seed}"
+    return cache_base_dir() / f"synthetic_kitti-{SYNTHETIC_LIDAR_VERSION}-seed{seed}"
 
 
 def is_complete(root: str | Path) -> bool:
@@ -539,19 +530,9 @@ def ensure_default_dataset(root: Path | None = None, *, seed: int = 0, progress:
     A directory that exists but is not a finished dataset raises FileExistsError instead of being overwritten.
     """
     root = default_cache_dir(seed) if root is None else Path(root)
-    if is_complete(root):
-        return root
-    if root.exists() and any(root.iterdir()):
-        raise FileExistsError(f"{root} exists but is not a complete synthetic LiDAR dataset (no {INFO_FILE}); "
-                              "remove it or pass another root")
-    if root.exists():
-        root.rmdir()
-    try:
-        return generate_dataset(root, DEFAULT_CONFIG.replace(seed=seed), progress=progress)
-    except (FileExistsError, OSError):
-        if is_complete(root):  # another process finished first
-            return root
-        raise
+    return ensure_dataset(root, is_complete,
+                          lambda: generate_dataset(root, DEFAULT_CONFIG.replace(seed=seed), progress=progress),
+                          "synthetic LiDAR dataset", INFO_FILE)
 
 
 def read_info(root: str | Path) -> dict[str, Any]:

@@ -12,6 +12,7 @@ import pytest
 from gmonet_jax.data import synthetic as syn
 from gmonet_jax.data.labels import overlap_ratio
 from gmonet_jax.data.sources import ThreeDMatchSource, read_benchmark
+from gmonet_jax.data.synthetic import dataset as syn_dataset
 from gmonet_jax.geometry import check_rigid, make_transform, random_rotation
 
 TINY = syn.SyntheticConfig(train_scenes=1, val_scenes=1, test_scenes=1, fragments_per_scene=8,
@@ -186,7 +187,7 @@ def test_interrupted_generation_leaves_nothing(tmp_path, monkeypatch):
         return real(cfg, split, index)
 
     real = syn.generate_scene
-    monkeypatch.setattr(syn, "generate_scene", boom)
+    monkeypatch.setattr(syn_dataset, "generate_scene", boom)
     with pytest.raises(KeyboardInterrupt):
         syn.generate_dataset(tmp_path / "ds", TINY, progress=False)
     assert list(tmp_path.iterdir()) == []
@@ -194,7 +195,7 @@ def test_interrupted_generation_leaves_nothing(tmp_path, monkeypatch):
 
 def test_ensure_default_dataset_reuses_a_complete_root(tiny_root, monkeypatch, tmp_path):
     stamp = (tiny_root / syn.INFO_FILE).stat().st_mtime_ns
-    monkeypatch.setattr(syn, "generate_dataset", lambda *a, **k: pytest.fail("must not regenerate"))
+    monkeypatch.setattr(syn_dataset, "generate_dataset", lambda *a, **k: pytest.fail("must not regenerate"))
     assert syn.ensure_default_dataset(tiny_root) == tiny_root
     assert (tiny_root / syn.INFO_FILE).stat().st_mtime_ns == stamp
     monkeypatch.setenv("GMONET_CACHE", str(tmp_path / "cache"))
@@ -220,11 +221,11 @@ def test_voxel_first_point_keeps_the_first_point_of_each_voxel():
 
 def test_ray_cast_depth_is_exact_without_noise():
     # empty 4 x 6 x 3 m room, camera at (0, 0, 1.5) looking along +x at the wall x = 2 (2 m away)
-    v, f = syn._box((-2.0, -3.0, 0.0), (2.0, 3.0, 3.0))
+    v, f = syn.box((-2.0, -3.0, 0.0), (2.0, 3.0, 3.0))
     scene = syn.Scene(v, f, np.zeros(len(f), np.int64), np.zeros(1, bool), np.array([4.0, 6.0, 3.0]), "empty")
     cfg = syn.SyntheticConfig(image_width=32, image_height=24, noise_sigma0=0.0, noise_sigma_quad=0.0,
                               dropout=0.0, grazing_start_deg=89.0, grazing_stop_deg=90.0)
-    pose = syn._camera_pose(np.array([0.0, 0.0, 1.5]), 0.0, 0.0, 0.0)
+    pose = syn.camera_pose(np.array([0.0, 0.0, 1.5]), 0.0, 0.0, 0.0)
     renderer = syn.Renderer(scene, cfg)
     depth, keep = renderer.depth_frames(pose[None], np.random.default_rng(0))
     assert keep.all()
@@ -236,12 +237,12 @@ def test_ray_cast_depth_is_exact_without_noise():
 
 def test_grazing_returns_are_dropped():
     # a single large floor plane seen by a level camera 1.2 m up: incidence grows towards the horizon
-    v, f = syn._box((-200.0, -200.0, -0.1), (200.0, 200.0, 0.0))
+    v, f = syn.box((-200.0, -200.0, -0.1), (200.0, 200.0, 0.0))
     scene = syn.Scene(v, f, np.zeros(len(f), np.int64), np.zeros(1, bool), np.array([400.0, 400.0, 0.1]), "floor")
     cfg = syn.SyntheticConfig(image_width=32, image_height=48, fov_deg=90.0, max_range=300.0, noise_sigma0=0.0,
                               noise_sigma_quad=0.0, dropout=0.0)
     renderer = syn.Renderer(scene, cfg)
-    pose = syn._camera_pose(np.array([0.0, 0.0, 1.2]), 0.0, 0.0, 0.0)
+    pose = syn.camera_pose(np.array([0.0, 0.0, 1.2]), 0.0, 0.0, 0.0)
     _, keep = renderer.depth_frames(pose[None], np.random.default_rng(0))
     dirs = renderer.rays_cam @ pose[:3, :3].T
     below = dirs[:, 2] < 0

@@ -1,0 +1,87 @@
+"""Synthetic indoor benchmark: procedural rooms scanned by a virtual depth camera, in the 3DMatch layout.
+
+The real 3DMatch training set cannot ship with the package, so this package builds a small dataset that behaves
+like it - partial, noisy, overlapping depth fragments of cluttered rooms - and writes it in the GeoTransformer
+on-disk layout so the *same* 3DMatch source reads it::
+
+    <root>/data/train/<scene>/cloud_bin_<k>.npy        train and val scenes (float32 (N, 3), fragment frame)
+    <root>/data/test/<scene>/cloud_bin_<k>.npy         test scenes
+    <root>/metadata/{train,val,3DMatch,3DLoMatch}.pkl  list of dicts: frag_id0 (ref), frag_id1 (src), overlap,
+                                                       pcd0, pcd1 (paths relative to data/), rotation (3, 3),
+                                                       translation (3,), scene_name; ref = R @ src + t
+    <root>/metadata/benchmarks/<3DMatch|3DLoMatch>/<scene>/{gt.log, gt.info, gt_overlap.log}
+    <root>/synthetic_info.json                         generator version, config, splits, counts
+
+Pipeline per scene (all numpy, vectorised; open3d only for ray casting):
+
+1. :func:`build_scene` - a room (floor, walls, ceiling; 3-8 m) with doors, pictures, radiators, and furniture
+   from one of four layouts (cycling with the scene index): ``office`` (a grid of identical desks and chairs:
+   repetitive), ``storage`` (identical shelving units along two opposite walls: repetitive, mirror-symmetric),
+   ``kitchen`` (a run of identical counter cabinets with wall cabinets above) and ``living`` (a random mix).
+   Furniture stands on the floor; clutter (books, cartons, cups, bottles, balls, box piles) rests on table
+   tops, counters, shelf boards or the floor.
+2. :func:`camera_trajectory` - a hand-held-like loop around the room at 1.2-1.8 m, looking outwards at the
+   walls or inwards across the room, with a slow yaw sweep, pitch and roll wobble.
+3. :meth:`Renderer.fragment` - ``frames_per_fragment`` depth frames (pinhole camera, all rays of the fragment in
+   one ``RaycastingScene.cast_rays`` call), range-dependent axial noise (i.i.d. plus a smooth correlated
+   field), dropped returns at grazing incidence,
+   on "dark" objects and at random, fused (concatenated) in the camera frame of the fragment's first frame and
+   reduced to the 3DMatch resolution: the *first* point of every occupied 2.5 cm voxel, grid
+   ``floor(x / 0.025)`` (the rule that reproduces the published 3DMatch test fragments, see SOURCES.md).
+4. Pairs: every fragment pair of a scene is screened with a subsampled overlap estimate, then measured with
+   :func:`gmonet_jax.data.labels.overlap_ratio` (the loader's definition: fraction of src points with a ref
+   point within 3.75 cm under the GT transform) and assigned to the 3DMatch band (> 30 %) or the 3DLoMatch band
+   (10-30 %).
+
+Everything is deterministic from ``SyntheticConfig.seed``: each scene draws from its own
+``np.random.SeedSequence((seed, split, index))``, files carry no time stamps, pickles use protocol 4 with sorted
+dict keys, and the JSON is written with sorted keys.
+
+Modules (everything public is re-exported here, so ``from gmonet_jax.data import synthetic as syn`` is the API):
+:mod:`.config` (:class:`SyntheticConfig`, layout constants), :mod:`.mesh` (box / cylinder / sphere primitives,
+:class:`~.mesh.TriangleSoup`, :class:`~.mesh.RayCaster`; shared with :mod:`gmonet_jax.data.synthetic_lidar`),
+:mod:`.furniture` (tables, chairs, shelves, cabinets, clutter), :mod:`.scene` (:func:`build_scene`),
+:mod:`.render` (camera trajectory, :class:`Renderer`, voxel reduction), :mod:`.pairs` (pair bands, ``gt.info``),
+:mod:`.dataset` (scene and dataset generation, files, the default dataset), :mod:`.cache` (atomic directories,
+the user cache; shared with the LiDAR generator), :mod:`.stats` (realism statistics, preview picture).
+"""
+
+from gmonet_jax.data.synthetic.cache import remove_stale_partials, write_directory_atomically
+from gmonet_jax.data.synthetic.config import (
+    DEFAULT_CONFIG,
+    INFO_FILE,
+    PICKLE_PROTOCOL,
+    SYNTHETIC_VERSION,
+    SyntheticConfig,
+)
+from gmonet_jax.data.synthetic.dataset import (
+    default_cache_dir,
+    ensure_default_dataset,
+    generate_dataset,
+    generate_scene,
+    is_complete,
+    scene_names,
+)
+from gmonet_jax.data.synthetic.mesh import RayCaster, TriangleSoup, box, cylinder, sphere
+from gmonet_jax.data.synthetic.pairs import information_matrix, select_pairs
+from gmonet_jax.data.synthetic.render import Renderer, camera_pose, camera_trajectory, voxel_first_point
+from gmonet_jax.data.synthetic.scene import LAYOUTS, Scene, build_scene
+from gmonet_jax.data.synthetic.stats import (
+    OVERLAP_BINS,
+    PLANAR_K,
+    PLANAR_THRESHOLD,
+    cloud_statistics,
+    planar_fraction,
+    real_statistics,
+    render_preview,
+    synthetic_statistics,
+)
+
+__all__ = [
+    "DEFAULT_CONFIG", "INFO_FILE", "LAYOUTS", "OVERLAP_BINS", "PICKLE_PROTOCOL", "PLANAR_K", "PLANAR_THRESHOLD",
+    "RayCaster", "Renderer", "SYNTHETIC_VERSION", "Scene", "SyntheticConfig", "TriangleSoup", "box", "build_scene",
+    "camera_pose", "camera_trajectory", "cloud_statistics", "cylinder", "default_cache_dir", "ensure_default_dataset",
+    "generate_dataset", "generate_scene", "information_matrix", "is_complete", "planar_fraction", "real_statistics",
+    "remove_stale_partials", "render_preview", "scene_names", "select_pairs", "sphere", "synthetic_statistics",
+    "voxel_first_point", "write_directory_atomically",
+]
