@@ -126,7 +126,7 @@ class PGMOConfig(_Replace):
     epsilon_start: float | None = None  # geometric schedule epsilon_start -> epsilon over K steps; None: constant
     gw_weight: float = 0.5  # weight w of sum (C^P_ik - C^Q_jl)^2 G_ij G_kl (paper Eq. (pgmp2): 1/2)
     warm_start: bool = True  # carry the Dykstra duals across outer steps (what makes L = 1 converge)
-    final_rounding: bool = True  # exact feasibility repair of the final plan (solvers.pgmo.round_to_polytope)
+    final_rounding: bool = True  # exact feasibility repair of the final plan (solvers.core.round_to_polytope)
     min_mass: float = 1e-3  # traced s is clamped to [min_mass, 1] * min(sum p, sum q)
     batch_method: str = "auto"  # "auto" | "vmap" | "map" | "split" for solvers.pgmo.solve_batch
 

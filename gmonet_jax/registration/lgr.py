@@ -19,6 +19,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from gmonet_jax.solvers.core import log_scaling
 from gmonet_jax.solvers.sinkhorn import sinkhorn
 
 __all__ = ["LGRResult", "PatchCorrespondences", "coarse_matches", "lgr", "patch_correspondences", "register_outputs",
@@ -255,15 +256,7 @@ def log_optimal_transport(scores: jax.Array, row_masks: jax.Array, col_masks: ja
     log_nu = jnp.concatenate([jnp.broadcast_to(norm[:, None], (b, m)), (jnp.log(nr) + norm)[:, None]], axis=1)
     log_mu = jnp.where(row_pad, _MASKED, log_mu)
     log_nu = jnp.where(col_pad, _MASKED, log_nu)
-
-    def body(_, uv):
-        u, v = uv
-        u = log_mu - jax.nn.logsumexp(full + v[:, None, :], axis=2)
-        v = log_nu - jax.nn.logsumexp(full + u[:, :, None], axis=1)
-        return u, v
-
-    u, v = jax.lax.fori_loop(0, num_iters, body, (jnp.zeros((b, n + 1), scores.dtype),
-                                                 jnp.zeros((b, m + 1), scores.dtype)))
+    u, v, _ = log_scaling(full, num_iters, log_p=log_mu, log_q=log_nu)  # Sinkhorn, batched over B
     return full + u[:, :, None] + v[:, None, :] - norm[:, None, None]
 
 

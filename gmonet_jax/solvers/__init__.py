@@ -2,6 +2,9 @@
 
 Layout (ott-jax style: problem -> solver -> NamedTuple output):
 
+* :mod:`~gmonet_jax.solvers.core` - the shared skeleton: the log-domain scaling loop, the epsilon schedule, the
+  feasibility repair and the front-end factory that gives each solver its validated, jitted ``solve`` /
+  ``solve_batch``.
 * :mod:`~gmonet_jax.solvers.costs` - affinity matrices C^P, C^Q, C^PQ from features / points / overlap.
 * :mod:`~gmonet_jax.solvers.pgmo` - partial fused Gromov-Wasserstein by an inexact proximal point method.
 * :mod:`~gmonet_jax.solvers.fgmo` - full graph matching by a proximal entropic continuation + mini-batch driver.
@@ -13,7 +16,7 @@ right after ``import jax`` so that ``method="split"`` can put one chunk on each 
 Training-step entry points: :func:`pgmo_from_features` and :func:`fgmo_minibatch`.
 """
 
-from gmonet_jax.solvers import costs, fgmo, pgmo, sinkhorn
+from gmonet_jax.solvers import core, costs, fgmo, pgmo, sinkhorn
 from gmonet_jax.solvers._common import resolve_batch_method, use_cpu_cores
 from gmonet_jax.solvers.costs import inter_affinity, intra_affinity, pairwise_distance
 from gmonet_jax.solvers.fgmo import (
@@ -37,6 +40,7 @@ from gmonet_jax.solvers.pgmo import (
 from gmonet_jax.solvers.sinkhorn import SinkhornOutput
 
 __all__ = [
+    "core",
     "costs",
     "pgmo",
     "fgmo",

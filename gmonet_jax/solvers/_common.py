@@ -38,6 +38,19 @@ def check_shape(name: str, x, shape: tuple) -> None:
         raise ValueError(f"argument {name!r} has shape {s}, expected {tuple('*' if e is None else e for e in shape)}")
 
 
+def check_costs(problem, batched: bool) -> tuple[tuple, int, int]:
+    """Check the shapes every graph-matching problem shares: cost_pq (N, M), cost_p (N, N), cost_q (M, M), with a
+    leading batch axis when ``batched``. Returns (batch shape () or (B,), N, M) for the solver's other fields."""
+    shp = np.shape(problem.cost_pq)
+    if len(shp) != 2 + batched:
+        raise ValueError(f"argument 'cost_pq' must have rank {2 + batched}, got shape {shp}")
+    b = shp[:1] if batched else ()
+    n, m = shp[-2:]
+    check_shape("cost_p", problem.cost_p, (*b, n, n))
+    check_shape("cost_q", problem.cost_q, (*b, m, m))
+    return b, n, m
+
+
 def check_finite(name: str, x) -> None:
     if is_concrete(x) and not bool(np.all(np.isfinite(np.asarray(x)))):
         raise ValueError(f"argument {name!r} contains NaN or Inf")

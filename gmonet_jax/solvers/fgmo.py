@@ -18,8 +18,9 @@ steps. The mini-batch driver :func:`fgmo_minibatch` samples K subsets of m GT co
 them in one batched call (vmap on accelerators, lax.map on CPU).
 
 Public API: :class:`FGMOProblem`, :class:`FGMOOutput`, :class:`FGMOMiniBatch`, :func:`fgmo_problem`,
-:func:`fgmo_solve`, :func:`solve`, :func:`solve_batch`, :func:`fgmo_minibatch`, :func:`fgmo_objective`,
-:func:`sample_subsets`, :func:`average_plan`.
+:func:`fgmo_solve` (jit-able core), :func:`solve` / :func:`solve_batch` (the validating jitted front end, from
+:func:`core.make_front_end`), :func:`fgmo_minibatch`, :func:`fgmo_objective`, :func:`sample_subsets`,
+:func:`average_plan`.
 """
 
 from __future__ import annotations
@@ -28,20 +29,18 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from gmonet_jax.config import FGMOConfig
 from gmonet_jax.solvers import costs
-from gmonet_jax.solvers._common import (
-    NEG,
-    check_finite,
-    check_shape,
-    inner_batch_method,
-    lse,
-    resolve_batch_method,
-    split_batch,
+from gmonet_jax.solvers._common import NEG, check_costs, check_finite, check_shape, resolve_batch_method
+from gmonet_jax.solvers.core import (
+    batch_map,
+    epsilon_schedule,
+    log_scaling,
+    make_front_end,
+    round_to_polytope,
+    scale_down,
 )
-from gmonet_jax.solvers.pgmo import round_to_polytope
 
 _DEFAULT = FGMOConfig()
 
@@ -120,15 +119,6 @@ def fgmo_objective(plan, problem: FGMOProblem, config: FGMOConfig = _DEFAULT):
     return _quad_scale(problem, config) * jnp.sum(res * res) + jnp.sum(problem.cost_pq * plan)
 
 
-def _eps_schedule(config: FGMOConfig, dtype):
-    k = config.num_outer
-    start = config.epsilon if config.epsilon_start is None else config.epsilon_start
-    if k == 1:
-        return jnp.full((1,), config.epsilon, dtype)
-    t = jnp.arange(k, dtype=dtype) / (k - 1)
-    return (start * (config.epsilon / start) ** t).astype(dtype)
-
-
 def fgmo_solve(problem: FGMOProblem, config: FGMOConfig = _DEFAULT) -> FGMOOutput:
     """Solve one full graph-matching problem by entropic continuation (jit/vmap/grad-able core).
 
@@ -139,13 +129,17 @@ def fgmo_solve(problem: FGMOProblem, config: FGMOConfig = _DEFAULT) -> FGMOOutpu
     cpq, cp, cq = problem.cost_pq, problem.cost_p, problem.cost_q
     rm, cm = problem.row_mask, problem.col_mask
     dt = cpq.dtype
-    n, m = cpq.shape
+    m = cpq.shape[1]
     valid = rm[:, None] & cm[None, :]
     rvalid2 = rm[:, None] & rm[None, :]
     w = _quad_scale(problem, config)
     cap = jnp.where(config.polytope == "sub", 0.0, jnp.inf)  # duals f, g <= cap (0: inequality constraints)
     n_valid = jnp.maximum(jnp.minimum(jnp.sum(rm), jnp.sum(cm)), 1).astype(dt)
     log_plan0 = jnp.where(valid, -jnp.log(n_valid), NEG)  # uniform 1/m on the valid block
+
+    def project(logk, num_iters, g=None):  # Sinkhorn ("full") / Dykstra ("sub") steps to unit marginals
+        f, g, _ = log_scaling(logk, num_iters, g, row_valid=rm, col_valid=cm, cap=cap)
+        return f, g
 
     def outer(carry, eps):
         log_plan, g = carry
@@ -157,33 +151,20 @@ def fgmo_solve(problem: FGMOProblem, config: FGMOConfig = _DEFAULT) -> FGMOOutpu
         logk = jnp.where(valid, config.proximal_mix * log_plan - grad / eps, NEG)
         if not config.warm_start:
             g = jnp.zeros_like(g)
-
-        def inner(_, duals):
-            _, g_ = duals
-            f_ = jnp.where(rm, jnp.minimum(-lse(logk + g_[None, :], axis=1), cap), 0.0)
-            g_ = jnp.where(cm, jnp.minimum(-lse(logk + f_[:, None], axis=0), cap), 0.0)
-            return f_, g_
-
-        f, g = jax.lax.fori_loop(0, config.num_inner, inner, (jnp.zeros((n,), dt), g))
+        f, g = project(logk, config.num_inner, g)
         log_plan = jnp.where(valid, logk + f[:, None] + g[None, :], NEG)
         return (log_plan, g), obj
 
-    (log_plan, g), objectives = jax.lax.scan(outer, (log_plan0, jnp.zeros((m,), dt)), _eps_schedule(config, dt))
+    eps_sched = epsilon_schedule(config.epsilon, config.epsilon_start, config.num_outer, dt)
+    (log_plan, g), objectives = jax.lax.scan(outer, (log_plan0, jnp.zeros((m,), dt)), eps_sched)
     # Finish the projection of the last kernel: the plan is exp(logk + f + g); re-run Sinkhorn on it from the
     # identity duals (log_plan already contains the last f, g), so only the residual scaling is computed.
     logk = log_plan
-
-    def final(_, duals):
-        _, g_ = duals
-        f_ = jnp.where(rm, jnp.minimum(-lse(logk + g_[None, :], axis=1), cap), 0.0)
-        g_ = jnp.where(cm, jnp.minimum(-lse(logk + f_[:, None], axis=0), cap), 0.0)
-        return f_, g_
-
-    f, g = jax.lax.fori_loop(0, config.num_final, final, (jnp.zeros((n,), dt), jnp.zeros((m,), dt)))
+    f, g = project(logk, config.num_final)
     plan = jnp.where(valid, jnp.exp(logk + f[:, None] + g[None, :]), 0.0)
     # The last Sinkhorn step leaves columns exact and rows within the Sinkhorn tolerance (which can be loose for a
     # very peaked kernel: tiny eps or huge costs). Repair exactly: "sub" scales rows/columns down to <= 1; "full"
-    # then adds the missing mass as a rank-one term (pgmo.round_to_polytope with p = q = 1, s = m).
+    # then adds the missing mass as a rank-one term (core.round_to_polytope with p = q = 1, s = m).
     def violation(pl):
         r, c = jnp.sum(pl, axis=1), jnp.sum(pl, axis=0)
         if config.polytope == "full":
@@ -195,10 +176,7 @@ def fgmo_solve(problem: FGMOProblem, config: FGMOConfig = _DEFAULT) -> FGMOOutpu
     if config.polytope == "full":
         plan = round_to_polytope(plan, ones_r, ones_c, n_valid)
     else:
-        r = jnp.sum(plan, axis=1)
-        plan = plan * jnp.where(r > 1.0, 1.0 / jnp.where(r > 1.0, r, 1.0), 1.0)[:, None]
-        c = jnp.sum(plan, axis=0)
-        plan = plan * jnp.where(c > 1.0, 1.0 / jnp.where(c > 1.0, c, 1.0), 1.0)[None, :]
+        plan = scale_down(plan, 1.0, 1.0)
     r, c = jnp.sum(plan, axis=1), jnp.sum(plan, axis=0)
     return FGMOOutput(
         plan=plan,
@@ -212,51 +190,16 @@ def fgmo_solve(problem: FGMOProblem, config: FGMOConfig = _DEFAULT) -> FGMOOutpu
     )
 
 
-_fgmo_solve_jit = jax.jit(fgmo_solve, static_argnames=("config",))
-
-
 def _validate(problem: FGMOProblem, batched: bool) -> None:
-    shp = np.shape(problem.cost_pq)
-    if len(shp) != 2 + batched:
-        raise ValueError(f"argument 'cost_pq' must have rank {2 + batched}, got shape {shp}")
-    b = shp[:1] if batched else ()
-    n, m = shp[-2:]
-    check_shape("cost_p", problem.cost_p, (*b, n, n))
-    check_shape("cost_q", problem.cost_q, (*b, m, m))
+    b, n, m = check_costs(problem, batched)
     check_shape("row_mask", problem.row_mask, (*b, n))
     check_shape("col_mask", problem.col_mask, (*b, m))
     for name in ("cost_pq", "cost_p", "cost_q"):
         check_finite(name, getattr(problem, name))
 
 
-def solve(problem: FGMOProblem, config: FGMOConfig = _DEFAULT) -> FGMOOutput:
-    """Validated, jitted :func:`fgmo_solve` (raises ValueError on bad shapes / non-finite costs)."""
-    _validate(problem, batched=False)
-    return _fgmo_solve_jit(problem, config)
-
-
-def _batched(fn, method: str):
-    if method == "vmap":
-        return jax.vmap(fn)
-    if method == "map":
-        return lambda xs: jax.lax.map(fn, xs)
-    raise ValueError(f"argument 'method' must be 'vmap' or 'map' inside the batched solver, got {method!r}")
-
-
-def _solve_batch_impl(problems, config, method):
-    return _batched(lambda pr: fgmo_solve(pr, config), method)(problems)
-
-
-_solve_batch_jit = jax.jit(_solve_batch_impl, static_argnames=("config", "method"))
-
-
-def solve_batch(problems: FGMOProblem, config: FGMOConfig = _DEFAULT, method: str | None = None) -> FGMOOutput:
-    """Solve B stacked problems (leading axis B); method "vmap" | "map" | "split" | "auto" (as pgmo.solve_batch)."""
-    _validate(problems, batched=True)
-    method = resolve_batch_method(method or config.batch_method)
-    if method == "split":
-        return split_batch(_solve_batch_jit, problems, config, inner_batch_method(), single=_fgmo_solve_jit)
-    return _solve_batch_jit(problems, config, method)
+_front = make_front_end(fgmo_solve, _validate, FGMOConfig)
+solve, solve_batch = _front.solve, _front.solve_batch
 
 
 class FGMOMiniBatch(NamedTuple):
@@ -363,7 +306,7 @@ def fgmo_minibatch(
         return fgmo_solve(pr, config)
 
     method = resolve_batch_method(config.batch_method, in_jit=True)  # inside jit: no splitting across devices
-    out = _batched(one, method)((ri, si, nm))
+    out = batch_map(one, method)((ri, si, nm))
     plans = out.plan  # (K, m, m)
     eye = jnp.eye(m, dtype=plans.dtype)
     targets = eye[None] * nm[:, :, None].astype(plans.dtype)

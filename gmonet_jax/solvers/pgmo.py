@@ -14,12 +14,12 @@ each followed by L log-domain Dykstra steps (rows -> columns -> mass) for the KL
 inexact (small L) scheme converge is that the *dual variables* of the projection (f, g, h: log row / column /
 mass scalings, f, g <= 0) are carried from one outer step to the next (as IPOT carries its Sinkhorn scaling):
 a fixed point then satisfies the KKT conditions of the unregularised partial FGW problem. A final exact
-feasibility repair ("rounding", see :func:`round_to_polytope`) makes the plan satisfy Pi exactly. The choices
+feasibility repair ("rounding", see :func:`core.round_to_polytope`) makes the plan satisfy Pi exactly. The choices
 and the reasons are written in docs/interpretation.md ("Solvers").
 
 Public API: :class:`PGMOProblem`, :class:`PGMOOutput`, :func:`pgmo_problem`, :func:`pgmo_solve` (jit-able
-core), :func:`solve` (validating front end), :func:`solve_batch` (vmap / lax.map per backend),
-:func:`pgmo_from_features` (the training step's entry point), :func:`pgmo_objective`.
+core), :func:`solve` / :func:`solve_batch` (the validating jitted front end, from :func:`core.make_front_end`),
+:func:`pgmo_from_features` (the training step's entry point), :func:`pgmo_objective`, :func:`gw_tensor_product`.
 """
 
 from __future__ import annotations
@@ -32,17 +32,8 @@ import numpy as np
 
 from gmonet_jax.config import PGMOConfig
 from gmonet_jax.solvers import costs
-from gmonet_jax.solvers._common import (
-    NEG,
-    check_finite,
-    check_shape,
-    inner_batch_method,
-    is_concrete,
-    lse,
-    resolve_batch_method,
-    safe_log,
-    split_batch,
-)
+from gmonet_jax.solvers._common import NEG, check_costs, check_finite, check_shape, is_concrete, safe_log
+from gmonet_jax.solvers.core import epsilon_schedule, log_scaling, make_front_end, round_to_polytope
 
 _DEFAULT = PGMOConfig()
 
@@ -56,7 +47,6 @@ __all__ = [
     "pgmo_from_features",
     "pgmo_objective",
     "gw_tensor_product",
-    "round_to_polytope",
 ]
 
 
@@ -158,55 +148,6 @@ def pgmo_objective(plan, problem: PGMOProblem, gw_weight: float = 0.5):
     return jnp.sum((problem.cost_pq + gw_weight * tens) * plan)
 
 
-def round_to_polytope(plan, p, q, mass):
-    """Exact feasibility repair onto Pi(p, q, s) (differentiable; an Altschuler-style rounding for partial OT).
-
-    Rows are scaled down to <= p, then columns to <= q (then all entries, if the mass still exceeds s). The
-    missing mass d = s - 1^T Gamma 1 >= 0 is added as the rank-one term
-    ``d * (p - Gamma 1)(q - Gamma^T 1)^T / (|p - Gamma 1|_1 |q - Gamma^T 1|_1)``, which fits in the slack because
-    d <= |p - Gamma 1|_1 when s <= sum p (likewise for q). Result: Gamma >= 0, Gamma 1 <= p, Gamma^T 1 <= q,
-    1^T Gamma 1 = s up to float rounding. The correction is small when the iteration converged.
-    Args: plan (N, M), p (N,), q (M,), mass (). Returns (N, M).
-    """
-    # Denominators are guarded by the selecting condition itself: rows with r ~ 1e-40 would otherwise give
-    # p / r**2 = inf in the unselected branch's gradient, and inf * 0 = NaN.
-    r = jnp.sum(plan, axis=1)
-    plan = plan * jnp.where(r > p, p / jnp.where(r > p, r, 1.0), 1.0)[:, None]
-    c = jnp.sum(plan, axis=0)
-    plan = plan * jnp.where(c > q, q / jnp.where(c > q, c, 1.0), 1.0)[None, :]
-    tot = jnp.sum(plan)
-    plan = plan * jnp.where(tot > mass, mass / jnp.where(tot > mass, tot, 1.0), 1.0)  # excess mass (float error)
-    sr = jnp.maximum(p - jnp.sum(plan, axis=1), 0.0)
-    sc = jnp.maximum(q - jnp.sum(plan, axis=0), 0.0)
-    deficit = jnp.maximum(mass - jnp.sum(plan), 0.0)
-    denom = jnp.sum(sr) * jnp.sum(sc)
-    scale = jnp.where(denom > 1e-30, deficit / jnp.where(denom > 1e-30, denom, 1.0), 0.0)
-    return plan + scale * sr[:, None] * sc[None, :]
-
-
-def _dykstra_step(logk, g, h, log_p, log_q, log_s, row_valid, col_valid):
-    """One log-domain Dykstra cycle rows -> columns -> mass on kernel logk (N, M) with warm duals g (M,), h ().
-
-    Returns the new duals (f (N,), g (M,), h ()) so that exp(logk + f + g + h) has mass exactly s; f, g <= 0
-    are the (log) multipliers of the inequality constraints Gamma 1 <= p, Gamma^T 1 <= q.
-    """
-    row_lse = lse(logk + g[None, :], axis=1) + h  # (N,) log row sums
-    f = jnp.where(row_valid, jnp.minimum(log_p - row_lse, 0.0), 0.0)
-    col_lse = lse(logk + f[:, None], axis=0) + h  # (M,)
-    g = jnp.where(col_valid, jnp.minimum(log_q - col_lse, 0.0), 0.0)
-    total = lse(jnp.where(col_valid, col_lse + g, NEG))  # log mass after the column step
-    h = h + log_s - total
-    return f, g, h
-
-
-def _eps_schedule(config: PGMOConfig, dtype):
-    k = config.num_outer
-    if config.epsilon_start is None or k == 1:
-        return jnp.full((k,), config.epsilon, dtype)
-    t = jnp.arange(k, dtype=dtype) / (k - 1)
-    return (config.epsilon_start * (config.epsilon / config.epsilon_start) ** t).astype(dtype)
-
-
 def _clamp_mass(problem: PGMOProblem, config: PGMOConfig):
     cap = jnp.minimum(jnp.sum(problem.p), jnp.sum(problem.q))
     return jnp.clip(problem.mass, config.min_mass * cap, cap)
@@ -220,7 +161,7 @@ def pgmo_solve(problem: PGMOProblem, config: PGMOConfig = _DEFAULT) -> PGMOOutpu
     """
     cpq, cp, cq, p, q = problem.cost_pq, problem.cost_p, problem.cost_q, problem.p, problem.q
     dt = cpq.dtype
-    n, m = cpq.shape
+    m = cpq.shape[1]
     row_valid, col_valid = p > 0, q > 0
     valid = row_valid[:, None] & col_valid[None, :]
     s = _clamp_mass(problem, config)
@@ -230,7 +171,7 @@ def pgmo_solve(problem: PGMOProblem, config: PGMOConfig = _DEFAULT) -> PGMOOutpu
     # Gamma^0 = p q^T rescaled to mass s (Algorithm 1 starts from p q^T; rescaling keeps it in Pi).
     plan0 = p[:, None] * q[None, :] * (s / jnp.maximum(jnp.sum(p) * jnp.sum(q), 1e-30))
     log_plan0 = jnp.where(valid, safe_log(plan0), NEG)
-    eps_sched = _eps_schedule(config, dt)
+    eps_sched = epsilon_schedule(config.epsilon, config.epsilon_start, config.num_outer, dt)
 
     def outer(carry, eps):
         log_plan, g, h = carry
@@ -241,13 +182,10 @@ def pgmo_solve(problem: PGMOProblem, config: PGMOConfig = _DEFAULT) -> PGMOOutpu
         logk = jnp.where(valid, log_plan - grad / eps, NEG)
         if not config.warm_start:
             g, h = jnp.zeros_like(g), jnp.zeros_like(h)
-
-        def inner(_, duals):
-            _, g_, h_ = duals
-            return _dykstra_step(logk, g_, h_, log_p, log_q, log_s, row_valid, col_valid)
-
-        f0 = jnp.zeros((n,), dt)
-        f, g, h = jax.lax.fori_loop(0, config.num_inner, inner, (f0, g, h))
+        # L Dykstra cycles rows -> columns -> mass for the KL projection onto Pi(p, q, s); f, g <= 0 are the
+        # log multipliers of Gamma 1 <= p, Gamma^T 1 <= q, h the mass scaling.
+        f, g, h = log_scaling(logk, config.num_inner, g, h, log_p=log_p, log_q=log_q, row_valid=row_valid,
+                              col_valid=col_valid, cap=0.0, log_mass=log_s)
         log_plan = jnp.where(valid, logk + f[:, None] + g[None, :] + h, NEG)
         return (log_plan, g, h), obj
 
@@ -278,19 +216,8 @@ def pgmo_solve(problem: PGMOProblem, config: PGMOConfig = _DEFAULT) -> PGMOOutpu
     )
 
 
-_pgmo_solve_jit = jax.jit(pgmo_solve, static_argnames=("config",))
-
-
 def _validate(problem: PGMOProblem, batched: bool) -> None:
-    lead = (None,) if batched else ()
-    cpq = problem.cost_pq
-    if np.ndim(cpq) != 2 + len(lead):
-        raise ValueError(f"argument 'cost_pq' must have rank {2 + len(lead)}, got shape {np.shape(cpq)}")
-    shp = np.shape(cpq)
-    b = shp[:1] if batched else ()
-    n, m = shp[-2:]
-    check_shape("cost_p", problem.cost_p, (*b, n, n))
-    check_shape("cost_q", problem.cost_q, (*b, m, m))
+    b, n, m = check_costs(problem, batched)
     check_shape("p", problem.p, (*b, n))
     check_shape("q", problem.q, (*b, m))
     check_shape("mass", problem.mass, b)
@@ -307,38 +234,8 @@ def _validate(problem: PGMOProblem, batched: bool) -> None:
             raise ValueError(f"argument 'mass' ({s}) exceeds min(sum p, sum q) = {cap}")
 
 
-def solve(problem: PGMOProblem, config: PGMOConfig = _DEFAULT) -> PGMOOutput:
-    """Validated, jitted :func:`pgmo_solve` for one problem (raises ValueError on bad shapes / values)."""
-    _validate(problem, batched=False)
-    return _pgmo_solve_jit(problem, config)
-
-
-def _solve_batch_impl(problems: PGMOProblem, config: PGMOConfig, method: str) -> PGMOOutput:
-    fn = lambda pr: pgmo_solve(pr, config)
-    if method == "vmap":
-        return jax.vmap(fn)(problems)
-    if method == "map":
-        return jax.lax.map(fn, problems)
-    raise ValueError(f"argument 'method' must be 'vmap' or 'map' inside the batched solver, got {method!r}")
-
-
-_solve_batch_jit = jax.jit(_solve_batch_impl, static_argnames=("config", "method"))
-
-
-def solve_batch(problems: PGMOProblem, config: PGMOConfig = _DEFAULT, method: str | None = None) -> PGMOOutput:
-    """Solve B stacked problems (leaves with a leading axis B) in one compiled call.
-
-    ``method``: "vmap", "map" (one lax.map), "split" (the batch split across the local devices, each solving
-    its chunk with lax.map on CPU or vmap on accelerators; see _common.split_batch) or "auto"/None
-    (config.batch_method; auto = split when there are several local devices, else lax.map on CPU and vmap on
-    accelerators). On a multi-core CPU, "split" needs several host devices: call :func:`use_cpu_cores` right
-    after ``import jax``.
-    """
-    _validate(problems, batched=True)
-    method = resolve_batch_method(method or config.batch_method)
-    if method == "split":
-        return split_batch(_solve_batch_jit, problems, config, inner_batch_method(), single=_pgmo_solve_jit)
-    return _solve_batch_jit(problems, config, method)
+_front = make_front_end(pgmo_solve, _validate, PGMOConfig)
+solve, solve_batch = _front.solve, _front.solve_batch
 
 
 def pgmo_from_features(

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-import jax
 import jax.numpy as jnp
 
-from gmonet_jax.solvers._common import NEG, lse, safe_log
+from gmonet_jax.solvers._common import NEG, safe_log
+from gmonet_jax.solvers.core import log_scaling
 
 __all__ = ["SinkhornOutput", "sinkhorn"]
 
@@ -31,12 +31,6 @@ def sinkhorn(cost, p=None, q=None, epsilon: float = 0.01, num_iters: int = 200) 
     valid = (p > 0)[:, None] & (q > 0)[None, :]
     logk = jnp.where(valid, -cost / epsilon, NEG)
 
-    def body(_, fg):
-        f, g = fg
-        f = jnp.where(p > 0, log_p - lse(logk + g[None, :], axis=1), 0.0)
-        g = jnp.where(q > 0, log_q - lse(logk + f[:, None], axis=0), 0.0)
-        return f, g
-
-    f, g = jax.lax.fori_loop(0, num_iters, body, (jnp.zeros((n,), cost.dtype), jnp.zeros((m,), cost.dtype)))
+    f, g, _ = log_scaling(logk, num_iters, log_p=log_p, log_q=log_q, row_valid=p > 0, col_valid=q > 0)
     plan = jnp.where(valid, jnp.exp(logk + f[:, None] + g[None, :]), 0.0)
     return SinkhornOutput(plan, jnp.max(jnp.abs(plan.sum(1) - p)))

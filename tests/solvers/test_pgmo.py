@@ -235,11 +235,9 @@ def test_pgmo_from_features_shapes_scores_and_gradients():
 
 
 def test_no_retrace_for_new_values():
-    from gmonet_jax.solvers.pgmo import _pgmo_solve_jit
-
     prob, _ = random_problem(n=9, m=7, s=0.4)
     pgmo.solve(prob, CFG)
-    before = _pgmo_solve_jit._cache_size()
+    before = pgmo._front.solve_jit._cache_size()
     for s in (0.2, 0.5, 0.9):
         pgmo.solve(prob._replace(mass=jnp.asarray(s, jnp.float32), cost_pq=prob.cost_pq * s), CFG)
-    assert _pgmo_solve_jit._cache_size() == before
+    assert pgmo._front.solve_jit._cache_size() == before
