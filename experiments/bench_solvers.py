@@ -14,6 +14,7 @@ backend the run exposes one XLA host device per core (``--cpu-devices``); the lo
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import platform
@@ -22,15 +23,21 @@ import sys
 import time
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
+import numpy as np
+
 from experiments.common import add_verbose_arg, comma_list, command, nonneg_int, positive_int
+from gmonet_jax.config import FGMOConfig, PGMOConfig
+from gmonet_jax.paths import shared_data_dir
+from gmonet_jax.solvers import costs, fgmo, pgmo, resolve_batch_method, use_cpu_cores
+from gmonet_jax.solvers.synthetic import make_pfgw_problem, recovered_fraction
 
 _CPU_MS: dict = {}  # label -> median process CPU ms of the last timing (robust to other load on the machine)
 
 
 def _timeit(fn, repeats: int, label: str | None = None) -> float:
     """Median wall time in ms of fn() (result blocked on), after one warm-up call; CPU time goes to _CPU_MS."""
-    import jax
-
     jax.block_until_ready(fn())
     ts, cs = [], []
     for _ in range(repeats):
@@ -56,8 +63,7 @@ def _host_time(fn, repeats: int, label: str | None = None) -> float:
     return 1e3 * statistics.median(ts)
 
 
-@command
-def main(argv: list[str] | None = None) -> dict:
+def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m experiments.bench_solvers", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--json", type=Path, default=None, help="write the results here")
@@ -66,30 +72,21 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--repeats", type=positive_int, default=7, help="timed calls per point (median; default 7)")
     ap.add_argument("--sizes", type=comma_list(int, "sizes", minimum=2), default=(64, 128, 256, 512, 1024),
                     help="comma-separated problem sizes N of the scaling table (default 64,128,256,512,1024)")
-    ap.add_argument("--quick", action="store_true", help="fewer repeats and sizes (smoke run)")
+    ap.add_argument("--quick", action="store_true",
+                    help="smoke run: 2 repeats, sizes 64 and 256, POT's exact solver once, no ott-jax")
     ap.add_argument("--cpu-devices", type=nonneg_int, default=0,
                     help="XLA host devices on a CPU backend (default 0: one per core, so that solve_batch's "
                          "'split' runs one chunk per core; 1: plain JAX's single device)")
     add_verbose_arg(ap)
-    args = ap.parse_args(argv)
-    if args.cpu_devices < 0:
-        ap.error(f"argument --cpu-devices must be >= 0, got {args.cpu_devices}")
+    return ap
+
+
+@command
+def main(argv: list[str] | None = None) -> dict:
+    args = build_parser().parse_args(argv)
     if args.device:
-        os.environ["JAX_PLATFORMS"] = args.device
-
-    import jax
-
-    from gmonet_jax.solvers import use_cpu_cores
-
+        jax.config.update("jax_platforms", args.device)
     use_cpu_cores(args.cpu_devices or None)  # before any JAX operation
-    import jax.numpy as jnp
-    import numpy as np
-
-    from gmonet_jax.config import FGMOConfig, PGMOConfig
-    from gmonet_jax.paths import shared_data_dir
-    from gmonet_jax.solvers import costs, fgmo, pgmo, resolve_batch_method
-    from gmonet_jax.solvers.synthetic import make_pfgw_problem, recovered_fraction
-
     reps = 2 if args.quick else args.repeats
     sizes = [64, 256] if args.quick else list(args.sizes)
     res: dict = {
@@ -100,64 +97,107 @@ def main(argv: list[str] | None = None) -> dict:
         "jax": jax.__version__,
         "local_devices": jax.local_device_count(),
     }
-
-    root = shared_data_dir()
-    f = None if root is None else root / "solvers" / "pfgw_N256_out30_seed0.npz"
-    if f is not None and f.is_file():
-        d = dict(np.load(f))
-        res["problem"] = "shared/data/solvers/pfgw_N256_out30_seed0.npz"
-    else:
-        d = make_pfgw_problem(256, 0.3, seed=0)
-        res["problem"] = "synthetic make_pfgw_problem(256, 0.3, seed=0) (shared data absent)"
-    match = d["match_of_col"]
-
-    def problem_of(dd):
-        return pgmo.pgmo_problem(*(jnp.asarray(dd[k]) for k in ("CPQ", "C1", "C2")), float(dd["s"]),
-                                 jnp.asarray(dd["p"]), jnp.asarray(dd["q"]))
-
+    d = _reference_problem(res)
     # The README objective (<CPQ,G> + sum (C1-C2)^2 G G = 2 x POT's with alpha 0.5): gw_weight = 1.
     cfg = PGMOConfig(gw_weight=1.0)
     res["pgmo_config"] = repr(cfg)
-    prob = problem_of(d)
+    ot = _pot()
+    out, prob = _single_pgmo(d, cfg, reps, res)
+    if ot is not None:
+        _pot_baselines(ot, d, prob, reps, res, entropic=not args.quick)
+    _batched_pgmo(None if args.quick else ot, d, cfg, reps, res)
+    fo = _fgmo(reps, res)
+    res["scaling"] = _scaling(None if args.quick else ot, sizes, cfg, reps, res, with_ott=not args.quick)
+    res["cpu_ms"] = dict(_CPU_MS)
+    for a, b in (("pgmo_batch32", "pgmo_loop32"), ("fgmo_batched", "fgmo_loop")):
+        m = res["pgmo_batch_method"] if a.startswith("pgmo") else res["fgmo_batch_method"]
+        key = f"pgmo_{m}32" if a.startswith("pgmo") else f"fgmo_{m}"
+        res[f"{a}_speedup_wall"] = res[b + "_ms"] / res[a + "_ms"]
+        res[f"{a}_speedup_cpu"] = _CPU_MS[b] / _CPU_MS[key]
+
+    _print_table(res)
+    if args.plots is not None:
+        _plots(args.plots, out, fo, res["scaling"])
+        res["plots"] = str(args.plots)
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(res, indent=1, default=float))
+    return res
+
+
+def _pot():
+    """POT (a test-only dependency) or None."""
+    try:
+        import ot  # optional
+    except ImportError:
+        return None
+    return ot
+
+
+def _reference_problem(res: dict) -> dict:
+    """The shared N = 256, 30 % outlier problem (or the same recipe when the shared data is absent)."""
+    root = shared_data_dir()
+    f = None if root is None else root / "solvers" / "pfgw_N256_out30_seed0.npz"
+    if f is not None and f.is_file():
+        res["problem"] = "shared/data/solvers/pfgw_N256_out30_seed0.npz"
+        return dict(np.load(f))
+    res["problem"] = "synthetic make_pfgw_problem(256, 0.3, seed=0) (shared data absent)"
+    return make_pfgw_problem(256, 0.3, seed=0)
+
+
+def _problem_of(dd: dict):
+    return pgmo.pgmo_problem(*(jnp.asarray(dd[k]) for k in ("CPQ", "C1", "C2")), float(dd["s"]),
+                             jnp.asarray(dd["p"]), jnp.asarray(dd["q"]))
+
+
+def _f64(dd: dict, key: str) -> np.ndarray:
+    return np.asarray(dd[key], np.float64)
+
+
+def _pot_exact(ot, dd: dict):
+    return ot.gromov.partial_fused_gromov_wasserstein(
+        _f64(dd, "CPQ"), _f64(dd, "C1"), _f64(dd, "C2"), _f64(dd, "p"), _f64(dd, "q"), m=float(dd["s"]), alpha=0.5)
+
+
+def _single_pgmo(d: dict, cfg, reps: int, res: dict):
+    """One PGMO solve of the reference problem: time, recovery, objective, feasibility."""
+    prob = _problem_of(d)
     out = pgmo.solve(prob, cfg)
     res["pgmo_ms"] = _timeit(lambda: pgmo.solve(prob, cfg).plan, reps, "pgmo")
-    res["pgmo_recovered"] = recovered_fraction(out.plan, match)
+    res["pgmo_recovered"] = recovered_fraction(out.plan, d["match_of_col"])
     res["pgmo_objective"] = float(out.objective)
     res["pgmo_row_error"] = float(out.row_error)
     res["pgmo_mass_error"] = float(out.mass_error)
+    return out, prob
 
-    try:
-        import ot
-    except ImportError:  # POT is a test-only dependency
-        ot = None
-    f64 = lambda dd, k: np.asarray(dd[k], np.float64)
 
-    def pot_exact(dd):
-        return ot.gromov.partial_fused_gromov_wasserstein(
-            f64(dd, "CPQ"), f64(dd, "C1"), f64(dd, "C2"), f64(dd, "p"), f64(dd, "q"), m=float(dd["s"]), alpha=0.5)
+def _pot_baselines(ot, d: dict, prob, reps: int, res: dict, entropic: bool = True) -> None:
+    """POT's exact partial FGW and (``entropic``) its best entropic variant on the reference problem."""
+    match = d["match_of_col"]
+    g_ex = _pot_exact(ot, d)
+    res["pot_exact_ms"] = _host_time(lambda: _pot_exact(ot, d), reps, "pot_exact")
+    res["pot_exact_recovered"] = recovered_fraction(g_ex, match)
+    res["pot_exact_objective"] = float(pgmo.pgmo_objective(jnp.asarray(g_ex, jnp.float32), prob, 1.0))
+    if not entropic:
+        return
+    best = None
+    for reg in (0.01, 0.05):
+        def ent(reg=reg):
+            return ot.gromov.entropic_partial_fused_gromov_wasserstein(
+                _f64(d, "CPQ"), _f64(d, "C1"), _f64(d, "C2"), _f64(d, "p"), _f64(d, "q"), reg=reg,
+                m=float(d["s"]), alpha=0.5)
+        rec = recovered_fraction(ent(), match)
+        ms = _host_time(ent, max(1, reps // 3))
+        res[f"pot_entropic_reg{reg}_ms"], res[f"pot_entropic_reg{reg}_recovered"] = ms, rec
+        if best is None or rec > best[1]:
+            best = (ms, rec, reg)
+    res["pot_entropic_ms"], res["pot_entropic_recovered"], res["pot_entropic_reg"] = best
 
-    if ot is not None:
-        g_ex = pot_exact(d)
-        res["pot_exact_ms"] = _host_time(lambda: pot_exact(d), reps, "pot_exact")
-        res["pot_exact_recovered"] = recovered_fraction(g_ex, match)
-        res["pot_exact_objective"] = float(pgmo.pgmo_objective(jnp.asarray(g_ex, jnp.float32), prob, 1.0))
-        best = None
-        for reg in (0.01, 0.05):
-            def ent(reg=reg):
-                return ot.gromov.entropic_partial_fused_gromov_wasserstein(
-                    f64(d, "CPQ"), f64(d, "C1"), f64(d, "C2"), f64(d, "p"), f64(d, "q"), reg=reg,
-                    m=float(d["s"]), alpha=0.5)
-            g_en = ent()
-            rec = recovered_fraction(g_en, match)
-            ms = _host_time(ent, max(1, reps // 3))
-            res[f"pot_entropic_reg{reg}_ms"], res[f"pot_entropic_reg{reg}_recovered"] = ms, rec
-            if best is None or rec > best[1]:
-                best = (ms, rec, reg)
-        res["pot_entropic_ms"], res["pot_entropic_recovered"], res["pot_entropic_reg"] = best
 
-    # --- batched PGMO: 32 problems of N = 256 (seeds of the same recipe) -----------------------------------
+def _batched_pgmo(ot, d: dict, cfg, reps: int, res: dict) -> None:
+    """32 problems of N = 256 (seeds of the same recipe): a loop of jitted solves vs each batch method."""
     batch = [d] + [make_pfgw_problem(256, 0.3, seed=100 + i) for i in range(31)]
-    probs = [problem_of(dd) for dd in batch]
+    probs = [_problem_of(dd) for dd in batch]
     stacked = jax.tree.map(lambda *a: jnp.stack(a), *probs)
     # the loop baseline: jitted single solves (pgmo.solve without its host-side validation), full outputs
     single = jax.jit(lambda p: pgmo.pgmo_solve(p, cfg))  # the whole output, as solve_batch returns
@@ -171,9 +211,12 @@ def main(argv: list[str] | None = None) -> dict:
     res["pgmo_batch32_recovered_mean"] = float(np.mean(
         [recovered_fraction(out_b.plan[i], dd["match_of_col"]) for i, dd in enumerate(batch)]))
     if ot is not None:
-        res["pot_exact_loop32_ms"] = _host_time(lambda: [pot_exact(dd) for dd in batch], 1, "pot_exact_loop32")
+        res["pot_exact_loop32_ms"] = _host_time(lambda: [_pot_exact(ot, dd) for dd in batch], 1, "pot_exact_loop32")
 
-    # --- FGMO: K = 32 subsets of m = 128 (noisy permuted copies) -------------------------------------------
+
+def _fgmo(reps: int, res: dict):
+    """FGMO on K = 32 subsets of m = 128 (noisy permuted copies): loop vs batch methods; then the training entry
+    point (32 subsets of 128 sampled from 2000 GT pairs, one jitted call). Returns the batched output."""
     fcfg = FGMOConfig(num_subsets=32, subset_size=128)
     res["fgmo_config"] = repr(fcfg)
     fprobs, fmatch = [], []
@@ -193,7 +236,6 @@ def main(argv: list[str] | None = None) -> dict:
     res["fgmo_batched_ms"] = res[f"fgmo_{res['fgmo_batch_method']}_ms"]
     fo = fgmo.solve_batch(fstack, fcfg)
     res["fgmo_recovered_mean"] = float(np.mean([recovered_fraction(fo.plan[i], fmatch[i]) for i in range(32)]))
-    # the training entry point: K = 32 subsets of m = 128 sampled from 2000 GT pairs, one jitted call
     n_f = 2000
     dd = make_pfgw_problem(n_f, 0.0, feat_noise=1.0, alpha=0.01, seed=7, dim=32)
     corr = jnp.asarray(np.stack([dd["match_of_col"], np.arange(n_f)], 1).astype(np.int32))
@@ -201,58 +243,50 @@ def main(argv: list[str] | None = None) -> dict:
                                                jnp.asarray(dd["FY"]), jnp.asarray(dd["Y"]), corr,
                                                jnp.ones(n_f, bool), fcfg))
     res["fgmo_minibatch_K32_m128_ms"] = _timeit(lambda: mb(jax.random.key(0)).plans, max(1, reps // 2))
+    return fo
 
-    # --- scaling: PGMO time and compiled peak temp memory vs N ---------------------------------------------
+
+def _scaling(ot, sizes, cfg, reps: int, res: dict, with_ott: bool = True) -> list[dict]:
+    """PGMO time and compiled peak temp memory vs N, beside POT exact (N <= 512) and ott-jax's balanced GW."""
     scaling = []
     for n in sizes:
         dd = make_pfgw_problem(n, 0.3, seed=n)
-        pr = problem_of(dd)
+        pr = _problem_of(dd)
         fn = jax.jit(lambda p: pgmo.pgmo_solve(p, cfg))
-        compiled = fn.lower(pr).compile()
-        mem = compiled.memory_analysis()
+        mem = fn.lower(pr).compile().memory_analysis()
         temp = getattr(mem, "temp_size_in_bytes", None) if mem is not None else None
         row = {"n": n, "pgmo_ms": _timeit(lambda p=pr, f=fn: f(p).plan, max(1, reps // 3 if n >= 512 else reps)),
                "pgmo_recovered": recovered_fraction(fn(pr).plan, dd["match_of_col"]),
                "pgmo_temp_mib": None if temp is None else temp / 2**20}
         if ot is not None and n <= 512:
-            row["pot_exact_ms"] = _host_time(lambda dd=dd: pot_exact(dd), 1 if n >= 512 else 3)
+            row["pot_exact_ms"] = _host_time(lambda dd=dd: _pot_exact(ot, dd), 1 if n >= 512 else 3)
+        if not with_ott:
+            scaling.append(row)
+            continue
         try:
-            from ott.geometry import geometry
-            from ott.problems.quadratic import quadratic_problem
-            from ott.solvers.linear import sinkhorn as ott_sinkhorn
-            from ott.solvers.quadratic import gromov_wasserstein
-
-            def ott_gw(pr=pr):
-                geom_xx = geometry.Geometry(cost_matrix=pr.cost_p)
-                geom_yy = geometry.Geometry(cost_matrix=pr.cost_q)
-                geom_xy = geometry.Geometry(cost_matrix=pr.cost_pq)
-                qp = quadratic_problem.QuadraticProblem(geom_xx, geom_yy, geom_xy, fused_penalty=1.0)
-                solver = gromov_wasserstein.GromovWasserstein(ott_sinkhorn.Sinkhorn(), epsilon=0.03, max_iterations=20)
-                return solver(qp).matrix
-
-            ott_jit = jax.jit(ott_gw)
+            ott_jit = jax.jit(functools.partial(_ott_gw, pr))
             row["ott_gw_balanced_ms"] = _timeit(ott_jit, max(1, reps // 3))
             row["ott_gw_recovered"] = recovered_fraction(ott_jit(), dd["match_of_col"])
         except Exception as e:  # optional benchmark-only dependency (the `bench` extra)
             row["ott_gw_balanced_ms"] = None
             res.setdefault("ott_note", f"ott-jax not used: {type(e).__name__}: {str(e)[:80]}")
         scaling.append(row)
-    res["scaling"] = scaling
-    res["cpu_ms"] = dict(_CPU_MS)
-    for a, b in (("pgmo_batch32", "pgmo_loop32"), ("fgmo_batched", "fgmo_loop")):
-        m = res["pgmo_batch_method"] if a.startswith("pgmo") else res["fgmo_batch_method"]
-        key = f"pgmo_{m}32" if a.startswith("pgmo") else f"fgmo_{m}"
-        res[f"{a}_speedup_wall"] = res[b + "_ms"] / res[a + "_ms"]
-        res[f"{a}_speedup_cpu"] = _CPU_MS[b] / _CPU_MS[key]
+    return scaling
 
-    _print_table(res)
-    if args.plots is not None:
-        _plots(args.plots, out, fo, scaling)
-        res["plots"] = str(args.plots)
-    if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(res, indent=1, default=float))
-    return res
+
+def _ott_gw(pr):
+    """ott-jax's balanced fused GW on the same costs (20 outer iterations at epsilon 0.03)."""
+    from ott.geometry import geometry  # optional
+    from ott.problems.quadratic import quadratic_problem
+    from ott.solvers.linear import sinkhorn as ott_sinkhorn
+    from ott.solvers.quadratic import gromov_wasserstein
+
+    geom_xx = geometry.Geometry(cost_matrix=pr.cost_p)
+    geom_yy = geometry.Geometry(cost_matrix=pr.cost_q)
+    geom_xy = geometry.Geometry(cost_matrix=pr.cost_pq)
+    qp = quadratic_problem.QuadraticProblem(geom_xx, geom_yy, geom_xy, fused_penalty=1.0)
+    solver = gromov_wasserstein.GromovWasserstein(ott_sinkhorn.Sinkhorn(), epsilon=0.03, max_iterations=20)
+    return solver(qp).matrix
 
 
 def _print_table(res: dict) -> None:
@@ -278,11 +312,10 @@ def _print_table(res: dict) -> None:
 
 
 def _plots(folder: Path, pgmo_out, fgmo_out, scaling) -> None:
-    import matplotlib
+    import matplotlib  # deferred: slow, only with --plots
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import numpy as np
 
     folder.mkdir(parents=True, exist_ok=True)
     fig, ax = plt.subplots(1, 2, figsize=(9, 3.5))

@@ -47,7 +47,6 @@ from experiments.eval_3dmatch import (
     load_provider_factory,
 )
 from gmonet_jax.config import get_config
-from gmonet_jax.registration.benchmarks import kitti_results
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -229,6 +228,8 @@ def main(argv: list[str] | None = None) -> dict:
                           features_name=features, progress=not args.no_progress and primary)
     except (FileNotFoundError, ValueError) as e:  # bad files / pairs: one clear line
         raise SystemExit(f"error: {e}") from None
+    from gmonet_jax.registration.benchmarks import kitti_results
+
     result = kitti_results(report)
     if not primary:  # the pairs were split over the processes; process 0 reports and writes
         return result

@@ -47,8 +47,6 @@ from experiments.common import (
 )
 from experiments.eval_3dmatch import _clean
 from gmonet_jax.config import Config
-from gmonet_jax.data.pyramid import with_calibrated_limits
-from gmonet_jax.registration.benchmarks import versus_fpfh_kitti
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -147,6 +145,8 @@ def main(argv=None) -> int:
     real = args.pairs is not None or args.data_root is not None
     cfg = build_kitti_config(args.preset or ("kitti" if real else "kitti_cpu"), args.overrides, args.epochs)
     check_workdir(args)
+    from gmonet_jax.data.pyramid import with_calibrated_limits
+    from gmonet_jax.registration.benchmarks import versus_fpfh_kitti
     from gmonet_jax.train import TrainingStopped, train_and_evaluate
 
     sources, _ = first_on_primary(lambda: select_sources(args, log=say))  # process 0 writes the synthetic data

@@ -24,7 +24,24 @@ from typing import Any
 
 import numpy as np
 
+from gmonet_jax import __version__
+from gmonet_jax.checkpoint import load_params
+from gmonet_jax.config import get_config
+from gmonet_jax.data.batch import PairSample
+from gmonet_jax.data.io import check_points, load_points
 from gmonet_jax.errors import InputError
+from gmonet_jax.inference import NetworkDescriber, check_params_match
+from gmonet_jax.registration import RansacSettings, alignment_fitness, register_description
+from gmonet_jax.registration.evaluate import check_description
+from gmonet_jax.registration.ransac import refine_icp
+from gmonet_jax.registration.units import (
+    common_offset,
+    drop_far_outliers,
+    robust_extent,
+    scale_mismatch,
+    uncentre_transform,
+    voxel_problems,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -63,7 +80,6 @@ class RegistrationResult:
 
     def to_json(self) -> dict[str, Any]:
         """JSON-ready summary (no point arrays): the transformation, scores, counts, timings, versions."""
-        from gmonet_jax import __version__
 
         versions = {"gmonet_jax": __version__}
         for mod in ("jax", "numpy", "open3d"):
@@ -88,14 +104,14 @@ class CloudDescription:
 
     def to_open3d_feature(self):
         """The features as an ``open3d.pipelines.registration.Feature`` (D x N), for Open3D's own RANSAC / FGR."""
-        import open3d as o3d
+        import open3d as o3d  # deferred: slow, optional for the API
 
         f = o3d.pipelines.registration.Feature()
         f.data = np.ascontiguousarray(self.features.T, dtype=np.float64)
         return f
 
     def to_open3d_cloud(self):
-        import open3d as o3d
+        import open3d as o3d  # deferred: slow, optional for the API
 
         return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(self.points, np.float64)))
 
@@ -103,7 +119,6 @@ class CloudDescription:
 def as_points(cloud: Any, name: str = "cloud") -> np.ndarray:
     """(N, 3) float64 points from an array, an Open3D legacy or tensor point cloud, or a file path; NaN/Inf rows
     dropped (with a warning). Errors name ``name`` and what was given."""
-    from gmonet_jax.data.io import check_points, load_points
 
     if isinstance(cloud, str | Path):
         return load_points(cloud, dtype=np.float64)
@@ -122,7 +137,6 @@ def as_points(cloud: Any, name: str = "cloud") -> np.ndarray:
 
 
 def _prepare(points: np.ndarray, name: str, notes: list[str]) -> np.ndarray:
-    from gmonet_jax.registration.units import drop_far_outliers
 
     points, message = drop_far_outliers(points, name)
     if message:
@@ -137,15 +151,12 @@ def _features(checkpoint, voxel: float, preset: str | None):
     """(describe_fn, its name, the config of the protocol and model): FPFH at ``voxel`` with ``preset``'s protocol
     (default 3dmatch) without a checkpoint; else the network, read once, under ``preset`` (it must match) or its
     own stored config."""
-    from gmonet_jax.config import get_config
 
     named = preset not in (None, "checkpoint")
     if checkpoint is None:
         from gmonet_jax.registration import FPFHDescriber
 
         return FPFHDescriber(voxel), "fpfh", get_config(preset if named else "3dmatch")
-    from gmonet_jax.checkpoint import load_params
-    from gmonet_jax.inference import NetworkDescriber, check_params_match
 
     params, cfg = load_params(checkpoint)
     cfg = get_config(preset) if named else cfg
@@ -155,7 +166,6 @@ def _features(checkpoint, voxel: float, preset: str | None):
 
 def _check_voxel(points: np.ndarray, voxel: float, name: str, notes: list[str]) -> None:
     """FPFH's voxel against the cloud's extent: implausible ones are noted, a grid too fine to build refused."""
-    from gmonet_jax.registration.units import robust_extent, voxel_problems
 
     for message in voxel_problems(points, voxel, name):
         notes.append(message)
@@ -183,11 +193,6 @@ def register(source: Any, target: Any, *, checkpoint: str | Path | None = None, 
     settings then do not apply; the preset's ``eval.lgr_*`` settings do). Raises :class:`InputError` for
     unusable input (too few points, a unit mismatch between the clouds unless ``ignore_scale_mismatch``);
     ``names`` label the clouds in messages."""
-    from gmonet_jax.data.batch import PairSample
-    from gmonet_jax.registration import RansacSettings, alignment_fitness, register_description
-    from gmonet_jax.registration.evaluate import check_description
-    from gmonet_jax.registration.ransac import refine_icp
-    from gmonet_jax.registration.units import common_offset, scale_mismatch, uncentre_transform
 
     if estimator not in ("ransac", "lgr"):
         raise InputError(f"estimator must be 'ransac' or 'lgr', got {estimator!r}")
@@ -275,7 +280,6 @@ def describe(cloud: Any, checkpoint: str | Path | None = None, *, voxel: float =
     if partner is None:
         raise InputError("describe(..., checkpoint=...): the network's features depend on the cloud they are "
                          "matched with; give partner=the other cloud")
-    from gmonet_jax.data.batch import PairSample
 
     other = as_points(partner, "partner")
     offset = np.concatenate([points, other]).mean(axis=0)

@@ -14,10 +14,14 @@ paths) plus the config as JSON in one ``.npz`` (also atomically); ``load_numpy``
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import json
 import logging
 import os
+import shutil
+import sys
 import tempfile
+import time
 import zipfile
 import zlib
 from pathlib import Path
@@ -29,6 +33,7 @@ import orbax.checkpoint as ocp
 
 from gmonet_jax.config import Config, config_from_dict, config_to_dict
 from gmonet_jax.errors import InputError, require_file
+from gmonet_jax.model import gmonet
 
 CONFIG_KEY = "__config_json__"
 
@@ -118,8 +123,6 @@ def _stderr_kept_on_success():
     """Hold what is written to file descriptor 2 meanwhile (TensorStore prints C-level asyncio tracebacks when
     a broken checkpoint fails to restore); replay it when the block succeeds, drop it when it raises - the
     caller then reports the failure in one line."""
-    import sys
-    import time
 
     sys.stderr.flush()
     saved_fd, saved_hook = os.dup(2), sys.unraisablehook
@@ -382,7 +385,6 @@ def load_numpy(path: str | Path) -> tuple[Any, Config]:
         except (ValueError, AttributeError, TypeError) as e:
             raise InputError(f"{path}: unreadable parameter structure ({_first_line(e)})") from None
     # an export written before the structure was stored: arrange it like the model the config builds
-    from gmonet_jax.model import gmonet
 
     reference = jax.eval_shape(lambda: gmonet.init_params(jax.random.PRNGKey(0), cfg.model))
     return _like(reference, flat, str(path)), cfg
@@ -409,9 +411,6 @@ class WorkdirLock:
         self._fh = None
 
     def acquire(self) -> WorkdirLock:
-        import fcntl
-        import sys
-        import time
 
         fh = open(self.path, "a+")  # noqa: SIM115 - held open for the lock's lifetime
         try:
@@ -461,7 +460,6 @@ def prepare_workdir(workdir: str | Path, *, resume: bool, overwrite: bool, log=N
     """Refuse to start a fresh run over an earlier one unless ``overwrite`` (which deletes its checkpoints and
     run files first); ``resume`` continues it. Call with the workdir locked."""
     log = log or logger.info
-    import shutil
 
     workdir = Path(workdir)
     old = previous_run(workdir)

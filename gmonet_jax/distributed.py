@@ -26,6 +26,8 @@ import sys
 import time
 from collections.abc import Sequence
 
+import numpy as np
+
 from gmonet_jax.errors import InputError
 
 __all__ = ["initialize", "launch_local", "parse_coordinator", "free_port", "process_index", "process_count",
@@ -228,7 +230,6 @@ def gather_objects(obj) -> list:
     exactly (JSON writes the shortest repr), NaN included."""
     if process_count() == 1:
         return [obj]
-    import numpy as np
     from jax.experimental import multihost_utils
 
     data = np.frombuffer(json.dumps(obj).encode(), np.uint8)

@@ -7,6 +7,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 
 class InputError(ValueError):
     """Bad input named in the message (file, command-line option, config field); not a bug in gmonet_jax."""
@@ -15,7 +17,6 @@ class InputError(ValueError):
 def require_file(path, what: str, folder_hint: str = ""):
     """``Path(path)`` when it is a file; a folder -> :class:`InputError`, missing -> ``FileNotFoundError``, both
     naming ``what`` and the path (``folder_hint`` says what to give instead of a folder)."""
-    from pathlib import Path
 
     path = Path(path)
     if path.is_dir():

@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from gmonet_jax.checkpoint import load_params, param_shapes
 from gmonet_jax.config import Config
 from gmonet_jax.data.batch import PairSample
 from gmonet_jax.data.loader import make_batch
@@ -70,7 +71,6 @@ class NetworkDescriber:
 
 def check_params_match(params: Any, cfg: Config, source: str = "checkpoint") -> None:
     """Raise ValueError naming the first parameter whose shape differs from what ``cfg.model`` builds."""
-    from gmonet_jax.checkpoint import param_shapes
 
     expected = param_shapes(jax.eval_shape(lambda: gmonet.init_params(jax.random.PRNGKey(0), cfg.model)))
     got = param_shapes(params)
@@ -91,7 +91,6 @@ def from_checkpoint(path: str | Path, preset: Config | None = None) -> NetworkDe
     ``preset``: when given, the checkpoint must match it (clear error naming the mismatching parameter);
     otherwise the config stored in the checkpoint is used.
     """
-    from gmonet_jax.checkpoint import load_params
 
     params, cfg = load_params(path)
     cfg = preset or cfg

@@ -23,15 +23,27 @@ max-pool padding), ``kernel_points`` (the imported per-layer kernel points).
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
+import time
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
+from scipy.spatial import cKDTree
 
-from gmonet_jax.config import Config, validate_config
+from gmonet_jax.config import Config, get_config, validate_config
+from gmonet_jax.data.batch import Batch, PairSample
+from gmonet_jax.data.loader import make_batch
 from gmonet_jax.errors import InputError
+from gmonet_jax.geometry import apply_transform
+from gmonet_jax.model import attention, gmonet
+from gmonet_jax.model.backbone import _stage_layers, layer_kernel_points, layer_names, reference_block_name
+from gmonet_jax.registration.lgr import coarse_matches, lgr, log_optimal_transport, topk_correspondences
+from gmonet_jax.torch_checkpoint import load_state_dict
 
 #: reference tensors that have no counterpart in our params, with the reason
 UNUSED_REASONS = {
@@ -128,7 +140,6 @@ def config_from_state_dict(sd: Mapping[str, np.ndarray], preset: Config, *, layo
 
 
 def _kernel_points(sd, model, source) -> list[tuple]:
-    from gmonet_jax.model.backbone import layer_names, reference_block_name
 
     out = []
     for name in layer_names(model):
@@ -154,7 +165,6 @@ def _norm(ref: str, path: tuple) -> list[tuple[str, tuple, str]]:
 def _mapping(cfg: Config) -> list[tuple[str, tuple, str]]:
     """(reference tensor, our path, how) for every parameter our model may take; ``how`` is "T" (torch Linear
     (out, in) -> (in, out)) or "" (as is). Entries for parameters our model omits are skipped by the caller."""
-    from gmonet_jax.model.backbone import layer_names, reference_block_name
 
     m = cfg.model
     rows = []
@@ -208,7 +218,6 @@ def _why_unused(name: str, cfg: Config) -> str | None:
 def import_state_dict(sd: Mapping[str, np.ndarray], preset: Config, *, layout: str = "geotransformer",
                       seed: int = 0, source: str = "state_dict") -> tuple[Config, dict, ImportReport]:
     """GeoTransformer ``state_dict`` -> (our Config, our params, report). See the module docstring."""
-    from gmonet_jax.model import gmonet
 
     sd = {k: np.asarray(v) for k, v in sd.items()}
     cfg = config_from_state_dict(sd, preset, layout=layout, source=source)
@@ -265,7 +274,6 @@ def preset_from_meta(meta: Mapping[str, Any], inputs: Mapping[str, np.ndarray] |
     """Our config for a reference folder's ``meta.json`` (backbone / geotransformer / model_cfg sections): the
     3DMatch preset for 4 stages, KITTI's for 5, with the fixture's voxel, radii, sigmas, groups, heads,
     neighbour limits, patch size and matching radius; widths are then read off the state_dict."""
-    from gmonet_jax.config import get_config
 
     bb, gt = meta["backbone"], meta["geotransformer"]
     stages = int(bb["num_stages"])
@@ -297,7 +305,6 @@ def synthetic_state_dict(cfg: Config, seed: int = 0) -> dict[str, np.ndarray]:
     values: what the released checkpoints look like at that width, for benchmarks and round-trip tests.
     Includes what our model does not take (cancelling biases, kernel points, ``div_term``,
     ``optimal_transport.alpha``)."""
-    from gmonet_jax.model import gmonet
 
     m = cfg.model.replace(layout="geotransformer", kernel_points=())
     params = jax.tree.map(np.asarray, gmonet.init_params(jax.random.PRNGKey(seed), m))
@@ -322,7 +329,6 @@ def synthetic_state_dict(cfg: Config, seed: int = 0) -> dict[str, np.ndarray]:
         if w is not None:  # KPConv weights are (K, in, out), torch Linear weights (out, in)
             out = w.shape[-1] if stem.endswith("KPConv") else w.shape[0]
             sd[name] = rng.uniform(-0.1, 0.1, out).astype(np.float32)
-    from gmonet_jax.model.backbone import _stage_layers, layer_kernel_points, reference_block_name
 
     for i, (name, _, _, stage, strided) in enumerate(_stage_layers(m)):
         radius = m.init_radius * 2.0 ** (stage - 1 if strided else stage)
@@ -342,7 +348,6 @@ def batch_from_stacked(inputs: Mapping[str, np.ndarray], num_stages: int, transf
     ``inputs``: ``points_i`` (N_i, 3) ref rows then src rows, ``lengths_i`` [n_ref, n_src], ``neighbors_i``,
     ``subsampling_i``, ``upsampling_i`` (indices into the stacked level they point at; shadow = its row count).
     Label fields are empty (zeros / no correspondences)."""
-    from gmonet_jax.data.batch import Batch
 
     lengths = np.stack([np.asarray(inputs[f"lengths_{i}"], np.int64) for i in range(num_stages)], axis=1)  # (2, L)
     budgets = lengths.max(axis=0)
@@ -394,9 +399,7 @@ def coarse_matching(ref_feats: np.ndarray, src_feats: np.ndarray, num_correspond
                     dual_normalization: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The reference's eval-mode superpoint matching (``registration.lgr.coarse_matches``) evaluated in float64
     on all superpoints: (ref indices, src indices, scores), best first."""
-    import jax.numpy as jnp
 
-    from gmonet_jax.registration.lgr import coarse_matches
 
     with jax.enable_x64(True):
         r, s = jnp.asarray(ref_feats, jnp.float64), jnp.asarray(src_feats, jnp.float64)
@@ -408,9 +411,7 @@ def coarse_matching(ref_feats: np.ndarray, src_feats: np.ndarray, num_correspond
 def reference_embedding(params: dict, points: np.ndarray, cfg, rows: int, state_dict=None) -> np.ndarray:
     """Rows ``0..rows-1`` of the geometric structure embedding as the reference computes it (with the
     projection biases our model omits, taken from ``state_dict`` when given)."""
-    import jax.numpy as jnp
 
-    from gmonet_jax.model import attention
 
     pts = jnp.asarray(points, jnp.float32)
     r = attention.geometric_embedding(params["transformer"]["embedding"], pts, jnp.asarray(len(points)),
@@ -441,7 +442,6 @@ def row_permutation(ours: np.ndarray, ref: np.ndarray, tol: float = 1e-5) -> tup
     """For each reference row its row in ``ours`` (the same points in another order) and the largest
     distance between matched points. Raises InputError when the point sets differ (not a bijection within
     ``tol``)."""
-    from scipy.spatial import cKDTree
 
     if len(ours) != len(ref):
         raise InputError(f"{len(ours)} points vs the reference's {len(ref)}")
@@ -537,16 +537,8 @@ def compare_folder(folder, *, tolerance: float = 1e-4, pipeline: bool = True, lo
     """Everything ``experiments.compare_reference`` reports for one reference folder (layout of
     ``shared/reference/*``: ``snapshot.pth.tar``, ``inputs.npz``, ``taps.npz``, ``meta.json``)."""
     log = log or logger.info
-    import json
-    import time
-    from pathlib import Path
 
-    import jax.numpy as jnp
 
-    from gmonet_jax.data.batch import PairSample
-    from gmonet_jax.data.loader import make_batch
-    from gmonet_jax.model.backbone import _stage_layers, reference_block_name
-    from gmonet_jax.torch_checkpoint import load_state_dict
 
     folder = Path(folder)
     for name in ("snapshot.pth.tar", "inputs.npz", "taps.npz", "meta.json"):
@@ -651,7 +643,6 @@ def compare_folder(folder, *, tolerance: float = 1e-4, pipeline: bool = True, lo
 
 
 def _apply_with_taps(params, batch, model_cfg):
-    from gmonet_jax.model import gmonet
 
     taps: dict = {}
     out = gmonet.apply(params, batch, model_cfg, taps=taps)
@@ -676,9 +667,7 @@ def _tie_nodes(batch, fine_level: int, radius: float, tol: float = 1e-4) -> list
     transform applied) is within ``tol`` of ``radius``. The reference decides both with float32
     |a|^2 - 2ab + |b|^2 on coordinates of a few metres, whose rounding (~1e-6 m^2) moves a distance near 5 cm
     by up to ~5e-5 m: ``tol`` = 1e-4 m covers it."""
-    from scipy.spatial import cKDTree
 
-    from gmonet_jax.geometry import apply_transform
 
     lengths, cl = np.asarray(batch.lengths), len(batch.points) - 1
     fine = [np.asarray(batch.points[fine_level][c, : lengths[c, fine_level]], np.float64) for c in range(2)]
@@ -801,13 +790,8 @@ def compare_fine_matching(folder) -> dict[str, Any]:
     so this checks the matching stage alone. Returns the relative error of the log assignment on real entries,
     the agreement of the selected correspondences (``jaccard``; ties in the top-k may differ), the relative errors
     of their points and scores when the sets are equal, and of the estimated transform."""
-    import json
-    from pathlib import Path
 
-    import jax.numpy as jnp
-    from scipy.spatial import cKDTree
 
-    from gmonet_jax.registration.lgr import lgr, log_optimal_transport, topk_correspondences
 
     folder = Path(folder)
     meta = json.loads((folder / "meta.json").read_text())

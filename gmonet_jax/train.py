@@ -21,9 +21,12 @@ writes run files, and orbax checkpoints with every process taking part.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
+import json
 import logging
 import math
 import os
+import time
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -35,11 +38,18 @@ import optax
 from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
+from tqdm.auto import tqdm
 
 from gmonet_jax import distributed, losses
-from gmonet_jax.config import Config, TrainConfig
+from gmonet_jax.checkpoint import Checkpointer, WorkdirLock, prepare_workdir, read_newest_meta
+from gmonet_jax.config import Config, TrainConfig, config_differences, config_from_dict, config_to_dict
+from gmonet_jax.data.loader import PairLoader, calibrate_budget_ladder, make_batch, repad_batch, stack_batches
+from gmonet_jax.data.pyramid import budget_ladder, choose_budget
 from gmonet_jax.data.sources import spread_subset
+from gmonet_jax.errors import InputError
+from gmonet_jax.inference import NetworkDescriber, check_params_match
 from gmonet_jax.model import gmonet
+from gmonet_jax.registration.evaluate import evaluate
 from gmonet_jax.solvers import fgmo, pgmo
 
 logger = logging.getLogger(__name__)
@@ -272,12 +282,10 @@ class TrainingStopped(RuntimeError):
 
 def plot_curves(log_path, png_path) -> None:
     """Training curves (total and per-term losses per step, validation per epoch) from the JSONL log."""
-    import json
-
-    import matplotlib
+    import matplotlib  # deferred: slow to import, only for the plot
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # deferred: slow
 
     rows = [json.loads(line) for line in Path(log_path).read_text().splitlines() if line.strip()]
     train = [r for r in rows if r.get("kind") == "train"]
@@ -316,9 +324,6 @@ def _group(items, batch_size: int, ladder=None, fine_level: int = 0):
     of an epoch are dropped (every step sees exactly ``batch_size`` pairs); the epoch order is a new
     permutation each epoch, so these are different pairs each time.
     """
-    from gmonet_jax.data.loader import repad_batch, stack_batches
-    from gmonet_jax.data.pyramid import choose_budget
-
     pending: dict[tuple, list] = {}
     arrival = 0
     for meta, b in items:
@@ -342,9 +347,6 @@ def _group_sequential(items, share: int, ladder, fine_level: int = 0):
     """Steps of consecutive pairs: every ``share`` items (this process's rows of one global batch) are padded to
     the first ladder class that holds every pair of the global batch - the per-level counts of the other
     processes' rows are gathered - and stacked. The steps do not depend on the number of processes."""
-    from gmonet_jax.data.loader import repad_batch, stack_batches
-    from gmonet_jax.data.pyramid import choose_budget
-
     group = []
     for meta, b in items:
         group.append((meta, b))
@@ -369,8 +371,6 @@ def validate(params, cfg: Config, loader, *, max_pairs: int = 0, rr_samples=None
     points, split over the processes) and report their recall (RMSE criterion of the evaluation module when no
     gt.info applies).
     """
-    from gmonet_jax.data.loader import stack_batches
-
     local_params = jax.tree.map(jnp.asarray, host_copy(params))  # this process's own copy: local work only
     rows = []
     key = jax.random.PRNGKey(1234)
@@ -386,8 +386,6 @@ def validate(params, cfg: Config, loader, *, max_pairs: int = 0, rr_samples=None
         rows = sorted((tuple(r) for part in distributed.gather_objects(rows) for r in part), key=lambda r: r[0])
     out = {k: float(np.mean([r[k] for _, r in rows])) for k in rows[0][1]} if rows else {}
     if rr_pairs > 0:
-        from gmonet_jax.inference import NetworkDescriber
-        from gmonet_jax.registration.evaluate import evaluate
 
         n = min(rr_pairs, len(loader.source))
         samples = [loader.source[i] for i in range(n)]
@@ -431,8 +429,6 @@ def train_and_evaluate(
     ``overwrite`` (delete it first): two runs' checkpoints are never mixed.
     """
     log = log or logger.info
-    from gmonet_jax.checkpoint import WorkdirLock, prepare_workdir
-    from gmonet_jax.errors import InputError
 
     workdir = Path(workdir)
     primary = distributed.is_primary()  # several processes: process 0 owns the workdir's files and its lock
@@ -456,7 +452,6 @@ def train_and_evaluate(
         if resume:
             check_resume_config(workdir, cfg, log=log)
         if init_params is not None:
-            from gmonet_jax.inference import check_params_match
 
             check_params_match(init_params, cfg, source="initial parameters")
         return _train_locked(cfg, workdir, train_source, val_source, resume=resume, max_steps=max_steps,
@@ -471,8 +466,6 @@ def check_resume_config(workdir: Path, cfg: Config, log=None) -> None:
     """Refuse to resume a checkpoint made with another model (it would not restore into this one's params);
     note other config differences (e.g. more epochs) and go on."""
     log = log or logger.info
-    from gmonet_jax.checkpoint import read_newest_meta
-    from gmonet_jax.errors import InputError
 
     stored = read_newest_meta(workdir)
     if stored is None or "config" not in stored:
@@ -491,9 +484,6 @@ def check_resume_config(workdir: Path, cfg: Config, log=None) -> None:
 
 def _config_conflicts(stored: dict, cfg: Config) -> tuple[list[str], list[str]]:
     """(model-field differences, other differences) between a checkpoint's stored config and ``cfg``."""
-    from gmonet_jax.config import config_differences, config_from_dict
-    from gmonet_jax.errors import InputError
-
     try:
         old = config_from_dict(stored)
     except (ValueError, TypeError) as e:
@@ -504,17 +494,56 @@ def _config_conflicts(stored: dict, cfg: Config) -> tuple[list[str], list[str]]:
     return model, other
 
 
-def _train_locked(cfg, workdir: Path, train_source, val_source, *, resume, max_steps, num_workers, val_pairs,
-                  val_rr_pairs, progress, on_step, log, init_params=None) -> dict[str, Any]:
-    import json
-    import time
+@dataclasses.dataclass
+class _Run:
+    """What one training run holds between its phases (:func:`_prepare_run`, :func:`_train_epoch`,
+    :func:`_end_of_epoch`); ``step`` is the number of optimizer steps taken, ``saved_step`` that of the newest
+    periodic checkpoint."""
 
-    from tqdm.auto import tqdm
+    cfg: Config
+    workdir: Path
+    loader: Any
+    val_loader: Any
+    ladder: tuple
+    mesh: Mesh
+    ckpt: Any
+    state: TrainState
+    steps_per_epoch: int
+    rows: tuple[int, int]  # this process's rows [start, stop) of every global batch
+    primary: bool
+    log: Any
+    history: dict
+    step: int = 0
+    saved_step: int = -1
 
-    from gmonet_jax.checkpoint import Checkpointer
-    from gmonet_jax.config import config_to_dict
-    from gmonet_jax.data.loader import PairLoader, calibrate_budget_ladder, make_batch
-    from gmonet_jax.data.pyramid import budget_ladder
+    @property
+    def log_path(self) -> Path:
+        return self.workdir / "metrics.jsonl"
+
+    def meta(self) -> dict[str, Any]:
+
+        return {"config": config_to_dict(self.cfg), "loader": self.loader.state(), "history": self.history,
+                "step": self.step}
+
+    def save_periodic(self) -> None:
+        """A periodic checkpoint of the current step (at most one per step)."""
+        if self.saved_step != self.step:
+            self.ckpt.save(self.step, self.state, self.meta())
+            self.saved_step = self.step
+
+    def steps(self):
+        """This epoch's remaining steps: (metas, host batch with this process's rows)."""
+        tc, fine = self.cfg.train, self.cfg.data.fine_level
+        if tc.grouping == "sequential":
+            return _group_sequential(self.loader.epoch_iter(), self.rows[1] - self.rows[0], self.ladder, fine)
+        return _group(self.loader.epoch_iter(), tc.batch_size, self.ladder, fine)
+
+
+def _prepare_run(cfg, workdir: Path, train_source, val_source, *, resume, num_workers, val_pairs, log,
+                 init_params) -> _Run:
+    """Loaders, size classes, mesh, checkpointer and the (fresh, given or restored) state of a run; the run
+    files of a fresh run are reset, those of a resumed one cut back to its checkpoint."""
+
 
     tc = cfg.train
     train_source = spread_subset(train_source, tc.train_pairs)
@@ -525,24 +554,18 @@ def _train_locked(cfg, workdir: Path, train_source, val_source, *, resume, max_s
     # An explicit DataConfig.budget_ladder wins; otherwise size classes are calibrated on the training data.
     ladder = (budget_ladder(cfg.data) if cfg.data.budget_ladder
               else calibrate_budget_ladder(train_source, cfg.data, training=True, seed=tc.seed,
-                                   num_classes=cfg.data.ladder_classes))
+                                           num_classes=cfg.data.ladder_classes))
     index, count = distributed.process_index(), distributed.process_count()
     primary = index == 0
-    start, stop = distributed.process_share(tc.batch_size)
-    sequential = tc.grouping == "sequential"
+    rows = distributed.process_share(tc.batch_size)
     loader = PairLoader(train_source, cfg.data, training=True, seed=tc.seed, num_workers=num_workers, ladder=ladder,
-                        rows=(tc.batch_size, start, stop) if sequential else None)
+                        rows=(tc.batch_size, *rows) if tc.grouping == "sequential" else None)
     val_loader = None
     if val_source is not None and len(val_source):
         val_loader = PairLoader(val_source, cfg.data, training=False, seed=tc.seed, num_workers=num_workers,
                                 ladder=ladder, rows=(count, index, index + 1), keep_tail=True)
     steps_per_epoch = max(1, len(loader) // tc.batch_size)
     mesh = data_mesh(tc.batch_size)
-    ckpt = Checkpointer(workdir, max_to_keep=tc.max_to_keep, best_mode="max")
-    log_path = workdir / "metrics.jsonl"
-    if not primary:
-        log = _quiet
-        progress = False
 
     first = make_batch(train_source[0], cfg.data, training=False, ladder=ladder)  # shapes for init only
     tx = make_optimizer(tc, steps_per_epoch)
@@ -551,106 +574,122 @@ def _train_locked(cfg, workdir: Path, train_source, val_source, *, resume, max_s
         params = jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), init_params)
         state = state.replace(params=params, opt_state=tx.init(params))
         log("[train] starting from the given initial parameters")
-    history: dict[str, Any] = {"best": None}
-    state = replicate(state, mesh)  # restored in place: the checkpoint lands with the mesh's sharding
-    if resume:
-        restored = ckpt.restore_latest(state, log=log)
-        if restored is None:
-            log(f"[train] --resume: no checkpoint in {workdir / 'checkpoints'}; starting from scratch")
-            if primary:
-                log_path.unlink(missing_ok=True)
-        else:
-            state, meta = restored
-            loader.restore(meta["loader"])
-            history = meta.get("history", history)
-            log(f"[train] resumed from step {int(state.step)} (epoch {loader.epoch}, pair {loader.step})")
-            # drop log rows written after the checkpoint so the log matches the resumed run
-            if primary and log_path.exists():
-                keep = [r for r in log_path.read_text().splitlines()
-                        if r.strip() and json.loads(r).get("step", 0) <= int(state.step)]
-                log_path.write_text("".join(k + "\n" for k in keep))
-    elif primary and log_path.exists():
-        log_path.unlink()
+    run = _Run(cfg=cfg, workdir=workdir, loader=loader, val_loader=val_loader, ladder=ladder, mesh=mesh,
+               ckpt=Checkpointer(workdir, max_to_keep=tc.max_to_keep, best_mode="max"),
+               state=replicate(state, mesh),  # restored in place: the checkpoint lands with the mesh's sharding
+               steps_per_epoch=steps_per_epoch, rows=rows, primary=primary, log=log, history={"best": None})
+    restored = run.ckpt.restore_latest(run.state, log=log) if resume else None
+    if resume and restored is None:
+        log(f"[train] --resume: no checkpoint in {workdir / 'checkpoints'}; starting from scratch")
+    if restored is not None:
+        run.state, meta = restored
+        loader.restore(meta["loader"])
+        run.history = meta.get("history", run.history)
+        run.step = run.saved_step = int(run.state.step)
+        log(f"[train] resumed from step {run.step} (epoch {loader.epoch}, pair {loader.step})")
     if primary:
+        if restored is not None and run.log_path.exists():  # drop rows written after the checkpoint
+            keep = [r for r in run.log_path.read_text().splitlines()
+                    if r.strip() and json.loads(r).get("step", 0) <= run.step]
+            run.log_path.write_text("".join(k + "\n" for k in keep))
+        elif restored is None:
+            run.log_path.unlink(missing_ok=True)
         (workdir / "config.json").write_text(json.dumps(config_to_dict(cfg), indent=1, sort_keys=True))
+    return run
 
+
+def _train_epoch(run: _Run, logf, *, max_steps, on_step, progress: bool, shapes: set, t_start: float) -> None:
+    """The steps of one epoch (from the loader's position) until the epoch or ``max_steps`` ends."""
+
+
+    tc = run.cfg.train
+    epoch = run.loader.epoch
+    bar = tqdm(total=run.steps_per_epoch, initial=run.loader.step // tc.batch_size, disable=not progress,
+               desc=f"epoch {epoch + 1}/{tc.epochs}", unit="step")
+    t_prev = time.time()
+    with contextlib.closing(bar):
+        for _, batch in run.steps():
+            shapes.add(batch.budget())
+            run.state, (m, extra) = train_step(run.state, shard_batch(batch, run.mesh), run.cfg, run.steps_per_epoch)
+            run.step += 1
+            row = metrics_to_host(m, extra)
+            now = time.time()
+            row.update(kind="train", step=run.step, epoch=epoch, time=now - t_start,
+                       pairs_per_s=tc.batch_size / max(now - t_prev, 1e-9))
+            t_prev = now
+            logf.write(json.dumps(row) + "\n")
+            logf.flush()
+            bar.set_postfix(loss=f"{row['loss']:.3f}", pairs_s=f"{row['pairs_per_s']:.2f}")
+            bar.update(1)
+            if int(run.state.bad_steps) >= tc.max_bad_steps:
+                raise TrainingStopped(
+                    f"{int(run.state.bad_steps)} consecutive steps had a non-finite loss or gradient (last at step "
+                    f"{run.step}); updates were skipped. Lower train.learning_rate or check the data. The last "
+                    f"good state is in {run.workdir / 'checkpoints'}.")
+            if run.step % tc.checkpoint_every == 0:
+                run.save_periodic()
+            if on_step is not None:
+                on_step(run.step, run.ckpt)
+            if max_steps is not None and run.step >= max_steps:
+                return  # (a natural epoch end exhausts the loader instead, so its validation runs)
+
+
+def _end_of_epoch(run: _Run, logf, *, epoch: int, val_rr_pairs: int) -> dict[str, float]:
+    """Validation (every process its share, gathered), the best checkpoint, the periodic one."""
+    last_val: dict[str, float] = {}
+    if run.val_loader is not None:
+        last_val = validate(run.state.params, run.cfg, run.val_loader, rr_pairs=val_rr_pairs)
+        last_val.update(kind="val", step=run.step, epoch=epoch)
+        logf.write(json.dumps(last_val) + "\n")
+        logf.flush()
+        score = last_val.get("rr", last_val.get("coarse_precision", 0.0))
+        if run.history["best"] is None or score > run.history["best"]["score"]:
+            run.history["best"] = {"score": score, "step": run.step, "epoch": epoch}
+        run.ckpt.save_best(run.step, run.state, run.meta(), score)
+        run.log(f"[train] epoch {epoch + 1}: " + ", ".join(
+            f"{k} {v:.4f}" for k, v in last_val.items() if isinstance(v, float)))
+    run.save_periodic()
+    return last_val
+
+
+def _train_locked(cfg, workdir: Path, train_source, val_source, *, resume, max_steps, num_workers, val_pairs,
+                  val_rr_pairs, progress, on_step, log, init_params=None) -> dict[str, Any]:
+
+    if not distributed.is_primary():
+        log, progress = _quiet, False
+    run = _prepare_run(cfg, workdir, train_source, val_source, resume=resume, num_workers=num_workers,
+                       val_pairs=val_pairs, log=log, init_params=init_params)
+    tc = cfg.train
     shapes: set[tuple] = set()
-    total_steps = tc.epochs * steps_per_epoch if max_steps is None else max_steps
-    step = int(state.step)
+    total_steps = tc.epochs * run.steps_per_epoch if max_steps is None else max_steps
     t_start = time.time()
     last_val: dict[str, float] = {}
-
-    def meta_dict():
-        return {"config": config_to_dict(cfg), "loader": loader.state(), "history": history,
-                "step": step}
-
-    saved = {"step": step if resume else -1}
-
-    def save_periodic():
-        if saved["step"] != step:  # one periodic checkpoint per step at most
-            ckpt.save(step, state, meta_dict())
-            saved["step"] = step
-
-    with contextlib.ExitStack() as stack:  # the loaders' workers stop on every way out
-        logf = stack.enter_context(open(log_path if primary else os.devnull, "a"))  # noqa: SIM115
-        stack.enter_context(loader)
-        if val_loader is not None:
-            stack.enter_context(val_loader)
-        while step < total_steps and loader.epoch < tc.epochs:
-            epoch = loader.epoch
-            bar = tqdm(total=steps_per_epoch, initial=loader.step // tc.batch_size, disable=not progress,
-                       desc=f"epoch {epoch + 1}/{tc.epochs}", unit="step")
-            t_prev = time.time()
-            steps = (_group_sequential(loader.epoch_iter(), stop - start, ladder, cfg.data.fine_level) if sequential
-                     else _group(loader.epoch_iter(), tc.batch_size, ladder, cfg.data.fine_level))
-            for _, batch in steps:
-                shapes.add(batch.budget())
-                state, (m, extra) = train_step(state, shard_batch(batch, mesh), cfg, steps_per_epoch)
-                step += 1
-                row = metrics_to_host(m, extra)
-                now = time.time()
-                row.update(kind="train", step=step, epoch=epoch, time=now - t_start,
-                           pairs_per_s=tc.batch_size / max(now - t_prev, 1e-9))
-                t_prev = now
-                logf.write(json.dumps(row) + "\n")
-                logf.flush()
-                bar.set_postfix(loss=f"{row['loss']:.3f}", pairs_s=f"{row['pairs_per_s']:.2f}")
-                bar.update(1)
-                if int(state.bad_steps) >= tc.max_bad_steps:
-                    bar.close()
-                    ckpt.close()
-                    raise TrainingStopped(
-                        f"{int(state.bad_steps)} consecutive steps had a non-finite loss or gradient (last at step "
-                        f"{step}); updates were skipped. Lower train.learning_rate or check the data. The last "
-                        f"good state is in {workdir / 'checkpoints'}.")
-                if step % tc.checkpoint_every == 0:
-                    save_periodic()
-                if on_step is not None:
-                    on_step(step, ckpt)
-                if max_steps is not None and step >= max_steps:
-                    break  # (a natural epoch end exhausts the loader instead, so its validation runs)
-            bar.close()
-            if loader.epoch == epoch:  # stopped mid-epoch by max_steps
-                break
-            if val_loader is not None:
-                last_val = validate(state.params, cfg, val_loader, rr_pairs=val_rr_pairs)
-                last_val.update(kind="val", step=step, epoch=epoch)
-                logf.write(json.dumps(last_val) + "\n")
-                logf.flush()
-                score = last_val.get("rr", last_val.get("coarse_precision", 0.0))
-                if history["best"] is None or score > history["best"]["score"]:
-                    history["best"] = {"score": score, "step": step, "epoch": epoch}
-                ckpt.save_best(step, state, meta_dict(), score)
-                log(f"[train] epoch {epoch + 1}: " + ", ".join(
-                    f"{k} {v:.4f}" for k, v in last_val.items() if isinstance(v, float)))
-            save_periodic()
-    save_periodic()
-    ckpt.close()
-    if primary:
-        plot_curves(log_path, workdir / "curves.png")
-    summary = {"steps": step, "epochs_done": loader.epoch, "wall_s": time.time() - t_start,
+    try:
+        with contextlib.ExitStack() as stack:  # the loaders' workers stop on every way out
+            logf = stack.enter_context(open(run.log_path if run.primary else os.devnull, "a"))  # noqa: SIM115
+            stack.enter_context(run.loader)
+            if run.val_loader is not None:
+                stack.enter_context(run.val_loader)
+            while run.step < total_steps and run.loader.epoch < tc.epochs:
+                epoch = run.loader.epoch
+                _train_epoch(run, logf, max_steps=max_steps, on_step=on_step, progress=progress, shapes=shapes,
+                             t_start=t_start)
+                if run.loader.epoch == epoch:  # stopped mid-epoch by max_steps
+                    break
+                last_val = _end_of_epoch(run, logf, epoch=epoch, val_rr_pairs=val_rr_pairs)
+        run.save_periodic()
+    except BaseException:
+        # One process: wait for the checkpoints in flight, so they land. Several: leave at once - closing would
+        # wait at orbax's barrier for peers that may be stuck in a collective with this process.
+        if distributed.process_count() == 1:
+            run.ckpt.close()
+        raise
+    run.ckpt.close()
+    if run.primary:
+        plot_curves(run.log_path, workdir / "curves.png")
+    summary = {"steps": run.step, "epochs_done": run.loader.epoch, "wall_s": time.time() - t_start,
                "compiled_shapes": len(shapes), "budgets": sorted(shapes), "last_val": last_val,
-               "best": history["best"], "workdir": str(workdir), "ladder": [list(c) for c in ladder]}
-    log(f"[train] done: {step} steps, {len(shapes)} distinct compiled batch shapes, "
+               "best": run.history["best"], "workdir": str(workdir), "ladder": [list(c) for c in run.ladder]}
+    log(f"[train] done: {run.step} steps, {len(shapes)} distinct compiled batch shapes, "
         f"{summary['wall_s']:.0f} s")
     return summary

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -69,12 +70,19 @@ def test_describe_plugs_into_open3d_ransac(real_pair):
     src, ref, gt = real_pair
     ds, dr = gmonet_jax.describe(src), gmonet_jax.describe(ref)
     fs, fr = ds.to_open3d_feature(), dr.to_open3d_feature()
-    assert fs.dimension() == 33 and fs.num() == len(ds.points)
+    assert fs.dimension() == fr.dimension() == 33 and (fs.num(), fr.num()) == (len(ds.points), len(dr.points))
+    # Open3D's RANSAC costs ~1 ms per iteration on 3000 correspondences here (and far more on all ~11k points):
+    # the same objects, on 3000 described points of each cloud and 5000 seeded iterations
+    rng = np.random.default_rng(0)
+    i, j = rng.choice(len(ds.points), 3000, replace=False), rng.choice(len(dr.points), 3000, replace=False)
+    ds = dataclasses.replace(ds, points=ds.points[i], features=ds.features[i], scores=ds.scores[i])
+    dr = dataclasses.replace(dr, points=dr.points[j], features=dr.features[j], scores=dr.scores[j])
+    o3d.utility.random.seed(0)
     reg = o3d.pipelines.registration
     result = reg.registration_ransac_based_on_feature_matching(
-        ds.to_open3d_cloud(), dr.to_open3d_cloud(), fs, fr, True, 0.05,
+        ds.to_open3d_cloud(), dr.to_open3d_cloud(), ds.to_open3d_feature(), dr.to_open3d_feature(), True, 0.05,
         reg.TransformationEstimationPointToPoint(False), 3, [],
-        reg.RANSACConvergenceCriteria(20000, 0.999))
+        reg.RANSACConvergenceCriteria(5000, 0.999))
     assert result.fitness > 0.3 and _rre(np.asarray(result.transformation), gt) < 10
 
 

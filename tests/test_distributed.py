@@ -97,9 +97,10 @@ def _assert_same_losses(rows, reference):
 
 @pytest.fixture(scope="module")
 def one_process_two_devices(tiny_synthetic_root, compile_cache, tmp_path_factory):
-    """The reference: 1 process x 2 CPU devices, 5 steps over 2 epochs with a validation, sequential grouping."""
+    """The reference: 1 process x 2 CPU devices, 4 steps over 2 epochs (3 + 1) with a validation between,
+    sequential grouping."""
     wd = tmp_path_factory.mktemp("dist") / "one"
-    rc, out, err = _finish(_train(["--data-root", str(tiny_synthetic_root), "--workdir", str(wd), "--max-steps", "5",
+    rc, out, err = _finish(_train(["--data-root", str(tiny_synthetic_root), "--workdir", str(wd), "--max-steps", "4",
                                    "--set", "train.grouping=sequential"], _env(compile_cache, 2)))
     assert rc == 0, err[-3000:]
     return _metric_rows(wd)
@@ -109,12 +110,12 @@ def test_two_processes_train_like_one_process_and_survive_a_kill(one_process_two
                                                                  compile_cache, tmp_path):
     """2 processes x 1 CPU device against 1 process x 2 devices (same seed, global batch 2): steps 1-2 from two
     processes started by hand, of which process 1 is killed after step 2's checkpoint - process 0 must stop by
-    itself, quickly - then steps 3-5 and the epoch's validation from ``--resume --local-processes 2``. Every
+    itself, quickly - then steps 3-4 and the first epoch's validation from ``--resume --local-processes 2``. Every
     row of the one metrics.jsonl equals the reference's to 1e-5. (One pair of runs checks both the equality and
     the resume: each training run costs about a minute of CI.)"""
     wd = tmp_path / "killed"
     port = distributed.free_port()
-    args = ["--data-root", str(tiny_synthetic_root), "--workdir", str(wd), "--max-steps", "5", "--kill-after-step",
+    args = ["--data-root", str(tiny_synthetic_root), "--workdir", str(wd), "--max-steps", "4", "--kill-after-step",
             "2", "--kill-process", "1", "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2"]
     env = _env(compile_cache, None)
     procs = [_train(args + ["--process-id", str(i)], env) for i in range(2)]
@@ -127,12 +128,12 @@ def test_two_processes_train_like_one_process_and_survive_a_kill(one_process_two
     assert "another process of this run stopped or is unreachable" in err0 and "--resume" in err0
     assert [r["step"] for r in _metric_rows(wd)] == [1, 2]
 
-    rc, out, err = _finish(_train(["--data-root", str(tiny_synthetic_root), "--workdir", str(wd), "--max-steps", "5",
+    rc, out, err = _finish(_train(["--data-root", str(tiny_synthetic_root), "--workdir", str(wd), "--max-steps", "4",
                                    "--resume", "--local-processes", "2"], env))
     assert rc == 0, err[-3000:]
     assert "2 processes" in out and out.count("[train] done") == 1  # process 0 alone reports
     rows = _metric_rows(wd)
-    assert [r["step"] for r in rows if r["kind"] == "train"] == [1, 2, 3, 4, 5]
+    assert [r["step"] for r in rows if r["kind"] == "train"] == [1, 2, 3, 4]
     _assert_same_losses(rows, one_process_two_devices)  # the validation row included
     assert json.loads((wd / "config.json").read_text())["train"]["grouping"] == "sequential"
     assert (wd / "curves.png").is_file()

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import functools
 import os
+import threading
 import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
@@ -25,6 +26,8 @@ from gmonet_jax.data.pyramid import (
     budget_ladder,
     build_pyramid,
     choose_budget,
+    ladder_from_counts,
+    level_counts,
     nearest_bound,
     pad_rows,
 )
@@ -286,8 +289,6 @@ def _exit_with_parent(worker_index: int = 0, worker_count: int = 0, *, parent_pi
 
     A SIGKILLed training run cannot stop its loader workers itself; without this they (and the
     multiprocessing resource tracker they keep open) would live on, each holding a few hundred MB."""
-    import os
-    import threading
 
     parent = os.getppid() if parent_pid is None else parent_pid
 
@@ -406,7 +407,7 @@ class PairLoader:
         if self.num_workers == 0:
             yield from (load(k) for k in range(start, stop))
         elif self.backend == "grain":
-            import grain.python as gp
+            import grain.python as gp  # deferred: slow, only with worker processes
 
             ds = gp.MapDataset.range(start, stop).map(load)
             yield from ds.to_iter_dataset(gp.ReadOptions(num_threads=0, prefetch_buffer_size=0)).mp_prefetch(
@@ -479,7 +480,6 @@ def calibrate_budget_ladder(source, cfg: DataConfig, *, training: bool, seed: in
     """A tight budget ladder for ``source``: per-level counts of up to ``num_pairs`` pairs (spread over the
     source; point limit and, when training, augmentation applied as in :func:`make_batch`), turned into size
     classes by :func:`~gmonet_jax.data.pyramid.ladder_from_counts` (+ the two fallback classes)."""
-    from gmonet_jax.data.pyramid import ladder_from_counts, level_counts
 
     n = len(source)
     if n == 0:

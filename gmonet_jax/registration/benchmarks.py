@@ -17,6 +17,8 @@ from pathlib import Path
 from typing import Any
 
 from gmonet_jax.config import Config, get_config
+from gmonet_jax.data.sources import ThreeDMatchSource
+from gmonet_jax.inference import NetworkDescriber
 from gmonet_jax.registration.evaluate import evaluate
 from gmonet_jax.registration.fpfh import FPFHDescriber
 from gmonet_jax.registration.metrics import GtInfoLookup
@@ -36,8 +38,6 @@ def versus_fpfh_3dmatch(params, cfg: Config, root: str | Path, max_pairs: int | 
     """``{benchmark: {"pairs", "samples", "gmonet": {RR, ...}, "fpfh": {...}}}`` on the test split of the
     3DMatch-layout dataset at ``root`` (the first ``max_pairs`` pairs of each benchmark; None: all), at 1000
     sample points (the preset's largest count when 1000 is not one of them)."""
-    from gmonet_jax.data.sources import ThreeDMatchSource
-    from gmonet_jax.inference import NetworkDescriber
 
     root = Path(root)
     results = {}
@@ -67,7 +67,6 @@ def versus_fpfh_kitti(params, cfg: Config, test_source: Callable[[float], Any], 
                       progress: bool = False, log: Callable = _quiet) -> dict[str, Any]:
     """``{"samples", "pairs", "gmonet": {samples: {RR, ...}}, "fpfh": {...}}`` under the KITTI criterion;
     ``test_source(voxel)`` gives the test pairs read at that input voxel."""
-    from gmonet_jax.inference import NetworkDescriber
 
     kitti = get_config("kitti")
     out: dict = {"samples": list(cfg.eval.samples)}

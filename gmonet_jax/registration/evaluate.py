@@ -12,14 +12,17 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
+from scipy.spatial import cKDTree
+from tqdm.auto import tqdm
 
 from gmonet_jax import distributed
 from gmonet_jax.config import EvalConfig
 from gmonet_jax.data.batch import PairSample
-from gmonet_jax.geometry import relative_rotation_error, relative_translation_error
+from gmonet_jax.geometry import apply_transform, relative_rotation_error, relative_translation_error
 from gmonet_jax.registration.matching import feature_correspondences
 from gmonet_jax.registration.metrics import (
     GtInfoLookup,
@@ -33,7 +36,7 @@ from gmonet_jax.registration.metrics import (
     summarize,
 )
 from gmonet_jax.registration.ransac import RansacResult, RansacSettings, ransac_correspondences
-from gmonet_jax.registration.sampling import sample_indices
+from gmonet_jax.registration.sampling import interest_scores, matching_scores, sample_indices
 
 BENCHMARKS_3DMATCH = ("3DMatch", "3DLoMatch")
 
@@ -59,7 +62,6 @@ def network_description(ref_points: np.ndarray, ref_feats: np.ndarray, ref_overl
     The sampling weight is the paper's (Sec. IV-B): matching score (best normalised inner product with the
     other cloud's features, in [0, 1]) x predicted overlap score.
     """
-    from gmonet_jax.registration.sampling import interest_scores, matching_scores
 
     ref_scores = interest_scores(ref_overlap, matching_scores(ref_feats, src_feats))
     src_scores = interest_scores(src_overlap, matching_scores(src_feats, ref_feats))
@@ -148,9 +150,7 @@ def register_description(desc: Description, num_samples: int | None, settings: R
 
 def _overlap_points(sample: PairSample, radius: float) -> np.ndarray:
     """Source points with a reference point within ``radius`` under the GT (all src points if none)."""
-    from scipy.spatial import cKDTree
 
-    from gmonet_jax.geometry import apply_transform
 
     moved = apply_transform(sample.src.astype(np.float64), sample.transform)
     dist, _ = cKDTree(sample.ref).query(moved, distance_upper_bound=radius)
@@ -213,7 +213,6 @@ class EvalReport:
         (the format of gt.log: ``ref_id src_id n_fragments`` then the 4x4 transform src -> ref), readable by the
         official evaluation scripts and by ``gmonet_jax.data.sources.read_gt_log``. ``fragments``: the
         fragment count per scene (default: the largest id seen + 1). Returns the files written."""
-        from pathlib import Path
 
         by_scene: dict[str, list] = {}
         for r in self.records[(num_samples, seed)]:
@@ -469,6 +468,5 @@ def _meta(samples, k: int) -> dict:
 
 
 def _progress(total: int, enabled: bool, desc: str):
-    from tqdm.auto import tqdm
 
     return tqdm(total=total, disable=not enabled, desc=desc, unit="run")

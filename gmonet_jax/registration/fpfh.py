@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from gmonet_jax.data.batch import PairSample
+from gmonet_jax.registration.evaluate import Description
 
 
 def compute_fpfh(points: np.ndarray, voxel: float = 0.025, name: str = "points") -> tuple[np.ndarray, np.ndarray]:
@@ -44,7 +45,6 @@ class FPFHDescriber:
         self.voxel = float(voxel)
 
     def __call__(self, sample: PairSample):
-        from gmonet_jax.registration.evaluate import Description
 
         ref_pts, ref_feats = compute_fpfh(sample.ref, self.voxel, name=f"{_label(sample)} ref")
         src_pts, src_feats = compute_fpfh(sample.src, self.voxel, name=f"{_label(sample)} src")

@@ -15,6 +15,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from gmonet_jax.registration.matching import feature_correspondences
+
 
 @dataclass(frozen=True)
 class RansacSettings:
@@ -165,7 +167,6 @@ def ransac_features(
     s, r = _cloud(src), _cloud(ref)
     result = reg.registration_ransac_based_on_feature_matching(
         s, r, feature(sf), feature(rf), mutual, settings.distance, est, n, checkers, criteria)
-    from gmonet_jax.registration.matching import feature_correspondences
 
     return _finish(src, ref, result, settings, feature_correspondences(sf, rf, mutual=mutual))
 

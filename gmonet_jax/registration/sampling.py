@@ -13,6 +13,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from gmonet_jax.registration.matching import _pad_rows
+
 
 def sample_indices(scores: np.ndarray, num: int, rng: np.random.Generator) -> np.ndarray:
     """Draw ``num`` indices with probability proportional to ``scores``.
@@ -67,7 +69,6 @@ def matching_scores(feats: np.ndarray, other_feats: np.ndarray, chunk: int = 512
 
     (N, D), (M, D) -> (N,) float32 in [0, 1]; memory ~ chunk x M floats.
     """
-    from gmonet_jax.registration.matching import _pad_rows
 
     a = np.asarray(feats, dtype=np.float32)
     b = np.asarray(other_feats, dtype=np.float32)

@@ -28,7 +28,7 @@ from gmonet_jax.errors import InputError
 from gmonet_jax.geometry import make_transform, random_rotation
 from tests.registration.conftest import make_pair
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def run_main(main, argv, capsys):

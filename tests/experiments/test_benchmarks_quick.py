@@ -1,0 +1,62 @@
+"""Smoke runs of the benchmark commands on the smallest settings: each runs end to end, prints its table and
+writes a JSON with the keys docs/benchmarks.md quotes (the numbers themselves belong to the benchmarks, not to
+tests). bench_fgmo_subsets, bench_distributed and solver_experiments have their own tests; bench_model and
+bench_train compile the whole network step for minutes and are `slow`."""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import pytest
+
+from experiments import bench_lgr, bench_model, bench_pipeline, bench_solvers, bench_train
+from gmonet_jax import checkpoint, train
+from gmonet_jax.config import get_config
+from gmonet_jax.data.loader import make_batch
+from gmonet_jax.data.sources import ThreeDMatchSource
+from gmonet_jax.paths import shared_data_dir
+
+needs_shared = pytest.mark.skipif(shared_data_dir() is None or not (shared_data_dir() / "3dmatch").is_dir(),
+                                  reason="needs ../shared/data/3dmatch")
+
+
+def test_bench_solvers_quick(tmp_path, capsys):
+    out = tmp_path / "s.json"
+    bench_solvers.main(["--quick", "--json", str(out)])
+    res = json.loads(out.read_text())
+    assert res and "pgmo" in json.dumps(res).lower()
+    assert capsys.readouterr().out.strip()
+
+
+@needs_shared
+def test_bench_pipeline_one_repeat(tmp_path, capsys):
+    out = tmp_path / "p.json"
+    bench_pipeline.main(["--repeats", "1", "--loader-epochs", "1", "--workers", "0", "--json", str(out)])
+    res = json.loads(out.read_text())
+    assert res["pair"] == "7-scenes-redkitchen__0__1" and res["repeats"] == 1
+    assert "pair" in capsys.readouterr().out
+
+
+def test_bench_lgr_on_two_pairs(tiny_synthetic_root, tmp_path, capsys):
+    cfg = get_config("test")
+    sample = ThreeDMatchSource(tiny_synthetic_root, "test")[0]
+    params = train.init_state(cfg, make_batch(sample, cfg.data, training=False),
+                              train.make_optimizer(cfg.train, 1)).params
+    npz = checkpoint.export_numpy(jax.device_get(params), cfg, tmp_path / "init.npz")
+    out = tmp_path / "l.json"
+    res = bench_lgr.main(["--checkpoint", str(npz), "--data-root", str(tiny_synthetic_root), "--batch", "2",
+                          "--repeats", "1", "--json", str(out)])
+    assert res["pairs"] == 2 and res["loop_s_per_pair"] > 0 and res["vmap_s_per_pair"] > 0
+    assert json.loads(out.read_text())["preset"] == "test"
+    assert "vmap over 2" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+@needs_shared
+def test_bench_model_and_train_on_the_test_preset(tmp_path):
+    m, t = tmp_path / "m.json", tmp_path / "t.json"
+    bench_model.main(["--preset", "test", "--repeats", "1", "--json", str(m)])
+    bench_train.main(["--preset", "test", "--repeats", "1", "--json", str(t)])
+    assert json.loads(m.read_text())["forward_s"] > 0
+    assert set(json.loads(t.read_text())["variants"]) >= {"full", "no_solvers"}
