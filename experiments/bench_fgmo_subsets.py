@@ -55,10 +55,11 @@ def build_parser() -> argparse.ArgumentParser:
 def mbm_loss_fn(cfg):
     """(fine feats (2, Nf, D), fine points (2, Nf, 3), corr, corr_mask, key) -> mini-batch matching loss."""
     from gmonet_jax import losses
-    from gmonet_jax.solvers import fgmo
+    from gmonet_jax.solvers import costs, fgmo
 
     def loss(feats, points, corr, corr_mask, key):
-        fo = fgmo.fgmo_minibatch(key, feats[0], points[0], feats[1], points[1], corr, corr_mask, cfg.fgmo)
+        fo = fgmo.fgmo_minibatch(key, costs.Side(feats[0], points[0]), costs.Side(feats[1], points[1]), corr,
+                                 corr_mask, cfg.fgmo)
         return losses.minibatch_matching_loss(fo.plans, fo.subset_valid, fo.node_mask)[0]
 
     return loss

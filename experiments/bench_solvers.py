@@ -239,9 +239,8 @@ def _fgmo(reps: int, res: dict):
     n_f = 2000
     dd = make_pfgw_problem(n_f, 0.0, feat_noise=1.0, alpha=0.01, seed=7, dim=32)
     corr = jnp.asarray(np.stack([dd["match_of_col"], np.arange(n_f)], 1).astype(np.int32))
-    mb = jax.jit(lambda k: fgmo.fgmo_minibatch(k, jnp.asarray(dd["FX"]), jnp.asarray(dd["X"]),
-                                               jnp.asarray(dd["FY"]), jnp.asarray(dd["Y"]), corr,
-                                               jnp.ones(n_f, bool), fcfg))
+    ref, src = (costs.Side(jnp.asarray(dd[f]), jnp.asarray(dd[x])) for f, x in (("FX", "X"), ("FY", "Y")))
+    mb = jax.jit(lambda k: fgmo.fgmo_minibatch(k, ref, src, corr, jnp.ones(n_f, bool), fcfg))
     res["fgmo_minibatch_K32_m128_ms"] = _timeit(lambda: mb(jax.random.key(0)).plans, max(1, reps // 2))
     return fo
 

@@ -51,6 +51,7 @@ from gmonet_jax.inference import NetworkDescriber, check_params_match
 from gmonet_jax.model import gmonet
 from gmonet_jax.registration.evaluate import evaluate
 from gmonet_jax.solvers import fgmo, pgmo
+from gmonet_jax.solvers.costs import Side
 
 logger = logging.getLogger(__name__)
 
@@ -131,10 +132,9 @@ def pair_loss(params, batch, key: jax.Array, cfg: Config) -> tuple[jax.Array, Pa
 
     mass = losses.transported_mass(batch.patch_overlap, cref, csrc, lc.circle_pos_threshold)
     if lc.use_pgm:
-        sol = pgmo.pgmo_from_features(
-            out.coarse_feats[0], out.coarse_points[0], out.coarse_overlap[0], cref,
-            out.coarse_feats[1], out.coarse_points[1], out.coarse_overlap[1], csrc,
-            jax.lax.stop_gradient(mass), cfg.pgmo)
+        sides = [Side(out.coarse_feats[i], out.coarse_points[i], out.coarse_overlap[i], out.coarse_mask[i])
+                 for i in (0, 1)]
+        sol = pgmo.pgmo_from_features(*sides, jax.lax.stop_gradient(mass), cfg.pgmo)
         lab_r, lab_s = losses.superpoint_match_labels(batch.patch_overlap, cref, csrc, lc.circle_pos_threshold)
         pgm, pgm_n = losses.partial_matching_loss(sol.row_scores, sol.col_scores, lab_r, lab_s, cref, csrc)
         row_err = sol.row_error
@@ -142,9 +142,8 @@ def pair_loss(params, batch, key: jax.Array, cfg: Config) -> tuple[jax.Array, Pa
         pgm, pgm_n, row_err = zero, izero, zero
 
     if lc.use_mbm:
-        fo = fgmo.fgmo_minibatch(
-            key, out.fine_feats[0], out.fine_points[0], out.fine_feats[1], out.fine_points[1],
-            batch.corr, batch.corr_mask, cfg.fgmo)
+        fo = fgmo.fgmo_minibatch(key, Side(out.fine_feats[0], out.fine_points[0]),
+                                 Side(out.fine_feats[1], out.fine_points[1]), batch.corr, batch.corr_mask, cfg.fgmo)
         mbm, mbm_n = losses.minibatch_matching_loss(fo.plans, fo.subset_valid, fo.node_mask)
     else:
         mbm, mbm_n = zero, izero

@@ -18,7 +18,7 @@ Training-step entry points: :func:`pgmo_from_features` and :func:`fgmo_minibatch
 
 from gmonet_jax.solvers import core, costs, fgmo, pgmo, sinkhorn
 from gmonet_jax.solvers._common import resolve_batch_method, use_cpu_cores
-from gmonet_jax.solvers.costs import inter_affinity, intra_affinity, pairwise_distance
+from gmonet_jax.solvers.costs import Side, inter_affinity, intra_affinity, pairwise_distance
 from gmonet_jax.solvers.fgmo import (
     FGMOMiniBatch,
     FGMOOutput,
@@ -45,6 +45,7 @@ __all__ = [
     "pgmo",
     "fgmo",
     "sinkhorn",
+    "Side",
     "pairwise_distance",
     "intra_affinity",
     "inter_affinity",

@@ -12,9 +12,22 @@ Euclidean norm uses a guarded square root so the gradient on the diagonal (dista
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
+import jax
 import jax.numpy as jnp
 
-__all__ = ["pairwise_distance", "intra_affinity", "inter_affinity"]
+__all__ = ["Side", "pairwise_distance", "intra_affinity", "inter_affinity"]
+
+
+class Side(NamedTuple):
+    """One graph of a matching problem - the nodes of one cloud: features (N, D), positions (N, 3), overlap scores
+    (N,) in [0, 1] (None: all 1) and the validity mask (N,) bool of padded nodes (None: all valid)."""
+
+    feats: jax.Array
+    points: jax.Array
+    overlap: jax.Array | None = None
+    mask: jax.Array | None = None
 
 _SQ_EPS = 1e-12  # below this squared distance the norm (and its gradient) is taken as 0
 

@@ -269,28 +269,23 @@ def _subset_problem(ref_feats, ref_points, src_feats, src_points, ri, si, nm, al
     return FGMOProblem(cpq, cp, cq, nm, nm)
 
 
-def fgmo_minibatch(
-    key,
-    ref_feats,
-    ref_points,
-    src_feats,
-    src_points,
-    corr,
-    corr_mask,
-    config: FGMOConfig = _DEFAULT,
-) -> FGMOMiniBatch:
+def fgmo_minibatch(key, ref: costs.Side, src: costs.Side, corr, corr_mask, config: FGMOConfig = _DEFAULT
+                   ) -> FGMOMiniBatch:
     """Mini-batch FGMO (Definition 1): K subsets of m GT pairs, one batched solve (training entry point).
 
-    jit/grad-safe: gradients flow to ref_feats / src_feats (and points) through the costs; subsets with fewer
-    than m valid pairs are solved on their valid nodes only, subsets with fewer than ``config.min_pairs`` are
-    flagged invalid in ``subset_valid`` (their plans are all-zero, gradients finite).
+    jit/grad-safe: gradients flow to the features (and points) of both sides through the costs; subsets with
+    fewer than m valid pairs are solved on their valid nodes only, subsets with fewer than ``config.min_pairs``
+    are flagged invalid in ``subset_valid`` (their plans are all-zero, gradients finite).
 
     Args:
-      key: PRNG key. ref_feats: (N_ref, D); ref_points: (N_ref, 3); src_feats: (N_src, D); src_points: (N_src, 3).
+      key: PRNG key. ref: the reference's fine points, :class:`~gmonet_jax.solvers.costs.Side` (feats
+        (N_ref, D), points (N_ref, 3); its overlap and mask are not used: the GT pairs say which nodes take part);
+        src: the source's (N_src nodes).
       corr: (C, 2) int32 GT pairs (ref index, src index), padded; corr_mask: (C,) bool.
     Returns:
       FGMOMiniBatch (shapes in its docstring), K = config.num_subsets, m = config.subset_size.
     """
+    ref_feats, ref_points, src_feats, src_points = ref.feats, ref.points, src.feats, src.points
     k, m = config.num_subsets, config.subset_size
     n_ref, n_src = ref_feats.shape[0], src_feats.shape[0]
     cidx, valid = sample_subsets(key, corr_mask, k, m)  # (K, m)

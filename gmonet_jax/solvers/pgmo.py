@@ -238,18 +238,7 @@ _front = make_front_end(pgmo_solve, _validate, PGMOConfig)
 solve, solve_batch = _front.solve, _front.solve_batch
 
 
-def pgmo_from_features(
-    ref_feats,
-    ref_points,
-    ref_overlap,
-    ref_mask,
-    src_feats,
-    src_points,
-    src_overlap,
-    src_mask,
-    mass,
-    config: PGMOConfig = _DEFAULT,
-) -> PGMOOutput:
+def pgmo_from_features(ref: costs.Side, src: costs.Side, mass, config: PGMOConfig = _DEFAULT) -> PGMOOutput:
     """PGMO on padded superpoints (the training step's call; jit/grad-safe, no host checks).
 
     Builds C^P, C^Q (with the overlap-weighted geometric term, alpha = config.alpha), C^PQ and uniform
@@ -257,14 +246,14 @@ def pgmo_from_features(
     (unit) total mass, e.g. the fraction of superpoints with a GT patch partner; it may be traced.
 
     Args:
-      ref_feats: (N, D); ref_points: (N, 3); ref_overlap: (N,) in [0, 1]; ref_mask: (N,) bool.
-      src_feats: (M, D); src_points: (M, 3); src_overlap: (M,); src_mask: (M,) bool.
+      ref: the reference superpoints, :class:`~gmonet_jax.solvers.costs.Side` of N nodes (feats (N, D), points
+        (N, 3), overlap (N,) in [0, 1], mask (N,) bool); src: the source's, M nodes.
       mass: () scalar s in (0, 1].
     Returns:
       PGMOOutput with plan (N, M), row_scores (N,), col_scores (M,) in [0, 1].
     """
-    cp = costs.intra_affinity(ref_feats, ref_points, config.alpha, ref_overlap, ref_mask)
-    cq = costs.intra_affinity(src_feats, src_points, config.alpha, src_overlap, src_mask)
-    cpq = costs.inter_affinity(ref_feats, src_feats, ref_mask, src_mask)
-    problem = pgmo_problem(cpq, cp, cq, mass, row_mask=ref_mask, col_mask=src_mask)
+    cp = costs.intra_affinity(ref.feats, ref.points, config.alpha, ref.overlap, ref.mask)
+    cq = costs.intra_affinity(src.feats, src.points, config.alpha, src.overlap, src.mask)
+    cpq = costs.inter_affinity(ref.feats, src.feats, ref.mask, src.mask)
+    problem = pgmo_problem(cpq, cp, cq, mass, row_mask=ref.mask, col_mask=src.mask)
     return pgmo_solve(problem, config)

@@ -5,6 +5,7 @@ import pytest
 
 from gmonet_jax.config import FGMOConfig
 from gmonet_jax.solvers import costs, fgmo
+from gmonet_jax.solvers.costs import Side
 from tests.solvers.helpers import noisy_copy, recovered
 
 CFG = FGMOConfig()
@@ -131,7 +132,7 @@ def test_minibatch_recovers_and_maps_scores_back():
     corr_p = jnp.asarray(np.concatenate([corr, np.full((c - 60, 2), 10**6, np.int32)]))
     mask = jnp.arange(c) < 60
     cfg = CFG.replace(subset_size=32, num_subsets=4)
-    out = jax.jit(lambda k: fgmo.fgmo_minibatch(k, rf, rp, sf, sp, corr_p, mask, cfg))(jax.random.key(0))
+    out = jax.jit(lambda k: fgmo.fgmo_minibatch(k, Side(rf, rp), Side(sf, sp), corr_p, mask, cfg))(jax.random.key(0))
     assert out.plans.shape == (4, 32, 32) and out.ref_indices.shape == (4, 32)
     assert np.asarray(out.subset_valid).all() and np.asarray(out.node_mask).all()
     # each subset's GT is the identity; the plan's argmax recovers it
@@ -162,7 +163,7 @@ def test_minibatch_degenerate_pairs_mask_and_finite_gradients():
     cfg = CFG.replace(subset_size=32, num_subsets=3, num_outer=8)
 
     def loss(rf, sf, corr, mask):
-        out = fgmo.fgmo_minibatch(jax.random.key(3), rf, rp, sf, sp, corr, mask, cfg)
+        out = fgmo.fgmo_minibatch(jax.random.key(3), Side(rf, rp), Side(sf, sp), corr, mask, cfg)
         p = jnp.clip(out.plans, 1e-6, 1 - 1e-6)
         bce = -(out.targets * jnp.log(p) + (1 - out.targets) * jnp.log(1 - p))
         m2 = (out.node_mask[:, :, None] & out.node_mask[:, None, :]) & out.subset_valid[:, None, None]

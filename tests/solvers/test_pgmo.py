@@ -5,6 +5,7 @@ import pytest
 
 from gmonet_jax.config import PGMOConfig
 from gmonet_jax.solvers import costs, pgmo
+from gmonet_jax.solvers.costs import Side
 from tests.solvers.helpers import noisy_copy, recovered
 
 CFG = PGMOConfig()  # the defaults: eps 0.03, K 20, L 1, warm duals, final rounding
@@ -203,7 +204,7 @@ def test_pgmo_from_features_shapes_scores_and_gradients():
     cfg = PGMOConfig(alpha=0.5)
 
     def run(rf, sf, s):
-        return pgmo.pgmo_from_features(rf, rp, ro, rm, sf, sp, so, sm, s, cfg)
+        return pgmo.pgmo_from_features(Side(rf, rp, ro, rm), Side(sf, sp, so, sm), s, cfg)
 
     out = jax.jit(run)(rf, sf, 0.6)
     assert out.plan.shape == (n_pad, n_pad) and out.row_scores.shape == (n_pad,)
