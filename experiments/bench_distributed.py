@@ -97,22 +97,14 @@ def launch_with_stdout(devices: int, argv: list[str], fh) -> int:
     """:func:`gmonet_jax.distributed.launch_local` of this module with the copies' stdout in ``fh``."""
     from gmonet_jax import distributed
 
-    port = distributed.free_port()
-    env = _env(None)
-    procs = [subprocess.Popen([sys.executable, "-m", "experiments.bench_distributed", *argv, "--coordinator",
-                               f"127.0.0.1:{port}", "--num-processes", str(devices), "--process-id", str(i)],
-                              cwd=REPO, env=env, stdout=fh, stderr=subprocess.DEVNULL) for i in range(devices)]
-    codes = [p.wait(timeout=600) for p in procs]
-    return next((c for c in codes if c), 0)
+    return distributed.launch_local(devices, "experiments.bench_distributed", argv, log=lambda *_: None, cwd=REPO,
+                                    stdout=fh, stderr=subprocess.DEVNULL)
 
 
 def _env(devices: int | None) -> dict:
-    env = dict(os.environ)
-    flags = [f for f in env.get("XLA_FLAGS", "").split() if "host_platform_device_count" not in f]
-    if devices:
-        flags.append(f"--xla_force_host_platform_device_count={devices}")
-    env["XLA_FLAGS"] = " ".join(flags)
-    return env
+    from gmonet_jax import distributed
+
+    return distributed.host_device_env(devices=devices)
 
 
 def train_run(args, workdir: Path, processes: int) -> dict:

@@ -64,13 +64,9 @@ def main(argv: list[str] | None = None) -> int:
     local_devices = jax.local_device_count()
     rows = args.rows * local_devices  # divisible over this process's devices
     local = np.full((rows, 3), float(index + 1), np.float32)
-    try:
-        glob = jax.make_array_from_process_local_data(NamedSharding(mesh, P("data")), local)
-        total = float(jax.jit(jnp.sum)(glob))
-    except Exception as e:  # noqa: BLE001 - a collective with a dead peer: say so in one line
-        first = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
-        raise SystemExit(f"process {index}: the collective failed - another process stopped or is unreachable "
-                         f"({first})") from None
+    # a collective with a dead peer raises; the command wrapper says so in one line and exits 3
+    glob = jax.make_array_from_process_local_data(NamedSharding(mesh, P("data")), local)
+    total = float(jax.jit(jnp.sum)(glob))
     expected = float(sum((i + 1) * rows * 3 for i in range(count)))
     ok = abs(total - expected) < 1e-3 * expected
     if index == 0:

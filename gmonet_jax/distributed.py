@@ -128,23 +128,33 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
+def host_device_env(env: dict | None = None, devices: int | None = None) -> dict:
+    """A copy of ``env`` (default ``os.environ``) whose ``XLA_FLAGS`` force ``devices`` CPU devices per process,
+    or none when ``devices`` is None (a forced count already there is dropped either way)."""
+    out = dict(os.environ if env is None else env)
+    flags = [f for f in out.get("XLA_FLAGS", "").split() if "host_platform_device_count" not in f]
+    if devices:
+        flags.append(f"--xla_force_host_platform_device_count={devices}")
+    out["XLA_FLAGS"] = " ".join(flags)
+    return out
+
+
 def launch_local(num: int, module: str, argv: Sequence[str], *, grace_s: float = 20.0, env: dict | None = None,
-                 log=print) -> int:
+                 log=print, **popen) -> int:
     """Run ``python -m module argv --coordinator 127.0.0.1:PORT --num-processes num --process-id i`` for i < num
     and wait. Returns 0 when all succeed, else the first failing copy's exit status; after a failure the other
     copies get SIGTERM, and SIGKILL ``grace_s`` seconds later, so nothing waits forever on a dead peer.
-    Each copy sees one CPU device (a forced host device count in ``XLA_FLAGS`` is dropped)."""
+    Each copy sees one CPU device (a forced host device count in ``XLA_FLAGS`` is dropped). ``popen``: passed to
+    ``subprocess.Popen`` (``cwd``, ``stdout``, ``stderr``)."""
     if num < 1:
         raise InputError(f"--local-processes {num}: must be >= 1")
     port = free_port()
-    child_env = dict(os.environ if env is None else env)
-    flags = [f for f in child_env.get("XLA_FLAGS", "").split() if "host_platform_device_count" not in f]
-    child_env["XLA_FLAGS"] = " ".join(flags)
+    child_env = host_device_env(env)
     procs = []
     for i in range(num):
         cmd = [sys.executable, "-m", module, *argv, "--coordinator", f"127.0.0.1:{port}", "--num-processes", str(num),
                "--process-id", str(i)]
-        procs.append(subprocess.Popen(cmd, env=child_env))
+        procs.append(subprocess.Popen(cmd, env=child_env, **popen))
     log(f"[distributed] started {num} local processes of {module}, coordinator 127.0.0.1:{port}")
     failed = None
     while any(p.poll() is None for p in procs):

@@ -66,12 +66,7 @@ LOSS_KEYS = ("loss", "circle", "pgm", "mbm", "overlap")
 
 
 def _env(compile_cache, devices: int | None):
-    env = dict(compile_cache)
-    flags = [f for f in env.get("XLA_FLAGS", "").split() if "host_platform_device_count" not in f]
-    if devices:
-        flags.append(f"--xla_force_host_platform_device_count={devices}")
-    env["XLA_FLAGS"] = " ".join(flags)
-    return env
+    return distributed.host_device_env(compile_cache, devices)
 
 
 def _train(args, env, timeout=600):

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["make_pfgw_problem", "make_symmetric_problem", "recovered_fraction"]
+__all__ = ["make_pfgw_problem", "make_symmetric_problem", "noisy_pair", "recovered_fraction"]
 
 
 def _cdist(a, b):
@@ -29,16 +29,27 @@ def make_pfgw_problem(n=256, outlier_frac=0.3, feat_noise=0.6, pos_noise=0.02, d
       dict of float32 arrays; ``match_of_col[j]`` is the row matched to column j or -1 (outlier).
     """
     rng = np.random.default_rng(seed)
+    x, fx, y, fy, rows = noisy_pair(rng, n, n, outlier_frac, feat_noise, pos_noise, dim)
+    return _problem(rng, x, fx, y, fy, rows, alpha, geometry_only_intra)
+
+
+def noisy_pair(rng: np.random.Generator, n: int, m: int, outlier_frac: float, feat_noise: float,
+               pos_noise: float, dim: int):
+    """A point set with unit features and a noisy partial copy, not yet permuted.
+
+    Returns X (n, 3), FX (n, dim), Y (m, 3), FY (m, dim) unit rows, and ``rows`` (m_in,): Y's first m_in =
+    round(m (1 - outlier_frac)) points are noisy copies of X[rows], the rest outliers (N(0, 1.5^2) positions,
+    random features)."""
     x = rng.normal(size=(n, 3))
     fx = rng.normal(size=(n, dim))
     fx /= np.linalg.norm(fx, axis=1, keepdims=True)
-    n_in = int(round(n * (1 - outlier_frac)))
+    n_in = int(round(m * (1 - outlier_frac)))
     rows = rng.permutation(n)[:n_in]
-    y = np.concatenate([x[rows] + pos_noise * rng.normal(size=(n_in, 3)), 1.5 * rng.normal(size=(n - n_in, 3))])
+    y = np.concatenate([x[rows] + pos_noise * rng.normal(size=(n_in, 3)), 1.5 * rng.normal(size=(m - n_in, 3))])
     fy = np.concatenate([fx[rows] + feat_noise / np.sqrt(dim) * rng.normal(size=(n_in, dim)),
-                         rng.normal(size=(n - n_in, dim))])
+                         rng.normal(size=(m - n_in, dim))])
     fy /= np.linalg.norm(fy, axis=1, keepdims=True)
-    return _problem(rng, x, fx, y, fy, rows, alpha, geometry_only_intra)
+    return x, fx, y, fy, rows
 
 
 def _problem(rng, x, fx, y, fy, rows, alpha, geometry_only_intra=False) -> dict:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from gmonet_jax.solvers.synthetic import noisy_pair
+
 
 def noisy_copy(n=64, m=None, outlier_frac=0.0, feat_noise=0.6, pos_noise=0.02, dim=16, seed=0):
     """A point set with unit features and a noisy permuted copy with outliers.
@@ -12,17 +14,8 @@ def noisy_copy(n=64, m=None, outlier_frac=0.0, feat_noise=0.6, pos_noise=0.02, d
     """
     rng = np.random.default_rng(seed)
     m = n if m is None else m
-    x = rng.normal(size=(n, 3))
-    f = rng.normal(size=(n, dim))
-    f /= np.linalg.norm(f, axis=1, keepdims=True)
-    n_in = int(round(m * (1 - outlier_frac)))
-    rows = rng.permutation(n)[:n_in]
-    y = x[rows] + pos_noise * rng.normal(size=(n_in, 3))
-    g = f[rows] + feat_noise / np.sqrt(dim) * rng.normal(size=(n_in, dim))
-    y = np.concatenate([y, 1.5 * rng.normal(size=(m - n_in, 3))])
-    g = np.concatenate([g, rng.normal(size=(m - n_in, dim))])
-    g /= np.linalg.norm(g, axis=1, keepdims=True)
-    match = np.concatenate([rows, -np.ones(m - n_in, int)])
+    x, f, y, g, rows = noisy_pair(rng, n, m, outlier_frac, feat_noise, pos_noise, dim)
+    match = np.concatenate([rows, -np.ones(m - len(rows), int)])
     perm = rng.permutation(m)
     return (x.astype(np.float32), f.astype(np.float32), y[perm].astype(np.float32), g[perm].astype(np.float32),
             match[perm])
