@@ -3,7 +3,8 @@
     python -m experiments.bench_lgr --checkpoint runs/train_3dmatch [--pairs DIR | --data-root DIR] [--batch 32]
 
 The network outputs of ``--batch`` pairs (padded to one budget) are computed first; then
-``registration.lgr.register_outputs`` (coarse matches -> per-patch OT -> LGR) is timed per pair in a loop of
+``registration.device.register_lgr`` (``--grouping``: consistency groups of fine matches, or coarse matches ->
+per-patch OT; then LGR) is timed per pair in a loop of
 jitted calls and as one ``jax.vmap`` over the stacked pairs. Prints a table; ``--json`` writes it. RR of LGR
 against RANSAC comes from ``eval_3dmatch --estimator lgr|ransac`` (docs/benchmarks.md).
 """
@@ -27,6 +28,8 @@ def build_parser() -> argparse.ArgumentParser:
     src.add_argument("--pairs", type=Path, help="folder of npz pair files (default: the synthetic test split)")
     src.add_argument("--data-root", type=Path, help="3DMatch root in the GeoTransformer layout (test split)")
     p.add_argument("--batch", type=positive_int, default=32, help="pairs per batched call (default 32)")
+    p.add_argument("--grouping", choices=("consistency", "patches"), default=None,
+                   help="LGR's groups (eval.lgr_grouping; default: the checkpoint's config)")
     p.add_argument("--repeats", type=positive_int, default=3, help="timed repetitions (median; default 3)")
     p.add_argument("--json", type=Path, help="write the results here")
     add_verbose_arg(p)
@@ -56,9 +59,11 @@ def main(argv: list[str] | None = None) -> dict:
     from gmonet_jax.data.loader import calibrate_budget_ladder, make_batch, repad_batch, stack_batches
     from gmonet_jax.data.sources import SubsetSource
     from gmonet_jax.model import gmonet
-    from gmonet_jax.registration.lgr import register_outputs
+    from gmonet_jax.registration.device import register_lgr
 
     params, cfg = load_params(args.checkpoint)
+    if args.grouping is not None:
+        cfg = cfg.replace(eval=cfg.eval.replace(lgr_grouping=args.grouping))
     source = _source(args)
     source = SubsetSource(source, range(min(args.batch, len(source))))
     n = len(source)
@@ -70,10 +75,8 @@ def main(argv: list[str] | None = None) -> dict:
     apply = jax.jit(jax.vmap(lambda b: gmonet.apply(params, b, cfg.model)))
     outs = jax.block_until_ready(apply(stacked))
     ec, fl = cfg.eval, cfg.model.fine_level
-    kw = dict(num_coarse=ec.lgr_num_coarse, acceptance_radius=ec.lgr_acceptance_radius,
-              temperature=ec.lgr_temperature, iters=ec.lgr_sinkhorn_iters, num_refinements=ec.lgr_refinements)
-    single = jax.jit(lambda o, p, ln: register_outputs(o, p, ln, fl, **kw)[0].transform)
-    batched = jax.jit(jax.vmap(lambda o, p, ln: register_outputs(o, p, ln, fl, **kw)[0].transform))
+    single = jax.jit(lambda o, p, ln: register_lgr(o, p, ln, fl, ec)[0].transform)
+    batched = jax.jit(jax.vmap(lambda o, p, ln: register_lgr(o, p, ln, fl, ec)[0].transform))
     pick = lambda i: jax.tree.map(lambda x: x[i], (outs, stacked.patches, stacked.lengths))  # noqa: E731
     parts = [pick(i) for i in range(n)]
     jax.block_until_ready(single(*parts[0]))
@@ -89,11 +92,14 @@ def main(argv: list[str] | None = None) -> dict:
         batch_t.append((time.perf_counter() - t) / n)
     dev = jax.devices()[0]
     res = {"checkpoint": str(args.checkpoint), "preset": cfg.name, "pairs": n, "budget": list(budget),
-           "num_coarse": ec.lgr_num_coarse, "patch_k": cfg.data.patch_k, "device": dev.device_kind,
+           "grouping": ec.lgr_grouping, "num_coarse": ec.lgr_num_coarse, "patch_k": cfg.data.patch_k,
+           "candidates": ec.lgr_candidates, "seeds": ec.lgr_seeds, "device": dev.device_kind,
            "loop_s_per_pair": statistics.median(loop_t), "vmap_s_per_pair": statistics.median(batch_t)}
     res["speedup"] = res["loop_s_per_pair"] / res["vmap_s_per_pair"]
-    print(f"LGR on {n} pairs ({cfg.name}, {ec.lgr_num_coarse} superpoint matches x patches of "
-          f"{cfg.data.patch_k}, budget {list(budget)}, {dev.device_kind}):")
+    groups = (f"{ec.lgr_seeds} consistency groups from {ec.lgr_candidates} candidates per cloud"
+              if ec.lgr_grouping == "consistency" else
+              f"{ec.lgr_num_coarse} superpoint matches x patches of {cfg.data.patch_k}")
+    print(f"LGR on {n} pairs ({cfg.name}, {groups}, budget {list(budget)}, {dev.device_kind}):")
     print(f"  one pair at a time  {1000 * res['loop_s_per_pair']:8.1f} ms per pair")
     print(f"  vmap over {n:<3} pairs {1000 * res['vmap_s_per_pair']:8.1f} ms per pair  ({res['speedup']:.2f}x)")
     if args.json:

@@ -33,7 +33,7 @@ from experiments.common import (
     probability,
     start_distributed,
 )
-from gmonet_jax.config import Config, get_config
+from gmonet_jax.config import Config, apply_override, get_config, validate_config
 from gmonet_jax.paths import shared_data_dir
 
 DEFAULT_MODEL_PROVIDER = "gmonet_jax.inference:make_describer"
@@ -78,8 +78,34 @@ def add_ransac_args(proto, *, samples_default: str) -> None:
     proto.add_argument("--mutual", action="store_true", help="keep only mutual nearest-neighbour matches")
     proto.add_argument("--estimator", choices=("ransac", "lgr"), default=None,
                        help="ransac: the paper's protocol (N sampled points, Open3D RANSAC; the default); lgr: "
-                            "local-to-global registration on the device from every superpoint match, no sampling, "
-                            "reported once under 'all' (needs --checkpoint; eval.lgr_* settings)")
+                            "local-to-global registration on the device, no sampling, reported once under 'all' "
+                            "(needs --checkpoint; eval.lgr_* settings: eval.lgr_grouping=consistency groups "
+                            "length-consistent fine matches, =patches uses one group per superpoint match)")
+    proto.add_argument("--set", dest="overrides", action="append", default=[], metavar="eval.FIELD=VALUE",
+                       help="override an evaluation setting of the preset, e.g. --set eval.lgr_seeds=512 "
+                            "--set eval.lgr_grouping=patches (repeatable; parsed to the field's type and checked)")
+
+
+def protocol_settings(args, cfg, features: str):
+    """The preset's EvalConfig with the command's sampling / RANSAC / estimator options and ``--set eval.*``
+    overrides applied and checked (SystemExit naming the option on a bad one)."""
+    ev = cfg.eval
+    for name in ("samples", "ransac_distance", "ransac_n", "ransac_iterations", "ransac_confidence", "estimator"):
+        if getattr(args, name, None) is not None:
+            ev = ev.replace(**{name: getattr(args, name)})
+    if args.mutual:
+        ev = ev.replace(mutual=True)
+    for item in args.overrides:
+        if not item.startswith("eval."):
+            raise SystemExit(f"--set {item}: only eval.* settings can be changed here (the model's come from the "
+                             "checkpoint)")
+        try:
+            ev = validate_config(apply_override(cfg.replace(eval=ev), item), source=f"--set {item}").eval
+        except ValueError as e:
+            raise SystemExit(f"--set {item}: {e}") from None
+    if ev.estimator == "lgr" and features != "model":
+        raise SystemExit("--estimator lgr needs the network (--checkpoint CKPT): FPFH has no superpoints")
+    return ev
 
 
 def add_output_args(p: argparse.ArgumentParser, est_log: bool = False) -> None:
@@ -224,20 +250,8 @@ def main(argv: list[str] | None = None) -> dict:
     from gmonet_jax.registration import FPFHDescriber, GtInfoLookup, GtInfoMissingError, evaluate
 
     cfg, check, loaded = resolve_preset(args.preset, args.checkpoint)
-    ev = cfg.eval
-    if args.samples is not None:
-        ev = ev.replace(samples=args.samples)
-    if args.ransac_iterations is not None:
-        ev = ev.replace(ransac_iterations=args.ransac_iterations)
-    if args.ransac_confidence is not None:
-        ev = ev.replace(ransac_confidence=args.ransac_confidence)
-    if args.mutual:
-        ev = ev.replace(mutual=True)
-    if args.estimator is not None:
-        ev = ev.replace(estimator=args.estimator)
     features = args.features or ("model" if args.checkpoint is not None else "fpfh")
-    if ev.estimator == "lgr" and features != "model":
-        raise SystemExit("--estimator lgr needs the network (--checkpoint CKPT): FPFH has no superpoints")
+    ev = protocol_settings(args, cfg, features)
     if features == "model":
         if args.checkpoint is None:
             raise SystemExit("--features model needs --checkpoint CKPT (or use --features fpfh)")

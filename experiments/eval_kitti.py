@@ -45,6 +45,7 @@ from experiments.eval_3dmatch import (
     config_mismatches,
     joined_run,
     load_provider_factory,
+    protocol_settings,
 )
 from gmonet_jax.config import get_config
 
@@ -206,16 +207,7 @@ def main(argv: list[str] | None = None) -> dict:
             print("note: --features fpfh ignores --checkpoint", file=sys.stderr)
         cfg = _preset(args.preset or "kitti")
         describe = FPFHDescriber(args.fpfh_voxel)
-    ev = cfg.eval
-    for name in ("samples", "ransac_distance", "ransac_n", "ransac_iterations", "ransac_confidence"):
-        if getattr(args, name) is not None:
-            ev = ev.replace(**{name: getattr(args, name)})
-    if args.mutual:
-        ev = ev.replace(mutual=True)
-    if args.estimator is not None:
-        ev = ev.replace(estimator=args.estimator)
-    if ev.estimator == "lgr" and features != "model":
-        raise SystemExit("--estimator lgr needs the network (--checkpoint CKPT): FPFH has no superpoints")
+    ev = protocol_settings(args, cfg, features)
     voxel = cfg.data.voxel_size if args.input_voxel is None else args.input_voxel
     if voxel < 0:
         raise SystemExit(f"--input-voxel must be >= 0, got {voxel}")

@@ -224,7 +224,20 @@ class EvalConfig(_Replace):
     # "ransac" (the paper's protocol: N sampled points, Open3D RANSAC) | "lgr" (local-to-global registration on
     # device, registration.lgr: every superpoint match, no sampling; the network's describer only)
     estimator: str = "ransac"
-    lgr_num_coarse: int = 256  # superpoint matches feeding LGR (the reference's num_correspondences)
+    # how LGR's groups are made: "consistency" (registration.consistency: seeded groups of length-consistent fine
+    # correspondences; GMONet's layout, see docs/interpretation.md) | "patches" (one group per superpoint match,
+    # registration.lgr.patch_correspondences: the reference's layout, needs trained coarse matching)
+    lgr_grouping: str = "consistency"
+    # consistency: points per cloud (highest predicted overlap) matched to all points of the other cloud; the
+    # default exceeds the fine budgets, so every point is matched (fewer lose recall: docs/benchmarks.md)
+    lgr_candidates: int = 8192
+    lgr_seeds: int = 256  # consistency: hypotheses (one per seed correspondence)
+    lgr_degree_sample: int = 1024  # consistency: the heaviest correspondences each one's degree is counted over
+    lgr_shortlist: int = 1024  # consistency: the best-ranked correspondences that seeds and pools come from
+    lgr_pool: int = 64  # consistency: correspondences agreeing with a seed that are examined
+    lgr_group_size: int = 16  # consistency: the best-supported pool members that make the hypothesis
+    lgr_seed_by: str = "degree"  # consistency: seeds = most length-consistent ("degree") or heaviest ("weight")
+    lgr_num_coarse: int = 256  # patches: superpoint matches feeding LGR (the reference's num_correspondences)
     lgr_acceptance_radius: float = 0.1  # inlier radius of the hypotheses (m; the reference: 0.1, KITTI 0.6)
     lgr_temperature: float = 0.1  # per-patch entropic OT on cosine similarities
     lgr_sinkhorn_iters: int = 10
@@ -364,7 +377,9 @@ def _test() -> Config:
         pgmo=base.pgmo.replace(num_outer=5),
         fgmo=base.fgmo.replace(subset_size=16, num_subsets=2, num_outer=5),
         train=base.train.replace(epochs=1, checkpoint_every=2),
-        eval=base.eval.replace(samples=(250,), ransac_iterations=1000, lgr_num_coarse=64),
+        eval=base.eval.replace(samples=(250,), ransac_iterations=1000, lgr_num_coarse=64,
+                               lgr_candidates=512, lgr_seeds=64,
+                               lgr_degree_sample=256, lgr_shortlist=256),
     )
 
 
@@ -401,7 +416,9 @@ def _kitti_tiny() -> Config:
         pgmo=base.pgmo.replace(num_outer=5),
         fgmo=base.fgmo.replace(subset_size=16, num_subsets=2, num_outer=5),
         train=base.train.replace(epochs=1, checkpoint_every=2),
-        eval=base.eval.replace(samples=(250,), ransac_iterations=1000, lgr_num_coarse=64),
+        eval=base.eval.replace(samples=(250,), ransac_iterations=1000, lgr_num_coarse=64,
+                               lgr_candidates=512, lgr_seeds=64,
+                               lgr_degree_sample=256, lgr_shortlist=256),
     )
 
 
@@ -420,7 +437,8 @@ def _reference_layout(base: Config, name: str, **data_changes) -> Config:
     return base.replace(name=name, data=base.data.replace(fine_level=fl, **data_changes),
                         model=base.model.replace(layout="geotransformer", conventions="reference", fine_level=fl,
                                                  fine_dim=REFERENCE_FINE_DIM),
-                        loss=base.loss.replace(use_overlap=False))
+                        loss=base.loss.replace(use_overlap=False),
+                        eval=base.eval.replace(lgr_grouping="patches"))  # no overlap scores to pick candidates
 
 
 PRESETS = {"3dmatch": _3dmatch, "kitti": _kitti, "cpu_demo": _cpu_demo, "test": _test,
@@ -662,6 +680,10 @@ FIELD_RULES: dict[tuple[str, str], tuple] = {
     ("eval", "ransac_iterations"): _GE1, ("eval", "ransac_confidence"): _UNIT, ("eval", "rr_threshold"): _POS,
     ("eval", "inlier_threshold"): _POS, ("eval", "fmr_threshold"): _POS,
     ("eval", "estimator"): _one_of("ransac", "lgr"), ("eval", "lgr_num_coarse"): _GE1,
+    ("eval", "lgr_grouping"): _one_of("consistency", "patches"), ("eval", "lgr_candidates"): _GE1,
+    ("eval", "lgr_seeds"): _GE1, ("eval", "lgr_degree_sample"): _GE1, ("eval", "lgr_shortlist"): _GE1,
+    ("eval", "lgr_seed_by"): _one_of("degree", "weight"), ("eval", "lgr_pool"): _GE1,
+    ("eval", "lgr_group_size"): _GE1,
     ("eval", "lgr_acceptance_radius"): _POS, ("eval", "lgr_temperature"): _POS, ("eval", "lgr_sinkhorn_iters"): _GE1,
     ("eval", "lgr_refinements"): _NONNEG,
 }

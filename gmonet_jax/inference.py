@@ -20,8 +20,8 @@ from gmonet_jax.config import Config
 from gmonet_jax.data.batch import PairSample
 from gmonet_jax.data.loader import make_batch
 from gmonet_jax.model import gmonet
+from gmonet_jax.registration.device import register_lgr
 from gmonet_jax.registration.evaluate import Description, Registration, lgr_registration, network_description
-from gmonet_jax.registration.lgr import register_outputs
 
 _apply = jax.jit(gmonet.apply, static_argnames=("config",))
 
@@ -43,18 +43,15 @@ class NetworkDescriber:
         return _apply(self.params, batch, self.cfg.model), batch
 
     def register_lgr(self, sample: PairSample, eval_cfg=None) -> tuple[Registration, float, float]:
-        """Network + local-to-global registration (``registration.lgr.register_outputs``, on device) for one
-        pair: (registration, seconds of the network incl. the batch, seconds of LGR). ``eval_cfg``: the
-        ``lgr_*`` settings (default: the describer's config)."""
+        """Network + local-to-global registration on device for one pair: (registration, seconds of the network
+        incl. the batch, seconds of LGR). ``eval_cfg``: the ``lgr_*`` settings (default: the describer's config);
+        ``lgr_grouping`` picks the groups (``registration.device.register_lgr``)."""
         ec = eval_cfg or self.cfg.eval
         t0 = time.perf_counter()
         out, batch = self._device_outputs(sample)
         jax.block_until_ready(out)
         t1 = time.perf_counter()
-        res, corr = register_outputs(out, batch.patches, batch.lengths, self.cfg.model.fine_level,
-                                     num_coarse=ec.lgr_num_coarse, acceptance_radius=ec.lgr_acceptance_radius,
-                                     temperature=ec.lgr_temperature, iters=ec.lgr_sinkhorn_iters,
-                                     num_refinements=ec.lgr_refinements)
+        res, corr = register_lgr(out, batch.patches, batch.lengths, self.cfg.model.fine_level, ec)
         res, corr = jax.device_get((res, corr))
         return lgr_registration(res, corr), t1 - t0, time.perf_counter() - t1
 

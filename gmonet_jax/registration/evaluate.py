@@ -150,8 +150,6 @@ def register_description(desc: Description, num_samples: int | None, settings: R
 
 def _overlap_points(sample: PairSample, radius: float) -> np.ndarray:
     """Source points with a reference point within ``radius`` under the GT (all src points if none)."""
-
-
     moved = apply_transform(sample.src.astype(np.float64), sample.transform)
     dist, _ = cKDTree(sample.ref).query(moved, distance_upper_bound=radius)
     pts = sample.src[np.isfinite(dist)]

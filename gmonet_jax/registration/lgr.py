@@ -81,7 +81,8 @@ def weighted_kabsch(src: jax.Array, ref: jax.Array, weights: jax.Array, rank_tol
 @partial(jax.jit, static_argnames=("num_refinements", "min_inliers", "score", "verification"))
 def lgr(src: jax.Array, ref: jax.Array, weights: jax.Array, acceptance_radius: float = 0.1,
         num_refinements: int = 5, min_inliers: int = 3, score: str = "count",
-        verification: int | None = None) -> LGRResult:
+        verification: int | None = None, corr: tuple[jax.Array, jax.Array, jax.Array] | None = None
+        ) -> LGRResult:
     """Local-to-global registration of grouped correspondences.
 
     Args:
@@ -94,13 +95,18 @@ def lgr(src: jax.Array, ref: jax.Array, weights: jax.Array, acceptance_radius: f
       score: a hypothesis' score, "count" (its inliers, the reference's) or "weight" (their summed weights).
       verification: score and refine on the ``verification`` correspondences of largest weight only (static;
         None: all G x P). Hypotheses x correspondences is the cost that grows fastest.
-    Returns: :class:`LGRResult` (``inlier_mask`` over the verification set when it is given).
+      corr: (src (C, 3), ref (C, 3), weights (C,)) the correspondences that score and refine the hypotheses,
+        when they are not the groups' own (groups that overlap, e.g. ``registration.consistency``).
+    Returns: :class:`LGRResult` (``inlier_mask`` over the verification set, or over ``corr``, when given).
     """
     if score not in ("count", "weight"):
         raise ValueError(f"score must be 'count' or 'weight', got {score!r}")
     g, p = weights.shape
-    flat_s, flat_r, flat_w = src.reshape(g * p, 3), ref.reshape(g * p, 3), weights.reshape(g * p)
-    if verification is not None and verification < g * p:
+    if corr is None:
+        flat_s, flat_r, flat_w = src.reshape(g * p, 3), ref.reshape(g * p, 3), weights.reshape(g * p)
+    else:
+        flat_s, flat_r, flat_w = corr
+    if verification is not None and verification < flat_w.shape[0]:
         flat_w, keep = jax.lax.top_k(flat_w, verification)
         flat_s, flat_r = flat_s[keep], flat_r[keep]
     valid = flat_w > 0

@@ -1,0 +1,187 @@
+"""Seeded consistency groups: GMONet's fine features -> local groups of correspondences for :func:`lgr.lgr`.
+
+GMONet's training shapes two things the test-time pipeline uses: the fine features (FGMO) and the overlap
+scores. Its superpoint features are trained only through PGMO's partial transport, and a model trained briefly
+does not match superpoints reliably, so hypotheses made per coarse match (:func:`lgr.patch_correspondences`, the
+reference's layout) inherit the coarse level's errors. This grouping builds the local groups from the fine level
+alone, on device and with fixed shapes (one pair; ``jax.vmap`` over pairs):
+
+1. **Candidates**: the ``num_candidates`` points of each cloud with the highest predicted overlap (no sampling).
+2. **Correspondences**: every candidate's nearest neighbour among all points of the other cloud by cosine
+   similarity, both directions (a mutual pair counted once), weight = (1 + cosine) / 2 x both overlap scores.
+3. **Seeds**: the ``num_seeds`` heaviest correspondences.
+4. **Groups**: a rigid motion preserves lengths, so two correct correspondences (r_i, s_i), (r_j, s_j) satisfy
+   | |r_i - r_j| - |s_i - s_j| | < tau. Per seed, the ``pool`` correspondences most compatible with it are
+   taken, compatibility inside the pool is counted (how many pool members each member agrees with, among those
+   that also agree with the seed: the second-order consistency of SC^2-PCR, Chen et al. 2022), and the
+   ``group_size`` best-supported members form the seed's group; weights = that support.
+5. :func:`lgr.lgr` makes one Kabsch hypothesis per group, scores it on *all* correspondences and refines the
+   winner.
+
+Everything is matrix products and top-k: one pair costs O(M N D) for the matching, O(C T) for the degrees
+(T = ``degree_sample``) and O(S D + S K^2) for the groups.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from gmonet_jax.registration.lgr import LGRResult, lgr
+
+__all__ = ["Correspondences", "consistency_groups", "feature_correspondences", "register_consistency"]
+
+
+class Correspondences(NamedTuple):
+    """Fixed-size correspondences of one pair (C = 2 x candidates; weight 0 = none).
+
+    src, ref: (C, 3) corresponding points (src frame, ref frame); weights: (C,) >= 0.
+    """
+
+    src: jax.Array
+    ref: jax.Array
+    weights: jax.Array
+
+
+def _unit(feats: jax.Array) -> jax.Array:
+    return feats / jnp.maximum(jnp.linalg.norm(feats, axis=1, keepdims=True), 1e-12)
+
+
+def _masked_similarity(a: jax.Array, a_mask: jax.Array, b: jax.Array, b_mask: jax.Array) -> jax.Array:
+    """Unit (P, D), (P,), unit (Q, D), (Q,) -> (P, Q) cosine, less 8 where either row is padding. The mask rides
+    in two extra feature columns, so the matrix is written once (no separate masking pass)."""
+    pen_a = jnp.where(a_mask, 0.0, -8.0).astype(a.dtype)[:, None]
+    pen_b = jnp.where(b_mask, 0.0, -8.0).astype(b.dtype)[:, None]
+    one_a, one_b = jnp.ones_like(pen_a), jnp.ones_like(pen_b)
+    return jnp.concatenate([a, pen_a, one_a], axis=1) @ jnp.concatenate([b, one_b, pen_b], axis=1).T
+
+
+def _nearest(query: jax.Array, support: jax.Array, support_mask: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Unit (Q, D), unit (S, D), (S,) -> (index of the most similar real support row (Q,), its cosine (Q,))."""
+    sim = _masked_similarity(query, jnp.ones(query.shape[0], bool), support, support_mask)
+    idx = jnp.argmax(sim, axis=1)
+    return idx, jnp.sum(query * support[idx], axis=1)
+
+
+def feature_correspondences(ref_points: jax.Array, ref_feats: jax.Array, ref_scores: jax.Array,
+                            ref_mask: jax.Array, src_points: jax.Array, src_feats: jax.Array,
+                            src_scores: jax.Array, src_mask: jax.Array, num_candidates: int = 1024
+                            ) -> Correspondences:
+    """Nearest-feature correspondences of each cloud's best-scored candidates (steps 1-2).
+
+    The ``num_candidates`` real points of highest score in each cloud are matched to their most similar point
+    (cosine) among *all* real points of the other cloud: a candidate's partner need not be a candidate, and the
+    cost is 2 x M x N x D rather than N^2 x D.
+
+    Args: per cloud (N, 3) points, (N, D) features, (N,) scores in [0, 1] (the predicted overlap), (N,) mask of
+      real rows; ``num_candidates`` (static) per cloud.
+    Returns: :class:`Correspondences` with C = 2 x min(num_candidates, N): the ref candidates' matches first,
+      then the src candidates' (a src candidate whose match is a ref candidate matched back to it - a mutual pair,
+      already in the first half - gets weight 0).
+    """
+    nr, ns = ref_points.shape[0], src_points.shape[0]
+    ref_unit, src_unit = _unit(ref_feats), _unit(src_feats)
+    _, ri = jax.lax.top_k(jnp.where(ref_mask, ref_scores, -jnp.inf), min(num_candidates, nr))
+    _, si = jax.lax.top_k(jnp.where(src_mask, src_scores, -jnp.inf), min(num_candidates, ns))
+    if ri.shape[0] == nr and si.shape[0] == ns:  # every point is a candidate: one similarity matrix, both ways
+        sim = _masked_similarity(ref_unit, ref_mask, src_unit, src_mask)
+        r2s, s2r = jnp.argmax(sim, axis=1)[ri], jnp.argmax(sim, axis=0)[si]
+        cos_r = jnp.sum(ref_unit[ri] * src_unit[r2s], axis=1)
+        cos_s = jnp.sum(src_unit[si] * ref_unit[s2r], axis=1)
+    else:
+        r2s, cos_r = _nearest(ref_unit[ri], src_unit, src_mask)  # (Mr,) into the src cloud
+        s2r, cos_s = _nearest(src_unit[si], ref_unit, ref_mask)  # (Ms,) into the ref cloud
+    slot = jnp.full((nr,), -1, jnp.int32).at[ri].set(jnp.arange(ri.shape[0], dtype=jnp.int32))
+    back = slot[s2r]  # the ref candidate slot of each src candidate's match, -1 when it is no candidate
+    mutual = (back >= 0) & (r2s[jnp.maximum(back, 0)] == si)
+    w_r = jnp.where(ref_mask[ri] & src_mask[r2s], (1.0 + cos_r) * 0.5 * ref_scores[ri] * src_scores[r2s], 0.0)
+    w_s = jnp.where(src_mask[si] & ref_mask[s2r] & ~mutual,
+                    (1.0 + cos_s) * 0.5 * src_scores[si] * ref_scores[s2r], 0.0)
+    return Correspondences(src=jnp.concatenate([src_points[r2s], src_points[si]]),
+                           ref=jnp.concatenate([ref_points[ri], ref_points[s2r]]),
+                           weights=jnp.maximum(jnp.concatenate([w_r, w_s]), 0.0))
+
+
+def _distances(a: jax.Array, b: jax.Array) -> jax.Array:
+    """(P, 3), (Q, 3) -> (P, Q) Euclidean distances through one matrix product (no (P, Q, 3) temporary)."""
+    d2 = jnp.sum(a * a, axis=1)[:, None] + jnp.sum(b * b, axis=1)[None, :] - 2.0 * a @ b.T
+    return jnp.sqrt(jnp.maximum(d2, 0.0))
+
+
+def _length_agreement(a_ref: jax.Array, a_src: jax.Array, b_ref: jax.Array, b_src: jax.Array,
+                      tau: float) -> jax.Array:
+    """(P, 3) x2, (Q, 3) x2 -> (P, Q) bool: the two correspondences preserve their distance within ``tau``."""
+    return jnp.abs(_distances(a_ref, b_ref) - _distances(a_src, b_src)) < tau
+
+
+def consistency_degree(corr: Correspondences, tau: float, sample: int = 1024) -> jax.Array:
+    """(C,) how many of the ``sample`` heaviest correspondences each correspondence is length-consistent with
+    (0 for padding). Correct correspondences agree with every other correct one, wrong ones only by chance, so
+    the degree ranks them better than the feature similarity does."""
+    c = corr.weights.shape[0]
+    valid = corr.weights > 0
+    _, ref_rows = jax.lax.top_k(jnp.where(valid, corr.weights, -1.0), min(sample, c))
+    agree = _length_agreement(corr.ref, corr.src, corr.ref[ref_rows], corr.src[ref_rows], tau) & valid[ref_rows][None]
+    return jnp.where(valid, jnp.sum(agree, axis=1), 0).astype(corr.weights.dtype)
+
+
+def consistency_groups(corr: Correspondences, tau: float, num_seeds: int = 256, pool: int = 64,
+                       group_size: int = 16, seed_by: str = "degree", degree_sample: int = 1024,
+                       shortlist: int = 1024) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Steps 3-4: one group of mutually length-consistent correspondences per seed.
+
+    Args: ``corr`` (C correspondences), ``tau`` the length tolerance (m), static sizes; ``seed_by``: correspondences
+      are ranked by :func:`consistency_degree` ("degree", over ``degree_sample``) or by weight; the ``shortlist``
+      best ranked are the seeds (the first ``num_seeds``) and the pools' members.
+    Returns: (src (S, g, 3), ref (S, g, 3), weights (S, g)) for :func:`lgr.lgr`; a member's weight is the number
+      of pool members consistent with both it and the seed (0 for padding and for members that disagree with the
+      seed).
+    """
+    c = corr.weights.shape[0]
+    shortlist = min(shortlist, c)
+    num_seeds, pool = min(num_seeds, shortlist), min(pool, shortlist)
+    group_size = min(group_size, pool)
+    valid = corr.weights > 0
+    rank = consistency_degree(corr, tau, degree_sample) if seed_by == "degree" else corr.weights
+    rank, keep = jax.lax.top_k(jnp.where(valid, rank, -1.0), shortlist)  # best first
+    s_src, s_ref, s_ok = corr.src[keep], corr.ref[keep], valid[keep]
+    agree = _length_agreement(s_ref[:num_seeds], s_src[:num_seeds], s_ref, s_src, tau) & s_ok[None]  # (S, D)
+    # each seed's pool: the best ranked shortlisted correspondences that agree with it (itself included)
+    _, members = jax.lax.top_k(jnp.where(agree, rank[None], -1.0), pool)  # (S, pool)
+
+    def one(seed_ok, seed_agree, members):
+        in_pool = seed_agree[members]
+        local = _length_agreement(s_ref[members], s_src[members], s_ref[members], s_src[members], tau)
+        local = local & in_pool[:, None] & in_pool[None, :]
+        support = jnp.sum(local, axis=1).astype(corr.weights.dtype)  # members agreeing with both it and the seed
+        support = jnp.where(in_pool & seed_ok, support, 0.0)
+        top, pick = jax.lax.top_k(support, group_size)
+        chosen = members[pick]
+        return s_src[chosen], s_ref[chosen], top
+
+    return jax.vmap(one)(s_ok[:num_seeds], agree, members)
+
+
+@partial(jax.jit, static_argnames=("num_candidates", "num_seeds", "pool", "group_size", "num_refinements",
+                                   "seed_by", "degree_sample", "shortlist"))
+def register_consistency(outputs, acceptance_radius: float = 0.1, tau: float | None = None,
+                         num_candidates: int = 8192, num_seeds: int = 256, pool: int = 64, group_size: int = 16,
+                         num_refinements: int = 5, seed_by: str = "degree", degree_sample: int = 1024,
+                         shortlist: int = 1024) -> tuple[LGRResult, Correspondences]:
+    """GMONet's outputs for one pair -> LGR estimate from seeded consistency groups (device only; vmap over pairs).
+
+    outputs: ``model.gmonet.Outputs`` of the pair (fine level); ``tau`` the length tolerance of the groups
+    (default: the acceptance radius). The hypotheses are scored and refined on all correspondences.
+    """
+    corr = feature_correspondences(
+        outputs.fine_points[0], outputs.fine_feats[0], outputs.fine_overlap[0], outputs.fine_mask[0],
+        outputs.fine_points[1], outputs.fine_feats[1], outputs.fine_overlap[1], outputs.fine_mask[1],
+        num_candidates)
+    gs, gr, gw = consistency_groups(corr, acceptance_radius if tau is None else tau, num_seeds, pool, group_size,
+                                    seed_by, degree_sample, shortlist)
+    res = lgr(gs, gr, gw, acceptance_radius=acceptance_radius, num_refinements=num_refinements,
+              corr=(corr.src, corr.ref, corr.weights))
+    return res, corr

@@ -1,0 +1,131 @@
+"""Seeded consistency groups (registration.consistency) against a brute-force loop and known transforms."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from gmonet_jax.registration.consistency import (
+    Correspondences,
+    consistency_degree,
+    consistency_groups,
+    feature_correspondences,
+    register_consistency,
+)
+from gmonet_jax.registration.lgr import lgr
+from tests.registration.test_lgr import _perfect_outputs
+
+
+def _errors(est, t):
+    rot = np.degrees(np.arccos(np.clip((np.trace(est[:3, :3].T @ t[:3, :3]) - 1) / 2, -1, 1)))
+    return rot, np.linalg.norm(est[:3, 3] - t[:3, 3])
+
+
+@pytest.mark.parametrize("m", [20, 60])  # some candidates; every point (the one-matrix path)
+def test_feature_correspondences_equal_a_brute_force_loop(m):
+    rng = np.random.default_rng(0)
+    n, d = 60, 8
+    pts = [rng.normal(size=(n, 3)).astype(np.float32) for _ in range(2)]
+    feats = [rng.normal(size=(n, d)).astype(np.float32) for _ in range(2)]
+    scores = [rng.uniform(0.1, 1.0, size=n).astype(np.float32) for _ in range(2)]
+    masks = [np.arange(n) < 50, np.arange(n) < 45]  # padded tails must never be chosen
+    corr = feature_correspondences(*(jnp.asarray(a) for a in (pts[0], feats[0], scores[0], masks[0],
+                                                              pts[1], feats[1], scores[1], masks[1])), m)
+    # oracle: the m best real points per cloud, each matched to its most similar real point of the other cloud;
+    # a src candidate whose match is a ref candidate that chose it back is already counted (weight 0)
+    cand = [np.argsort(-np.where(masks[c], scores[c], -np.inf))[:m] for c in (0, 1)]
+    unit = [feats[c] / np.linalg.norm(feats[c], axis=1, keepdims=True) for c in (0, 1)]
+    real = [np.flatnonzero(masks[c]) for c in (0, 1)]
+    best = {}
+    expect = []
+    for c, o in ((0, 1), (1, 0)):
+        for i in cand[c]:
+            j = int(real[o][np.argmax(unit[o][real[o]] @ unit[c][i])])
+            best[(c, int(i))] = j
+            cos = float(unit[o][j] @ unit[c][i])
+            w = (1 + cos) / 2 * scores[c][i] * scores[o][j]
+            if not masks[c][i] or (c == 1 and best.get((0, j)) == int(i)):
+                w = 0.0  # padding (m exceeds the real count), or the mutual pair again
+            expect.append((pts[1][j], pts[0][i], w) if c == 0 else (pts[1][i], pts[0][j], w))
+    np.testing.assert_allclose(np.asarray(corr.src), np.stack([e[0] for e in expect]), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(corr.ref), np.stack([e[1] for e in expect]), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(corr.weights), [e[2] for e in expect], rtol=1e-5, atol=1e-7)
+
+
+def _noisy_correspondences(seed, num=1500, inlier_ratio=0.08, noise=0.0):
+    """``num`` correspondences in a 3 m room, ``inlier_ratio`` of them under a random rigid transform."""
+    rng = np.random.default_rng(seed)
+    rot = Rotation.random(random_state=seed).as_matrix()
+    t = rng.normal(size=3)
+    src = rng.uniform(0, 3, size=(num, 3))
+    ref = rng.uniform(0, 3, size=(num, 3)) @ rot.T + t
+    good = rng.choice(num, int(inlier_ratio * num), replace=False)
+    ref[good] = src[good] @ rot.T + t + noise * rng.normal(size=(len(good), 3))
+    w = rng.uniform(0.2, 1.0, size=num)
+    transform = np.eye(4)
+    transform[:3, :3], transform[:3, 3] = rot, t
+    f = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    return Correspondences(f(src), f(ref), f(w)), transform, good
+
+
+def test_consistency_groups_recover_a_transform_from_92_percent_outliers():
+    corr, transform, good = _noisy_correspondences(0)
+    gs, gr, gw = consistency_groups(corr, tau=0.05, num_seeds=256, pool=64, group_size=16)
+    assert gs.shape == (256, 16, 3) and gw.shape == (256, 16)
+    res = lgr(gs, gr, gw, acceptance_radius=0.05, corr=tuple(corr))
+    assert bool(res.ok)
+    np.testing.assert_allclose(np.asarray(res.transform), transform, atol=1e-3)
+    # the inliers are the planted ones, over all correspondences (not the groups)
+    assert set(np.flatnonzero(np.asarray(res.inlier_mask)).tolist()) == set(good.tolist())
+    # the per-coarse-match grouping of the same correspondences (groups of 16 in input order) finds nothing
+    flat = lgr(corr.src[:1488].reshape(-1, 16, 3), corr.ref[:1488].reshape(-1, 16, 3),
+               corr.weights[:1488].reshape(-1, 16), acceptance_radius=0.05)
+    assert not np.allclose(np.asarray(flat.transform), transform, atol=1e-2)
+    # with noise, the refinement still lands close
+    corr, transform, _ = _noisy_correspondences(1, noise=0.01)
+    gs, gr, gw = consistency_groups(corr, tau=0.05)
+    res = lgr(gs, gr, gw, acceptance_radius=0.05, corr=tuple(corr))
+    rot_err, t_err = _errors(np.asarray(res.transform), transform)
+    assert bool(res.ok) and rot_err < 1.0 and t_err < 0.03
+
+
+def test_consistency_degree_equals_a_loop_and_ranks_the_inliers_first():
+    corr, _, good = _noisy_correspondences(3, num=300, inlier_ratio=0.1)
+    corr = corr._replace(weights=corr.weights.at[:5].set(0.0))  # padding rows: degree 0, never counted
+    deg = np.asarray(consistency_degree(corr, tau=0.05, sample=100))
+    s, r, w = (np.asarray(a, np.float64) for a in corr)
+    sample = np.argsort(-w, kind="stable")[:100]
+    for i in range(len(w)):
+        expect = 0 if w[i] <= 0 else sum(
+            w[j] > 0 and abs(np.linalg.norm(r[i] - r[j]) - np.linalg.norm(s[i] - s[j])) < 0.05 for j in sample)
+        assert deg[i] == expect, i
+    real_good = [g for g in good if g >= 5]
+    top = np.argsort(-deg)[:len(real_good)]
+    assert len(set(top.tolist()) & set(real_good)) >= 0.9 * len(real_good)  # weights alone are uninformative here
+
+
+def test_consistency_groups_without_correspondences_fail_cleanly():
+    corr, _, _ = _noisy_correspondences(2, num=200)
+    empty = corr._replace(weights=jnp.zeros_like(corr.weights))
+    gs, gr, gw = consistency_groups(empty, tau=0.05, num_seeds=32)
+    assert float(jnp.max(gw)) == 0.0
+    res = lgr(gs, gr, gw, acceptance_radius=0.05, corr=tuple(empty))
+    assert not bool(res.ok) and np.allclose(np.asarray(res.transform), np.eye(4))
+
+
+def test_register_consistency_recovers_the_pair_and_vmaps():
+    """Perfect fine features on a real test-preset pyramid -> the GT transform; vmap over pairs == one pair;
+    jit == eager."""
+    out, _, t, _ = _perfect_outputs(0)
+    res, corr = register_consistency(out, acceptance_radius=0.1, num_candidates=512, num_seeds=64)
+    rot_err, t_err = _errors(np.asarray(res.transform), t)
+    assert bool(res.ok) and rot_err < 2.0 and t_err < 0.05 and int(res.num_inliers) > 100
+    assert corr.weights.shape == (1024,)
+    stack = lambda x: jax.tree.map(lambda a: jnp.stack([a, a]), x)  # noqa: E731
+    both, _ = jax.vmap(lambda o: register_consistency(o, acceptance_radius=0.1, num_candidates=512,
+                                                      num_seeds=64))(stack(out))
+    np.testing.assert_allclose(np.asarray(both.transform[1]), np.asarray(res.transform), atol=1e-5)
+    with jax.disable_jit():
+        eager, _ = register_consistency(out, acceptance_radius=0.1, num_candidates=512, num_seeds=64)
+    np.testing.assert_allclose(np.asarray(eager.transform), np.asarray(res.transform), atol=1e-4)
