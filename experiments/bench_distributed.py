@@ -29,6 +29,9 @@ import numpy as np
 
 from experiments.common import add_verbose_arg, command, nonneg_int, positive_int
 
+# Heavy imports (JAX, the package's models and solvers, open3d, matplotlib) are made inside the functions that
+# use them, so that --help and a bad option answer at once (about 0.25 s): see experiments/__init__.py.
+
 REPO = Path(__file__).resolve().parents[1]
 #: parameters of the 3dmatch / cpu_demo model (bench_model), the size of the gradient all-reduce
 DEFAULT_PARAMS = 9_447_202

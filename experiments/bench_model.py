@@ -19,7 +19,9 @@ import time
 from pathlib import Path
 
 from experiments.common import add_pair_arg, add_verbose_arg, command, pair_file, positive_int
-from gmonet_jax.model import gmonet
+
+# Heavy imports (JAX, the package's models and solvers, open3d, matplotlib) are made inside the functions that
+# use them, so that --help and a bad option answer at once (about 0.25 s): see experiments/__init__.py.
 
 REFERENCE = {"forward_s": 6.76, "backbone_s": 2.21, "transformer_s": 4.35, "train_step_s": 17.2,
              "peak_rss_gb": 5.3, "param_count": 9_829_377}
@@ -86,7 +88,7 @@ def _decoder_timings(params, batch, mc, skips, coarse, repeats: int) -> dict:
     layout the level-0 layer). ``skips``, ``coarse``: the encoder's and the transformer's outputs."""
     import jax
 
-    from gmonet_jax.model import backbone
+    from gmonet_jax.model import backbone, gmonet
 
     cl, fl = mc.num_stages - 1, mc.fine_level
     c_mask = backbone.level_masks(batch)[cl]
@@ -112,7 +114,7 @@ def run(preset: str, pair_path: Path, repeats: int, tight: bool = True, import_s
     import optax
 
     from gmonet_jax.config import get_config
-    from gmonet_jax.model import attention, backbone
+    from gmonet_jax.model import attention, backbone, gmonet
 
     cfg = get_config(preset)
     mc = cfg.model

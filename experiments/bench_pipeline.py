@@ -23,6 +23,9 @@ from pathlib import Path
 
 from experiments.common import add_pair_arg, add_verbose_arg, command, nonneg_int, pair_file, positive_int
 
+# Heavy imports (JAX, the package's models and solvers, open3d, matplotlib) are made inside the functions that
+# use them, so that --help and a bad option answer at once (about 0.25 s): see experiments/__init__.py.
+
 
 @command
 def main(argv: list[str] | None = None) -> dict:

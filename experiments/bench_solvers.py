@@ -23,21 +23,18 @@ import sys
 import time
 from pathlib import Path
 
-import jax
-import jax.numpy as jnp
-import numpy as np
-
 from experiments.common import add_verbose_arg, comma_list, command, nonneg_int, positive_int
-from gmonet_jax.config import FGMOConfig, PGMOConfig
-from gmonet_jax.paths import shared_data_dir
-from gmonet_jax.solvers import costs, fgmo, pgmo, resolve_batch_method, use_cpu_cores
-from gmonet_jax.solvers.synthetic import make_pfgw_problem, recovered_fraction
+
+# Heavy imports (JAX, the package's models and solvers, open3d, matplotlib) are made inside the functions that
+# use them, so that --help and a bad option answer at once (about 0.25 s): see experiments/__init__.py.
 
 _CPU_MS: dict = {}  # label -> median process CPU ms of the last timing (robust to other load on the machine)
 
 
 def _timeit(fn, repeats: int, label: str | None = None) -> float:
     """Median wall time in ms of fn() (result blocked on), after one warm-up call; CPU time goes to _CPU_MS."""
+    import jax
+
     jax.block_until_ready(fn())
     ts, cs = [], []
     for _ in range(repeats):
@@ -84,6 +81,11 @@ def build_parser() -> argparse.ArgumentParser:
 @command
 def main(argv: list[str] | None = None) -> dict:
     args = build_parser().parse_args(argv)
+    import jax
+
+    from gmonet_jax.config import PGMOConfig
+    from gmonet_jax.solvers import use_cpu_cores
+
     if args.device:
         jax.config.update("jax_platforms", args.device)
     use_cpu_cores(args.cpu_devices or None)  # before any JAX operation
@@ -136,6 +138,11 @@ def _pot():
 
 def _reference_problem(res: dict) -> dict:
     """The shared N = 256, 30 % outlier problem (or the same recipe when the shared data is absent)."""
+    import numpy as np
+
+    from gmonet_jax.paths import shared_data_dir
+    from gmonet_jax.solvers.synthetic import make_pfgw_problem
+
     root = shared_data_dir()
     f = None if root is None else root / "solvers" / "pfgw_N256_out30_seed0.npz"
     if f is not None and f.is_file():
@@ -146,11 +153,17 @@ def _reference_problem(res: dict) -> dict:
 
 
 def _problem_of(dd: dict):
+    import jax.numpy as jnp
+
+    from gmonet_jax.solvers import pgmo
+
     return pgmo.pgmo_problem(*(jnp.asarray(dd[k]) for k in ("CPQ", "C1", "C2")), float(dd["s"]),
                              jnp.asarray(dd["p"]), jnp.asarray(dd["q"]))
 
 
-def _f64(dd: dict, key: str) -> np.ndarray:
+def _f64(dd: dict, key: str):  # -> float64 numpy array
+    import numpy as np
+
     return np.asarray(dd[key], np.float64)
 
 
@@ -161,6 +174,9 @@ def _pot_exact(ot, dd: dict):
 
 def _single_pgmo(d: dict, cfg, reps: int, res: dict):
     """One PGMO solve of the reference problem: time, recovery, objective, feasibility."""
+    from gmonet_jax.solvers import pgmo
+    from gmonet_jax.solvers.synthetic import recovered_fraction
+
     prob = _problem_of(d)
     out = pgmo.solve(prob, cfg)
     res["pgmo_ms"] = _timeit(lambda: pgmo.solve(prob, cfg).plan, reps, "pgmo")
@@ -173,6 +189,11 @@ def _single_pgmo(d: dict, cfg, reps: int, res: dict):
 
 def _pot_baselines(ot, d: dict, prob, reps: int, res: dict, entropic: bool = True) -> None:
     """POT's exact partial FGW and (``entropic``) its best entropic variant on the reference problem."""
+    import jax.numpy as jnp
+
+    from gmonet_jax.solvers import pgmo
+    from gmonet_jax.solvers.synthetic import recovered_fraction
+
     match = d["match_of_col"]
     g_ex = _pot_exact(ot, d)
     res["pot_exact_ms"] = _host_time(lambda: _pot_exact(ot, d), reps, "pot_exact")
@@ -196,6 +217,13 @@ def _pot_baselines(ot, d: dict, prob, reps: int, res: dict, entropic: bool = Tru
 
 def _batched_pgmo(ot, d: dict, cfg, reps: int, res: dict) -> None:
     """32 problems of N = 256 (seeds of the same recipe): a loop of jitted solves vs each batch method."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from gmonet_jax.solvers import pgmo, resolve_batch_method
+    from gmonet_jax.solvers.synthetic import make_pfgw_problem, recovered_fraction
+
     batch = [d] + [make_pfgw_problem(256, 0.3, seed=100 + i) for i in range(31)]
     probs = [_problem_of(dd) for dd in batch]
     stacked = jax.tree.map(lambda *a: jnp.stack(a), *probs)
@@ -217,6 +245,14 @@ def _batched_pgmo(ot, d: dict, cfg, reps: int, res: dict) -> None:
 def _fgmo(reps: int, res: dict):
     """FGMO on K = 32 subsets of m = 128 (noisy permuted copies): loop vs batch methods; then the training entry
     point (32 subsets of 128 sampled from 2000 GT pairs, one jitted call). Returns the batched output."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from gmonet_jax.config import FGMOConfig
+    from gmonet_jax.solvers import costs, fgmo, resolve_batch_method
+    from gmonet_jax.solvers.synthetic import make_pfgw_problem, recovered_fraction
+
     fcfg = FGMOConfig(num_subsets=32, subset_size=128)
     res["fgmo_config"] = repr(fcfg)
     fprobs, fmatch = [], []
@@ -247,6 +283,11 @@ def _fgmo(reps: int, res: dict):
 
 def _scaling(ot, sizes, cfg, reps: int, res: dict, with_ott: bool = True) -> list[dict]:
     """PGMO time and compiled peak temp memory vs N, beside POT exact (N <= 512) and ott-jax's balanced GW."""
+    import jax
+
+    from gmonet_jax.solvers import pgmo
+    from gmonet_jax.solvers.synthetic import make_pfgw_problem, recovered_fraction
+
     scaling = []
     for n in sizes:
         dd = make_pfgw_problem(n, 0.3, seed=n)
@@ -312,6 +353,7 @@ def _print_table(res: dict) -> None:
 
 def _plots(folder: Path, pgmo_out, fgmo_out, scaling) -> None:
     import matplotlib  # deferred: slow, only with --plots
+    import numpy as np
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

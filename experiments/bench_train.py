@@ -16,13 +16,16 @@ import sys
 import time
 from pathlib import Path
 
-import jax
-import numpy as np
-
 from experiments.common import add_pair_arg, add_verbose_arg, command, pair_file, positive_int
+
+# Heavy imports (JAX, the package's models and solvers, open3d, matplotlib) are made inside the functions that
+# use them, so that --help and a bad option answer at once (about 0.25 s): see experiments/__init__.py.
 
 
 def time_variant(cfg, batch, repeats: int) -> dict[str, float]:
+    import jax
+    import numpy as np
+
     from gmonet_jax import train
     from gmonet_jax.data.loader import stack_batches
 
@@ -59,6 +62,8 @@ def main(argv=None) -> int:
                         "fgmo_s = full step minus the step without that solver (forward + backward)")
     add_verbose_arg(p)
     args = p.parse_args(argv)
+    import jax
+
     from gmonet_jax.config import get_config
     from gmonet_jax.data.loader import calibrate_budget_ladder, make_batch
     from gmonet_jax.data.sources import NpzPairSource

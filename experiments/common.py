@@ -7,6 +7,7 @@ import functools
 import logging
 import math
 import os
+import signal
 import sys
 import traceback
 import zipfile
@@ -15,6 +16,9 @@ from pathlib import Path
 from gmonet_jax.config import Config, apply_override, get_config, validate_config
 from gmonet_jax.data.io import UnsafePickleError
 from gmonet_jax.errors import InputError
+
+# Heavy imports (JAX, the package's models and solvers, open3d, matplotlib) are made inside the functions that
+# use them, so that --help and a bad option answer at once (about 0.25 s): see experiments/__init__.py.
 
 
 def comma_list(cast, what: str, minimum=None, allow_empty: bool = False):
@@ -336,7 +340,6 @@ def kill_hook(args, process_index: int):
     (only process I, when given) after step N's checkpoint has landed, like a killed job; None without it."""
     if args.kill_after_step is None or (args.kill_process is not None and args.kill_process != process_index):
         return None
-    import signal
 
     def on_step(step, ckpt):
         if step == args.kill_after_step:

@@ -36,6 +36,9 @@ from experiments.common import (
 from gmonet_jax.config import Config, apply_override, get_config, validate_config
 from gmonet_jax.paths import shared_data_dir
 
+# Heavy imports (JAX, the package's models and solvers, open3d, matplotlib) are made inside the functions that
+# use them, so that --help and a bad option answer at once (about 0.25 s): see experiments/__init__.py.
+
 DEFAULT_MODEL_PROVIDER = "gmonet_jax.inference:make_describer"
 
 
@@ -104,7 +107,7 @@ def protocol_settings(args, cfg, features: str):
         except ValueError as e:
             raise SystemExit(f"--set {item}: {e}") from None
     if ev.estimator == "lgr" and features != "model":
-        raise SystemExit("--estimator lgr needs the network (--checkpoint CKPT): FPFH has no superpoints")
+        raise SystemExit("--estimator lgr needs the network (--checkpoint CKPT): it runs on the network's outputs")
     return ev
 
 

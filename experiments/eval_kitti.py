@@ -49,6 +49,9 @@ from experiments.eval_3dmatch import (
 )
 from gmonet_jax.config import get_config
 
+# Heavy imports (JAX, the package's models and solvers, open3d, matplotlib) are made inside the functions that
+# use them, so that --help and a bad option answer at once (about 0.25 s): see experiments/__init__.py.
+
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m experiments.eval_kitti", description=__doc__,

@@ -27,6 +27,9 @@ import numpy as np
 from experiments.common import add_verbose_arg, command, nonneg_float, nonneg_int, positive_int
 from gmonet_jax.data import synthetic as syn
 
+# Heavy imports (JAX, the package's models and solvers, open3d, matplotlib) are made inside the functions that
+# use them, so that --help and a bad option answer at once (about 0.25 s): see experiments/__init__.py.
+
 
 def parse_args(argv=None) -> argparse.Namespace:
     d = syn.DEFAULT_CONFIG

@@ -18,6 +18,9 @@ from pathlib import Path
 from experiments.common import add_verbose_arg, check_output_file, command
 from gmonet_jax.errors import InputError, require_file
 
+# Heavy imports (JAX, the package's models and solvers, open3d, matplotlib) are made inside the functions that
+# use them, so that --help and a bad option answer at once (about 0.25 s): see experiments/__init__.py.
+
 
 def _run(text: str) -> tuple[str, Path]:
     label, sep, path = text.partition("=")

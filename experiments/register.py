@@ -21,6 +21,7 @@ Example::
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -35,6 +36,9 @@ from experiments.common import (
     positive_float,
     positive_int,
 )
+
+# Heavy imports (JAX, the package's models and solvers, open3d, matplotlib) are made inside the functions that
+# use them, so that --help and a bad option answer at once (about 0.25 s): see experiments/__init__.py.
 
 #: exit status of a registration that ran but failed (no hypothesis, too few inliers, too low fitness)
 EXIT_FAILED = 3
@@ -74,7 +78,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--icp", action="store_true", help="refine with point-to-point ICP on the full clouds")
     p.add_argument("--estimator", choices=("ransac", "lgr"), default="ransac",
                    help="ransac (default): sampled interest points + Open3D RANSAC; lgr: local-to-global "
-                        "registration on the device from every superpoint match (needs --checkpoint)")
+                        "registration on the device from groups of length-consistent fine matches (needs --checkpoint)")
     p.add_argument("--seed", type=nonneg_int, default=0, help="seed of sampling and RANSAC (default 0)")
     p.add_argument("--src-scale", type=positive_float, default=1.0,
                    help="multiply SRC coordinates by this (e.g. 0.001 for mm)")
@@ -150,7 +154,6 @@ def save_aligned(path: Path, src: np.ndarray, ref: np.ndarray, transform: np.nda
 @command
 def main(argv: list[str] | None = None) -> np.ndarray:
     args = build_parser().parse_args(argv)
-    import json
 
     import gmonet_jax
 

@@ -35,9 +35,13 @@ import functools
 import json
 import statistics
 import time
+import warnings
 from pathlib import Path
 
 from experiments.common import add_verbose_arg, check_output_dir, command, positive_int
+
+# Heavy imports (JAX, the package's models and solvers, open3d, matplotlib) are made inside the functions that
+# use them, so that --help and a bad option answer at once (about 0.25 s): see experiments/__init__.py.
 
 STUDIES = ("outliers", "symmetry", "convergence", "scaling", "gradients")
 MATCH_THRESHOLD = 0.5  # a column is matched when it carries at least this fraction of its capacity
@@ -398,7 +402,6 @@ def study_scaling(n: int, trials: int, seed: int, quick: bool) -> tuple[dict, ob
 def _ott_gw_seconds(d) -> float | None:
     """ott-jax's entropic (balanced) GW on the problem's intra costs, seconds per solve after compilation; None
     when ott-jax is not installed or does not import (``d`` None: only that check, 0.0 when it imports)."""
-    import warnings
 
     try:
         with warnings.catch_warnings():  # ott's jaxopt dependency warns that it is unmaintained

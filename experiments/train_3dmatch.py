@@ -40,6 +40,9 @@ from experiments.common import (
     start_distributed,
 )
 
+# Heavy imports (JAX, the package's models and solvers, open3d, matplotlib) are made inside the functions that
+# use them, so that --help and a bad option answer at once (about 0.25 s): see experiments/__init__.py.
+
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m experiments.train_3dmatch", description=__doc__,
