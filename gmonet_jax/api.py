@@ -188,16 +188,16 @@ def register(source: Any, target: Any, *, checkpoint: str | Path | None = None, 
     points per cloud before matching (None: all). RANSAC settings default to the preset's (3DMatch: 5 cm,
     n = 3, 50,000 iterations). ``icp``: point-to-point ICP refinement on the full clouds.
     ``found`` is False (with ``failure``) when RANSAC finds no hypothesis, fewer than ``min_inliers`` matches agree,
-    or ``fitness < min_fitness``. ``estimator="lgr"``: local-to-global registration on the device from every
-    superpoint match instead of sampling + RANSAC (needs a checkpoint; ``samples``, ``mutual`` and the RANSAC
-    settings then do not apply; the preset's ``eval.lgr_*`` settings do). Raises :class:`InputError` for
-    unusable input (too few points, a unit mismatch between the clouds unless ``ignore_scale_mismatch``);
-    ``names`` label the clouds in messages."""
+    or ``fitness < min_fitness``. ``estimator="lgr"``: local-to-global registration on the device (groups of
+    length-consistent fine matches, ``eval.lgr_grouping``) instead of sampling + RANSAC (needs a checkpoint;
+    ``samples``, ``mutual`` and the RANSAC settings then do not apply; the preset's ``eval.lgr_*`` settings do).
+    Raises :class:`InputError` for unusable input (too few points, a unit mismatch between the clouds unless
+    ``ignore_scale_mismatch``); ``names`` label the clouds in messages."""
 
     if estimator not in ("ransac", "lgr"):
         raise InputError(f"estimator must be 'ransac' or 'lgr', got {estimator!r}")
     if estimator == "lgr" and checkpoint is None:
-        raise InputError("estimator 'lgr' needs a checkpoint (the network's superpoints and patches); FPFH has none")
+        raise InputError("estimator 'lgr' needs a checkpoint (the network's outputs on the device); FPFH has none")
     seconds: dict[str, float] = {}
     notes: list[str] = []
     t0 = time.perf_counter()

@@ -232,8 +232,11 @@ class EvalConfig(_Replace):
     # default exceeds the fine budgets, so every point is matched (fewer lose recall: docs/benchmarks.md)
     lgr_candidates: int = 8192
     lgr_seeds: int = 256  # consistency: hypotheses (one per seed correspondence)
-    lgr_degree_sample: int = 1024  # consistency: the heaviest correspondences each one's degree is counted over
-    lgr_shortlist: int = 1024  # consistency: the best-ranked correspondences that seeds and pools come from
+    lgr_degree_sample: int = 1024  # consistency: the (strided) correspondences each one's degree is counted over
+    lgr_shortlist: int = 2048  # consistency: the best-ranked correspondences that seeds and pools come from
+    # consistency: seeds are the rank's local maxima within this distance (m, ref frame) first, so the hypotheses
+    # spread over the scene (0: the best ranked, wherever they are); at_voxel makes it 2 x the acceptance radius
+    lgr_seed_spacing: float = 0.2
     lgr_pool: int = 64  # consistency: correspondences agreeing with a seed that are examined
     lgr_group_size: int = 16  # consistency: the best-supported pool members that make the hypothesis
     lgr_seed_by: str = "degree"  # consistency: seeds = most length-consistent ("degree") or heaviest ("weight")
@@ -241,7 +244,7 @@ class EvalConfig(_Replace):
     lgr_acceptance_radius: float = 0.1  # inlier radius of the hypotheses (m; the reference: 0.1, KITTI 0.6)
     lgr_temperature: float = 0.1  # per-patch entropic OT on cosine similarities
     lgr_sinkhorn_iters: int = 10
-    lgr_refinements: int = 5
+    lgr_refinements: int = 10
 
 
 # Solver temperatures used in training (every preset). The solvers' own defaults (PGMOConfig() eps 0.03,
@@ -300,7 +303,8 @@ def _kitti() -> Config:
         # the paper's 5e-2 is not used: with Adam every weight moves ~lr per step, and a short check on the
         # synthetic streets threw the overlap head far off (docs/interpretation.md, KITTI); the reference's 1e-4
         train=TrainConfig(learning_rate=1e-4, lr_decay_epochs=4, epochs=150),
-        eval=EvalConfig(ransac_distance=0.3, ransac_n=4, samples=(5000,), lgr_acceptance_radius=0.6),
+        eval=EvalConfig(ransac_distance=0.3, ransac_n=4, samples=(5000,), lgr_acceptance_radius=0.6,
+                        lgr_seed_spacing=1.2),
     )
 
 
@@ -310,13 +314,13 @@ def at_voxel(base: Config, v: float, *, radius: float, matching: float, ransac: 
     KPConv radius ``radius * v`` and sigma ``2 v`` (x 2^i per level, as the reference), matching radius
     ``matching * v``, overlap radius ``overlap * v``, the geometric embedding's distance scale sigma_d in
     proportion to the voxel (``base`` sigma_d x v / ``base`` voxel), RANSAC's inlier distance ``ransac * v`` and,
-    when given, LGR's acceptance radius ``lgr * v``."""
+    when given, LGR's acceptance radius ``lgr * v`` (and its seed spacing, 2 x that)."""
     ev = base.eval.replace(ransac_distance=ransac * v)
     return base.replace(
         data=base.data.replace(voxel_size=v, matching_radius=matching * v, overlap_radius=overlap * v),
         model=base.model.replace(init_radius=radius * v, init_sigma=2.0 * v,
                                  sigma_d=base.model.sigma_d * v / base.data.voxel_size),
-        eval=ev if lgr is None else ev.replace(lgr_acceptance_radius=lgr * v))
+        eval=ev if lgr is None else ev.replace(lgr_acceptance_radius=lgr * v, lgr_seed_spacing=2 * lgr * v))
 
 
 #: KPConv's first radius in input voxels: the reference's 3DMatch (2.5) and KITTI (4.25) backbones
@@ -682,6 +686,7 @@ FIELD_RULES: dict[tuple[str, str], tuple] = {
     ("eval", "estimator"): _one_of("ransac", "lgr"), ("eval", "lgr_num_coarse"): _GE1,
     ("eval", "lgr_grouping"): _one_of("consistency", "patches"), ("eval", "lgr_candidates"): _GE1,
     ("eval", "lgr_seeds"): _GE1, ("eval", "lgr_degree_sample"): _GE1, ("eval", "lgr_shortlist"): _GE1,
+    ("eval", "lgr_seed_spacing"): _NONNEG,
     ("eval", "lgr_seed_by"): _one_of("degree", "weight"), ("eval", "lgr_pool"): _GE1,
     ("eval", "lgr_group_size"): _GE1,
     ("eval", "lgr_acceptance_radius"): _POS, ("eval", "lgr_temperature"): _POS, ("eval", "lgr_sinkhorn_iters"): _GE1,

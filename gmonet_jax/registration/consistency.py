@@ -6,13 +6,15 @@ does not match superpoints reliably, so hypotheses made per coarse match (:func:
 reference's layout) inherit the coarse level's errors. This grouping builds the local groups from the fine level
 alone, on device and with fixed shapes (one pair; ``jax.vmap`` over pairs):
 
-1. **Candidates**: the ``num_candidates`` points of each cloud with the highest predicted overlap (no sampling).
+1. **Candidates**: the ``num_candidates`` points of each cloud with the highest predicted overlap (no sampling;
+   by default every point: fewer lost recall, docs/benchmarks.md).
 2. **Correspondences**: every candidate's nearest neighbour among all points of the other cloud by cosine
    similarity, both directions (a mutual pair counted once), weight = (1 + cosine) / 2 x both overlap scores.
-3. **Seeds**: the ``num_seeds`` heaviest correspondences.
+3. **Seeds**: the correspondences are ranked by their length-consistency degree (how many of a uniform subset of
+   the others they agree with, below); the ``num_seeds`` best, spread out by a non-maximum suppression.
 4. **Groups**: a rigid motion preserves lengths, so two correct correspondences (r_i, s_i), (r_j, s_j) satisfy
-   | |r_i - r_j| - |s_i - s_j| | < tau. Per seed, the ``pool`` correspondences most compatible with it are
-   taken, compatibility inside the pool is counted (how many pool members each member agrees with, among those
+   | |r_i - r_j| - |s_i - s_j| | < tau. Per seed, the ``pool`` best-ranked correspondences that agree with it
+   are taken, compatibility inside the pool is counted (how many pool members each member agrees with, among those
    that also agree with the seed: the second-order consistency of SC^2-PCR, Chen et al. 2022), and the
    ``group_size`` best-supported members form the seed's group; weights = that support.
 5. :func:`lgr.lgr` makes one Kabsch hypothesis per group, scores it on *all* correspondences and refines the
@@ -59,6 +61,28 @@ def _masked_similarity(a: jax.Array, a_mask: jax.Array, b: jax.Array, b_mask: ja
     return jnp.concatenate([a, pen_a, one_a], axis=1) @ jnp.concatenate([b, one_b, pen_b], axis=1).T
 
 
+def _mutual_argmax(a: jax.Array, a_mask: jax.Array, b: jax.Array, b_mask: jax.Array, chunk: int = 512
+                   ) -> tuple[jax.Array, jax.Array]:
+    """Unit (P, D), (P,), unit (Q, D), (Q,) -> (each a row's most similar real b row (P,), each b row's most similar
+    real a row (Q,)), chunk by chunk over a's rows: memory ~ chunk x Q, not P x Q (it matters under vmap)."""
+    p = a.shape[0]
+    chunk = min(chunk, p)
+    pad = -p % chunk
+    a = jnp.concatenate([a, jnp.zeros((pad, a.shape[1]), a.dtype)])
+    a_mask = jnp.concatenate([a_mask, jnp.zeros((pad,), bool)])
+
+    def block(args):
+        rows, rows_mask = args
+        sim = _masked_similarity(rows, rows_mask, b, b_mask)  # (chunk, Q)
+        col = jnp.argmax(sim, axis=0)
+        return jnp.argmax(sim, axis=1), col, jnp.take_along_axis(sim, col[None], axis=0)[0]
+
+    row_best, col_arg, col_val = jax.lax.map(block, (a.reshape(-1, chunk, a.shape[1]), a_mask.reshape(-1, chunk)))
+    winner = jnp.argmax(col_val, axis=0)  # (Q,) the chunk holding each b row's best a row
+    col = winner * chunk + jnp.take_along_axis(col_arg, winner[None], axis=0)[0]
+    return row_best.reshape(-1)[:p], col
+
+
 def _nearest(query: jax.Array, support: jax.Array, support_mask: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Unit (Q, D), unit (S, D), (S,) -> (index of the most similar real support row (Q,), its cosine (Q,))."""
     sim = _masked_similarity(query, jnp.ones(query.shape[0], bool), support, support_mask)
@@ -87,8 +111,8 @@ def feature_correspondences(ref_points: jax.Array, ref_feats: jax.Array, ref_sco
     _, ri = jax.lax.top_k(jnp.where(ref_mask, ref_scores, -jnp.inf), min(num_candidates, nr))
     _, si = jax.lax.top_k(jnp.where(src_mask, src_scores, -jnp.inf), min(num_candidates, ns))
     if ri.shape[0] == nr and si.shape[0] == ns:  # every point is a candidate: one similarity matrix, both ways
-        sim = _masked_similarity(ref_unit, ref_mask, src_unit, src_mask)
-        r2s, s2r = jnp.argmax(sim, axis=1)[ri], jnp.argmax(sim, axis=0)[si]
+        r2s, s2r = _mutual_argmax(ref_unit, ref_mask, src_unit, src_mask)
+        r2s, s2r = r2s[ri], s2r[si]
         cos_r = jnp.sum(ref_unit[ri] * src_unit[r2s], axis=1)
         cos_s = jnp.sum(src_unit[si] * ref_unit[s2r], axis=1)
     else:
@@ -117,25 +141,32 @@ def _length_agreement(a_ref: jax.Array, a_src: jax.Array, b_ref: jax.Array, b_sr
     return jnp.abs(_distances(a_ref, b_ref) - _distances(a_src, b_src)) < tau
 
 
-def consistency_degree(corr: Correspondences, tau: float, sample: int = 1024) -> jax.Array:
-    """(C,) how many of the ``sample`` heaviest correspondences each correspondence is length-consistent with
-    (0 for padding). Correct correspondences agree with every other correct one, wrong ones only by chance, so
-    the degree ranks them better than the feature similarity does."""
+def consistency_degree(corr: Correspondences, tau: float, sample: int = 1024, reference: str = "strided"
+                       ) -> jax.Array:
+    """(C,) how many of ``sample`` reference correspondences each correspondence is length-consistent with (0 for
+    padding). Correct correspondences agree with every other correct one, wrong ones only by chance, so the
+    degree ranks them better than the feature similarity does. ``reference``: the ``sample`` heaviest
+    ("heaviest") or every (C / sample)-th ("strided": a uniform subset, not biased toward the heaviest)."""
     c = corr.weights.shape[0]
     valid = corr.weights > 0
-    _, ref_rows = jax.lax.top_k(jnp.where(valid, corr.weights, -1.0), min(sample, c))
+    if reference == "strided":
+        ref_rows = jnp.arange(0, c, max(c // sample, 1))[:sample]
+    else:
+        _, ref_rows = jax.lax.top_k(jnp.where(valid, corr.weights, -1.0), min(sample, c))
     agree = _length_agreement(corr.ref, corr.src, corr.ref[ref_rows], corr.src[ref_rows], tau) & valid[ref_rows][None]
     return jnp.where(valid, jnp.sum(agree, axis=1), 0).astype(corr.weights.dtype)
 
 
 def consistency_groups(corr: Correspondences, tau: float, num_seeds: int = 256, pool: int = 64,
                        group_size: int = 16, seed_by: str = "degree", degree_sample: int = 1024,
-                       shortlist: int = 1024) -> tuple[jax.Array, jax.Array, jax.Array]:
+                       shortlist: int = 2048, seed_spacing: float = 0.0) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Steps 3-4: one group of mutually length-consistent correspondences per seed.
 
     Args: ``corr`` (C correspondences), ``tau`` the length tolerance (m), static sizes; ``seed_by``: correspondences
       are ranked by :func:`consistency_degree` ("degree", over ``degree_sample``) or by weight; the ``shortlist``
-      best ranked are the seeds (the first ``num_seeds``) and the pools' members.
+      best ranked are the pools' members, and the seeds are the first ``num_seeds`` of them - with
+      ``seed_spacing`` > 0, those whose rank is the largest within that distance (ref frame) come first, so that
+      a cluster of well-ranked but wrong matches cannot take every seed.
     Returns: (src (S, g, 3), ref (S, g, 3), weights (S, g)) for :func:`lgr.lgr`; a member's weight is the number
       of pool members consistent with both it and the seed (0 for padding and for members that disagree with the
       seed).
@@ -148,7 +179,12 @@ def consistency_groups(corr: Correspondences, tau: float, num_seeds: int = 256, 
     rank = consistency_degree(corr, tau, degree_sample) if seed_by == "degree" else corr.weights
     rank, keep = jax.lax.top_k(jnp.where(valid, rank, -1.0), shortlist)  # best first
     s_src, s_ref, s_ok = corr.src[keep], corr.ref[keep], valid[keep]
-    agree = _length_agreement(s_ref[:num_seeds], s_src[:num_seeds], s_ref, s_src, tau) & s_ok[None]  # (S, D)
+    seeds = jnp.arange(num_seeds)
+    if seed_spacing > 0:  # seeds = local maxima of the rank within seed_spacing (ref frame) first, then the rest
+        near = _distances(s_ref, s_ref) < seed_spacing
+        peak = rank >= jnp.max(jnp.where(near & s_ok[None], rank[None], -1.0), axis=1)
+        _, seeds = jax.lax.top_k(jnp.where(peak & s_ok, 1.0, 0.0) * (rank.max() + 1.0) + rank, num_seeds)
+    agree = _length_agreement(s_ref[seeds], s_src[seeds], s_ref, s_src, tau) & s_ok[None]  # (S, D)
     # each seed's pool: the best ranked shortlisted correspondences that agree with it (itself included)
     _, members = jax.lax.top_k(jnp.where(agree, rank[None], -1.0), pool)  # (S, pool)
 
@@ -162,15 +198,15 @@ def consistency_groups(corr: Correspondences, tau: float, num_seeds: int = 256, 
         chosen = members[pick]
         return s_src[chosen], s_ref[chosen], top
 
-    return jax.vmap(one)(s_ok[:num_seeds], agree, members)
+    return jax.vmap(one)(s_ok[seeds], agree, members)
 
 
 @partial(jax.jit, static_argnames=("num_candidates", "num_seeds", "pool", "group_size", "num_refinements",
-                                   "seed_by", "degree_sample", "shortlist"))
+                                   "seed_by", "degree_sample", "shortlist", "seed_spacing"))
 def register_consistency(outputs, acceptance_radius: float = 0.1, tau: float | None = None,
                          num_candidates: int = 8192, num_seeds: int = 256, pool: int = 64, group_size: int = 16,
-                         num_refinements: int = 5, seed_by: str = "degree", degree_sample: int = 1024,
-                         shortlist: int = 1024) -> tuple[LGRResult, Correspondences]:
+                         num_refinements: int = 10, seed_by: str = "degree", degree_sample: int = 1024,
+                         shortlist: int = 2048, seed_spacing: float = 0.2) -> tuple[LGRResult, Correspondences]:
     """GMONet's outputs for one pair -> LGR estimate from seeded consistency groups (device only; vmap over pairs).
 
     outputs: ``model.gmonet.Outputs`` of the pair (fine level); ``tau`` the length tolerance of the groups
@@ -181,7 +217,7 @@ def register_consistency(outputs, acceptance_radius: float = 0.1, tau: float | N
         outputs.fine_points[1], outputs.fine_feats[1], outputs.fine_overlap[1], outputs.fine_mask[1],
         num_candidates)
     gs, gr, gw = consistency_groups(corr, acceptance_radius if tau is None else tau, num_seeds, pool, group_size,
-                                    seed_by, degree_sample, shortlist)
+                                    seed_by, degree_sample, shortlist, seed_spacing)
     res = lgr(gs, gr, gw, acceptance_radius=acceptance_radius, num_refinements=num_refinements,
               corr=(corr.src, corr.ref, corr.weights))
     return res, corr

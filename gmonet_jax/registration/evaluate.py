@@ -327,7 +327,7 @@ def evaluate(
     if estimator not in ("ransac", "lgr"):
         raise ValueError(f"estimator must be 'ransac' or 'lgr', got {estimator!r}")
     if estimator == "lgr" and not callable(getattr(describe_fn, "register_lgr", None)):
-        raise ValueError("estimator 'lgr' needs the network's superpoints and patches (a describer with "
+        raise ValueError("estimator 'lgr' needs the network's outputs on the device (a describer with "
                          "register_lgr, e.g. gmonet_jax.inference.NetworkDescriber); this feature provider has none "
                          "- use estimator 'ransac'")
     settings = settings or RansacSettings.from_eval(eval_cfg)

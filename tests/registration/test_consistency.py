@@ -95,14 +95,19 @@ def test_consistency_degree_equals_a_loop_and_ranks_the_inliers_first():
     corr = corr._replace(weights=corr.weights.at[:5].set(0.0))  # padding rows: degree 0, never counted
     deg = np.asarray(consistency_degree(corr, tau=0.05, sample=100))
     s, r, w = (np.asarray(a, np.float64) for a in corr)
-    sample = np.argsort(-w, kind="stable")[:100]
+    sample = np.arange(0, 300, 3)  # the default reference set: every (C / sample)-th correspondence
     for i in range(len(w)):
         expect = 0 if w[i] <= 0 else sum(
             w[j] > 0 and abs(np.linalg.norm(r[i] - r[j]) - np.linalg.norm(s[i] - s[j])) < 0.05 for j in sample)
         assert deg[i] == expect, i
-    real_good = [g for g in good if g >= 5]
-    top = np.argsort(-deg)[:len(real_good)]
-    assert len(set(top.tolist()) & set(real_good)) >= 0.9 * len(real_good)  # weights alone are uninformative here
+    # the ranking: 8 % planted inliers among 1500 random matches come first (their weights are uninformative)
+    big, _, good = _noisy_correspondences(5, num=1500, inlier_ratio=0.08)
+    top = np.argsort(-np.asarray(consistency_degree(big, tau=0.05, sample=500)))[:len(good)]
+    assert len(set(top.tolist()) & set(good.tolist())) >= 0.9 * len(good)
+    heaviest = np.asarray(consistency_degree(corr, tau=0.05, sample=100, reference="heaviest"))
+    rows = np.argsort(-w, kind="stable")[:100]
+    assert heaviest[7] == (0 if w[7] <= 0 else sum(
+        w[j] > 0 and abs(np.linalg.norm(r[7] - r[j]) - np.linalg.norm(s[7] - s[j])) < 0.05 for j in rows))
 
 
 def test_consistency_groups_without_correspondences_fail_cleanly():
@@ -129,3 +134,17 @@ def test_register_consistency_recovers_the_pair_and_vmaps():
     with jax.disable_jit():
         eager, _ = register_consistency(out, acceptance_radius=0.1, num_candidates=512, num_seeds=64)
     np.testing.assert_allclose(np.asarray(eager.transform), np.asarray(res.transform), atol=1e-4)
+
+
+def test_mutual_argmax_in_chunks_equals_the_full_matrix():
+    from gmonet_jax.registration.consistency import _mutual_argmax
+
+    rng = np.random.default_rng(4)
+    a, b = (rng.normal(size=(k, 8)).astype(np.float32) for k in (70, 50))
+    a /= np.linalg.norm(a, axis=1, keepdims=True)
+    b /= np.linalg.norm(b, axis=1, keepdims=True)
+    am, bm = np.arange(70) < 61, np.arange(50) < 47
+    sim = np.where(am[:, None] & bm[None, :], a @ b.T, -np.inf)
+    rows, cols = _mutual_argmax(jnp.asarray(a), jnp.asarray(am), jnp.asarray(b), jnp.asarray(bm), chunk=16)
+    np.testing.assert_array_equal(np.asarray(rows)[am], np.argmax(sim, axis=1)[am])  # 70 rows: 4 chunks + padding
+    np.testing.assert_array_equal(np.asarray(cols)[bm], np.argmax(sim, axis=0)[bm])
