@@ -280,6 +280,32 @@ def add_workdir_args(parser: argparse.ArgumentParser) -> None:
                              "without it (or --resume) such a workdir is refused")
 
 
+def add_training_args(p: argparse.ArgumentParser, name: str, *, cache_what: str, train_pairs_note: str = "") -> None:
+    """The options both training commands share (after each command's own --data-root, --preset, validation and
+    evaluation options): data folders, --workdir with --resume / --overwrite, the step and pair limits, loader
+    workers, progress, the multi-process options, --set and -v / -q."""
+    p.add_argument("--pairs", type=Path, help="folder of npz pair files to train (and validate) on instead")
+    p.add_argument("--synthetic-root", type=Path, default=None,
+                   help=f"where the synthetic {cache_what} is cached (default $GMONET_CACHE or ~/.cache/gmonet_jax)")
+    p.add_argument("--workdir", type=Path, default=Path(f"runs/{name}"),
+                   help=f"output folder: metrics, curves, checkpoints (default runs/{name})")
+    add_workdir_args(p)
+    p.add_argument("--max-steps", type=positive_int, default=None,
+                   help="stop after this many optimizer steps in total")
+    p.add_argument("--epochs", type=positive_int, default=None, help="override train.epochs")
+    p.add_argument("--max-train-pairs", type=positive_int, default=None,
+                   help="train on N pairs spread over the training split (= --set train.train_pairs=N"
+                        f"{train_pairs_note})")
+    p.add_argument("--no-eval", action="store_true", help="skip the final test-split evaluation")
+    p.add_argument("--workers", type=nonneg_int, default=2, help="data loader workers (default 2; 0: in-process)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--kill-after-step", type=int, default=None, help=argparse.SUPPRESS)  # tests: SIGKILL self
+    p.add_argument("--kill-process", type=int, default=None, help=argparse.SUPPRESS)  # tests: only this process
+    add_distributed_args(p)
+    add_override_args(p)
+    add_verbose_arg(p)
+
+
 def check_workdir(args) -> None:
     """Before any work: the workdir is writable, and an earlier run in it is neither mixed nor lost (the same
     refusal ``train_and_evaluate`` makes, made before data generation and compilation)."""

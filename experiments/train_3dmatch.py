@@ -23,10 +23,7 @@ import sys
 from pathlib import Path
 
 from experiments.common import (
-    add_distributed_args,
-    add_override_args,
-    add_verbose_arg,
-    add_workdir_args,
+    add_training_args,
     build_config,
     check_workdir,
     command,
@@ -34,7 +31,6 @@ from experiments.common import (
     kill_hook,
     looks_like_3dmatch,
     nonneg_int,
-    positive_int,
     quiet,
     shout,
     start_distributed,
@@ -48,23 +44,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m experiments.train_3dmatch", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data-root", type=Path, help="3DMatch root (GeoTransformer layout); default: synthetic data")
-    p.add_argument("--pairs", type=Path, help="folder of npz pair files to train (and validate) on instead")
-    p.add_argument("--synthetic-root", type=Path, default=None,
-                   help="where the synthetic dataset is cached (default $GMONET_CACHE or ~/.cache/gmonet_jax)")
-    p.add_argument("--workdir", type=Path, default=Path("runs/train_3dmatch"),
-                   help="output folder: metrics, curves, checkpoints (default runs/train_3dmatch)")
     p.add_argument("--preset", default=None,
                    help="3dmatch | cpu_demo | test (default: 3dmatch with --data-root, cpu_demo otherwise)")
-    add_workdir_args(p)
     p.add_argument("--init-from", type=Path, default=None, metavar="PARAMS.npz",
                    help="fine-tune from these parameters: an export_numpy / import_geotransformer .npz; its stored "
                         "config is the run's config (--set still applies; --preset not allowed)")
-    p.add_argument("--max-steps", type=positive_int, default=None,
-                   help="stop after this many optimizer steps in total")
-    p.add_argument("--epochs", type=positive_int, default=None, help="override train.epochs")
-    p.add_argument("--max-train-pairs", type=positive_int, default=None,
-                   help="train on N pairs spread over the training split (= --set train.train_pairs=N; "
-                        "cpu_demo: 150)")
     p.add_argument("--val-pairs", type=nonneg_int, default=None,
                    help="validate on N pairs each epoch (= --set train.val_pairs=N; cpu_demo: 16, else all)")
     p.add_argument("--val-rr-pairs", type=nonneg_int, default=4,
@@ -72,14 +56,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "the smallest sample count of the preset; default 4, 0 to skip)")
     p.add_argument("--eval-pairs", type=nonneg_int, default=50,
                    help="synthetic runs: evaluate on N test pairs per benchmark (default 50; 0: all)")
-    p.add_argument("--no-eval", action="store_true", help="skip the final test-split evaluation")
-    p.add_argument("--workers", type=nonneg_int, default=2, help="data loader workers (default 2; 0: in-process)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bars")
-    p.add_argument("--kill-after-step", type=int, default=None, help=argparse.SUPPRESS)  # tests: SIGKILL self
-    p.add_argument("--kill-process", type=int, default=None, help=argparse.SUPPRESS)  # tests: only this process
-    add_distributed_args(p)
-    add_override_args(p)
-    add_verbose_arg(p)
+    add_training_args(p, "train_3dmatch", cache_what="dataset", train_pairs_note="; cpu_demo: 150")
     return p
 
 

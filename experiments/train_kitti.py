@@ -30,10 +30,7 @@ import sys
 from pathlib import Path
 
 from experiments.common import (
-    add_distributed_args,
-    add_override_args,
-    add_verbose_arg,
-    add_workdir_args,
+    add_training_args,
     build_config,
     check_workdir,
     command,
@@ -57,20 +54,9 @@ def build_parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data-root", type=Path, help="KITTI odometry root (raw or downsampled layout); "
                    "default: synthetic data")
-    p.add_argument("--pairs", type=Path, help="folder of npz pair files to train (and validate) on instead")
-    p.add_argument("--synthetic-root", type=Path, default=None,
-                   help="where the synthetic LiDAR dataset is cached (default $GMONET_CACHE or ~/.cache/gmonet_jax)")
-    p.add_argument("--workdir", type=Path, default=Path("runs/train_kitti"),
-                   help="output folder: metrics, curves, checkpoints (default runs/train_kitti)")
     p.add_argument("--preset", default=None,
                    help="kitti | kitti_cpu | kitti_tiny | any gmonet_jax.config preset (default: kitti with "
                         "--data-root or --pairs, kitti_cpu otherwise)")
-    add_workdir_args(p)
-    p.add_argument("--max-steps", type=positive_int, default=None,
-                   help="stop after this many optimizer steps in total")
-    p.add_argument("--epochs", type=positive_int, default=None, help="override train.epochs")
-    p.add_argument("--max-train-pairs", type=positive_int, default=None,
-                   help="train on N pairs spread over the training split (= --set train.train_pairs=N)")
     p.add_argument("--val-pairs", type=nonneg_int, default=None, help="validate on at most N pairs (default: all)")
     p.add_argument("--val-rr-pairs", type=nonneg_int, default=0,
                    help="also register N validation pairs each epoch and report their recall (RANSAC; slow)")
@@ -78,14 +64,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="training pairs used to calibrate empty data.neighbor_limits (default 20)")
     p.add_argument("--eval-pairs", type=positive_int, default=None,
                    help="synthetic runs: evaluate on at most N test pairs (default: all)")
-    p.add_argument("--no-eval", action="store_true", help="skip the final test-split evaluation")
-    p.add_argument("--workers", type=nonneg_int, default=2, help="data loader workers (default 2; 0: in-process)")
-    p.add_argument("--kill-after-step", type=int, default=None, help=argparse.SUPPRESS)  # tests: SIGKILL self
-    p.add_argument("--kill-process", type=int, default=None, help=argparse.SUPPRESS)  # tests: only this process
-    add_distributed_args(p)
-    p.add_argument("--no-progress", action="store_true", help="no progress bars")
-    add_override_args(p)
-    add_verbose_arg(p)
+    add_training_args(p, "train_kitti", cache_what="LiDAR dataset")
     return p
 
 
