@@ -378,13 +378,19 @@ def _test() -> Config:
             fine_dim=16,
             blocks=("self", "cross"),
         ),
+        **_smoke_settings(base),
+    )
+
+
+def _smoke_settings(base: Config) -> dict:
+    """The solver, schedule and evaluation settings of the smoke-test presets (``test``, ``kitti_tiny``): few
+    solver steps, one epoch, one sample count, 1000 RANSAC iterations, small LGR sizes."""
+    return dict(
         pgmo=base.pgmo.replace(num_outer=5),
         fgmo=base.fgmo.replace(subset_size=16, num_subsets=2, num_outer=5),
         train=base.train.replace(epochs=1, checkpoint_every=2),
-        eval=base.eval.replace(samples=(250,), ransac_iterations=1000, lgr_num_coarse=64,
-                               lgr_candidates=512, lgr_seeds=64,
-                               lgr_degree_sample=256, lgr_shortlist=256),
-    )
+        eval=base.eval.replace(samples=(250,), ransac_iterations=1000, lgr_num_coarse=64, lgr_candidates=512,
+                               lgr_seeds=64, lgr_degree_sample=256, lgr_shortlist=256))
 
 
 def _kitti_cpu() -> Config:
@@ -417,12 +423,7 @@ def _kitti_tiny() -> Config:
         model=base.model.replace(
             num_stages=3, init_dim=8, group_norm=4, encoder_channels=(16, 32, 64), transformer_input_dim=64,
             hidden_dim=32, output_dim=32, num_heads=2, fine_dim=16, blocks=("self", "cross")),
-        pgmo=base.pgmo.replace(num_outer=5),
-        fgmo=base.fgmo.replace(subset_size=16, num_subsets=2, num_outer=5),
-        train=base.train.replace(epochs=1, checkpoint_every=2),
-        eval=base.eval.replace(samples=(250,), ransac_iterations=1000, lgr_num_coarse=64,
-                               lgr_candidates=512, lgr_seeds=64,
-                               lgr_degree_sample=256, lgr_shortlist=256),
+        **_smoke_settings(base),
     )
 
 
