@@ -131,5 +131,13 @@ def test_train_kitti_one_step_then_eval_checkpoint(tiny_root, tmp_path, capsys):
     res = eval_kitti.main(["--checkpoint", str(wd), "--synthetic", str(tiny_root), "--limit", "1",
                            "--no-progress"])
     assert res["features"] == "model" and res["pairs"] == 1 and "250" in res["results"]
+    # the same checkpoint through the on-device estimator, tuned with --set eval.* (other sections are refused)
+    res = eval_kitti.main(["--checkpoint", str(wd), "--synthetic", str(tiny_root), "--limit", "1", "--no-progress",
+                           "--estimator", "lgr", "--set", "eval.lgr_seeds=16", "--set", "eval.lgr_shortlist=128"])
+    assert res["estimator"] == "lgr" and list(res["results"]) == ["all"] and res["pairs"] == 1
+    with pytest.raises(SystemExit, match="only eval"):
+        eval_kitti.main(["--checkpoint", str(wd), "--synthetic", str(tiny_root), "--set", "model.fine_dim=8"])
+    with pytest.raises(SystemExit, match="lgr_seeds"):
+        eval_kitti.main(["--checkpoint", str(wd), "--synthetic", str(tiny_root), "--set", "eval.lgr_seeds=0"])
     with pytest.raises(SystemExit, match="does not match --preset kitti"):
         eval_kitti.main(["--checkpoint", str(wd), "--preset", "kitti", "--synthetic", str(tiny_root)])
