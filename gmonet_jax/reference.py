@@ -194,6 +194,12 @@ def _mapping(cfg: Config) -> list[tuple[str, tuple, str]]:
     return rows
 
 
+def _get(tree, path):
+    for p in path:
+        tree = tree[p]
+    return tree
+
+
 def _set(tree, path, value):
     for p in path[:-1]:
         tree = tree[p]
@@ -221,7 +227,10 @@ def import_state_dict(sd: Mapping[str, np.ndarray], preset: Config, *, layout: s
 
     sd = {k: np.asarray(v) for k, v in sd.items()}
     cfg = config_from_state_dict(sd, preset, layout=layout, source=source)
-    params = jax.tree.map(np.asarray, gmonet.init_params(jax.random.PRNGKey(seed), cfg.model))
+    # shapes only: every parameter is then either imported or (GMONet's layout) freshly initialised below, so the
+    # op-by-op random initialisation of the whole network (~10 s on a CPU) runs only when a block is fresh
+    shapes = jax.eval_shape(lambda: gmonet.init_params(jax.random.PRNGKey(seed), cfg.model))
+    params = jax.tree.map(lambda leaf: np.zeros(leaf.shape, leaf.dtype), shapes)
     expected = {tuple(_path_keys(p)): tuple(leaf.shape) for p, leaf in jax.tree_util.tree_flatten_with_path(params)[0]}
     report = ImportReport()
     done = set()
@@ -251,6 +260,11 @@ def import_state_dict(sd: Mapping[str, np.ndarray], preset: Config, *, layout: s
     if bad:
         raise InputError(f"{source}: no reference tensor for our parameter {bad[0]!r}")
     report.fresh = sorted({p.split("/")[0] for p in missing})
+    if missing:
+        fresh = jax.tree.map(np.asarray, gmonet.init_params(jax.random.PRNGKey(seed), cfg.model))
+        for path in expected:
+            if path not in done:
+                _set(params, path, _get(fresh, path))
     _check_div_term(sd, cfg, report)
     return cfg, params, report
 
@@ -399,8 +413,6 @@ def coarse_matching(ref_feats: np.ndarray, src_feats: np.ndarray, num_correspond
                     dual_normalization: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The reference's eval-mode superpoint matching (``registration.lgr.coarse_matches``) evaluated in float64
     on all superpoints: (ref indices, src indices, scores), best first."""
-
-
     with jax.enable_x64(True):
         r, s = jnp.asarray(ref_feats, jnp.float64), jnp.asarray(src_feats, jnp.float64)
         ri, si, sc = coarse_matches(r, s, jnp.ones(len(r), bool), jnp.ones(len(s), bool), num_correspondences,
@@ -411,8 +423,6 @@ def coarse_matching(ref_feats: np.ndarray, src_feats: np.ndarray, num_correspond
 def reference_embedding(params: dict, points: np.ndarray, cfg, rows: int, state_dict=None) -> np.ndarray:
     """Rows ``0..rows-1`` of the geometric structure embedding as the reference computes it (with the
     projection biases our model omits, taken from ``state_dict`` when given)."""
-
-
     pts = jnp.asarray(points, jnp.float32)
     r = attention.geometric_embedding(params["transformer"]["embedding"], pts, jnp.asarray(len(points)),
                                       cfg.replace(embed_method="exact"))
@@ -537,9 +547,6 @@ def compare_folder(folder, *, tolerance: float = 1e-4, pipeline: bool = True, lo
     """Everything ``experiments.compare_reference`` reports for one reference folder (layout of
     ``shared/reference/*``: ``snapshot.pth.tar``, ``inputs.npz``, ``taps.npz``, ``meta.json``)."""
     log = log or logger.info
-
-
-
     folder = Path(folder)
     for name in ("snapshot.pth.tar", "inputs.npz", "taps.npz", "meta.json"):
         if not (folder / name).is_file():
