@@ -23,18 +23,8 @@ from gmonet_jax import distributed
 from gmonet_jax.config import EvalConfig
 from gmonet_jax.data.batch import PairSample
 from gmonet_jax.geometry import apply_transform, relative_rotation_error, relative_translation_error
+from gmonet_jax.registration import metrics
 from gmonet_jax.registration.matching import feature_correspondences
-from gmonet_jax.registration.metrics import (
-    GtInfoLookup,
-    GtInfoMissingError,
-    PairResult,
-    correspondence_rmse,
-    gt_info_error,
-    inlier_ratio,
-    is_consecutive,
-    kitti_success,
-    summarize,
-)
 from gmonet_jax.registration.ransac import RansacResult, RansacSettings, ransac_correspondences
 from gmonet_jax.registration.sampling import interest_scores, matching_scores, sample_indices
 
@@ -187,7 +177,7 @@ class EvalReport:
     samples: tuple[int, ...]
     seeds: tuple[int, ...]
     pair_names: list[str]
-    records: dict[tuple[int, int], list[PairResult]]  # (samples, seed) -> results
+    records: dict[tuple[int, int], list[metrics.PairResult]]  # (samples, seed) -> results
     timing: dict[int, Timing]
     describe_time: float
     missing_info: list[str] = field(default_factory=list)
@@ -197,7 +187,7 @@ class EvalReport:
     estimator_times: list[float] = field(default_factory=list)  # seconds per registration
 
     def summary(self, num: int) -> dict[str, Any]:
-        per_seed = [summarize(self.records[(num, s)], self.fmr_threshold) for s in self.seeds]
+        per_seed = [metrics.summarize(self.records[(num, s)], self.fmr_threshold) for s in self.seeds]
         out: dict[str, Any] = {}
         for key in ("RR", "RR_pairs", "RRE", "RTE", "IR", "FMR"):
             vals = np.array([p[key] for p in per_seed], dtype=np.float64)
@@ -279,7 +269,7 @@ def evaluate(
     eval_cfg: EvalConfig | None = None,
     *,
     benchmark: str = "3DMatch",
-    gt_info: GtInfoLookup | None = None,
+    gt_info: metrics.GtInfoLookup | None = None,
     seeds: Sequence[int] = (0,),
     criterion: str = "3dmatch",
     on_missing_info: str = "error",
@@ -338,7 +328,7 @@ def evaluate(
     mine = [k for k in range(len(infos)) if k % count == index]
     timing = {n: Timing() for n in nums}
     bar = _progress(len(mine) * len(seeds) * len(nums), progress, desc=f"{benchmark} {features_name}")
-    results: list[tuple[int, int, int, PairResult]] = []  # (pair, samples, seed, result)
+    results: list[tuple[int, int, int, metrics.PairResult]] = []  # (pair, samples, seed, result)
     times: list[tuple[int, float, list[float]]] = []  # (pair, describe s, estimator s per registration)
     for k in mine:
         sample = samples[k]  # loaded once, here (a source object reads its files lazily)
@@ -352,7 +342,7 @@ def evaluate(
         times.append((k, describe_s, estimator_s))
     bar.close()
     results, times = _gather_results(results, times, timing, count)
-    records: dict[tuple[int, int], list[PairResult]] = {(n, s): [] for n in nums for s in seeds}
+    records: dict[tuple[int, int], list[metrics.PairResult]] = {(n, s): [] for n in nums for s in seeds}
     for _, num, seed, r in results:
         records[(num, seed)].append(r)
     describe_times = [d_s for _, d_s, _ in times]
@@ -372,12 +362,12 @@ def _resolve_gt_info(samples, criterion: str, benchmark: str, gt_info, on_missin
         info = None
         if criterion == "3dmatch":
             try:
-                info = (gt_info or GtInfoLookup(None)).lookup(benchmark, str(meta["scene"]), int(meta["ref_id"]),
-                                                             int(meta["src_id"]))
-            except GtInfoMissingError as e:
+                info = (gt_info or metrics.GtInfoLookup(None)).lookup(
+                    benchmark, str(meta["scene"]), int(meta["ref_id"]), int(meta["src_id"]))
+            except metrics.GtInfoMissingError as e:
                 if on_missing_info == "error":
-                    raise GtInfoMissingError(f"{label}: {e} (use on_missing_info='rmse' / --missing-gt-info rmse "
-                                             "to judge such pairs by correspondence RMSE)") from None
+                    raise metrics.GtInfoMissingError(f"{label}: {e} (use on_missing_info='rmse' / --missing-gt-info "
+                                                     "rmse to judge such pairs by correspondence RMSE)") from None
                 missing.append(label)
         infos.append(info)
     return names, infos, missing
@@ -404,7 +394,7 @@ def _evaluate_pair(k: int, sample: PairSample, label: str, info, describe_fn, ev
     gt = np.asarray(sample.transform, np.float64)
     counted = True
     if criterion == "3dmatch" and any(b in str(sample.meta.get("benchmark", "")) for b in BENCHMARKS_3DMATCH):
-        counted = not is_consecutive(sample.meta["ref_id"], sample.meta["src_id"])
+        counted = not metrics.is_consecutive(sample.meta["ref_id"], sample.meta["src_id"])
     rmse_fallback = criterion == "3dmatch" and info is None
     overlap_pts = _overlap_points(sample, eval_cfg.rmse_overlap_radius) if rmse_fallback else None
     rows = []
@@ -420,19 +410,19 @@ def _evaluate_pair(k: int, sample: PairSample, label: str, info, describe_fn, ev
                 estimator_s.append(time.perf_counter() - t0)
             est = reg.ransac.transform
             if criterion == "kitti":
-                ok, err, crit = kitti_success(est, gt), float("nan"), "kitti"
+                ok, err, crit = metrics.kitti_success(est, gt), float("nan"), "kitti"
             elif info is not None:
-                err = gt_info_error(est, gt, info)
+                err = metrics.gt_info_error(est, gt, info)
                 ok, crit = err < eval_cfg.rr_threshold**2, "gt.info"
             else:
-                err = correspondence_rmse(est, gt, overlap_pts)
+                err = metrics.correspondence_rmse(est, gt, overlap_pts)
                 ok, crit = err < eval_cfg.rr_threshold, "rmse"
-            rows.append((k, num, seed, PairResult(
+            rows.append((k, num, seed, metrics.PairResult(
                 scene=str(sample.meta.get("scene", "")), ref_id=int(sample.meta.get("ref_id", -1)),
                 src_id=int(sample.meta.get("src_id", -1)), success=bool(ok), counted=counted,
                 rre=relative_rotation_error(est[:3, :3], gt[:3, :3]),
                 rte=relative_translation_error(est[:3, 3], gt[:3, 3]),
-                inlier_ratio=inlier_ratio(reg.src_corr, reg.ref_corr, gt, eval_cfg.inlier_threshold),
+                inlier_ratio=metrics.inlier_ratio(reg.src_corr, reg.ref_corr, gt, eval_cfg.inlier_threshold),
                 criterion=crit, error=float(err), ransac_found=reg.ransac.found,
                 transform=tuple(tuple(float(v) for v in row) for row in np.asarray(est, np.float64)))))
             on_result()
@@ -446,7 +436,7 @@ def _gather_results(results: list, times: list, timing: dict[int, Timing], count
         payload = {"results": [(k, n, s, asdict(r)) for k, n, s, r in results], "times": times,
                    "timing": {str(n): asdict(t) for n, t in timing.items()}}
         parts = distributed.gather_objects(payload)
-        results = [(k, n, s, PairResult(**{**r, "transform": tuple(tuple(row) for row in r["transform"])}))
+        results = [(k, n, s, metrics.PairResult(**{**r, "transform": tuple(tuple(row) for row in r["transform"])}))
                    for part in parts for k, n, s, r in part["results"]]
         times = [tuple(t) for part in parts for t in part["times"]]
         for n, t in timing.items():

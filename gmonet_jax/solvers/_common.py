@@ -56,6 +56,22 @@ def check_finite(name: str, x) -> None:
         raise ValueError(f"argument {name!r} contains NaN or Inf")
 
 
+def problem_checker(sides: dict[str, str], finite: tuple[str, ...]):
+    """A solver's argument check: ``validate(problem, batched)`` runs :func:`check_costs`, then checks each field of
+    ``sides`` against its side's length ("n": (N,), "m": (M,), "": one value per problem), then that the fields
+    named in ``finite`` hold no NaN or Inf (when concrete)."""
+
+    def validate(problem, batched: bool) -> None:
+        b, n, m = check_costs(problem, batched)
+        lengths = {"n": (n,), "m": (m,), "": ()}
+        for name, side in sides.items():
+            check_shape(name, getattr(problem, name), (*b, *lengths[side]))
+        for name in finite:
+            check_finite(name, getattr(problem, name))
+
+    return validate
+
+
 BATCH_METHODS = ("auto", "vmap", "map", "split")
 
 

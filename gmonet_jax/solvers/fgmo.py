@@ -32,7 +32,7 @@ import jax.numpy as jnp
 
 from gmonet_jax.config import FGMOConfig
 from gmonet_jax.solvers import costs
-from gmonet_jax.solvers._common import NEG, check_costs, check_finite, check_shape, resolve_batch_method
+from gmonet_jax.solvers._common import NEG, problem_checker, resolve_batch_method
 from gmonet_jax.solvers.core import (
     batch_map,
     epsilon_schedule,
@@ -190,12 +190,7 @@ def fgmo_solve(problem: FGMOProblem, config: FGMOConfig = _DEFAULT) -> FGMOOutpu
     )
 
 
-def _validate(problem: FGMOProblem, batched: bool) -> None:
-    b, n, m = check_costs(problem, batched)
-    check_shape("row_mask", problem.row_mask, (*b, n))
-    check_shape("col_mask", problem.col_mask, (*b, m))
-    for name in ("cost_pq", "cost_p", "cost_q"):
-        check_finite(name, getattr(problem, name))
+_validate = problem_checker({"row_mask": "n", "col_mask": "m"}, finite=("cost_pq", "cost_p", "cost_q"))
 
 
 _front = make_front_end(fgmo_solve, _validate, FGMOConfig)

@@ -32,7 +32,7 @@ import numpy as np
 
 from gmonet_jax.config import PGMOConfig
 from gmonet_jax.solvers import costs
-from gmonet_jax.solvers._common import NEG, check_costs, check_finite, check_shape, is_concrete, safe_log
+from gmonet_jax.solvers._common import NEG, is_concrete, problem_checker, safe_log
 from gmonet_jax.solvers.core import epsilon_schedule, log_scaling, make_front_end, round_to_polytope
 
 _DEFAULT = PGMOConfig()
@@ -216,13 +216,11 @@ def pgmo_solve(problem: PGMOProblem, config: PGMOConfig = _DEFAULT) -> PGMOOutpu
     )
 
 
+_check_fields = problem_checker({"p": "n", "q": "m", "mass": ""}, finite=PGMOProblem._fields)
+
+
 def _validate(problem: PGMOProblem, batched: bool) -> None:
-    b, n, m = check_costs(problem, batched)
-    check_shape("p", problem.p, (*b, n))
-    check_shape("q", problem.q, (*b, m))
-    check_shape("mass", problem.mass, b)
-    for name in PGMOProblem._fields:
-        check_finite(name, getattr(problem, name))
+    _check_fields(problem, batched)
     if all(is_concrete(getattr(problem, k)) for k in ("p", "q", "mass")):
         p, q, s = np.asarray(problem.p), np.asarray(problem.q), np.asarray(problem.mass)
         if np.any(p < 0) or np.any(q < 0):

@@ -98,6 +98,8 @@ def test_no_nan_small_eps_large_costs_and_bad_input():
         fgmo.solve(prob._replace(cost_q=prob.cost_q[:3]), CFG)
     with pytest.raises(ValueError, match="cost_pq"):
         fgmo.solve(prob._replace(cost_pq=prob.cost_pq.at[1, 1].set(jnp.inf)), CFG)
+    with pytest.raises(ValueError, match="'col_mask' has shape \\(15,\\), expected \\(16,\\)"):
+        fgmo.solve(prob._replace(col_mask=prob.col_mask[:15]), CFG)
     with pytest.raises(ValueError, match="polytope"):
         fgmo.fgmo_solve(prob, CFG.replace(polytope="banana"))
     # N = 1

@@ -174,6 +174,12 @@ def test_degenerate_inputs():
         pgmo.solve(prob._replace(cost_p=prob.cost_p[:5, :5]), CFG)
     with pytest.raises(ValueError, match="cost_pq"):
         pgmo.solve(prob._replace(cost_pq=prob.cost_pq.at[0, 0].set(jnp.nan)), CFG)
+    with pytest.raises(ValueError, match="'q' has shape \\(5,\\), expected \\(6,\\)"):
+        pgmo.solve(prob._replace(q=prob.q[:5]), CFG)
+    with pytest.raises(ValueError, match="'mass' has shape \\(1,\\), expected \\(\\)"):
+        pgmo.solve(prob._replace(mass=jnp.asarray([0.5])), CFG)
+    with pytest.raises(ValueError, match="'p' contains NaN"):
+        pgmo.solve(prob._replace(p=prob.p.at[0].set(jnp.nan)), CFG)
     # traced mass: documented clamp to [min_mass, 1] * min(sum p, sum q), no NaN
     f = jax.jit(lambda s: pgmo.pgmo_solve(prob._replace(mass=s), CFG).plan.sum())
     np.testing.assert_allclose(float(f(0.0)), CFG.min_mass, rtol=1e-4)
