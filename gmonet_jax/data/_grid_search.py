@@ -109,23 +109,108 @@ def _bin_queries(queries, origin, h, dims, f=1):  # pragma: no cover - compiled
     return order, starts
 
 
-# nnan/ninf/nsz let LLVM vectorise the minimum reduction of the nearest search; no reassociation or contraction,
-# so every squared distance is computed exactly as in the reference order (the strict d^2 < r^2 test is exact)
-@nb.njit(nogil=True, cache=True, fastmath={"nnan", "ninf", "nsz"})
-def _search(queries, sx, sy, sz, order, cell_start, cell_end, origin, h, dims, radius, limit, sort,
-            out, f):  # pragma: no cover - compiled
-    r2 = radius * radius
+# nnan/ninf/nsz let LLVM vectorise the distance loop and its minimum; no reassociation or contraction, so every
+# squared distance is computed exactly as in the reference order (the strict d^2 < r^2 test is exact)
+_FAST = {"nnan", "ninf", "nsz"}
+
+
+@nb.njit(nogil=True, cache=True, fastmath=_FAST)
+def _block_d2(m, xs, ys, zs, qx, qy, qz, d2, r2):  # pragma: no cover - compiled
+    """Squared distances of the ``m`` gathered points to the query into ``d2``; returns how many are < r^2."""
+    cnt = 0
+    for k in range(m):
+        ex = xs[k] - qx
+        ey = ys[k] - qy
+        ez = zs[k] - qz
+        dk = ex * ex + ey * ey + ez * ez
+        d2[k] = dk
+        cnt += dk < r2
+    return cnt
+
+
+@nb.njit(nogil=True, cache=True, fastmath=_FAST)
+def _neighbour_row(q, m, ids, d2, r2, n, limit, sort, bd, bi, out):  # pragma: no cover - compiled
+    """Row ``q`` of :func:`_search` from the block's distances: the ``limit`` nearest within the radius (shadow n)."""
+    if limit == 1:  # nearest only: the minimum distance (a vectorised reduction), then the smallest index at it
+        mn = r2
+        for k in range(m):
+            mn = min(mn, d2[k])
+        bj = n
+        if mn < r2:
+            for k in range(m):
+                if d2[k] == mn and ids[k] < bj:
+                    bj = ids[k]
+        out[q, 0] = bj
+        return
+    cnt = 0
+    for k in range(m):  # branch-free compaction: store every candidate, advance when inside
+        bd[cnt] = d2[k]
+        bi[cnt] = ids[k]
+        cnt += d2[k] < r2
+    if cnt > limit:
+        _select(bd, bi, cnt, limit)
+        cnt = limit
+    if cnt > 1:
+        if sort:  # insertion sort by (distance, index)
+            for j in range(1, cnt):
+                d, i = bd[j], bi[j]
+                v = j - 1
+                while v >= 0 and _less(d, i, bd[v], bi[v]):
+                    bd[v + 1] = bd[v]
+                    bi[v + 1] = bi[v]
+                    v -= 1
+                bd[v + 1] = d
+                bi[v + 1] = i
+        else:  # the nearest to column 0 (branch-free)
+            best = 0
+            b2, bj = bd[0], bi[0]
+            for j in range(1, cnt):
+                dj, ij = bd[j], bi[j]
+                better = (dj < b2) | ((dj == b2) & (ij < bj))
+                best = j if better else best
+                b2 = dj if better else b2
+                bj = ij if better else bj
+            bd[0], bd[best] = bd[best], bd[0]
+            bi[0], bi[best] = bi[best], bi[0]
+    for j in range(cnt):
+        out[q, j] = bi[j]
+    for j in range(cnt, limit):
+        out[q, j] = n
+
+
+@nb.njit(nogil=True, cache=True)
+def _pair_row(q, m, ids, d2, r2, first, qi, sj, dd):  # pragma: no cover - compiled
+    """Row ``q`` of :func:`_pairs`: its hits written from offset ``first``, by support index."""
+    w = first
+    for k in range(m):
+        if d2[k] < r2:
+            j, d = ids[k], d2[k]
+            v = w - 1  # insertion by support index (rows are short)
+            while v >= first and sj[v] > j:
+                sj[v + 1] = sj[v]
+                dd[v + 1] = dd[v]
+                v -= 1
+            sj[v + 1] = j
+            dd[v + 1] = d
+            qi[w] = q
+            w += 1
+
+
+_NEIGHBOURS, _COUNT, _WRITE = 0, 1, 2  # what _scan does with each query's block distances
+
+
+@nb.njit(nogil=True, cache=True, fastmath=_FAST)
+def _scan(mode, queries, sx, sy, sz, order, cell_start, cell_end, dims, f, r2, qorder, qstarts,
+          limit, sort, out, counts, offsets, qi, sj, dd):  # pragma: no cover - compiled
+    """The one pass over the occupied query cells: gather a cell's block once, then per query its distances and,
+    by ``mode``, its neighbour row (``out``), its hit count (``counts``) or its hits (at ``offsets``)."""
     n = sx.shape[0]
-    qorder, qstarts = _bin_queries(queries, origin, h, dims, f)
     qd0, qd1, qd2 = _qdims(dims, f)
     ncell = qd0 * qd1 * qd2
     xs, ys, zs, ids, d2 = _block_buffers(n)
-    bd = np.empty(max(n, 1))
-    bi = np.empty(max(n, 1), np.int64)
-    for u in range(qstarts[ncell], qstarts[ncell + 1]):  # out of reach: no neighbours
-        q = qorder[u]
-        for j in range(limit):
-            out[q, j] = n
+    scratch = max(n, 1) if mode == _NEIGHBOURS else 1
+    bd = np.empty(scratch)
+    bi = np.empty(scratch, np.int64)
     for c in range(ncell):
         u0, u1 = qstarts[c], qstarts[c + 1]
         if u0 == u1:
@@ -133,62 +218,30 @@ def _search(queries, sx, sy, sz, order, cell_start, cell_end, origin, h, dims, r
         m = _gather(c, qd1, qd2, f, sx, sy, sz, order, cell_start, cell_end, dims, xs, ys, zs, ids)
         for u in range(u0, u1):
             q = qorder[u]
-            qx, qy, qz = queries[q, 0], queries[q, 1], queries[q, 2]
-            if limit == 1:  # nearest only: vectorised minimum, then the smallest index at that distance
-                mn = r2
-                for k in range(m):
-                    ex = xs[k] - qx
-                    ey = ys[k] - qy
-                    ez = zs[k] - qz
-                    dk = ex * ex + ey * ey + ez * ez
-                    d2[k] = dk
-                    mn = min(mn, dk)
-                bj = n
-                if mn < r2:
-                    for k in range(m):
-                        if d2[k] == mn and ids[k] < bj:
-                            bj = ids[k]
-                out[q, 0] = bj
-                continue
-            for k in range(m):  # vectorised distances
-                ex = xs[k] - qx
-                ey = ys[k] - qy
-                ez = zs[k] - qz
-                d2[k] = ex * ex + ey * ey + ez * ez
-            cnt = 0
-            for k in range(m):  # branch-free compaction: store every candidate, advance when inside
-                bd[cnt] = d2[k]
-                bi[cnt] = ids[k]
-                cnt += d2[k] < r2
-            if cnt > limit:
-                _select(bd, bi, cnt, limit)
-                cnt = limit
-            if cnt > 1:
-                if sort:  # insertion sort by (distance, index)
-                    for j in range(1, cnt):
-                        d, i = bd[j], bi[j]
-                        v = j - 1
-                        while v >= 0 and _less(d, i, bd[v], bi[v]):
-                            bd[v + 1] = bd[v]
-                            bi[v + 1] = bi[v]
-                            v -= 1
-                        bd[v + 1] = d
-                        bi[v + 1] = i
-                else:  # the nearest to column 0 (branch-free)
-                    best = 0
-                    b2, bj = bd[0], bi[0]
-                    for j in range(1, cnt):
-                        dj, ij = bd[j], bi[j]
-                        better = (dj < b2) | ((dj == b2) & (ij < bj))
-                        best = j if better else best
-                        b2 = dj if better else b2
-                        bj = ij if better else bj
-                    bd[0], bd[best] = bd[best], bd[0]
-                    bi[0], bi[best] = bi[best], bi[0]
-            for j in range(cnt):
-                out[q, j] = bi[j]
-            for j in range(cnt, limit):
-                out[q, j] = n
+            cnt = _block_d2(m, xs, ys, zs, queries[q, 0], queries[q, 1], queries[q, 2], d2, r2)
+            if mode == _COUNT:
+                counts[q] = cnt
+            elif mode == _WRITE:
+                _pair_row(q, m, ids, d2, r2, offsets[q], qi, sj, dd)
+            else:
+                _neighbour_row(q, m, ids, d2, r2, n, limit, sort, bd, bi, out)
+
+
+@nb.njit(nogil=True, cache=True)
+def _search(queries, sx, sy, sz, order, cell_start, cell_end, origin, h, dims, radius, limit, sort,
+            out, f):  # pragma: no cover - compiled
+    """Every query's ``limit`` nearest support points within ``radius`` into ``out`` (shadow = support size)."""
+    n = sx.shape[0]
+    qorder, qstarts = _bin_queries(queries, origin, h, dims, f)
+    qd0, qd1, qd2 = _qdims(dims, f)
+    ncell = qd0 * qd1 * qd2
+    for u in range(qstarts[ncell], qstarts[ncell + 1]):  # out of reach: no neighbours
+        q = qorder[u]
+        for j in range(limit):
+            out[q, j] = n
+    empty_i = np.empty(0, np.int64)
+    _scan(_NEIGHBOURS, queries, sx, sy, sz, order, cell_start, cell_end, dims, f, radius * radius, qorder, qstarts,
+          limit, sort, out, empty_i, empty_i, empty_i, empty_i, np.empty(0, np.float64))
     return out
 
 
@@ -293,49 +346,6 @@ def _gather(c, qd1, qd2, f, sx, sy, sz, order, cell_start, cell_end, dims, xs, y
 
 
 @nb.njit(nogil=True, cache=True)
-def _pairs_pass(write, queries, sx, sy, sz, order, cell_start, cell_end, dims, f, r2, qorder, qstarts,
-                counts, offsets, qi, sj, dd):  # pragma: no cover - compiled
-    """One pass of :func:`_pairs` over the query cells: count hits per query, or write them at their offsets."""
-    n = sx.shape[0]
-    qd0, qd1, qd2 = _qdims(dims, f)
-    ncell = qd0 * qd1 * qd2
-    xs, ys, zs, ids, d2 = _block_buffers(n)
-    for c in range(ncell):
-        u0, u1 = qstarts[c], qstarts[c + 1]
-        if u0 == u1:
-            continue
-        m = _gather(c, qd1, qd2, f, sx, sy, sz, order, cell_start, cell_end, dims, xs, ys, zs, ids)
-        for u in range(u0, u1):
-            q = qorder[u]
-            qx, qy, qz = queries[q, 0], queries[q, 1], queries[q, 2]
-            cnt = 0
-            for k in range(m):
-                ex = xs[k] - qx
-                ey = ys[k] - qy
-                ez = zs[k] - qz
-                dk = ex * ex + ey * ey + ez * ez
-                d2[k] = dk
-                cnt += dk < r2
-            if not write:
-                counts[q] = cnt
-                continue
-            first = offsets[q]
-            w = first
-            for k in range(m):
-                if d2[k] < r2:
-                    j, d = ids[k], d2[k]
-                    v = w - 1  # insertion by support index (rows are short)
-                    while v >= first and sj[v] > j:
-                        sj[v + 1] = sj[v]
-                        dd[v + 1] = dd[v]
-                        v -= 1
-                    sj[v + 1] = j
-                    dd[v + 1] = d
-                    qi[w] = q
-                    w += 1
-
-
-@nb.njit(nogil=True, cache=True)
 def _pairs(queries, sx, sy, sz, order, cell_start, cell_end, origin, h, dims, radius, f):  # pragma: no cover
     """Every (query i, support j) with d^2 < r^2, grouped by query, support index ascending within a query.
 
@@ -346,9 +356,10 @@ def _pairs(queries, sx, sy, sz, order, cell_start, cell_end, origin, h, dims, ra
     qorder, qstarts = _bin_queries(queries, origin, h, dims, f)
     counts = np.zeros(nq, np.int64)
     offsets = np.zeros(nq, np.int64)
+    no_rows = np.empty((0, 1), np.int32)
     empty_i = np.empty(0, np.int64)
-    _pairs_pass(False, queries, sx, sy, sz, order, cell_start, cell_end, dims, f, r2, qorder, qstarts,
-                counts, offsets, empty_i, empty_i, np.empty(0, np.float64))
+    _scan(_COUNT, queries, sx, sy, sz, order, cell_start, cell_end, dims, f, r2, qorder, qstarts, 0, False,
+          no_rows, counts, offsets, empty_i, empty_i, np.empty(0, np.float64))
     acc = 0
     for q in range(nq):
         offsets[q] = acc
@@ -356,8 +367,8 @@ def _pairs(queries, sx, sy, sz, order, cell_start, cell_end, origin, h, dims, ra
     qi = np.empty(acc, np.int64)
     sj = np.empty(acc, np.int64)
     dd = np.empty(acc, np.float64)
-    _pairs_pass(True, queries, sx, sy, sz, order, cell_start, cell_end, dims, f, r2, qorder, qstarts,
-                counts, offsets, qi, sj, dd)
+    _scan(_WRITE, queries, sx, sy, sz, order, cell_start, cell_end, dims, f, r2, qorder, qstarts, 0, False,
+          no_rows, counts, offsets, qi, sj, dd)
     return qi, sj, dd
 
 
