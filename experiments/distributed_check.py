@@ -9,13 +9,17 @@ Every process contributes its own rows (process i: rows of value i + 1) to one g
 devices of all processes (``jax.make_array_from_process_local_data``); a jitted sum over it must equal
 sum_i (i + 1) x rows. Process 0 prints the result; exit 0 when every process agrees. On CPU the collectives
 run on gloo (``gmonet_jax.distributed``). ``--fail-process I`` makes process I exit with status 1 before the
-reduction (the fault test): the others must stop too, not wait forever.
+reduction (the fault test): the others must stop too, not wait forever. ``--checkpoint DIR`` also saves that array
+with every process taking part, into the periodic and the best checkpoint at the same step (as the end of a
+training epoch does; DIR must be one folder that every process sees, e.g. on a shared file system), restores it
+and checks the sum again.
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 from experiments.common import (
     add_distributed_args,
@@ -36,6 +40,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_distributed_args(p)
     p.add_argument("--rows", type=positive_int, default=4, help="rows each process contributes (default 4)")
     p.add_argument("--fail-process", type=nonneg_int, default=None, help="this process exits 1 (fault test)")
+    p.add_argument("--checkpoint", type=Path, default=None, metavar="DIR",
+                   help="also write, restore and check an orbax checkpoint of the array in DIR/checkpoints (a "
+                        "folder every process sees)")
     p.add_argument("--timeout", type=positive_int, default=60,
                    help="seconds to wait for the other processes at start-up (default 60)")
     add_verbose_arg(p)
@@ -77,6 +84,22 @@ def main(argv: list[str] | None = None) -> int:
               f"{glob.shape}: sum {total:g}, expected {expected:g} -> {'ok' if ok else 'WRONG'}", flush=True)
     if not ok:
         raise SystemExit(1)
+    if args.checkpoint is not None:
+        from gmonet_jax.checkpoint import Checkpointer
+
+        ckpt = Checkpointer(args.checkpoint)
+        state = {"x": glob}
+        ckpt.save(1, state, {"check": "distributed"})  # the same step into both managers, as an epoch's end
+        ckpt.save_best(1, state, {"check": "distributed"}, score=total)
+        ckpt.wait()
+        back, _ = ckpt.restore_latest(state)
+        ckpt.close()
+        again = float(jax.jit(jnp.sum)(back["x"]))
+        if index == 0:
+            print(f"checkpoint in {ckpt.root}: written by {count} processes, restored sum {again:g} -> "
+                  f"{'ok' if again == total else 'WRONG'}", flush=True)
+        if again != total:
+            raise SystemExit(1)
     return 0
 
 

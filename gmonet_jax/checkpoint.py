@@ -46,13 +46,19 @@ class Checkpointer:
     def __init__(self, workdir: str | Path, max_to_keep: int = 3, best_mode: str = "max"):
         root = Path(workdir).resolve() / "checkpoints"
         self.root = root
+        # Orbax names its cross-process barriers after the step folder; the end of an epoch saves the same step
+        # into both managers at once, so each manager gets its own barrier prefix (or the second barrier of a
+        # multi-process run fails as "already ongoing").
         self.latest = ocp.CheckpointManager(
-            root / "latest", options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True)
+            root / "latest", options=ocp.CheckpointManagerOptions(
+                max_to_keep=max_to_keep, create=True,
+                multiprocessing_options=ocp.options.MultiprocessingOptions(barrier_sync_key_prefix="latest")),
         )
         self.best = ocp.CheckpointManager(
             root / "best",
             options=ocp.CheckpointManagerOptions(
-                max_to_keep=1, create=True, best_fn=lambda m: m["score"], best_mode=best_mode
+                max_to_keep=1, create=True, best_fn=lambda m: m["score"], best_mode=best_mode,
+                multiprocessing_options=ocp.options.MultiprocessingOptions(barrier_sync_key_prefix="best"),
             ),
         )
 

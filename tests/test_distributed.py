@@ -30,6 +30,15 @@ def test_two_local_processes_build_one_global_array():
     assert "2 processes, 2 devices (cpu)" in p.stdout and "sum 27, expected 27 -> ok" in p.stdout
 
 
+def test_two_processes_write_the_periodic_and_best_checkpoint_of_one_step(tmp_path):
+    """Orbax names its cross-process barriers after the step folder: two managers saving one step at once (the end
+    of an epoch) must not share a barrier (that failed every fresh two-process run at its first epoch's end)."""
+    p, _ = _run("--local-processes", "2", "--rows", "2", "--checkpoint", str(tmp_path))
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert "written by 2 processes, restored sum 18 -> ok" in p.stdout
+    assert (tmp_path / "checkpoints" / "latest" / "1").is_dir() and (tmp_path / "checkpoints" / "best" / "1").is_dir()
+
+
 def test_a_failing_process_stops_the_other_in_bounded_time():
     p, seconds = _run("--local-processes", "2", "--fail-process", "1", timeout=120)
     assert p.returncode != 0
