@@ -51,3 +51,20 @@ def compile_cache(tmp_path_factory):
     env = dict(os.environ)
     env.setdefault("JAX_COMPILATION_CACHE_DIR", str(tmp_path_factory.mktemp("xla_cache")))
     return env
+
+
+@pytest.fixture(scope="session")
+def uninterrupted_run(tiny_synthetic_root, compile_cache, tmp_path_factory):
+    """The metrics rows of tests.training_runs' run, uninterrupted, on 1 process x 2 CPU devices."""
+    from gmonet_jax import distributed
+    from tests import training_runs as tr
+
+    wd = tmp_path_factory.mktemp("uninterrupted") / "run"
+    rc, _, err = tr.finish(tr.start_training(["--data-root", str(tiny_synthetic_root), "--workdir", str(wd)],
+                                             distributed.host_device_env(compile_cache, 2)))
+    assert rc == 0, err[-3000:]
+    rows = tr.metric_rows(wd)
+    assert [(r["kind"], r["step"]) for r in rows] == [("train", 1), ("train", 2), ("train", 3), ("val", 3),
+                                                      ("train", 4)]
+    return rows
+

@@ -14,6 +14,7 @@ import pytest
 from experiments import distributed_check
 from gmonet_jax import distributed
 from gmonet_jax.errors import InputError
+from tests import training_runs as tr
 
 
 def _run(*args, timeout=180):
@@ -69,76 +70,37 @@ def test_no_options_outside_a_cluster_is_one_process(monkeypatch):
 # Training and evaluation on two real processes (gloo collectives on CPU)
 
 REPO = Path(__file__).resolve().parents[1]
-TRAIN = ["--preset", "test", "--no-progress", "--workers", "0", "--epochs", "2", "--val-pairs", "3", "--val-rr-pairs",
-         "0", "--no-eval", "--set", "train.batch_size=2", "--set", "train.checkpoint_every=2"]
-LOSS_KEYS = ("loss", "circle", "pgm", "mbm", "overlap")
 
 
-def _env(compile_cache, devices: int | None):
-    return distributed.host_device_env(compile_cache, devices)
-
-
-def _train(args, env, timeout=600):
-    return subprocess.Popen([sys.executable, "-m", "experiments.train_3dmatch", *TRAIN, *args], cwd=REPO, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-
-
-def _finish(proc, timeout=600):
-    out, err = proc.communicate(timeout=timeout)
-    return proc.returncode, out, err
-
-
-def _metric_rows(workdir: Path) -> list[dict]:
-    return [json.loads(r) for r in (workdir / "metrics.jsonl").read_text().splitlines() if r.strip()]
-
-
-def _assert_same_losses(rows, reference):
-    assert [(r["kind"], r["step"]) for r in rows] == [(r["kind"], r["step"]) for r in reference]
-    for x, y in zip(reference, rows, strict=True):
-        for key in LOSS_KEYS:
-            assert y[key] == pytest.approx(x[key], rel=1e-5, abs=1e-7), (x["kind"], x["step"], key)
-
-
-@pytest.fixture(scope="module")
-def one_process_two_devices(tiny_synthetic_root, compile_cache, tmp_path_factory):
-    """The reference: 1 process x 2 CPU devices, 4 steps over 2 epochs (3 + 1) with a validation between,
-    sequential grouping."""
-    wd = tmp_path_factory.mktemp("dist") / "one"
-    rc, out, err = _finish(_train(["--data-root", str(tiny_synthetic_root), "--workdir", str(wd), "--max-steps", "4",
-                                   "--set", "train.grouping=sequential"], _env(compile_cache, 2)))
-    assert rc == 0, err[-3000:]
-    return _metric_rows(wd)
-
-
-def test_two_processes_train_like_one_process_and_survive_a_kill(one_process_two_devices, tiny_synthetic_root,
+def test_two_processes_train_like_one_process_and_survive_a_kill(uninterrupted_run, tiny_synthetic_root,
                                                                  compile_cache, tmp_path):
-    """2 processes x 1 CPU device against 1 process x 2 devices (same seed, global batch 2): steps 1-2 from two
-    processes started by hand, of which process 1 is killed after step 2's checkpoint - process 0 must stop by
-    itself, quickly - then steps 3-4 and the first epoch's validation from ``--resume --local-processes 2``. Every
-    row of the one metrics.jsonl equals the reference's to 1e-5. (One pair of runs checks both the equality and
-    the resume: each training run costs about a minute of CI.)"""
+    """2 processes x 1 CPU device against 1 process x 2 devices (tests.training_runs; same seed, global batch 2):
+    steps 1-2 from two processes started by hand, of which process 1 is killed after step 2's checkpoint - process
+    0 must stop by itself, quickly - then steps 3-4 and the first epoch's validation from ``--resume
+    --local-processes 2``. Every row of the one metrics.jsonl equals the reference's to 1e-5. (One pair of runs
+    checks both the equality and the resume: each training run costs about a minute of CI.)"""
     wd = tmp_path / "killed"
     port = distributed.free_port()
-    args = ["--data-root", str(tiny_synthetic_root), "--workdir", str(wd), "--max-steps", "4", "--kill-after-step",
-            "2", "--kill-process", "1", "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2"]
-    env = _env(compile_cache, None)
-    procs = [_train(args + ["--process-id", str(i)], env) for i in range(2)]
-    rc1, _, _ = _finish(procs[1])
+    args = ["--data-root", str(tiny_synthetic_root), "--workdir", str(wd), "--kill-after-step", "2", "--kill-process",
+            "1", "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2"]
+    env = distributed.host_device_env(compile_cache, None)
+    procs = [tr.start_training(args + ["--process-id", str(i)], env) for i in range(2)]
+    rc1, _, _ = tr.finish(procs[1])
     assert rc1 == -9  # process 1 killed itself after step 2's checkpoint
     t_kill = time.monotonic()
-    rc0, _, err0 = _finish(procs[0], timeout=120)
+    rc0, _, err0 = tr.finish(procs[0], timeout=120)
     assert rc0 == distributed.PEER_LOST_EXIT, err0[-3000:]
     assert time.monotonic() - t_kill < 60
     assert "another process of this run stopped or is unreachable" in err0 and "--resume" in err0
-    assert [r["step"] for r in _metric_rows(wd)] == [1, 2]
+    assert [r["step"] for r in tr.metric_rows(wd)] == [1, 2]
 
-    rc, out, err = _finish(_train(["--data-root", str(tiny_synthetic_root), "--workdir", str(wd), "--max-steps", "4",
-                                   "--resume", "--local-processes", "2"], env))
+    rc, out, err = tr.finish(tr.start_training(["--data-root", str(tiny_synthetic_root), "--workdir", str(wd),
+                                                "--resume", "--local-processes", "2"], env))
     assert rc == 0, err[-3000:]
     assert "2 processes" in out and out.count("[train] done") == 1  # process 0 alone reports
-    rows = _metric_rows(wd)
+    rows = tr.metric_rows(wd)
     assert [r["step"] for r in rows if r["kind"] == "train"] == [1, 2, 3, 4]
-    _assert_same_losses(rows, one_process_two_devices)  # the validation row included
+    tr.assert_same_losses(rows, uninterrupted_run)  # the validation row included
     assert json.loads((wd / "config.json").read_text())["train"]["grouping"] == "sequential"
     assert (wd / "curves.png").is_file()
 
@@ -150,7 +112,8 @@ def test_two_process_evaluation_equals_one_process(tiny_synthetic_root, compile_
     for n, extra in ((1, []), (2, ["--local-processes", "2"])):
         path = tmp_path / f"eval{n}.json"
         p = subprocess.run([sys.executable, "-m", "experiments.eval_3dmatch", *common, "--json", str(path), *extra],
-                           cwd=REPO, env=_env(compile_cache, None), capture_output=True, text=True, timeout=300)
+                           cwd=REPO, env=distributed.host_device_env(compile_cache, None), capture_output=True,
+                           text=True, timeout=300)
         assert p.returncode == 0, p.stderr[-3000:]
         out[n] = json.loads(path.read_text())
         assert p.stdout.count("RR (%)") == 1  # process 0 alone reports

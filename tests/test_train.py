@@ -4,8 +4,6 @@ NaN guard, numpy export of a trained checkpoint."""
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import jax
@@ -14,10 +12,11 @@ import numpy as np
 import optax
 import pytest
 
-from gmonet_jax import train
+from gmonet_jax import distributed, train
 from gmonet_jax.config import get_config
 from gmonet_jax.data.loader import make_batch, stack_batches
 from gmonet_jax.data.sources import ThreeDMatchSource
+from tests import training_runs as tr
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -25,13 +24,6 @@ REPO = Path(__file__).resolve().parents[1]
 def _rows(workdir: Path, kind: str = "train") -> list[dict]:
     return [json.loads(r) for r in (workdir / "metrics.jsonl").read_text().splitlines()
             if r.strip() and json.loads(r)["kind"] == kind]
-
-
-def _run(args, env, expect_rc=0):
-    proc = subprocess.run([sys.executable, "-m", "experiments.train_3dmatch", *args], cwd=REPO, env=env,
-                          capture_output=True, text=True, timeout=900)
-    assert proc.returncode == expect_rc, proc.stdout[-3000:] + proc.stderr[-3000:]
-    return proc
 
 
 def test_smoke_main_command_three_steps(tiny_synthetic_root, tmp_path):
@@ -68,22 +60,24 @@ def test_smoke_main_command_three_steps(tiny_synthetic_root, tmp_path):
     assert e.value.code == 2
 
 
-def test_resume_after_sigkill_matches_uninterrupted(tiny_synthetic_root, tmp_path, compile_cache):
-    common = ["--preset", "test", "--data-root", str(tiny_synthetic_root), "--no-progress", "--workers", "0",
-              "--max-steps", "4", "--set", "train.checkpoint_every=2"]
-    a, b = tmp_path / "a", tmp_path / "b"
-    _run(common + ["--workdir", str(a)], compile_cache)
-    killed = subprocess.run([sys.executable, "-m", "experiments.train_3dmatch", *common, "--workdir", str(b),
-                             "--kill-after-step", "2"], cwd=REPO, env=compile_cache, capture_output=True,
-                            text=True, timeout=900)
-    assert killed.returncode == -9, killed.stderr[-2000:]
-    assert [r["step"] for r in _rows(b)] == [1, 2]
-    _run(common + ["--workdir", str(b), "--resume"], compile_cache)
-    ra, rb = _rows(a), _rows(b)
-    assert [r["step"] for r in rb] == [1, 2, 3, 4]
-    for x, y in zip(ra, rb, strict=True):
-        for key in ("loss", "circle", "pgm", "mbm", "overlap"):
-            assert y[key] == pytest.approx(x[key], rel=1e-5, abs=1e-6), (x["step"], key)
+def test_resume_after_sigkill_matches_uninterrupted(uninterrupted_run, tiny_synthetic_root, tmp_path, compile_cache):
+    """tests.training_runs' run killed (SIGKILL) after step 2's checkpoint, then resumed: steps 3-4 and the first
+    epoch's validation equal the uninterrupted run's to 1e-5."""
+    wd = tmp_path / "killed"
+    args = ["--data-root", str(tiny_synthetic_root), "--workdir", str(wd)]
+    env = distributed.host_device_env(compile_cache, 2)
+    rc, _, err = tr.finish(tr.start_training([*args, "--kill-after-step", "2"], env))
+    assert rc == -9, err[-2000:]
+    assert [r["step"] for r in tr.metric_rows(wd)] == [1, 2]
+    rc, _, err = tr.finish(tr.start_training([*args, "--resume"], env))
+    assert rc == 0, err[-3000:]
+    tr.assert_same_losses(tr.metric_rows(wd), uninterrupted_run)
+
+
+def _batch_of_two_config():
+    """Preset ``test`` with batch_size 2: the data-parallel and the NaN-guard tests share its compiled step."""
+    cfg = get_config("test")
+    return cfg.replace(train=cfg.train.replace(batch_size=2))
 
 
 def _two_pair_batch(root, cfg):
@@ -96,8 +90,7 @@ def _two_pair_batch(root, cfg):
 def test_data_parallel_step_equals_single_device(tiny_synthetic_root):
     if jax.device_count() < 2:
         pytest.skip("needs XLA_FLAGS=--xla_force_host_platform_device_count=2 (set by conftest)")
-    cfg = get_config("test")
-    cfg = cfg.replace(train=cfg.train.replace(batch_size=2))
+    cfg = _batch_of_two_config()
     singles, batch = _two_pair_batch(tiny_synthetic_root, cfg)
     tx = train.make_optimizer(cfg.train, 10)
     state0 = train.init_state(cfg, singles[0], tx)
@@ -123,7 +116,7 @@ def test_data_parallel_step_equals_single_device(tiny_synthetic_root):
 
 
 def test_nan_guard_skips_update(tiny_synthetic_root):
-    cfg = get_config("test")
+    cfg = _batch_of_two_config()
     singles, batch = _two_pair_batch(tiny_synthetic_root, cfg)
     tx = train.make_optimizer(cfg.train, 10)
     state = train.init_state(cfg, singles[0], tx)
