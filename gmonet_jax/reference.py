@@ -37,7 +37,7 @@ from scipy.spatial import cKDTree
 
 from gmonet_jax.config import Config, get_config, validate_config
 from gmonet_jax.data.batch import Batch, PairSample
-from gmonet_jax.data.loader import make_batch
+from gmonet_jax.data.loader import make_batch, repad_batch
 from gmonet_jax.errors import InputError
 from gmonet_jax.geometry import apply_transform
 from gmonet_jax.model import attention, gmonet
@@ -402,6 +402,29 @@ def batch_from_stacked(inputs: Mapping[str, np.ndarray], num_stages: int, transf
                  corr_mask=np.zeros((1,), bool))
 
 
+def network_batch(batch: Batch, fine_level: int, like: Batch | None = None) -> Batch:
+    """``batch`` with only what the network reads: labels emptied (zeros, shadow indices, no correspondences) and
+    the upsampling cut to its nearest column (the decoder reads column 0 alone). With ``like``, re-padded to its
+    level budgets when they hold the pair, so that one compiled network serves both batches (the reference's
+    stacked pyramid comes unpadded, 36-40 upsampling columns wide; the pipeline's is padded to its size classes).
+    """
+    L = batch.num_levels
+    nc, nf = batch.points[L - 1].shape[1], batch.points[fine_level].shape[1]
+    shadow = np.asarray(batch.lengths, np.int32)[:, fine_level]
+    lean = batch._replace(
+        upsampling=tuple(np.ascontiguousarray(u[:, :, :1]) for u in batch.upsampling),
+        fine_overlap=np.zeros((2, nf), np.float32),
+        patches=np.broadcast_to(shadow[:, None, None], (2, nc, 1)).astype(np.int32),
+        patch_overlap=np.zeros((nc, nc), np.float32), corr=shadow[None].copy(), corr_mask=np.zeros((1,), bool))
+    if like is None:
+        return lean
+    budget = tuple(p.shape[1] for p in like.points) + (like.points[-1].shape[1], 1)
+    try:
+        return repad_batch(lean, budget, fine_level)
+    except ValueError:  # the other pyramid's budget cannot hold this one: a second compile, same numbers
+        return lean
+
+
 def stacked_rows(x: np.ndarray, lengths: np.ndarray) -> np.ndarray:
     """Our (2, N, ...) per-cloud rows -> the reference's stacked (n_ref + n_src, ...) order."""
     x = np.asarray(x)
@@ -597,7 +620,12 @@ def compare_folder(folder, *, tolerance: float = 1e-4, pipeline: bool = True, lo
                               "import": {"mapped": len(report.mapped), "unused": report.unused,
                                          "fresh": report.fresh}}
     ref_batch = batch_from_stacked(inputs, L, inputs.get("transform"))
-    values, coarse, seconds = network_taps(ref_batch)
+    ours_batch = None
+    if pipeline:
+        sample = PairSample(src=inputs["src_points"], ref=inputs["ref_points"], transform=inputs["transform"],
+                            meta={"scene": "reference", "src_id": 1, "ref_id": 0})
+        ours_batch = make_batch(sample, cfg.data, training=False)
+    values, coarse, seconds = network_taps(network_batch(ref_batch, fl, like=ours_batch))
     result["seconds_reference_pyramid"] = seconds
     # the embedding as the reference computes it (with the biases our attention omits because they cancel)
     for c, side in enumerate(("ref", "src")):
@@ -618,11 +646,8 @@ def compare_folder(folder, *, tolerance: float = 1e-4, pipeline: bool = True, lo
             np.stack([ri, si], 1), np.stack([taps["out.ref_node_corr_indices"], taps["out.src_node_corr_indices"]], 1),
             sc)
     if pipeline:
-        sample = PairSample(src=inputs["src_points"], ref=inputs["ref_points"], transform=inputs["transform"],
-                            meta={"scene": "reference", "src_id": 1, "ref_id": 0})
-        ours_batch = make_batch(sample, cfg.data, training=False)
         pyr, perms = compare_pyramid(ours_batch, inputs, L)
-        pvalues, _, _ = network_taps(ours_batch, perms)
+        pvalues, _, _ = network_taps(network_batch(ours_batch, fl), perms)
         pyr["taps"] = {k: _rel(v, taps[k]) for k, v in pvalues.items() if k in taps}
         pyr["max_rel"] = max(v["rel"] for v in pyr["taps"].values())
         result["pipeline"] = pyr
