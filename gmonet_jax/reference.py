@@ -566,33 +566,32 @@ def compare_pyramid(batch, inputs: Mapping[str, np.ndarray], num_stages: int) ->
     return report, perms
 
 
-def compare_folder(folder, *, tolerance: float = 1e-4, pipeline: bool = True, log=None) -> dict[str, Any]:
-    """Everything ``experiments.compare_reference`` reports for one reference folder (layout of
-    ``shared/reference/*``: ``snapshot.pth.tar``, ``inputs.npz``, ``taps.npz``, ``meta.json``)."""
-    log = log or logger.info
-    folder = Path(folder)
-    for name in ("snapshot.pth.tar", "inputs.npz", "taps.npz", "meta.json"):
+_FOLDER_FILES = ("snapshot.pth.tar", "inputs.npz", "taps.npz", "meta.json")
+
+
+def _read_folder(folder: Path) -> tuple[dict, dict, dict, dict]:
+    """(meta, inputs, taps, state_dict) of a reference folder; InputError naming a missing file."""
+    for name in _FOLDER_FILES:
         if not (folder / name).is_file():
-            raise InputError(f"{folder}: no {name} (a reference folder holds snapshot.pth.tar, inputs.npz, taps.npz, "
-                             "meta.json)")
+            raise InputError(f"{folder}: no {name} (a reference folder holds {', '.join(_FOLDER_FILES)})")
     meta = json.loads((folder / "meta.json").read_text())
     with np.load(folder / "inputs.npz", allow_pickle=False) as z:
         inputs = {k: z[k] for k in z.files}
     with np.load(folder / "taps.npz", allow_pickle=False) as z:
         taps = {k: z[k] for k in z.files}
-    sd = load_state_dict(folder / "snapshot.pth.tar")
-    preset = preset_from_meta(meta, inputs)
-    cfg, params, report = import_state_dict(sd, preset, source=str(folder / "snapshot.pth.tar"))
-    m = cfg.model
+    return meta, inputs, taps, load_state_dict(folder / "snapshot.pth.tar")
+
+
+def _network_tapper(params: dict, m):
+    """-> ``taps(batch, perms=None)``: (our value of every reference tap in the reference's stacked row order, the
+    two clouds' coarse features, seconds). ``perms``: per level and cloud, our row of each reference row."""
     L, cl, fl = m.num_stages, m.num_stages - 1, m.fine_level
     params_j = jax.tree.map(jnp.asarray, params)
     run = jax.jit(lambda p, b: _apply_with_taps(p, b, m))
 
-    def network_taps(batch, perms=None):
-        """Our values of every reference tap, in the reference's stacked row order."""
+    def taps(batch, perms=None):
         t0 = time.perf_counter()
-        out, ours = run(params_j, jax.tree.map(jnp.asarray, batch))
-        out, ours = jax.device_get((out, ours))
+        out, ours = jax.device_get(run(params_j, jax.tree.map(jnp.asarray, batch)))
         seconds = time.perf_counter() - t0
         lengths = np.asarray(batch.lengths)
 
@@ -615,52 +614,50 @@ def compare_folder(folder, *, tolerance: float = 1e-4, pipeline: bool = True, lo
         values["out.ref_feats_f"], values["out.src_feats_f"] = ff
         return values, cf, seconds
 
-    result: dict[str, Any] = {"reference": str(folder), "config": {"preset": preset.name, "stages": L,
-                                                                   "init_dim": m.init_dim, "hidden_dim": m.hidden_dim},
-                              "import": {"mapped": len(report.mapped), "unused": report.unused,
-                                         "fresh": report.fresh}}
-    ref_batch = batch_from_stacked(inputs, L, inputs.get("transform"))
-    ours_batch = None
-    if pipeline:
-        sample = PairSample(src=inputs["src_points"], ref=inputs["ref_points"], transform=inputs["transform"],
-                            meta={"scene": "reference", "src_id": 1, "ref_id": 0})
-        ours_batch = make_batch(sample, cfg.data, training=False)
-    values, coarse, seconds = network_taps(network_batch(ref_batch, fl, like=ours_batch))
-    result["seconds_reference_pyramid"] = seconds
-    # the embedding as the reference computes it (with the biases our attention omits because they cancel)
+    return taps
+
+
+def _tap_errors(values: dict, taps: dict) -> dict[str, dict[str, float]]:
+    return {key: _rel(value, taps[key]) for key, value in values.items() if key in taps}
+
+
+def _embedding_taps(params, ref_batch: Batch, m, taps: dict, sd) -> dict[str, np.ndarray]:
+    """The embedding rows as the reference computes them (with the biases our attention omits: they cancel)."""
+    cl, out = m.num_stages - 1, {}
     for c, side in enumerate(("ref", "src")):
         key = f"embedding_{side}_rows16"
         if key in taps:
             n = int(ref_batch.lengths[c, cl])
-            values[key] = reference_embedding(params, ref_batch.points[cl][c, :n], m, taps[key].shape[0], sd)
-    result["taps"] = {}
-    for key, value in values.items():
-        if key in taps:
-            result["taps"][key] = _rel(value, taps[key])
-    result["max_rel"] = max(v["rel"] for v in result["taps"].values())
-    if "out.ref_node_corr_indices" in taps:
-        k = len(taps["out.ref_node_corr_indices"])
-        cm = meta.get("coarse_matching", {})
-        ri, si, sc = coarse_matching(coarse[0], coarse[1], k, bool(cm.get("dual_normalization", True)))
-        result["coarse_matching"] = _set_agreement(
-            np.stack([ri, si], 1), np.stack([taps["out.ref_node_corr_indices"], taps["out.src_node_corr_indices"]], 1),
-            sc)
-    if pipeline:
-        pyr, perms = compare_pyramid(ours_batch, inputs, L)
-        pvalues, _, _ = network_taps(network_batch(ours_batch, fl), perms)
-        pyr["taps"] = {k: _rel(v, taps[k]) for k, v in pvalues.items() if k in taps}
-        pyr["max_rel"] = max(v["rel"] for v in pyr["taps"].values())
-        result["pipeline"] = pyr
-        if "out.gt_node_corr_indices" in taps:
-            ref_points = [[ref_batch.points[lv][c, : ref_batch.lengths[c, lv]] for c in range(2)] for lv in range(L)]
-            result["gt_node_corr"] = _gt_node_corr(ours_batch, perms, taps, fl, cfg.data.matching_radius,
-                                                   cfg.data.patch_k, ref_points)
-    if "out.matching_scores" in taps and "fine_matching" in meta:
-        fine = compare_fine_matching(folder)
-        fine["ok"] = bool(fine["log_assignment"]["rel"] <= tolerance and fine["jaccard"] >= 0.99
-                          and fine["estimated_transform"]["rel"] <= 10 * tolerance)
-        result["fine_matching"] = fine
-    result["tolerance"] = tolerance
+            out[key] = reference_embedding(params, ref_batch.points[cl][c, :n], m, taps[key].shape[0], sd)
+    return out
+
+
+def _coarse_agreement(coarse, taps: dict, meta: dict) -> dict[str, Any]:
+    """Our top-k superpoint matches from our coarse features against the reference's (ties aside)."""
+    k = len(taps["out.ref_node_corr_indices"])
+    dual = bool(meta.get("coarse_matching", {}).get("dual_normalization", True))
+    ri, si, sc = coarse_matching(coarse[0], coarse[1], k, dual)
+    ref_pairs = np.stack([taps["out.ref_node_corr_indices"], taps["out.src_node_corr_indices"]], 1)
+    return _set_agreement(np.stack([ri, si], 1), ref_pairs, sc)
+
+
+def _pipeline_report(ours_batch: Batch, ref_batch: Batch, inputs: dict, taps: dict, cfg: Config, network_taps
+                     ) -> tuple[dict[str, Any], dict[str, Any] | None]:
+    """Our own pyramid of the two input clouds against the reference's (point sets, row sets), the taps through
+    it (informative), and the GT superpoint correspondences when the folder has them."""
+    L, fl = cfg.model.num_stages, cfg.model.fine_level
+    pyr, perms = compare_pyramid(ours_batch, inputs, L)
+    pvalues, _, _ = network_taps(network_batch(ours_batch, fl), perms)
+    pyr["taps"] = _tap_errors(pvalues, taps)
+    pyr["max_rel"] = max(v["rel"] for v in pyr["taps"].values())
+    gt = None
+    if "out.gt_node_corr_indices" in taps:
+        ref_points = [[ref_batch.points[lv][c, : ref_batch.lengths[c, lv]] for c in range(2)] for lv in range(L)]
+        gt = _gt_node_corr(ours_batch, perms, taps, fl, cfg.data.matching_radius, cfg.data.patch_k, ref_points)
+    return pyr, gt
+
+
+def _checks(result: dict[str, Any], tolerance: float, pipeline: bool) -> dict[str, bool]:
     checks = {"taps": result["max_rel"] <= tolerance,
               "coarse_matching": result.get("coarse_matching", {}).get("ok", True),
               "fine_matching": result.get("fine_matching", {}).get("ok", True)}
@@ -669,8 +666,51 @@ def compare_folder(folder, *, tolerance: float = 1e-4, pipeline: bool = True, lo
                                 for lv in result["pipeline"]["levels"]
                                 for kind in ("neighbors", "subsampling", "upsampling"))
         checks["gt_node_corr"] = result.get("gt_node_corr", {}).get("ok", True)
-    result["checks"] = checks
-    result["ok"] = all(checks.values())
+    return checks
+
+
+def compare_folder(folder, *, tolerance: float = 1e-4, pipeline: bool = True) -> dict[str, Any]:
+    """Everything ``experiments.compare_reference`` reports for one reference folder (layout of
+    ``shared/reference/*``: ``snapshot.pth.tar``, ``inputs.npz``, ``taps.npz``, ``meta.json``).
+
+    Phases: import the snapshot; our network on the reference's pyramid (every tap, the embedding as the reference
+    computes it, the coarse matching); with ``pipeline``, our own pyramid of the input clouds against the
+    reference's; the fine matching and LGR on the folder's own patches; the checks against ``tolerance``."""
+    folder = Path(folder)
+    meta, inputs, taps, sd = _read_folder(folder)
+    preset = preset_from_meta(meta, inputs)
+    cfg, params, report = import_state_dict(sd, preset, source=str(folder / "snapshot.pth.tar"))
+    m = cfg.model
+    result: dict[str, Any] = {
+        "reference": str(folder),
+        "config": {"preset": preset.name, "stages": m.num_stages, "init_dim": m.init_dim, "hidden_dim": m.hidden_dim},
+        "import": {"mapped": len(report.mapped), "unused": report.unused, "fresh": report.fresh}}
+    network_taps = _network_tapper(params, m)
+    ref_batch = batch_from_stacked(inputs, m.num_stages, inputs.get("transform"))
+    ours_batch = None
+    if pipeline:
+        sample = PairSample(src=inputs["src_points"], ref=inputs["ref_points"], transform=inputs["transform"],
+                            meta={"scene": "reference", "src_id": 1, "ref_id": 0})
+        ours_batch = make_batch(sample, cfg.data, training=False)
+    values, coarse, result["seconds_reference_pyramid"] = network_taps(
+        network_batch(ref_batch, m.fine_level, like=ours_batch))
+    values.update(_embedding_taps(params, ref_batch, m, taps, sd))
+    result["taps"] = _tap_errors(values, taps)
+    result["max_rel"] = max(v["rel"] for v in result["taps"].values())
+    if "out.ref_node_corr_indices" in taps:
+        result["coarse_matching"] = _coarse_agreement(coarse, taps, meta)
+    if pipeline:
+        result["pipeline"], gt = _pipeline_report(ours_batch, ref_batch, inputs, taps, cfg, network_taps)
+        if gt is not None:
+            result["gt_node_corr"] = gt
+    if "out.matching_scores" in taps and "fine_matching" in meta:
+        fine = compare_fine_matching(folder)
+        fine["ok"] = bool(fine["log_assignment"]["rel"] <= tolerance and fine["jaccard"] >= 0.99
+                          and fine["estimated_transform"]["rel"] <= 10 * tolerance)
+        result["fine_matching"] = fine
+    result["tolerance"] = tolerance
+    result["checks"] = _checks(result, tolerance, pipeline)
+    result["ok"] = all(result["checks"].values())
     return result
 
 

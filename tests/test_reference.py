@@ -182,3 +182,10 @@ def test_full_width_state_dict_imports_into_its_preset(preset):
                                   sd["transformer.transformer.layers.1.attention.attention.proj_v.weight"].T)
     np.testing.assert_array_equal(np.asarray(imported.model.kernel_points[3]),
                                   sd["backbone.encoder2_2.KPConv.kernel_points"].astype(np.float64))
+
+
+def test_a_folder_missing_a_file_is_named(tmp_path):
+    (tmp_path / "snapshot.pth.tar").write_bytes(b"")
+    (tmp_path / "inputs.npz").write_bytes(b"")
+    with pytest.raises(InputError, match=r"no taps\.npz \(a reference folder holds snapshot\.pth\.tar, inputs\.npz"):
+        R.compare_folder(tmp_path)
