@@ -586,6 +586,10 @@ def _prepare_run(cfg, workdir: Path, train_source, val_source, *, resume, num_wo
         run.history = meta.get("history", run.history)
         run.step = run.saved_step = int(run.state.step)
         log(f"[train] resumed from step {run.step} (epoch {loader.epoch}, pair {loader.step})")
+        if tc.grouping == "class" and tc.batch_size > 1:
+            log("[train] note: with train.grouping 'class' and batch_size > 1 the resume is not exact: pairs that "
+                "were waiting for a full step of their size class at the checkpoint are skipped. "
+                "train.grouping=sequential resumes exactly.")
     if primary:
         if restored is not None and run.log_path.exists():  # drop rows written after the checkpoint
             keep = [r for r in run.log_path.read_text().splitlines()

@@ -18,8 +18,6 @@ from gmonet_jax.data.loader import make_batch, stack_batches
 from gmonet_jax.data.sources import ThreeDMatchSource
 from tests import training_runs as tr
 
-REPO = Path(__file__).resolve().parents[1]
-
 
 def _rows(workdir: Path, kind: str = "train") -> list[dict]:
     return [json.loads(r) for r in (workdir / "metrics.jsonl").read_text().splitlines()
