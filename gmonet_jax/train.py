@@ -43,6 +43,7 @@ from tqdm.auto import tqdm
 from gmonet_jax import distributed, losses
 from gmonet_jax.checkpoint import Checkpointer, WorkdirLock, prepare_workdir, read_newest_meta
 from gmonet_jax.config import Config, TrainConfig, config_differences, config_from_dict, config_to_dict
+from gmonet_jax.data.batch import Batch
 from gmonet_jax.data.loader import PairLoader, calibrate_budget_ladder, make_batch, repad_batch, stack_batches
 from gmonet_jax.data.pyramid import budget_ladder, choose_budget
 from gmonet_jax.data.sources import spread_subset
@@ -313,8 +314,9 @@ def plot_curves(log_path, png_path) -> None:
     plt.close(fig)
 
 
-def _group(items, batch_size: int, ladder=None, fine_level: int = 0):
-    """Group consecutive single-pair batches into steps of ``batch_size`` pairs with the same budget.
+class ClassGrouping:
+    """``train.grouping = "class"``: single-pair items become steps of ``batch_size`` pairs with the same budget,
+    resumably.
 
     Each budget class collects its own pending group, yielded when full. At the end of the epoch the pairs
     still pending (fewer than ``batch_size`` in each class) are not dropped: with ``ladder`` they are taken in
@@ -322,24 +324,50 @@ def _group(items, batch_size: int, ladder=None, fine_level: int = 0):
     pairs (``repad_batch``; no shape outside the ladder, so no new compilation). Only the last < ``batch_size`` pairs
     of an epoch are dropped (every step sees exactly ``batch_size`` pairs); the epoch order is a new
     permutation each epoch, so these are different pairs each time.
+
+    The pairs read but not yet in a step are part of a checkpoint: :meth:`state` gives their loader positions
+    (``epoch * n + step``) in arrival order and whether the epoch's leftovers are being taken (``flushing``: the
+    loader has already moved to the next epoch); :meth:`restore` puts the rebuilt pairs back, so a resumed run
+    forms the same steps as an uninterrupted one.
     """
-    pending: dict[tuple, list] = {}
-    arrival = 0
-    for meta, b in items:
-        key = b.budget()
-        pending.setdefault(key, []).append((arrival, meta, b))
-        arrival += 1
-        if len(pending[key]) == batch_size:
-            group = pending.pop(key)
-            yield [m for _, m, _ in group], stack_batches([x for _, _, x in group])
-    if ladder is None or batch_size == 1:
-        return
-    rest = sorted((x for g in pending.values() for x in g), key=lambda x: x[0])
-    for i in range(0, len(rest) - batch_size + 1, batch_size):
-        group = rest[i:i + batch_size]
-        levels = choose_budget([row for _, _, b in group for row in b.lengths], ladder)
-        budget = tuple(levels) + (levels[-1], group[0][2].budget()[-1])
-        yield [m for _, m, _ in group], stack_batches([repad_batch(b, budget, fine_level) for _, _, b in group])
+
+    def __init__(self, batch_size: int, ladder=None, fine_level: int = 0):
+        self.batch_size, self.ladder, self.fine_level = int(batch_size), ladder, int(fine_level)
+        self._pending: list[tuple[int, Any, Batch]] = []  # (position, meta, batch) in arrival order
+        self.flushing = False
+
+    def state(self) -> dict[str, Any]:
+        return {"pending": [k for k, _, _ in self._pending], "flushing": self.flushing}
+
+    def restore(self, items) -> None:
+        """``items``: (position, meta, batch) of :meth:`state`'s positions, in that order."""
+        self._pending = list(items)
+
+    def steps(self, items):
+        """(metas, stacked batch) for every full step of ``items`` = (position, meta, batch), then the leftovers."""
+        for item in items:
+            self._pending.append(item)
+            key = item[2].budget()
+            same = [x for x in self._pending if x[2].budget() == key]
+            if len(same) == self.batch_size:
+                self._pending = [x for x in self._pending if x[2].budget() != key]
+                yield [m for _, m, _ in same], stack_batches([b for _, _, b in same])
+        if self.ladder is None or self.batch_size == 1:
+            self._pending = []
+            return
+        self.flushing = True
+        while len(self._pending) >= self.batch_size:
+            group, self._pending = self._pending[:self.batch_size], self._pending[self.batch_size:]
+            levels = choose_budget([row for _, _, b in group for row in b.lengths], self.ladder)
+            budget = tuple(levels) + (levels[-1], group[0][2].budget()[-1])
+            yield ([m for _, m, _ in group],
+                   stack_batches([repad_batch(b, budget, self.fine_level) for _, _, b in group]))
+        self._pending, self.flushing = [], False
+
+
+def _group(items, batch_size: int, ladder=None, fine_level: int = 0):
+    """:class:`ClassGrouping` over (meta, batch) items, without positions or state (tests, one-off use)."""
+    return ClassGrouping(batch_size, ladder, fine_level).steps((i, m, b) for i, (m, b) in enumerate(items))
 
 
 def _group_sequential(items, share: int, ladder, fine_level: int = 0):
@@ -512,6 +540,7 @@ class _Run:
     primary: bool
     log: Any
     history: dict
+    grouping: ClassGrouping | None = None  # train.grouping "class" (its pending pairs are checkpointed)
     step: int = 0
     saved_step: int = -1
 
@@ -520,9 +549,24 @@ class _Run:
         return self.workdir / "metrics.jsonl"
 
     def meta(self) -> dict[str, Any]:
+        loader = self.loader.state()
+        if self.grouping is not None and self.grouping.flushing:  # the loader is done with the epoch, the steps not
+            loader.update(epoch=self.loader.epoch - 1, step=len(self.loader))
+        return {"config": config_to_dict(self.cfg), "loader": loader, "history": self.history, "step": self.step,
+                "grouping": self.grouping.state() if self.grouping is not None else None}
 
-        return {"config": config_to_dict(self.cfg), "loader": self.loader.state(), "history": self.history,
-                "step": self.step}
+    def resume_from(self, meta: dict[str, Any], step: int) -> None:
+        """Position, history and pending pairs of a checkpoint's :meth:`meta` (the state is restored apart)."""
+        self.loader.restore(meta["loader"])
+        self.history = meta.get("history", self.history)
+        self.step = self.saved_step = step
+        self.log(f"[train] resumed from step {step} (epoch {self.loader.epoch}, pair {self.loader.step})")
+        pending = (meta.get("grouping") or {}).get("pending")
+        if self.grouping is not None and pending:  # pairs read before the checkpoint, waiting for a step
+            self.grouping.restore((k, *self.loader.pair_at(k)) for k in pending)
+        elif self.grouping is not None and pending is None and self.cfg.train.batch_size > 1:
+            self.log("[train] note: this checkpoint predates saved pending pairs; pairs that were waiting for a "
+                     "full step of their size class at the checkpoint are skipped")
 
     def save_periodic(self) -> None:
         """A periodic checkpoint of the current step (at most one per step)."""
@@ -532,10 +576,10 @@ class _Run:
 
     def steps(self):
         """This epoch's remaining steps: (metas, host batch with this process's rows)."""
-        tc, fine = self.cfg.train, self.cfg.data.fine_level
-        if tc.grouping == "sequential":
-            return _group_sequential(self.loader.epoch_iter(), self.rows[1] - self.rows[0], self.ladder, fine)
-        return _group(self.loader.epoch_iter(), tc.batch_size, self.ladder, fine)
+        if self.grouping is None:  # "sequential": no pair is left between steps, so nothing to save
+            return _group_sequential(self.loader.epoch_iter(), self.rows[1] - self.rows[0], self.ladder,
+                                     self.cfg.data.fine_level)
+        return self.grouping.steps((self.loader.position(), m, b) for m, b in self.loader.epoch_iter())
 
 
 def _prepare_run(cfg, workdir: Path, train_source, val_source, *, resume, num_workers, val_pairs, log,
@@ -576,20 +620,14 @@ def _prepare_run(cfg, workdir: Path, train_source, val_source, *, resume, num_wo
     run = _Run(cfg=cfg, workdir=workdir, loader=loader, val_loader=val_loader, ladder=ladder, mesh=mesh,
                ckpt=Checkpointer(workdir, max_to_keep=tc.max_to_keep, best_mode="max"),
                state=replicate(state, mesh),  # restored in place: the checkpoint lands with the mesh's sharding
-               steps_per_epoch=steps_per_epoch, rows=rows, primary=primary, log=log, history={"best": None})
+               steps_per_epoch=steps_per_epoch, rows=rows, primary=primary, log=log, history={"best": None},
+               grouping=ClassGrouping(tc.batch_size, ladder, cfg.data.fine_level) if tc.grouping == "class" else None)
     restored = run.ckpt.restore_latest(run.state, log=log) if resume else None
     if resume and restored is None:
         log(f"[train] --resume: no checkpoint in {workdir / 'checkpoints'}; starting from scratch")
     if restored is not None:
         run.state, meta = restored
-        loader.restore(meta["loader"])
-        run.history = meta.get("history", run.history)
-        run.step = run.saved_step = int(run.state.step)
-        log(f"[train] resumed from step {run.step} (epoch {loader.epoch}, pair {loader.step})")
-        if tc.grouping == "class" and tc.batch_size > 1:
-            log("[train] note: with train.grouping 'class' and batch_size > 1 the resume is not exact: pairs that "
-                "were waiting for a full step of their size class at the checkpoint are skipped. "
-                "train.grouping=sequential resumes exactly.")
+        run.resume_from(meta, int(run.state.step))
     if primary:
         if restored is not None and run.log_path.exists():  # drop rows written after the checkpoint
             keep = [r for r in run.log_path.read_text().splitlines()

@@ -203,3 +203,91 @@ def test_optimizer_matches_pytorch_update_rule(optimizer):
             v = tc.adam_b2 * v + (1 - tc.adam_b2) * g * g
             w = w - tc.learning_rate * (m / (1 - tc.adam_b1**t)) / (np.sqrt(v / (1 - tc.adam_b2**t)) + 1e-8)
         np.testing.assert_allclose(np.asarray(p["w"]), w, rtol=1e-5, atol=1e-6)
+
+
+
+class _Repeat:
+    """``n`` pairs of a source, cycling through its pairs (the batches are replaced by the test anyway)."""
+
+    def __init__(self, source, n: int):
+        self.source, self.n = source, n
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __getitem__(self, i: int):
+        return self.source[i % len(self.source)]
+
+    def describe(self, i: int) -> dict:
+        return {"index": i}
+
+
+def _class_grouping_run(root, pattern: list[str], monkeypatch):
+    """A training run's step stream (no training) for train.grouping 'class', B = 2: the pair at position i of
+    epoch e has the size class ``pattern[e][i]`` (one of "SMLX", a four-class ladder) and a tag in its points."""
+    from gmonet_jax.data import loader as loader_mod
+    from gmonet_jax.data.loader import PairLoader, repad_batch
+    from tests.data.test_augment_loader import _two_class_batches
+
+    cfg, sample, (small, _) = _two_class_batches(root)
+    ladder = tuple(tuple(k * n for n in small) for k in (1, 2, 3, 4))
+    base = make_batch(sample, cfg, training=False, ladder=ladder)
+    by_class = {c: repad_batch(base, cls + (cls[-1], base.budget()[-1]), cfg.fine_level)
+                for c, cls in zip("SMLX", ladder, strict=True)}
+    order = {}
+
+    def tagged(sample, cfg, *, training, seed, epoch, ladder):
+        index = sample.meta["index"]
+        if epoch not in order:
+            order[epoch] = list(loader_mod.epoch_order(len(pattern[0]), seed, epoch, True))
+        b = by_class[pattern[epoch][order[epoch].index(index)]]
+        first = b.points[0].copy()
+        first[..., 0, 0] = 1000 * epoch + index
+        return b._replace(points=(first, *b.points[1:]))
+
+    monkeypatch.setattr(loader_mod, "make_batch", tagged)
+    full = get_config("test")
+    full = full.replace(data=cfg, train=full.train.replace(batch_size=2, grouping="class", epochs=len(pattern)))
+    source = _Repeat(ThreeDMatchSource(root, "train"), len(pattern[0]))
+    return train._Run(cfg=full, workdir=None, loader=PairLoader(source, cfg, training=True, seed=0, num_workers=0,
+                                                                 ladder=ladder),
+                      val_loader=None, ladder=ladder, mesh=None, ckpt=None, state=None, steps_per_epoch=0,
+                      rows=(0, 2), primary=True, log=lambda *_: None, history={"best": None},
+                      grouping=train.ClassGrouping(2, ladder, cfg.fine_level))
+
+
+def _take_steps(run, stop=None) -> list:
+    """(epoch, pair positions, budget, points) of every step until the last epoch ends or ``stop`` steps."""
+    out = []
+    while run.loader.epoch < run.cfg.train.epochs:
+        epoch = run.loader.epoch
+        for metas, b in run.steps():
+            out.append((epoch, [m["index"] for m in metas], b.budget(), b.points[0]))
+            if stop is not None and len(out) == stop:
+                return out
+    return out
+
+
+@pytest.mark.parametrize("pattern", [
+    ["SSSMMMLX", "SMSLLMXS"],  # a pair pending across steps; two leftover steps; a leftover step next epoch
+    ["SSSMMMLXS", "SMLXSSSMM"],  # odd epochs: a leftover step and a dropped pair in each
+], ids=["even", "odd"])
+def test_class_grouping_resumes_with_its_pending_pairs(tiny_synthetic_root, monkeypatch, pattern):
+    """train.grouping 'class', B = 2, four size classes: a run cut after any step and resumed from its checkpoint
+    meta (a JSON round trip) takes the same steps as an uninterrupted one - the same pairs at the same budgets,
+    in the same epochs - also when the cut falls between an epoch's leftover steps or before its dropped pair."""
+    whole = _take_steps(_class_grouping_run(tiny_synthetic_root, pattern, monkeypatch))
+    states = []
+    for cut in range(1, len(whole)):
+        first = _class_grouping_run(tiny_synthetic_root, pattern, monkeypatch)
+        done = _take_steps(first, stop=cut)
+        meta = json.loads(json.dumps(first.meta()))
+        states.append(meta["grouping"])
+        resumed = _class_grouping_run(tiny_synthetic_root, pattern, monkeypatch)
+        resumed.resume_from(meta, cut)
+        rest = _take_steps(resumed)
+        assert [x[:3] for x in done + rest] == [x[:3] for x in whole], cut
+        for x, y in zip(whole, done + rest, strict=True):
+            np.testing.assert_array_equal(x[3], y[3])
+    assert any(s["pending"] and not s["flushing"] for s in states), states  # the cuts cover every case
+    assert any(s["pending"] and s["flushing"] for s in states), states

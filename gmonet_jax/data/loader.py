@@ -402,6 +402,16 @@ class PairLoader:
             raise ValueError(f"loader state has seed {state['seed']}, this loader uses {self.seed}")
         self.epoch, self.step = int(state["epoch"]), int(state["step"])
 
+    def pair_at(self, k: int) -> tuple[dict[str, Any], Batch]:
+        """(meta, batch) of global position ``k = epoch * n + step``, built here, as :meth:`epoch_iter` yields it
+        (e.g. to rebuild pairs a checkpoint says were read but not yet used)."""
+        load = _LoadAt(self.source, self.cfg, self.training, self.seed, self.shuffle, self.ladder)
+        return self.source.describe(load.index_at(k)[1]), load(k)
+
+    def position(self) -> int:
+        """Global position ``epoch * n + step - 1`` of the pair :meth:`epoch_iter` yielded last."""
+        return self.epoch * len(self.source) + self.step - 1
+
     def _stream(self, start: int, stop: int, load: _LoadAt) -> Iterator[Batch]:
         """Batches of local ordinals start..stop-1 (:class:`_Positions`)."""
         if self.num_workers == 0:
