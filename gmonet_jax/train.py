@@ -343,6 +343,10 @@ class ClassGrouping:
         """``items``: (position, meta, batch) of :meth:`state`'s positions, in that order."""
         self._pending = list(items)
 
+    def steps_after_reading(self) -> bool:
+        """Whether the pairs pending now make another step once the epoch's pairs are all read."""
+        return self.ladder is not None and len(self._pending) >= self.batch_size > 1
+
     def steps(self, items):
         """(metas, stacked batch) for every full step of ``items`` = (position, meta, batch), then the leftovers."""
         for item in items:
@@ -568,6 +572,13 @@ class _Run:
             self.log("[train] note: this checkpoint predates saved pending pairs; pairs that were waiting for a "
                      "full step of their size class at the checkpoint are skipped")
 
+    def epoch_ends_here(self) -> bool:
+        """No step of this epoch follows the one just taken (its checkpoint then waits for the validation)."""
+        flushing = self.grouping is not None and self.grouping.flushing  # the loader is in the next epoch
+        if not (flushing or self.loader.at_epoch_end()):
+            return False
+        return self.grouping is None or not self.grouping.steps_after_reading()
+
     def save_periodic(self) -> None:
         """A periodic checkpoint of the current step (at most one per step)."""
         if self.saved_step != self.step:
@@ -639,8 +650,9 @@ def _prepare_run(cfg, workdir: Path, train_source, val_source, *, resume, num_wo
     return run
 
 
-def _train_epoch(run: _Run, logf, *, max_steps, on_step, progress: bool, shapes: set, t_start: float) -> None:
-    """The steps of one epoch (from the loader's position) until the epoch or ``max_steps`` ends."""
+def _train_epoch(run: _Run, logf, *, max_steps, on_step, progress: bool, shapes: set, t_start: float) -> bool:
+    """The steps of one epoch (from the loader's position) until the epoch or ``max_steps`` ends; whether the
+    epoch's steps ran out (so its validation is due)."""
 
 
     tc = run.cfg.train
@@ -667,12 +679,13 @@ def _train_epoch(run: _Run, logf, *, max_steps, on_step, progress: bool, shapes:
                     f"{int(run.state.bad_steps)} consecutive steps had a non-finite loss or gradient (last at step "
                     f"{run.step}); updates were skipped. Lower train.learning_rate or check the data. The last "
                     f"good state is in {run.workdir / 'checkpoints'}.")
-            if run.step % tc.checkpoint_every == 0:
-                run.save_periodic()
+            if run.step % tc.checkpoint_every == 0 and not run.epoch_ends_here():
+                run.save_periodic()  # (at an epoch's end the checkpoint follows the validation: _end_of_epoch)
             if on_step is not None:
                 on_step(run.step, run.ckpt)
             if max_steps is not None and run.step >= max_steps:
-                return  # (a natural epoch end exhausts the loader instead, so its validation runs)
+                return False
+    return True
 
 
 def _end_of_epoch(run: _Run, logf, *, epoch: int, val_rr_pairs: int) -> dict[str, float]:
@@ -713,9 +726,8 @@ def _train_locked(cfg, workdir: Path, train_source, val_source, *, resume, max_s
                 stack.enter_context(run.val_loader)
             while run.step < total_steps and run.loader.epoch < tc.epochs:
                 epoch = run.loader.epoch
-                _train_epoch(run, logf, max_steps=max_steps, on_step=on_step, progress=progress, shapes=shapes,
-                             t_start=t_start)
-                if run.loader.epoch == epoch:  # stopped mid-epoch by max_steps
+                if not _train_epoch(run, logf, max_steps=max_steps, on_step=on_step, progress=progress,
+                                    shapes=shapes, t_start=t_start):  # stopped mid-epoch by max_steps
                     break
                 last_val = _end_of_epoch(run, logf, epoch=epoch, val_rr_pairs=val_rr_pairs)
         run.save_periodic()

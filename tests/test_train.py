@@ -3,6 +3,7 @@ NaN guard, numpy export of a trained checkpoint."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -257,15 +258,36 @@ def _class_grouping_run(root, pattern: list[str], monkeypatch):
 
 
 def _take_steps(run, stop=None) -> list:
-    """(epoch, pair positions, budget, points) of every step until the last epoch ends or ``stop`` steps."""
+    """(epoch, pair positions, budget, points, epoch_ends_here) of every step until the last epoch ends or
+    ``stop`` steps."""
     out = []
     while run.loader.epoch < run.cfg.train.epochs:
         epoch = run.loader.epoch
         for metas, b in run.steps():
-            out.append((epoch, [m["index"] for m in metas], b.budget(), b.points[0]))
+            out.append((epoch, [m["index"] for m in metas], b.budget(), b.points[0], run.epoch_ends_here()))
             if stop is not None and len(out) == stop:
                 return out
     return out
+
+
+def _assert_epoch_ends(steps: list) -> None:
+    """``epoch_ends_here`` is true at the last step of each epoch and only there (where the periodic checkpoint
+    must wait for the validation)."""
+    last = [i == len(steps) - 1 or steps[i + 1][0] != s[0] for i, s in enumerate(steps)]
+    assert [s[4] for s in steps] == last
+
+
+def test_sequential_grouping_knows_the_last_step_of_an_epoch(tiny_synthetic_root, monkeypatch):
+    """train.grouping 'sequential', B = 2, 9 pairs: 4 steps an epoch (the ninth pair waits for no step)."""
+    from gmonet_jax.data.loader import PairLoader
+
+    run = _class_grouping_run(tiny_synthetic_root, ["SSSMMMLXS", "SMLXSSSMM"], monkeypatch)
+    run = dataclasses.replace(run, grouping=None, loader=PairLoader(run.loader.source, run.cfg.data, training=True,
+                                                                    seed=0, num_workers=0, ladder=run.ladder,
+                                                                    rows=(2, 0, 2)))
+    steps = _take_steps(run)
+    assert [s[0] for s in steps] == [0] * 4 + [1] * 4
+    _assert_epoch_ends(steps)
 
 
 @pytest.mark.parametrize("pattern", [
@@ -277,6 +299,7 @@ def test_class_grouping_resumes_with_its_pending_pairs(tiny_synthetic_root, monk
     meta (a JSON round trip) takes the same steps as an uninterrupted one - the same pairs at the same budgets,
     in the same epochs - also when the cut falls between an epoch's leftover steps or before its dropped pair."""
     whole = _take_steps(_class_grouping_run(tiny_synthetic_root, pattern, monkeypatch))
+    _assert_epoch_ends(whole)
     states = []
     for cut in range(1, len(whole)):
         first = _class_grouping_run(tiny_synthetic_root, pattern, monkeypatch)
@@ -287,7 +310,30 @@ def test_class_grouping_resumes_with_its_pending_pairs(tiny_synthetic_root, monk
         resumed.resume_from(meta, cut)
         rest = _take_steps(resumed)
         assert [x[:3] for x in done + rest] == [x[:3] for x in whole], cut
+        _assert_epoch_ends(done + rest)
         for x, y in zip(whole, done + rest, strict=True):
             np.testing.assert_array_equal(x[3], y[3])
     assert any(s["pending"] and not s["flushing"] for s in states), states  # the cuts cover every case
     assert any(s["pending"] and s["flushing"] for s in states), states
+
+
+def test_epoch_end_checkpoint_waits_for_the_validation(tiny_synthetic_root, monkeypatch, tmp_path):
+    """With a checkpoint every step, ``_train_epoch`` saves every step but the epoch's last (that one is saved
+    after the validation: a checkpoint taken before it made a resumed run validate the epoch again and fail on
+    the best checkpoint of that step, which already existed); it says whether the epoch ran out."""
+    import types
+
+    run = _class_grouping_run(tiny_synthetic_root, ["SSSMMMLX", "SMSLLMXS"], monkeypatch)
+    run.cfg = run.cfg.replace(train=run.cfg.train.replace(checkpoint_every=1))
+    run.state = types.SimpleNamespace(bad_steps=0)
+    saved = []
+    monkeypatch.setattr(train, "train_step", lambda state, batch, cfg, n: (state, (None, None)))
+    monkeypatch.setattr(train, "shard_batch", lambda batch, mesh: batch)
+    monkeypatch.setattr(train, "metrics_to_host", lambda m, extra: {"loss": 0.0})
+    monkeypatch.setattr(run, "save_periodic", lambda: saved.append(run.step))
+    with open(tmp_path / "metrics.jsonl", "w") as logf:
+        kw = dict(on_step=None, progress=False, shapes=set(), t_start=0.0)
+        assert train._train_epoch(run, logf, max_steps=None, **kw)  # epoch 1: 4 steps (2 of leftovers)
+        assert saved == [1, 2, 3] and run.step == 4
+        assert not train._train_epoch(run, logf, max_steps=7, **kw)  # stopped by max_steps, one step short
+        assert saved == [1, 2, 3, 5, 6, 7]

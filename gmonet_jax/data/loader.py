@@ -408,6 +408,11 @@ class PairLoader:
         load = _LoadAt(self.source, self.cfg, self.training, self.seed, self.shuffle, self.ladder)
         return self.source.describe(load.index_at(k)[1]), load(k)
 
+    def at_epoch_end(self) -> bool:
+        """Whether every pair of the current epoch that this loader builds has been yielded."""
+        pos = self.positions
+        return pos.ordinal(self.epoch, self.step) >= (self.epoch + 1) * pos.per_epoch
+
     def position(self) -> int:
         """Global position ``epoch * n + step - 1`` of the pair :meth:`epoch_iter` yielded last."""
         return self.epoch * len(self.source) + self.step - 1
