@@ -31,7 +31,7 @@ def build_parser() -> argparse.ArgumentParser:
     src.add_argument("--pairs", type=Path, help="folder of npz pair files (default: the synthetic test split)")
     src.add_argument("--data-root", type=Path, help="3DMatch root in the GeoTransformer layout (test split)")
     p.add_argument("--batch", type=positive_int, default=32, help="pairs per batched call (default 32)")
-    p.add_argument("--grouping", choices=("consistency", "patches"), default=None,
+    p.add_argument("--grouping", choices=("consistency", "patches", "reference"), default=None,
                    help="LGR's groups (eval.lgr_grouping; default: the checkpoint's config)")
     p.add_argument("--repeats", type=positive_int, default=3, help="timed repetitions (median; default 3)")
     p.add_argument("--json", type=Path, help="write the results here")

@@ -16,9 +16,13 @@ are read off the tensors, the rest of the configuration from ``meta.json``), the
     counted as ties), the GT superpoint-patch overlaps are compared (pairs that differ must involve a float32 tie
     of the reference's arithmetic), and the taps are reported (rows next to a tied neighbourhood differ).
 
+The reference's test-time estimator runs on device (``eval.lgr_grouping = "reference"``: coarse matching, learnable
+OT with dustbin, mutual top-k, LGR) from our network's outputs on (a) - checked: correspondences and estimated
+transform against the reference's - and on (b) (reported).
+
 Exit status 0 when every tap of (a) is within --tolerance and the checks of (a) and (b) pass, 1 otherwise, 2 for a
 bad folder. The JSON has ``taps`` ({name: {max_abs, rel}}), ``max_rel``, ``pipeline``, ``gt_node_corr``,
-``coarse_matching`` and ``checks``.
+``coarse_matching``, ``fine_matching``, ``registration`` and ``checks``.
 """
 
 from __future__ import annotations
@@ -47,6 +51,13 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _registration_line(r: dict, where: str, checked: bool = True) -> str:
+    verdict = ("ok" if r["ok"] else "MISMATCH") if checked else "informative, not checked"
+    return (f"registration on device (eval.lgr_grouping 'reference') {where}: {r['correspondences']} of "
+            f"{r['reference_correspondences']} correspondences (Jaccard {r['jaccard']:.3f}), estimated transform "
+            f"{r['estimated_transform']['rel']:.1e} relative ({verdict})")
+
+
 def table(result: dict) -> str:
     """One row per tap: max abs error, relative error, and whether it is within the tolerance."""
     tol = result["tolerance"]
@@ -72,6 +83,10 @@ def table(result: dict) -> str:
                          f"{lv['max_point_error']:.1e} m, {lv['max_point_error_rel']:.1e} relative); {rows}")
         lines.append(f"pipeline taps: max relative error {pyr['max_rel']:.2e} (rows near tied neighbourhoods "
                      "differ; informative, not checked)")
+        if "registration" in pyr:
+            lines.append(_registration_line(pyr["registration"], "through our pipeline", checked=False))
+    if "registration" in result:
+        lines.append(_registration_line(result["registration"], "on the reference's pyramid, our patches"))
     if "gt_node_corr" in result:
         g = result["gt_node_corr"]
         ra = g["reference_arithmetic"]

@@ -15,6 +15,7 @@ factory ``make(params, cfg) -> describe_fn`` named with ``--provider MODULE:FUNC
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib
 import json
 import math
@@ -83,7 +84,8 @@ def add_ransac_args(proto, *, samples_default: str) -> None:
                        help="ransac: the paper's protocol (N sampled points, Open3D RANSAC; the default); lgr: "
                             "local-to-global registration on the device, no sampling, reported once under 'all' "
                             "(needs --checkpoint; eval.lgr_* settings: eval.lgr_grouping=consistency groups "
-                            "length-consistent fine matches, =patches uses one group per superpoint match)")
+                            "length-consistent fine matches, =patches uses one group per superpoint match, =reference "
+                            "is the reference's own fine matching, the default of imported GeoTransformer weights)")
     proto.add_argument("--set", dest="overrides", action="append", default=[], metavar="eval.FIELD=VALUE",
                        help="override an evaluation setting of the preset, e.g. --set eval.lgr_seeds=512 "
                             "--set eval.lgr_grouping=patches (repeatable; parsed to the field's type and checked)")
@@ -173,6 +175,16 @@ def config_mismatches(ckpt: Config, preset: Config) -> list[str]:
             if (sec == "model" and name not in WEIGHT_FIELDS) or (sec == "data" and name in NETWORK_DATA_FIELDS)]
 
 
+def protocol_eval(ckpt: Config, protocol: str):
+    """The ``protocol`` preset's evaluation settings for a checkpoint's model; an imported GeoTransformer model
+    (layout "geotransformer") keeps its own ``lgr_*`` settings: the reference's estimator belongs to its layout."""
+    ev = get_config(protocol).eval
+    if ckpt.model.layout != "geotransformer":
+        return ev
+    return ev.replace(**{f.name: getattr(ckpt.eval, f.name) for f in dataclasses.fields(ev)
+                         if f.name.startswith("lgr_")})
+
+
 def resolve_preset(name: str | None, checkpoint: Path | None, protocol: str = "3dmatch"):
     """(config, whether a checkpoint must match it, the loaded checkpoint (params, config) or None).
 
@@ -190,7 +202,7 @@ def resolve_preset(name: str | None, checkpoint: Path | None, protocol: str = "3
         from gmonet_jax.checkpoint import load_params
 
         loaded = load_params(checkpoint)
-        cfg = loaded[1] if name is not None else loaded[1].replace(eval=get_config(protocol).eval)
+        cfg = loaded[1] if name is not None else loaded[1].replace(eval=protocol_eval(loaded[1], protocol))
         return cfg, False, loaded
     try:
         return get_config(name), True, None

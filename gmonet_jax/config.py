@@ -226,7 +226,9 @@ class EvalConfig(_Replace):
     estimator: str = "ransac"
     # how LGR's groups are made: "consistency" (registration.consistency: seeded groups of length-consistent fine
     # correspondences; GMONet's layout, see docs/interpretation.md) | "patches" (one group per superpoint match,
-    # registration.lgr.patch_correspondences: the reference's layout, needs trained coarse matching)
+    # registration.lgr.patch_correspondences: Sinkhorn on the patches' cosine similarities, needs trained coarse
+    # matching) | "reference" (registration.lgr.register_reference: the reference's own fine matching - learnable
+    # log-domain OT with dustbin on the raw fine features, mutual top-k - for imported GeoTransformer weights)
     lgr_grouping: str = "consistency"
     # consistency: points per cloud (highest predicted overlap) matched to all points of the other cloud; the
     # default exceeds the fine budgets, so every point is matched (fewer lose recall: docs/benchmarks.md)
@@ -245,6 +247,13 @@ class EvalConfig(_Replace):
     lgr_temperature: float = 0.1  # per-patch entropic OT on cosine similarities
     lgr_sinkhorn_iters: int = 10
     lgr_refinements: int = 10
+    # reference: the learned dustbin score (import_state_dict reads the snapshot's optimal_transport.alpha), the
+    # log-domain Sinkhorn iterations, the top-k per row / column, the probability threshold, mutual selection
+    lgr_ot_alpha: float = 1.0
+    lgr_ot_iters: int = 100
+    lgr_topk: int = 3
+    lgr_confidence: float = 0.05
+    lgr_mutual: bool = True
 
 
 # Solver temperatures used in training (every preset). The solvers' own defaults (PGMOConfig() eps 0.03,
@@ -433,24 +442,25 @@ REFERENCE_FINE_LEVEL = 1
 REFERENCE_FINE_DIM = 256
 
 
-def _reference_layout(base: Config, name: str, **data_changes) -> Config:
+def _reference_layout(base: Config, name: str, topk: int = 3, **data_changes) -> Config:
     """GeoTransformer's own network (the reference implementation's released model): the preset's backbone and
     transformer, the decoder from the backbone's coarse features to the second level (256 channels), no overlap
     heads, the reference's KPConv conventions. What ``experiments.import_geotransformer`` converts the released
-    weights into."""
+    weights into; evaluated with the reference's estimator (``eval.lgr_grouping = "reference"``, its fine matching
+    settings: ``topk`` 3 indoors, 2 on KITTI)."""
     fl = REFERENCE_FINE_LEVEL
     return base.replace(name=name, data=base.data.replace(fine_level=fl, **data_changes),
                         model=base.model.replace(layout="geotransformer", conventions="reference", fine_level=fl,
                                                  fine_dim=REFERENCE_FINE_DIM),
                         loss=base.loss.replace(use_overlap=False),
-                        eval=base.eval.replace(lgr_grouping="patches"))  # no overlap scores to pick candidates
+                        eval=base.eval.replace(lgr_grouping="reference", lgr_refinements=5, lgr_topk=topk))
 
 
 PRESETS = {"3dmatch": _3dmatch, "kitti": _kitti, "cpu_demo": _cpu_demo, "test": _test,
            "kitti_cpu": _kitti_cpu, "kitti_tiny": _kitti_tiny,
            "geotransformer_3dmatch": lambda: _reference_layout(_3dmatch(), "geotransformer_3dmatch", patch_k=64),
-           "geotransformer_kitti": lambda: _reference_layout(_kitti(), "geotransformer_kitti", patch_k=128,
-                                                             matching_radius=0.6)}
+           "geotransformer_kitti": lambda: _reference_layout(_kitti(), "geotransformer_kitti", topk=2,
+                                                             patch_k=128, matching_radius=0.6)}
 
 
 def get_config(name: str) -> Config:
@@ -685,7 +695,9 @@ FIELD_RULES: dict[tuple[str, str], tuple] = {
     ("eval", "ransac_iterations"): _GE1, ("eval", "ransac_confidence"): _UNIT, ("eval", "rr_threshold"): _POS,
     ("eval", "inlier_threshold"): _POS, ("eval", "fmr_threshold"): _POS,
     ("eval", "estimator"): _one_of("ransac", "lgr"), ("eval", "lgr_num_coarse"): _GE1,
-    ("eval", "lgr_grouping"): _one_of("consistency", "patches"), ("eval", "lgr_candidates"): _GE1,
+    ("eval", "lgr_grouping"): _one_of("consistency", "patches", "reference"),
+    ("eval", "lgr_ot_iters"): _GE1, ("eval", "lgr_topk"): _GE1, ("eval", "lgr_confidence"): _NONNEG,
+    ("eval", "lgr_candidates"): _GE1,
     ("eval", "lgr_seeds"): _GE1, ("eval", "lgr_degree_sample"): _GE1, ("eval", "lgr_shortlist"): _GE1,
     ("eval", "lgr_seed_spacing"): _NONNEG,
     ("eval", "lgr_seed_by"): _one_of("degree", "weight"), ("eval", "lgr_pool"): _GE1,

@@ -45,8 +45,9 @@ class NetworkDescriber:
     def register_lgr(self, sample: PairSample, eval_cfg=None) -> tuple[Registration, float, float]:
         """Network + local-to-global registration on device for one pair: (registration, seconds of the network
         incl. the batch, seconds of LGR). ``eval_cfg``: the ``lgr_*`` settings (default: the describer's config);
-        ``lgr_grouping`` picks the groups (``registration.device.register_lgr``)."""
-        ec = eval_cfg or self.cfg.eval
+        ``lgr_grouping`` picks the groups (``registration.device.register_lgr``); ``lgr_ot_alpha`` is a learned
+        weight of imported GeoTransformer models, so it is always the describer's own (its checkpoint's)."""
+        ec = (eval_cfg or self.cfg.eval).replace(lgr_ot_alpha=self.cfg.eval.lgr_ot_alpha)
         t0 = time.perf_counter()
         out, batch = self._device_outputs(sample)
         jax.block_until_ready(out)

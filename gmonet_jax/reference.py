@@ -37,11 +37,13 @@ from scipy.spatial import cKDTree
 
 from gmonet_jax.config import Config, get_config, validate_config
 from gmonet_jax.data.batch import Batch, PairSample
+from gmonet_jax.data.labels import superpoint_patches
 from gmonet_jax.data.loader import make_batch, repad_batch
 from gmonet_jax.errors import InputError
 from gmonet_jax.geometry import apply_transform
 from gmonet_jax.model import attention, gmonet
 from gmonet_jax.model.backbone import _stage_layers, layer_kernel_points, layer_names, reference_block_name
+from gmonet_jax.registration.device import register_lgr
 from gmonet_jax.registration.lgr import coarse_matches, lgr, log_optimal_transport, topk_correspondences
 from gmonet_jax.torch_checkpoint import load_state_dict
 
@@ -49,7 +51,7 @@ from gmonet_jax.torch_checkpoint import load_state_dict
 UNUSED_REASONS = {
     "transformer.embedding.embedding.div_term": "constant buffer of the sinusoidal embedding (checked equal to ours)",
     "optimal_transport.alpha": "dustbin score of the reference's learnable optimal transport in fine matching "
-                               "(not part of the feature network)",
+                               "(not part of the feature network: carried as eval.lgr_ot_alpha)",
 }
 _CANCEL_SOFTMAX = "adds a constant to every attention score of a row; cancels in the softmax"
 _CANCEL_GN = "per-channel bias before a GroupNorm with one channel per group; cancels in the normalisation"
@@ -266,6 +268,10 @@ def import_state_dict(sd: Mapping[str, np.ndarray], preset: Config, *, layout: s
             if path not in done:
                 _set(params, path, _get(fresh, path))
     _check_div_term(sd, cfg, report)
+    if "optimal_transport.alpha" in sd:  # the reference's fine matching (eval.lgr_grouping "reference") reads it
+        alpha = float(np.asarray(sd["optimal_transport.alpha"]).reshape(()))
+        cfg = cfg.replace(eval=cfg.eval.replace(lgr_ot_alpha=alpha))
+        report.notes.append(f"optimal_transport.alpha = {alpha:.6g} -> eval.lgr_ot_alpha")
     return cfg, params, report
 
 
@@ -311,7 +317,17 @@ def preset_from_meta(meta: Mapping[str, Any], inputs: Mapping[str, np.ndarray] |
         hidden_dim=int(gt["hidden_dim"]), output_dim=int(gt["output_dim"]),
         transformer_input_dim=int(gt["input_dim"]), init_dim=int(bb["init_dim"]), fine_dim=int(bb["output_dim"]),
         encoder_channels=tuple(int(bb["init_dim"]) * 2 ** (i + 1) for i in range(stages)))
-    return base.replace(name="reference_" + ("3dmatch" if stages == 4 else "kitti"), data=data, model=model)
+    fm, cm = meta.get("fine_matching", {}), meta.get("coarse_matching", {})
+    ev = base.eval  # the reference's estimator with the folder's settings (eval.lgr_grouping "reference")
+    ev = ev.replace(lgr_num_coarse=int(cm.get("num_correspondences", ev.lgr_num_coarse)),
+                    lgr_topk=int(fm.get("topk", ev.lgr_topk)),
+                    lgr_confidence=float(fm.get("confidence_threshold", ev.lgr_confidence)),
+                    lgr_mutual=bool(fm.get("mutual", ev.lgr_mutual)),
+                    lgr_acceptance_radius=float(fm.get("acceptance_radius", ev.lgr_acceptance_radius)),
+                    lgr_refinements=int(fm.get("num_refinement_steps", ev.lgr_refinements)),
+                    lgr_ot_iters=int(mc.get("num_sinkhorn_iterations", ev.lgr_ot_iters)))
+    return base.replace(name="reference_" + ("3dmatch" if stages == 4 else "kitti"), data=data, model=model,
+                        eval=ev)
 
 
 def synthetic_state_dict(cfg: Config, seed: int = 0) -> dict[str, np.ndarray]:
@@ -584,7 +600,8 @@ def _read_folder(folder: Path) -> tuple[dict, dict, dict, dict]:
 
 def _network_tapper(params: dict, m):
     """-> ``taps(batch, perms=None)``: (our value of every reference tap in the reference's stacked row order, the
-    two clouds' coarse features, seconds). ``perms``: per level and cloud, our row of each reference row."""
+    two clouds' coarse features, seconds, the network's ``Outputs``). ``perms``: per level and cloud, our row of
+    each reference row."""
     L, cl, fl = m.num_stages, m.num_stages - 1, m.fine_level
     params_j = jax.tree.map(jnp.asarray, params)
     run = jax.jit(lambda p, b: _apply_with_taps(p, b, m))
@@ -612,7 +629,7 @@ def _network_tapper(params: dict, m):
         values["out.ref_feats_c"], values["out.src_feats_c"] = cf
         _, ff = rows(ours[f"dec{fl}"], fl)
         values["out.ref_feats_f"], values["out.src_feats_f"] = ff
-        return values, cf, seconds
+        return values, cf, seconds, out
 
     return taps
 
@@ -647,20 +664,57 @@ def _pipeline_report(ours_batch: Batch, ref_batch: Batch, inputs: dict, taps: di
     it (informative), and the GT superpoint correspondences when the folder has them."""
     L, fl = cfg.model.num_stages, cfg.model.fine_level
     pyr, perms = compare_pyramid(ours_batch, inputs, L)
-    pvalues, _, _ = network_taps(network_batch(ours_batch, fl), perms)
+    pvalues, _, _, outputs = network_taps(network_batch(ours_batch, fl), perms)
     pyr["taps"] = _tap_errors(pvalues, taps)
     pyr["max_rel"] = max(v["rel"] for v in pyr["taps"].values())
     gt = None
     if "out.gt_node_corr_indices" in taps:
         ref_points = [[ref_batch.points[lv][c, : ref_batch.lengths[c, lv]] for c in range(2)] for lv in range(L)]
         gt = _gt_node_corr(ours_batch, perms, taps, fl, cfg.data.matching_radius, cfg.data.patch_k, ref_points)
-    return pyr, gt
+    return pyr, gt, outputs
+
+
+def _pyramid_patches(batch: Batch, cfg: Config, num_rows: int) -> np.ndarray:
+    """Our superpoint patches (``data.labels.superpoint_patches``) of a batch's own pyramid, (2, num_rows, k)
+    padded with each cloud's fine count (the reference's stacked pyramid comes without patches)."""
+    fl, cl = cfg.model.fine_level, cfg.model.num_stages - 1
+    out = np.empty((2, num_rows, cfg.data.patch_k), np.int32)
+    for c in range(2):
+        nf, nc = (int(batch.lengths[c, lv]) for lv in (fl, cl))
+        out[c] = nf
+        out[c, :nc] = superpoint_patches(np.asarray(batch.points[fl][c, :nf]), np.asarray(batch.points[cl][c, :nc]),
+                                         cfg.data.patch_k)
+    return out
+
+
+def _registration_report(outputs, patches: np.ndarray, lengths: np.ndarray, taps: dict, cfg: Config,
+                         tolerance: float) -> dict[str, Any]:
+    """The reference layout's estimator on device (``eval.lgr_grouping = "reference"``:
+    ``registration.lgr.register_reference``: coarse matching, learnable OT with dustbin, mutual top-k, LGR) from
+    our network's outputs and patches, against the reference's correspondences and estimated transform."""
+    fl = cfg.model.fine_level
+    res, corr = jax.device_get(register_lgr(jax.tree.map(jnp.asarray, outputs), jnp.asarray(patches),
+                                            jnp.asarray(lengths), fl, cfg.eval))
+    keep = np.asarray(corr.weights).reshape(-1) > 0
+    ours_ref, ours_src = (np.asarray(x).reshape(-1, 3)[keep] for x in (corr.ref, corr.src))
+    a, c = _point_pairs(ours_ref, ours_src), _point_pairs(taps["out.ref_corr_points"], taps["out.src_corr_points"])
+    out = {"correspondences": int(keep.sum()), "reference_correspondences": len(c),
+           "jaccard": len(a & c) / max(len(a | c), 1), "lgr_ok": bool(res.ok), "num_inliers": int(res.num_inliers),
+           "estimated_transform": _rel(np.asarray(res.transform), taps["out.estimated_transform"])}
+    out["ok"] = bool(out["jaccard"] >= 0.98 and out["estimated_transform"]["rel"] <= 10 * tolerance)
+    return out
+
+
+def _point_pairs(ref: np.ndarray, src: np.ndarray) -> set[tuple]:
+    """Correspondences as a set of rounded (ref point, src point) rows (ties of a top-k may differ)."""
+    return {tuple(np.round(np.r_[a, c], 5)) for a, c in zip(np.asarray(ref), np.asarray(src), strict=True)}
 
 
 def _checks(result: dict[str, Any], tolerance: float, pipeline: bool) -> dict[str, bool]:
     checks = {"taps": result["max_rel"] <= tolerance,
               "coarse_matching": result.get("coarse_matching", {}).get("ok", True),
-              "fine_matching": result.get("fine_matching", {}).get("ok", True)}
+              "fine_matching": result.get("fine_matching", {}).get("ok", True),
+              "registration": result.get("registration", {}).get("ok", True)}
     if pipeline:
         checks["pyramid"] = all(lv.get(kind, {}).get("other", 0) == 0 and lv["max_point_error_rel"] <= 1e-6
                                 for lv in result["pipeline"]["levels"]
@@ -692,17 +746,24 @@ def compare_folder(folder, *, tolerance: float = 1e-4, pipeline: bool = True) ->
         sample = PairSample(src=inputs["src_points"], ref=inputs["ref_points"], transform=inputs["transform"],
                             meta={"scene": "reference", "src_id": 1, "ref_id": 0})
         ours_batch = make_batch(sample, cfg.data, training=False)
-    values, coarse, result["seconds_reference_pyramid"] = network_taps(
+    values, coarse, result["seconds_reference_pyramid"], ref_outputs = network_taps(
         network_batch(ref_batch, m.fine_level, like=ours_batch))
     values.update(_embedding_taps(params, ref_batch, m, taps, sd))
     result["taps"] = _tap_errors(values, taps)
     result["max_rel"] = max(v["rel"] for v in result["taps"].values())
     if "out.ref_node_corr_indices" in taps:
         result["coarse_matching"] = _coarse_agreement(coarse, taps, meta)
+    registers = "out.estimated_transform" in taps and cfg.eval.lgr_grouping == "reference"
+    if registers:  # the reference's pyramid, with our patches of it
+        patches = _pyramid_patches(ref_batch, cfg, ref_outputs.coarse_mask.shape[1])
+        result["registration"] = _registration_report(ref_outputs, patches, ref_batch.lengths, taps, cfg, tolerance)
     if pipeline:
-        result["pipeline"], gt = _pipeline_report(ours_batch, ref_batch, inputs, taps, cfg, network_taps)
+        result["pipeline"], gt, outputs = _pipeline_report(ours_batch, ref_batch, inputs, taps, cfg, network_taps)
         if gt is not None:
             result["gt_node_corr"] = gt
+        if registers:  # informative: rows near tied neighbourhoods of our pyramid differ
+            result["pipeline"]["registration"] = _registration_report(outputs, ours_batch.patches, ours_batch.lengths,
+                                                                      taps, cfg, tolerance)
     if "out.matching_scores" in taps and "fine_matching" in meta:
         fine = compare_fine_matching(folder)
         fine["ok"] = bool(fine["log_assignment"]["rel"] <= tolerance and fine["jaccard"] >= 0.99
@@ -898,8 +959,7 @@ def compare_fine_matching(folder) -> dict[str, Any]:
     b, i, j = np.nonzero(corr)
     knn_r, knn_s = taps["out.ref_node_corr_knn_points"], taps["out.src_node_corr_knn_points"]
     ours_ref, ours_src, ours_w = knn_r[b, i], knn_s[b, j], np.asarray(prob)[b, i, j]
-    key = lambda r, s: {tuple(np.round(np.r_[a, c], 5)) for a, c in zip(r, s, strict=True)}  # noqa: E731
-    a, c = key(ours_ref, ours_src), key(taps["out.ref_corr_points"], taps["out.src_corr_points"])
+    a, c = _point_pairs(ours_ref, ours_src), _point_pairs(taps["out.ref_corr_points"], taps["out.src_corr_points"])
     out = {"reference": str(folder), "log_assignment": ot_err, "correspondences": int(len(b)),
            "reference_correspondences": int(len(taps["out.ref_corr_points"])),
            "jaccard": len(a & c) / max(len(a | c), 1)}

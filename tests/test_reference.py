@@ -80,6 +80,17 @@ def test_fine_matching_and_lgr_match_the_reference(comparison):
     assert result["checks"]["fine_matching"]
 
 
+def test_device_estimator_matches_the_reference_from_our_outputs(comparison):
+    """``eval.lgr_grouping = "reference"`` (registration.lgr.register_reference) from our network's outputs on the
+    reference's pyramid, with our patches of it: the reference's correspondences and estimated transform (its
+    settings read off meta.json); through our own pipeline it is reported."""
+    _, result = comparison
+    r = result["registration"]
+    assert r["lgr_ok"] and r["jaccard"] >= 0.98 and r["estimated_transform"]["rel"] < 1e-3, r
+    assert r["correspondences"] > 0 and result["checks"]["registration"]
+    assert "estimated_transform" in result["pipeline"]["registration"]
+
+
 def test_omitted_biases_cancel_on_the_fixture():
     """Biases our model leaves out (before a one-channel-per-group GroupNorm; the key projection, which only
     shifts each softmax row) change nothing when put back with the reference's values."""
@@ -175,8 +186,12 @@ def test_full_width_state_dict_imports_into_its_preset(preset):
     cfg = get_config(preset)
     sd = R.synthetic_state_dict(cfg, seed=1)
     assert len(sd) == (269 if preset.endswith("3dmatch") else 316)  # the released 3DMatch model has 269 tensors
+    sd["optimal_transport.alpha"] = np.asarray(0.75, np.float32)
     imported, params, report = R.import_state_dict(sd, cfg)
     assert config_mismatches(imported, cfg) == []
+    # the learned dustbin score travels in the config, for the reference's estimator
+    assert imported.eval.lgr_ot_alpha == 0.75 and imported.eval.lgr_grouping == "reference"
+    assert imported.eval.lgr_topk == (3 if preset.endswith("3dmatch") else 2)
     assert len(report.mapped) + len(report.unused) == len(sd) and not report.fresh
     np.testing.assert_array_equal(params["transformer"]["blocks"][1]["v"]["w"],
                                   sd["transformer.transformer.layers.1.attention.attention.proj_v.weight"].T)

@@ -33,6 +33,8 @@ class Outputs(NamedTuple):
     fine_overlap_logits:   (2, Nf) float32.
     fine_overlap:          (2, Nf) float32 sigmoid of the logits.
     fine_mask:             (2, Nf) bool real fine points.
+    fine_norms:            (2, Nf) float32 the fine features' norms before the normalisation (the reference
+                           layout's fine matching reads the raw features, ``fine_feats * fine_norms[..., None]``).
     coarse_points:         (2, Nc, 3) float32 superpoints.
     coarse_feats:          (2, Nc, D) float32, L2-normalised.
     coarse_overlap_logits: (2, Nc) float32.
@@ -45,6 +47,7 @@ class Outputs(NamedTuple):
     fine_overlap_logits: jax.Array
     fine_overlap: jax.Array
     fine_mask: jax.Array
+    fine_norms: jax.Array
     coarse_points: jax.Array
     coarse_feats: jax.Array
     coarse_overlap_logits: jax.Array
@@ -144,6 +147,7 @@ def apply(params: dict, batch, config: ModelConfig, taps: dict | None = None) ->
         fine_overlap_logits=f_logit,
         fine_overlap=f_score,
         fine_mask=f_mask,
+        fine_norms=jnp.linalg.norm(fine_feats, axis=-1),
         coarse_points=batch.points[cl],
         coarse_feats=l2_normalize(coarse),
         coarse_overlap_logits=c_logit,

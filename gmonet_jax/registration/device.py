@@ -3,8 +3,10 @@ with the groups chosen by ``eval.lgr_grouping`` (pure JAX; jit and vmap over pai
 
 * ``"consistency"`` - :func:`registration.consistency.register_consistency` (GMONet's layout: seeded groups of
   length-consistent fine matches);
-* ``"patches"`` - :func:`registration.lgr.register_outputs` (one group per superpoint match, the reference's
-  layout).
+* ``"patches"`` - :func:`registration.lgr.register_outputs` (one group per superpoint match, Sinkhorn on the
+  patches' cosine similarities);
+* ``"reference"`` - :func:`registration.lgr.register_reference` (one group per superpoint match, the reference's
+  own fine matching: learnable log-domain OT with dustbin, mutual top-k; imported GeoTransformer weights).
 """
 
 from __future__ import annotations
@@ -12,7 +14,7 @@ from __future__ import annotations
 import jax
 
 from gmonet_jax.registration.consistency import register_consistency
-from gmonet_jax.registration.lgr import LGRResult, register_outputs
+from gmonet_jax.registration.lgr import LGRResult, register_outputs, register_reference
 
 __all__ = ["register_lgr"]
 
@@ -34,4 +36,9 @@ def register_lgr(outputs, patches: jax.Array, lengths: jax.Array, fine_level: in
         return register_outputs(outputs, patches, lengths, fine_level, num_coarse=ec.lgr_num_coarse,
                                 acceptance_radius=ec.lgr_acceptance_radius, temperature=ec.lgr_temperature,
                                 iters=ec.lgr_sinkhorn_iters, num_refinements=ec.lgr_refinements)
-    raise ValueError(f"eval.lgr_grouping must be 'consistency' or 'patches', got {ec.lgr_grouping!r}")
+    if ec.lgr_grouping == "reference":
+        return register_reference(outputs, patches, lengths, fine_level, ec.lgr_ot_alpha, num_coarse=ec.lgr_num_coarse,
+                                  topk=ec.lgr_topk, threshold=ec.lgr_confidence, mutual=ec.lgr_mutual,
+                                  iters=ec.lgr_ot_iters, acceptance_radius=ec.lgr_acceptance_radius,
+                                  num_refinements=ec.lgr_refinements)
+    raise ValueError(f"eval.lgr_grouping must be 'consistency', 'patches' or 'reference', got {ec.lgr_grouping!r}")

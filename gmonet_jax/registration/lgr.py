@@ -22,8 +22,9 @@ import jax.numpy as jnp
 from gmonet_jax.solvers.core import log_scaling
 from gmonet_jax.solvers.sinkhorn import sinkhorn
 
-__all__ = ["LGRResult", "PatchCorrespondences", "coarse_matches", "lgr", "patch_correspondences", "register_outputs",
-           "to_transform", "weighted_kabsch"]
+__all__ = ["LGRResult", "PatchCorrespondences", "coarse_matches", "lgr", "log_optimal_transport",
+           "patch_correspondences", "register_outputs", "register_reference", "to_transform", "topk_correspondences",
+           "weighted_kabsch"]
 
 
 class LGRResult(NamedTuple):
@@ -279,3 +280,49 @@ def topk_correspondences(score: jax.Array, row_masks: jax.Array, col_masks: jax.
     col = jnp.swapaxes(best_of_rows(jnp.swapaxes(score, 1, 2)), 1, 2) & (score > threshold)
     corr = (row & col) if mutual else (row | col)
     return corr & row_masks[:, :, None] & col_masks[:, None, :]
+
+
+@partial(jax.jit, static_argnames=("num_coarse", "topk", "mutual", "iters", "num_refinements", "dual_normalization"))
+def register_reference(outputs, patches: jax.Array, lengths: jax.Array, fine_level: int | jax.Array,
+                       alpha: float | jax.Array, *, num_coarse: int = 256, topk: int = 3, threshold: float = 0.05,
+                       mutual: bool = True, iters: int = 100, acceptance_radius: float = 0.1,
+                       num_refinements: int = 5, dual_normalization: bool = True
+                       ) -> tuple[LGRResult, PatchCorrespondences]:
+    """The reference layout's whole test-time estimator for one pair, on device (vmap over pairs):
+
+    coarse matching (:func:`coarse_matches` over the superpoints whose patch holds a point) -> per superpoint
+    match, the raw fine features of the two patches, scores f_r . f_s / sqrt(D) -> :func:`log_optimal_transport`
+    with the learnable dustbin score ``alpha`` -> :func:`topk_correspondences` (``topk``, ``threshold``,
+    ``mutual``) -> :func:`lgr` with one group per superpoint match (a group needs 3 correspondences), every
+    correspondence scoring every hypothesis by count, ``num_refinements`` re-weighted steps.
+
+    outputs: ``model.gmonet.Outputs`` of the pair; patches (2, Nc, k), lengths (2, L): the batch's. Returns the
+    estimate and the correspondences: (G, k * topk) slots per superpoint match, weight = the assignment
+    probability (0 = none)."""
+    k = patches.shape[-1]
+    num_f = lengths[:, fine_level]
+    node_ok = outputs.coarse_mask & (patches[:, :, 0] < num_f[:, None])  # a superpoint with a non-empty patch
+    ref_nodes, src_nodes, scores = coarse_matches(outputs.coarse_feats[0], outputs.coarse_feats[1], node_ok[0],
+                                                  node_ok[1], num_coarse, dual_normalization)
+    matched = scores > 0  # fewer real pairs than num_coarse: the rest are padding
+    raw = outputs.fine_feats * outputs.fine_norms[..., None]
+
+    def side(c, nodes):
+        idx = patches[c][nodes]  # (G, k)
+        mask = (idx < num_f[c]) & matched[:, None]
+        idx = jnp.where(mask, idx, 0)
+        return outputs.fine_points[c][idx], jnp.where(mask[..., None], raw[c][idx], 0.0), mask
+
+    ref_pts, ref_f, ref_m = side(0, ref_nodes)
+    src_pts, src_f, src_m = side(1, src_nodes)
+    sim = jnp.einsum("gnd,gmd->gnm", ref_f, src_f) / jnp.sqrt(jnp.float32(raw.shape[-1]))
+    log_assign = log_optimal_transport(sim, ref_m, src_m, jnp.asarray(alpha, sim.dtype), iters)
+    prob = jnp.exp(log_assign[:, :-1, :-1])
+    corr = topk_correspondences(prob, ref_m, src_m, topk, threshold, mutual)
+    slots = min(k * topk, k * k)  # a row keeps at most topk entries
+    w, flat = jax.lax.top_k(jnp.where(corr, prob, 0.0).reshape(-1, k * k), slots)  # (G, slots)
+    i, j = flat // k, flat % k
+    g = jnp.arange(len(flat))[:, None]
+    cs, cr = src_pts[g, j], ref_pts[g, i]
+    res = lgr(cs, cr, w, acceptance_radius=acceptance_radius, num_refinements=num_refinements)
+    return res, PatchCorrespondences(cs, cr, w, ref_nodes, src_nodes, scores)

@@ -182,7 +182,7 @@ def test_network_describer_register_lgr_runs_on_device():
     params = gmonet.init_params(jax.random.PRNGKey(0), cfg.model)
     s = PairSample(*make_pair(3, n=3000), {"scene": "s", "ref_id": 0, "src_id": 1, "index": 0})
     describer = NetworkDescriber(params, cfg)
-    for grouping in ("consistency", "patches"):  # eval.lgr_grouping picks the groups
+    for grouping in ("consistency", "patches", "reference"):  # eval.lgr_grouping picks the groups
         reg, d_s, e_s = describer.register_lgr(s, cfg.eval.replace(lgr_grouping=grouping))
         assert reg.ransac.transform.shape == (4, 4) and np.all(np.isfinite(reg.ransac.transform))
         assert d_s > 0 and e_s > 0 and len(reg.src_corr) == len(reg.ref_corr) == reg.ransac.num_correspondences

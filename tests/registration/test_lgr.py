@@ -140,7 +140,8 @@ def _perfect_outputs(seed=0):
     ff, fm = codes(fl, 16)
     cf, cm = codes(cl, 16)
     out = Outputs(fine_points=jnp.asarray(batch.points[fl]), fine_feats=ff, fine_overlap_logits=jnp.zeros(fm.shape),
-                  fine_overlap=fm.astype(jnp.float32), fine_mask=fm, coarse_points=jnp.asarray(batch.points[cl]),
+                  fine_overlap=fm.astype(jnp.float32), fine_mask=fm, fine_norms=fm.astype(jnp.float32),
+                  coarse_points=jnp.asarray(batch.points[cl]),
                   coarse_feats=cf, coarse_overlap_logits=jnp.zeros(cm.shape), coarse_overlap=cm.astype(jnp.float32),
                   coarse_mask=cm)
     return out, batch, t, cfg
@@ -163,4 +164,30 @@ def test_gmonet_outputs_to_lgr_recover_the_pair():
     res2, _ = jax.vmap(lambda o, p, n: register_outputs(o, p, n, cfg.data.fine_level, num_coarse=32,
                                                         acceptance_radius=0.1))(
         stack(out), stack(jnp.asarray(batch.patches)), stack(jnp.asarray(batch.lengths)))
+    np.testing.assert_allclose(np.asarray(res2.transform[1]), est, atol=1e-5)
+
+
+def test_reference_estimator_recovers_the_pair_from_perfect_outputs():
+    """The reference layout's estimator (coarse matching -> learnable OT with dustbin on the raw fine features ->
+    mutual top-k -> LGR), on perfect features: the GT transform, every correspondence in a matched patch pair's
+    slots, the same estimate under vmap over pairs."""
+    from gmonet_jax.registration.lgr import register_reference
+
+    out, batch, t, cfg = _perfect_outputs(1)
+    out = out._replace(fine_norms=4.0 * out.fine_mask)  # raw features of norm 4: a right match scores 4 / sqrt(16)
+    patches, lengths = jnp.asarray(batch.patches), jnp.asarray(batch.lengths)
+    kw = dict(num_coarse=32, topk=3, threshold=0.05, acceptance_radius=0.1, iters=50)
+    res, corr = register_reference(out, patches, lengths, cfg.data.fine_level, 1.0, **kw)
+    assert bool(res.ok) and int(res.num_inliers) > 50
+    est = np.asarray(res.transform)
+    rot_err = np.degrees(np.arccos(np.clip((np.trace(est[:3, :3].T @ t[:3, :3]) - 1) / 2, -1, 1)))
+    assert rot_err < 2.0 and np.linalg.norm(est[:3, 3] - t[:3, 3]) < 0.05
+    k = batch.patches.shape[2]
+    assert corr.weights.shape == (32, 3 * k) and float(corr.weights.max()) > 0.5
+    # a dustbin score above every match sends the mass to the dustbins: nothing passes the threshold
+    none, _ = register_reference(out, patches, lengths, cfg.data.fine_level, 50.0, **kw)
+    assert not bool(none.ok)
+    stack = lambda x: jax.tree.map(lambda a: jnp.stack([a, a]), x)  # noqa: E731
+    res2, _ = jax.vmap(lambda o, p, n: register_reference(o, p, n, cfg.data.fine_level, 1.0, **kw))(
+        stack(out), stack(patches), stack(lengths))
     np.testing.assert_allclose(np.asarray(res2.transform[1]), est, atol=1e-5)
