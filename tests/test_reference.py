@@ -175,6 +175,11 @@ def test_import_command_evaluates_end_to_end(tmp_path, capsys, real_3dmatch):
                                 "--missing-gt-info", "rmse", "--json", str(tmp_path / "eval.json")])
     assert (tmp_path / "eval.json").is_file()
     assert result["benchmark"] == "3DMatch" and "250" in json.dumps(result)
+    # --estimator lgr: the reference's estimator on device (the import's own lgr settings, no --preset)
+    lgr = eval_3dmatch.main(["--checkpoint", str(out), "--pairs", str(real_3dmatch), "--limit", "1", "--no-progress",
+                             "--missing-gt-info", "rmse", "--estimator", "lgr"])
+    assert lgr["estimator"] == "lgr" and lgr["timing"]["estimator_s_per_pair"] > 0
+    assert len(lgr["per_pair"][0]["transform"]) == 4 and lgr["per_pair"][0]["inlier_ratio"] >= 0
 
 
 @pytest.mark.parametrize("preset", ["geotransformer_3dmatch", "geotransformer_kitti"])

@@ -145,3 +145,17 @@ def test_eval_bad_pair_files(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(SystemExit, match="no <scene>__<ref_id>__<src_id>.npz files"):
         eval_3dmatch.main(["--pairs", str(tmp_path / "empty"), *FAST])
+
+
+def test_protocol_settings_keep_an_imported_models_estimator():
+    """Without --preset the protocol preset's evaluation settings apply, except that an imported GeoTransformer
+    model keeps its own lgr_* settings (the reference's estimator and its learned dustbin score)."""
+    from experiments.eval_3dmatch import protocol_eval
+    from gmonet_jax.config import get_config
+
+    imported = get_config("geotransformer_3dmatch")
+    imported = imported.replace(eval=imported.eval.replace(lgr_ot_alpha=0.75, ransac_iterations=7))
+    ev = protocol_eval(imported, "3dmatch")
+    assert ev.lgr_grouping == "reference" and ev.lgr_ot_alpha == 0.75
+    assert ev.ransac_iterations == get_config("3dmatch").eval.ransac_iterations  # the protocol's RANSAC
+    assert protocol_eval(get_config("cpu_demo"), "3dmatch") == get_config("3dmatch").eval
