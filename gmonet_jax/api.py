@@ -158,8 +158,10 @@ def _features(checkpoint, voxel: float, preset: str | None):
 
         return FPFHDescriber(voxel), "fpfh", get_config(preset if named else "3dmatch")
 
-    params, cfg = load_params(checkpoint)
-    cfg = get_config(preset) if named else cfg
+    params, stored = load_params(checkpoint)
+    cfg = get_config(preset) if named else stored
+    # the learned dustbin score of an imported GeoTransformer model is a weight: it stays the checkpoint's
+    cfg = cfg.replace(eval=cfg.eval.replace(lgr_ot_alpha=stored.eval.lgr_ot_alpha))
     check_params_match(params, cfg, source=str(checkpoint))
     return NetworkDescriber(params, cfg), f"gmonet checkpoint {checkpoint}", cfg
 

@@ -199,3 +199,21 @@ def test_eval_refuses_lgr_without_the_network(real_3dmatch, capsys):
     with pytest.raises(SystemExit) as e:
         eval_3dmatch.main(["--pairs", str(real_3dmatch), "--features", "fpfh", "--estimator", "lgr", "--limit", "1"])
     assert e.value.code == 2 and "--estimator lgr needs the network" in capsys.readouterr().err
+
+
+def test_named_preset_keeps_the_checkpoints_learned_dustbin_score(tmp_path):
+    """``eval.lgr_ot_alpha`` is a weight of an imported model: under a named preset the API still takes the
+    checkpoint's value (the preset's other settings apply)."""
+    import jax
+
+    from gmonet_jax.api import _features
+    from gmonet_jax.checkpoint import export_numpy
+    from gmonet_jax.config import get_config
+    from gmonet_jax.model import gmonet
+
+    cfg = get_config("test")
+    stored = cfg.replace(eval=cfg.eval.replace(lgr_ot_alpha=0.75, ransac_iterations=7))
+    path = export_numpy(gmonet.init_params(jax.random.PRNGKey(0), cfg.model), stored, tmp_path / "m.npz")
+    describer, _, used = _features(path, 0.025, "test")
+    assert used.eval.lgr_ot_alpha == describer.cfg.eval.lgr_ot_alpha == 0.75
+    assert used.eval.ransac_iterations == cfg.eval.ransac_iterations
