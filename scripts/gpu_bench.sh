@@ -3,6 +3,8 @@
 #
 #   bash scripts/gpu_bench.sh [OUT.json]            # default: gpu_bench.json
 #   WHEELS=/path/to/wheels bash scripts/gpu_bench.sh  # offline machine: install jax[cuda12] from a wheel folder
+#   LGR_CHECKPOINT=cpu_demo.npz bash scripts/gpu_bench.sh  # also LGR per pair, loop vs vmap (experiments.bench_lgr)
+#                                                     # on the real pairs of shared/data/3dmatch with that model
 #
 # Makes (or reuses) a venv in .venv-gpu with the package and jax[cuda12], checks that JAX sees a GPU, then
 # measures on the real pair shared/data/3dmatch/7-scenes-redkitchen__0__1 with the 3dmatch preset:
@@ -32,9 +34,15 @@ trap 'rm -rf "$TMP"' EXIT
 export XLA_PYTHON_CLIENT_PREALLOCATE=false  # the peak-memory figure is then the real use
 "$VENV/bin/python" -m experiments.bench_model --preset 3dmatch --repeats 10 --json "$TMP/model.json"
 "$VENV/bin/python" -m experiments.bench_train --preset 3dmatch --repeats 10 --per-solver --json "$TMP/train.json"
-"$VENV/bin/python" - "$TMP/model.json" "$TMP/train.json" "$OUT" <<'EOF'
-import json, sys
+if [ -n "${LGR_CHECKPOINT:-}" ]; then
+  PAIRS=$("$VENV/bin/python" -c 'from gmonet_jax.paths import shared_data_dir as d; print(d() / "3dmatch")')
+  "$VENV/bin/python" -m experiments.bench_lgr --checkpoint "$LGR_CHECKPOINT" --pairs "$PAIRS" --batch 16 \
+    --json "$TMP/lgr.json"
+fi
+"$VENV/bin/python" - "$TMP/model.json" "$TMP/train.json" "$OUT" "$TMP/lgr.json" <<'EOF'
+import json, os, sys
 model, step = (json.load(open(p)) for p in sys.argv[1:3])
+lgr = json.load(open(sys.argv[4])) if os.path.exists(sys.argv[4]) else None
 ms = lambda s: round(1000 * s, 1)
 res = {
     "device": step["devices"], "preset": model["preset"], "pair": model["pair"],
@@ -46,6 +54,9 @@ res = {
     "paper_table_iv_ms": {"device": "TITAN RTX", "attention": 60, "pgmo": 150, "fgmo": 90},
     "bench_model": model, "bench_train": step,
 }
+if lgr is not None:
+    res["ms"].update(lgr_loop_per_pair=ms(lgr["loop_s_per_pair"]), lgr_vmap_per_pair=ms(lgr["vmap_s_per_pair"]))
+    res["bench_lgr"] = lgr
 json.dump(res, open(sys.argv[3], "w"), indent=1)
 print(f"[gpu_bench] {res['device']}: " + ", ".join(f"{k} {v} ms" for k, v in res["ms"].items()))
 print(f"[gpu_bench] paper (TITAN RTX): attention 60 ms, PGMO 150 ms, FGMO 90 ms -> {sys.argv[3]}")

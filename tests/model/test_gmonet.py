@@ -44,12 +44,14 @@ def _real(out: gmonet.Outputs):
 def test_outputs_contract(pair):
     batch, _, _, out = pair
     assert set(out._fields) == {
-        "fine_points", "fine_feats", "fine_overlap_logits", "fine_overlap", "fine_mask",
+        "fine_points", "fine_feats", "fine_overlap_logits", "fine_overlap", "fine_mask", "fine_norms",
         "coarse_points", "coarse_feats", "coarse_overlap_logits", "coarse_overlap", "coarse_mask"}
     nf, nc = batch.points[CFG.fine_level].shape[1], batch.points[-1].shape[1]
     assert out.fine_feats.shape == (2, nf, CFG.fine_dim)
     assert out.coarse_feats.shape == (2, nc, CFG.output_dim)
-    assert out.fine_overlap.shape == out.fine_mask.shape == (2, nf)
+    assert out.fine_overlap.shape == out.fine_mask.shape == out.fine_norms.shape == (2, nf)
+    real = np.asarray(out.fine_norms)[np.asarray(out.fine_mask)]
+    assert np.all(np.isfinite(real)) and np.all(real > 0)  # the raw features' norms (normalised away in fine_feats)
     assert out.coarse_overlap.shape == out.coarse_mask.shape == (2, nc)
     assert out.fine_mask.dtype == jnp.bool_
     np.testing.assert_array_equal(np.asarray(out.fine_mask.sum(1)), batch.lengths[:, CFG.fine_level])
