@@ -182,7 +182,8 @@ def load_model(checkpoint: Path, preset: str | None):
     diffs = config_mismatches(ckpt_cfg, cfg)
     if diffs:
         raise SystemExit(f"--checkpoint {checkpoint} does not match --preset {preset}:\n  " + "\n  ".join(diffs))
-    return params, ckpt_cfg.replace(eval=cfg.eval)
+    # the preset's protocol; the learned dustbin score of an imported model is a weight and stays the checkpoint's
+    return params, ckpt_cfg.replace(eval=cfg.eval.replace(lgr_ot_alpha=ckpt_cfg.eval.lgr_ot_alpha))
 
 
 def _preset(name: str):

@@ -141,3 +141,18 @@ def test_train_kitti_one_step_then_eval_checkpoint(tiny_root, tmp_path, capsys):
         eval_kitti.main(["--checkpoint", str(wd), "--synthetic", str(tiny_root), "--set", "eval.lgr_seeds=0"])
     with pytest.raises(SystemExit, match="does not match --preset kitti"):
         eval_kitti.main(["--checkpoint", str(wd), "--preset", "kitti", "--synthetic", str(tiny_root)])
+
+
+def test_eval_kitti_preset_keeps_the_checkpoints_learned_dustbin_score(tmp_path):
+    """With --preset the protocol is the preset's, but ``eval.lgr_ot_alpha`` (a weight of an imported model)
+    stays the checkpoint's."""
+    import jax
+
+    from gmonet_jax.checkpoint import export_numpy
+    from gmonet_jax.model import gmonet
+
+    cfg = get_config("test")
+    stored = cfg.replace(eval=cfg.eval.replace(lgr_ot_alpha=0.75, ransac_iterations=7))
+    path = export_numpy(gmonet.init_params(jax.random.PRNGKey(0), cfg.model), stored, tmp_path / "m.npz")
+    _, used = eval_kitti.load_model(path, "test")
+    assert used.eval.lgr_ot_alpha == 0.75 and used.eval.ransac_iterations == cfg.eval.ransac_iterations
