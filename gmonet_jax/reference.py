@@ -44,7 +44,7 @@ from gmonet_jax.geometry import apply_transform
 from gmonet_jax.model import attention, gmonet
 from gmonet_jax.model.backbone import _stage_layers, layer_kernel_points, layer_names, reference_block_name
 from gmonet_jax.registration.device import register_lgr
-from gmonet_jax.registration.lgr import coarse_matches, lgr, log_optimal_transport, topk_correspondences
+from gmonet_jax.registration.lgr import coarse_matches, lgr, reference_patch_matching
 from gmonet_jax.torch_checkpoint import load_state_dict
 
 #: reference tensors that have no counterpart in our params, with the reason
@@ -946,19 +946,23 @@ def compare_fine_matching(folder) -> dict[str, Any]:
         if not np.all(d.reshape(mask.shape)[mask] < 1e-6):
             raise InputError(f"{folder}: a {side} patch point is not a fine point of inputs.npz")
         feats[side] = np.where(mask[..., None], rows, 0.0).astype(np.float32)
-    rm, sm = (jnp.asarray(taps[f"out.{s}_node_corr_knn_masks"]) for s in ("ref", "src"))
-    scores = jnp.einsum("bnd,bmd->bnm", feats["ref"], feats["src"]) / np.sqrt(feats["ref"].shape[-1])
-    log_assign = np.asarray(log_optimal_transport(scores, rm, sm, jnp.float32(alpha), iters))
+    rm, sm = (taps[f"out.{s}_node_corr_knn_masks"] for s in ("ref", "src"))
+    knn_r, knn_s = taps["out.ref_node_corr_knn_points"], taps["out.src_node_corr_knn_points"]
+    match = reference_patch_matching(jnp.asarray(knn_r), jnp.asarray(feats["ref"]), jnp.asarray(rm),
+                                     jnp.asarray(knn_s), jnp.asarray(feats["src"]), jnp.asarray(sm), alpha,
+                                     topk=int(fm["topk"]), threshold=float(fm["confidence_threshold"]),
+                                     mutual=bool(fm["mutual"]), iters=iters)
+    log_assign = np.asarray(match.log_assignment)
     want = taps["out.matching_scores"]
     with_bin = lambda m: np.concatenate([np.asarray(m), np.ones((len(want), 1), bool)], 1)  # noqa: E731
     real = with_bin(rm)[:, :, None] & with_bin(sm)[:, None, :]  # real points and the dustbins
     ot_err = _rel(log_assign[real], want[real])
-    prob = jnp.exp(jnp.asarray(log_assign)[:, :-1, :-1])
-    corr = np.asarray(topk_correspondences(prob, rm, sm, int(fm["topk"]), float(fm["confidence_threshold"]),
-                                           bool(fm["mutual"])))
-    b, i, j = np.nonzero(corr)
-    knn_r, knn_s = taps["out.ref_node_corr_knn_points"], taps["out.src_node_corr_knn_points"]
-    ours_ref, ours_src, ours_w = knn_r[b, i], knn_s[b, j], np.asarray(prob)[b, i, j]
+    # the selected slots in the reference's order (torch.nonzero: patch pair, then row-major within it)
+    w = np.asarray(match.weights)
+    b, slot = np.nonzero(w > 0)
+    order = np.lexsort((np.asarray(match.index)[b, slot], b))
+    b, slot = b[order], slot[order]
+    ours_ref, ours_src, ours_w = (np.asarray(match.ref)[b, slot], np.asarray(match.src)[b, slot], w[b, slot])
     a, c = _point_pairs(ours_ref, ours_src), _point_pairs(taps["out.ref_corr_points"], taps["out.src_corr_points"])
     out = {"reference": str(folder), "log_assignment": ot_err, "correspondences": int(len(b)),
            "reference_correspondences": int(len(taps["out.ref_corr_points"])),
@@ -968,12 +972,7 @@ def compare_fine_matching(folder) -> dict[str, Any]:
         out["src_corr_points"] = _rel(ours_src, taps["out.src_corr_points"])
         out["corr_scores"] = _rel(ours_w, taps["out.corr_scores"])
     # LGR on the selected correspondences, one group per patch pair (the reference's chunks)
-    per = max(int(np.bincount(b, minlength=len(corr)).max()), 1)
-    gs, gr, gw = (np.zeros((len(corr), per, 3), np.float32), np.zeros((len(corr), per, 3), np.float32),
-                  np.zeros((len(corr), per), np.float32))
-    slot = np.arange(len(b)) - np.searchsorted(b, b)  # position inside its patch (nonzero is row-major)
-    gs[b, slot], gr[b, slot], gw[b, slot] = ours_src, ours_ref, ours_w
-    res = lgr(jnp.asarray(gs), jnp.asarray(gr), jnp.asarray(gw), acceptance_radius=float(fm["acceptance_radius"]),
+    res = lgr(match.src, match.ref, match.weights, acceptance_radius=float(fm["acceptance_radius"]),
               num_refinements=int(fm["num_refinement_steps"]), min_inliers=1)
     est = np.asarray(res.transform)
     out["estimated_transform"] = _rel(est, taps["out.estimated_transform"])

@@ -22,9 +22,9 @@ import jax.numpy as jnp
 from gmonet_jax.solvers.core import log_scaling
 from gmonet_jax.solvers.sinkhorn import sinkhorn
 
-__all__ = ["LGRResult", "PatchCorrespondences", "coarse_matches", "lgr", "log_optimal_transport",
-           "patch_correspondences", "register_outputs", "register_reference", "to_transform", "topk_correspondences",
-           "weighted_kabsch"]
+__all__ = ["LGRResult", "PatchCorrespondences", "PatchMatching", "coarse_matches", "lgr", "log_optimal_transport",
+           "patch_correspondences", "reference_patch_matching", "register_outputs", "register_reference",
+           "to_transform", "topk_correspondences", "weighted_kabsch"]
 
 
 class LGRResult(NamedTuple):
@@ -299,7 +299,6 @@ def register_reference(outputs, patches: jax.Array, lengths: jax.Array, fine_lev
     outputs: ``model.gmonet.Outputs`` of the pair; patches (2, Nc, k), lengths (2, L): the batch's. Returns the
     estimate and the correspondences: (G, k * topk) slots per superpoint match, weight = the assignment
     probability (0 = none)."""
-    k = patches.shape[-1]
     num_f = lengths[:, fine_level]
     node_ok = outputs.coarse_mask & (patches[:, :, 0] < num_f[:, None])  # a superpoint with a non-empty patch
     ref_nodes, src_nodes, scores = coarse_matches(outputs.coarse_feats[0], outputs.coarse_feats[1], node_ok[0],
@@ -313,16 +312,38 @@ def register_reference(outputs, patches: jax.Array, lengths: jax.Array, fine_lev
         idx = jnp.where(mask, idx, 0)
         return outputs.fine_points[c][idx], jnp.where(mask[..., None], raw[c][idx], 0.0), mask
 
-    ref_pts, ref_f, ref_m = side(0, ref_nodes)
-    src_pts, src_f, src_m = side(1, src_nodes)
-    sim = jnp.einsum("gnd,gmd->gnm", ref_f, src_f) / jnp.sqrt(jnp.float32(raw.shape[-1]))
-    log_assign = log_optimal_transport(sim, ref_m, src_m, jnp.asarray(alpha, sim.dtype), iters)
+    m = reference_patch_matching(*side(0, ref_nodes), *side(1, src_nodes), alpha, topk=topk, threshold=threshold,
+                                 mutual=mutual, iters=iters)
+    res = lgr(m.src, m.ref, m.weights, acceptance_radius=acceptance_radius, num_refinements=num_refinements)
+    return res, PatchCorrespondences(m.src, m.ref, m.weights, ref_nodes, src_nodes, scores)
+
+
+class PatchMatching(NamedTuple):
+    """:func:`reference_patch_matching` of G patch pairs of k points, S = k x top-k slots per pair.
+
+    log_assignment: (G, k + 1, k + 1) with the dustbins; src, ref: (G, S, 3) the selected correspondences;
+    weights: (G, S) their probabilities (0 = empty slot, best first); index: (G, S) int32 row x k + column.
+    """
+
+    log_assignment: jax.Array
+    src: jax.Array
+    ref: jax.Array
+    weights: jax.Array
+    index: jax.Array
+
+
+def reference_patch_matching(ref_points: jax.Array, ref_feats: jax.Array, ref_mask: jax.Array,
+                             src_points: jax.Array, src_feats: jax.Array, src_mask: jax.Array,
+                             alpha: float | jax.Array, *, topk: int, threshold: float, mutual: bool, iters: int
+                             ) -> PatchMatching:
+    """The reference's fine matching on G patch pairs: scores f_r . f_s / sqrt(D) of the raw features (G, k, D)
+    -> :func:`log_optimal_transport` with dustbin score ``alpha`` -> :func:`topk_correspondences` -> the selected
+    pairs in fixed slots (a row keeps at most ``topk`` entries). Points (G, k, 3), masks (G, k) real points."""
+    k = ref_mask.shape[-1]
+    sim = jnp.einsum("gnd,gmd->gnm", ref_feats, src_feats) / jnp.sqrt(jnp.float32(ref_feats.shape[-1]))
+    log_assign = log_optimal_transport(sim, ref_mask, src_mask, jnp.asarray(alpha, sim.dtype), iters)
     prob = jnp.exp(log_assign[:, :-1, :-1])
-    corr = topk_correspondences(prob, ref_m, src_m, topk, threshold, mutual)
-    slots = min(k * topk, k * k)  # a row keeps at most topk entries
-    w, flat = jax.lax.top_k(jnp.where(corr, prob, 0.0).reshape(-1, k * k), slots)  # (G, slots)
-    i, j = flat // k, flat % k
-    g = jnp.arange(len(flat))[:, None]
-    cs, cr = src_pts[g, j], ref_pts[g, i]
-    res = lgr(cs, cr, w, acceptance_radius=acceptance_radius, num_refinements=num_refinements)
-    return res, PatchCorrespondences(cs, cr, w, ref_nodes, src_nodes, scores)
+    corr = topk_correspondences(prob, ref_mask, src_mask, topk, threshold, mutual)
+    w, flat = jax.lax.top_k(jnp.where(corr, prob, 0.0).reshape(-1, k * k), min(k * topk, k * k))  # (G, S)
+    g = jnp.arange(flat.shape[0])[:, None]
+    return PatchMatching(log_assign, src_points[g, flat % k], ref_points[g, flat // k], w, flat.astype(jnp.int32))
