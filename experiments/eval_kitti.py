@@ -47,7 +47,7 @@ from experiments.eval_3dmatch import (
     load_provider_factory,
     protocol_settings,
 )
-from gmonet_jax.config import get_config
+from gmonet_jax.config import get_config, with_learned_eval
 
 # Heavy imports (JAX, the package's models and solvers, open3d, matplotlib) are made inside the functions that
 # use them, so that --help and a bad option answer at once (about 0.25 s): see experiments/__init__.py.
@@ -182,8 +182,8 @@ def load_model(checkpoint: Path, preset: str | None):
     diffs = config_mismatches(ckpt_cfg, cfg)
     if diffs:
         raise SystemExit(f"--checkpoint {checkpoint} does not match --preset {preset}:\n  " + "\n  ".join(diffs))
-    # the preset's protocol; the learned dustbin score of an imported model is a weight and stays the checkpoint's
-    return params, ckpt_cfg.replace(eval=cfg.eval.replace(lgr_ot_alpha=ckpt_cfg.eval.lgr_ot_alpha))
+    # the preset's protocol; learned settings (an imported model's dustbin score) stay the checkpoint's
+    return params, ckpt_cfg.replace(eval=with_learned_eval(cfg.eval, ckpt_cfg.eval))
 
 
 def _preset(name: str):

@@ -26,7 +26,7 @@ import numpy as np
 
 from gmonet_jax import __version__
 from gmonet_jax.checkpoint import load_params
-from gmonet_jax.config import get_config
+from gmonet_jax.config import get_config, with_learned_eval
 from gmonet_jax.data.batch import PairSample
 from gmonet_jax.data.io import check_points, load_points
 from gmonet_jax.errors import InputError
@@ -160,8 +160,7 @@ def _features(checkpoint, voxel: float, preset: str | None):
 
     params, stored = load_params(checkpoint)
     cfg = get_config(preset) if named else stored
-    # the learned dustbin score of an imported GeoTransformer model is a weight: it stays the checkpoint's
-    cfg = cfg.replace(eval=cfg.eval.replace(lgr_ot_alpha=stored.eval.lgr_ot_alpha))
+    cfg = cfg.replace(eval=with_learned_eval(cfg.eval, stored.eval))  # learned settings stay the checkpoint's
     check_params_match(params, cfg, source=str(checkpoint))
     return NetworkDescriber(params, cfg), f"gmonet checkpoint {checkpoint}", cfg
 

@@ -256,6 +256,12 @@ class EvalConfig(_Replace):
     lgr_mutual: bool = True
 
 
+def with_learned_eval(ev: EvalConfig, stored: EvalConfig) -> EvalConfig:
+    """``ev`` (a protocol's settings) with the evaluation fields that are learned weights of a checkpoint taken
+    from its ``stored`` ones: ``lgr_ot_alpha``, the dustbin score of an imported GeoTransformer model."""
+    return ev.replace(lgr_ot_alpha=stored.lgr_ot_alpha)
+
+
 # Solver temperatures used in training (every preset). The solvers' own defaults (PGMOConfig() eps 0.03,
 # FGMOConfig() eps 0.1) solve standalone problems accurately but, unrolled over K = 20 steps, give a near-hard
 # plan whose gradients are ~100x the other losses' and point against the circle loss; measured with

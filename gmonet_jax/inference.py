@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from gmonet_jax.checkpoint import load_params, param_shapes
-from gmonet_jax.config import Config
+from gmonet_jax.config import Config, with_learned_eval
 from gmonet_jax.data.batch import PairSample
 from gmonet_jax.data.loader import make_batch
 from gmonet_jax.model import gmonet
@@ -47,7 +47,7 @@ class NetworkDescriber:
         incl. the batch, seconds of LGR). ``eval_cfg``: the ``lgr_*`` settings (default: the describer's config);
         ``lgr_grouping`` picks the groups (``registration.device.register_lgr``); ``lgr_ot_alpha`` is a learned
         weight of imported GeoTransformer models, so it is always the describer's own (its checkpoint's)."""
-        ec = (eval_cfg or self.cfg.eval).replace(lgr_ot_alpha=self.cfg.eval.lgr_ot_alpha)
+        ec = with_learned_eval(eval_cfg or self.cfg.eval, self.cfg.eval)
         t0 = time.perf_counter()
         out, batch = self._device_outputs(sample)
         jax.block_until_ready(out)
