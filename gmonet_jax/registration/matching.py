@@ -23,18 +23,38 @@ def _pad_rows(x: np.ndarray, multiple: int) -> np.ndarray:
     return np.concatenate([x, np.zeros((target - n, x.shape[1]), dtype=x.dtype)], axis=0)
 
 
+def first_argmax(x: jax.Array, axis: int) -> jax.Array:
+    """``jnp.argmax(x, axis)`` (int32; the first index among equal maxima, as argmax) as two plain reductions: the
+    maximum, then the smallest index holding it (a float max of negated indices). XLA's CPU backend runs argmax as
+    a scalar loop over (value, index) pairs, 5-10x slower than these vectorised passes: a 1500 x 1500 similarity's
+    row and column argmax fall from 13 ms to 3 ms (docs/benchmarks.md).
+
+    ``x`` must be finite and a materialised array - a matrix product's output, say - not an elementwise
+    expression: XLA may fuse such an expression into both reductions and evaluate it twice with different rounding
+    (one with fused multiply-adds), and the second pass would then miss the maximum (a miss gives the last index).
+    The callers here pass similarity matrices that are matrix products; their tests compare with ``jnp.argmax``."""
+    size = x.shape[axis]
+    top = jnp.max(x, axis=axis, keepdims=True)
+    iota = jax.lax.broadcasted_iota(jnp.float32, x.shape, axis % x.ndim)  # indices < 2^24 are exact in float32
+    first = -jnp.max(jnp.where(x == top, -iota, -jnp.float32(size)), axis=axis)
+    return jnp.minimum(first, size - 1).astype(jnp.int32)
+
+
 @partial(jax.jit, static_argnames=("chunk",))
 def _nn_kernel(query: jax.Array, support: jax.Array, num_support: jax.Array, chunk: int):
     """query (Q, D) with Q % chunk == 0, support (S, D) -> (idx (Q,) int32, squared distance (Q,))."""
-    s_norm = jnp.sum(support * support, axis=1)  # (S,)
+    # |q - s|^2 = |q|^2 - 2 (q.s - |s|^2 / 2): the nearest support row maximises q.s - |s|^2 / 2, one matrix
+    # product of [q, 1] with [s, -|s|^2 / 2] (-inf for shadow rows), whose output both reductions of
+    # first_argmax read
     valid = jnp.arange(support.shape[0]) < num_support  # (S,) shadow rows are invalid
+    bias = jnp.where(valid, -0.5 * jnp.sum(support * support, axis=1), -jnp.inf)
+    aug_support = jnp.concatenate([support, bias[:, None]], axis=1)  # (S, D + 1)
     blocks = query.reshape(-1, chunk, query.shape[1])  # (Q/chunk, chunk, D)
 
     def one_block(q):  # q: (chunk, D)
-        d2 = jnp.sum(q * q, axis=1)[:, None] - 2.0 * q @ support.T + s_norm[None, :]  # (chunk, S)
-        d2 = jnp.where(valid[None, :], d2, jnp.inf)
-        idx = jnp.argmin(d2, axis=1).astype(jnp.int32)
-        return idx, jnp.maximum(jnp.take_along_axis(d2, idx[:, None], axis=1)[:, 0], 0.0)
+        score = jnp.concatenate([q, jnp.ones((chunk, 1), q.dtype)], axis=1) @ aug_support.T  # (chunk, S)
+        idx = first_argmax(score, axis=1)
+        return idx, jnp.sum(jnp.square(q - support[idx]), axis=1)
 
     idx, dist = jax.lax.map(one_block, blocks)
     return idx.reshape(-1), dist.reshape(-1)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -55,3 +57,15 @@ def test_errors():
         nearest_neighbors(np.zeros((2, 4)), np.zeros((3, 5)))
     with pytest.raises(ValueError, match="query features contain NaN"):
         nearest_neighbors(np.full((2, 4), np.nan), np.zeros((3, 4)))
+
+
+@pytest.mark.parametrize("axis", [0, 1, -1])
+def test_first_argmax_equals_argmax_with_ties(axis):
+    from gmonet_jax.registration.matching import first_argmax
+
+    rng = np.random.default_rng(3)
+    x = rng.integers(0, 6, size=(37, 53)).astype(np.float32)  # many ties: the first index must win
+    x[5] = -3.0  # a constant row / column
+    got = jax.jit(first_argmax, static_argnames="axis")(jnp.asarray(x), axis=axis)
+    assert got.dtype == jnp.int32
+    np.testing.assert_array_equal(np.asarray(got), np.argmax(x, axis=axis))
