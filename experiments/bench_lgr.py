@@ -96,10 +96,12 @@ def main(argv: list[str] | None = None) -> dict:
     dev = jax.devices()[0]
     res = {"checkpoint": str(args.checkpoint), "preset": cfg.name, "pairs": n, "budget": list(budget),
            "grouping": ec.lgr_grouping, "num_coarse": ec.lgr_num_coarse, "patch_k": cfg.data.patch_k,
-           "candidates": ec.lgr_candidates, "seeds": ec.lgr_seeds, "device": dev.device_kind,
+           "candidates": ec.lgr_candidates, "candidate_by": ec.lgr_candidate_by, "match_to": ec.lgr_match_to,
+           "seeds": ec.lgr_seeds, "device": dev.device_kind,
            "loop_s_per_pair": statistics.median(loop_t), "vmap_s_per_pair": statistics.median(batch_t)}
     res["speedup"] = res["loop_s_per_pair"] / res["vmap_s_per_pair"]
-    groups = (f"{ec.lgr_seeds} consistency groups from {ec.lgr_candidates} candidates per cloud"
+    groups = (f"{ec.lgr_seeds} consistency groups from {ec.lgr_candidates} candidates per cloud "
+              f"({ec.lgr_candidate_by}, matched to {ec.lgr_match_to})"
               if ec.lgr_grouping == "consistency" else
               f"{ec.lgr_num_coarse} superpoint matches x patches of {cfg.data.patch_k}")
     print(f"LGR on {n} pairs ({cfg.name}, {groups}, budget {list(budget)}, {dev.device_kind}):")

@@ -230,9 +230,15 @@ class EvalConfig(_Replace):
     # matching) | "reference" (registration.lgr.register_reference: the reference's own fine matching - learnable
     # log-domain OT with dustbin on the raw fine features, mutual top-k - for imported GeoTransformer weights)
     lgr_grouping: str = "consistency"
-    # consistency: points per cloud (highest predicted overlap) matched to all points of the other cloud; the
-    # default exceeds the fine budgets, so every point is matched (fewer lose recall: docs/benchmarks.md)
-    lgr_candidates: int = 8192
+    # consistency: points per cloud that are matched (more than a cloud has: every point), which ones - drawn in
+    # proportion to the predicted overlap ("sample", interest-point sampling with a fixed seed) or the highest
+    # ("overlap") - and what they are matched to: the other cloud's candidates ("candidates": one candidates x
+    # candidates product) or all its points ("all"). The defaults are 10x faster than RANSAC on a CPU at equal or
+    # better recall; 8192 / "all" matches every point both ways (docs/benchmarks.md, docs/interpretation.md)
+    lgr_candidates: int = 2000
+    lgr_candidate_by: str = "sample"
+    lgr_match_to: str = "candidates"
+    lgr_sample_seed: int = 0  # consistency, lgr_candidate_by "sample": the draw
     lgr_seeds: int = 256  # consistency: hypotheses (one per seed correspondence)
     lgr_degree_sample: int = 1024  # consistency: the (strided) correspondences each one's degree is counted over
     lgr_shortlist: int = 2048  # consistency: the best-ranked correspondences that seeds and pools come from
@@ -703,7 +709,8 @@ FIELD_RULES: dict[tuple[str, str], tuple] = {
     ("eval", "estimator"): _one_of("ransac", "lgr"), ("eval", "lgr_num_coarse"): _GE1,
     ("eval", "lgr_grouping"): _one_of("consistency", "patches", "reference"),
     ("eval", "lgr_ot_iters"): _GE1, ("eval", "lgr_topk"): _GE1, ("eval", "lgr_confidence"): _NONNEG,
-    ("eval", "lgr_candidates"): _GE1,
+    ("eval", "lgr_candidates"): _GE1, ("eval", "lgr_candidate_by"): _one_of("overlap", "sample"),
+    ("eval", "lgr_match_to"): _one_of("all", "candidates"), ("eval", "lgr_sample_seed"): _NONNEG,
     ("eval", "lgr_seeds"): _GE1, ("eval", "lgr_degree_sample"): _GE1, ("eval", "lgr_shortlist"): _GE1,
     ("eval", "lgr_seed_spacing"): _NONNEG,
     ("eval", "lgr_seed_by"): _one_of("degree", "weight"), ("eval", "lgr_pool"): _GE1,

@@ -6,10 +6,11 @@ does not match superpoints reliably, so hypotheses made per coarse match (:func:
 reference's layout) inherit the coarse level's errors. This grouping builds the local groups from the fine level
 alone, on device and with fixed shapes (one pair; ``jax.vmap`` over pairs):
 
-1. **Candidates**: the ``num_candidates`` points of each cloud with the highest predicted overlap (no sampling;
-   by default every point: fewer lost recall, docs/benchmarks.md).
-2. **Correspondences**: every candidate's nearest neighbour among all points of the other cloud by cosine
-   similarity, both directions (a mutual pair counted once), weight = (1 + cosine) / 2 x both overlap scores.
+1. **Candidates**: ``num_candidates`` points of each cloud, drawn in proportion to the predicted overlap (the
+   paper's interest-point sampling; fixed seed) or the highest scored; more than a cloud has = every point.
+2. **Correspondences**: every candidate's nearest neighbour by cosine similarity among the other cloud's
+   candidates (the default: one M x M product) or among all its points, both directions (a mutual pair counted
+   once), weight = (1 + cosine) / 2 x both overlap scores.
 3. **Seeds**: the correspondences are ranked by their length-consistency degree (how many of a uniform subset of
    the others they agree with, below); the ``num_seeds`` best, spread out by a non-maximum suppression.
 4. **Groups**: a rigid motion preserves lengths, so two correct correspondences (r_i, s_i), (r_j, s_j) satisfy
@@ -20,8 +21,8 @@ alone, on device and with fixed shapes (one pair; ``jax.vmap`` over pairs):
 5. :func:`lgr.lgr` makes one Kabsch hypothesis per group, scores it on *all* correspondences and refines the
    winner.
 
-Everything is matrix products and top-k: one pair costs O(M N D) for the matching, O(C T) for the degrees
-(T = ``degree_sample``) and O(S D + S K^2) for the groups.
+Everything is matrix products and top-k: one pair costs O(M^2 D) (matched to all points: O(M N D)) for the
+matching, O(C T) for the degrees (T = ``degree_sample``) and O(S D + S K^2) for the groups.
 """
 
 from __future__ import annotations
@@ -33,8 +34,10 @@ import jax
 import jax.numpy as jnp
 
 from gmonet_jax.registration.lgr import LGRResult, lgr
+from gmonet_jax.registration.matching import first_argmax
 
-__all__ = ["Correspondences", "consistency_groups", "feature_correspondences", "register_consistency"]
+__all__ = ["Correspondences", "candidate_indices", "consistency_groups", "feature_correspondences",
+           "register_consistency"]
 
 
 class Correspondences(NamedTuple):
@@ -61,7 +64,7 @@ def _masked_similarity(a: jax.Array, a_mask: jax.Array, b: jax.Array, b_mask: ja
     return jnp.concatenate([a, pen_a, one_a], axis=1) @ jnp.concatenate([b, one_b, pen_b], axis=1).T
 
 
-def _mutual_argmax(a: jax.Array, a_mask: jax.Array, b: jax.Array, b_mask: jax.Array, chunk: int = 512
+def _mutual_argmax(a: jax.Array, a_mask: jax.Array, b: jax.Array, b_mask: jax.Array, chunk: int = 256
                    ) -> tuple[jax.Array, jax.Array]:
     """Unit (P, D), (P,), unit (Q, D), (Q,) -> (each a row's most similar real b row (P,), each b row's most similar
     real a row (Q,)), chunk by chunk over a's rows: memory ~ chunk x Q, not P x Q (it matters under vmap)."""
@@ -74,11 +77,10 @@ def _mutual_argmax(a: jax.Array, a_mask: jax.Array, b: jax.Array, b_mask: jax.Ar
     def block(args):
         rows, rows_mask = args
         sim = _masked_similarity(rows, rows_mask, b, b_mask)  # (chunk, Q)
-        col = jnp.argmax(sim, axis=0)
-        return jnp.argmax(sim, axis=1), col, jnp.take_along_axis(sim, col[None], axis=0)[0]
+        return first_argmax(sim, axis=1), first_argmax(sim, axis=0), jnp.max(sim, axis=0)
 
     row_best, col_arg, col_val = jax.lax.map(block, (a.reshape(-1, chunk, a.shape[1]), a_mask.reshape(-1, chunk)))
-    winner = jnp.argmax(col_val, axis=0)  # (Q,) the chunk holding each b row's best a row
+    winner = first_argmax(col_val, axis=0)  # (Q,) the chunk holding each b row's best a row
     col = winner * chunk + jnp.take_along_axis(col_arg, winner[None], axis=0)[0]
     return row_best.reshape(-1)[:p], col
 
@@ -86,33 +88,62 @@ def _mutual_argmax(a: jax.Array, a_mask: jax.Array, b: jax.Array, b_mask: jax.Ar
 def _nearest(query: jax.Array, support: jax.Array, support_mask: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Unit (Q, D), unit (S, D), (S,) -> (index of the most similar real support row (Q,), its cosine (Q,))."""
     sim = _masked_similarity(query, jnp.ones(query.shape[0], bool), support, support_mask)
-    idx = jnp.argmax(sim, axis=1)
+    idx = first_argmax(sim, axis=1)
     return idx, jnp.sum(query * support[idx], axis=1)
+
+
+def candidate_indices(scores: jax.Array, mask: jax.Array, num: int, by: str = "overlap",
+                      key: jax.Array | None = None) -> jax.Array:
+    """(num,) indices of a cloud's candidates among its (N,) real rows (``num`` <= N, static).
+
+    ``by``: "overlap" - the ``num`` highest scores; "sample" - ``num`` drawn without replacement with probability
+    proportional to the score (the protocol's interest-point sampling, by the Gumbel-top-k trick, with ``key``;
+    default a fixed key, so the draw is deterministic). Real rows always come before padding; zero-score rows only
+    when the positive ones run out."""
+    if by == "overlap":
+        return jax.lax.top_k(jnp.where(mask, scores, -jnp.inf), num)[1]
+    if by == "sample":
+        key = jax.random.PRNGKey(0) if key is None else key
+        gumbel = jax.random.gumbel(key, scores.shape, jnp.float32)
+        logp = jnp.log(jnp.maximum(scores.astype(jnp.float32), 1e-30))  # zero scores rank after every positive one
+        return jax.lax.top_k(jnp.where(mask, logp + gumbel, -jnp.inf), num)[1]
+    raise ValueError(f"candidate_by must be 'overlap' or 'sample', got {by!r}")
 
 
 def feature_correspondences(ref_points: jax.Array, ref_feats: jax.Array, ref_scores: jax.Array,
                             ref_mask: jax.Array, src_points: jax.Array, src_feats: jax.Array,
-                            src_scores: jax.Array, src_mask: jax.Array, num_candidates: int = 1024
+                            src_scores: jax.Array, src_mask: jax.Array, num_candidates: int = 1024,
+                            candidate_by: str = "overlap", match_to: str = "all", sample_seed: int | jax.Array = 0
                             ) -> Correspondences:
-    """Nearest-feature correspondences of each cloud's best-scored candidates (steps 1-2).
+    """Nearest-feature correspondences of each cloud's candidates (steps 1-2).
 
-    The ``num_candidates`` real points of highest score in each cloud are matched to their most similar point
-    (cosine) among *all* real points of the other cloud: a candidate's partner need not be a candidate, and the
-    cost is 2 x M x N x D rather than N^2 x D.
+    The ``num_candidates`` real points of each cloud (:func:`candidate_indices` ``by=candidate_by``) are matched
+    to their most similar point (cosine) of the other cloud: with ``match_to="all"`` among *all* its real points
+    (a candidate's partner need not be a candidate; cost 2 x M x N x D), with ``match_to="candidates"`` among its
+    candidates only (one M x M x D product: the fast setting, docs/benchmarks.md).
 
     Args: per cloud (N, 3) points, (N, D) features, (N,) scores in [0, 1] (the predicted overlap), (N,) mask of
-      real rows; ``num_candidates`` (static) per cloud.
+      real rows; ``num_candidates`` (static) per cloud; ``candidate_by``, ``match_to`` (static) as above;
+      ``sample_seed``: the draw of ``candidate_by="sample"``.
     Returns: :class:`Correspondences` with C = 2 x min(num_candidates, N): the ref candidates' matches first,
       then the src candidates' (a src candidate whose match is a ref candidate matched back to it - a mutual pair,
       already in the first half - gets weight 0).
     """
+    if match_to not in ("all", "candidates"):
+        raise ValueError(f"match_to must be 'all' or 'candidates', got {match_to!r}")
     nr, ns = ref_points.shape[0], src_points.shape[0]
     ref_unit, src_unit = _unit(ref_feats), _unit(src_feats)
-    _, ri = jax.lax.top_k(jnp.where(ref_mask, ref_scores, -jnp.inf), min(num_candidates, nr))
-    _, si = jax.lax.top_k(jnp.where(src_mask, src_scores, -jnp.inf), min(num_candidates, ns))
+    key_r, key_s = jax.random.split(jax.random.PRNGKey(sample_seed))
+    ri = candidate_indices(ref_scores, ref_mask, min(num_candidates, nr), candidate_by, key_r)
+    si = candidate_indices(src_scores, src_mask, min(num_candidates, ns), candidate_by, key_s)
     if ri.shape[0] == nr and si.shape[0] == ns:  # every point is a candidate: one similarity matrix, both ways
         r2s, s2r = _mutual_argmax(ref_unit, ref_mask, src_unit, src_mask)
         r2s, s2r = r2s[ri], s2r[si]
+        cos_r = jnp.sum(ref_unit[ri] * src_unit[r2s], axis=1)
+        cos_s = jnp.sum(src_unit[si] * ref_unit[s2r], axis=1)
+    elif match_to == "candidates":  # one candidates x candidates matrix, both ways
+        r2s, s2r = _mutual_argmax(ref_unit[ri], ref_mask[ri], src_unit[si], src_mask[si])
+        r2s, s2r = si[r2s], ri[s2r]
         cos_r = jnp.sum(ref_unit[ri] * src_unit[r2s], axis=1)
         cos_s = jnp.sum(src_unit[si] * ref_unit[s2r], axis=1)
     else:
@@ -129,16 +160,19 @@ def feature_correspondences(ref_points: jax.Array, ref_feats: jax.Array, ref_sco
                            weights=jnp.maximum(jnp.concatenate([w_r, w_s]), 0.0))
 
 
-def _distances(a: jax.Array, b: jax.Array) -> jax.Array:
-    """(P, 3), (Q, 3) -> (P, Q) Euclidean distances through one matrix product (no (P, Q, 3) temporary)."""
-    d2 = jnp.sum(a * a, axis=1)[:, None] + jnp.sum(b * b, axis=1)[None, :] - 2.0 * a @ b.T
-    return jnp.sqrt(jnp.maximum(d2, 0.0))
+def _squared_distances(a: jax.Array, b: jax.Array) -> jax.Array:
+    """(P, 3), (Q, 3) -> (P, Q) squared Euclidean distances, per coordinate: one fused pass without a (P, Q, 3)
+    temporary and without the cancellation of |a|^2 + |b|^2 - 2 a.b (a K = 3 matrix product is also slower on XLA's
+    CPU backend)."""
+    return sum(jnp.square(a[:, i, None] - b[None, :, i]) for i in range(3))
 
 
 def _length_agreement(a_ref: jax.Array, a_src: jax.Array, b_ref: jax.Array, b_src: jax.Array,
                       tau: float) -> jax.Array:
-    """(P, 3) x2, (Q, 3) x2 -> (P, Q) bool: the two correspondences preserve their distance within ``tau``."""
-    return jnp.abs(_distances(a_ref, b_ref) - _distances(a_src, b_src)) < tau
+    """(P, 3) x2, (Q, 3) x2 -> (P, Q) bool: the two correspondences preserve their distance within ``tau``:
+    |d_r - d_s| < tau, evaluated as d_r^2 + d_s^2 - tau^2 < 2 sqrt(d_r^2 d_s^2) (one square root, not two)."""
+    x, y = _squared_distances(a_ref, b_ref), _squared_distances(a_src, b_src)
+    return x + y - tau * tau < 2.0 * jnp.sqrt(x * y)
 
 
 def consistency_degree(corr: Correspondences, tau: float, sample: int = 1024, reference: str = "strided"
@@ -181,7 +215,7 @@ def consistency_groups(corr: Correspondences, tau: float, num_seeds: int = 256, 
     s_src, s_ref, s_ok = corr.src[keep], corr.ref[keep], valid[keep]
     seeds = jnp.arange(num_seeds)
     if seed_spacing > 0:  # seeds = local maxima of the rank within seed_spacing (ref frame) first, then the rest
-        near = _distances(s_ref, s_ref) < seed_spacing
+        near = _squared_distances(s_ref, s_ref) < seed_spacing * seed_spacing
         peak = rank >= jnp.max(jnp.where(near & s_ok[None], rank[None], -1.0), axis=1)
         _, seeds = jax.lax.top_k(jnp.where(peak & s_ok, 1.0, 0.0) * (rank.max() + 1.0) + rank, num_seeds)
     agree = _length_agreement(s_ref[seeds], s_src[seeds], s_ref, s_src, tau) & s_ok[None]  # (S, D)
@@ -202,11 +236,14 @@ def consistency_groups(corr: Correspondences, tau: float, num_seeds: int = 256, 
 
 
 @partial(jax.jit, static_argnames=("num_candidates", "num_seeds", "pool", "group_size", "num_refinements",
-                                   "seed_by", "degree_sample", "shortlist", "seed_spacing"))
+                                   "seed_by", "degree_sample", "shortlist", "seed_spacing",
+                                   "candidate_by", "match_to"))
 def register_consistency(outputs, acceptance_radius: float = 0.1, tau: float | None = None,
-                         num_candidates: int = 8192, num_seeds: int = 256, pool: int = 64, group_size: int = 16,
+                         num_candidates: int = 2000, num_seeds: int = 256, pool: int = 64, group_size: int = 16,
                          num_refinements: int = 10, seed_by: str = "degree", degree_sample: int = 1024,
-                         shortlist: int = 2048, seed_spacing: float = 0.2) -> tuple[LGRResult, Correspondences]:
+                         shortlist: int = 2048, seed_spacing: float = 0.2, candidate_by: str = "sample",
+                         match_to: str = "candidates", sample_seed: int | jax.Array = 0
+                         ) -> tuple[LGRResult, Correspondences]:
     """GMONet's outputs for one pair -> LGR estimate from seeded consistency groups (device only; vmap over pairs).
 
     outputs: ``model.gmonet.Outputs`` of the pair (fine level); ``tau`` the length tolerance of the groups
@@ -215,7 +252,7 @@ def register_consistency(outputs, acceptance_radius: float = 0.1, tau: float | N
     corr = feature_correspondences(
         outputs.fine_points[0], outputs.fine_feats[0], outputs.fine_overlap[0], outputs.fine_mask[0],
         outputs.fine_points[1], outputs.fine_feats[1], outputs.fine_overlap[1], outputs.fine_mask[1],
-        num_candidates)
+        num_candidates, candidate_by, match_to, sample_seed)
     gs, gr, gw = consistency_groups(corr, acceptance_radius if tau is None else tau, num_seeds, pool, group_size,
                                     seed_by, degree_sample, shortlist, seed_spacing)
     res = lgr(gs, gr, gw, acceptance_radius=acceptance_radius, num_refinements=num_refinements,

@@ -31,7 +31,9 @@ def register_lgr(outputs, patches: jax.Array, lengths: jax.Array, fine_level: in
                                     num_candidates=ec.lgr_candidates, num_seeds=ec.lgr_seeds, pool=ec.lgr_pool,
                                     group_size=ec.lgr_group_size, num_refinements=ec.lgr_refinements,
                                     seed_by=ec.lgr_seed_by, degree_sample=ec.lgr_degree_sample,
-                                    shortlist=ec.lgr_shortlist, seed_spacing=ec.lgr_seed_spacing)
+                                    shortlist=ec.lgr_shortlist, seed_spacing=ec.lgr_seed_spacing,
+                                    candidate_by=ec.lgr_candidate_by, match_to=ec.lgr_match_to,
+                                    sample_seed=ec.lgr_sample_seed)
     if ec.lgr_grouping == "patches":
         return register_outputs(outputs, patches, lengths, fine_level, num_coarse=ec.lgr_num_coarse,
                                 acceptance_radius=ec.lgr_acceptance_radius, temperature=ec.lgr_temperature,

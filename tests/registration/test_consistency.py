@@ -22,8 +22,9 @@ def _errors(est, t):
     return rot, np.linalg.norm(est[:3, 3] - t[:3, 3])
 
 
-@pytest.mark.parametrize("m", [20, 60])  # some candidates; every point (the one-matrix path)
-def test_feature_correspondences_equal_a_brute_force_loop(m):
+@pytest.mark.parametrize("m,match_to", [(20, "all"), (60, "all"), (20, "candidates"), (48, "candidates")])
+def test_feature_correspondences_equal_a_brute_force_loop(m, match_to):
+    """m = 60: every point (the one-matrix path); 48: some src candidates are padding rows."""
     rng = np.random.default_rng(0)
     n, d = 60, 8
     pts = [rng.normal(size=(n, 3)).astype(np.float32) for _ in range(2)]
@@ -31,12 +32,15 @@ def test_feature_correspondences_equal_a_brute_force_loop(m):
     scores = [rng.uniform(0.1, 1.0, size=n).astype(np.float32) for _ in range(2)]
     masks = [np.arange(n) < 50, np.arange(n) < 45]  # padded tails must never be chosen
     corr = feature_correspondences(*(jnp.asarray(a) for a in (pts[0], feats[0], scores[0], masks[0],
-                                                              pts[1], feats[1], scores[1], masks[1])), m)
+                                                              pts[1], feats[1], scores[1], masks[1])), m,
+                                 match_to=match_to)
     # oracle: the m best real points per cloud, each matched to its most similar real point of the other cloud;
     # a src candidate whose match is a ref candidate that chose it back is already counted (weight 0)
     cand = [np.argsort(-np.where(masks[c], scores[c], -np.inf))[:m] for c in (0, 1)]
     unit = [feats[c] / np.linalg.norm(feats[c], axis=1, keepdims=True) for c in (0, 1)]
     real = [np.flatnonzero(masks[c]) for c in (0, 1)]
+    if match_to == "candidates":  # a candidate's partner is one of the other cloud's real candidates
+        real = [np.array([i for i in cand[c] if masks[c][i]]) for c in (0, 1)]
     best = {}
     expect = []
     for c, o in ((0, 1), (1, 0)):
@@ -148,3 +152,21 @@ def test_mutual_argmax_in_chunks_equals_the_full_matrix():
     rows, cols = _mutual_argmax(jnp.asarray(a), jnp.asarray(am), jnp.asarray(b), jnp.asarray(bm), chunk=16)
     np.testing.assert_array_equal(np.asarray(rows)[am], np.argmax(sim, axis=1)[am])  # 70 rows: 4 chunks + padding
     np.testing.assert_array_equal(np.asarray(cols)[bm], np.argmax(sim, axis=0)[bm])
+
+
+def test_sampled_candidates_follow_the_scores_and_skip_padding():
+    from gmonet_jax.registration.consistency import candidate_indices
+
+    scores = jnp.asarray([0.1, 0.2, 0.3, 0.4, 0.0, 0.9, 0.9], jnp.float32)
+    mask = jnp.asarray([True, True, True, True, True, False, False])  # the heavy tail is padding
+    draw = jax.jit(jax.vmap(lambda k: candidate_indices(scores, mask, 1, "sample", k)))
+    first = np.asarray(draw(jax.random.split(jax.random.PRNGKey(1), 20000)))[:, 0]
+    freq = np.bincount(first, minlength=7) / len(first)
+    np.testing.assert_allclose(freq[:4], [0.1, 0.2, 0.3, 0.4], atol=0.015)  # proportional to the score
+    assert freq[4:].sum() == 0  # a zero score and padding are never drawn while positive scores remain
+    four = np.asarray(candidate_indices(scores, mask, 5, "sample"))
+    assert sorted(four[:4]) == [0, 1, 2, 3] and four[4] == 4  # the zero-score real row after the positive ones
+    np.testing.assert_array_equal(four, np.asarray(candidate_indices(scores, mask, 5, "sample")))  # fixed key
+    np.testing.assert_array_equal(np.asarray(candidate_indices(scores, mask, 2, "overlap")), [3, 2])
+    with pytest.raises(ValueError, match="candidate_by"):
+        candidate_indices(scores, mask, 2, "best")
