@@ -191,3 +191,18 @@ def test_reference_estimator_recovers_the_pair_from_perfect_outputs():
     res2, _ = jax.vmap(lambda o, p, n: register_reference(o, p, n, cfg.data.fine_level, 1.0, **kw))(
         stack(out), stack(patches), stack(lengths))
     np.testing.assert_allclose(np.asarray(res2.transform[1]), est, atol=1e-5)
+
+
+def test_squared_residuals_equal_numpy_for_one_and_many_hypotheses():
+    from gmonet_jax.registration.lgr import squared_residuals
+
+    rng = np.random.default_rng(7)
+    src, ref = rng.normal(size=(50, 3)), rng.normal(size=(50, 3))
+    rots = Rotation.random(4, random_state=7).as_matrix()
+    ts = rng.normal(size=(4, 3))
+    expect = np.sum((src[None] @ rots.transpose(0, 2, 1) + ts[:, None] - ref[None]) ** 2, axis=-1)  # (4, 50)
+    f = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    np.testing.assert_allclose(np.asarray(squared_residuals(f(rots), f(ts), f(src), f(ref))), expect, rtol=1e-5,
+                               atol=1e-5)
+    np.testing.assert_allclose(np.asarray(squared_residuals(f(rots[2]), f(ts[2]), f(src), f(ref))), expect[2],
+                               rtol=1e-5, atol=1e-5)
