@@ -2,7 +2,8 @@
 
     python -m experiments.bench_lgr --checkpoint runs/train_3dmatch [--pairs DIR | --data-root DIR] [--batch 32]
 
-The network outputs of ``--batch`` pairs (padded to one budget) are computed first; then
+The network outputs of ``--batch`` pairs (padded to one budget) are computed first; then, with the evaluation
+settings that eval_3dmatch (the 3DMatch protocol's) or eval_kitti (a KITTI checkpoint's own) would use,
 ``registration.device.register_lgr`` (``--grouping``: consistency groups of fine matches, or coarse matches ->
 per-patch OT; then LGR) is timed per pair in a loop of
 jitted calls and as one ``jax.vmap`` over the stacked pairs. Prints a table; ``--json`` writes it. RR of LGR
@@ -58,6 +59,7 @@ def main(argv: list[str] | None = None) -> dict:
     import jax
     import jax.numpy as jnp
 
+    from experiments.eval_3dmatch import protocol_eval
     from gmonet_jax.checkpoint import load_params
     from gmonet_jax.data.loader import calibrate_budget_ladder, make_batch, repad_batch, stack_batches
     from gmonet_jax.data.sources import SubsetSource
@@ -65,6 +67,8 @@ def main(argv: list[str] | None = None) -> dict:
     from gmonet_jax.registration.device import register_lgr
 
     params, cfg = load_params(args.checkpoint)
+    if cfg.data.dataset != "kitti":  # the 3DMatch protocol's settings, as eval_3dmatch takes them (eval_kitti
+        cfg = cfg.replace(eval=protocol_eval(cfg, "3dmatch"))  # keeps a KITTI checkpoint's own, and so do we)
     if args.grouping is not None:
         cfg = cfg.replace(eval=cfg.eval.replace(lgr_grouping=args.grouping))
     source = _source(args)
