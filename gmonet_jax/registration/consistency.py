@@ -136,14 +136,14 @@ def feature_correspondences(ref_points: jax.Array, ref_feats: jax.Array, ref_sco
     key_r, key_s = jax.random.split(jax.random.PRNGKey(sample_seed))
     ri = candidate_indices(ref_scores, ref_mask, min(num_candidates, nr), candidate_by, key_r)
     si = candidate_indices(src_scores, src_mask, min(num_candidates, ns), candidate_by, key_s)
-    if ri.shape[0] == nr and si.shape[0] == ns:  # every point is a candidate: one similarity matrix, both ways
-        r2s, s2r = _mutual_argmax(ref_unit, ref_mask, src_unit, src_mask)
-        r2s, s2r = r2s[ri], s2r[si]
-        cos_r = jnp.sum(ref_unit[ri] * src_unit[r2s], axis=1)
-        cos_s = jnp.sum(src_unit[si] * ref_unit[s2r], axis=1)
-    elif match_to == "candidates":  # one candidates x candidates matrix, both ways
-        r2s, s2r = _mutual_argmax(ref_unit[ri], ref_mask[ri], src_unit[si], src_mask[si])
-        r2s, s2r = si[r2s], ri[s2r]
+    every = ri.shape[0] == nr and si.shape[0] == ns
+    if every or match_to == "candidates":  # one similarity matrix, both ways: all points, or candidates only
+        if every:
+            r2s, s2r = _mutual_argmax(ref_unit, ref_mask, src_unit, src_mask)
+            r2s, s2r = r2s[ri], s2r[si]
+        else:
+            r2s, s2r = _mutual_argmax(ref_unit[ri], ref_mask[ri], src_unit[si], src_mask[si])
+            r2s, s2r = si[r2s], ri[s2r]
         cos_r = jnp.sum(ref_unit[ri] * src_unit[r2s], axis=1)
         cos_s = jnp.sum(src_unit[si] * ref_unit[s2r], axis=1)
     else:
