@@ -15,13 +15,16 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import gc
 import json
 import logging
 import os
+import re
 import shutil
 import sys
 import tempfile
 import time
+import warnings
 import zipfile
 import zlib
 from pathlib import Path
@@ -119,9 +122,30 @@ def _drop_closed_loop_noise(hook):
         exc = unraisable.exc_value
         if isinstance(exc, RuntimeError) and str(exc) == "Event loop is closed":
             return
+        if isinstance(exc, RuntimeWarning) and _ABANDONED_COROUTINE.match(str(exc)):
+            return
         hook(unraisable)
 
     return filtered
+
+
+# orbax abandons the metadata coroutines of a restore that fails part-way; they are collected later
+_ABANDONED_COROUTINE = re.compile(r"coroutine '[\w.<>]+' was never awaited")
+
+
+def _collect_abandoned_restore() -> None:
+    """Collect what a failed restore left behind now, quietly: orbax's never-awaited coroutines (a
+    ``RuntimeWarning`` when collected, an error under ``-W error``) and asyncio futures whose exception nobody
+    retrieved (logged at ERROR). Left to the garbage collector they surface later, in unrelated code."""
+    aio = logging.getLogger("asyncio")
+    level = aio.level
+    aio.setLevel(logging.CRITICAL)
+    try:
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=_ABANDONED_COROUTINE.pattern, category=RuntimeWarning)
+            gc.collect()
+    finally:
+        aio.setLevel(level)
 
 
 @contextlib.contextmanager
@@ -142,6 +166,7 @@ def _stderr_kept_on_success():
         finally:
             if not ok:
                 time.sleep(0.5)  # the failed restore's straggling callbacks arrive a moment later
+                _collect_abandoned_restore()
             sys.stderr.flush()
             os.dup2(saved_fd, 2)
             os.close(saved_fd)

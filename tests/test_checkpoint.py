@@ -103,3 +103,39 @@ def test_checkpoint_written_on_two_devices_loads_on_one(tmp_path):
                              timeout=300)
         assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.strip().endswith("ok")
+
+
+def test_failed_restore_collects_its_abandoned_coroutines_quietly(recwarn):
+    # orbax leaves a never-awaited coroutine in a reference cycle when a restore fails part-way; collected later
+    # it warns (an error under -W error, which CI uses) in whatever test or code runs then.
+    import gc
+    import sys
+
+    async def _get_array_metadatas():
+        return None
+
+    cycle = {"coro": _get_array_metadatas()}
+    cycle["self"] = cycle
+    del cycle
+    seen, hook = [], sys.unraisablehook
+    sys.unraisablehook = seen.append
+    try:
+        checkpoint._collect_abandoned_restore()
+        gc.collect()  # nothing is left for a later collection
+    finally:
+        sys.unraisablehook = hook
+    assert not seen and not [w for w in recwarn if "never awaited" in str(w.message)]
+
+    # what is collected later still is dropped by the restore's hook; anything else passes through
+    passed = []
+    filtered = checkpoint._drop_closed_loop_noise(passed.append)
+
+    class U:
+        def __init__(self, exc):
+            self.exc_value = exc
+
+    filtered(U(RuntimeWarning("coroutine 'Store._get_array_metadatas' was never awaited")))
+    filtered(U(RuntimeError("Event loop is closed")))
+    other = U(RuntimeWarning("something else"))
+    filtered(other)
+    assert passed == [other]
