@@ -6,8 +6,11 @@ The network outputs of ``--batch`` pairs (padded to one budget) are computed fir
 settings that eval_3dmatch (the 3DMatch protocol's) or eval_kitti (a KITTI checkpoint's own) would use,
 ``registration.device.register_lgr`` (``--grouping``: consistency groups of fine matches, or coarse matches ->
 per-patch OT; then LGR) is timed per pair in a loop of
-jitted calls and as one ``jax.vmap`` over the stacked pairs. Prints a table; ``--json`` writes it. RR of LGR
-against RANSAC comes from ``eval_3dmatch --estimator lgr|ransac`` (docs/benchmarks.md).
+jitted calls and as one ``jax.vmap`` over the stacked pairs, in wall-clock and in CPU seconds (all threads of the
+process). ``--vs-ransac`` also times the protocol's RANSAC (matching + Open3D, the protocol's sample count and
+iterations) on the same network outputs, RANSAC and LGR alternating pair by pair, so the box's drift cancels in
+the ratio. Prints a table; ``--json`` writes it. RR of LGR against RANSAC comes from
+``eval_3dmatch --estimator lgr|ransac`` (docs/benchmarks.md).
 """
 
 from __future__ import annotations
@@ -35,6 +38,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--grouping", choices=("consistency", "patches", "reference"), default=None,
                    help="LGR's groups (eval.lgr_grouping; default: the checkpoint's config)")
     p.add_argument("--repeats", type=positive_int, default=3, help="timed repetitions (median; default 3)")
+    p.add_argument("--vs-ransac", action="store_true",
+                   help="also time RANSAC on the same outputs, alternating with LGR pair by pair")
     p.add_argument("--json", type=Path, help="write the results here")
     add_verbose_arg(p)
     return p
@@ -88,12 +93,13 @@ def main(argv: list[str] | None = None) -> dict:
     parts = [pick(i) for i in range(n)]
     jax.block_until_ready(single(*parts[0]))
     jax.block_until_ready(batched(outs, stacked.patches, stacked.lengths))
-    loop_t, batch_t = [], []
+    loop_t, loop_cpu, batch_t = [], [], []
     for _ in range(args.repeats):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         for part in parts:
             jax.block_until_ready(single(*part))
         loop_t.append((time.perf_counter() - t) / n)
+        loop_cpu.append((time.process_time() - c) / n)
         t = time.perf_counter()
         jax.block_until_ready(batched(outs, stacked.patches, stacked.lengths))
         batch_t.append((time.perf_counter() - t) / n)
@@ -102,17 +108,62 @@ def main(argv: list[str] | None = None) -> dict:
            "grouping": ec.lgr_grouping, "num_coarse": ec.lgr_num_coarse, "patch_k": cfg.data.patch_k,
            "candidates": ec.lgr_candidates, "candidate_by": ec.lgr_candidate_by, "match_to": ec.lgr_match_to,
            "seeds": ec.lgr_seeds, "device": dev.device_kind,
-           "loop_s_per_pair": statistics.median(loop_t), "vmap_s_per_pair": statistics.median(batch_t)}
+           "loop_s_per_pair": statistics.median(loop_t), "loop_cpu_s_per_pair": statistics.median(loop_cpu),
+           "vmap_s_per_pair": statistics.median(batch_t)}
     res["speedup"] = res["loop_s_per_pair"] / res["vmap_s_per_pair"]
+    if args.vs_ransac:
+        res["vs_ransac"] = _vs_ransac(outs, parts, single, ec, args.repeats)
     groups = (f"{ec.lgr_seeds} consistency groups from {ec.lgr_candidates} candidates per cloud "
               f"({ec.lgr_candidate_by}, matched to {ec.lgr_match_to})"
               if ec.lgr_grouping == "consistency" else
               f"{ec.lgr_num_coarse} superpoint matches x patches of {cfg.data.patch_k}")
     print(f"LGR on {n} pairs ({cfg.name}, {groups}, budget {list(budget)}, {dev.device_kind}):")
-    print(f"  one pair at a time  {1000 * res['loop_s_per_pair']:8.1f} ms per pair")
+    print(f"  one pair at a time  {1000 * res['loop_s_per_pair']:8.1f} ms per pair "
+          f"({1000 * res['loop_cpu_s_per_pair']:.1f} ms CPU)")
     print(f"  vmap over {n:<3} pairs {1000 * res['vmap_s_per_pair']:8.1f} ms per pair  ({res['speedup']:.2f}x)")
+    if args.vs_ransac:
+        v = res["vs_ransac"]
+        print(f"RANSAC ({v['samples']} samples, {v['iterations']} iterations) vs LGR, alternating pair by pair "
+              f"(medians over {v['registrations']} registrations):")
+        print(f"  {'':8s} {'wall ms':>9s} {'CPU ms':>9s}")
+        for name in ("ransac", "lgr"):
+            print(f"  {name:8s} {1000 * v[name + '_s']:9.1f} {1000 * v[name + '_cpu_s']:9.1f}")
+        print(f"  RANSAC / LGR: {v['wall_ratio']:.1f}x wall-clock, {v['cpu_ratio']:.1f}x CPU")
     if args.json:
         args.json.write_text(json.dumps(res, indent=1))
+    return res
+
+
+def _vs_ransac(outs, parts, single, ec, repeats: int) -> dict:
+    """RANSAC (the protocol's matching + Open3D) and LGR on the same outputs, alternating pair by pair:
+    medians of wall-clock and CPU seconds per registration, and their ratios."""
+    import jax
+    import numpy as np
+
+    from gmonet_jax.inference import outputs_description
+    from gmonet_jax.registration.evaluate import register_description
+    from gmonet_jax.registration.ransac import RansacSettings
+
+    settings = RansacSettings.from_eval(ec)
+    samples = int(max(ec.samples))
+    descs = [outputs_description(jax.tree.map(lambda x, i=i: x[i], outs)) for i in range(len(parts))]
+    register_description(descs[0], samples, settings, mutual=ec.mutual, seed=0)  # Open3D's first call
+    times = {"ransac": ([], []), "lgr": ([], [])}
+    for rep in range(repeats):
+        for k, (desc, part) in enumerate(zip(descs, parts, strict=True)):
+            t, c = time.perf_counter(), time.process_time()
+            register_description(desc, samples, settings, mutual=ec.mutual, seed=rep * len(parts) + k)
+            times["ransac"][0].append(time.perf_counter() - t)
+            times["ransac"][1].append(time.process_time() - c)
+            t, c = time.perf_counter(), time.process_time()
+            jax.block_until_ready(single(*part))
+            times["lgr"][0].append(time.perf_counter() - t)
+            times["lgr"][1].append(time.process_time() - c)
+    res = {"samples": samples, "iterations": settings.iterations, "registrations": len(times["lgr"][0])}
+    for name, (wall, cpu) in times.items():
+        res[name + "_s"], res[name + "_cpu_s"] = float(np.median(wall)), float(np.median(cpu))
+    res["wall_ratio"] = res["ransac_s"] / res["lgr_s"]
+    res["cpu_ratio"] = res["ransac_cpu_s"] / res["lgr_cpu_s"]
     return res
 
 

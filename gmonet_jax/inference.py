@@ -57,14 +57,19 @@ class NetworkDescriber:
         return lgr_registration(res, corr), t1 - t0, time.perf_counter() - t1
 
     def __call__(self, sample: PairSample) -> Description:
-        out = self.outputs(sample)
-        parts = []
-        for c in (0, 1):  # 0 = ref, 1 = src
-            m = np.asarray(out.fine_mask[c])
-            parts.append((np.asarray(out.fine_points[c])[m], np.asarray(out.fine_feats[c])[m],
-                          np.asarray(out.fine_overlap[c])[m]))
-        (rp, rf, ro), (sp, sf, so) = parts
-        return network_description(rp, rf, ro, sp, sf, so)
+        return outputs_description(self.outputs(sample))
+
+
+def outputs_description(out) -> Description:
+    """One pair's network outputs (``model.gmonet.Outputs``, on the host or the device) -> the
+    :class:`Description` RANSAC reads: the fine level's real points, features and sampling scores."""
+    parts = []
+    for c in (0, 1):  # 0 = ref, 1 = src
+        m = np.asarray(out.fine_mask[c])
+        parts.append((np.asarray(out.fine_points[c])[m], np.asarray(out.fine_feats[c])[m],
+                      np.asarray(out.fine_overlap[c])[m]))
+    (rp, rf, ro), (sp, sf, so) = parts
+    return network_description(rp, rf, ro, sp, sf, so)
 
 
 def check_params_match(params: Any, cfg: Config, source: str = "checkpoint") -> None:

@@ -46,10 +46,17 @@ def test_bench_lgr_on_two_pairs(tiny_synthetic_root, tmp_path, capsys):
     npz = checkpoint.export_numpy(jax.device_get(params), cfg, tmp_path / "init.npz")
     out = tmp_path / "l.json"
     res = bench_lgr.main(["--checkpoint", str(npz), "--data-root", str(tiny_synthetic_root), "--batch", "2",
-                          "--repeats", "1", "--json", str(out)])
+                          "--repeats", "1", "--vs-ransac", "--json", str(out)])
     assert res["pairs"] == 2 and res["loop_s_per_pair"] > 0 and res["vmap_s_per_pair"] > 0
+    assert res["loop_cpu_s_per_pair"] > 0
+    v = res["vs_ransac"]
+    from experiments.eval_3dmatch import protocol_eval
+
+    assert v["registrations"] == 2 and v["samples"] == max(protocol_eval(cfg, "3dmatch").samples)  # the protocol's
+    assert v["ransac_s"] > 0 and v["lgr_cpu_s"] > 0 and v["wall_ratio"] == pytest.approx(v["ransac_s"] / v["lgr_s"])
     assert json.loads(out.read_text())["preset"] == "test"
-    assert "vmap over 2" in capsys.readouterr().out
+    text = capsys.readouterr().out
+    assert "vmap over 2" in text and "RANSAC / LGR" in text
 
 
 @pytest.mark.slow
