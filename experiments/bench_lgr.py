@@ -95,14 +95,10 @@ def main(argv: list[str] | None = None) -> dict:
     jax.block_until_ready(batched(outs, stacked.patches, stacked.lengths))
     loop_t, loop_cpu, batch_t = [], [], []
     for _ in range(args.repeats):
-        t, c = time.perf_counter(), time.process_time()
-        for part in parts:
-            jax.block_until_ready(single(*part))
-        loop_t.append((time.perf_counter() - t) / n)
-        loop_cpu.append((time.process_time() - c) / n)
-        t = time.perf_counter()
-        jax.block_until_ready(batched(outs, stacked.patches, stacked.lengths))
-        batch_t.append((time.perf_counter() - t) / n)
+        wall, cpu = _timed(lambda: [jax.block_until_ready(single(*part)) for part in parts])
+        loop_t.append(wall / n)
+        loop_cpu.append(cpu / n)
+        batch_t.append(_timed(lambda: jax.block_until_ready(batched(outs, stacked.patches, stacked.lengths)))[0] / n)
     dev = jax.devices()[0]
     res = {"checkpoint": str(args.checkpoint), "preset": cfg.name, "pairs": n, "budget": list(budget),
            "grouping": ec.lgr_grouping, "num_coarse": ec.lgr_num_coarse, "patch_k": cfg.data.patch_k,
@@ -112,7 +108,7 @@ def main(argv: list[str] | None = None) -> dict:
            "vmap_s_per_pair": statistics.median(batch_t)}
     res["speedup"] = res["loop_s_per_pair"] / res["vmap_s_per_pair"]
     if args.vs_ransac:
-        res["vs_ransac"] = _vs_ransac(outs, parts, single, ec, args.repeats)
+        res["vs_ransac"] = _vs_ransac(parts, single, ec, args.repeats)
     groups = (f"{ec.lgr_seeds} consistency groups from {ec.lgr_candidates} candidates per cloud "
               f"({ec.lgr_candidate_by}, matched to {ec.lgr_match_to})"
               if ec.lgr_grouping == "consistency" else
@@ -134,11 +130,18 @@ def main(argv: list[str] | None = None) -> dict:
     return res
 
 
-def _vs_ransac(outs, parts, single, ec, repeats: int) -> dict:
-    """RANSAC (the protocol's matching + Open3D) and LGR on the same outputs, alternating pair by pair:
-    medians of wall-clock and CPU seconds per registration, and their ratios."""
+def _timed(fn, *args, **kwargs) -> tuple[float, float]:
+    """Run ``fn(*args, **kwargs)``; (wall-clock seconds, CPU seconds of the process, all threads)."""
+    t, c = time.perf_counter(), time.process_time()
+    fn(*args, **kwargs)
+    return time.perf_counter() - t, time.process_time() - c
+
+
+def _vs_ransac(parts, single, ec, repeats: int) -> dict:
+    """RANSAC (the protocol's matching + Open3D) and LGR on the same outputs (``parts``: per pair, the arguments
+    of ``single``, outputs first), alternating pair by pair: medians of wall-clock and CPU seconds per
+    registration, and their ratios."""
     import jax
-    import numpy as np
 
     from gmonet_jax.inference import outputs_description
     from gmonet_jax.registration.evaluate import register_description
@@ -146,22 +149,18 @@ def _vs_ransac(outs, parts, single, ec, repeats: int) -> dict:
 
     settings = RansacSettings.from_eval(ec)
     samples = int(max(ec.samples))
-    descs = [outputs_description(jax.tree.map(lambda x, i=i: x[i], outs)) for i in range(len(parts))]
+    descs = [outputs_description(part[0]) for part in parts]
     register_description(descs[0], samples, settings, mutual=ec.mutual, seed=0)  # Open3D's first call
-    times = {"ransac": ([], []), "lgr": ([], [])}
+    times = {"ransac": [], "lgr": []}  # (wall, CPU) per registration
     for rep in range(repeats):
         for k, (desc, part) in enumerate(zip(descs, parts, strict=True)):
-            t, c = time.perf_counter(), time.process_time()
-            register_description(desc, samples, settings, mutual=ec.mutual, seed=rep * len(parts) + k)
-            times["ransac"][0].append(time.perf_counter() - t)
-            times["ransac"][1].append(time.process_time() - c)
-            t, c = time.perf_counter(), time.process_time()
-            jax.block_until_ready(single(*part))
-            times["lgr"][0].append(time.perf_counter() - t)
-            times["lgr"][1].append(time.process_time() - c)
-    res = {"samples": samples, "iterations": settings.iterations, "registrations": len(times["lgr"][0])}
-    for name, (wall, cpu) in times.items():
-        res[name + "_s"], res[name + "_cpu_s"] = float(np.median(wall)), float(np.median(cpu))
+            times["ransac"].append(_timed(register_description, desc, samples, settings, mutual=ec.mutual,
+                                          seed=rep * len(parts) + k))
+            times["lgr"].append(_timed(lambda p: jax.block_until_ready(single(*p)), part))
+    res = {"samples": samples, "iterations": settings.iterations, "registrations": len(times["lgr"])}
+    for name, rows in times.items():
+        res[name + "_s"] = statistics.median(w for w, _ in rows)
+        res[name + "_cpu_s"] = statistics.median(c for _, c in rows)
     res["wall_ratio"] = res["ransac_s"] / res["lgr_s"]
     res["cpu_ratio"] = res["ransac_cpu_s"] / res["lgr_cpu_s"]
     return res

@@ -114,9 +114,14 @@ class Checkpointer:
         self.best.close()
 
 
+# orbax abandons the metadata coroutines of a restore that fails part-way; they are collected later
+_ABANDONED_COROUTINE = re.compile(r"coroutine '[\w.<>]+' was never awaited")
+
+
 def _drop_closed_loop_noise(hook):
-    """An unraisable-exception hook that drops TensorStore's late callbacks into orbax's closed asyncio loop
-    (``RuntimeError('Event loop is closed')`` after a failed restore) and passes everything else to ``hook``."""
+    """An unraisable-exception hook that drops what a failed restore leaves behind - TensorStore's late callbacks
+    into orbax's closed asyncio loop (``RuntimeError('Event loop is closed')``) and orbax's never-awaited
+    coroutines (a ``RuntimeWarning`` under ``-W error``) - and passes everything else to ``hook``."""
 
     def filtered(unraisable):
         exc = unraisable.exc_value
@@ -127,10 +132,6 @@ def _drop_closed_loop_noise(hook):
         hook(unraisable)
 
     return filtered
-
-
-# orbax abandons the metadata coroutines of a restore that fails part-way; they are collected later
-_ABANDONED_COROUTINE = re.compile(r"coroutine '[\w.<>]+' was never awaited")
 
 
 def _collect_abandoned_restore() -> None:
