@@ -64,12 +64,19 @@ def _masked_similarity(a: jax.Array, a_mask: jax.Array, b: jax.Array, b_mask: ja
     return jnp.concatenate([a, pen_a, one_a], axis=1) @ jnp.concatenate([b, one_b, pen_b], axis=1).T
 
 
-def _mutual_argmax(a: jax.Array, a_mask: jax.Array, b: jax.Array, b_mask: jax.Array, chunk: int = 256
+def _balanced_chunk(n: int, most: int) -> int:
+    """The size of the fewest equal row blocks of at most ``most`` rows that cover ``n`` rows (2000, 512 -> 500)."""
+    return -(-n // -(-n // max(most, 1))) if n else 1
+
+
+def _mutual_argmax(a: jax.Array, a_mask: jax.Array, b: jax.Array, b_mask: jax.Array, chunk: int = 512
                    ) -> tuple[jax.Array, jax.Array]:
     """Unit (P, D), (P,), unit (Q, D), (Q,) -> (each a row's most similar real b row (P,), each b row's most similar
-    real a row (Q,)), chunk by chunk over a's rows: memory ~ chunk x Q, not P x Q (it matters under vmap)."""
+    real a row (Q,)), in equal blocks of at most ``chunk`` of a's rows: memory ~ chunk x Q, not P x Q (it matters
+    under vmap), and blocks of ~500 rows are the fastest on XLA's CPU backend (2000 x 2000: 4.3 ms against 5.0 ms
+    in blocks of 256 and 5.9 ms in one)."""
     p = a.shape[0]
-    chunk = min(chunk, p)
+    chunk = _balanced_chunk(p, chunk)
     pad = -p % chunk
     a = jnp.concatenate([a, jnp.zeros((pad, a.shape[1]), a.dtype)])
     a_mask = jnp.concatenate([a_mask, jnp.zeros((pad,), bool)])
@@ -175,20 +182,52 @@ def _length_agreement(a_ref: jax.Array, a_src: jax.Array, b_ref: jax.Array, b_sr
     return x + y - tau * tau < 2.0 * jnp.sqrt(x * y)
 
 
-def consistency_degree(corr: Correspondences, tau: float, sample: int = 1024, reference: str = "strided"
-                       ) -> jax.Array:
+def consistency_degree(corr: Correspondences, tau: float, sample: int = 1024, reference: str = "strided",
+                       chunk: int = 512) -> jax.Array:
     """(C,) how many of ``sample`` reference correspondences each correspondence is length-consistent with (0 for
     padding). Correct correspondences agree with every other correct one, wrong ones only by chance, so the
     degree ranks them better than the feature similarity does. ``reference``: the ``sample`` heaviest
-    ("heaviest") or every (C / sample)-th ("strided": a uniform subset, not biased toward the heaviest)."""
+    ("heaviest") or every (C / sample)-th ("strided": a uniform subset, not biased toward the heaviest).
+    Counted in equal blocks of at most ``chunk`` rows (the fastest on XLA's CPU backend: 4000 x 1024 in 2.7 ms
+    against 3.5 ms in one pass)."""
     c = corr.weights.shape[0]
     valid = corr.weights > 0
     if reference == "strided":
         ref_rows = jnp.arange(0, c, max(c // sample, 1))[:sample]
     else:
         _, ref_rows = jax.lax.top_k(jnp.where(valid, corr.weights, -1.0), min(sample, c))
-    agree = _length_agreement(corr.ref, corr.src, corr.ref[ref_rows], corr.src[ref_rows], tau) & valid[ref_rows][None]
-    return jnp.where(valid, jnp.sum(agree, axis=1), 0).astype(corr.weights.dtype)
+    b_ref, b_src, b_ok = corr.ref[ref_rows], corr.src[ref_rows], valid[ref_rows]
+    chunk = _balanced_chunk(c, chunk)
+    pad = -c % chunk
+
+    def block(rows):
+        a_ref, a_src = rows
+        return jnp.sum(_length_agreement(a_ref, a_src, b_ref, b_src, tau) & b_ok[None], axis=1)
+
+    blocks = [jnp.concatenate([x, jnp.zeros((pad, 3), x.dtype)]).reshape(-1, chunk, 3) for x in (corr.ref, corr.src)]
+    degree = jax.lax.map(block, tuple(blocks)).reshape(-1)[:c]
+    return jnp.where(valid, degree, 0).astype(corr.weights.dtype)
+
+
+def _first_true(mask: jax.Array, k: int, block: int = 32) -> tuple[jax.Array, jax.Array]:
+    """(R, D) bool -> (the positions of each row's first ``k`` True entries, in order (R, k) int32; which of
+    those exist (R, k) bool - a row with fewer has its last slots False, at position D - 1).
+
+    The same as ``jax.lax.top_k(jnp.where(mask, v, -1), k)`` for values v >= 0 sorted in descending order (top_k
+    puts the lower index first among equal values), without the sort: an inclusive running count per row, then
+    a binary search per slot. The count is two matrix products with triangular matrices of ones (within blocks
+    of ``block`` columns, then over the blocks; exact: integers below 2^24), which XLA's CPU backend runs on
+    every core - its cumsum is a windowed reduction and a log-depth scan gets fused into its producer. 256
+    seeds' pools, 2048 -> 64: 1.2 ms against top_k's 2.7 ms."""
+    r, d = mask.shape
+    m = jnp.concatenate([mask, jnp.zeros((r, -d % block), bool)], axis=1).astype(jnp.float32).reshape(r, -1, block)
+    nb = m.shape[1]
+    inner = m @ jnp.triu(jnp.ones((block, block), jnp.float32))  # (R, nb, block) counts within each block
+    before = inner[:, :, -1] @ jnp.triu(jnp.ones((nb, nb), jnp.float32), 1)  # (R, nb) in the blocks before
+    counts = (inner + before[:, :, None]).reshape(r, -1)
+    targets = jnp.arange(1, k + 1, dtype=jnp.float32)
+    pos = jax.vmap(lambda row: jnp.searchsorted(row, targets, side="left", method="scan"))(counts)
+    return jnp.minimum(pos, d - 1).astype(jnp.int32), targets[None] <= counts[:, -1:]
 
 
 def consistency_groups(corr: Correspondences, tau: float, num_seeds: int = 256, pool: int = 64,
@@ -219,11 +258,11 @@ def consistency_groups(corr: Correspondences, tau: float, num_seeds: int = 256, 
         peak = rank >= jnp.max(jnp.where(near & s_ok[None], rank[None], -1.0), axis=1)
         _, seeds = jax.lax.top_k(jnp.where(peak & s_ok, 1.0, 0.0) * (rank.max() + 1.0) + rank, num_seeds)
     agree = _length_agreement(s_ref[seeds], s_src[seeds], s_ref, s_src, tau) & s_ok[None]  # (S, D)
-    # each seed's pool: the best ranked shortlisted correspondences that agree with it (itself included)
-    _, members = jax.lax.top_k(jnp.where(agree, rank[None], -1.0), pool)  # (S, pool)
+    # each seed's pool: the best ranked shortlisted correspondences that agree with it (itself included); the
+    # shortlist is in rank order (best first, ties by position), so these are the first ones that agree
+    members, in_pool = _first_true(agree, pool)  # (S, pool) x2
 
-    def one(seed_ok, seed_agree, members):
-        in_pool = seed_agree[members]
+    def one(seed_ok, in_pool, members):
         local = _length_agreement(s_ref[members], s_src[members], s_ref[members], s_src[members], tau)
         local = local & in_pool[:, None] & in_pool[None, :]
         support = jnp.sum(local, axis=1).astype(corr.weights.dtype)  # members agreeing with both it and the seed
@@ -232,7 +271,7 @@ def consistency_groups(corr: Correspondences, tau: float, num_seeds: int = 256, 
         chosen = members[pick]
         return s_src[chosen], s_ref[chosen], top
 
-    return jax.vmap(one)(s_ok[seeds], agree, members)
+    return jax.vmap(one)(s_ok[seeds], in_pool, members)
 
 
 @partial(jax.jit, static_argnames=("num_candidates", "num_seeds", "pool", "group_size", "num_refinements",

@@ -135,15 +135,21 @@ def lgr(src: jax.Array, ref: jax.Array, weights: jax.Array, acceptance_radius: f
     best = jnp.argmax(scores).astype(jnp.int32)
     rot, t, ok = rots[best], ts[best], oks[best]
 
-    def refine(_, carry):
-        rot, t, ok = carry
-        mask = inliers(rot, t)
+    # Re-weighted SVD on the inliers, at most num_refinements steps. A step whose inlier set equals the previous
+    # one reached a fixed point (the same weights give the same fit, so every later step would repeat it): the
+    # loop stops there, with the result of running all the steps.
+    def refine(carry):
+        i, rot, t, ok, mask, _ = carry
         r_new, t_new, ok_new = weighted_kabsch(flat_s, flat_r, jnp.where(mask, flat_w, 0.0))
-        keep = ok_new  # a refinement that degenerates keeps the previous estimate
-        return jnp.where(keep, r_new, rot), jnp.where(keep, t_new, t), ok | ok_new
+        # a refinement that degenerates keeps the previous estimate
+        rot, t = jnp.where(ok_new, r_new, rot), jnp.where(ok_new, t_new, t)
+        new_mask = inliers(rot, t)
+        return i + 1, rot, t, ok | ok_new, new_mask, jnp.any(new_mask != mask)
 
-    rot, t, ok = jax.lax.fori_loop(0, num_refinements, refine, (rot, t, ok))
-    mask = inliers(rot, t)
+    def more(carry):
+        return (carry[0] < num_refinements) & carry[5]
+
+    _, rot, t, ok, mask, _ = jax.lax.while_loop(more, refine, (0, rot, t, ok, inliers(rot, t), True))
     count = jnp.sum(mask).astype(jnp.int32)
     ok = ok & (jnp.max(scores) >= 0) & (count >= min_inliers)
     transform = jnp.where(ok, to_transform(rot, t), jnp.eye(4, dtype=rot.dtype))

@@ -104,6 +104,8 @@ def test_consistency_degree_equals_a_loop_and_ranks_the_inliers_first():
         expect = 0 if w[i] <= 0 else sum(
             w[j] > 0 and abs(np.linalg.norm(r[i] - r[j]) - np.linalg.norm(s[i] - s[j])) < 0.05 for j in sample)
         assert deg[i] == expect, i
+    # counted in blocks: 7 blocks of 43 rows (one padding row) give the same degrees as one block
+    np.testing.assert_array_equal(np.asarray(consistency_degree(corr, tau=0.05, sample=100, chunk=45)), deg)
     # the ranking: 8 % planted inliers among 1500 random matches come first (their weights are uninformative)
     big, _, good = _noisy_correspondences(5, num=1500, inlier_ratio=0.08)
     top = np.argsort(-np.asarray(consistency_degree(big, tau=0.05, sample=500)))[:len(good)]
@@ -149,9 +151,39 @@ def test_mutual_argmax_in_chunks_equals_the_full_matrix():
     b /= np.linalg.norm(b, axis=1, keepdims=True)
     am, bm = np.arange(70) < 61, np.arange(50) < 47
     sim = np.where(am[:, None] & bm[None, :], a @ b.T, -np.inf)
-    rows, cols = _mutual_argmax(jnp.asarray(a), jnp.asarray(am), jnp.asarray(b), jnp.asarray(bm), chunk=16)
-    np.testing.assert_array_equal(np.asarray(rows)[am], np.argmax(sim, axis=1)[am])  # 70 rows: 4 chunks + padding
-    np.testing.assert_array_equal(np.asarray(cols)[bm], np.argmax(sim, axis=0)[bm])
+    for chunk in (16, 32, 512):  # 70 rows: 5 blocks of 14; 3 of 24 with 2 padding rows; one block
+        rows, cols = _mutual_argmax(jnp.asarray(a), jnp.asarray(am), jnp.asarray(b), jnp.asarray(bm), chunk=chunk)
+        np.testing.assert_array_equal(np.asarray(rows)[am], np.argmax(sim, axis=1)[am])
+        np.testing.assert_array_equal(np.asarray(cols)[bm], np.argmax(sim, axis=0)[bm])
+
+
+def test_balanced_chunks_cover_the_rows_in_the_fewest_equal_blocks():
+    from gmonet_jax.registration.consistency import _balanced_chunk
+
+    for n, most in ((2000, 512), (4000, 512), (70, 16), (70, 32), (300, 45), (7, 512), (512, 512), (513, 512)):
+        c = _balanced_chunk(n, most)
+        blocks = -(-n // c)
+        assert c <= most and blocks == -(-n // most) and blocks * c - n < blocks, (n, most, c)
+    assert _balanced_chunk(2000, 512) == 500 and _balanced_chunk(0, 512) == 1
+
+
+@pytest.mark.parametrize("d,k", [(100, 16), (64, 64), (7, 3)])
+def test_first_true_equals_top_k_of_values_sorted_in_descending_order(d, k):
+    """The pools' selection: on values sorted best first (with ties), the first k True entries of a row are the
+    top_k of the masked values - positions in order, and which slots exist (rows with fewer than k Trues)."""
+    from gmonet_jax.registration.consistency import _first_true
+
+    rng = np.random.default_rng(d)
+    v = -np.sort(-rng.integers(0, 6, size=d)).astype(np.float32)  # descending, many ties
+    mask = rng.uniform(size=(12, d)) < rng.uniform(0.02, 0.9, size=(12, 1))
+    mask[0], mask[1] = False, True  # no True, every True
+    pos, ok = (np.asarray(x) for x in jax.jit(_first_true, static_argnums=1)(jnp.asarray(mask), k))
+    _, idx = jax.lax.top_k(jnp.where(jnp.asarray(mask), jnp.asarray(v)[None], -1.0), k)
+    idx = np.asarray(idx)
+    np.testing.assert_array_equal(ok, np.take_along_axis(mask, idx, axis=1))
+    np.testing.assert_array_equal(pos[ok], idx[ok])
+    assert ok.sum(axis=1).tolist() == np.minimum(mask.sum(axis=1), k).tolist()
+    assert pos.min() >= 0 and pos.max() < d
 
 
 def test_sampled_candidates_follow_the_scores_and_skip_padding():

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from gmonet_jax.registration.lgr import lgr, weighted_kabsch
+from gmonet_jax.registration.lgr import lgr, squared_residuals, to_transform, weighted_kabsch
 
 
 def _rigid(seed):
@@ -83,6 +83,29 @@ def test_lgr_recovers_a_rigid_transform_with_80_percent_outliers():
     src, ref, w, transform, _ = _grouped_problem(1, noise=0.01)
     res = lgr(src, ref, w, acceptance_radius=0.05)
     assert bool(res.ok) and np.abs(np.asarray(res.transform) - transform).max() < 0.02
+
+
+def test_lgr_refinement_that_stops_at_its_fixed_point_equals_every_step():
+    """The refinement loop stops once the inlier set repeats; the estimate is that of running all the steps:
+    an explicit loop of re-weighted Kabsch on the best hypothesis' inliers."""
+    src, ref, w, _, _ = _grouped_problem(1, noise=0.03)
+    flat_s, flat_r, flat_w = src.reshape(-1, 3), ref.reshape(-1, 3), w.reshape(-1)
+    r2 = 0.05 ** 2
+    for steps in (0, 1, 2, 3, 10):
+        res = lgr(src, ref, w, acceptance_radius=0.05, num_refinements=steps)
+        rots, ts, _ = jax.vmap(weighted_kabsch)(src, ref, w)
+        rot, t = rots[res.best_group], ts[res.best_group]
+        masks = []
+        for _ in range(steps):
+            mask = (flat_w > 0) & (squared_residuals(rot, t, flat_s, flat_r) < r2)
+            masks.append(np.asarray(mask))
+            r_new, t_new, ok = weighted_kabsch(flat_s, flat_r, jnp.where(mask, flat_w, 0.0))
+            rot, t = (r_new, t_new) if bool(ok) else (rot, t)
+        mask = (flat_w > 0) & (squared_residuals(rot, t, flat_s, flat_r) < r2)
+        np.testing.assert_allclose(np.asarray(res.transform), np.asarray(to_transform(rot, t)), atol=1e-6)
+        np.testing.assert_array_equal(np.asarray(res.inlier_mask), np.asarray(mask))
+        if steps == 10:  # the inlier set changes on the first steps and then repeats (the loop stops early)
+            assert not np.array_equal(masks[0], masks[1]) and np.array_equal(masks[-1], np.asarray(mask))
 
 
 def test_lgr_fails_cleanly_without_a_hypothesis():
