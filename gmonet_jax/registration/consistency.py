@@ -69,6 +69,20 @@ def _balanced_chunk(n: int, most: int) -> int:
     return -(-n // -(-n // max(most, 1))) if n else 1
 
 
+def _in_row_blocks(fn, rows: tuple[jax.Array, ...], chunk: int = 512):
+    """``fn(*block)`` on equal blocks of at most ``chunk`` rows of the arrays ``rows`` (one leading axis of N),
+    one block after another (``lax.map``); the results' leading axes joined back to N. Memory ~ chunk x the rest,
+    and blocks of ~500 rows are the fastest on XLA's CPU backend for the distance passes here (one 4000 x 1024
+    pass is 2x slower than eight of 500)."""
+    n = rows[0].shape[0]
+    chunk = _balanced_chunk(n, chunk)
+    pad = -n % chunk
+    blocks = tuple(jnp.concatenate([x, jnp.zeros((pad,) + x.shape[1:], x.dtype)]).reshape((-1, chunk) + x.shape[1:])
+                   for x in rows)
+    out = jax.lax.map(lambda b: fn(*b), blocks)
+    return jax.tree.map(lambda y: y.reshape((-1,) + y.shape[2:])[:n], out)
+
+
 def _mutual_argmax(a: jax.Array, a_mask: jax.Array, b: jax.Array, b_mask: jax.Array, chunk: int = 512
                    ) -> tuple[jax.Array, jax.Array]:
     """Unit (P, D), (P,), unit (Q, D), (Q,) -> (each a row's most similar real b row (P,), each b row's most similar
@@ -170,8 +184,10 @@ def feature_correspondences(ref_points: jax.Array, ref_feats: jax.Array, ref_sco
 def _squared_distances(a: jax.Array, b: jax.Array) -> jax.Array:
     """(P, 3), (Q, 3) -> (P, Q) squared Euclidean distances, per coordinate: one fused pass without a (P, Q, 3)
     temporary and without the cancellation of |a|^2 + |b|^2 - 2 a.b (a K = 3 matrix product is also slower on XLA's
-    CPU backend)."""
-    return sum(jnp.square(a[:, i, None] - b[None, :, i]) for i in range(3))
+    CPU backend). The coordinates are read as rows of the transposed points, contiguous: strided columns of (P, 3)
+    make the pass 2x slower there."""
+    at, bt = a.T, jax.lax.optimization_barrier(b.T)  # b's coordinates materialised as rows, not fused strided
+    return sum(jnp.square(at[i][:, None] - bt[i][None, :]) for i in range(3))
 
 
 def _length_agreement(a_ref: jax.Array, a_src: jax.Array, b_ref: jax.Array, b_src: jax.Array,
@@ -188,8 +204,7 @@ def consistency_degree(corr: Correspondences, tau: float, sample: int = 1024, re
     padding). Correct correspondences agree with every other correct one, wrong ones only by chance, so the
     degree ranks them better than the feature similarity does. ``reference``: the ``sample`` heaviest
     ("heaviest") or every (C / sample)-th ("strided": a uniform subset, not biased toward the heaviest).
-    Counted in equal blocks of at most ``chunk`` rows (the fastest on XLA's CPU backend: 4000 x 1024 in 2.7 ms
-    against 3.5 ms in one pass)."""
+    Counted in blocks of at most ``chunk`` rows (:func:`_in_row_blocks`)."""
     c = corr.weights.shape[0]
     valid = corr.weights > 0
     if reference == "strided":
@@ -197,15 +212,11 @@ def consistency_degree(corr: Correspondences, tau: float, sample: int = 1024, re
     else:
         _, ref_rows = jax.lax.top_k(jnp.where(valid, corr.weights, -1.0), min(sample, c))
     b_ref, b_src, b_ok = corr.ref[ref_rows], corr.src[ref_rows], valid[ref_rows]
-    chunk = _balanced_chunk(c, chunk)
-    pad = -c % chunk
 
-    def block(rows):
-        a_ref, a_src = rows
+    def block(a_ref, a_src):
         return jnp.sum(_length_agreement(a_ref, a_src, b_ref, b_src, tau) & b_ok[None], axis=1)
 
-    blocks = [jnp.concatenate([x, jnp.zeros((pad, 3), x.dtype)]).reshape(-1, chunk, 3) for x in (corr.ref, corr.src)]
-    degree = jax.lax.map(block, tuple(blocks)).reshape(-1)[:c]
+    degree = _in_row_blocks(block, (corr.ref, corr.src), chunk)
     return jnp.where(valid, degree, 0).astype(corr.weights.dtype)
 
 
@@ -254,8 +265,13 @@ def consistency_groups(corr: Correspondences, tau: float, num_seeds: int = 256, 
     s_src, s_ref, s_ok = corr.src[keep], corr.ref[keep], valid[keep]
     seeds = jnp.arange(num_seeds)
     if seed_spacing > 0:  # seeds = local maxima of the rank within seed_spacing (ref frame) first, then the rest
-        near = _squared_distances(s_ref, s_ref) < seed_spacing * seed_spacing
-        peak = rank >= jnp.max(jnp.where(near & s_ok[None], rank[None], -1.0), axis=1)
+        neighbour_rank = jnp.where(s_ok, rank, -1.0)
+
+        def block(r, p):
+            near = _squared_distances(p, s_ref) < seed_spacing * seed_spacing
+            return r >= jnp.max(jnp.where(near, neighbour_rank[None], -1.0), axis=1)
+
+        peak = _in_row_blocks(block, (rank, s_ref))
         _, seeds = jax.lax.top_k(jnp.where(peak & s_ok, 1.0, 0.0) * (rank.max() + 1.0) + rank, num_seeds)
     agree = _length_agreement(s_ref[seeds], s_src[seeds], s_ref, s_src, tau) & s_ok[None]  # (S, D)
     # each seed's pool: the best ranked shortlisted correspondences that agree with it (itself included); the
