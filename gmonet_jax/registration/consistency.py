@@ -124,8 +124,9 @@ def candidate_indices(scores: jax.Array, mask: jax.Array, num: int, by: str = "o
     if by == "overlap":
         return jax.lax.top_k(jnp.where(mask, scores, -jnp.inf), num)[1]
     if by == "sample":
-        key = jax.random.PRNGKey(0) if key is None else key
-        gumbel = jax.random.gumbel(key, scores.shape, jnp.float32)
+        with jax.ensure_compile_time_eval():  # a concrete key (a fixed seed): drawn once while tracing, a constant
+            key = jax.random.PRNGKey(0) if key is None else key  # of the compiled function (threefry costs
+            gumbel = jax.random.gumbel(key, scores.shape, jnp.float32)  # ~0.2 ms per cloud on XLA's CPU backend)
         logp = jnp.log(jnp.maximum(scores.astype(jnp.float32), 1e-30))  # zero scores rank after every positive one
         return jax.lax.top_k(jnp.where(mask, logp + gumbel, -jnp.inf), num)[1]
     raise ValueError(f"candidate_by must be 'overlap' or 'sample', got {by!r}")
@@ -154,7 +155,8 @@ def feature_correspondences(ref_points: jax.Array, ref_feats: jax.Array, ref_sco
         raise ValueError(f"match_to must be 'all' or 'candidates', got {match_to!r}")
     nr, ns = ref_points.shape[0], src_points.shape[0]
     ref_unit, src_unit = _unit(ref_feats), _unit(src_feats)
-    key_r, key_s = jax.random.split(jax.random.PRNGKey(sample_seed))
+    with jax.ensure_compile_time_eval():  # an int seed: the keys (and the draw) are constants of the compiled function
+        key_r, key_s = jax.random.split(jax.random.PRNGKey(sample_seed))
     ri = candidate_indices(ref_scores, ref_mask, min(num_candidates, nr), candidate_by, key_r)
     si = candidate_indices(src_scores, src_mask, min(num_candidates, ns), candidate_by, key_s)
     every = ri.shape[0] == nr and si.shape[0] == ns
@@ -292,12 +294,12 @@ def consistency_groups(corr: Correspondences, tau: float, num_seeds: int = 256, 
 
 @partial(jax.jit, static_argnames=("num_candidates", "num_seeds", "pool", "group_size", "num_refinements",
                                    "seed_by", "degree_sample", "shortlist", "seed_spacing",
-                                   "candidate_by", "match_to"))
+                                   "candidate_by", "match_to", "sample_seed"))
 def register_consistency(outputs, acceptance_radius: float = 0.1, tau: float | None = None,
                          num_candidates: int = 2000, num_seeds: int = 256, pool: int = 64, group_size: int = 16,
                          num_refinements: int = 10, seed_by: str = "degree", degree_sample: int = 1024,
                          shortlist: int = 2048, seed_spacing: float = 0.2, candidate_by: str = "sample",
-                         match_to: str = "candidates", sample_seed: int | jax.Array = 0
+                         match_to: str = "candidates", sample_seed: int = 0
                          ) -> tuple[LGRResult, Correspondences]:
     """GMONet's outputs for one pair -> LGR estimate from seeded consistency groups (device only; vmap over pairs).
 
