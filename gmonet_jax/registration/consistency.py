@@ -76,11 +76,14 @@ def _in_row_blocks(fn, rows: tuple[jax.Array, ...], chunk: int = 512):
     pass is 2x slower than eight of 500)."""
     n = rows[0].shape[0]
     chunk = _balanced_chunk(n, chunk)
-    pad = -n % chunk
-    blocks = tuple(jnp.concatenate([x, jnp.zeros((pad,) + x.shape[1:], x.dtype)]).reshape((-1, chunk) + x.shape[1:])
-                   for x in rows)
-    out = jax.lax.map(lambda b: fn(*b), blocks)
+    out = jax.lax.map(lambda b: fn(*b), tuple(_row_blocks(x, chunk) for x in rows))
     return jax.tree.map(lambda y: y.reshape((-1,) + y.shape[2:])[:n], out)
+
+
+def _row_blocks(x: jax.Array, chunk: int) -> jax.Array:
+    """(N, ...) -> (ceil(N / chunk), chunk, ...), the last block padded with zeros (False for masks)."""
+    pad = -x.shape[0] % chunk
+    return jnp.concatenate([x, jnp.zeros((pad,) + x.shape[1:], x.dtype)]).reshape((-1, chunk) + x.shape[1:])
 
 
 def _mutual_argmax(a: jax.Array, a_mask: jax.Array, b: jax.Array, b_mask: jax.Array, chunk: int = 512
@@ -91,16 +94,13 @@ def _mutual_argmax(a: jax.Array, a_mask: jax.Array, b: jax.Array, b_mask: jax.Ar
     in blocks of 256 and 5.9 ms in one)."""
     p = a.shape[0]
     chunk = _balanced_chunk(p, chunk)
-    pad = -p % chunk
-    a = jnp.concatenate([a, jnp.zeros((pad, a.shape[1]), a.dtype)])
-    a_mask = jnp.concatenate([a_mask, jnp.zeros((pad,), bool)])
 
     def block(args):
         rows, rows_mask = args
         sim = _masked_similarity(rows, rows_mask, b, b_mask)  # (chunk, Q)
         return first_argmax(sim, axis=1), first_argmax(sim, axis=0), jnp.max(sim, axis=0)
 
-    row_best, col_arg, col_val = jax.lax.map(block, (a.reshape(-1, chunk, a.shape[1]), a_mask.reshape(-1, chunk)))
+    row_best, col_arg, col_val = jax.lax.map(block, (_row_blocks(a, chunk), _row_blocks(a_mask, chunk)))
     winner = first_argmax(col_val, axis=0)  # (Q,) the chunk holding each b row's best a row
     col = winner * chunk + jnp.take_along_axis(col_arg, winner[None], axis=0)[0]
     return row_best.reshape(-1)[:p], col
@@ -124,9 +124,11 @@ def candidate_indices(scores: jax.Array, mask: jax.Array, num: int, by: str = "o
     if by == "overlap":
         return jax.lax.top_k(jnp.where(mask, scores, -jnp.inf), num)[1]
     if by == "sample":
-        with jax.ensure_compile_time_eval():  # a concrete key (a fixed seed): drawn once while tracing, a constant
-            key = jax.random.PRNGKey(0) if key is None else key  # of the compiled function (threefry costs
-            gumbel = jax.random.gumbel(key, scores.shape, jnp.float32)  # ~0.2 ms per cloud on XLA's CPU backend)
+        # a concrete key (a fixed seed) is drawn once while tracing, a constant of the compiled function (threefry
+        # costs ~0.2 ms per cloud on XLA's CPU backend); a traced key is drawn in the function as usual
+        with jax.ensure_compile_time_eval():
+            key = jax.random.PRNGKey(0) if key is None else key
+            gumbel = jax.random.gumbel(key, scores.shape, jnp.float32)
         logp = jnp.log(jnp.maximum(scores.astype(jnp.float32), 1e-30))  # zero scores rank after every positive one
         return jax.lax.top_k(jnp.where(mask, logp + gumbel, -jnp.inf), num)[1]
     raise ValueError(f"candidate_by must be 'overlap' or 'sample', got {by!r}")
