@@ -260,6 +260,11 @@ class EvalConfig(_Replace):
     lgr_topk: int = 3
     lgr_confidence: float = 0.05
     lgr_mutual: bool = True
+    # the harness (registration.evaluate, estimator "lgr"): pairs whose network outputs are made before LGR
+    # registers them one after another. No result depends on it; the timings do: on XLA's CPU backend the network
+    # releases its temporary memory (~170 MB, 12-15 ms) after its outputs are ready, which lands on whatever runs
+    # next - with chunks that is the next pair's network call, not LGR (docs/benchmarks.md). 1: pair by pair
+    lgr_chunk: int = 16
 
 
 def with_learned_eval(ev: EvalConfig, stored: EvalConfig) -> EvalConfig:
@@ -714,7 +719,7 @@ FIELD_RULES: dict[tuple[str, str], tuple] = {
     ("eval", "lgr_seeds"): _GE1, ("eval", "lgr_degree_sample"): _GE1, ("eval", "lgr_shortlist"): _GE1,
     ("eval", "lgr_seed_spacing"): _NONNEG,
     ("eval", "lgr_seed_by"): _one_of("degree", "weight"), ("eval", "lgr_pool"): _GE1,
-    ("eval", "lgr_group_size"): _GE1,
+    ("eval", "lgr_group_size"): _GE1, ("eval", "lgr_chunk"): _GE1,
     ("eval", "lgr_acceptance_radius"): _POS, ("eval", "lgr_temperature"): _POS, ("eval", "lgr_sinkhorn_iters"): _GE1,
     ("eval", "lgr_refinements"): _NONNEG,
 }

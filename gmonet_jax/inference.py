@@ -8,6 +8,7 @@ Sec. IV-B) of both clouds with padding removed. Construct it from a checkpoint w
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -47,14 +48,28 @@ class NetworkDescriber:
         incl. the batch, seconds of LGR). ``eval_cfg``: the ``lgr_*`` settings (default: the describer's config);
         ``lgr_grouping`` picks the groups (``registration.device.register_lgr``); ``lgr_ot_alpha`` is a learned
         weight of imported GeoTransformer models, so it is always the describer's own (its checkpoint's)."""
+        return self.register_lgr_chunk([sample], eval_cfg)[0]
+
+    def register_lgr_chunk(self, samples: Sequence[PairSample], eval_cfg=None
+                           ) -> list[tuple[Registration, float, float]]:
+        """:meth:`register_lgr` of several pairs: every pair's network call first, then LGR on each, one after
+        another. The results are those of :meth:`register_lgr`; the LGR seconds are LGR's own: the network
+        releases its temporary memory after its outputs are ready (on XLA's CPU backend a 12-15 ms unmap of
+        ~170 MB on a runtime thread), which slows whatever runs next - here the next pair's network call."""
         ec = with_learned_eval(eval_cfg or self.cfg.eval, self.cfg.eval)
-        t0 = time.perf_counter()
-        out, batch = self._device_outputs(sample)
-        jax.block_until_ready(out)
-        t1 = time.perf_counter()
-        res, corr = register_lgr(out, batch.patches, batch.lengths, self.cfg.model.fine_level, ec)
-        res, corr = jax.device_get((res, corr))
-        return lgr_registration(res, corr), t1 - t0, time.perf_counter() - t1
+        described = []
+        for sample in samples:
+            t0 = time.perf_counter()
+            out, batch = self._device_outputs(sample)
+            jax.block_until_ready(out)
+            described.append((out, batch, time.perf_counter() - t0))
+        estimated = []
+        for out, batch, describe_s in described:
+            t0 = time.perf_counter()
+            res, corr = register_lgr(out, batch.patches, batch.lengths, self.cfg.model.fine_level, ec)
+            res, corr = jax.device_get((res, corr))
+            estimated.append((res, corr, describe_s, time.perf_counter() - t0))
+        return [(lgr_registration(res, corr), describe_s, lgr_s) for res, corr, describe_s, lgr_s in estimated]
 
     def __call__(self, sample: PairSample) -> Description:
         return outputs_description(self.outputs(sample))

@@ -298,7 +298,9 @@ def evaluate(
       estimator: "ransac" or "lgr" (default ``eval_cfg.estimator``). "lgr" needs a describer with a
         ``register_lgr(sample, eval_cfg) -> (Registration, describe_s, estimator_s)`` method (the network's,
         :class:`gmonet_jax.inference.NetworkDescriber`); it samples nothing and is deterministic, so it is
-        reported once, under the sample count "all" (:data:`ALL_POINTS`) and seed 0.
+        reported once, under the sample count "all" (:data:`ALL_POINTS`) and seed 0. Pairs go to it in chunks of
+        ``eval_cfg.lgr_chunk`` through the describer's ``register_lgr_chunk(samples, eval_cfg)`` where it has
+        one (every network call of the chunk, then LGR on each: LGR's seconds are then its own).
       split: (index, count): register only the pairs k with k % count == index and gather every process's
         results, so each process returns the whole report (default: this process of JAX's multi-process
         runtime - one process registers everything). Every random choice depends on (seed, k, samples) only, so
@@ -330,16 +332,21 @@ def evaluate(
     bar = _progress(len(mine) * len(seeds) * len(nums), progress, desc=f"{benchmark} {features_name}")
     results: list[tuple[int, int, int, metrics.PairResult]] = []  # (pair, samples, seed, result)
     times: list[tuple[int, float, list[float]]] = []  # (pair, describe s, estimator s per registration)
-    for k in mine:
-        sample = samples[k]  # loaded once, here (a source object reads its files lazily)
-        for name, pts in (("src", sample.src), ("ref", sample.ref)):
-            if not np.all(np.isfinite(pts)):
-                raise ValueError(f"{names[k]}: {name} cloud has NaN/Inf coordinates")
-        rows, describe_s, estimator_s = _evaluate_pair(
-            k, sample, names[k], infos[k], describe_fn, eval_cfg, settings, estimator=estimator, criterion=criterion,
-            nums=nums, seeds=seeds, timing=timing, warm_up=k == mine[0], on_result=lambda: bar.update(1))
-        results += rows
-        times.append((k, describe_s, estimator_s))
+    step = eval_cfg.lgr_chunk if estimator == "lgr" else 1
+    for start in range(0, len(mine), step):
+        ks = mine[start:start + step]
+        chunk = [samples[k] for k in ks]  # loaded once, here (a source object reads its files lazily)
+        for k, sample in zip(ks, chunk, strict=True):
+            for name, pts in (("src", sample.src), ("ref", sample.ref)):
+                if not np.all(np.isfinite(pts)):
+                    raise ValueError(f"{names[k]}: {name} cloud has NaN/Inf coordinates")
+        lgr = _register_lgr_chunk(describe_fn, chunk, eval_cfg) if estimator == "lgr" else [None] * len(ks)
+        for k, sample, lgr_k in zip(ks, chunk, lgr, strict=True):
+            rows, describe_s, estimator_s = _evaluate_pair(
+                k, sample, names[k], infos[k], describe_fn, eval_cfg, settings, criterion=criterion, nums=nums,
+                seeds=seeds, timing=timing, warm_up=k == mine[0], on_result=lambda: bar.update(1), lgr=lgr_k)
+            results += rows
+            times.append((k, describe_s, estimator_s))
     bar.close()
     results, times = _gather_results(results, times, timing, count)
     records: dict[tuple[int, int], list[metrics.PairResult]] = {(n, s): [] for n in nums for s in seeds}
@@ -373,16 +380,26 @@ def _resolve_gt_info(samples, criterion: str, benchmark: str, gt_info, on_missin
     return names, infos, missing
 
 
+def _register_lgr_chunk(describe_fn, chunk: list[PairSample], eval_cfg: EvalConfig) -> list[tuple]:
+    """(Registration, describe s, LGR s) of every pair of ``chunk``: the describer's ``register_lgr_chunk``
+    (network calls first, then LGR) where it has one, else its ``register_lgr`` pair by pair."""
+    many = getattr(describe_fn, "register_lgr_chunk", None)
+    if callable(many):
+        return list(many(chunk, eval_cfg))
+    return [describe_fn.register_lgr(sample, eval_cfg) for sample in chunk]
+
+
 def _evaluate_pair(k: int, sample: PairSample, label: str, info, describe_fn, eval_cfg: EvalConfig,
-                   settings: RansacSettings, *, estimator: str, criterion: str, nums, seeds,
-                   timing: dict[int, Timing], warm_up: bool, on_result) -> tuple[list, float, list[float]]:
-    """Describe pair ``k`` once and register it for every sample count and seed (LGR: once, reused);
-    returns its (k, samples, seed, PairResult) rows, the describe seconds and the estimator seconds."""
+                   settings: RansacSettings, *, criterion: str, nums, seeds, timing: dict[int, Timing],
+                   warm_up: bool, on_result, lgr: tuple | None = None) -> tuple[list, float, list[float]]:
+    """Describe pair ``k`` once and register it for every sample count and seed - or, given its LGR
+    (Registration, describe s, LGR s), use that once for all; returns its (k, samples, seed, PairResult) rows,
+    the describe seconds and the estimator seconds."""
     t0 = time.perf_counter()
     estimator_s: list[float] = []
     lgr_reg = desc = None
-    if estimator == "lgr":
-        lgr_reg, describe_s, e_s = describe_fn.register_lgr(sample, eval_cfg)
+    if lgr is not None:
+        lgr_reg, describe_s, e_s = lgr
         estimator_s.append(e_s)
     else:
         desc = check_description(describe_fn(sample), label)

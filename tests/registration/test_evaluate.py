@@ -188,3 +188,62 @@ def test_network_describer_register_lgr_runs_on_device():
         assert d_s > 0 and e_s > 0 and len(reg.src_corr) == len(reg.ref_corr) == reg.ransac.num_correspondences
         if not reg.ransac.found:
             np.testing.assert_allclose(reg.ransac.transform, np.eye(4))
+
+
+class _ChunkRecorder(_PerfectLGRDescriber):
+    """_PerfectLGRDescriber that also takes chunks, recording their sizes."""
+
+    def __init__(self):
+        self.chunks = []
+
+    def register_lgr_chunk(self, samples, eval_cfg):
+        self.chunks.append(len(samples))
+        return [self.register_lgr(s, eval_cfg) for s in samples]
+
+
+def test_lgr_harness_goes_in_chunks_with_the_same_results(tmp_path):
+    pairs = [PairSample(*make_pair(seed % 2, n=3000), {"scene": "scene_a", "ref_id": seed, "src_id": seed + 5,
+                                                       "benchmark": "3DMatch", "index": seed % 2})
+             for seed in range(5)]
+    lookup = write_info(tmp_path, "scene_a", [(k, k + 5) for k in range(5)])
+    reports = {}
+    for chunk in (1, 2, 16):
+        rec = _ChunkRecorder()
+        reports[chunk] = evaluate(pairs, rec, CFG.replace(lgr_chunk=chunk), gt_info=lookup,
+                                  estimator="lgr", progress=False).to_json()
+        assert rec.chunks == {1: [1] * 5, 2: [2, 2, 1], 16: [5]}[chunk]
+    assert reports[1]["per_pair"] == reports[2]["per_pair"] == reports[16]["per_pair"]
+    assert reports[1]["pairs"] == 5 and reports[1]["results"]["all"]["RR"] == 1.0
+    # a split across processes chunks its own pairs only
+    rec = _ChunkRecorder()
+    evaluate(pairs, rec, CFG.replace(lgr_chunk=2), gt_info=lookup, estimator="lgr",
+             progress=False, split=(1, 2))
+    assert rec.chunks == [2]
+
+
+def test_network_describer_chunk_runs_every_network_call_before_lgr(monkeypatch):
+    """register_lgr_chunk: the results of register_lgr pair by pair, with the chunk's network calls first (so the
+    network's memory release does not land on LGR's timing)."""
+    import jax
+
+    import gmonet_jax.inference as inference
+    from gmonet_jax.config import get_config
+    from gmonet_jax.model import gmonet
+
+    cfg = get_config("test")
+    params = gmonet.init_params(jax.random.PRNGKey(0), cfg.model)
+    pairs = [PairSample(*make_pair(seed, n=3000), {"scene": "s", "ref_id": 0, "src_id": 1, "index": seed})
+             for seed in (3, 4)]
+    describer = inference.NetworkDescriber(params, cfg)
+    single = [describer.register_lgr(s) for s in pairs]
+    calls = []
+    net, lgr = inference.NetworkDescriber._device_outputs, inference.register_lgr
+    monkeypatch.setattr(inference.NetworkDescriber, "_device_outputs",
+                        lambda self, s: calls.append("network") or net(self, s))
+    monkeypatch.setattr(inference, "register_lgr", lambda *a: calls.append("lgr") or lgr(*a))
+    chunk = describer.register_lgr_chunk(pairs)
+    assert calls == ["network", "network", "lgr", "lgr"]
+    for (reg, d_s, e_s), (ref, _, _) in zip(chunk, single, strict=True):
+        assert d_s > 0 and e_s > 0
+        np.testing.assert_array_equal(reg.ransac.transform, ref.ransac.transform)
+        np.testing.assert_array_equal(reg.src_corr, ref.src_corr)
