@@ -156,6 +156,11 @@ def command(main):
             return main(argv)
         except UserExit:
             raise
+        except KeyboardInterrupt as e:  # Ctrl-C: one line (where a training run stopped and how to go on)
+            if verbose:
+                raise
+            print(f"{prog}: {str(e) or 'interrupted'}", file=sys.stderr)
+            raise SystemExit(130) from None
         except SystemExit as e:
             if not isinstance(e.code, str):
                 raise
@@ -164,13 +169,13 @@ def command(main):
             if verbose:
                 raise
             message = str(e) or type(e).__name__
+            if isinstance(e, OSError) and e.filename is not None and str(e.filename) not in message:
+                message = f"{e.filename}: {message}"
         except Exception as e:
             from gmonet_jax import distributed
 
             distributed.exit_if_peer_lost(e, prog)  # another process of a multi-process run died: say so, exit 3
             raise
-            if isinstance(e, OSError) and e.filename is not None and str(e.filename) not in message:
-                message = f"{e.filename}: {message}"
         if verbose:
             traceback.print_exc()
         message = message[len("error: "):] if message.startswith("error: ") else message
@@ -181,6 +186,24 @@ def command(main):
         raise UserExit(message) from None
 
     return run
+
+
+def write_output(path: Path, text: str, option: str, *, results: bool = False) -> None:
+    """Write ``text`` to ``path`` atomically (a temporary file beside it, then a rename: an interrupted write
+    never leaves half a file). A failure (a full disk, a vanished folder) names ``option`` and the file; with
+    ``results`` the text is printed on stdout first, so the results of a long run are not lost with the file."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        if results:
+            print(f"could not write {option} {path}; the results follow on stdout", file=sys.stderr)
+            print(text)
+        raise SystemExit(f"{option} {path}: could not write the file ({e.strerror or e})") from None
 
 
 def check_output_file(path: Path | None, option: str) -> None:
@@ -345,6 +368,8 @@ def start_distributed(args, module: str, argv: list[str] | None, timeout_s: int 
         argv = list(sys.argv[1:] if argv is None else argv)
         return distributed.launch_local(args.local_processes, module, distributed.without_local_option(argv))
     distributed.initialize(args.coordinator, args.num_processes, args.process_id, timeout_s=timeout_s)
+    if distributed.process_count() > 1:
+        distributed.stop_on_sigterm()  # the launcher's SIGTERM: a clean exit (loaders free their shared memory)
     return None
 
 

@@ -33,6 +33,7 @@ from experiments.common import (
     positive_int,
     probability,
     start_distributed,
+    write_output,
 )
 from gmonet_jax.config import Config, apply_override, get_config, validate_config
 from gmonet_jax.paths import shared_data_dir
@@ -286,6 +287,8 @@ def main(argv: list[str] | None = None) -> dict:
         raise SystemExit(f"--gt-info-root {gt_root}: not a folder")
     try:
         pairs = load_pairs(args)
+        if args.est_log is not None:
+            check_est_log_scenes(args.est_log, pairs)
         report = evaluate(pairs, describe, ev, benchmark=args.benchmark, gt_info=GtInfoLookup(gt_root),
                           seeds=args.seeds, on_missing_info=args.missing_gt_info, features_name=features,
                           progress=not args.no_progress and primary)
@@ -295,17 +298,16 @@ def main(argv: list[str] | None = None) -> dict:
     if not primary:  # the pairs were split over the processes; process 0 reports and writes
         return result
     print(report.table())
+    if report.missing_info:
+        print(f"{len(report.missing_info)} pair(s) had no gt.info entry and were judged by correspondence RMSE:",
+              *report.missing_info, sep="\n  ")
+    if args.json is not None:  # first: it holds every pair's transform, the est.log files too
+        write_output(args.json, json.dumps(_clean(result), indent=2), "--json", results=True)
+        print(f"wrote {args.json}")
     if args.est_log is not None:
         fragments = _fragment_counts(gt_root, args.benchmark) if gt_root is not None else None
         files = report.write_est_logs(args.est_log, max(report.samples), report.seeds[0], fragments)
         print(f"wrote {len(files)} est.log file(s) under {args.est_log}")
-    if report.missing_info:
-        print(f"{len(report.missing_info)} pair(s) had no gt.info entry and were judged by correspondence RMSE:",
-              *report.missing_info, sep="\n  ")
-    if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(_clean(result), indent=2))
-        print(f"wrote {args.json}")
     return result
 
 
@@ -318,6 +320,17 @@ def joined_run(args, module: str, argv) -> bool:
     from gmonet_jax import distributed
 
     return distributed.is_primary()
+
+
+def check_est_log_scenes(folder: Path, pairs) -> None:
+    """Fail before the evaluation when a scene's est.log folder under ``--est-log`` cannot be made (a file of
+    that name is in the way)."""
+    describe = getattr(pairs, "describe", None)
+    for k in range(len(pairs)):
+        meta = describe(k) if callable(describe) else pairs[k].meta
+        target = Path(folder) / (str(meta.get("scene") or "unknown"))
+        if target.exists() and not target.is_dir():
+            raise SystemExit(f"--est-log {folder}: {target} is a file, not a folder for {target.name}/est.log")
 
 
 def _fragment_counts(gt_root: Path, benchmark: str) -> dict[str, int]:

@@ -35,6 +35,7 @@ from experiments.common import (
     number,
     positive_float,
     positive_int,
+    write_output,
 )
 from experiments.eval_3dmatch import (
     _clean,
@@ -231,8 +232,7 @@ def main(argv: list[str] | None = None) -> dict:
         return result
     print(kitti_table(report))
     if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(_clean(result), indent=2))
+        write_output(args.json, json.dumps(_clean(result), indent=2), "--json", results=True)
         print(f"wrote {args.json}")
     return result
 

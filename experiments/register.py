@@ -8,9 +8,11 @@ clouds are read in float64 and centred on a common offset before the float32 com
 coordinates (UTM, 5e6 m) keep their precision; the transform is given in the original frame. Points farther than
 100x the cloud's 99th-percentile radius from its median are dropped as outliers, with a warning.
 
-Exit status: 0 registered; 2 bad input or option (one message on stderr); 3 registration failed - RANSAC found
-no hypothesis, fewer than --min-inliers feature matches agree with it, or under --min-fitness of SRC lies on
-REF after it. A failed registration prints why and writes no --out / --save-aligned file (--plot and --json are
+Exit status: 0 registered; 2 bad input or option (one message on stderr); 3 registration failed - the estimator
+found no hypothesis, or its estimate fails the acceptance test that judges RANSAC and LGR alike at the protocol's
+distance (--ransac-distance, default the preset's): fewer than --min-inliers putative matches agree with it, they
+are under --min-inlier-ratio of all matches, they lie on one plane (--min-spread), or under --min-fitness of SRC
+lies on REF after it. A failed registration prints why and writes no --out / --save-aligned file (--plot and --json are
 still written, marked FAILED / "found": false). The same registration from Python: ``gmonet_jax.register(src, ref)``.
 
 Example::
@@ -32,10 +34,10 @@ from experiments.common import (
     check_output_file,
     command,
     nonneg_int,
-    number,
     positive_float,
-    positive_int,
+    write_output,
 )
+from gmonet_jax.arguments import argparse_type
 
 # Heavy imports (JAX, the package's models and solvers, open3d, matplotlib) are made inside the functions that
 # use them, so that --help and a bad option answer at once (about 0.25 s): see experiments/__init__.py.
@@ -57,24 +59,32 @@ def build_parser() -> argparse.ArgumentParser:
                    help="config preset for the RANSAC settings and the checkpoint check (3dmatch, kitti, "
                         "geotransformer_3dmatch, ...). Default: the checkpoint's own stored config with "
                         "--checkpoint, else 3dmatch")
-    p.add_argument("--fpfh-voxel", type=positive_float, default=0.025,
+    p.add_argument("--fpfh-voxel", type=argparse_type("voxel"), default=0.025,
                    help="FPFH voxel size in the clouds' unit (> 0; default 0.025 m)")
     p.add_argument("--samples", type=nonneg_int, default=0,
                    help="interest points per cloud before matching (0: all described points; default 0)")
     p.add_argument("--mutual", action="store_true", help="keep only mutual nearest-neighbour feature matches")
-    p.add_argument("--ransac-distance", type=positive_float, default=None,
-                   help="RANSAC inlier distance (> 0; default: the preset's, 0.05 m for 3dmatch, 0.3 m for kitti)")
-    p.add_argument("--ransac-iterations", type=positive_int, default=None,
+    p.add_argument("--ransac-distance", type=argparse_type("distance"), default=None,
+                   help="RANSAC inlier distance and the acceptance test's, for both estimators (> 0; default: the "
+                        "preset's, 0.05 m for 3dmatch, 0.3 m for kitti)")
+    p.add_argument("--ransac-iterations", type=argparse_type("iterations"), default=None,
                    help="RANSAC iterations (>= 1; default: the preset's, 50000)")
-    p.add_argument("--ransac-n", type=number(int, minimum=3), default=None,
+    p.add_argument("--ransac-n", type=argparse_type("ransac_n"), default=None,
                    help="correspondences per RANSAC hypothesis (>= 3; default: the preset's, 3 for 3dmatch, 4 for "
                         "kitti)")
-    p.add_argument("--min-inliers", type=positive_int, default=10,
-                   help="fewest feature matches that must agree with the transform for success (default 10; a "
-                        "hypothesis always agrees with its own --ransac-n matches)")
-    p.add_argument("--min-fitness", type=number(float, minimum=0, maximum=1), default=0.05,
+    p.add_argument("--min-inliers", type=argparse_type("min_inliers"), default=None,
+                   help="fewest putative matches that must agree with the transform within --ransac-distance for "
+                        "success (default: the preset's eval.min_inliers, 10)")
+    p.add_argument("--min-inlier-ratio", type=argparse_type("min_inlier_ratio"), default=None,
+                   help="smallest share of all putative matches that must agree (0..1; default: the preset's "
+                        "eval.min_inlier_ratio, 0.002)")
+    p.add_argument("--min-spread", type=argparse_type("min_spread"), default=None,
+                   help="the agreeing matches' smallest principal spread over their largest (0..1; below it they "
+                        "lie on one plane, which fixes no rigid transform; default: the preset's eval.min_spread, "
+                        "0.1)")
+    p.add_argument("--min-fitness", type=argparse_type("min_fitness"), default=None,
                    help="smallest fraction of SRC points within --ransac-distance of REF after registration for "
-                        "success (0..1; default 0.05)")
+                        "success (0..1; default: the preset's eval.min_fitness, 0.05)")
     p.add_argument("--icp", action="store_true", help="refine with point-to-point ICP on the full clouds")
     p.add_argument("--estimator", choices=("ransac", "lgr"), default="ransac",
                    help="ransac (default): sampled interest points + Open3D RANSAC; lgr: local-to-global "
@@ -174,6 +184,7 @@ def main(argv: list[str] | None = None) -> np.ndarray:
             src, ref, checkpoint=args.checkpoint, voxel=args.fpfh_voxel, samples=args.samples or None, icp=args.icp,
             seed=args.seed, preset=args.preset, distance=args.ransac_distance, iterations=args.ransac_iterations,
             ransac_n=args.ransac_n, mutual=args.mutual, min_inliers=args.min_inliers, min_fitness=args.min_fitness,
+            min_inlier_ratio=args.min_inlier_ratio, min_spread=args.min_spread,
             ignore_scale_mismatch=args.ignore_scale_mismatch, names=(f"SRC {args.src}", f"REF {args.ref}"),
             estimator=args.estimator)
     except ValueError as e:
@@ -190,12 +201,13 @@ def main(argv: list[str] | None = None) -> np.ndarray:
     np.set_printoptions(precision=6, suppress=True)
     print("transform (src -> ref):" if res.found else "best hypothesis (src -> ref; NOT a registration):")
     print(transform)
-    print(f"{args.estimator.upper()}: {res.num_inliers} / {res.num_correspondences} feature matches agree with the "
+    print(f"{args.estimator.upper()}: {res.num_inliers} / {res.num_correspondences} putative matches agree with the "
           f"transform within {res.distance:g} ({100 * res.num_inliers / max(res.num_correspondences, 1):.1f}%)")
     print(f"full clouds{' after ICP' if args.icp else ''}: {100 * res.fitness:.1f}% of src points within "
           f"{res.distance:g} of ref (inlier RMSE {res.inlier_rmse:.4f})")
     if args.json is not None:
-        args.json.write_text(json.dumps({**res.to_json(), "src": str(args.src), "ref": str(args.ref)}, indent=1))
+        write_output(args.json, json.dumps({**res.to_json(), "src": str(args.src), "ref": str(args.ref)}, indent=1),
+                     "--json")
         print(f"wrote {args.json}")
     if args.plot is not None:
         offset = ref.mean(axis=0)
@@ -208,12 +220,14 @@ def main(argv: list[str] | None = None) -> np.ndarray:
     if not res.found:
         unwritten = [f"{o} {p}" for o, p in (("--out", args.out), ("--save-aligned", args.save_aligned))
                      if p is not None]
+        hint = ("try --estimator ransac (or a longer-trained --checkpoint)" if args.estimator == "lgr" else
+                "try --mutual, more --ransac-iterations or a trained --checkpoint")
         print(f"registration FAILED: {res.failure}. Too few correct feature matches: little overlap, wrong units or "
-              "voxel; try --mutual, more --ransac-iterations or a trained --checkpoint"
-              + (f". Not written: {', '.join(unwritten)}" if unwritten else ""), file=sys.stderr)
+              f"voxel; {hint}" + (f". Not written: {', '.join(unwritten)}" if unwritten else ""), file=sys.stderr)
         raise SystemExit(EXIT_FAILED)
     if args.out is not None:
-        np.savetxt(args.out, transform, fmt="%.17g")  # exact float64: georeferenced translations are large
+        text = "\n".join(" ".join(f"{v:.17g}" for v in row) for row in transform) + "\n"  # np.savetxt's layout
+        write_output(args.out, text, "--out")  # exact float64: georeferenced translations are large
         print(f"wrote {args.out}")
     if args.save_aligned is not None:
         save_aligned(args.save_aligned, src, ref, transform)

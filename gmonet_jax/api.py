@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from gmonet_jax import __version__
+from gmonet_jax.arguments import check_register_arguments
 from gmonet_jax.checkpoint import load_params
 from gmonet_jax.config import get_config, with_learned_eval
 from gmonet_jax.data.batch import PairSample
@@ -32,6 +33,7 @@ from gmonet_jax.data.io import check_points, load_points
 from gmonet_jax.errors import InputError
 from gmonet_jax.inference import NetworkDescriber, check_params_match
 from gmonet_jax.registration import RansacSettings, alignment_fitness, register_description
+from gmonet_jax.registration.acceptance import Acceptance, judge
 from gmonet_jax.registration.evaluate import check_description
 from gmonet_jax.registration.ransac import refine_icp
 from gmonet_jax.registration.units import (
@@ -56,8 +58,10 @@ class RegistrationResult:
     ``fitness`` / ``inlier_rmse``: Open3D's evaluation on the full clouds (fraction of source points with a target
     point within ``distance`` after the transform, and their RMSE). ``correspondence_set`` (K, 2) int: the feature
     matches that agree with the transform, as [source keypoint, target keypoint] rows into ``source_keypoints`` /
-    ``target_keypoints`` (the described points, original frame). ``found`` is False when RANSAC found no hypothesis
-    or the result is below ``min_inliers`` / ``min_fitness``; ``failure`` then says why. ``seconds``: per stage.
+    ``target_keypoints`` (the described points, original frame). ``found`` is False when the estimator found no
+    hypothesis or the estimate fails the acceptance test (``registration.acceptance``; the same for RANSAC and
+    LGR); ``failure`` then says why. ``distance``: the acceptance (protocol) distance. ``seconds``: per stage.
+    ``estimator``: "ransac" or "lgr".
     """
 
     transformation: np.ndarray
@@ -73,6 +77,7 @@ class RegistrationResult:
     distance: float
     seconds: dict[str, float]
     notes: list[str]
+    estimator: str = "ransac"
 
     @property
     def num_inliers(self) -> int:
@@ -90,6 +95,7 @@ class RegistrationResult:
         return {"transformation": self.transformation.tolist(), "found": self.found, "failure": self.failure,
                 "fitness": self.fitness, "inlier_rmse": self.inlier_rmse, "inliers": self.num_inliers,
                 "correspondences": self.num_correspondences, "distance": self.distance, "features": self.features,
+                "estimator": self.estimator,
                 "seconds": self.seconds, "notes": self.notes, "versions": versions}
 
 
@@ -133,7 +139,14 @@ def as_points(cloud: Any, name: str = "cloud") -> np.ndarray:
         else:
             raise InputError(f"{name}: unsupported open3d object {type(cloud).__name__} (give a PointCloud)")
         return check_points(pts, name=name, dtype=np.float64)
-    return check_points(np.asarray(cloud), name=name, dtype=np.float64)
+    try:
+        array = np.asarray(cloud)
+    except ValueError as e:  # a ragged nested list: numpy's own message names neither the cloud nor the cause
+        raise InputError(f"{name}: not an (N, 3) array - its rows have different lengths ({e})") from None
+    if array.ndim == 2 and array.shape[0] in (3, 4) and array.shape[1] > MIN_POINTS:
+        raise InputError(f"{name}: got shape {array.shape}, which looks transposed (one row per coordinate); "
+                         f"give an (N, 3) array, e.g. {name}.T")
+    return check_points(array, name=name, dtype=np.float64)
 
 
 def _prepare(points: np.ndarray, name: str, notes: list[str]) -> np.ndarray:
@@ -179,26 +192,39 @@ def _check_voxel(points: np.ndarray, voxel: float, name: str, notes: list[str]) 
 def register(source: Any, target: Any, *, checkpoint: str | Path | None = None, voxel: float = 0.025,
              samples: int | None = None, icp: bool = False, seed: int = 0, preset: str | None = None,
              distance: float | None = None, iterations: int | None = None, ransac_n: int | None = None,
-             mutual: bool = False, min_inliers: int = 10, min_fitness: float = 0.05,
-             ignore_scale_mismatch: bool = False, names: tuple[str, str] = ("source", "target"),
-             estimator: str = "ransac") -> RegistrationResult:
+             mutual: bool = False, min_inliers: int | None = None, min_fitness: float | None = None,
+             min_inlier_ratio: float | None = None, min_spread: float | None = None,
+             ignore_scale_mismatch: bool = False,
+             names: tuple[str, str] = ("source", "target"), estimator: str = "ransac") -> RegistrationResult:
     """Estimate the rigid transform that maps ``source`` onto ``target``.
 
     Features: FPFH at ``voxel`` when no ``checkpoint`` is given, else the network (an orbax checkpoint or a
     ``.npz`` export; its stored config is used unless ``preset`` names one it must match). ``samples``: interest
     points per cloud before matching (None: all). RANSAC settings default to the preset's (3DMatch: 5 cm,
     n = 3, 50,000 iterations). ``icp``: point-to-point ICP refinement on the full clouds.
-    ``found`` is False (with ``failure``) when RANSAC finds no hypothesis, fewer than ``min_inliers`` matches agree,
-    or ``fitness < min_fitness``. ``estimator="lgr"``: local-to-global registration on the device (groups of
-    length-consistent fine matches, ``eval.lgr_grouping``) instead of sampling + RANSAC (needs a checkpoint;
-    ``samples``, ``mutual`` and the RANSAC settings then do not apply; the preset's ``eval.lgr_*`` settings do).
-    Raises :class:`InputError` for unusable input (too few points, a unit mismatch between the clouds unless
+    ``estimator="lgr"``: local-to-global registration on the device (groups of length-consistent fine matches,
+    ``eval.lgr_grouping``) instead of sampling + RANSAC (needs a checkpoint; ``samples``, ``mutual`` and the RANSAC
+    settings then do not apply; the preset's ``eval.lgr_*`` settings do).
+
+    ``found`` is False (with ``failure``) when the estimator found no hypothesis or its estimate fails the same
+    acceptance test whatever the estimator (``registration.acceptance``, at ``distance``, default the preset's
+    ``eval.ransac_distance``): fewer than ``min_inliers`` putative matches agree with it, they are under
+    ``min_inlier_ratio`` of all matches, they lie on one plane (principal spread under ``min_spread``), or under
+    ``min_fitness`` of the source lies on the target after it (None: the config's ``eval.min_*``: 10, 0.002,
+    0.1, 0.05; docs/interpretation.md, "Acceptance").
+    Raises :class:`InputError` for an argument outside its rule (``gmonet_jax.arguments``, checked before anything
+    is read), unusable input (too few points, a unit mismatch between the clouds unless
     ``ignore_scale_mismatch``); ``names`` label the clouds in messages."""
 
-    if estimator not in ("ransac", "lgr"):
-        raise InputError(f"estimator must be 'ransac' or 'lgr', got {estimator!r}")
+    check_register_arguments(dict(
+        voxel=voxel, samples=samples, icp=icp, seed=seed, distance=distance, iterations=iterations,
+        ransac_n=ransac_n, mutual=mutual, min_inliers=min_inliers, min_inlier_ratio=min_inlier_ratio,
+        min_spread=min_spread, min_fitness=min_fitness, ignore_scale_mismatch=ignore_scale_mismatch,
+        estimator=estimator))
     if estimator == "lgr" and checkpoint is None:
         raise InputError("estimator 'lgr' needs a checkpoint (the network's outputs on the device); FPFH has none")
+    if preset not in (None, "checkpoint"):
+        get_config_or_error(preset)
     seconds: dict[str, float] = {}
     notes: list[str] = []
     t0 = time.perf_counter()
@@ -221,6 +247,9 @@ def register(source: Any, target: Any, *, checkpoint: str | Path | None = None, 
     overrides = {k: v for k, v in (("distance", distance), ("iterations", iterations), ("ransac_n", ransac_n))
                  if v is not None}
     settings = RansacSettings.from_eval(cfg.eval, **overrides)
+    acceptance = Acceptance.from_eval(cfg.eval, distance, min_inliers=min_inliers,
+                                      min_inlier_ratio=min_inlier_ratio, min_spread=min_spread,
+                                      min_fitness=min_fitness)
     seconds["load"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     sample = PairSample(src=src, ref=ref, transform=np.eye(4), meta={"scene": "", "src_id": -1, "ref_id": -1,
@@ -229,8 +258,8 @@ def register(source: Any, target: Any, *, checkpoint: str | Path | None = None, 
         if not callable(getattr(describe_fn, "register_lgr", None)):
             raise InputError("estimator 'lgr' needs the network's describer; this checkpoint's provider has none")
         reg, seconds["describe"], seconds["lgr"] = describe_fn.register_lgr(sample, cfg.eval)
-        settings = RansacSettings.from_eval(cfg.eval, distance=cfg.eval.lgr_acceptance_radius)
         key_src, key_ref = reg.src_corr.astype(np.float32), reg.ref_corr.astype(np.float32)
+        no_hypothesis = "LGR found no superpoint match whose hypothesis explains at least 3 fine matches"
     else:
         desc = check_description(describe_fn(sample), "input clouds")
         seconds["describe"] = time.perf_counter() - t0
@@ -238,32 +267,31 @@ def register(source: Any, target: Any, *, checkpoint: str | Path | None = None, 
         reg = register_description(desc, samples, settings, mutual=mutual, seed=seed)
         seconds["match_ransac"] = time.perf_counter() - t0
         key_src, key_ref = desc.src_points, desc.ref_points
+        no_hypothesis = (f"RANSAC found no hypothesis passing its checks in {settings.iterations} iterations "
+                         f"(ransac_n {settings.ransac_n})")
     centred = reg.ransac.transform
     t0 = time.perf_counter()
     if icp and reg.ransac.found:
         centred = refine_icp(src, ref, centred, settings.distance)
-    fitness, rmse = alignment_fitness(src, ref, centred, settings.distance)
+    fitness, rmse = alignment_fitness(src, ref, centred, acceptance.distance)
+    verdict = judge(centred, reg.src_corr, reg.ref_corr, fitness, rmse, acceptance, hypothesis=reg.ransac.found,
+                    no_hypothesis=no_hypothesis)
     seconds["refine_evaluate"] = time.perf_counter() - t0
-    moved = reg.src_corr.astype(np.float64) @ centred[:3, :3].T + centred[:3, 3]
-    agree = np.linalg.norm(moved - reg.ref_corr, axis=1) < settings.distance
-    corr = np.stack([reg.src_index[agree], reg.ref_index[agree]], axis=1).astype(np.int64)
-    failure = None
-    if not reg.ransac.found and estimator == "lgr":
-        failure = "LGR found no superpoint match whose hypothesis explains at least 3 fine matches"
-    elif not reg.ransac.found:
-        failure = (f"RANSAC found no hypothesis passing its checks in {settings.iterations} iterations "
-                   f"(ransac_n {settings.ransac_n})")
-    elif int(agree.sum()) < min_inliers:
-        failure = f"only {int(agree.sum())} feature matches agree with the best hypothesis (min_inliers {min_inliers})"
-    elif fitness < min_fitness:
-        failure = (f"only {100 * fitness:.1f}% of the source lies within {settings.distance:g} of the target "
-                   f"(min_fitness {min_fitness:g})")
+    corr = np.stack([reg.src_index[verdict.agree], reg.ref_index[verdict.agree]], axis=1).astype(np.int64)
     return RegistrationResult(
         transformation=uncentre_transform(centred, offset), fitness=float(fitness), inlier_rmse=float(rmse),
-        correspondence_set=corr, found=failure is None, failure=failure,
+        correspondence_set=corr, found=verdict.found, failure=verdict.failure,
         num_correspondences=int(len(reg.src_corr)), source_keypoints=key_src.astype(np.float64) + offset,
         target_keypoints=key_ref.astype(np.float64) + offset, features=features,
-        distance=float(settings.distance), seconds=seconds, notes=notes)
+        distance=float(acceptance.distance), seconds=seconds, notes=notes, estimator=estimator)
+
+
+def get_config_or_error(preset: str):
+    """The named preset, or :class:`InputError` listing the valid names."""
+    try:
+        return get_config(preset)
+    except ValueError as e:
+        raise InputError(f"preset: {e}") from None
 
 
 def describe(cloud: Any, checkpoint: str | Path | None = None, *, voxel: float = 0.025, partner: Any = None,

@@ -221,6 +221,13 @@ class EvalConfig(_Replace):
     # pairs without a gt.info entry (on_missing_info="rmse"): the RMSE is taken over the source points within this
     # distance of the reference under the ground truth (m; 3DMatch's overlap radius)
     rmse_overlap_radius: float = 0.0375
+    # when an estimate is reported as a registration (registration.acceptance, the same for RANSAC and LGR, at
+    # ransac_distance): fewest agreeing putative matches, their smallest share of all putative matches, smallest
+    # fraction of the source within the distance of the target (docs/interpretation.md, "Acceptance")
+    min_inliers: int = 10
+    min_inlier_ratio: float = 0.002
+    min_spread: float = 0.1  # the agreeing matches' smallest principal spread / largest (0: a plane)
+    min_fitness: float = 0.05
     # "ransac" (the paper's protocol: N sampled points, Open3D RANSAC) | "lgr" (local-to-global registration on
     # device, registration.lgr: every superpoint match, no sampling; the network's describer only)
     estimator: str = "ransac"
@@ -700,7 +707,10 @@ FIELD_RULES: dict[tuple[str, str], tuple] = {
     ("train", "learning_rate"): _POS, ("train", "weight_decay"): _NONNEG,
     ("train", "optimizer"): _one_of("adam", "sgd"),
     ("train", "grouping"): _one_of("class", "sequential"),
-    ("eval", "rmse_overlap_radius"): _POS,
+    ("eval", "rmse_overlap_radius"): _POS, ("eval", "min_inliers"): _GE1,
+    ("eval", "min_inlier_ratio"): _rule(lambda v: 0 <= v <= 1, "must be in [0, 1]"),
+    ("eval", "min_fitness"): _rule(lambda v: 0 <= v <= 1, "must be in [0, 1]"),
+    ("eval", "min_spread"): _rule(lambda v: 0 <= v <= 1, "must be in [0, 1]"),
     ("train", "adam_b1"): _rule(lambda v: 0 <= v < 1, "must be in [0, 1)"),
     ("train", "adam_b2"): _rule(lambda v: 0 <= v < 1, "must be in [0, 1)"),
     ("train", "momentum"): _rule(lambda v: 0 <= v < 1, "must be in [0, 1)"), ("train", "lr_decay"): _UNIT,

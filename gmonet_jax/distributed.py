@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -32,7 +33,7 @@ from gmonet_jax.errors import InputError
 
 __all__ = ["initialize", "launch_local", "parse_coordinator", "free_port", "process_index", "process_count",
            "is_primary", "process_share", "gather_objects", "barrier", "without_local_option", "peer_lost",
-           "exit_if_peer_lost", "PEER_LOST_EXIT"]
+           "exit_if_peer_lost", "PEER_LOST_EXIT", "stop_on_sigterm"]
 
 _started = False  # jax.distributed.initialize ran in this process
 
@@ -161,16 +162,10 @@ def launch_local(num: int, module: str, argv: Sequence[str], *, grace_s: float =
         for i, p in enumerate(procs):
             if p.poll() not in (None, 0) and failed is None:
                 failed = (i, p.returncode)
-                log(f"[distributed] process {i} exited with status {p.returncode}; stopping the others")
-                for q in procs:
-                    if q.poll() is None:
-                        q.terminate()
-                deadline = time.monotonic() + grace_s
-                while any(q.poll() is None for q in procs) and time.monotonic() < deadline:
-                    time.sleep(0.1)
-                for q in procs:
-                    if q.poll() is None:
-                        q.kill()
+                how = (f"was killed by signal {-p.returncode}" if p.returncode < 0 else
+                       f"exited with status {p.returncode}")
+                log(f"[distributed] process {i} {how}; stopping the others")
+                _stop_all(procs, grace_s)
         time.sleep(0.1)
     if failed is None:
         bad = [(i, p.returncode) for i, p in enumerate(procs) if p.returncode != 0]
@@ -178,7 +173,31 @@ def launch_local(num: int, module: str, argv: Sequence[str], *, grace_s: float =
     if failed is None:
         return 0
     code = int(failed[1])
-    return code if code > 0 else 128 - code  # killed by signal k: 128 + k, as a shell reports it
+    return code if code > 0 else PEER_LOST_EXIT  # a copy killed by a signal is a lost peer (documented: 3)
+
+
+def _stop_all(procs, grace_s: float) -> None:
+    """After one copy failed: let the others notice and exit by themselves (they stop within seconds when a peer
+    is lost), then SIGTERM (which :func:`stop_on_sigterm` turns into a clean exit), then SIGKILL."""
+    for signal_them in (None, "terminate", "kill"):
+        if signal_them is not None:
+            for q in procs:
+                if q.poll() is None:
+                    getattr(q, signal_them)()
+        deadline = time.monotonic() + (grace_s if signal_them != "kill" else 5.0)
+        while any(q.poll() is None for q in procs) and time.monotonic() < deadline:
+            time.sleep(0.1)
+
+
+def stop_on_sigterm() -> None:
+    """SIGTERM (how the local launcher stops the surviving copies) raises ``SystemExit(PEER_LOST_EXIT)`` in the
+    main thread, so ``finally`` blocks and context managers run: the data loader's workers stop and free their
+    shared memory instead of leaving it to the resource tracker, which reports each block as leaked."""
+
+    def handler(_signum, _frame):
+        raise SystemExit(PEER_LOST_EXIT)
+
+    signal.signal(signal.SIGTERM, handler)
 
 
 def without_local_option(argv: Sequence[str]) -> list[str]:
@@ -263,6 +282,25 @@ def peer_lost(error: BaseException) -> bool:
     return started() and process_count() > 1 and any(sign in text for sign in _PEER_LOST_SIGNS)
 
 
+_BEFORE_ABRUPT_EXIT: list = []
+
+
+def before_abrupt_exit(fn) -> None:
+    """Run ``fn()`` before :func:`exit_if_peer_lost` / :func:`exit_now` leave with ``os._exit`` (which skips
+    ``finally`` blocks): the data loaders register their ``close``, so their workers' shared memory is freed
+    rather than reported as leaked by the resource tracker. Idempotent per ``fn``."""
+    if fn not in _BEFORE_ABRUPT_EXIT:
+        _BEFORE_ABRUPT_EXIT.append(fn)
+
+
+def _run_before_abrupt_exit() -> None:
+    while _BEFORE_ABRUPT_EXIT:
+        try:
+            _BEFORE_ABRUPT_EXIT.pop()()
+        except Exception:  # noqa: BLE001, S110 - leaving anyway; a failed clean-up must not block the exit
+            pass
+
+
 def exit_if_peer_lost(error: BaseException, prog: str = "gmonet_jax") -> None:
     """When ``error`` means another process died: one line on stderr and exit :data:`PEER_LOST_EXIT` now -
     without the runtime's shutdown barrier, which would wait for the dead process and then abort. Checkpoints
@@ -274,6 +312,7 @@ def exit_if_peer_lost(error: BaseException, prog: str = "gmonet_jax") -> None:
           f"is unreachable ({first}). Stopping; restart every process with --resume to continue from the last "
           "checkpoint.", file=sys.stderr, flush=True)
     sys.stdout.flush()
+    _run_before_abrupt_exit()
     os._exit(PEER_LOST_EXIT)
 
 
@@ -283,4 +322,5 @@ def exit_now(code: int) -> None:
     if started():
         sys.stdout.flush()
         sys.stderr.flush()
+        _run_before_abrupt_exit()
         os._exit(code)

@@ -706,6 +706,21 @@ def _end_of_epoch(run: _Run, logf, *, epoch: int, val_rr_pairs: int) -> dict[str
     return last_val
 
 
+class TrainingInterrupted(KeyboardInterrupt):
+    """Ctrl-C during training: where it stopped (``step``), the last checkpoint that landed (``saved``, None when
+    none did) and the workdir; ``str()`` is the one line a command prints."""
+
+    def __init__(self, step: int, saved: int | None, workdir: Path):
+        super().__init__(step, saved, workdir)
+        self.step, self.saved, self.workdir = step, saved, workdir
+
+    def __str__(self) -> str:
+        if self.saved is None:
+            return f"interrupted at step {self.step}, before the first checkpoint: nothing to resume in {self.workdir}"
+        return (f"interrupted at step {self.step}; the last checkpoint is step {self.saved} in {self.workdir}: run the "
+                "same command with --resume to continue from it")
+
+
 def _train_locked(cfg, workdir: Path, train_source, val_source, *, resume, max_steps, num_workers, val_pairs,
                   val_rr_pairs, progress, on_step, log, init_params=None) -> dict[str, Any]:
 
@@ -731,11 +746,17 @@ def _train_locked(cfg, workdir: Path, train_source, val_source, *, resume, max_s
                     break
                 last_val = _end_of_epoch(run, logf, epoch=epoch, val_rr_pairs=val_rr_pairs)
         run.save_periodic()
-    except BaseException:
+    except BaseException as e:
         # One process: wait for the checkpoints in flight, so they land. Several: leave at once - closing would
         # wait at orbax's barrier for peers that may be stuck in a collective with this process.
         if distributed.process_count() == 1:
+            run.ckpt.wait()
+            saved = run.ckpt.latest_step()
             run.ckpt.close()
+        else:
+            saved = run.saved_step if run.saved_step >= 0 else None
+        if isinstance(e, KeyboardInterrupt):
+            raise TrainingInterrupted(run.step, saved, workdir) from None
         raise
     run.ckpt.close()
     if run.primary:

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 import gmonet_jax
+from gmonet_jax import api
 from gmonet_jax.errors import InputError
 
 
@@ -217,3 +218,70 @@ def test_named_preset_keeps_the_checkpoints_learned_dustbin_score(tmp_path):
     describer, _, used = _features(path, 0.025, "test")
     assert used.eval.lgr_ot_alpha == describer.cfg.eval.lgr_ot_alpha == 0.75
     assert used.eval.ransac_iterations == cfg.eval.ransac_iterations
+
+
+def _mirrored_room(n: int = 4000):
+    """A room scan and its mirror image (x -> -x): no rigid transform maps one onto the other, yet the floor and
+    the wall x = 0 coincide under the identity, so a wrong estimate finds plenty of fitness."""
+    from tests.registration.conftest import room_points
+
+    ref = room_points(np.random.default_rng(5), n).astype(np.float64)
+    src = ref * np.array([-1.0, 1.0, 1.0])
+    return src, ref
+
+
+class _FakeLGR:
+    """A describer whose LGR says it found ``transform``, supported by 14 of 897 matches within its own wider
+    radius (10 cm off: inside LGR's 16 cm, outside the protocol's 5 cm) - the reported defect's numbers."""
+
+    def __init__(self, transform):
+        self.transform = transform
+
+    def register_lgr(self, sample, eval_cfg):
+        from gmonet_jax.registration.evaluate import Registration
+        from gmonet_jax.registration.ransac import RansacResult
+
+        rng = np.random.default_rng(0)
+        src = sample.src.astype(np.float64)[rng.choice(len(sample.src), 897, replace=False)]
+        ref = sample.ref.astype(np.float64)[rng.choice(len(sample.ref), 897, replace=False)]
+        off = rng.normal(size=(14, 3))
+        ref[:14] = src[:14] @ self.transform[:3, :3].T + self.transform[:3, 3] + 0.1 * off / np.linalg.norm(
+            off, axis=1, keepdims=True)
+        idx = np.arange(897)
+        return Registration(RansacResult(self.transform, np.nan, np.nan, 14, 897, True), src, ref, idx, idx), 0.0, 0.0
+
+
+def test_lgr_estimates_are_judged_as_ransac_ones(monkeypatch, tmp_path, capsys):
+    """An LGR hypothesis that 14 of 897 matches support only within LGR's own 16 cm radius, on a mirrored scan,
+    is not a registration: judged at the protocol's distance it has no support - found=False in the API, exit 3
+    and no --out in the command (before, min_inliers and min_fitness were measured at LGR's radius)."""
+    from experiments import register as register_cmd
+    from gmonet_jax.config import get_config
+
+    src, ref = _mirrored_room()
+    cfg = get_config("3dmatch")
+    cfg = cfg.replace(eval=cfg.eval.replace(lgr_acceptance_radius=0.16))
+    monkeypatch.setattr(api, "_features", lambda *a: (_FakeLGR(np.eye(4)), "fake", cfg))
+    res = gmonet_jax.register(src, ref, checkpoint="fake.npz", estimator="lgr")
+    assert res.fitness > cfg.eval.min_fitness  # the mirror overlaps itself a lot under the identity
+    assert not res.found and "0 of 897" in res.failure and res.distance == cfg.eval.ransac_distance == 0.05
+    np.save(tmp_path / "s.npy", src)
+    np.save(tmp_path / "r.npy", ref)
+    (tmp_path / "fake.npz").write_bytes(b"")
+    out = tmp_path / "T.txt"
+    with pytest.raises(SystemExit) as e:
+        register_cmd.main([str(tmp_path / "s.npy"), str(tmp_path / "r.npy"), "--checkpoint", str(tmp_path / "fake.npz"),
+                           "--estimator", "lgr", "--out", str(out)])
+    assert e.value.code == register_cmd.EXIT_FAILED and not out.exists()
+    err = capsys.readouterr().err
+    assert "registration FAILED" in err and "--ransac-iterations" not in err and "--estimator ransac" in err
+
+
+def test_a_mirrored_scan_is_never_a_registration(real_3dmatch):
+    """FPFH + RANSAC on a real fragment and its mirror image: FPFH matches the mirrored points well, and the best
+    rigid transform lines up the points near the mirror plane (420 of 11567 matches, fitness 0.36 - found=True
+    before); those agree on one plane only, so it is refused."""
+    pair = np.load(real_3dmatch / "7-scenes-redkitchen__0__1.npz")
+    ref = pair["ref"].astype(np.float64)
+    res = gmonet_jax.register(ref * np.array([-1.0, 1.0, 1.0]), ref, iterations=5000)
+    assert not res.found and "one plane" in res.failure, (res.fitness, res.num_inliers, res.num_correspondences)

@@ -484,6 +484,9 @@ class PairLoader:
             gc.collect()  # drop the closed pipeline's arrays now, so their shared memory is unlinked
 
     def __enter__(self) -> PairLoader:
+        from gmonet_jax import distributed
+
+        distributed.before_abrupt_exit(self.close)  # a multi-process run that loses a peer leaves by os._exit
         return self
 
     def __exit__(self, *exc) -> None:

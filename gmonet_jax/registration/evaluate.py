@@ -24,8 +24,9 @@ from gmonet_jax.config import EvalConfig
 from gmonet_jax.data.batch import PairSample
 from gmonet_jax.geometry import apply_transform, relative_rotation_error, relative_translation_error
 from gmonet_jax.registration import metrics
+from gmonet_jax.registration.acceptance import Acceptance, judge
 from gmonet_jax.registration.matching import feature_correspondences
-from gmonet_jax.registration.ransac import RansacResult, RansacSettings, ransac_correspondences
+from gmonet_jax.registration.ransac import RansacResult, RansacSettings, alignment_fitness, ransac_correspondences
 from gmonet_jax.registration.sampling import interest_scores, matching_scores, sample_indices
 
 BENCHMARKS_3DMATCH = ("3DMatch", "3DLoMatch")
@@ -213,8 +214,11 @@ class EvalReport:
                 lines.append(f"{r.ref_id}\t{r.src_id}\t{n}")
                 lines += ["\t".join(f"{v:.17g}" for v in row) for row in r.transform]
             path = Path(folder) / scene / "est.log"
-            path.parent.mkdir(parents=True, exist_ok=True)
-            path.write_text("\n".join(lines) + "\n")
+            try:
+                path.parent.mkdir(parents=True, exist_ok=True)
+                path.write_text("\n".join(lines) + "\n")
+            except OSError as e:  # a write error (a full disk) carries no file name of its own
+                raise OSError(e.errno, e.strerror, str(path)) from None
             written.append(path)
         return written
 
@@ -412,6 +416,7 @@ def _evaluate_pair(k: int, sample: PairSample, label: str, info, describe_fn, ev
     counted = True
     if criterion == "3dmatch" and any(b in str(sample.meta.get("benchmark", "")) for b in BENCHMARKS_3DMATCH):
         counted = not metrics.is_consecutive(sample.meta["ref_id"], sample.meta["src_id"])
+    acceptance = Acceptance.from_eval(eval_cfg, settings.distance)  # the same test for RANSAC and LGR
     rmse_fallback = criterion == "3dmatch" and info is None
     overlap_pts = _overlap_points(sample, eval_cfg.rmse_overlap_radius) if rmse_fallback else None
     rows = []
@@ -426,6 +431,8 @@ def _evaluate_pair(k: int, sample: PairSample, label: str, info, describe_fn, ev
                                            timing=timing[num])
                 estimator_s.append(time.perf_counter() - t0)
             est = reg.ransac.transform
+            fitness, rmse = alignment_fitness(sample.src, sample.ref, est, acceptance.distance)
+            verdict = judge(est, reg.src_corr, reg.ref_corr, fitness, rmse, acceptance, hypothesis=reg.ransac.found)
             if criterion == "kitti":
                 ok, err, crit = metrics.kitti_success(est, gt), float("nan"), "kitti"
             elif info is not None:
@@ -441,7 +448,9 @@ def _evaluate_pair(k: int, sample: PairSample, label: str, info, describe_fn, ev
                 rte=relative_translation_error(est[:3, 3], gt[:3, 3]),
                 inlier_ratio=metrics.inlier_ratio(reg.src_corr, reg.ref_corr, gt, eval_cfg.inlier_threshold),
                 criterion=crit, error=float(err), ransac_found=reg.ransac.found,
-                transform=tuple(tuple(float(v) for v in row) for row in np.asarray(est, np.float64)))))
+                transform=tuple(tuple(float(v) for v in row) for row in np.asarray(est, np.float64)),
+                found=verdict.found, failure=verdict.failure, fitness=float(fitness), agreeing=verdict.num_inliers,
+                agree_ratio=verdict.inlier_ratio, agree_spread=verdict.spread)))
             on_result()
     return rows, describe_s, estimator_s
 

@@ -29,7 +29,7 @@ def compute_fpfh(points: np.ndarray, voxel: float = 0.025, name: str = "points")
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p)).voxel_down_sample(voxel)
     if len(pcd.points) < 3:
         raise ValueError(f"{name}: only {len(pcd.points)} points left after {voxel} m voxel downsampling "
-                         f"(from {len(p)}); check the units / --fpfh-voxel")
+                         f"(from {len(p)}); check the units and the FPFH voxel")
     reg = o3d.pipelines.registration
     pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2.0 * voxel, max_nn=30))
     feat = reg.compute_fpfh_feature(pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=5.0 * voxel, max_nn=100))

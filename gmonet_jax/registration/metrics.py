@@ -130,6 +130,14 @@ class PairResult:
     error: float  # gt.info error (m^2), RMSE (m) or nan for KITTI
     ransac_found: bool = True  # False: no RANSAC hypothesis passed the checkers (identity returned)
     transform: tuple = ()  # the estimated (4, 4) transform src -> ref, as nested tuples (JSON: lists)
+    # the acceptance test (registration.acceptance; the same for every estimator): would the estimate be reported
+    # as a registration, and why not; fitness of the full source cloud at the protocol's distance
+    found: bool = True
+    failure: str | None = None
+    fitness: float = float("nan")
+    agreeing: int = -1  # putative matches within the protocol's distance under the estimate
+    agree_ratio: float = float("nan")  # their share of all putative matches
+    agree_spread: float = float("nan")  # their source points' smallest / largest principal spread
 
 
 def _mean(values: Sequence[float]) -> float:
@@ -138,7 +146,9 @@ def _mean(values: Sequence[float]) -> float:
 
 def summarize(results: Iterable[PairResult], fmr_threshold: float = 0.05) -> dict[str, float]:
     """Aggregate pair results: RR per scene then averaged (``RR``) and pair-weighted (``RR_pairs``) over the
-    counted pairs; RRE/RTE over counted successes; IR and FMR per scene then averaged, over all pairs."""
+    counted pairs; RRE/RTE over counted successes; IR and FMR per scene then averaged, over all pairs; the
+    acceptance test's ``found_rate`` (counted pairs) and ``false_found_rate`` (reported registrations that fail the
+    benchmark's criterion)."""
     results = list(results)
     by_scene: dict[str, list[PairResult]] = defaultdict(list)
     for r in results:
@@ -149,7 +159,11 @@ def summarize(results: Iterable[PairResult], fmr_threshold: float = 0.05) -> dic
     ok = [r for r in counted if r.success]
     ir_scene = [_mean([r.inlier_ratio for r in rs]) for rs in by_scene.values()]
     fmr_scene = [_mean([float(r.inlier_ratio > fmr_threshold) for r in rs]) for rs in by_scene.values()]
+    found = [r for r in counted if r.found]
     return {
+        "found_rate": _mean([float(r.found) for r in counted]),  # counted pairs reported as registered
+        # of those, the share that is wrong (a reported registration that fails the benchmark's criterion)
+        "false_found_rate": _mean([float(not r.success) for r in found]),
         "RR": _mean(rr_scene),
         "RR_pairs": _mean([float(r.success) for r in counted]),
         "RRE": _mean([r.rre for r in ok]),

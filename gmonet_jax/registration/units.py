@@ -36,7 +36,7 @@ def voxel_problems(points: np.ndarray, voxel: float, name: str) -> list[str]:
         return [f"{name}: all points coincide (extent 0)"]
     cells = extent / voxel
     if cells > 20000:
-        guess = " - the coordinates look like millimetres (try --src-scale/--ref-scale 0.001)" if extent > 500 else ""
+        guess = " - the coordinates look like millimetres (scale them by 0.001)" if extent > 500 else ""
         msgs.append(f"{name}: extent {extent:.4g} is {cells:.0f} voxels of {voxel:g}{guess}")
     elif cells < 8:
         msgs.append(f"{name}: extent {extent:.4g} is only {cells:.1f} voxels of {voxel:g}; the voxel is too "
