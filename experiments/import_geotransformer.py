@@ -20,6 +20,11 @@ comes from --preset:
 OUT is the format of ``export_numpy`` (params + config JSON); the command lists every reference tensor it did not
 map, with the reason (kernel points go into the config; biases that cancel are checked on shapes, and on the
 reference fixtures by ``experiments.compare_reference``).
+
+Nothing in CKPT is allocated on its word alone: the tensors' names and ranks are checked before any is read, and
+the whole read must fit --max-gib (default 4 GiB; GeoTransformer's released models take about 0.2 GB).
+The KITTI model's neighbour limits are not published (the reference calibrates them on its training data): the
+export leaves ``data.neighbor_limits`` empty and the network calibrates them on the first pair it describes.
 """
 
 from __future__ import annotations
@@ -35,6 +40,7 @@ from experiments.common import (
     check_output_file,
     command,
     nonneg_int,
+    positive_float,
 )
 
 # Heavy imports (JAX, the package's models and solvers, open3d, matplotlib) are made inside the functions that
@@ -52,6 +58,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--key", default=None, help="entry of the checkpoint holding the state_dict (default: 'model', "
                    "'state_dict' or the object itself)")
     p.add_argument("--seed", type=nonneg_int, default=0, help="initialisation seed of the fresh parameters (default 0)")
+    p.add_argument("--max-gib", type=positive_float, default=None, metavar="GIB",
+                   help="the most memory reading CKPT may take, in GiB (2**30 bytes; default 4): a file whose "
+                        "tensors, storages or records declare more is refused before they are read")
     add_override_args(p)
     add_verbose_arg(p)
     return p
@@ -66,10 +75,13 @@ def main(argv=None) -> int:
     from gmonet_jax.checkpoint import export_numpy
     from gmonet_jax.config import get_config
     from gmonet_jax.model.gmonet import param_count
-    from gmonet_jax.reference import import_state_dict
-    from gmonet_jax.torch_checkpoint import load_state_dict
+    from gmonet_jax.reference import check_state_dict_shapes, import_state_dict
+    from gmonet_jax.torch_checkpoint import DEFAULT_MAX_BYTES, load_state_dict
 
-    sd = load_state_dict(args.checkpoint, key=args.key)
+    max_bytes = DEFAULT_MAX_BYTES if args.max_gib is None else int(args.max_gib * 2**30)
+    source = str(args.checkpoint)
+    sd = load_state_dict(args.checkpoint, key=args.key, max_bytes=max_bytes,  # names and ranks before any read
+                         check=lambda infos: check_state_dict_shapes(infos, source))
     name = args.preset
     if name is None:
         name = "geotransformer_kitti" if "backbone.encoder5_1.KPConv.weights" in sd else "geotransformer_3dmatch"
@@ -92,6 +104,9 @@ def main(argv=None) -> int:
         print("widths read off the tensors differ from the preset's: " + "; ".join(widths)
               + " (evaluate with --preset checkpoint)")
     print(report.summary())
+    if not cfg.data.neighbor_limits:
+        print("data.neighbor_limits is empty (the reference calibrates them on its training data): the network "
+              "calibrates them on the first pair it describes")
     print(f"wrote {args.out}")
     return 0
 

@@ -14,16 +14,20 @@ paths) plus the config as JSON in one ``.npz`` (also atomically); ``load_numpy``
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import fcntl
 import gc
 import json
 import logging
+import math
 import os
 import re
 import shutil
 import sys
 import tempfile
 import time
+import types
+import typing
 import warnings
 import zipfile
 import zlib
@@ -34,7 +38,7 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
-from gmonet_jax.config import Config, config_from_dict, config_to_dict
+from gmonet_jax.config import Config, check_config, config_from_dict, config_to_dict
 from gmonet_jax.errors import InputError, require_file
 from gmonet_jax.model import gmonet
 
@@ -391,11 +395,73 @@ def export_numpy(params: Any, cfg: Config, path: str | Path, extra_meta: dict[st
     return path
 
 
+def _type_ok(value: Any, hint: Any) -> bool:
+    """Whether a config value read from JSON (lists already tuples) has its field's declared type: bool for bool,
+    an int (not a bool) for int, a finite int or float for float, str for str, tuples element by element,
+    ``X | None``; a bare ``tuple`` (``model.kernel_points``) holds tuples of finite numbers."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        return (value is None and type(None) in args) or any(_type_ok(value, a) for a in args if a is not type(None))
+    if origin is tuple:
+        if not isinstance(value, tuple):
+            return False
+        if len(args) == 2 and args[1] is Ellipsis:
+            return all(_type_ok(v, args[0]) for v in value)
+        return len(value) == len(args) and all(_type_ok(v, a) for v, a in zip(value, args, strict=True))
+    if hint is tuple:
+        return isinstance(value, tuple) and all(_type_ok(v, tuple) if isinstance(v, tuple) else _type_ok(v, float)
+                                                for v in value)
+    if hint is bool:
+        return isinstance(value, bool)
+    if hint is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if hint is float:
+        return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+    if hint is str:
+        return isinstance(value, str)
+    return True  # a field type this check does not know: the config's own validation decides
+
+
+def _config_problems(cfg: Config) -> list[str]:
+    """Fields of a config read from a file whose values do not have their declared types, else what
+    :func:`gmonet_jax.config.check_config` finds (its rules assume the declared types)."""
+    problems = []
+    if not isinstance(cfg.name, str):
+        problems.append(f"name = {cfg.name!r:.80}: expected str")
+    for section in dataclasses.fields(cfg):
+        sub = getattr(cfg, section.name)
+        if not dataclasses.is_dataclass(sub):
+            continue
+        hints = typing.get_type_hints(type(sub))
+        for f in dataclasses.fields(sub):
+            value = getattr(sub, f.name)
+            if not _type_ok(value, hints[f.name]):
+                shown = getattr(hints[f.name], "__name__", None) if typing.get_origin(hints[f.name]) is None else None
+                problems.append(f"{section.name}.{f.name} = {value!r:.80}: expected {shown or hints[f.name]}")
+    return problems or check_config(cfg)
+
+
+def _check_arrays(flat: dict[str, np.ndarray], path: Path) -> dict[str, np.ndarray]:
+    """The export's arrays as the network's float32: float64 is cast (JAX computes it in float32 anyway), any other
+    dtype (float16, integers, bool, ...) refused naming the array - export_numpy writes float32 params only."""
+    out = {}
+    for name, value in flat.items():
+        if value.dtype == np.float32:
+            out[name] = value
+        elif value.dtype == np.float64:
+            out[name] = value.astype(np.float32)
+        else:
+            raise InputError(f"{path}: array {name!r} has dtype {value.dtype} (shape {value.shape}); the network's "
+                             "parameters are float32 (float64 is cast) - not written by export_numpy, or altered")
+    return out
+
+
 def load_numpy(path: str | Path) -> tuple[Any, Config]:
     """Inverse of :func:`export_numpy`: (params of numpy arrays in the model's own structure, Config).
 
-    Never unpickles. A truncated or damaged file, a foreign ``.npz`` or a config this version cannot read gives
-    :class:`InputError` naming the file."""
+    Never unpickles. A truncated or damaged file, a foreign ``.npz``, an array that is not float32 (float64 is cast)
+    or a config this version cannot read - an unknown field, a value of the wrong type, one the config's validation
+    refuses - gives :class:`InputError` naming the file and the array or field."""
     path = require_file(path, "a .npz params export", " (an orbax checkpoint folder is read without .npz)")
     try:
         with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as z:  # our handle: closed on any error
@@ -407,8 +473,12 @@ def load_numpy(path: str | Path) -> tuple[Any, Config]:
     try:
         meta = json.loads(str(flat.pop(CONFIG_KEY)))
         cfg = config_from_dict(meta["config"])
-    except (ValueError, KeyError, TypeError) as e:
+    except (ValueError, KeyError, TypeError, AttributeError) as e:
         raise InputError(f"{path}: unreadable embedded config ({_first_line(e)})") from None
+    problems = _config_problems(cfg)
+    if problems:
+        raise InputError(f"{path}: invalid embedded config: " + "; ".join(problems))
+    flat = _check_arrays(flat, path)
     if meta.get("tree") is not None:
         try:
             return unflatten_params(flat, meta["tree"]), cfg

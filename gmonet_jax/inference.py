@@ -3,10 +3,16 @@
 ``NetworkDescriber(params, cfg)(sample)`` builds the pair's pyramid (no augmentation), runs the jitted network
 and returns the fine-level points, features and sampling scores (matching score x overlap score, paper
 Sec. IV-B) of both clouds with padding removed. Construct it from a checkpoint with :func:`from_checkpoint`.
+
+A config with empty ``data.neighbor_limits`` (an imported GeoTransformer KITTI model: the reference calibrates
+them on its training data and does not publish them) gets them calibrated on the first pair the describer is
+given (80th percentile of the radius-neighbour counts of both clouds, ``data.pyramid.calibrate_neighbor_limits``),
+logged in one line and kept for every later pair, so one network shape serves them all.
 """
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -20,11 +26,14 @@ from gmonet_jax.checkpoint import load_params, param_shapes
 from gmonet_jax.config import Config, with_learned_eval
 from gmonet_jax.data.batch import PairSample
 from gmonet_jax.data.loader import make_batch
+from gmonet_jax.data.pyramid import calibrate_neighbor_limits
 from gmonet_jax.model import gmonet
 from gmonet_jax.registration.device import register_lgr
 from gmonet_jax.registration.evaluate import Description, Registration, lgr_registration, network_description
 
 _apply = jax.jit(gmonet.apply, static_argnames=("config",))
+
+logger = logging.getLogger(__name__)
 
 
 class NetworkDescriber:
@@ -38,7 +47,17 @@ class NetworkDescriber:
     def outputs(self, sample: PairSample):
         return jax.device_get(self._device_outputs(sample)[0])
 
+    def _calibrate_limits(self, sample: PairSample) -> None:
+        """Empty ``data.neighbor_limits``: calibrated on ``sample``'s two clouds, once (module docstring)."""
+        data = self.cfg.data
+        limits = calibrate_neighbor_limits([sample], data)
+        logger.info(f"[data] {self.cfg.name}: data.neighbor_limits is empty; calibrated on the first pair described "
+                    f"(80th percentile of the neighbour counts of both clouds): {list(limits)}")
+        self.cfg = self.cfg.replace(data=data.replace(neighbor_limits=limits))
+
     def _device_outputs(self, sample: PairSample):
+        if not self.cfg.data.neighbor_limits:
+            self._calibrate_limits(sample)
         batch = jax.tree.map(jnp.asarray, make_batch(sample, self.cfg.data, training=False, seed=0, epoch=0,
                                                      ladder=self.ladder))
         return _apply(self.params, batch, self.cfg.model), batch

@@ -25,6 +25,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import math
+import re
 import time
 from collections.abc import Mapping
 from pathlib import Path
@@ -92,15 +94,69 @@ def _shape(sd, name: str, source: str) -> tuple[int, ...]:
     return tuple(np.shape(sd[name]))
 
 
+#: the names of GeoTransformer's tensors (backbone, decoder, transformer, matching); others are "unexpected"
+_REFERENCE_NAMES = re.compile(
+    r"backbone\.encoder\d+_\d+\.(KPConv\.(weights|bias|kernel_points)|(norm|norm_conv)\.norm\.(weight|bias)"
+    r"|unary(1|2|_shortcut)\.(mlp|norm\.norm)\.(weight|bias))"
+    r"|backbone\.decoder\d+\.(mlp|norm\.norm)\.(weight|bias)"
+    r"|transformer\.(in_proj|out_proj|embedding\.proj_[da])\.(weight|bias)"
+    r"|transformer\.transformer\.layers\.\d+\.(attention\.attention\.proj_[qkvp]|attention\.linear|attention\.norm"
+    r"|output\.expand|output\.squeeze|output\.norm)\.(weight|bias)"
+    r"|transformer\.embedding\.embedding\.div_term|optimal_transport\.alpha")
+
+
+def _expected_rank(name: str) -> tuple[int, str] | None:
+    """(rank, what) a GeoTransformer tensor of this name has; None for names the import does not know (refused
+    later as unexpected)."""
+    if not _REFERENCE_NAMES.fullmatch(name):
+        return None
+    parts = name.split(".")
+    last, parent = parts[-1], (parts[-2] if len(parts) > 1 else "")
+    if name.endswith(".KPConv.weights"):
+        return 3, "KPConv weight (kernel points, in, out)"
+    if name.endswith(".KPConv.kernel_points"):
+        return 2, "kernel point array (kernel points, 3)"
+    if name == "optimal_transport.alpha":
+        return 0, "scalar"
+    if name == "transformer.embedding.embedding.div_term":
+        return 1, "vector of frequencies"
+    if last == "bias" or (last == "weight" and "norm" in parent):
+        return 1, "bias / normalisation weight (channels,)"
+    return 2, "torch Linear weight (out, in)"  # the remaining names are Linear weights
+
+
+def check_state_dict_shapes(sd: Mapping[str, Any], source: str = "state_dict") -> None:
+    """Refuse, before the config is read off it, a state_dict that is no GeoTransformer one or holds a tensor of the
+    wrong rank (:class:`InputError` naming the tensor, its shape and the expected rank). ``sd``: name -> array, or
+    anything with a ``shape`` (the :class:`~gmonet_jax.torch_checkpoint.TensorInfo` of a file not yet read, so a
+    foreign checkpoint is refused before its tensors are allocated)."""
+    if "backbone.encoder1_1.KPConv.weights" not in sd:
+        raise InputError(f"{source}: no tensor 'backbone.encoder1_1.KPConv.weights' - not a GeoTransformer "
+                         "state_dict (its keys start with " + ", ".join(repr(k)[:80] for k in sorted(sd)[:3])
+                         + " ...)")
+    for name, value in sd.items():
+        rule = _expected_rank(name)
+        if rule is None:
+            continue
+        rank, what = rule
+        shape = tuple(np.shape(value))
+        if name == "optimal_transport.alpha" and math.prod(shape) == 1:
+            continue  # a scalar saved as (1,) reads as well
+        if len(shape) != rank:
+            raise InputError(f"{source}: tensor {name!r} has shape {shape} (rank {len(shape)}); a GeoTransformer "
+                             f"{what} has rank {rank}")
+        if name.endswith(".KPConv.kernel_points") and shape[1] != 3:
+            raise InputError(f"{source}: tensor {name!r} has shape {shape}; kernel points are (kernel points, 3)")
+
+
 def config_from_state_dict(sd: Mapping[str, np.ndarray], preset: Config, *, layout: str = "geotransformer",
                            source: str = "state_dict") -> Config:
     """``preset`` with the model's widths, block pattern and kernel points read off ``sd``.
 
-    The number of encoder stages must equal the preset's (3DMatch: 4, KITTI: 5): the error names the tensor."""
+    The number of encoder stages must equal the preset's (3DMatch: 4, KITTI: 5): the error names the tensor. Every
+    tensor read here is first checked for its rank (:func:`check_state_dict_shapes`)."""
+    check_state_dict_shapes(sd, source)
     stages = _stages(sd)
-    if "backbone.encoder1_1.KPConv.weights" not in sd:
-        raise InputError(f"{source}: no tensor 'backbone.encoder1_1.KPConv.weights' - not a GeoTransformer "
-                         "state_dict (its keys start with " + ", ".join(sorted(sd)[:3]) + " ...)")
     if stages != preset.model.num_stages:
         first = (f"backbone.encoder{stages}_1.KPConv.weights" if stages > preset.model.num_stages
                  else f"backbone.encoder{preset.model.num_stages}_1.KPConv.weights")
@@ -330,15 +386,20 @@ def preset_from_meta(meta: Mapping[str, Any], inputs: Mapping[str, np.ndarray] |
                         eval=ev)
 
 
-def synthetic_state_dict(cfg: Config, seed: int = 0) -> dict[str, np.ndarray]:
+def synthetic_state_dict(cfg: Config, seed: int = 0, fast: bool = False) -> dict[str, np.ndarray]:
     """A GeoTransformer state_dict with the real key names and shapes for ``cfg`` (reference layout), random
     values: what the released checkpoints look like at that width, for benchmarks and round-trip tests.
     Includes what our model does not take (cancelling biases, kernel points, ``div_term``,
-    ``optimal_transport.alpha``)."""
+    ``optimal_transport.alpha``). ``fast``: uniform(-0.1, 0.1) weights drawn in numpy on the parameters' shapes
+    instead of the model's initialisation (which runs op by op: ~20 s on a CPU even at a small width)."""
 
     m = cfg.model.replace(layout="geotransformer", kernel_points=())
-    params = jax.tree.map(np.asarray, gmonet.init_params(jax.random.PRNGKey(seed), m))
     rng = np.random.default_rng(seed)
+    if fast:
+        shapes = jax.eval_shape(lambda: gmonet.init_params(jax.random.PRNGKey(seed), m))
+        params = jax.tree.map(lambda leaf: rng.uniform(-0.1, 0.1, leaf.shape).astype(np.float32), shapes)
+    else:
+        params = jax.tree.map(np.asarray, gmonet.init_params(jax.random.PRNGKey(seed), m))
     sd: dict[str, np.ndarray] = {}
     rows = _mapping(cfg.replace(model=m))
     weights = {}
@@ -473,8 +534,9 @@ def reference_embedding(params: dict, points: np.ndarray, cfg, rows: int, state_
     return r
 
 
-__all__ = ["ImportReport", "batch_from_stacked", "coarse_matching", "config_from_state_dict", "import_state_dict",
-           "preset_from_meta", "reference_embedding", "stacked_rows", "UNUSED_REASONS"]
+__all__ = ["ImportReport", "batch_from_stacked", "check_state_dict_shapes", "coarse_matching",
+           "config_from_state_dict", "import_state_dict", "preset_from_meta", "reference_embedding", "stacked_rows",
+           "UNUSED_REASONS"]
 
 
 # ------------------------------------------------------------------------------------------ folder comparison
@@ -595,7 +657,9 @@ def _read_folder(folder: Path) -> tuple[dict, dict, dict, dict]:
         inputs = {k: z[k] for k in z.files}
     with np.load(folder / "taps.npz", allow_pickle=False) as z:
         taps = {k: z[k] for k in z.files}
-    return meta, inputs, taps, load_state_dict(folder / "snapshot.pth.tar")
+    snapshot = folder / "snapshot.pth.tar"
+    sd = load_state_dict(snapshot, check=lambda infos: check_state_dict_shapes(infos, str(snapshot)))
+    return meta, inputs, taps, sd
 
 
 def _network_tapper(params: dict, m):
@@ -765,7 +829,7 @@ def compare_folder(folder, *, tolerance: float = 1e-4, pipeline: bool = True) ->
             result["pipeline"]["registration"] = _registration_report(outputs, ours_batch.patches, ours_batch.lengths,
                                                                       taps, cfg, tolerance)
     if "out.matching_scores" in taps and "fine_matching" in meta:
-        fine = compare_fine_matching(folder)
+        fine = compare_fine_matching(folder, state_dict=sd)
         fine["ok"] = bool(fine["log_assignment"]["rel"] <= tolerance and fine["jaccard"] >= 0.99
                           and fine["estimated_transform"]["rel"] <= 10 * tolerance)
         result["fine_matching"] = fine
@@ -914,7 +978,31 @@ def patch_overlaps_reference_arithmetic(fine: list[np.ndarray], nodes: list[np.n
     return out
 
 
-def compare_fine_matching(folder) -> dict[str, Any]:
+def _fixture_alpha(folder: Path, state_dict: Mapping[str, np.ndarray] | None = None) -> float:
+    """``optimal_transport.alpha`` of a reference folder: from ``state_dict`` when given, else its optional
+    ``state_dict.npz``, else ``snapshot.pth.tar`` (which holds the same tensors); InputError when none has it."""
+    if state_dict is None:
+        npz = folder / "state_dict.npz"
+        if npz.is_file():
+            with np.load(npz, allow_pickle=False) as z:
+                state_dict = {"optimal_transport.alpha": z["optimal_transport.alpha"]} \
+                    if "optimal_transport.alpha" in z.files else {}
+            source = npz
+        else:
+            source = folder / "snapshot.pth.tar"
+            state_dict = load_state_dict(source)
+    else:
+        source = folder / "snapshot.pth.tar"
+    if "optimal_transport.alpha" not in state_dict:
+        raise InputError(f"{source}: no tensor 'optimal_transport.alpha' (the reference's fine-matching dustbin "
+                         "score)")
+    value = np.asarray(state_dict["optimal_transport.alpha"])
+    if value.size != 1:
+        raise InputError(f"{source}: tensor 'optimal_transport.alpha' has shape {value.shape}, expected a scalar")
+    return float(value.reshape(()))
+
+
+def compare_fine_matching(folder, state_dict: Mapping[str, np.ndarray] | None = None) -> dict[str, Any]:
     """The reference's fine matching and LGR (``registration.lgr``: log-domain OT with dustbin, top-k selection,
     count-scored LGR) on a reference folder's own coarse matches, patches and fine features, against its taps.
 
@@ -922,9 +1010,8 @@ def compare_fine_matching(folder) -> dict[str, Any]:
     gathered at the patch points, ``optimal_transport.alpha``, the ``fine_matching`` settings of ``meta.json``),
     so this checks the matching stage alone. Returns the relative error of the log assignment on real entries,
     the agreement of the selected correspondences (``jaccard``; ties in the top-k may differ), the relative errors
-    of their points and scores when the sets are equal, and of the estimated transform."""
-
-
+    of their points and scores when the sets are equal, and of the estimated transform. ``state_dict``: the
+    folder's tensors when already read (default: ``state_dict.npz`` when the folder has one, else the snapshot)."""
 
     folder = Path(folder)
     meta = json.loads((folder / "meta.json").read_text())
@@ -935,8 +1022,7 @@ def compare_fine_matching(folder) -> dict[str, Any]:
     with np.load(folder / "inputs.npz", allow_pickle=False) as z:
         fine_level = 1  # the reference's fine level
         pts, lengths = z[f"points_{fine_level}"], z[f"lengths_{fine_level}"]
-    with np.load(folder / "state_dict.npz", allow_pickle=False) as z:
-        alpha = float(z["optimal_transport.alpha"])
+    alpha = _fixture_alpha(folder, state_dict)
     clouds = {"ref": pts[: lengths[0]], "src": pts[lengths[0]: lengths[0] + lengths[1]]}
     feats = {}
     for side in ("ref", "src"):

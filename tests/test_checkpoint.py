@@ -139,3 +139,67 @@ def test_failed_restore_collects_its_abandoned_coroutines_quietly(recwarn):
     other = U(RuntimeWarning("something else"))
     filtered(other)
     assert passed == [other]
+
+
+# --- a tampered export is refused, naming the array or field (issue #34) --------------------------------------------
+def _rewrite(path, **changes):
+    """The export at ``path`` with arrays replaced (``name=array``) or the config edited (``config=fn(dict)``)."""
+    import json
+
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files}
+    if "config" in changes:
+        meta = json.loads(str(arrays[checkpoint.CONFIG_KEY]))
+        changes.pop("config")(meta["config"])
+        arrays[checkpoint.CONFIG_KEY] = np.array(json.dumps(meta))
+    arrays.update({k.replace("__", "/"): v for k, v in changes.items()})
+    np.savez(path, **arrays)
+    return path
+
+
+@pytest.mark.parametrize("dtype", [np.float16, np.int32, np.int64, np.bool_, np.complex64, np.uint8])
+def test_load_numpy_refuses_weights_that_are_not_float32(tmp_path, dtype):
+    path = checkpoint.export_numpy(_params(), get_config("test"), tmp_path / "p.npz")
+    _rewrite(path, head__w=np.full((4,), 2, dtype))
+    with pytest.raises(checkpoint.InputError, match=rf"p.npz: array 'head/w' has dtype {np.dtype(dtype)} "
+                                                    r"\(shape \(4,\)\).*float32"):
+        checkpoint.load_numpy(path)
+
+
+def test_load_numpy_casts_float64_weights(tmp_path):
+    """export_numpy writes the network's float32 params; a float64 array (e.g. numpy-built params) is cast, as
+    JAX would compute it anyway."""
+    path = checkpoint.export_numpy(_params(), get_config("test"), tmp_path / "p.npz")
+    _rewrite(path, head__w=np.full((4,), 0.1, np.float64))
+    params, _ = checkpoint.load_numpy(path)
+    assert params["head"]["w"].dtype == np.float32 and params["encoder"]["conv_0"]["bias"].dtype == np.float32
+    np.testing.assert_array_equal(params["head"]["w"], np.full((4,), 0.1, np.float32))
+
+
+def _set(section, field, value):
+    return lambda c: c[section].__setitem__(field, value)
+
+
+@pytest.mark.parametrize("edit, match", [
+    (_set("data", "voxel_size", "0.025"), r"data.voxel_size = '0.025': expected float"),
+    (_set("data", "voxel_size", -1.0), r"data.voxel_size = -1.0: must be > 0"),
+    (_set("data", "augment", "yes"), r"data.augment = 'yes': expected bool"),
+    (_set("data", "num_stages", 3.5), r"data.num_stages = 3.5: expected int"),
+    (_set("data", "num_stages", True), r"data.num_stages = True: expected int"),
+    (_set("data", "neighbor_limits", [16, "16", 16]), r"data.neighbor_limits = \(16, '16', 16\): expected "
+                                                       r"tuple\[int, \.\.\.\]"),
+    (_set("model", "layout", "torch"), r"model.layout = 'torch': must be one of"),
+    (_set("model", "kernel_points", [[[0, 0, "x"]]]), r"model.kernel_points = .*: expected tuple"),
+    (_set("eval", "ransac_distance", None), r"eval.ransac_distance = None: expected float"),
+    (_set("train", "learning_rate", float("nan")), r"train.learning_rate = nan: expected float"),
+    (lambda c: c.__setitem__("name", 7), r"name = 7: expected str"),
+    (_set("model", "num_stages", 5), r"model.num_stages = 5 and data.num_stages = 3 must be equal"),
+    (_set("model", "no_such_field", 1), r"unreadable embedded config .*unknown config fields \['no_such_field'\]"),
+    (lambda c: c.__setitem__("data", 5), r"unreadable embedded config"),
+])
+def test_load_numpy_refuses_a_tampered_config(tmp_path, edit, match):
+    path = checkpoint.export_numpy(_params(), get_config("test"), tmp_path / "p.npz")
+    _rewrite(path, config=edit)
+    with pytest.raises(checkpoint.InputError, match=match) as e:
+        checkpoint.load_numpy(path)
+    assert str(path) in str(e.value)

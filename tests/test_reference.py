@@ -4,6 +4,7 @@ state_dict converter. Skips when ../shared/reference is absent."""
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import jax
@@ -15,6 +16,7 @@ from gmonet_jax import reference as R
 from gmonet_jax.config import get_config
 from gmonet_jax.errors import InputError
 from gmonet_jax.paths import shared_data_dir
+from gmonet_jax.torch_checkpoint import TensorInfo
 
 FIXTURES = ("geotransformer_3dmatch_small", "geotransformer_kitti_small")
 
@@ -209,3 +211,180 @@ def test_a_folder_missing_a_file_is_named(tmp_path):
     (tmp_path / "inputs.npz").write_bytes(b"")
     with pytest.raises(InputError, match=r"no taps\.npz \(a reference folder holds snapshot\.pth\.tar, inputs\.npz"):
         R.compare_folder(tmp_path)
+
+
+# --- hostile and incomplete input (issue #34) -------------------------------------------------------------------------
+def _narrow(preset: str) -> tuple:
+    """(preset with group_norm 4, a GeoTransformer state_dict of that layout at a few channels per layer)."""
+    base = get_config(preset)
+    channels = tuple(16 * 2**i for i in range(base.model.num_stages))
+    m = base.model.replace(init_dim=8, encoder_channels=channels, transformer_input_dim=channels[-1], hidden_dim=32,
+                           output_dim=32, fine_dim=32, group_norm=4)
+    return base.replace(model=base.model.replace(group_norm=4)), R.synthetic_state_dict(base.replace(model=m),
+                                                                                        fast=True)
+
+
+# every tensor the config inference reads, and a shape of the wrong rank for it
+_WRONG_RANK = [("backbone.encoder1_1.KPConv.weights", lambda a: a.reshape(a.shape[0], -1), 3),
+               ("backbone.encoder1_2.unary2.mlp.weight", np.ravel, 2),
+               ("backbone.encoder3_3.unary2.mlp.weight", lambda a: a[None], 2),
+               ("transformer.in_proj.weight", np.ravel, 2),
+               ("transformer.out_proj.weight", lambda a: a.reshape(-1, 2, a.shape[1] // 2), 2),
+               ("backbone.decoder2.mlp.weight", np.ravel, 2),
+               ("backbone.encoder2_1.KPConv.kernel_points", np.ravel, 2),
+               ("transformer.transformer.layers.1.attention.attention.proj_q.weight", np.ravel, 2),
+               ("backbone.encoder1_1.norm.norm.weight", lambda a: a[:, None], 1),
+               ("optimal_transport.alpha", lambda a: np.full(3, a), 0)]
+
+
+@pytest.mark.parametrize("name, reshape, rank", _WRONG_RANK, ids=[n for n, _, _ in _WRONG_RANK])
+def test_a_tensor_of_the_wrong_rank_is_named(name, reshape, rank):
+    preset, sd = _narrow("geotransformer_3dmatch")
+    sd[name] = reshape(sd[name])
+    shape = re.escape(str(sd[name].shape))
+    with pytest.raises(InputError, match=rf"ckpt.pth: tensor '{re.escape(name)}' has shape {shape} \(rank "
+                                         rf"{sd[name].ndim}\); a GeoTransformer .* has rank {rank}"):
+        R.import_state_dict(sd, preset, source="ckpt.pth")
+    with pytest.raises(InputError, match=re.escape(name)):  # also on shapes alone, before a tensor is read
+        R.check_state_dict_shapes({k: TensorInfo(v.shape, v.dtype, v.nbytes) for k, v in sd.items()})
+
+
+def test_kernel_points_need_three_columns():
+    preset, sd = _narrow("geotransformer_3dmatch")
+    sd["backbone.encoder2_1.KPConv.kernel_points"] = sd["backbone.encoder2_1.KPConv.kernel_points"][:, :2]
+    with pytest.raises(InputError, match=r"'backbone.encoder2_1.KPConv.kernel_points' has shape \(15, 2\)"):
+        R.import_state_dict(sd, preset)
+
+
+def _write_checkpoint(path: Path, sd: dict) -> Path:
+    from tests.test_torch_checkpoint import tensor, write_zip
+
+    return write_zip(path, {"epoch": 0, "model": {k: tensor(np.asarray(v), "FloatStorage") for k, v in sd.items()}})
+
+
+def test_import_command_names_a_wrong_rank_tensor(tmp_path, capsys):
+    from experiments import import_geotransformer
+
+    _, sd = _narrow("geotransformer_3dmatch")
+    sd["transformer.in_proj.weight"] = sd["transformer.in_proj.weight"].ravel()
+    ckpt = _write_checkpoint(tmp_path / "wrong_rank.pth.tar", sd)
+    with pytest.raises(SystemExit) as e:
+        import_geotransformer.main([str(ckpt), str(tmp_path / "out.npz"), "--set", "model.group_norm=4"])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "Traceback" not in err
+    lines = [ln for ln in err.splitlines() if "error:" in ln]
+    assert len(lines) == 1 and str(ckpt) in lines[0], err
+    assert "'transformer.in_proj.weight' has shape (4096,) (rank 1)" in lines[0] and "has rank 2" in lines[0]
+    assert not (tmp_path / "out.npz").exists()
+
+
+def test_import_command_refuses_a_foreign_file_before_reading_it(tmp_path, capsys):
+    """A file whose tensors are no GeoTransformer ones - here a zip bomb within the default cap - is refused on its
+    names, before any storage is inflated; --max-gib lowers the cap below it."""
+    import tracemalloc
+
+    from experiments import import_geotransformer
+    from tests.test_torch_checkpoint import _bomb
+
+    bomb = _bomb(tmp_path / "bomb.pth.tar", 2**28, 2**30)
+    for extra, needle in (([], "not a GeoTransformer state_dict"), (["--max-gib", "0.5"], "above the cap")):
+        tracemalloc.start()
+        with pytest.raises(SystemExit) as e:
+            import_geotransformer.main([str(bomb), str(tmp_path / "out.npz"), *extra])
+        peak = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+        err = capsys.readouterr().err
+        assert e.value.code == 2 and needle in err and str(bomb) in err, err
+        assert peak < 100 * 2**20, peak
+
+
+def test_kitti_import_leaves_limits_to_calibration(tmp_path, capsys):
+    """The KITTI model's neighbour limits are calibrated, not published: the export keeps them empty, loads (the
+    config validation admits empty limits) and says the network calibrates them."""
+    from experiments import import_geotransformer
+    from gmonet_jax.checkpoint import load_numpy
+
+    _, sd = _narrow("geotransformer_kitti")
+    ckpt = _write_checkpoint(tmp_path / "kitti.pth.tar", sd)
+    out = tmp_path / "kitti.npz"
+    assert import_geotransformer.main([str(ckpt), str(out), "--set", "model.group_norm=4"]) == 0
+    assert "calibrates them on the first pair it describes" in capsys.readouterr().out
+    params, cfg = load_numpy(out)
+    assert cfg.data.neighbor_limits == () and cfg.model.num_stages == 5
+
+
+def test_empty_neighbor_limits_are_calibrated_on_the_first_pair(monkeypatch, caplog):
+    """The describer (``register``, ``gmonet_jax.register``, the harness) calibrates empty limits on the first
+    pair's clouds, logs it once and keeps them; the pyramid is built instead of refused (network stubbed)."""
+    import logging
+
+    from gmonet_jax import inference
+    from gmonet_jax.data.batch import PairSample
+    from gmonet_jax.data.pyramid import calibrate_neighbor_limits
+    from tests.registration.conftest import make_pair
+
+    cfg = get_config("test")
+    cfg = cfg.replace(data=cfg.data.replace(neighbor_limits=()))
+    monkeypatch.setattr(inference, "_apply", lambda params, batch, config: "outputs")
+    describer = inference.NetworkDescriber({}, cfg)
+    pairs = [PairSample(*make_pair(seed, n=800), {"scene": "s", "ref_id": 0, "src_id": 1, "index": seed})
+             for seed in (1, 2)]
+    with caplog.at_level(logging.INFO, logger="gmonet_jax.inference"):
+        for s in pairs:
+            out, batch = describer._device_outputs(s)
+            assert out == "outputs"
+    want = calibrate_neighbor_limits(pairs[:1], cfg.data)
+    assert describer.cfg.data.neighbor_limits == want and len(want) == 3
+    assert [b.shape[-1] for b in batch.neighbors] == list(want)
+    lines = [r.getMessage() for r in caplog.records if "neighbor_limits" in r.getMessage()]
+    assert len(lines) == 1 and str(list(want)) in lines[0] and "calibrated on the first pair" in lines[0]
+
+
+def test_pyramid_message_does_not_ask_for_python():
+    from gmonet_jax.data.pyramid import build_pyramid
+
+    cfg = get_config("kitti_tiny").data.replace(neighbor_limits=())
+    with pytest.raises(InputError, match="data.neighbor_limits has 0 entries") as e:
+        build_pyramid(np.random.default_rng(0).normal(size=(100, 3)).astype(np.float32), cfg)
+    assert "--set data.neighbor_limits=" in str(e.value) and "replace(" not in str(e.value)
+
+
+@pytest.mark.slow
+def test_register_with_empty_neighbor_limits(tmp_path):
+    """End to end, with the network: ``gmonet_jax.register`` on an export whose config has empty limits."""
+    from gmonet_jax import register
+    from gmonet_jax.checkpoint import export_numpy
+    from gmonet_jax.model import gmonet
+    from tests.registration.conftest import make_pair
+
+    cfg = get_config("test")
+    cfg = cfg.replace(data=cfg.data.replace(neighbor_limits=()))
+    shapes = jax.eval_shape(lambda: gmonet.init_params(jax.random.PRNGKey(0), cfg.model))
+    rng = np.random.default_rng(0)
+    params = jax.tree.map(lambda leaf: rng.uniform(-0.2, 0.2, leaf.shape).astype(np.float32), shapes)
+    npz = export_numpy(params, cfg, tmp_path / "empty_limits.npz")
+    src, ref, _ = make_pair(3, n=1000)
+    result = register(src, ref, checkpoint=npz, iterations=1000)
+    assert result.transformation.shape == (4, 4)
+
+
+def _fixture_copy(tmp_path: Path, name: str) -> Path:
+    """The reference folder's four required files (links, nothing is written into ../shared), no state_dict.npz."""
+    folder = _folder(name)
+    for f in ("snapshot.pth.tar", "inputs.npz", "taps.npz", "meta.json"):
+        (tmp_path / f).symlink_to(folder / f)
+    return tmp_path
+
+
+def test_a_folder_without_state_dict_npz_reads_the_snapshot(tmp_path):
+    folder = _fixture_copy(tmp_path, FIXTURES[0])
+    with np.load(_folder(FIXTURES[0]) / "state_dict.npz") as z:
+        want = float(z["optimal_transport.alpha"])
+    assert R._fixture_alpha(folder) == want == R._fixture_alpha(_folder(FIXTURES[0]))
+
+
+@pytest.mark.slow
+def test_fine_matching_without_state_dict_npz(tmp_path):
+    folder = _fixture_copy(tmp_path, FIXTURES[0])
+    f = R.compare_fine_matching(folder)
+    assert f["log_assignment"]["rel"] < 1e-5 and f["lgr_ok"]

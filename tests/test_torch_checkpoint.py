@@ -12,7 +12,10 @@ import itertools
 import os
 import pickle
 import struct
+import time
+import tracemalloc
 import zipfile
+import zlib
 from collections import OrderedDict
 from pathlib import Path
 from typing import Any
@@ -23,7 +26,13 @@ import pytest
 from gmonet_jax.data.io import UnsafePickleError
 from gmonet_jax.errors import InputError
 from gmonet_jax.paths import shared_data_dir
-from gmonet_jax.torch_checkpoint import LEGACY_MAGIC, LEGACY_PROTOCOL, load_state_dict, load_torch_checkpoint
+from gmonet_jax.torch_checkpoint import (
+    LEGACY_MAGIC,
+    LEGACY_PROTOCOL,
+    TensorInfo,
+    load_state_dict,
+    load_torch_checkpoint,
+)
 
 # --- writing torch-format pickles without torch -----------------------------------------------------------------------
 _TARGETS: dict[str, tuple[str, str]] = {}  # stand-in class name in this module -> (torch module, torch name)
@@ -54,6 +63,8 @@ REBUILD_FROM_TYPE_V2 = _standin("torch._tensor", "_rebuild_from_type_v2")
 REBUILD_SPARSE = _standin("torch._utils", "_rebuild_sparse_tensor")
 TENSOR_TYPE = _standin("torch", "Tensor")
 TORCH_UINT16 = _standin("torch", "uint16")
+TORCH_COMPLEX128 = _standin("torch", "complex128")
+REBUILD_DEVICE = _standin("torch._utils", "_rebuild_device_tensor_from_numpy")
 STORAGE = {
     name: _standin("torch", name)
     for name in ("FloatStorage", "DoubleStorage", "HalfStorage", "BFloat16Storage", "LongStorage", "IntStorage",
@@ -500,3 +511,180 @@ def test_state_dict_selection(tmp_path):
     path = write_zip(tmp_path / "nested.pth", {"model": {"enc": sd()}})
     with pytest.raises(InputError, match="not a flat name -> tensor mapping"):
         load_state_dict(path)
+
+
+# --- hostile files: nothing is allocated on the file's word alone ---------------------------------------------------
+class _Budget:
+    """Peak traced memory (numpy arrays and Python objects) and time inside a ``with`` block."""
+
+    def __enter__(self) -> _Budget:
+        tracemalloc.start()
+        self.t0 = time.perf_counter()
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.seconds = time.perf_counter() - self.t0
+        self.peak = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+
+    def check(self, mb: float = 100, seconds: float = 5) -> None:
+        assert self.peak < mb * 2**20, f"peak {self.peak / 2**20:.1f} MB"
+        assert self.seconds < seconds, f"{self.seconds:.1f} s"
+
+
+def _refused(path: Path, match: str, **kw: Any) -> InputError:
+    """The InputError (naming ``path``) that reading ``path`` raises, within 100 MB and 5 s."""
+    with _Budget() as b, pytest.raises(InputError, match=match) as e:
+        load_state_dict(path, **kw)
+    b.check()
+    assert str(path) in str(e.value)
+    return e.value
+
+
+def test_zero_stride_tensor_is_not_expanded(tmp_path):
+    """The 657-byte file of issue #34: one float whose tensor declares 2.5e8 elements of stride 0 (1 GB as a copy)."""
+    one = Store(np.ones(1, np.float32), "FloatStorage")
+    path = write_zip(tmp_path / "zero_stride.pth.tar", {"model": OrderedDict(w=Tensor(one, 0, (250_000_000,), (0,)))})
+    assert path.stat().st_size < 1000
+    err = _refused(path, "expanded or overlapping view")
+    assert "'w'" in str(err) and "250000000 elements" in str(err) and "holds only 1 float32" in str(err)
+    # overlapping strides inflate alike (sliding windows over 2000 elements: 1e6 of them)
+    base = Store(np.ones(2000, np.float32), "FloatStorage")
+    path = write_zip(tmp_path / "overlap.pth", {"w": Tensor(base, 0, (1000, 1000), (1, 1))})
+    _refused(path, r"'w'.*1000000 elements.*holds only 2000")
+
+
+@pytest.mark.parametrize("offset, size, stride, match", [
+    (10**9, (2,), (1,), r"reaches element 1000000001 of storage .* holds 6 float32"),
+    (0, (2, 3), (10**6, 1), r"reaches element 1000002 of storage"),
+    (6, (1,), (1,), "reaches element 6 of storage"),
+    (0, (3,), (-1,), "invalid layout"),
+    (-1, (2,), (1,), "invalid layout"),
+    (0, (-2,), (1,), "invalid layout"),
+    (0, (2, 3), (1,), "invalid layout"),
+    (0, (True, 2), (1, 1), "invalid layout"),
+])
+def test_layout_outside_its_storage(tmp_path, offset, size, stride, match):
+    store = Store(np.ones(6, np.float32), "FloatStorage")
+    path = write_zip(tmp_path / "bad_layout.pth", {"model": {"enc.weight": Tensor(store, offset, size, stride)}})
+    err = _refused(path, match)
+    assert "'enc.weight'" in str(err)
+
+
+def _raw_zip(path: Path, entries: list[tuple[str, int, bytes, int, int]]) -> Path:
+    """A zip archive written record by record: (name, method, payload, crc, declared uncompressed size) - so a
+    header may say what the payload is not."""
+    out, central = bytearray(), bytearray()
+    for name, method, payload, crc, size in entries:
+        n = name.encode()
+        offset = len(out)
+        out += struct.pack("<IHHHHHIIIHH", 0x04034B50, 20, 0, method, 0, 0, crc, len(payload), size, len(n), 0)
+        out += n + payload
+        central += struct.pack("<IHHHHHHIIIHHHHHII", 0x02014B50, 20, 20, 0, method, 0, 0, crc, len(payload), size,
+                               len(n), 0, 0, 0, 0, 0, offset) + n
+    out += central + struct.pack("<IHHHHIIH", 0x06054B50, 0, 0, len(entries), len(entries), len(central),
+                                 len(out), 0)
+    path.write_bytes(bytes(out))
+    return path
+
+
+def _zeros_deflate(mib: int) -> bytes:
+    """A raw deflate stream of ``mib`` MiB of zeros, about 1 KB per MiB (full-flush segments repeated)."""
+    c = zlib.compressobj(9, zlib.DEFLATED, -15)
+    segment = c.compress(bytes(2**20)) + c.flush(zlib.Z_FULL_FLUSH)
+    return segment * mib + c.flush()
+
+
+def _bomb(path: Path, numel: int, declared: int, names: tuple[str, ...] = ("w",)) -> Path:
+    """A checkpoint whose one storage record is 1 MB of deflate that inflates to 1 GiB, its header declaring
+    ``declared`` bytes, the pickle ``numel`` float32 elements; a tensor of each name over the whole storage."""
+    store = Store(np.zeros(1, np.float32), "FloatStorage", key="0")
+    store.numel = numel
+    data, _ = _dump({"model": OrderedDict((n, Tensor(store, 0, (numel,), (1,))) for n in names)}, legacy=False)
+    bomb = _zeros_deflate(1024)
+    assert len(bomb) < 1.1 * 2**20
+    crc = zlib.crc32(bytes(declared)) if declared <= 2**20 else 0  # what the header's bytes hold; else never read
+    return _raw_zip(path, [("archive/data.pkl", 0, data, zlib.crc32(data), len(data)),
+                           ("archive/byteorder", 0, b"little", zlib.crc32(b"little"), 6),
+                           ("archive/data/0", zipfile.ZIP_DEFLATED, bomb, crc, declared)])
+
+
+def test_zip_bomb_is_not_inflated(tmp_path):
+    gib = 2**30
+    # an honest header: 1 GiB, as the pickle declares - above the cap, refused before a byte is inflated
+    err = _refused(_bomb(tmp_path / "bomb.pth", gib // 4, gib), r"storage '0'.*1073741824 bytes.*above the cap",
+                   max_bytes=256 * 2**20)
+    assert "max_bytes" in str(err)
+    # the pickle declares less than the record: refused on the sizes
+    _refused(_bomb(tmp_path / "longer.pth", 1024, gib), "holds 1073741824 bytes but the pickle declares 1024 float32")
+    # within the default cap, a check on the names refuses it before any storage is read
+    seen = []
+
+    def geotransformer_only(infos):
+        seen.append(dict(infos))
+        raise InputError(f"{tmp_path / 'named.pth'}: not a GeoTransformer state_dict")
+
+    _refused(_bomb(tmp_path / "named.pth", gib // 4, gib), "not a GeoTransformer", check=geotransformer_only)
+    assert seen == [{"w": TensorInfo((gib // 4,), np.dtype(np.float32), gib)}]
+    # a header that understates the record: the read stops at its 4096 bytes, the rest is never inflated
+    path = _bomb(tmp_path / "lying.pth", 1024, 4096)
+    with _Budget() as b:
+        got = load_state_dict(path)
+    b.check()
+    np.testing.assert_array_equal(got["w"], np.zeros(1024, np.float32))
+
+
+def test_declared_storage_above_the_cap(tmp_path):
+    store = Store(np.ones(4, np.float32), "FloatStorage")
+    path = write_zip(tmp_path / "big.pth", {"w": Tensor(store, 0, (4,), (1,))})
+    data = path.read_bytes()
+    # the pickle declares 2**31 floats (8 GiB) for a record of 16 bytes: the cap speaks first
+    store.numel = 2**31
+    huge = write_zip(tmp_path / "huge.pth", {"w": Tensor(store, 0, (4,), (1,))})
+    assert len(huge.read_bytes()) >= len(data) - 8
+    err = _refused(huge, r"storage '\d+' \(2147483648 float32 elements\) declares 8589934592 bytes")
+    assert "4 GiB" in str(err)
+    # the same storage four times over, as four full copies, against a cap below their sum
+    store = Store(np.ones(2**20, np.float32), "FloatStorage")
+    path = write_zip(tmp_path / "copies.pth", {f"w{i}": Tensor(store, 0, (2**20,), (1,)) for i in range(4)})
+    _refused(path, r"its 4 tensors would allocate \d+ bytes .*16777216 for the arrays", max_bytes=12 * 2**20)
+    assert len(load_state_dict(path, max_bytes=24 * 2**20)) == 4
+    # a legacy file is read whole: its size counts
+    legacy = write_legacy(tmp_path / "legacy.pth", {"w": tensor(np.ones(2**18, np.float32), "FloatStorage")})
+    _refused(legacy, "legacy-format file", max_bytes=2**20)
+    _refused(legacy, r"would allocate \d+ bytes .*1048576 for the arrays, \d+ for the file", max_bytes=2 * 2**20)
+    assert load_state_dict(legacy, max_bytes=3 * 2**20)["w"].shape == (2**18,)
+    with pytest.raises(InputError, match="max_bytes must be a positive"):
+        load_state_dict(legacy, max_bytes=0)
+
+
+def test_dry_reads_no_storage(tmp_path):
+    """dry=True gives every tensor's shape, dtype and bytes without reading a storage: a damaged storage record
+    (CRC) is not noticed, a full read is refused."""
+    obj, want = _zip_content()
+    path = write_zip(tmp_path / "ok.pth", {"epoch": 1, "model": obj})
+    infos = load_state_dict(path, dry=True)
+    assert list(infos) == list(want)
+    for name, info in infos.items():
+        assert isinstance(info, TensorInfo) and info.shape == want[name].shape and info.dtype == want[name].dtype
+        assert info.nbytes == want[name].nbytes and np.shape(info) == want[name].shape
+    whole = load_torch_checkpoint(path, dry=True)
+    assert whole["epoch"] == 1 and whole["model"]["view"] == TensorInfo((3, 4), np.dtype(np.float32), 48)
+    payload = np.arange(64, dtype=np.float32) + 1000
+    path = write_zip(tmp_path / "crc.pth", {"w": tensor(payload, "FloatStorage")})
+    data = bytearray(path.read_bytes())
+    data[bytes(data).find(payload.tobytes()) + 5] ^= 0xFF
+    path.write_bytes(bytes(data))
+    assert load_state_dict(path, dry=True)["w"].shape == (64,)
+    with pytest.raises(InputError, match="damaged zip-format"):
+        load_state_dict(path)
+
+
+def test_device_tensor_cast_within_the_cap(tmp_path):
+    """A tensor rebuilt from an array of the pickle itself, cast to its dtype: the cast may widen it 16-fold."""
+    data = np.arange(2**20, dtype=np.uint8)
+    path = write_zip(tmp_path / "device.pth", {"w": Call(REBUILD_DEVICE, data, TORCH_COMPLEX128, "cpu", False)})
+    got = load_state_dict(path)["w"]
+    assert got.dtype == np.complex128 and got.shape == (2**20,) and got[3] == 3
+    _refused(path, "a device tensor cast from an array of the pickle declares 16777216 bytes",
+             max_bytes=8 * 2**20)

@@ -23,6 +23,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from gmonet_jax.config import Config, DataConfig
+from gmonet_jax.errors import InputError
 
 MIN_POINTS = 4  # a cloud needs at least this many points (after dropping NaN rows) to build a pyramid
 
@@ -133,12 +134,13 @@ def nearest_bound(cfg: DataConfig, fine_level: int, coarse_level: int) -> float:
 
 def _check_limits(cfg: DataConfig) -> tuple[int, ...]:
     lim = tuple(int(x) for x in cfg.neighbor_limits)
-    if len(lim) != cfg.num_stages:
-        raise ValueError(
-            f"DataConfig.neighbor_limits has {len(lim)} entries for num_stages={cfg.num_stages}; set them from "
-            "the preset or calibrate: cfg.replace(neighbor_limits=calibrate_neighbor_limits(samples, cfg))")
+    if len(lim) != cfg.num_stages:  # the commands and the network's describer calibrate empty limits first
+        raise InputError(
+            f"data.neighbor_limits has {len(lim)} entries for data.num_stages = {cfg.num_stages}: give one "
+            "neighbour limit per stage (a preset's or a checkpoint's, or --set data.neighbor_limits=N,N,... where "
+            "a command takes --set), or leave them empty where the data calibrates them")
     if min(lim) < 1:
-        raise ValueError(f"DataConfig.neighbor_limits must be >= 1, got {lim}")
+        raise InputError(f"data.neighbor_limits must be >= 1, got {lim}")
     return lim
 
 
