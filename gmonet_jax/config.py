@@ -203,6 +203,7 @@ class TrainConfig(_Replace):
     max_to_keep: int = 3
     val_pairs: int = 0  # validate on at most this many pairs per epoch (0: the whole val split)
     train_pairs: int = 0  # train on a fixed subset of this many pairs spread over the source (0: all)
+    val_every: int = 0  # also validate every this many steps (0: only at each epoch's end)
 
 
 @dataclass(frozen=True)
@@ -717,6 +718,7 @@ FIELD_RULES: dict[tuple[str, str], tuple] = {
     ("train", "lr_decay_epochs"): _GE1, ("train", "grad_clip"): _NONNEG, ("train", "epochs"): _GE1,
     ("train", "batch_size"): _GE1, ("train", "max_bad_steps"): _GE1, ("train", "checkpoint_every"): _GE1,
     ("train", "max_to_keep"): _GE1, ("train", "val_pairs"): _NONNEG, ("train", "train_pairs"): _NONNEG,
+    ("train", "val_every"): _NONNEG,
     ("eval", "samples"): _rule(lambda v: len(v) > 0 and all(x >= 1 for x in v), "must be non-empty, entries >= 1"),
     ("eval", "ransac_distance"): _POS, ("eval", "ransac_n"): _rule(lambda v: v >= 3, "must be >= 3"),
     ("eval", "ransac_iterations"): _GE1, ("eval", "ransac_confidence"): _UNIT, ("eval", "rr_threshold"): _POS,

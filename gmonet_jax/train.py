@@ -650,10 +650,11 @@ def _prepare_run(cfg, workdir: Path, train_source, val_source, *, resume, num_wo
     return run
 
 
-def _train_epoch(run: _Run, logf, *, max_steps, on_step, progress: bool, shapes: set, t_start: float) -> bool:
+def _train_epoch(run: _Run, logf, *, max_steps, on_step, progress: bool, shapes: set, t_start: float,
+                 val_rr_pairs: int = 0) -> bool:
     """The steps of one epoch (from the loader's position) until the epoch or ``max_steps`` ends; whether the
-    epoch's steps ran out (so its validation is due)."""
-
+    epoch's steps ran out (so its validation is due). ``train.val_every`` > 0 validates every that many steps
+    as well (an epoch of a large dataset can be longer than a whole run)."""
 
     tc = run.cfg.train
     epoch = run.loader.epoch
@@ -679,6 +680,8 @@ def _train_epoch(run: _Run, logf, *, max_steps, on_step, progress: bool, shapes:
                     f"{int(run.state.bad_steps)} consecutive steps had a non-finite loss or gradient (last at step "
                     f"{run.step}); updates were skipped. Lower train.learning_rate or check the data. The last "
                     f"good state is in {run.workdir / 'checkpoints'}.")
+            if tc.val_every and run.step % tc.val_every == 0 and not run.epoch_ends_here():
+                _validate(run, logf, epoch=epoch, val_rr_pairs=val_rr_pairs)
             if run.step % tc.checkpoint_every == 0 and not run.epoch_ends_here():
                 run.save_periodic()  # (at an epoch's end the checkpoint follows the validation: _end_of_epoch)
             if on_step is not None:
@@ -690,6 +693,13 @@ def _train_epoch(run: _Run, logf, *, max_steps, on_step, progress: bool, shapes:
 
 def _end_of_epoch(run: _Run, logf, *, epoch: int, val_rr_pairs: int) -> dict[str, float]:
     """Validation (every process its share, gathered), the best checkpoint, the periodic one."""
+    last_val = _validate(run, logf, epoch=epoch, val_rr_pairs=val_rr_pairs)
+    run.save_periodic()
+    return last_val
+
+
+def _validate(run: _Run, logf, *, epoch: int, val_rr_pairs: int) -> dict[str, float]:
+    """Validation (every process its share, gathered), its row in metrics.jsonl and the best checkpoint."""
     last_val: dict[str, float] = {}
     if run.val_loader is not None:
         last_val = validate(run.state.params, run.cfg, run.val_loader, rr_pairs=val_rr_pairs)
@@ -700,9 +710,8 @@ def _end_of_epoch(run: _Run, logf, *, epoch: int, val_rr_pairs: int) -> dict[str
         if run.history["best"] is None or score > run.history["best"]["score"]:
             run.history["best"] = {"score": score, "step": run.step, "epoch": epoch}
         run.ckpt.save_best(run.step, run.state, run.meta(), score)
-        run.log(f"[train] epoch {epoch + 1}: " + ", ".join(
+        run.log(f"[train] epoch {epoch + 1}, step {run.step}: " + ", ".join(
             f"{k} {v:.4f}" for k, v in last_val.items() if isinstance(v, float)))
-    run.save_periodic()
     return last_val
 
 
@@ -742,8 +751,8 @@ def _train_locked(cfg, workdir: Path, train_source, val_source, *, resume, max_s
             while run.step < total_steps and run.loader.epoch < tc.epochs:
                 epoch = run.loader.epoch
                 if not _train_epoch(run, logf, max_steps=max_steps, on_step=on_step, progress=progress,
-                                    shapes=shapes, t_start=t_start):  # stopped mid-epoch by max_steps
-                    break
+                                    shapes=shapes, t_start=t_start, val_rr_pairs=val_rr_pairs):
+                    break  # stopped mid-epoch by max_steps
                 last_val = _end_of_epoch(run, logf, epoch=epoch, val_rr_pairs=val_rr_pairs)
         run.save_periodic()
     except BaseException as e:

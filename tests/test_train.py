@@ -337,3 +337,24 @@ def test_epoch_end_checkpoint_waits_for_the_validation(tiny_synthetic_root, monk
         assert saved == [1, 2, 3] and run.step == 4
         assert not train._train_epoch(run, logf, max_steps=7, **kw)  # stopped by max_steps, one step short
         assert saved == [1, 2, 3, 5, 6, 7]
+
+
+def test_val_every_validates_within_an_epoch(tiny_synthetic_root, monkeypatch, tmp_path):
+    """``train.val_every`` = 2 validates after steps 2 (mid-epoch) and, at the epoch's end, in ``_end_of_epoch``
+    only (not twice); 0 validates at the epoch's end only."""
+    import types
+
+    for every, expected in ((2, [2]), (0, [])):
+        run = _class_grouping_run(tiny_synthetic_root, ["SSSMMMLX", "SMSLLMXS"], monkeypatch)
+        run.cfg = run.cfg.replace(train=run.cfg.train.replace(val_every=every, checkpoint_every=100))
+        run.state = types.SimpleNamespace(bad_steps=0)
+        validated = []
+        monkeypatch.setattr(train, "train_step", lambda state, batch, cfg, n: (state, (None, None)))
+        monkeypatch.setattr(train, "shard_batch", lambda batch, mesh: batch)
+        monkeypatch.setattr(train, "metrics_to_host", lambda m, extra: {"loss": 0.0})
+        monkeypatch.setattr(train, "_validate", lambda run, logf, *, epoch, val_rr_pairs, seen=validated: seen.append(
+            run.step))
+        with open(tmp_path / "metrics.jsonl", "w") as logf:
+            assert train._train_epoch(run, logf, max_steps=None, on_step=None, progress=False, shapes=set(),
+                                      t_start=0.0)  # epoch 1: 4 steps, the 4th its last
+        assert run.step == 4 and validated == expected, every
