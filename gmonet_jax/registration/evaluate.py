@@ -190,7 +190,7 @@ class EvalReport:
     def summary(self, num: int) -> dict[str, Any]:
         per_seed = [metrics.summarize(self.records[(num, s)], self.fmr_threshold) for s in self.seeds]
         out: dict[str, Any] = {}
-        for key in ("RR", "RR_pairs", "RRE", "RTE", "IR", "FMR"):
+        for key in ("RR", "RR_pairs", "RRE", "RTE", "IR", "FMR", "found_rate", "false_found_rate"):
             vals = np.array([p[key] for p in per_seed], dtype=np.float64)
             out[key] = float(np.nanmean(vals)) if np.any(np.isfinite(vals)) else float("nan")
             out[f"{key}_std"] = float(np.nanstd(vals)) if np.sum(np.isfinite(vals)) > 1 else 0.0
@@ -257,7 +257,8 @@ class EvalReport:
         """The paper's Table I layout (RR / RRE / RTE per sample count) plus IR and FMR."""
         cols = [samples_label(n) for n in self.samples]
         rows = [("RR (%)", "RR", 100.0), ("RR pair-weighted (%)", "RR_pairs", 100.0), ("RRE (deg)", "RRE", 1.0),
-                ("RTE (m)", "RTE", 1.0), ("IR (%)", "IR", 100.0), ("FMR (%)", "FMR", 100.0)]
+                ("RTE (m)", "RTE", 1.0), ("IR (%)", "IR", 100.0), ("FMR (%)", "FMR", 100.0),
+                ("found (%)", "found_rate", 100.0), ("wrong of found (%)", "false_found_rate", 100.0)]
         s = {samples_label(n): self.summary(n) for n in self.samples}
         head = (f"{self.benchmark} | features {self.features} | {len(self.pair_names)} pairs | "
                 f"seeds {list(self.seeds)} | estimator {self.estimator}")

@@ -95,3 +95,27 @@ def test_from_eval_takes_the_protocol_distance_and_config_thresholds():
     assert a.min_spread == ev.min_spread
     b = Acceptance.from_eval(EvalConfig(), 0.3, min_inliers=None, min_fitness=0.2)
     assert (b.distance, b.min_inliers, b.min_fitness) == (0.3, EvalConfig().min_inliers, 0.2)
+
+
+def test_evaluation_reports_found_and_wrong_of_found(tmp_path):
+    """The evaluation's per-pair rows carry the acceptance test's verdict, and its summary the shares."""
+    from gmonet_jax.config import EvalConfig
+    from gmonet_jax.data.batch import PairSample
+    from gmonet_jax.registration import FPFHDescriber, evaluate
+    from tests.registration.conftest import make_pair
+
+    pairs = []
+    for k in range(2):
+        src, ref, t = make_pair(k, n=1500)
+        pairs.append(PairSample(src=src, ref=ref, transform=t, meta={"scene": "room", "ref_id": k, "src_id": k + 10,
+                                                                      "index": k}))
+    report = evaluate(pairs, FPFHDescriber(0.05), EvalConfig(samples=(500,), ransac_iterations=5000),
+                      benchmark="synthetic", on_missing_info="rmse", progress=False)
+    rows = report.records[(500, 0)]
+    assert all(r.fitness == r.fitness and r.agreeing >= 0 for r in rows)  # measured, not left at the defaults
+    summary = report.summary(500)
+    assert summary["found_rate"] == sum(r.found for r in rows) / 2
+    found = [r for r in rows if r.found]
+    if found:
+        assert summary["false_found_rate"] == sum(not r.success for r in found) / len(found)
+    assert "found (%)" in report.table() and "wrong of found (%)" in report.table()
