@@ -206,6 +206,15 @@ def write_output(path: Path, text: str, option: str, *, results: bool = False) -
         raise SystemExit(f"{option} {path}: could not write the file ({e.strerror or e})") from None
 
 
+def check_checkpoint_arg(checkpoint: Path) -> None:
+    """``--checkpoint``: an existing file or folder, or the name of a shipped model (``gmonet_jax.pretrained``)."""
+    from gmonet_jax.pretrained import SHIPPED, is_shipped_name
+
+    if not checkpoint.exists() and not is_shipped_name(checkpoint):
+        raise SystemExit(f"--checkpoint {checkpoint}: no such file or folder, nor a shipped model "
+                         f"({', '.join(sorted(SHIPPED))})")
+
+
 def check_output_file(path: Path | None, option: str) -> None:
     """Fail before any work when ``path`` cannot be written as a file (a folder, a parent that is a file, a
     read-only place); creates the parent folder."""

@@ -25,6 +25,7 @@ from pathlib import Path
 from experiments.common import (
     add_distributed_args,
     add_verbose_arg,
+    check_checkpoint_arg,
     check_output_dir,
     check_output_file,
     comma_list,
@@ -61,8 +62,8 @@ def add_feature_args(p: argparse.ArgumentParser, *, voxel_default: float, checkp
     feat.add_argument("--features", choices=["fpfh", "model"], default=None,
                       help="fpfh: Open3D FPFH baseline; model: the network (needs --checkpoint). "
                            "Default: model when --checkpoint is given, else fpfh")
-    feat.add_argument("--checkpoint", type=Path, help="orbax checkpoint (workdir / manager / step folder) or a "
-                      f".npz params export; {checkpoint_note}")
+    feat.add_argument("--checkpoint", type=Path, help="orbax checkpoint (workdir / manager / step folder), a "
+                      f".npz params export or a shipped model's name (indoor); {checkpoint_note}")
     feat.add_argument("--provider", default=DEFAULT_MODEL_PROVIDER,
                       help="MODULE:FUNC of the model feature-provider factory (params, cfg) -> describe_fn "
                            f"(default {DEFAULT_MODEL_PROVIDER})")
@@ -198,8 +199,7 @@ def resolve_preset(name: str | None, checkpoint: Path | None, protocol: str = "3
     if name is None or name == CHECKPOINT_PRESET:
         if checkpoint is None:
             raise SystemExit("--preset checkpoint needs --checkpoint CKPT")
-        if not checkpoint.exists():
-            raise SystemExit(f"--checkpoint {checkpoint}: no such file or folder")
+        check_checkpoint_arg(checkpoint)
         from gmonet_jax.checkpoint import load_params
 
         loaded = load_params(checkpoint)
@@ -230,8 +230,7 @@ def model_describer(checkpoint: Path, cfg: Config | None, provider: str, loaded=
     from gmonet_jax.checkpoint import load_params
 
     if loaded is None:
-        if not checkpoint.exists():
-            raise SystemExit(f"--checkpoint {checkpoint}: no such file or folder")
+        check_checkpoint_arg(checkpoint)
         loaded = load_params(checkpoint)
     params, ckpt_cfg = loaded
     diffs = config_mismatches(ckpt_cfg, cfg) if cfg is not None else []

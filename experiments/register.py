@@ -31,6 +31,7 @@ import numpy as np
 
 from experiments.common import (
     add_verbose_arg,
+    check_checkpoint_arg,
     check_output_file,
     command,
     nonneg_int,
@@ -51,7 +52,8 @@ def build_parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("src", type=Path, help="source cloud (moved onto REF)")
     p.add_argument("ref", type=Path, help="reference cloud")
-    p.add_argument("--checkpoint", type=Path, help="trained GMONet checkpoint (orbax folder or .npz export); "
+    p.add_argument("--checkpoint", type=Path, help="trained GMONet checkpoint (orbax folder, .npz export, or the name "
+                   "of a model shipped with the package: indoor); "
                    "without it FPFH is used")
     p.add_argument("--provider", default=None, help="MODULE:FUNC model feature-provider factory "
                    "(default: experiments.eval_3dmatch.DEFAULT_MODEL_PROVIDER)")
@@ -177,8 +179,8 @@ def main(argv: list[str] | None = None) -> np.ndarray:
     print(f"src {args.src}: {len(src)} points, ref {args.ref}: {len(ref)} points")
     print("features: " + (f"GMONet checkpoint {args.checkpoint}" if args.checkpoint is not None
                           else f"FPFH baseline (no --checkpoint given), voxel {args.fpfh_voxel:g}"))
-    if args.checkpoint is not None and not args.checkpoint.exists():
-        raise SystemExit(f"--checkpoint {args.checkpoint}: no such file or folder")
+    if args.checkpoint is not None:
+        check_checkpoint_arg(args.checkpoint)
     try:
         res = gmonet_jax.register(
             src, ref, checkpoint=args.checkpoint, voxel=args.fpfh_voxel, samples=args.samples or None, icp=args.icp,

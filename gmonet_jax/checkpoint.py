@@ -286,8 +286,11 @@ def load_checkpoint_params(path: str | Path) -> tuple[Any, Config, dict[str, Any
 
 
 def load_params(path: str | Path) -> tuple[Any, Config]:
-    """(params, config) from either kind of checkpoint: a ``.npz`` export or an orbax workdir / step folder."""
-    path = Path(path)
+    """(params, config) from either kind of checkpoint: a ``.npz`` export, an orbax workdir / step folder, or the
+    name of a model shipped with the package (``gmonet_jax.pretrained``, e.g. "indoor")."""
+    from gmonet_jax.pretrained import resolve_checkpoint
+
+    path = Path(resolve_checkpoint(path))
     if path.suffix == ".npz":
         return load_numpy(path)
     params, cfg, _ = load_checkpoint_params(path)
