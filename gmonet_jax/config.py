@@ -65,6 +65,9 @@ class DataConfig(_Replace):
     # augmentation (training only)
     augment: bool = True
     augment_rotation: bool = True  # full-range random rotation on one cloud
+    # with augment_rotation: the rotation's angle about a uniformly random axis is U[0, this] degrees; 180 (the
+    # default) keeps the reference's full-range Euler zyx draw. Smaller: a curriculum towards full range
+    augment_rotation_deg: float = 180.0
     augment_noise: float = 0.005  # uniform noise (U - 0.5) * augment_noise per coordinate
     augment_scale: tuple[float, float] | None = None  # KITTI: (0.8, 1.2)
     augment_shift: float | None = None  # KITTI: 2.0 (U[-shift, shift]^3)
@@ -686,6 +689,7 @@ FIELD_RULES: dict[tuple[str, str], tuple] = {
     ("data", "positive_overlap"): _UNIT, ("data", "max_correspondences"): _GE1, ("data", "upsampling_limit"): _GE1,
     ("data", "budget_steps"): _ALL_POS, ("data", "budget_ratios"): _ALL_POS, ("data", "budget_multiple"): _GE1,
     ("data", "ladder_classes"): _GE1, ("data", "augment_noise"): _NONNEG,
+    ("data", "augment_rotation_deg"): _rule(lambda v: 0 <= v <= 180, "must be in [0, 180]"),
     ("data", "augment_scale"): _rule(lambda v: v is None or 0 < v[0] <= v[1], "must be None or 0 < low <= high"),
     ("data", "augment_shift"): _rule(lambda v: v is None or v >= 0, "must be None or >= 0"),
     ("model", "num_stages"): _GE1, ("model", "input_dim"): _GE1, ("model", "init_dim"): _GE1,

@@ -20,6 +20,15 @@ def sample_rng(seed: int, epoch: int, index: int, stream: int = 0) -> np.random.
     return np.random.default_rng(np.random.SeedSequence([int(seed), int(epoch), int(index), int(stream)]))
 
 
+def axis_angle_rotation(rng: np.random.Generator, max_angle: float) -> np.ndarray:
+    """A rotation about a uniformly random axis by an angle U[0, ``max_angle``] (radians), Rodrigues' formula."""
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    angle = rng.uniform(0.0, max_angle)
+    k = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+    return np.eye(3) + np.sin(angle) * k + (1.0 - np.cos(angle)) * (k @ k)
+
+
 def augment_pair(sample: PairSample, cfg: DataConfig, rng: np.random.Generator) -> PairSample:
     """Augmented copy of ``sample``; ``transform`` is updated so it still maps src onto ref.
 
@@ -32,7 +41,9 @@ def augment_pair(sample: PairSample, cfg: DataConfig, rng: np.random.Generator) 
     ref = np.asarray(sample.ref, np.float64)
     t = np.asarray(sample.transform, np.float64).copy()
     if cfg.augment_rotation:
-        aug = make_transform(random_rotation(rng), np.zeros(3))
+        rot = random_rotation(rng) if cfg.augment_rotation_deg >= 180 else axis_angle_rotation(
+            rng, np.radians(cfg.augment_rotation_deg))
+        aug = make_transform(rot, np.zeros(3))
         if rng.random() > 0.5:
             ref = apply_transform(ref, aug)
             t = aug @ t

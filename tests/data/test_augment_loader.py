@@ -43,6 +43,32 @@ def test_augmentation_keeps_ref_equal_T_src(preset):
     assert 0 < res <= np.sqrt(3) * cfg.augment_noise + 1e-5  # two noise vectors, each |n| <= sqrt(3)/2 noise
 
 
+def test_bounded_rotation_augmentation_stays_within_its_angle():
+    """``augment_rotation_deg`` < 180: the augmentation rotates by at most that angle, keeps ref = T src, and
+    reaches near the bound; 180 keeps the reference's full-range draw (the same numbers as before)."""
+    from gmonet_jax.data.augment import axis_angle_rotation
+    from gmonet_jax.geometry import relative_rotation_error
+
+    rng = np.random.default_rng(0)
+    s = _exact_pair(rng)
+    cfg = get_config("3dmatch").data.replace(augment_noise=0.0, augment_rotation_deg=30.0)
+    angles = []
+    for k in range(40):
+        a = augment_pair(s, cfg, sample_rng(1, 2, k))
+        np.testing.assert_allclose(apply_transform(a.src.astype(np.float64), a.transform), a.ref, atol=2e-5)
+        angles.append(relative_rotation_error(a.transform[:3, :3], s.transform[:3, :3]))
+    assert max(angles) <= 30.0 + 1e-6 and max(angles) > 20.0
+    r = axis_angle_rotation(np.random.default_rng(3), np.radians(10))
+    np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-12)
+    assert np.linalg.det(r) == pytest.approx(1.0)
+    full = get_config("3dmatch").data.replace(augment_noise=0.0)
+    rng_a, rng_b = sample_rng(0, 0, 5), sample_rng(0, 0, 5)
+    a = augment_pair(s, full, rng_a)
+    aug = make_transform(random_rotation(rng_b), np.zeros(3))
+    expected = aug @ s.transform if rng_b.random() > 0.5 else s.transform @ aug.T
+    np.testing.assert_allclose(a.transform, expected, atol=1e-12)
+
+
 def test_augmentation_deterministic():
     s = _exact_pair(np.random.default_rng(1))
     cfg = get_config("3dmatch").data
