@@ -7,16 +7,25 @@ Examples::
     python -m experiments.make_synthetic --out /tmp/s --scenes 2 --val-scenes 0 --test-scenes 1 --fragments 8
     python -m experiments.make_synthetic --out /tmp/synth --preview synth.png --stats stats.json
     python -m experiments.make_synthetic --out /tmp/synth --fpfh-check 20
+    python -m experiments.make_synthetic --out /tmp/p --trajectory path --scene-style varied --stats
+    python -m experiments.make_synthetic --out /tmp/world --preset world --workers 8  # 150/10/8 scenes, path
+
+Presets (--preset; the size and camera options given beside one override it): ``default`` (the original
+generator: a camera loop round box rooms, 10/2/4 scenes of 20 fragments) and ``world`` (:data:`WORLD_CONFIG`:
+a big training world of 150 train / 10 val / 8 test "varied" rooms, 30 fragments each along a hand-held path).
 
 An existing complete dataset at ``--out`` is reused (not regenerated) for --preview / --stats / --fpfh-check
 when it was made with the same settings; made with others (e.g. another --seed) it is refused (exit 2) unless
 --overwrite, which regenerates it. A killed run leaves no dataset; its temporary folder is removed by the next.
+--stats prints, per split and beside the real 3DMatch pairs in shared/data (and any --compare datasets), the
+pairs per overlap band, their relative rotations (median / 90th percentile) and the points per fragment.
 Read the result with ``gmonet_jax.data.sources.ThreeDMatchSource(<out>, split=...)``.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -24,11 +33,25 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.common import add_verbose_arg, command, nonneg_float, nonneg_int, positive_int
+from experiments.common import add_verbose_arg, command, nonneg_float, nonneg_int, positive_float, positive_int
 from gmonet_jax.data import synthetic as syn
 
 # Heavy imports (JAX, the package's models and solvers, open3d, matplotlib) are made inside the functions that
 # use them, so that --help and a bad option answer at once (about 0.25 s): see experiments/__init__.py.
+
+WORLD_CONFIG = syn.DEFAULT_CONFIG.replace(train_scenes=150, val_scenes=10, test_scenes=8, fragments_per_scene=30,
+                                          trajectory="path", scene_style="varied")
+"""A big training world: 168 "varied" rooms (six layouts cycling with the scene index) scanned along a hand-held
+path (at most 0.3 m and 8 degrees between consecutive fragments), 30 fragments per room (a walk of ~6 m, so the
+path comes back on itself now and then), up to 40 pairs per room and band."""
+
+PRESETS = {"default": syn.DEFAULT_CONFIG, "world": WORLD_CONFIG}
+
+# option -> SyntheticConfig field, for the options that set a field as given (None: take the preset's)
+_FIELDS = {"seed": "seed", "scenes": "train_scenes", "val_scenes": "val_scenes", "test_scenes": "test_scenes",
+           "fragments": "fragments_per_scene", "frames": "frames_per_fragment", "max_pairs": "max_pairs_per_band",
+           "trajectory": "trajectory", "path_step": "path_step_m", "path_step_deg": "path_step_deg",
+           "path_clearance": "path_clearance", "scene_style": "scene_style"}
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -39,34 +62,104 @@ def parse_args(argv=None) -> argparse.Namespace:
                    "complete synthetic dataset, which is then reused)")
     p.add_argument("--default", action="store_true", help="generate/reuse the default dataset in the user cache "
                    "($GMONET_CACHE or ~/.cache/gmonet_jax) - what train_3dmatch uses; ignores the size options")
-    p.add_argument("--seed", type=nonneg_int, default=d.seed, help="master seed; same seed -> byte-identical files")
-    p.add_argument("--scenes", type=positive_int, default=d.train_scenes, help="number of training scenes")
-    p.add_argument("--val-scenes", type=nonneg_int, default=d.val_scenes, help="number of validation scenes")
-    p.add_argument("--test-scenes", type=nonneg_int, default=d.test_scenes,
-                   help="number of test scenes (3DMatch / 3DLoMatch benchmark pairs with gt.log / gt.info)")
-    p.add_argument("--fragments", type=positive_int, default=d.fragments_per_scene, help="fragments per scene")
-    p.add_argument("--frames", type=positive_int, default=d.frames_per_fragment, help="depth frames fused per fragment")
+    p.add_argument("--preset", choices=sorted(PRESETS), default="default",
+                   help="settings to start from (default: the original generator's); the options below override")
+    p.add_argument("--seed", type=nonneg_int, help=f"master seed; same seed -> byte-identical files (default {d.seed})")
+    p.add_argument("--scenes", type=positive_int, help=f"number of training scenes (default {d.train_scenes})")
+    p.add_argument("--val-scenes", type=nonneg_int, help=f"number of validation scenes (default {d.val_scenes})")
+    p.add_argument("--test-scenes", type=nonneg_int, help="number of test scenes (3DMatch / 3DLoMatch benchmark "
+                   f"pairs with gt.log / gt.info; default {d.test_scenes})")
+    p.add_argument("--fragments", type=positive_int, help=f"fragments per scene (default {d.fragments_per_scene})")
+    p.add_argument("--frames", type=positive_int, help=f"depth frames fused per fragment (default "
+                   f"{d.frames_per_fragment})")
     p.add_argument("--image-size", type=positive_int, nargs=2, metavar=("W", "H"),
-                   default=(d.image_width, d.image_height), help="depth image width and height (pixels)")
-    p.add_argument("--max-pairs", type=positive_int, default=d.max_pairs_per_band,
-                   help="at most this many pairs per scene and overlap band")
+                   help=f"depth image width and height (pixels; default {d.image_width} {d.image_height})")
+    p.add_argument("--max-pairs", type=positive_int, help="at most this many pairs per scene and overlap band "
+                   f"(default {d.max_pairs_per_band})")
     p.add_argument("--noise-scale", type=nonneg_float, default=1.0,
                    help=f"multiply the depth noise model sigma(z) = {d.noise_sigma0} + {d.noise_sigma_quad} "
                    "(z - 0.4)^2 m by this")
+    p.add_argument("--trajectory", choices=syn.TRAJECTORIES, help="camera trajectory: 'loop' (the original: round "
+                   "the room, ~23 degrees between fragments) or 'path' (a slow hand-held walk through the free floor; "
+                   f"default {d.trajectory})")
+    p.add_argument("--path-step", type=positive_float, metavar="M", help="path: the most the camera travels "
+                   f"between consecutive fragments (m; default {d.path_step_m})")
+    p.add_argument("--path-step-deg", type=positive_float, metavar="DEG", help="path: the largest rotation "
+                   f"between consecutive fragments (degrees; default {d.path_step_deg})")
+    p.add_argument("--path-clearance", type=positive_float, metavar="M", help="path: distance kept from walls "
+                   f"and furniture (m; default {d.path_clearance})")
+    p.add_argument("--scene-style", choices=syn.SCENE_STYLES, help="rooms: 'classic' (the original four layouts, "
+                   "boxes) or 'varied' (L-shapes, columns, six layouts, a larger furniture catalogue, denser "
+                   f"clutter; default {d.scene_style})")
     p.add_argument("--preview", type=Path, metavar="PNG", help="save a picture of a scene and two pairs")
     p.add_argument("--preview-scene", help="scene to preview (default: the first test scene)")
     p.add_argument("--stats", type=Path, metavar="JSON", nargs="?", const=Path("-"),
-                   help="realism statistics of the test split beside the real 3DMatch pairs in shared/data "
-                   "(when present); written to JSON (or printed when no file is given)")
+                   help="realism statistics of the splits beside the real 3DMatch pairs in shared/data (when "
+                   "present): a table on stdout, and all numbers as JSON in the file (or on stdout when no file "
+                   "is given)")
+    p.add_argument("--compare", type=Path, metavar="DIR", action="append", default=[],
+                   help="with --stats: also show the statistics of this existing synthetic dataset (read only; "
+                   "repeatable), e.g. the default one in the user cache")
     p.add_argument("--fpfh-check", type=nonneg_int, metavar="N", default=0,
                    help="register N non-consecutive test pairs per benchmark with FPFH + RANSAC (the evaluation "
                    "harness, 5000 samples) and report registration recall, RRE, RTE, IR, FMR")
     p.add_argument("--overwrite", action="store_true",
                    help="regenerate an existing dataset at --out made with other settings (replaced only once the "
                         "new one is complete)")
+    p.add_argument("--workers", type=positive_int, default=1,
+                   help="generate scenes in this many processes (same files; default 1)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_verbose_arg(p)
     return p.parse_args(argv)
+
+
+def build_config(args: argparse.Namespace) -> syn.SyntheticConfig:
+    """The preset with the options given on the command line applied (raises the config's ValueError)."""
+    base = PRESETS[args.preset]
+    changes = {field: getattr(args, opt) for opt, field in _FIELDS.items() if getattr(args, opt) is not None}
+    if args.image_size is not None:
+        changes["image_width"], changes["image_height"] = args.image_size
+    changes["noise_sigma0"] = base.noise_sigma0 * args.noise_scale
+    changes["noise_sigma_quad"] = base.noise_sigma_quad * args.noise_scale
+    return base.replace(**changes)
+
+
+def _changed_fields(old: dict, cfg: syn.SyntheticConfig) -> list[tuple[str, object, object]]:
+    """(field, value there, value asked) for every setting in which the info file's config ``old`` differs from
+    ``cfg``; a field an info file leaves out is at its default (:meth:`SyntheticConfig.to_dict`)."""
+    def fields(c):
+        return {f.name: list(v) if isinstance(v := getattr(c, f.name), tuple) else v for f in dataclasses.fields(c)}
+
+    there, asked = fields(syn.DEFAULT_CONFIG) | old, fields(cfg)
+    return [(k, there.get(k), asked.get(k)) for k in sorted(set(there) | set(asked)) if there.get(k) != asked.get(k)]
+
+
+def split_statistics(root: Path) -> dict:
+    """{synthetic_<split>: :func:`~gmonet_jax.data.synthetic.synthetic_statistics`} of the splits of ``root`` that
+    have pairs."""
+    counts = json.loads((root / syn.INFO_FILE).read_text())["pairs"]
+    have = {"test": counts["3DMatch"] + counts["3DLoMatch"], "train": counts["train"], "val": counts["val"]}
+    return {f"synthetic_{split}": syn.synthetic_statistics(root, split) for split in ("test", "train", "val")
+            if have[split]}
+
+
+def stats_table(rows: dict[str, dict]) -> str:
+    """A text table, one row per statistics dict (:func:`split_statistics` entries, ``real_statistics``): pairs,
+    relative rotation median / 90th percentile and translation median per band, points per fragment, overlap."""
+    cols = [("pairs hi/lo", lambda s: f"{s['bands']['3DMatch']['pairs']}/{s['bands']['3DLoMatch']['pairs']}")]
+    for band, tag in (("3DMatch", "hi"), ("3DLoMatch", "lo")):
+        cols += [(f"rot {tag} med/p90", lambda s, b=band: f"{s['bands'][b]['rotation_median_deg']:.1f}/"
+                  f"{s['bands'][b]['rotation_p90_deg']:.1f}"),
+                 (f"t {tag} med", lambda s, b=band: f"{s['bands'][b]['translation_median_m']:.2f}")]
+    cols += [("points med [min, max]", lambda s: f"{s['points_median']:.0f} [{s['points_min']}, {s['points_max']}]"),
+             ("planar", lambda s: f"{s['planar_fraction_mean']:.2f}"),
+             ("overlap", lambda s: f"{s['overlap_mean']:.2f}")]
+    cells = [[name, *(fmt(st) for _, fmt in cols)] for name, st in rows.items()]
+    head = ["", *(c[0] for c in cols)]
+    widths = [max(len(r[k]) for r in [head, *cells]) for k in range(len(head))]
+    lines = ["  ".join(v.ljust(w) if k == 0 else v.rjust(w) for k, (v, w) in enumerate(zip(r, widths, strict=True)))
+             for r in [head, *cells]]
+    return "\n".join([*lines, "(hi: 3DMatch band, lo: 3DLoMatch band; rotations in degrees, translations in m)"])
 
 
 def fpfh_check(root: Path, num_pairs: int, seed: int = 0, samples: int = 5000) -> dict:
@@ -105,14 +198,8 @@ def main(argv=None) -> int:
         return 2
     else:
         root = args.out
-        d = syn.DEFAULT_CONFIG
         try:
-            cfg = d.replace(seed=args.seed, train_scenes=args.scenes, val_scenes=args.val_scenes,
-                            test_scenes=args.test_scenes, fragments_per_scene=args.fragments,
-                            frames_per_fragment=args.frames, image_width=args.image_size[0],
-                            image_height=args.image_size[1], max_pairs_per_band=args.max_pairs,
-                            noise_sigma0=d.noise_sigma0 * args.noise_scale,
-                            noise_sigma_quad=d.noise_sigma_quad * args.noise_scale)
+            cfg = build_config(args)
         except (TypeError, ValueError) as e:
             print(f"error: {e}", file=sys.stderr)
             return 2
@@ -120,9 +207,9 @@ def main(argv=None) -> int:
         if old is not None and old == cfg.to_dict():
             print(f"reusing the existing synthetic dataset at {root}")
         elif old is not None and not args.overwrite:
-            changed = sorted(k for k in old if old[k] != cfg.to_dict().get(k))
+            changed = _changed_fields(old, cfg)
             raise SystemExit(f"--out {root} holds a synthetic dataset generated with other settings "
-                             f"({', '.join(f'{k}: {old[k]!r} there, {cfg.to_dict().get(k)!r} asked' for k in changed)})"
+                             f"({', '.join(f'{k}: {a!r} there, {b!r} asked' for k, a, b in changed)})"
                              "; pass --overwrite to regenerate it, or choose another --out")
         else:
             if root.exists() and old is None and any(root.iterdir()):
@@ -130,7 +217,8 @@ def main(argv=None) -> int:
             if root.exists() and old is None:
                 root.rmdir()
             t0 = time.perf_counter()
-            syn.generate_dataset(root, cfg, progress=not args.no_progress, replace=old is not None)
+            syn.generate_dataset(root, cfg, progress=not args.no_progress, replace=old is not None,
+                                 workers=args.workers)
             print(f"wrote {root} in {time.perf_counter() - t0:.1f} s")
     info = json.loads((root / syn.INFO_FILE).read_text())
     print("pairs:", info["pairs"])
@@ -139,14 +227,19 @@ def main(argv=None) -> int:
     if args.stats:
         from gmonet_jax.paths import shared_data_dir
 
-        counts = info["pairs"]
-        have = {"train": counts["train"], "val": counts["val"], "test": counts["3DMatch"] + counts["3DLoMatch"]}
-        stats = {f"synthetic_{split}": syn.synthetic_statistics(root, split) for split in ("test", "train")
-                 if have[split]}
+        stats = split_statistics(root)
+        columns = {f"{root.name}:{k.replace('synthetic_', '')}": v for k, v in stats.items()}
+        for other in args.compare:
+            if not syn.is_complete(other):
+                raise SystemExit(f"--compare {other}: not a complete synthetic dataset")
+            theirs = split_statistics(other)
+            stats[f"compare:{other}"] = theirs
+            columns |= {f"{other.name}:{k.replace('synthetic_', '')}": v for k, v in theirs.items()}
         stats["planar_definition"] = f"surface variation of {syn.PLANAR_K}-NN < {syn.PLANAR_THRESHOLD}"
         shared = shared_data_dir()
         if shared is not None and (shared / "3dmatch").is_dir():
-            stats["real_3dmatch"] = syn.real_statistics(shared / "3dmatch")
+            stats["real_3dmatch"] = columns["real 3DMatch"] = syn.real_statistics(shared / "3dmatch")
+        print(stats_table(columns))
         text = json.dumps(stats, indent=1, sort_keys=True)
         if str(args.stats) == "-":
             print(text)

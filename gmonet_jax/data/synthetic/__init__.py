@@ -20,8 +20,16 @@ Pipeline per scene (all numpy, vectorised; open3d only for ray casting):
    ``kitchen`` (a run of identical counter cabinets with wall cabinets above) and ``living`` (a random mix).
    Furniture stands on the floor; clutter (books, cartons, cups, bottles, balls, box piles) rests on table
    tops, counters, shelf boards or the floor.
+   ``SyntheticConfig.scene_style="varied"`` builds less alike rooms instead: L-shapes, bump-outs (alcoves) and
+   columns, windows, framed pictures, wall shelves, radiators, six layouts (:data:`VARIED_LAYOUTS`: office,
+   storage, living, kitchen, bedroom, meeting) of a larger catalogue with randomised shapes (desks of three
+   builds with monitors and laptops, L-desks, L-sofas with cushions, round tables, stools, swivel chairs, beds,
+   wardrobes, bookcases, fridges, plants, crates) round a walkway kept clear for the camera, denser clutter.
 2. :func:`camera_trajectory` - a hand-held-like loop around the room at 1.2-1.8 m, looking outwards at the
-   walls or inwards across the room, with a slow yaw sweep, pitch and roll wobble.
+   walls or inwards across the room, with a slow yaw sweep, pitch and roll wobble; or
+   (``trajectory="path"``) :func:`scan_path` - a slow hand-held walk through the free floor
+   (:func:`free_space`), the view turning from one part of the room to the next, at most ``path_step_m`` and
+   ``path_step_deg`` between consecutive fragments (real 3DMatch: ~0.2-0.4 m and ~5 degrees).
 3. :meth:`Renderer.fragment` - ``frames_per_fragment`` depth frames (pinhole camera, all rays of the fragment in
    one ``RaycastingScene.cast_rays`` call), range-dependent axial noise (i.i.d. plus a smooth correlated
    field), dropped returns at grazing incidence,
@@ -41,7 +49,8 @@ Modules (everything public is re-exported here, so ``from gmonet_jax.data import
 :mod:`.config` (:class:`SyntheticConfig`, layout constants), :mod:`.mesh` (box / cylinder / sphere primitives,
 :class:`~.mesh.TriangleSoup`, :class:`~.mesh.RayCaster`; shared with :mod:`gmonet_jax.data.synthetic_lidar`),
 :mod:`.furniture` (tables, chairs, shelves, cabinets, clutter), :mod:`.scene` (:func:`build_scene`),
-:mod:`.render` (camera trajectory, :class:`Renderer`, voxel reduction), :mod:`.pairs` (pair bands, ``gt.info``),
+:mod:`.render` (camera trajectory, :class:`Renderer`, voxel reduction), :mod:`.path` (free floor space, the
+hand-held scanning path), :mod:`.pairs` (pair bands, ``gt.info``),
 :mod:`.dataset` (scene and dataset generation, files, the default dataset), :mod:`.cache` (atomic directories,
 the user cache; shared with the LiDAR generator), :mod:`.stats` (realism statistics, preview picture).
 """
@@ -51,7 +60,10 @@ from gmonet_jax.data.synthetic.config import (
     DEFAULT_CONFIG,
     INFO_FILE,
     PICKLE_PROTOCOL,
+    SCENE_STYLES,
     SYNTHETIC_VERSION,
+    SYNTHETIC_VERSION_V2,
+    TRAJECTORIES,
     SyntheticConfig,
 )
 from gmonet_jax.data.synthetic.dataset import (
@@ -64,24 +76,30 @@ from gmonet_jax.data.synthetic.dataset import (
 )
 from gmonet_jax.data.synthetic.mesh import RayCaster, TriangleSoup, box, cylinder, sphere
 from gmonet_jax.data.synthetic.pairs import information_matrix, select_pairs
+from gmonet_jax.data.synthetic.path import FreeSpace, free_space, scan_path, walkable
 from gmonet_jax.data.synthetic.render import Renderer, camera_pose, camera_trajectory, voxel_first_point
-from gmonet_jax.data.synthetic.scene import LAYOUTS, Scene, build_scene
+from gmonet_jax.data.synthetic.scene import LAYOUTS, VARIED_LAYOUTS, Scene, build_scene
 from gmonet_jax.data.synthetic.stats import (
+    BANDS,
     OVERLAP_BINS,
     PLANAR_K,
     PLANAR_THRESHOLD,
     cloud_statistics,
+    pair_statistics,
     planar_fraction,
     real_statistics,
     render_preview,
+    rotation_angle_deg,
     synthetic_statistics,
 )
 
 __all__ = [
-    "DEFAULT_CONFIG", "INFO_FILE", "LAYOUTS", "OVERLAP_BINS", "PICKLE_PROTOCOL", "PLANAR_K", "PLANAR_THRESHOLD",
-    "RayCaster", "Renderer", "SYNTHETIC_VERSION", "Scene", "SyntheticConfig", "TriangleSoup", "box", "build_scene",
-    "camera_pose", "camera_trajectory", "cloud_statistics", "cylinder", "default_cache_dir", "ensure_default_dataset",
-    "generate_dataset", "generate_scene", "information_matrix", "is_complete", "planar_fraction", "real_statistics",
-    "remove_stale_partials", "render_preview", "scene_names", "select_pairs", "sphere", "synthetic_statistics",
-    "voxel_first_point", "write_directory_atomically",
+    "BANDS", "DEFAULT_CONFIG", "INFO_FILE", "LAYOUTS", "OVERLAP_BINS", "PICKLE_PROTOCOL", "PLANAR_K",
+    "PLANAR_THRESHOLD", "SCENE_STYLES", "SYNTHETIC_VERSION", "SYNTHETIC_VERSION_V2", "TRAJECTORIES",
+    "VARIED_LAYOUTS", "FreeSpace", "RayCaster", "Renderer", "Scene", "SyntheticConfig", "TriangleSoup", "box",
+    "build_scene", "camera_pose", "camera_trajectory", "cloud_statistics", "cylinder", "default_cache_dir",
+    "ensure_default_dataset", "free_space", "generate_dataset", "generate_scene", "information_matrix",
+    "is_complete", "pair_statistics", "planar_fraction", "real_statistics", "remove_stale_partials",
+    "render_preview", "rotation_angle_deg", "scan_path", "scene_names", "select_pairs", "sphere",
+    "synthetic_statistics", "voxel_first_point", "walkable", "write_directory_atomically",
 ]

@@ -9,6 +9,13 @@ from typing import Any
 import numpy as np
 
 SYNTHETIC_VERSION = "v1"
+"""Version of a dataset made with the original generator settings (``trajectory="loop"``,
+``scene_style="classic"``): its files are byte-identical to those of the first release."""
+SYNTHETIC_VERSION_V2 = "v2"
+"""Version of a dataset that uses any of the later options (the hand-held ``"path"`` trajectory, ``"varied"``
+rooms); see :attr:`SyntheticConfig.version`."""
+TRAJECTORIES = ("loop", "path")
+SCENE_STYLES = ("classic", "varied")
 PICKLE_PROTOCOL = 4
 INFO_FILE = "synthetic_info.json"
 SPLITS = ("train", "val", "test")
@@ -43,6 +50,23 @@ class SyntheticConfig:
       fragment_sweep: spacing of a fragment's frames along the trajectory, in units of 1/frames_per_fragment
         of the spacing between consecutive fragments (2.0: a fragment sweeps about twice the fragment spacing,
         so fragment k shares about half its frames' viewpoints with fragment k + 1).
+      trajectory: ``"loop"`` (the original: an ellipse around the room, ``loops`` times over the scene's
+        fragments; consecutive fragments ~23 degrees apart) or ``"path"`` (a hand-held scan: a smooth walk through
+        the free floor space with a slowly turning view, :func:`~gmonet_jax.data.synthetic.path.scan_path`).
+      path_step_m: ``"path"`` only: the most the camera travels between consecutive fragments (m); the walking
+        speed varies smoothly between 40 % and 100 % of it.
+      path_step_deg: ``"path"`` only: the largest rotation between consecutive fragments (degrees); three
+        quarters of it is the heading's turn rate limit, a quarter the pitch / roll jitter's.
+      path_clearance: ``"path"`` only: the camera stays at least this far (m, horizontally) from walls and from
+        anything standing on the floor (less in a room without that much free space: see ``scan_path``).
+      scene_style: ``"classic"`` (the original four layouts, rectangular rooms) or ``"varied"`` (L-shaped rooms,
+        columns and wall bump-outs, windows, wall shelves, six layouts, more furniture types with randomised
+        shapes - L-shaped sofas and desks, round tables, stools, beds, plants, monitors - and denser clutter,
+        round a walkway kept clear for the ``"path"`` camera; the ``"loop"`` camera knows nothing of furniture and
+        may pass through the columns and tall pieces of a varied room).
+
+    The defaults of the last five fields are the original generator's; :meth:`to_dict` leaves a field at its
+    default out, so a dataset made with the original settings keeps its original ``synthetic_info.json``.
     """
 
     seed: int = 0
@@ -72,8 +96,17 @@ class SyntheticConfig:
     room_size: tuple[float, float] = (3.0, 8.0)
     loops: float = 1.3
     fragment_sweep: float = 2.0
+    trajectory: str = "loop"
+    path_step_m: float = 0.3
+    path_step_deg: float = 8.0
+    path_clearance: float = 0.5
+    scene_style: str = "classic"
 
     def __post_init__(self):
+        for name in ("high_band", "low_band", "room_size"):  # a JSON list (an info file's config) -> tuple
+            if isinstance(getattr(self, name), list):
+                object.__setattr__(self, name, tuple(getattr(self, name)))
+
         def _int(name, minimum):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | np.integer):
@@ -118,12 +151,34 @@ class SyntheticConfig:
         if not 2.5 <= lo <= hi <= 20.0:
             raise ValueError(f"SyntheticConfig.room_size must be (lo, hi) with 2.5 <= lo <= hi <= 20, got "
                              f"{self.room_size}")
+        for name, choices in (("trajectory", TRAJECTORIES), ("scene_style", SCENE_STYLES)):
+            if getattr(self, name) not in choices:
+                raise ValueError(f"SyntheticConfig.{name} must be one of {choices}, got {getattr(self, name)!r}")
+        for name, lo, hi in (("path_step_m", 0.01, 2.0), ("path_step_deg", 0.1, 90.0), ("path_clearance", 0.1, 1.5)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | float | np.integer | np.floating) or not lo <= v <= hi:
+                raise ValueError(f"SyntheticConfig.{name} must be a number in [{lo}, {hi}], got {v!r}")
+
+    @property
+    def version(self) -> str:
+        """:data:`SYNTHETIC_VERSION` ("v1") with the original trajectory and rooms, else
+        :data:`SYNTHETIC_VERSION_V2`; written to ``synthetic_info.json`` and into the default cache folder name."""
+        legacy = self.trajectory == "loop" and self.scene_style == "classic"
+        return SYNTHETIC_VERSION if legacy else SYNTHETIC_VERSION_V2
 
     def replace(self, **changes) -> SyntheticConfig:
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict[str, Any]:
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+        """The fields as JSON values, without the later options (:data:`_LATER_FIELDS`) left at their defaults:
+        a dataset of the original settings records exactly the original config; ``SyntheticConfig(**d)`` inverts
+        it."""
+        out = {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+        return {k: v for k, v in out.items() if not (k in _LATER_FIELDS and v == _FIELD_DEFAULTS[k])}
+
+
+_FIELD_DEFAULTS = {f.name: f.default for f in dataclasses.fields(SyntheticConfig)}
+_LATER_FIELDS = ("trajectory", "path_step_m", "path_step_deg", "path_clearance", "scene_style")
 
 
 DEFAULT_CONFIG = SyntheticConfig()

@@ -56,6 +56,39 @@ def sphere(center, radius, n_lat=8, n_lon=14) -> tuple[np.ndarray, np.ndarray]:
     return v, np.concatenate([quads, caps])
 
 
+def frustum(center_xy, z0, r_bottom, r_top, height, segments=16) -> tuple[np.ndarray, np.ndarray]:
+    """Closed vertical truncated cone standing on z0 (a pot, a bucket, a lamp shade): :func:`cylinder` with its
+    top ring scaled to ``r_top``."""
+    v, f = cylinder((0.0, 0.0), z0, r_bottom, height, segments)
+    v = v.copy()
+    v[segments: 2 * segments, :2] *= r_top / r_bottom
+    v[:, :2] += np.asarray(center_xy, np.float64)
+    return v, f
+
+
+def ellipsoid(center, radii, n_lat=6, n_lon=10) -> tuple[np.ndarray, np.ndarray]:
+    """Axis-aligned ellipsoid: a unit :func:`sphere` scaled by ``radii`` (x, y, z) and moved to ``center``."""
+    v, f = sphere((0.0, 0.0, 0.0), 1.0, n_lat, n_lon)
+    return v * np.asarray(radii, np.float64) + np.asarray(center, np.float64), f
+
+
+def transform_part(part, rotation=None, offset=(0.0, 0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
+    """A (V, F) part rotated by the (3, 3) ``rotation`` about the local origin, then moved by ``offset``."""
+    v, f = part
+    if rotation is not None:
+        v = v @ np.asarray(rotation, np.float64).T
+    return v + np.asarray(offset, np.float64), f
+
+
+def axis_matrix(axis: int, angle) -> np.ndarray:
+    """(3, 3) rotation by ``angle`` radians about the coordinate axis ``axis`` (0: x, 1: y, 2: z)."""
+    c, s = np.cos(angle), np.sin(angle)
+    i, j = [(1, 2), (2, 0), (0, 1)][axis]
+    m = np.eye(3)
+    m[i, i], m[i, j], m[j, i], m[j, j] = c, -s, s, c
+    return m
+
+
 def yaw_matrix(yaw) -> np.ndarray:
     """(3, 3) rotation by ``yaw`` radians about z."""
     c, s = np.cos(yaw), np.sin(yaw)

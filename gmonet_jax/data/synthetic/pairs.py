@@ -7,7 +7,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from gmonet_jax.data.labels import overlap_ratio
-from gmonet_jax.data.synthetic.config import SyntheticConfig
+from gmonet_jax.data.synthetic.config import SYNTHETIC_VERSION, SyntheticConfig
 from gmonet_jax.geometry import apply_transform, inverse_transform
 
 _INFO_MAX_POINTS = 5000  # 3DMatch gt.info is built from at most 5000 correspondences (1515 of 1623 entries)
@@ -61,6 +61,8 @@ def select_pairs(fragments: list[np.ndarray], poses: np.ndarray, cfg: SyntheticC
 
     Overlap is :func:`gmonet_jax.data.labels.overlap_ratio` of the stored float32 fragments under
     ``T_ij = inv(P_i) @ P_j``; at most ``max_pairs_per_band`` pairs per band (seeded subset), sorted by (i, j).
+    For a v2 config (:attr:`SyntheticConfig.version`) a candidate whose estimate is only near bands that are full
+    already is not measured.
     """
     world = [apply_transform(f.astype(np.float64), pose) for f, pose in zip(fragments, poses, strict=True)]
     trees = [cKDTree(w) for w in world]
@@ -71,10 +73,16 @@ def select_pairs(fragments: list[np.ndarray], poses: np.ndarray, cfg: SyntheticC
                   if any(b[0] - margin <= v < b[1] + margin for b in bands.values()))
     order = rng.permutation(len(cand))
     out: dict[str, list] = {"high": [], "low": []}
+    # v2 datasets skip a candidate whose estimate can only fall in bands already full (a slow hand-held path
+    # gives far more high-overlap candidates than the loop); v1 measures every candidate in turn, as it always did
+    skip_full = cfg.version != SYNTHETIC_VERSION
     for idx in order:
         if all(len(v) >= cfg.max_pairs_per_band for v in out.values()):
             break
         i, j = cand[idx]
+        if skip_full and all(len(out[name]) >= cfg.max_pairs_per_band for name, b in bands.items()
+                             if b[0] - margin <= est[(i, j)] < b[1] + margin):
+            continue
         if len(fragments[i]) == 0 or len(fragments[j]) == 0:
             continue
         t = inverse_transform(poses[i]) @ poses[j]

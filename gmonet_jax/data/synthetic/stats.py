@@ -1,5 +1,6 @@
-"""Realism statistics of synthetic and real 3DMatch fragments (point counts, depth, planarity, overlaps) and a
-preview picture of a generated scene (:func:`render_preview`)."""
+"""Realism statistics of synthetic and real 3DMatch fragments (point counts, depth, planarity, overlaps), the
+relative poses of their pairs per overlap band (:func:`pair_statistics`) and a preview picture of a generated
+scene (:func:`render_preview`)."""
 
 from __future__ import annotations
 
@@ -18,6 +19,7 @@ from gmonet_jax.geometry import apply_transform
 PLANAR_K = 30
 PLANAR_THRESHOLD = 0.01
 OVERLAP_BINS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
+BANDS = {"3DMatch": (0.3, 1.0), "3DLoMatch": (0.1, 0.3)}  # [lo, hi) overlap bands of pair_statistics
 
 
 def planar_fraction(points: np.ndarray, k: int = PLANAR_K, threshold: float = PLANAR_THRESHOLD) -> float:
@@ -58,8 +60,41 @@ def cloud_statistics(fragments: list[np.ndarray], overlaps: list[float]) -> dict
     }
 
 
+def rotation_angle_deg(transforms: np.ndarray) -> np.ndarray:
+    """(P, 4, 4) rigid transforms -> (P,) rotation angles in degrees (geodesic: arccos((tr R - 1) / 2))."""
+    r = np.asarray(transforms, np.float64).reshape(-1, 4, 4)[:, :3, :3]
+    return np.degrees(np.arccos(np.clip((np.trace(r, axis1=1, axis2=2) - 1) / 2, -1.0, 1.0)))
+
+
+def pair_statistics(transforms, overlaps, bands: dict[str, tuple[float, float]] | None = None) -> dict[str, Any]:
+    """Per overlap band the number of pairs and the distribution of their relative poses: rotation angle (median,
+    90th percentile, mean; degrees) and translation length (median; m) of the ref <- src transforms.
+
+    bands: name -> [lo, hi) (default: the 3DMatch band [0.3, 1] and the 3DLoMatch band [0.1, 0.3); an overlap of
+    exactly 1 counts as 3DMatch).
+    """
+    bands = dict(BANDS) if bands is None else bands
+    t = np.asarray(transforms, np.float64).reshape(-1, 4, 4)
+    ov = np.asarray(overlaps, np.float64).reshape(-1)
+    if len(t) != len(ov):
+        raise ValueError(f"pair_statistics: {len(t)} transforms but {len(ov)} overlaps")
+    angle, shift = rotation_angle_deg(t), np.linalg.norm(t[:, :3, 3], axis=1)
+    out = {}
+    for name, (lo, hi) in bands.items():
+        m = (ov >= lo) & ((ov < hi) | ((hi >= 1.0) & (ov <= 1.0)))
+        a = angle[m]
+        out[name] = {"pairs": int(m.sum()),
+                     "rotation_median_deg": float(np.median(a)) if m.any() else float("nan"),
+                     "rotation_p90_deg": float(np.percentile(a, 90)) if m.any() else float("nan"),
+                     "rotation_mean_deg": float(a.mean()) if m.any() else float("nan"),
+                     "translation_median_m": float(np.median(shift[m])) if m.any() else float("nan")}
+    return out
+
+
 def synthetic_statistics(root: str | Path, split: str = "test", max_fragments: int | None = 40) -> dict[str, Any]:
-    """:func:`cloud_statistics` of a generated split ("train", "val" or "test": 3DMatch + 3DLoMatch pairs)."""
+    """:func:`cloud_statistics` of a generated split ("train", "val" or "test": 3DMatch + 3DLoMatch pairs), with
+    the relative poses of all its pairs per band (:func:`pair_statistics`, in the bands the dataset was made with)
+    under ``"bands"``."""
     root = Path(root)
     names = {"train": ["train"], "val": ["val"], "test": ["3DMatch", "3DLoMatch"]}
     if split not in names:
@@ -71,7 +106,13 @@ def synthetic_statistics(root: str | Path, split: str = "test", max_fragments: i
     if max_fragments is not None and len(paths) > max_fragments:
         paths = [paths[k] for k in np.linspace(0, len(paths) - 1, max_fragments).round().astype(int)]
     frags = [np.load(root / "data" / p) for p in paths]
-    return cloud_statistics(frags, [r["overlap"] for r in records])
+    out = cloud_statistics(frags, [r["overlap"] for r in records])
+    cfg = json.loads((root / INFO_FILE).read_text())["config"] if (root / INFO_FILE).is_file() else {}
+    bands = {"3DMatch": tuple(cfg.get("high_band", BANDS["3DMatch"])),
+             "3DLoMatch": tuple(cfg.get("low_band", BANDS["3DLoMatch"]))}
+    out["bands"] = pair_statistics(np.stack([r["transform"] for r in records]), [r["overlap"] for r in records],
+                                   bands)
+    return out
 
 
 def real_statistics(folder: str | Path) -> dict[str, Any]:
@@ -80,14 +121,17 @@ def real_statistics(folder: str | Path) -> dict[str, Any]:
     if not files:
         raise FileNotFoundError(f"no 3DMatch pair files <scene>__<ref>__<src>.npz in {folder}")
     frags: dict[tuple[str, int], np.ndarray] = {}
-    overlaps = []
+    overlaps, transforms = [], []
     for f in files:
         with np.load(f, allow_pickle=False) as z:
             scene = str(z["scene"])
             frags.setdefault((scene, int(z["ref_id"])), z["ref"])
             frags.setdefault((scene, int(z["src_id"])), z["src"])
             overlaps.append(float(z["overlap"]))
-    return cloud_statistics([frags[k] for k in sorted(frags)], overlaps)
+            transforms.append(np.asarray(z["transform"], np.float64))
+    out = cloud_statistics([frags[k] for k in sorted(frags)], overlaps)
+    out["bands"] = pair_statistics(np.stack(transforms), overlaps)
+    return out
 
 
 def render_preview(root: str | Path, png: str | Path, scene: str | None = None, max_points: int = 60000) -> Path:
