@@ -176,6 +176,11 @@ class LossConfig(_Replace):
     circle_pos_radius: float | None = None
     circle_neg_radius: float | None = None
     circle_anchors: int = 0
+    # Warm-up of the graph-matching terms (L_cpgm, L_mbm; not in the paper: docs/interpretation.md, "Graph-matching
+    # warm-up"): their weight is 0 for the first ``gm_warmup_steps`` optimizer steps, then rises linearly to 1
+    # over ``gm_ramp_steps``. 0 / 0: the paper's constant weights from the first step.
+    gm_warmup_steps: int = 0
+    gm_ramp_steps: int = 0
 
 
 @dataclass(frozen=True)
@@ -708,6 +713,7 @@ FIELD_RULES: dict[tuple[str, str], tuple] = {
     ("loss", "circle_pos_radius"): _rule(lambda v: v is None or v > 0, "must be None or > 0"),
     ("loss", "circle_neg_radius"): _rule(lambda v: v is None or v > 0, "must be None or > 0"),
     ("loss", "circle_anchors"): _NONNEG,
+    ("loss", "gm_warmup_steps"): _NONNEG, ("loss", "gm_ramp_steps"): _NONNEG,
     ("loss", "circle_pos_threshold"): _UNIT,
     ("train", "learning_rate"): _POS, ("train", "weight_decay"): _NONNEG,
     ("train", "optimizer"): _one_of("adam", "sgd"),

@@ -117,8 +117,11 @@ class PairMetrics(NamedTuple):
     pgmo_row_error: jax.Array
 
 
-def pair_loss(params, batch, key: jax.Array, cfg: Config) -> tuple[jax.Array, PairMetrics]:
-    """All GMONet losses for one (unbatched) pair. Solvers run only for the terms that are switched on."""
+def pair_loss(params, batch, key: jax.Array, cfg: Config, step: jax.Array | None = None
+              ) -> tuple[jax.Array, PairMetrics]:
+    """All GMONet losses for one (unbatched) pair. Solvers run only for the terms that are switched on, and
+    (``step`` given) only once the graph-matching warm-up (``loss.gm_warmup_steps``) has passed; without
+    ``step`` the graph-matching terms have their full weight."""
     out = gmonet.apply(params, batch, cfg.model)
     lc = cfg.loss
     zero = jnp.zeros((), jnp.float32)
@@ -132,25 +135,34 @@ def pair_loss(params, batch, key: jax.Array, cfg: Config) -> tuple[jax.Array, Pa
         ref_points=out.coarse_points[0], src_points_in_ref=src_in_ref, key=key_circle)
 
     mass = losses.transported_mass(batch.patch_overlap, cref, csrc, lc.circle_pos_threshold)
-    if lc.use_pgm:
+    gm = jnp.ones((), jnp.float32) if step is None else losses.gm_weight(step, lc)
+
+    def when_weighted(compute, empty):
+        # during the warm-up (weight 0) the solvers are skipped: ``step`` is one scalar for the whole batch, so
+        # under the batch's vmap this stays a real branch
+        if step is None or (lc.gm_warmup_steps == 0 and lc.gm_ramp_steps == 0):
+            return compute()
+        return jax.lax.cond(gm > 0, compute, lambda: empty)
+
+    def pgm_terms():
         sides = [Side(out.coarse_feats[i], out.coarse_points[i], out.coarse_overlap[i], out.coarse_mask[i])
                  for i in (0, 1)]
         sol = pgmo.pgmo_from_features(*sides, jax.lax.stop_gradient(mass), cfg.pgmo)
         lab_r, lab_s = losses.superpoint_match_labels(batch.patch_overlap, cref, csrc, lc.circle_pos_threshold)
-        pgm, pgm_n = losses.partial_matching_loss(sol.row_scores, sol.col_scores, lab_r, lab_s, cref, csrc)
-        row_err = sol.row_error
-    else:
-        pgm, pgm_n, row_err = zero, izero, zero
+        value, count = losses.partial_matching_loss(sol.row_scores, sol.col_scores, lab_r, lab_s, cref, csrc)
+        return value, jnp.asarray(count, jnp.int32), jnp.asarray(sol.row_error, jnp.float32)
 
-    if lc.use_mbm:
+    def mbm_terms():
         fo = fgmo.fgmo_minibatch(key, Side(out.fine_feats[0], out.fine_points[0]),
                                  Side(out.fine_feats[1], out.fine_points[1]), batch.corr, batch.corr_mask, cfg.fgmo)
-        mbm, mbm_n = losses.minibatch_matching_loss(fo.plans, fo.subset_valid, fo.node_mask)
-    else:
-        mbm, mbm_n = zero, izero
+        value, count = losses.minibatch_matching_loss(fo.plans, fo.subset_valid, fo.node_mask)
+        return value, jnp.asarray(count, jnp.int32)
+
+    pgm, pgm_n, row_err = when_weighted(pgm_terms, (zero, izero, zero)) if lc.use_pgm else (zero, izero, zero)
+    mbm, mbm_n = when_weighted(mbm_terms, (zero, izero)) if lc.use_mbm else (zero, izero)
 
     ov, ov_n = losses.overlap_loss(out.fine_overlap_logits, batch.fine_overlap, out.fine_mask)
-    total = losses.combine(circle, pgm, mbm, ov, lc)
+    total = losses.combine(circle, pgm, mbm, ov, lc, gm)
     prec, _ = losses.coarse_matching_precision(
         out.coarse_feats[0], out.coarse_feats[1], batch.patch_overlap, cref, csrc)
     metrics = PairMetrics(
@@ -161,11 +173,12 @@ def pair_loss(params, batch, key: jax.Array, cfg: Config) -> tuple[jax.Array, Pa
     return total, metrics
 
 
-def batch_loss(params, batch, key, cfg: Config) -> tuple[jax.Array, PairMetrics]:
-    """Mean loss over the leading pair axis B of ``batch`` (vmap of :func:`pair_loss`)."""
+def batch_loss(params, batch, key, cfg: Config, step: jax.Array | None = None) -> tuple[jax.Array, PairMetrics]:
+    """Mean loss over the leading pair axis B of ``batch`` (vmap of :func:`pair_loss`; ``step`` as there)."""
     num = batch.lengths.shape[0]
     keys = jax.random.split(key, num)
-    totals, metrics = jax.vmap(pair_loss, in_axes=(None, 0, 0, None))(params, batch, keys, cfg)
+    one = lambda p, b, k: pair_loss(p, b, k, cfg, step)
+    totals, metrics = jax.vmap(one, in_axes=(None, 0, 0))(params, batch, keys)
     return jnp.mean(totals), metrics
 
 
@@ -177,7 +190,8 @@ def _tree_all_finite(tree) -> jax.Array:
 def _train_step(state: TrainState, batch, cfg: Config, steps_per_epoch: int):
     tx = make_optimizer(cfg.train, steps_per_epoch)
     key = jax.random.fold_in(state.rng, state.step)
-    (loss, metrics), grads = jax.value_and_grad(batch_loss, has_aux=True)(state.params, batch, key, cfg)
+    (loss, metrics), grads = jax.value_and_grad(batch_loss, has_aux=True)(state.params, batch, key, cfg,
+                                                                          state.step)
     finite = jnp.isfinite(loss) & _tree_all_finite(grads)
     # Zero non-finite grads before the update so the (discarded) branch cannot poison anything.
     safe_grads = jax.tree.map(lambda g: jnp.where(finite, g, 0.0), grads)

@@ -132,6 +132,30 @@ def test_nan_guard_skips_update(tiny_synthetic_root):
         np.testing.assert_array_equal(a, np.asarray(b))
 
 
+def test_gm_warmup_step_is_the_baseline_step_then_the_full_one(tiny_synthetic_root):
+    """During loss.gm_warmup_steps the step skips the solvers and equals the circle + overlap baseline's; at the
+    first step after it the graph-matching terms are back with their full weight."""
+    cfg = _batch_of_two_config()
+    cfg = cfg.replace(loss=cfg.loss.replace(gm_warmup_steps=1))
+    base = cfg.replace(loss=cfg.loss.replace(use_pgm=False, use_mbm=False))
+    singles, batch = _two_pair_batch(tiny_synthetic_root, cfg)
+    tx = train.make_optimizer(cfg.train, 10)
+    mesh = train.data_mesh(2, devices=jax.devices()[:1])
+    start = train.init_state(cfg, singles[0], tx)
+    sharded = train.shard_batch(batch, mesh)
+    run = lambda c, st: train.train_step(train.replicate(jax.tree.map(jnp.copy, st), mesh), sharded, c, 10)
+    warm, (m_warm, _) = run(cfg, start)
+    plain, (m_plain, _) = run(base, start)
+    assert float(jnp.max(m_warm.pgm)) == 0.0 and float(jnp.max(m_warm.mbm)) == 0.0
+    np.testing.assert_allclose(np.asarray(m_warm.loss), np.asarray(m_plain.loss), rtol=1e-6)
+    for a, b in zip(jax.tree.leaves(warm.params), jax.tree.leaves(plain.params), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
+    _, (m_after, _) = run(cfg, warm)
+    assert float(jnp.min(m_after.pgm)) > 0.0 and float(jnp.min(m_after.mbm)) > 0.0
+    total = m_after.circle + m_after.pgm + m_after.mbm + m_after.overlap
+    np.testing.assert_allclose(np.asarray(m_after.loss), np.asarray(total), rtol=1e-5)
+
+
 def test_group_keeps_leftover_pairs_at_a_ladder_class(tiny_synthetic_root):
     """B = 2 with two budget classes: full groups per class, then the leftovers of both classes in one step
     re-padded to a ladder class that holds them; a single leftover pair is dropped."""
