@@ -39,13 +39,8 @@ from gmonet_jax.data import synthetic as syn
 # Heavy imports (JAX, the package's models and solvers, open3d, matplotlib) are made inside the functions that
 # use them, so that --help and a bad option answer at once (about 0.25 s): see experiments/__init__.py.
 
-WORLD_CONFIG = syn.DEFAULT_CONFIG.replace(train_scenes=150, val_scenes=10, test_scenes=8, fragments_per_scene=30,
-                                          trajectory="path", scene_style="varied")
-"""A big training world: 168 "varied" rooms (six layouts cycling with the scene index) scanned along a hand-held
-path (at most 0.3 m and 8 degrees between consecutive fragments), 30 fragments per room (a walk of ~6 m, so the
-path comes back on itself now and then), up to 40 pairs per room and band."""
-
-PRESETS = {"default": syn.DEFAULT_CONFIG, "world": WORLD_CONFIG}
+WORLD_CONFIG = syn.WORLD_CONFIG  # gmonet_jax.data.synthetic.WORLD_CONFIG
+PRESETS = syn.WORLDS
 
 # option -> SyntheticConfig field, for the options that set a field as given (None: take the preset's)
 _FIELDS = {"seed": "seed", "scenes": "train_scenes", "val_scenes": "val_scenes", "test_scenes": "test_scenes",

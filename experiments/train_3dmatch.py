@@ -60,8 +60,9 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def select_sources(args, log=print):
-    """(train_source, val_source, synthetic_root or None, default preset)."""
+def select_sources(args, log=print, world: str = "default"):
+    """(train_source, val_source, synthetic_root or None, default preset); ``world``: the synthetic dataset
+    (``data.synthetic_world``) used when no real data is given."""
     from gmonet_jax.data.sources import NpzPairSource, ThreeDMatchSource
 
     if args.pairs is not None:
@@ -86,7 +87,8 @@ def select_sources(args, log=print):
            "(procedural rooms scanned by a virtual depth camera; numbers are not 3DMatch numbers).",
            "For the real benchmark: download 3DMatch in the GeoTransformer layout and pass",
            "  --data-root DIR   (DIR/data/train/<scene>/cloud_bin_N.pth, DIR/metadata/train.pkl, ...)"], log)
-    root = synthetic.ensure_default_dataset(args.synthetic_root, progress=not args.no_progress)
+    root = synthetic.ensure_default_dataset(args.synthetic_root, progress=not args.no_progress,
+                                            config=synthetic.WORLDS[world])
     log(f"[data] synthetic dataset: {root}")
     return ThreeDMatchSource(root, "train"), ThreeDMatchSource(root, "val"), root, "cpu_demo"
 
@@ -124,7 +126,7 @@ def main(argv=None) -> int:
     from gmonet_jax.train import TrainingStopped, train_and_evaluate
 
     train_src, val_src, syn_root, _ = first_on_primary(  # process 0 writes the synthetic data
-        lambda: select_sources(args, log=print if primary else quiet))
+        lambda: select_sources(args, log=print if primary else quiet, world=cfg.data.synthetic_world))
     n_train = min(len(train_src), cfg.train.train_pairs or len(train_src))
     n_val = min(len(val_src), cfg.train.val_pairs or len(val_src))
     if primary:

@@ -38,6 +38,9 @@ class DataConfig(_Replace):
     """Host-side data pipeline: voxel pyramid, neighbour limits, labels, augmentation."""
 
     dataset: str = "3dmatch"  # "3dmatch" | "kitti" | "npz" | "synthetic"
+    # which synthetic dataset a run without real data trains on (gmonet_jax.data.synthetic.WORLDS): "default"
+    # (the demo's 10 box rooms) | "world" (150 varied rooms scanned along a hand-held path)
+    synthetic_world: str = "default"
     voxel_size: float = 0.025  # input voxel (m); stage i uses voxel_size * 2**i
     num_stages: int = 4
     base_radius: float = 2.5  # r_i = base_radius * voxel_size * 2**i
@@ -178,9 +181,10 @@ class LossConfig(_Replace):
     circle_anchors: int = 0
     # Warm-up of the graph-matching terms (L_cpgm, L_mbm; not in the paper: docs/interpretation.md, "Graph-matching
     # warm-up"): their weight is 0 for the first ``gm_warmup_steps`` optimizer steps, then rises linearly to 1
-    # over ``gm_ramp_steps``. 0 / 0: the paper's constant weights from the first step.
+    # over ``gm_ramp_steps`` to ``gm_weight``. 0 / 0 / 1: the paper's constant weights from the first step.
     gm_warmup_steps: int = 0
     gm_ramp_steps: int = 0
+    gm_weight: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -212,6 +216,9 @@ class TrainConfig(_Replace):
     val_pairs: int = 0  # validate on at most this many pairs per epoch (0: the whole val split)
     train_pairs: int = 0  # train on a fixed subset of this many pairs spread over the source (0: all)
     val_every: int = 0  # also validate every this many steps (0: only at each epoch's end)
+    # also validate on the same pairs with each source turned by a random rotation (data.sources.RotatedSource,
+    # seed train.seed): metrics.jsonl's rot_* keys. Rotation robustness, which near-aligned pairs do not show
+    val_rotated: bool = False
 
 
 @dataclass(frozen=True)
@@ -688,6 +695,7 @@ def _one_of(*names):
 #: (section, field) -> (predicate, what it requires); checked by :func:`check_config`.
 FIELD_RULES: dict[tuple[str, str], tuple] = {
     ("data", "dataset"): _one_of("3dmatch", "kitti", "npz", "synthetic"),
+    ("data", "synthetic_world"): _one_of("default", "world"),
     ("data", "voxel_size"): _POS, ("data", "num_stages"): _GE1, ("data", "base_radius"): _POS,
     ("data", "neighbor_limits"): _ALL_GE1, ("data", "point_limit"): _GE1, ("data", "fine_level"): _NONNEG,
     ("data", "matching_radius"): _POS, ("data", "overlap_radius"): _POS, ("data", "patch_k"): _GE1,
@@ -714,6 +722,7 @@ FIELD_RULES: dict[tuple[str, str], tuple] = {
     ("loss", "circle_neg_radius"): _rule(lambda v: v is None or v > 0, "must be None or > 0"),
     ("loss", "circle_anchors"): _NONNEG,
     ("loss", "gm_warmup_steps"): _NONNEG, ("loss", "gm_ramp_steps"): _NONNEG,
+    ("loss", "gm_weight"): _NONNEG,
     ("loss", "circle_pos_threshold"): _UNIT,
     ("train", "learning_rate"): _POS, ("train", "weight_decay"): _NONNEG,
     ("train", "optimizer"): _one_of("adam", "sgd"),

@@ -195,18 +195,19 @@ def overlap_loss(logits: jax.Array, labels: jax.Array, mask: jax.Array) -> tuple
     return loss, sum(n for _, n in per_cloud)
 
 
-def gm_weight(step: jax.Array | int, cfg: LossConfig) -> jax.Array:
+def gm_schedule(step: jax.Array | int, cfg: LossConfig) -> jax.Array:
     """Weight of the graph-matching terms at optimizer step ``step`` (0-based): 0 during ``gm_warmup_steps``,
-    then a linear ramp to 1 over ``gm_ramp_steps`` (1 from the first step when both are 0)."""
+    then a linear ramp to ``gm_weight`` over ``gm_ramp_steps`` (``gm_weight`` from the first step when both are
+    0: the paper's constant weights for the default 1)."""
     t = jnp.asarray(step, jnp.float32) - cfg.gm_warmup_steps
     if cfg.gm_ramp_steps == 0:
-        return (t >= 0).astype(jnp.float32)
-    return jnp.clip((t + 1.0) / cfg.gm_ramp_steps, 0.0, 1.0)
+        return cfg.gm_weight * (t >= 0).astype(jnp.float32)
+    return cfg.gm_weight * jnp.clip((t + 1.0) / cfg.gm_ramp_steps, 0.0, 1.0)
 
 
 def combine(circle, pgm, mbm, overlap, cfg: LossConfig, gm: jax.Array | float = 1.0) -> jax.Array:
     """Paper total: lambda_c (L_coc + gm L_cpgm) + lambda_f (gm L_mbm + L_o), with per-term switches; ``gm`` is
-    the graph-matching weight of :func:`gm_weight` (1: the paper's)."""
+    the graph-matching weight of :func:`gm_schedule` (1: the paper's)."""
     zero = jnp.zeros(())
     coarse = (circle if cfg.use_circle else zero) + (gm * pgm if cfg.use_pgm else zero)
     fine = (gm * mbm if cfg.use_mbm else zero) + (overlap if cfg.use_overlap else zero)

@@ -46,7 +46,7 @@ from gmonet_jax.config import Config, TrainConfig, config_differences, config_fr
 from gmonet_jax.data.batch import Batch
 from gmonet_jax.data.loader import PairLoader, calibrate_budget_ladder, make_batch, repad_batch, stack_batches
 from gmonet_jax.data.pyramid import budget_ladder, choose_budget
-from gmonet_jax.data.sources import spread_subset
+from gmonet_jax.data.sources import RotatedSource, spread_subset
 from gmonet_jax.errors import InputError
 from gmonet_jax.inference import NetworkDescriber, check_params_match
 from gmonet_jax.model import gmonet
@@ -135,12 +135,12 @@ def pair_loss(params, batch, key: jax.Array, cfg: Config, step: jax.Array | None
         ref_points=out.coarse_points[0], src_points_in_ref=src_in_ref, key=key_circle)
 
     mass = losses.transported_mass(batch.patch_overlap, cref, csrc, lc.circle_pos_threshold)
-    gm = jnp.ones((), jnp.float32) if step is None else losses.gm_weight(step, lc)
+    gm = jnp.ones((), jnp.float32) if step is None else losses.gm_schedule(step, lc)
 
     def when_weighted(compute, empty):
         # during the warm-up (weight 0) the solvers are skipped: ``step`` is one scalar for the whole batch, so
         # under the batch's vmap this stays a real branch
-        if step is None or (lc.gm_warmup_steps == 0 and lc.gm_ramp_steps == 0):
+        if step is None or (lc.gm_warmup_steps == 0 and lc.gm_ramp_steps == 0 and lc.gm_weight > 0):
             return compute()
         return jax.lax.cond(gm > 0, compute, lambda: empty)
 
@@ -559,6 +559,7 @@ class _Run:
     log: Any
     history: dict
     grouping: ClassGrouping | None = None  # train.grouping "class" (its pending pairs are checkpointed)
+    rot_val_loader: Any = None  # train.val_rotated: the validation pairs with their sources turned (RotatedSource)
     step: int = 0
     saved_step: int = -1
 
@@ -632,6 +633,11 @@ def _prepare_run(cfg, workdir: Path, train_source, val_source, *, resume, num_wo
     if val_source is not None and len(val_source):
         val_loader = PairLoader(val_source, cfg.data, training=False, seed=tc.seed, num_workers=num_workers,
                                 ladder=ladder, rows=(count, index, index + 1), keep_tail=True)
+    rot_val_loader = None
+    if val_loader is not None and tc.val_rotated:
+        rot_val_loader = PairLoader(RotatedSource(val_source, seed=tc.seed), cfg.data, training=False, seed=tc.seed,
+                                    num_workers=num_workers, ladder=ladder, rows=(count, index, index + 1),
+                                    keep_tail=True)
     steps_per_epoch = max(1, len(loader) // tc.batch_size)
     mesh = data_mesh(tc.batch_size)
 
@@ -642,7 +648,8 @@ def _prepare_run(cfg, workdir: Path, train_source, val_source, *, resume, num_wo
         params = jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), init_params)
         state = state.replace(params=params, opt_state=tx.init(params))
         log("[train] starting from the given initial parameters")
-    run = _Run(cfg=cfg, workdir=workdir, loader=loader, val_loader=val_loader, ladder=ladder, mesh=mesh,
+    run = _Run(cfg=cfg, workdir=workdir, loader=loader, val_loader=val_loader, rot_val_loader=rot_val_loader,
+               ladder=ladder, mesh=mesh,
                ckpt=Checkpointer(workdir, max_to_keep=tc.max_to_keep, best_mode="max"),
                state=replicate(state, mesh),  # restored in place: the checkpoint lands with the mesh's sharding
                steps_per_epoch=steps_per_epoch, rows=rows, primary=primary, log=log, history={"best": None},
@@ -717,6 +724,9 @@ def _validate(run: _Run, logf, *, epoch: int, val_rr_pairs: int) -> dict[str, fl
     last_val: dict[str, float] = {}
     if run.val_loader is not None:
         last_val = validate(run.state.params, run.cfg, run.val_loader, rr_pairs=val_rr_pairs)
+        if run.rot_val_loader is not None:  # the same pairs, each source turned by a random rotation
+            rotated = validate(run.state.params, run.cfg, run.rot_val_loader, rr_pairs=val_rr_pairs)
+            last_val.update({f"rot_{k}": v for k, v in rotated.items()})
         last_val.update(kind="val", step=run.step, epoch=epoch)
         logf.write(json.dumps(last_val) + "\n")
         logf.flush()
@@ -760,8 +770,9 @@ def _train_locked(cfg, workdir: Path, train_source, val_source, *, resume, max_s
         with contextlib.ExitStack() as stack:  # the loaders' workers stop on every way out
             logf = stack.enter_context(open(run.log_path if run.primary else os.devnull, "a"))  # noqa: SIM115
             stack.enter_context(run.loader)
-            if run.val_loader is not None:
-                stack.enter_context(run.val_loader)
+            for val_loader in (run.val_loader, run.rot_val_loader):
+                if val_loader is not None:
+                    stack.enter_context(val_loader)
             while run.step < total_steps and run.loader.epoch < tc.epochs:
                 epoch = run.loader.epoch
                 if not _train_epoch(run, logf, max_steps=max_steps, on_step=on_step, progress=progress,

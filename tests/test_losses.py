@@ -187,12 +187,13 @@ def test_combine_switches_terms():
     assert float(losses.combine(c, p, m, o, cfg)) == 1.0 + 2.0 * 4.0
 
 
-def test_gm_weight_warms_up_then_ramps_linearly():
+def test_gm_schedule_warms_up_then_ramps_linearly():
     cfg = CFG.replace(gm_warmup_steps=3, gm_ramp_steps=4)
-    got = [float(losses.gm_weight(t, cfg)) for t in range(9)]
+    got = [float(losses.gm_schedule(t, cfg)) for t in range(9)]
     assert got == pytest.approx([0, 0, 0, 0.25, 0.5, 0.75, 1, 1, 1])
-    assert [float(losses.gm_weight(t, CFG.replace(gm_warmup_steps=2))) for t in range(4)] == [0, 0, 1, 1]
-    assert float(losses.gm_weight(0, CFG)) == 1.0  # the paper's constant weights
+    assert [float(losses.gm_schedule(t, CFG.replace(gm_warmup_steps=2))) for t in range(4)] == [0, 0, 1, 1]
+    assert float(losses.gm_schedule(0, CFG)) == 1.0  # the paper's constant weights
+    assert float(losses.gm_schedule(5, cfg.replace(gm_weight=0.2))) == pytest.approx(0.15)
     c, p, m, o = (jnp.array(v) for v in (1.0, 2.0, 3.0, 4.0))
     assert float(losses.combine(c, p, m, o, CFG, 0.5)) == pytest.approx(1.0 + 0.5 * 2 + 0.5 * 3 + 4.0)
 

@@ -550,6 +550,46 @@ class SubsetSource:
         return self.source.describe(self.indices[i])
 
 
+class RotatedSource:
+    """Another source with a random rotation added to every source cloud ("rotated 3DMatch"): pair ``i``'s
+    source is turned about its own centroid by a rotation drawn uniformly from SO(3) (angle at most ``max_deg``
+    about a uniform axis when ``max_deg`` < 180) from ``(seed, i)``, and its ground truth is updated to match, so
+    the same seed gives the same rotations. A method that looks good only because the test fragments are already
+    nearly aligned does not look good here."""
+
+    def __init__(self, source, seed: int = 0, max_deg: float = 180.0):
+        if not 0 < max_deg <= 180:
+            raise ValueError(f"RotatedSource: max_deg must be in (0, 180], got {max_deg}")
+        self.source, self.seed, self.max_deg = source, int(seed), float(max_deg)
+
+    def __len__(self) -> int:
+        return len(self.source)
+
+    def describe(self, i: int) -> Mapping[str, Any]:
+        return dict(self.source.describe(i), rotation_seed=self.seed)
+
+    def rotation(self, i: int) -> np.ndarray:
+        """(3, 3) the rotation added to pair ``i``'s source."""
+        from scipy.spatial.transform import Rotation
+
+        rng = np.random.default_rng([self.seed, int(i)])
+        if self.max_deg >= 180:
+            return Rotation.random(random_state=rng).as_matrix()
+        axis = rng.normal(size=3)
+        angle = np.deg2rad(rng.uniform(0.0, self.max_deg))
+        return Rotation.from_rotvec(axis / np.linalg.norm(axis) * angle).as_matrix()
+
+    def __getitem__(self, i: int) -> PairSample:
+        s = self.source[i]
+        r = self.rotation(i)
+        c = np.asarray(s.src, np.float64).mean(0)
+        turn = np.eye(4)
+        turn[:3, :3], turn[:3, 3] = r, c - r @ c  # x -> R (x - c) + c
+        src = ((np.asarray(s.src, np.float64) - c) @ r.T + c).astype(s.src.dtype)
+        transform = np.asarray(s.transform, np.float64) @ np.linalg.inv(turn)
+        return s._replace(src=src, transform=transform, meta=dict(s.meta, rotation_seed=self.seed))
+
+
 def spread_subset(source, n: int):
     """``n`` pairs evenly spread over ``source`` (all of it when n <= 0 or n >= len)."""
     if n <= 0 or n >= len(source):

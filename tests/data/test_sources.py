@@ -211,3 +211,29 @@ def test_load_points_las(tmp_path):
     (tmp_path / "bad.las").write_text("not las")
     with pytest.raises(ValueError, match="bad.las: unreadable LAS"):
         load_points(tmp_path / "bad.las")
+
+
+def test_rotated_source_turns_the_source_and_keeps_the_ground_truth_true():
+    rng = np.random.default_rng(0)
+    src = (rng.normal(size=(200, 3)) + [5.0, -2.0, 1.0]).astype(np.float32)
+    t = make_transform(random_rotation(rng), rng.normal(size=3))
+    ref = (src @ t[:3, :3].T + t[:3, 3]).astype(np.float32)
+    base = S.ListSource([S._sample(src, ref, t, "toy")] * 3)
+    rot = S.RotatedSource(base, seed=7)
+    angles = []
+    for i in range(3):
+        s = rot[i]
+        moved = s.src.astype(np.float64) @ s.transform[:3, :3].T + s.transform[:3, 3]
+        np.testing.assert_allclose(moved, ref, atol=1e-4)  # the new ground truth still maps src onto ref
+        np.testing.assert_allclose(s.src.mean(0), src.mean(0), atol=1e-4)  # turned about its own centroid
+        angles.append(np.degrees(np.arccos(np.clip((np.trace(rot.rotation(i)) - 1) / 2, -1, 1))))
+        assert s.meta["rotation_seed"] == 7
+    assert len(set(np.round(angles, 6))) == 3 and max(angles) > 20  # one rotation per pair
+    np.testing.assert_array_equal(S.RotatedSource(base, seed=7)[1].src, rot[1].src)  # deterministic
+    assert not np.allclose(S.RotatedSource(base, seed=8)[1].src, rot[1].src)
+    small = S.RotatedSource(base, seed=7, max_deg=10)
+    for i in range(3):
+        r = small.rotation(i)
+        assert np.degrees(np.arccos(np.clip((np.trace(r) - 1) / 2, -1, 1))) <= 10 + 1e-6
+    with pytest.raises(ValueError, match="max_deg"):
+        S.RotatedSource(base, max_deg=0)

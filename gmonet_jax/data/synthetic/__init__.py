@@ -64,6 +64,8 @@ from gmonet_jax.data.synthetic.config import (
     SYNTHETIC_VERSION,
     SYNTHETIC_VERSION_V2,
     TRAJECTORIES,
+    WORLD_CONFIG,
+    WORLDS,
     SyntheticConfig,
 )
 from gmonet_jax.data.synthetic.dataset import (
@@ -96,10 +98,10 @@ from gmonet_jax.data.synthetic.stats import (
 __all__ = [
     "BANDS", "DEFAULT_CONFIG", "INFO_FILE", "LAYOUTS", "OVERLAP_BINS", "PICKLE_PROTOCOL", "PLANAR_K",
     "PLANAR_THRESHOLD", "SCENE_STYLES", "SYNTHETIC_VERSION", "SYNTHETIC_VERSION_V2", "TRAJECTORIES",
-    "VARIED_LAYOUTS", "FreeSpace", "RayCaster", "Renderer", "Scene", "SyntheticConfig", "TriangleSoup", "box",
-    "build_scene", "camera_pose", "camera_trajectory", "cloud_statistics", "cylinder", "default_cache_dir",
-    "ensure_default_dataset", "free_space", "generate_dataset", "generate_scene", "information_matrix",
-    "is_complete", "pair_statistics", "planar_fraction", "real_statistics", "remove_stale_partials",
-    "render_preview", "rotation_angle_deg", "scan_path", "scene_names", "select_pairs", "sphere",
-    "synthetic_statistics", "voxel_first_point", "walkable", "write_directory_atomically",
+    "VARIED_LAYOUTS", "WORLDS", "WORLD_CONFIG", "FreeSpace", "RayCaster", "Renderer", "Scene", "SyntheticConfig",
+    "TriangleSoup", "box", "build_scene", "camera_pose", "camera_trajectory", "cloud_statistics", "cylinder",
+    "default_cache_dir", "ensure_default_dataset", "free_space", "generate_dataset", "generate_scene",
+    "information_matrix", "is_complete", "pair_statistics", "planar_fraction", "real_statistics",
+    "remove_stale_partials", "render_preview", "rotation_angle_deg", "scan_path", "scene_names", "select_pairs",
+    "sphere", "synthetic_statistics", "voxel_first_point", "walkable", "write_directory_atomically",
 ]

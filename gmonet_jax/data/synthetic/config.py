@@ -182,3 +182,12 @@ _LATER_FIELDS = ("trajectory", "path_step_m", "path_step_deg", "path_clearance",
 
 
 DEFAULT_CONFIG = SyntheticConfig()
+
+WORLD_CONFIG = DEFAULT_CONFIG.replace(train_scenes=150, val_scenes=10, test_scenes=8, fragments_per_scene=30,
+                                      trajectory="path", scene_style="varied")
+"""A big training world: 168 "varied" rooms (six layouts cycling with the scene index) scanned along a hand-held
+path (at most 0.3 m and 8 degrees between consecutive fragments), 30 fragments per room (a walk of ~6 m, so the
+path comes back on itself now and then), up to 40 pairs per room and band."""
+
+#: The named synthetic datasets (``DataConfig.synthetic_world``, ``make_synthetic --preset``).
+WORLDS = {"default": DEFAULT_CONFIG, "world": WORLD_CONFIG}
