@@ -30,6 +30,7 @@ from experiments.common import (
     check_output_file,
     comma_list,
     command,
+    nonneg_int,
     positive_float,
     positive_int,
     probability,
@@ -138,6 +139,11 @@ def build_parser() -> argparse.ArgumentParser:
     src.add_argument("--benchmark", default="3DMatch", choices=["3DMatch", "3DLoMatch"],
                      help="which benchmark's pairs and gt.info files to use (default 3DMatch)")
     src.add_argument("--limit", type=positive_int, default=None, help="evaluate only the first N pairs (smoke runs)")
+    src.add_argument("--rotate", type=nonneg_int, default=None, metavar="SEED",
+                     help="'rotated 3DMatch': turn every source fragment by a random rotation drawn from SEED "
+                          "(uniform on SO(3), about its centroid) and judge each pair by the correspondence RMSE "
+                          "< 0.2 m (gt.info belongs to the unturned fragments); shows whether a method holds when "
+                          "the two scans come in arbitrary frames")
     add_feature_args(p, voxel_default=0.025, checkpoint_note="its stored config is the model's; with --preset "
                      "it must match that preset")
     proto = p.add_argument_group("protocol")
@@ -241,7 +247,7 @@ def model_describer(checkpoint: Path, cfg: Config | None, provider: str, loaded=
 
 def load_pairs(args):
     """The pair source named on the command line (pairs are read one at a time during the evaluation)."""
-    from gmonet_jax.data.sources import NpzPairSource, SubsetSource, ThreeDMatchSource
+    from gmonet_jax.data.sources import NpzPairSource, RotatedSource, SubsetSource, ThreeDMatchSource
 
     if (args.pairs is None) == (args.data_root is None):
         raise SystemExit("give exactly one of --pairs DIR or --data-root DIR")
@@ -252,7 +258,8 @@ def load_pairs(args):
     n = len(source) if args.limit is None else min(args.limit, len(source))
     if n == 0:
         raise SystemExit(f"no {args.benchmark} pairs found in {args.pairs or args.data_root}")
-    return SubsetSource(source, range(n))
+    pairs = SubsetSource(source, range(n))
+    return pairs if getattr(args, "rotate", None) is None else RotatedSource(pairs, seed=args.rotate)
 
 
 @command
@@ -261,6 +268,9 @@ def main(argv: list[str] | None = None) -> dict:
     check_output_file(args.json, "--json")  # before the evaluation, not after it
     if args.est_log is not None:
         check_output_dir(args.est_log, "--est-log")
+        if args.rotate is not None:
+            raise SystemExit("--est-log writes the official benchmark's files, which hold the unturned fragments' "
+                             "transforms: drop --rotate or --est-log")
     primary = joined_run(args, "experiments.eval_3dmatch", argv)
     from gmonet_jax.registration import FPFHDescriber, GtInfoLookup, GtInfoMissingError, evaluate
 
@@ -294,9 +304,13 @@ def main(argv: list[str] | None = None) -> dict:
     except (GtInfoMissingError, FileNotFoundError, ValueError) as e:  # bad files / pairs: one clear line
         raise SystemExit(f"error: {e}") from None
     result = report.to_json()
+    result["rotate_seed"] = args.rotate  # None: the fragments as they are
     if not primary:  # the pairs were split over the processes; process 0 reports and writes
         return result
     print(report.table())
+    if args.rotate is not None:
+        print(f"rotated pairs (--rotate {args.rotate}): every source turned by a random rotation, every pair judged "
+              "by correspondence RMSE < 0.2 m")
     if report.missing_info:
         print(f"{len(report.missing_info)} pair(s) had no gt.info entry and were judged by correspondence RMSE:",
               *report.missing_info, sep="\n  ")

@@ -179,12 +179,15 @@ class LossConfig(_Replace):
     circle_pos_radius: float | None = None
     circle_neg_radius: float | None = None
     circle_anchors: int = 0
-    # Warm-up of the graph-matching terms (L_cpgm, L_mbm; not in the paper: docs/interpretation.md, "Graph-matching
-    # warm-up"): their weight is 0 for the first ``gm_warmup_steps`` optimizer steps, then rises linearly to 1
-    # over ``gm_ramp_steps`` to ``gm_weight``. 0 / 0 / 1: the paper's constant weights from the first step.
-    gm_warmup_steps: int = 0
-    gm_ramp_steps: int = 0
-    gm_weight: float = 1.0
+    # Schedules of the graph-matching terms (not in the paper: docs/interpretation.md, "Graph-matching schedule"):
+    # a term's weight is 0 for its first ``*_warmup_steps`` optimizer steps, then rises linearly over
+    # ``*_ramp_steps`` to ``*_weight``. 0 / 0 / 1 (the default): the paper's constant weight from the first step.
+    pgm_warmup_steps: int = 0
+    pgm_ramp_steps: int = 0
+    pgm_weight: float = 1.0
+    mbm_warmup_steps: int = 0
+    mbm_ramp_steps: int = 0
+    mbm_weight: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -721,8 +724,8 @@ FIELD_RULES: dict[tuple[str, str], tuple] = {
     ("loss", "circle_pos_radius"): _rule(lambda v: v is None or v > 0, "must be None or > 0"),
     ("loss", "circle_neg_radius"): _rule(lambda v: v is None or v > 0, "must be None or > 0"),
     ("loss", "circle_anchors"): _NONNEG,
-    ("loss", "gm_warmup_steps"): _NONNEG, ("loss", "gm_ramp_steps"): _NONNEG,
-    ("loss", "gm_weight"): _NONNEG,
+    ("loss", "pgm_warmup_steps"): _NONNEG, ("loss", "pgm_ramp_steps"): _NONNEG, ("loss", "pgm_weight"): _NONNEG,
+    ("loss", "mbm_warmup_steps"): _NONNEG, ("loss", "mbm_ramp_steps"): _NONNEG, ("loss", "mbm_weight"): _NONNEG,
     ("loss", "circle_pos_threshold"): _UNIT,
     ("train", "learning_rate"): _POS, ("train", "weight_decay"): _NONNEG,
     ("train", "optimizer"): _one_of("adam", "sgd"),

@@ -195,22 +195,30 @@ def overlap_loss(logits: jax.Array, labels: jax.Array, mask: jax.Array) -> tuple
     return loss, sum(n for _, n in per_cloud)
 
 
-def gm_schedule(step: jax.Array | int, cfg: LossConfig) -> jax.Array:
-    """Weight of the graph-matching terms at optimizer step ``step`` (0-based): 0 during ``gm_warmup_steps``,
-    then a linear ramp to ``gm_weight`` over ``gm_ramp_steps`` (``gm_weight`` from the first step when both are
-    0: the paper's constant weights for the default 1)."""
-    t = jnp.asarray(step, jnp.float32) - cfg.gm_warmup_steps
-    if cfg.gm_ramp_steps == 0:
-        return cfg.gm_weight * (t >= 0).astype(jnp.float32)
-    return cfg.gm_weight * jnp.clip((t + 1.0) / cfg.gm_ramp_steps, 0.0, 1.0)
+def term_weight(step: jax.Array | int, term: str, cfg: LossConfig) -> jax.Array:
+    """Weight of graph-matching term ``term`` ("pgm" | "mbm") at optimizer step ``step`` (0-based): 0 during its
+    ``<term>_warmup_steps``, then a linear ramp over ``<term>_ramp_steps`` to ``<term>_weight`` (that weight from
+    the first step when both are 0: the paper's constant weight for the default 1)."""
+    warmup, ramp, weight = (getattr(cfg, f"{term}_{k}") for k in ("warmup_steps", "ramp_steps", "weight"))
+    t = jnp.asarray(step, jnp.float32) - warmup
+    if ramp == 0:
+        return weight * (t >= 0).astype(jnp.float32)
+    return weight * jnp.clip((t + 1.0) / ramp, 0.0, 1.0)
 
 
-def combine(circle, pgm, mbm, overlap, cfg: LossConfig, gm: jax.Array | float = 1.0) -> jax.Array:
-    """Paper total: lambda_c (L_coc + gm L_cpgm) + lambda_f (gm L_mbm + L_o), with per-term switches; ``gm`` is
-    the graph-matching weight of :func:`gm_schedule` (1: the paper's)."""
+def is_scheduled(term: str, cfg: LossConfig) -> bool:
+    """Whether ``term``'s weight changes with the step or is 0 (else it is the constant ``<term>_weight`` > 0)."""
+    return bool(getattr(cfg, f"{term}_warmup_steps") or getattr(cfg, f"{term}_ramp_steps")
+                or getattr(cfg, f"{term}_weight") == 0)
+
+
+def combine(circle, pgm, mbm, overlap, cfg: LossConfig, w_pgm: jax.Array | float = 1.0,
+            w_mbm: jax.Array | float = 1.0) -> jax.Array:
+    """Paper total: lambda_c (L_coc + w_pgm L_cpgm) + lambda_f (w_mbm L_mbm + L_o), with per-term switches;
+    ``w_*`` are the graph-matching terms' weights of :func:`term_weight` (1: the paper's)."""
     zero = jnp.zeros(())
-    coarse = (circle if cfg.use_circle else zero) + (gm * pgm if cfg.use_pgm else zero)
-    fine = (gm * mbm if cfg.use_mbm else zero) + (overlap if cfg.use_overlap else zero)
+    coarse = (circle if cfg.use_circle else zero) + (w_pgm * pgm if cfg.use_pgm else zero)
+    fine = (w_mbm * mbm if cfg.use_mbm else zero) + (overlap if cfg.use_overlap else zero)
     return cfg.lambda_c * coarse + cfg.lambda_f * fine
 
 

@@ -120,8 +120,8 @@ class PairMetrics(NamedTuple):
 def pair_loss(params, batch, key: jax.Array, cfg: Config, step: jax.Array | None = None
               ) -> tuple[jax.Array, PairMetrics]:
     """All GMONet losses for one (unbatched) pair. Solvers run only for the terms that are switched on, and
-    (``step`` given) only once the graph-matching warm-up (``loss.gm_warmup_steps``) has passed; without
-    ``step`` the graph-matching terms have their full weight."""
+    (``step`` given) only once their warm-up (``loss.pgm_warmup_steps``, ``mbm_warmup_steps``) has passed; without
+    ``step`` (validation) the graph-matching terms have their plateau weights (``loss.pgm_weight``, ``mbm_weight``)."""
     out = gmonet.apply(params, batch, cfg.model)
     lc = cfg.loss
     zero = jnp.zeros((), jnp.float32)
@@ -135,14 +135,15 @@ def pair_loss(params, batch, key: jax.Array, cfg: Config, step: jax.Array | None
         ref_points=out.coarse_points[0], src_points_in_ref=src_in_ref, key=key_circle)
 
     mass = losses.transported_mass(batch.patch_overlap, cref, csrc, lc.circle_pos_threshold)
-    gm = jnp.ones((), jnp.float32) if step is None else losses.gm_schedule(step, lc)
+    weights = {t: jnp.asarray(getattr(lc, f"{t}_weight"), jnp.float32) if step is None
+               else losses.term_weight(step, t, lc) for t in ("pgm", "mbm")}
 
-    def when_weighted(compute, empty):
-        # during the warm-up (weight 0) the solvers are skipped: ``step`` is one scalar for the whole batch, so
-        # under the batch's vmap this stays a real branch
-        if step is None or (lc.gm_warmup_steps == 0 and lc.gm_ramp_steps == 0 and lc.gm_weight > 0):
+    def when_weighted(term, compute, empty):
+        # while a term's weight is 0 (its warm-up) its solver is skipped: ``step`` is one scalar for the whole
+        # batch, so under the batch's vmap this stays a real branch
+        if step is None or not losses.is_scheduled(term, lc):
             return compute()
-        return jax.lax.cond(gm > 0, compute, lambda: empty)
+        return jax.lax.cond(weights[term] > 0, compute, lambda: empty)
 
     def pgm_terms():
         sides = [Side(out.coarse_feats[i], out.coarse_points[i], out.coarse_overlap[i], out.coarse_mask[i])
@@ -158,11 +159,12 @@ def pair_loss(params, batch, key: jax.Array, cfg: Config, step: jax.Array | None
         value, count = losses.minibatch_matching_loss(fo.plans, fo.subset_valid, fo.node_mask)
         return value, jnp.asarray(count, jnp.int32)
 
-    pgm, pgm_n, row_err = when_weighted(pgm_terms, (zero, izero, zero)) if lc.use_pgm else (zero, izero, zero)
-    mbm, mbm_n = when_weighted(mbm_terms, (zero, izero)) if lc.use_mbm else (zero, izero)
+    nothing = (zero, izero, zero)
+    pgm, pgm_n, row_err = when_weighted("pgm", pgm_terms, nothing) if lc.use_pgm else nothing
+    mbm, mbm_n = when_weighted("mbm", mbm_terms, (zero, izero)) if lc.use_mbm else (zero, izero)
 
     ov, ov_n = losses.overlap_loss(out.fine_overlap_logits, batch.fine_overlap, out.fine_mask)
-    total = losses.combine(circle, pgm, mbm, ov, lc, gm)
+    total = losses.combine(circle, pgm, mbm, ov, lc, weights["pgm"], weights["mbm"])
     prec, _ = losses.coarse_matching_precision(
         out.coarse_feats[0], out.coarse_feats[1], batch.patch_overlap, cref, csrc)
     metrics = PairMetrics(

@@ -187,15 +187,18 @@ def test_combine_switches_terms():
     assert float(losses.combine(c, p, m, o, cfg)) == 1.0 + 2.0 * 4.0
 
 
-def test_gm_schedule_warms_up_then_ramps_linearly():
-    cfg = CFG.replace(gm_warmup_steps=3, gm_ramp_steps=4)
-    got = [float(losses.gm_schedule(t, cfg)) for t in range(9)]
+def test_term_weight_warms_up_then_ramps_linearly():
+    cfg = CFG.replace(pgm_warmup_steps=3, pgm_ramp_steps=4)
+    got = [float(losses.term_weight(t, "pgm", cfg)) for t in range(9)]
     assert got == pytest.approx([0, 0, 0, 0.25, 0.5, 0.75, 1, 1, 1])
-    assert [float(losses.gm_schedule(t, CFG.replace(gm_warmup_steps=2))) for t in range(4)] == [0, 0, 1, 1]
-    assert float(losses.gm_schedule(0, CFG)) == 1.0  # the paper's constant weights
-    assert float(losses.gm_schedule(5, cfg.replace(gm_weight=0.2))) == pytest.approx(0.15)
+    assert [float(losses.term_weight(t, "mbm", cfg)) for t in range(3)] == [1, 1, 1]  # terms have their own
+    assert [float(losses.term_weight(t, "mbm", CFG.replace(mbm_warmup_steps=2))) for t in range(4)] == [0, 0, 1, 1]
+    assert float(losses.term_weight(0, "pgm", CFG)) == 1.0  # the paper's constant weights
+    assert float(losses.term_weight(5, "pgm", cfg.replace(pgm_weight=0.2))) == pytest.approx(0.15)
+    assert losses.is_scheduled("pgm", cfg) and not losses.is_scheduled("mbm", cfg)
+    assert losses.is_scheduled("mbm", CFG.replace(mbm_weight=0.0))
     c, p, m, o = (jnp.array(v) for v in (1.0, 2.0, 3.0, 4.0))
-    assert float(losses.combine(c, p, m, o, CFG, 0.5)) == pytest.approx(1.0 + 0.5 * 2 + 0.5 * 3 + 4.0)
+    assert float(losses.combine(c, p, m, o, CFG, 0.5, 0.25)) == pytest.approx(1.0 + 0.5 * 2 + 0.25 * 3 + 4.0)
 
 
 def test_transported_mass_and_labels():

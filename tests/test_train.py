@@ -133,10 +133,11 @@ def test_nan_guard_skips_update(tiny_synthetic_root):
 
 
 def test_gm_warmup_step_is_the_baseline_step_then_the_full_one(tiny_synthetic_root):
-    """During loss.gm_warmup_steps the step skips the solvers and equals the circle + overlap baseline's; at the
-    first step after it the graph-matching terms are back with their full weight."""
+    """During the terms' warm-up (loss.pgm_warmup_steps, mbm_warmup_steps) the step skips the solvers and equals
+    the circle + overlap baseline's; at the first step after it the graph-matching terms are back with their
+    full weight."""
     cfg = _batch_of_two_config()
-    cfg = cfg.replace(loss=cfg.loss.replace(gm_warmup_steps=1))
+    cfg = cfg.replace(loss=cfg.loss.replace(pgm_warmup_steps=1, mbm_warmup_steps=1))
     base = cfg.replace(loss=cfg.loss.replace(use_pgm=False, use_mbm=False))
     singles, batch = _two_pair_batch(tiny_synthetic_root, cfg)
     tx = train.make_optimizer(cfg.train, 10)

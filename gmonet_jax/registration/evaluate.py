@@ -293,7 +293,9 @@ def evaluate(
       describe_fn: feature provider, ``sample -> Description`` (see module docstring).
       eval_cfg: sample counts, RANSAC and metric thresholds.
       benchmark: "3DMatch" / "3DLoMatch" (gt.info folder) or a free label for other data.
-      gt_info: where gt.info files are looked up (criterion "3dmatch").
+      gt_info: where gt.info files are looked up (criterion "3dmatch"). Pairs whose ``meta`` has a
+        ``rotation_seed`` (:class:`gmonet_jax.data.sources.RotatedSource`) are judged by the correspondence RMSE
+        instead: their gt.info belongs to the unturned fragment.
       seeds: repetitions; each seed changes the interest-point sampling and RANSAC.
       criterion: "3dmatch" (gt.info, RMSE fallback) or "kitti" (RRE < 5 deg, RTE < 2 m).
       on_missing_info: "error" raises :class:`GtInfoMissingError` naming the file and pair; "rmse" judges such a
@@ -372,7 +374,8 @@ def _resolve_gt_info(samples, criterion: str, benchmark: str, gt_info, on_missin
         label = pair_label(meta)
         names.append(label)
         info = None
-        if criterion == "3dmatch":
+        # a turned pair (data.sources.RotatedSource) is judged by RMSE: gt.info belongs to the unturned fragment
+        if criterion == "3dmatch" and "rotation_seed" not in meta:
             try:
                 info = (gt_info or metrics.GtInfoLookup(None)).lookup(
                     benchmark, str(meta["scene"]), int(meta["ref_id"]), int(meta["src_id"]))

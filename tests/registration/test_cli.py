@@ -50,6 +50,20 @@ def test_eval_on_npz_pairs(tmp_path, capsys):
     assert result["pairs"] == 2
 
 
+def test_eval_rotated_pairs_judged_by_rmse(tmp_path, capsys):
+    """--rotate SEED turns every source (seeded) and judges every pair by RMSE, even where gt.info is missing
+    (it would belong to the unturned fragment); the JSON says which seed; --est-log is refused beside it."""
+    write_pairs(tmp_path / "pairs", [(0, 2, "3DMatch"), (1, 5, "3DMatch")])
+    (tmp_path / "info").mkdir()
+    args = ["--pairs", str(tmp_path / "pairs"), "--gt-info-root", str(tmp_path / "info"), *FAST]
+    out_json = tmp_path / "r.json"
+    result = eval_3dmatch.main([*args, "--rotate", "3", "--json", str(out_json)])  # no --missing-gt-info needed
+    assert "rotated pairs (--rotate 3)" in capsys.readouterr().out
+    assert result["pairs"] == 2 and json.loads(out_json.read_text())["rotate_seed"] == 3
+    with pytest.raises(SystemExit, match="drop --rotate or --est-log"):
+        eval_3dmatch.main([*args, "--rotate", "3", "--est-log", str(tmp_path / "logs")])
+
+
 def test_eval_argument_errors(tmp_path):
     with pytest.raises(SystemExit, match="exactly one of --pairs"):
         eval_3dmatch.main(["--no-progress"])
