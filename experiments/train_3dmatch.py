@@ -45,7 +45,8 @@ def build_parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data-root", type=Path, help="3DMatch root (GeoTransformer layout); default: synthetic data")
     p.add_argument("--preset", default=None,
-                   help="3dmatch | cpu_demo | test (default: 3dmatch with --data-root, cpu_demo otherwise)")
+                   help="3dmatch | cpu_demo | indoor_cpu (the long CPU schedule on the big synthetic world, "
+                        "docs/training.md) | test (default: 3dmatch with --data-root, cpu_demo otherwise)")
     p.add_argument("--init-from", type=Path, default=None, metavar="PARAMS.npz",
                    help="fine-tune from these parameters: an export_numpy / import_geotransformer .npz; its stored "
                         "config is the run's config (--set still applies; --preset not allowed)")

@@ -408,6 +408,31 @@ def _cpu_demo() -> Config:
     )
 
 
+def _indoor_cpu() -> Config:
+    """The long CPU schedule: ``cpu_demo``'s model trained for about 4 hours of this 2-core machine (one epoch of
+    the synthetic world's 11 489 training pairs, in chunks that continue with ``--resume``).
+
+    Every setting was chosen on the world's validation split (docs/training.md): the big world
+    (``data.synthetic_world = "world"``: 150 varied rooms scanned along a hand-held path); L_mbm from the first
+    step at the paper's weight; L_cpgm, which alone keeps the coarse level at chance, enters after the coarse
+    metric has formed and at a tenth of the paper's weight; validation every 500 steps on 64 pairs as they are and
+    turned (``train.val_rotated``).
+    """
+    base = _cpu_demo()
+    return base.replace(
+        name="indoor_cpu",
+        data=base.data.replace(synthetic_world="world", augment_rotation=INDOOR_CPU_ROTATION > 0,
+                               augment_rotation_deg=max(INDOOR_CPU_ROTATION, 1.0)),
+        loss=base.loss.replace(pgm_warmup_steps=2000, pgm_ramp_steps=2000, pgm_weight=0.1),
+        train=base.train.replace(epochs=1, train_pairs=0, val_pairs=64, val_every=500, checkpoint_every=250,
+                                 max_to_keep=2, val_rotated=True),
+    )
+
+
+#: indoor_cpu's rotation augmentation (degrees about a random axis; 0: none) - docs/training.md
+INDOOR_CPU_ROTATION = 180.0
+
+
 def _test() -> Config:
     """Tiny model for unit tests: 3 stages, 8 cm input voxel, <= 1500 points per cloud, a few channels."""
     v = 0.08
@@ -499,7 +524,7 @@ def _reference_layout(base: Config, name: str, topk: int = 3, **data_changes) ->
                         eval=base.eval.replace(lgr_grouping="reference", lgr_refinements=5, lgr_topk=topk))
 
 
-PRESETS = {"3dmatch": _3dmatch, "kitti": _kitti, "cpu_demo": _cpu_demo, "test": _test,
+PRESETS = {"3dmatch": _3dmatch, "kitti": _kitti, "cpu_demo": _cpu_demo, "indoor_cpu": _indoor_cpu, "test": _test,
            "kitti_cpu": _kitti_cpu, "kitti_tiny": _kitti_tiny,
            "geotransformer_3dmatch": lambda: _reference_layout(_3dmatch(), "geotransformer_3dmatch", patch_k=64),
            "geotransformer_kitti": lambda: _reference_layout(_kitti(), "geotransformer_kitti", topk=2,
