@@ -58,7 +58,7 @@ _nonneg_list = comma_list(int, "integers", minimum=0)
 
 def add_feature_args(p: argparse.ArgumentParser, *, voxel_default: float, checkpoint_note: str) -> None:
     """The "features" group shared by eval_3dmatch and eval_kitti: --features, --checkpoint, --provider,
-    --fpfh-voxel."""
+    --fpfh-voxel, --fpfh-normals."""
     feat = p.add_argument_group("features")
     feat.add_argument("--features", choices=["fpfh", "model"], default=None,
                       help="fpfh: Open3D FPFH baseline; model: the network (needs --checkpoint). "
@@ -70,6 +70,9 @@ def add_feature_args(p: argparse.ArgumentParser, *, voxel_default: float, checkp
                            f"(default {DEFAULT_MODEL_PROVIDER})")
     feat.add_argument("--fpfh-voxel", type=positive_float, default=voxel_default,
                       help=f"FPFH voxel in metres (normals within 2x, features within 5x; default {voxel_default})")
+    feat.add_argument("--fpfh-normals", choices=("stock", "centroid"), default="stock",
+                      help="sign of FPFH's normals: stock (Open3D's, frame-dependent: the standard baseline) or "
+                           "centroid (towards each cloud's centroid: rotation-equivariant; see --rotate)")
 
 
 def add_ransac_args(proto, *, samples_default: str) -> None:
@@ -284,7 +287,7 @@ def main(argv: list[str] | None = None) -> dict:
     else:
         if args.checkpoint is not None:
             print("note: --features fpfh ignores --checkpoint", file=sys.stderr)
-        describe = FPFHDescriber(args.fpfh_voxel)
+        describe = FPFHDescriber(args.fpfh_voxel, normals=args.fpfh_normals)
     gt_root = args.gt_info_root
     if gt_root is None and args.data_root is not None and (args.data_root / "metadata" / "benchmarks").is_dir():
         gt_root = args.data_root / "metadata" / "benchmarks"

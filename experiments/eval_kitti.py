@@ -211,7 +211,7 @@ def main(argv: list[str] | None = None) -> dict:
         if args.checkpoint is not None:
             print("note: --features fpfh ignores --checkpoint", file=sys.stderr)
         cfg = _preset(args.preset or "kitti")
-        describe = FPFHDescriber(args.fpfh_voxel)
+        describe = FPFHDescriber(args.fpfh_voxel, normals=args.fpfh_normals)
     ev = protocol_settings(args, cfg, features)
     voxel = cfg.data.voxel_size if args.input_voxel is None else args.input_voxel
     if voxel < 0:

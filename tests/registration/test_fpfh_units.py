@@ -35,3 +35,31 @@ def test_scale_checks():
     (msg,) = voxel_problems(pts * 1000, 0.025, "a")
     assert "millimetres" in msg
     assert "too large" in voxel_problems(pts, 1.0, "a")[0]
+
+
+def test_centroid_normals_make_fpfh_rotation_invariant_stock_ones_do_not():
+    """Open3D's normal signs depend on the frame, so turning a cloud changes many FPFH descriptors; with the
+    normals turned towards the centroid they are the same (points 9 cm apart on the walls, floor and a box of a
+    room: no two share a 5 cm voxel under any rotation, so the downsampled points are the points themselves)."""
+    from scipy.spatial import cKDTree
+    from scipy.spatial.transform import Rotation
+
+    g = np.arange(0.0, 2.0, 0.09)
+    u, v = (a.ravel() for a in np.meshgrid(g, g))
+    zero = np.zeros_like(u)
+    box = np.arange(0.6, 1.2, 0.09)
+    bu, bv = (a.ravel() for a in np.meshgrid(box, box))
+    pts = np.concatenate([np.stack([u, v, zero], 1), np.stack([u, zero - 0.3, v + 0.1], 1),
+                          np.stack([zero - 0.3, u, v + 0.1], 1), np.stack([bu, bv, bv * 0 + 0.5], 1)])
+    rot = Rotation.from_euler("zyx", [70, 40, 20], degrees=True).as_matrix()
+    changed = {}
+    for normals in ("stock", "centroid"):
+        down, feats = compute_fpfh(pts, 0.05, normals=normals)
+        down_r, feats_r = compute_fpfh(pts @ rot.T, 0.05, normals=normals)
+        assert len(down) == len(down_r) == len(pts)
+        dist, idx = cKDTree(down_r).query(down @ rot.T)
+        assert dist.max() < 1e-6
+        changed[normals] = float(np.mean(np.abs(feats - feats_r[idx]).max(1) > 1.0))
+    assert changed["centroid"] < 0.02 and changed["stock"] > 0.2, changed
+    with pytest.raises(ValueError, match="normals must be one of"):
+        compute_fpfh(pts, 0.05, normals="up")
