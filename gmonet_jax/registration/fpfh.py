@@ -16,7 +16,6 @@ import numpy as np
 from gmonet_jax.data.batch import PairSample
 from gmonet_jax.registration.evaluate import Description
 
-
 NORMALS = ("stock", "centroid")
 
 
