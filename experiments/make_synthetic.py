@@ -55,8 +55,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", type=Path, help="dataset root to create (must not exist unless it already holds a "
                    "complete synthetic dataset, which is then reused)")
-    p.add_argument("--default", action="store_true", help="generate/reuse the default dataset in the user cache "
-                   "($GMONET_CACHE or ~/.cache/gmonet_jax) - what train_3dmatch uses; ignores the size options")
+    p.add_argument("--default", action="store_true", help="generate/reuse the --preset's dataset in the user cache "
+                   "($GMONET_CACHE or ~/.cache/gmonet_jax) - what train_3dmatch uses (--preset world: what "
+                   "data.synthetic_world = world, e.g. the indoor_cpu preset, trains on); ignores the size options")
     p.add_argument("--preset", choices=sorted(PRESETS), default="default",
                    help="settings to start from (default: the original generator's); the options below override")
     p.add_argument("--seed", type=nonneg_int, help=f"master seed; same seed -> byte-identical files (default {d.seed})")
@@ -186,8 +187,10 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     if args.default:
         t0 = time.perf_counter()
-        root = syn.ensure_default_dataset(args.out, seed=args.seed, progress=not args.no_progress)
-        print(f"default synthetic dataset: {root} ({time.perf_counter() - t0:.1f} s)")
+        seed = PRESETS[args.preset].seed if args.seed is None else args.seed
+        root = syn.ensure_default_dataset(args.out, seed=seed, progress=not args.no_progress,
+                                          config=PRESETS[args.preset], workers=args.workers)
+        print(f"{args.preset} synthetic dataset: {root} ({time.perf_counter() - t0:.1f} s)")
     elif args.out is None:
         print("error: give --out DIR (or --default)", file=sys.stderr)
         return 2

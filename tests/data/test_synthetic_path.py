@@ -206,3 +206,20 @@ def test_cli_presets_and_path_options(path_root, tmp_path, capsys):
     assert e.value.code == 2 and "trajectory: 'path' there, 'loop' asked" in capsys.readouterr().err
     assert main([*args, "--trajectory", "path", "--scene-style", "varied"]) == 0
     assert "reusing the existing synthetic dataset" in capsys.readouterr().out
+
+
+def test_cli_default_takes_the_presets_world(path_root, monkeypatch):
+    """``--default --preset world`` makes (or reuses) the cached world that ``data.synthetic_world = "world"``
+    trains on: the cache folder named after WORLD_CONFIG, with the given workers."""
+    from experiments import make_synthetic
+
+    seen = {}
+
+    def fake(root, *, seed, progress, config, workers):
+        seen.update(root=root, seed=seed, config=config, workers=workers)
+        return path_root  # a complete (tiny) dataset, for what the command does after it
+
+    monkeypatch.setattr(make_synthetic.syn, "ensure_default_dataset", fake)
+    assert make_synthetic.main(["--default", "--preset", "world", "--workers", "2", "--no-progress"]) == 0
+    assert seen == dict(root=None, seed=0, config=syn.WORLD_CONFIG, workers=2)
+    assert syn.default_cache_dir(0, syn.WORLDS["world"]) != syn.default_cache_dir(0, syn.WORLDS["default"])

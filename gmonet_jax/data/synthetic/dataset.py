@@ -217,7 +217,7 @@ def is_complete(root: str | Path) -> bool:
 
 
 def ensure_default_dataset(root: Path | None = None, *, seed: int = 0, progress: bool = True,
-                           config: SyntheticConfig | None = None) -> Path:
+                           config: SyntheticConfig | None = None, workers: int = 1) -> Path:
     """Return the root of the default synthetic dataset, generating it first when it is absent.
 
     root: where the dataset lives (default :func:`default_cache_dir` of ``config``: a folder of its own for
@@ -231,7 +231,7 @@ def ensure_default_dataset(root: Path | None = None, *, seed: int = 0, progress:
         cfg = (DEFAULT_CONFIG if config is None else config).replace(seed=seed)
         logger.warning(f"generating the synthetic 3DMatch-layout dataset ({_size(cfg)}) into {root}; this runs "
                        "once and is reused afterwards")
-        return generate_dataset(root, cfg, progress=progress)
+        return generate_dataset(root, cfg, progress=progress, workers=workers)
 
     return ensure_dataset(root, is_complete, generate, "synthetic dataset", INFO_FILE)
 
