@@ -222,6 +222,9 @@ class TrainConfig(_Replace):
     # also validate on the same pairs with each source turned by a random rotation (data.sources.RotatedSource,
     # seed train.seed): metrics.jsonl's rot_* keys. Rotation robustness, which near-aligned pairs do not show
     val_rotated: bool = False
+    # the validation row key that picks the best checkpoint (higher is better): "rr" (the quick registration
+    # recall; the coarse precision when no pairs are registered), "coarse_precision", "rot_coarse_precision", ...
+    best_metric: str = "rr"
 
 
 @dataclass(frozen=True)
@@ -425,7 +428,7 @@ def _indoor_cpu() -> Config:
                                augment_rotation_deg=max(INDOOR_CPU_ROTATION, 1.0)),
         loss=base.loss.replace(pgm_warmup_steps=2000, pgm_ramp_steps=2000, pgm_weight=0.1),
         train=base.train.replace(epochs=1, train_pairs=0, val_pairs=64, val_every=500, checkpoint_every=250,
-                                 max_to_keep=2, val_rotated=True),
+                                 max_to_keep=2, val_rotated=True, best_metric="rot_coarse_precision"),
     )
 
 
@@ -755,6 +758,7 @@ FIELD_RULES: dict[tuple[str, str], tuple] = {
     ("train", "learning_rate"): _POS, ("train", "weight_decay"): _NONNEG,
     ("train", "optimizer"): _one_of("adam", "sgd"),
     ("train", "grouping"): _one_of("class", "sequential"),
+    ("train", "best_metric"): _rule(lambda v: isinstance(v, str) and v.strip() != "", "must name a validation key"),
     ("eval", "rmse_overlap_radius"): _POS, ("eval", "min_inliers"): _GE1,
     ("eval", "min_inlier_ratio"): _rule(lambda v: 0 <= v <= 1, "must be in [0, 1]"),
     ("eval", "min_fitness"): _rule(lambda v: 0 <= v <= 1, "must be in [0, 1]"),

@@ -732,7 +732,8 @@ def _validate(run: _Run, logf, *, epoch: int, val_rr_pairs: int) -> dict[str, fl
         last_val.update(kind="val", step=run.step, epoch=epoch)
         logf.write(json.dumps(last_val) + "\n")
         logf.flush()
-        score = last_val.get("rr", last_val.get("coarse_precision", 0.0))
+        metric = run.cfg.train.best_metric  # absent (e.g. rr without registrations): the coarse precision
+        score = last_val.get(metric, last_val.get("coarse_precision", 0.0))
         if run.history["best"] is None or score > run.history["best"]["score"]:
             run.history["best"] = {"score": score, "step": run.step, "epoch": epoch}
         run.ckpt.save_best(run.step, run.state, run.meta(), score)

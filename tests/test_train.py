@@ -411,4 +411,9 @@ def test_val_rotated_adds_the_rotated_pairs_metrics(tiny_synthetic_root, monkeyp
     with open(tmp_path / "m.jsonl", "w") as logf:
         row = train._validate(run, logf, epoch=0, val_rr_pairs=0)
     assert row["coarse_precision"] == 0.5 and row["rot_coarse_precision"] == 0.25
-    assert run.history["best"]["score"] == 0.5  # the best checkpoint follows the plain pairs
+    assert run.history["best"]["score"] == 0.5  # best_metric "rr" without registrations: the plain precision
+    run.cfg = cfg.replace(train=cfg.train.replace(best_metric="rot_coarse_precision"))
+    run.history = {"best": None}
+    with open(tmp_path / "m.jsonl", "w") as logf:
+        train._validate(run, logf, epoch=0, val_rr_pairs=0)
+    assert run.history["best"]["score"] == 0.25
