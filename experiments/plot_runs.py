@@ -4,8 +4,8 @@
 
 Each ``LABEL=WORKDIR`` is a training run's folder (its metrics.jsonl). Panels: the training coarse precision and
 circle loss (moving means over ``--window`` steps; in a run's first epoch every pair is new, so these are
-held-out numbers), the fine losses, and the validation rows (coarse precision, overlap loss, registration
-recall where measured). ``--json`` writes the plotted numbers.
+held-out numbers), the fine losses, and the validation rows (coarse precision - also on the turned pairs of
+``train.val_rotated`` - and registration recall where measured). ``--json`` writes the plotted numbers.
 """
 
 from __future__ import annotations
@@ -82,6 +82,9 @@ def main(argv=None) -> dict:
             vs = [r["step"] for r in val]
             axes[3].plot(vs, [r["coarse_precision"] for r in val], "o-", color=line.get_color(),
                          label=f"{label} coarse precision")
+            if any("rot_coarse_precision" in r for r in val):  # train.val_rotated: the turned pairs
+                axes[3].plot(vs, [r.get("rot_coarse_precision", float("nan")) for r in val], "s--",
+                             color=line.get_color(), label=f"{label} coarse precision, turned pairs")
             if any("rr" in r for r in val):
                 axes[3].plot(vs, [r.get("rr", float("nan")) for r in val], "^:", color=line.get_color(),
                              label=f"{label} RR")

@@ -587,6 +587,15 @@ def config_from_dict(d: dict) -> Config:
     if isinstance(loss, dict) and "circle_anchors" not in loss:  # written before the radius sets were read:
         d = {**d, "loss": {k: v for k, v in loss.items()  # its radii (Predator's point-level values) were
                            if k not in ("circle_pos_radius", "circle_neg_radius")}}  # inert; keep them so
+        loss = d["loss"]
+    if isinstance(loss, dict) and any(k.startswith("gm_") for k in loss):  # one schedule for both terms, before
+        loss = dict(loss)  # each term had its own (gm_warmup_steps, gm_ramp_steps, gm_weight)
+        for old, new in (("gm_warmup_steps", "warmup_steps"), ("gm_ramp_steps", "ramp_steps"), ("gm_weight", "weight")):
+            if old in loss:
+                value = loss.pop(old)
+                loss.setdefault(f"pgm_{new}", value)
+                loss.setdefault(f"mbm_{new}", value)
+        d = {**d, "loss": loss}
     return build(Config, d)
 
 

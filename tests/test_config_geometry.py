@@ -53,6 +53,18 @@ def test_old_configs_load_with_their_inert_circle_radii_dropped():
     assert config_from_dict(config_to_dict(new)) == new
 
 
+def test_configs_with_one_graph_matching_schedule_load_per_term():
+    """Runs made while one schedule (loss.gm_warmup_steps / gm_ramp_steps / gm_weight) served both graph-matching
+    terms load with it copied to each term's own fields."""
+    old = config_to_dict(get_config("cpu_demo"))
+    for term in ("pgm", "mbm"):
+        for k in ("warmup_steps", "ramp_steps", "weight"):
+            del old["loss"][f"{term}_{k}"]
+    old["loss"].update(gm_warmup_steps=150, gm_ramp_steps=0, gm_weight=0.1)
+    loss = config_from_dict(old).loss
+    assert (loss.pgm_warmup_steps, loss.mbm_warmup_steps, loss.pgm_weight, loss.mbm_weight) == (150, 150, 0.1, 0.1)
+
+
 def test_unknown_preset_names_choices():
     with pytest.raises(ValueError, match="cpu_demo"):
         get_config("nope")

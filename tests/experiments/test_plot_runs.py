@@ -13,7 +13,7 @@ def _fake_run(folder, slope: float):
     folder.mkdir()
     rows = [{"kind": "train", "step": s, "coarse_precision": slope * s, "circle": 1 - slope * s, "mbm": 3.0,
              "overlap": 0.7} for s in range(1, 101)]
-    rows.append({"kind": "val", "step": 100, "coarse_precision": 0.5, "rr": 0.25})
+    rows.append({"kind": "val", "step": 100, "coarse_precision": 0.5, "rot_coarse_precision": 0.2, "rr": 0.25})
     (folder / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
 
 
@@ -25,7 +25,8 @@ def test_curves_are_block_means_and_the_picture_is_written(tmp_path):
     assert (tmp_path / "c.png").stat().st_size > 10_000
     cp = out["b"]["train"]["coarse_precision"]
     assert cp["steps"] == [50, 100] and cp["values"] == pytest.approx([0.002 * 25.5, 0.002 * 75.5])
-    assert json.loads((tmp_path / "c.json").read_text())["a"]["val"][0]["rr"] == 0.25
+    val = json.loads((tmp_path / "c.json").read_text())["a"]["val"][0]
+    assert val["rr"] == 0.25 and val["rot_coarse_precision"] == 0.2
 
 
 def test_a_folder_without_metrics_is_one_line(tmp_path, capsys):
