@@ -250,6 +250,12 @@ class EvalConfig(_Replace):
     min_inlier_ratio: float = 0.002
     min_spread: float = 0.1  # the agreeing matches' smallest principal spread / largest (0: a plane)
     min_fitness: float = 0.05
+    # the contest (registration.acceptance, criterion 5): refuse when the best mirror-image transform has at least
+    # max_mirror_support x the estimate's agreeing matches, or the best far motion among the rest at least
+    # max_rival_support x; RANSAC with contest_iterations on the same matches (0: no contest)
+    max_mirror_support: float = 0.8
+    max_rival_support: float = 0.8
+    contest_iterations: int = 20000
     # "ransac" (the paper's protocol: N sampled points, Open3D RANSAC) | "lgr" (local-to-global registration on
     # device, registration.lgr: every superpoint match, no sampling; the network's describer only)
     estimator: str = "ransac"
@@ -772,6 +778,7 @@ FIELD_RULES: dict[tuple[str, str], tuple] = {
     ("eval", "min_inlier_ratio"): _rule(lambda v: 0 <= v <= 1, "must be in [0, 1]"),
     ("eval", "min_fitness"): _rule(lambda v: 0 <= v <= 1, "must be in [0, 1]"),
     ("eval", "min_spread"): _rule(lambda v: 0 <= v <= 1, "must be in [0, 1]"),
+    ("eval", "max_mirror_support"): _POS, ("eval", "max_rival_support"): _POS, ("eval", "contest_iterations"): _NONNEG,
     ("train", "adam_b1"): _rule(lambda v: 0 <= v < 1, "must be in [0, 1)"),
     ("train", "adam_b2"): _rule(lambda v: 0 <= v < 1, "must be in [0, 1)"),
     ("train", "momentum"): _rule(lambda v: 0 <= v < 1, "must be in [0, 1)"), ("train", "lr_decay"): _UNIT,

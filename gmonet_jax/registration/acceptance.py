@@ -13,7 +13,13 @@ own internal radius:
    ``min_spread`` of the largest (square root of the eigenvalue ratio). Matches that agree only on one plane fix
    no rigid transform - any slide or turn in the plane, or a mirror image of the scan through it, agrees as
    well - and a wrong transform of an indoor scan readily lines up one wall or the floor;
-4. at least ``min_fitness`` of the source cloud lies within the distance of the target after it.
+4. at least ``min_fitness`` of the source cloud lies within the distance of the target after it;
+5. no rival explains the matches about as well (:func:`contest`, RANSAC on the same matches with
+   ``contest_iterations``): neither the best *mirror-image* transform (a reflection and a motion: a mirrored
+   copy of a scan, or a nearly symmetric room, is explained by it better than by any motion) with at least
+   ``max_mirror_support`` times the estimate's agreeing matches, nor the best motion among the matches that do not
+   agree with the estimate, far from it, with at least ``max_rival_support`` times as many - a wrong estimate of
+   a low-overlap pair is one chance consensus among several, a right one stands out.
 
 The thresholds are ``EvalConfig.min_inliers / min_inlier_ratio / min_fitness`` (the values and why:
 docs/interpretation.md, "Acceptance"). :func:`judge` is used by ``gmonet_jax.register`` (``found``), the
@@ -27,7 +33,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-__all__ = ["Acceptance", "Verdict", "judge", "principal_spread"]
+__all__ = ["Acceptance", "Contest", "Verdict", "contest", "judge", "principal_spread"]
 
 
 @dataclass(frozen=True)
@@ -39,6 +45,9 @@ class Acceptance:
     min_inlier_ratio: float = 0.002
     min_spread: float = 0.1
     min_fitness: float = 0.05
+    max_mirror_support: float = 0.8
+    max_rival_support: float = 0.8
+    contest_iterations: int = 20000  # 0: no contest (criterion 5 off)
 
     @classmethod
     def from_eval(cls, eval_cfg, distance: float | None = None, **overrides) -> Acceptance:
@@ -46,7 +55,9 @@ class Acceptance:
         ``overrides`` that are None keep the config's value."""
         values = dict(distance=eval_cfg.ransac_distance if distance is None else distance,
                       min_inliers=eval_cfg.min_inliers, min_inlier_ratio=eval_cfg.min_inlier_ratio,
-                      min_spread=eval_cfg.min_spread, min_fitness=eval_cfg.min_fitness)
+                      min_spread=eval_cfg.min_spread, min_fitness=eval_cfg.min_fitness,
+                      max_mirror_support=eval_cfg.max_mirror_support, max_rival_support=eval_cfg.max_rival_support,
+                      contest_iterations=eval_cfg.contest_iterations)
         values.update({k: v for k, v in overrides.items() if v is not None})
         return cls(**values)
 
@@ -103,8 +114,62 @@ def judge(transform: np.ndarray, src_corr: np.ndarray, ref_corr: np.ndarray, fit
                    f"(min_fitness {acceptance.min_fitness:g})")
     else:
         failure = None
+        if acceptance.contest_iterations > 0:
+            rivals = contest(src, ref, agree, t, acceptance.distance, acceptance.contest_iterations)
+            if rivals.mirror >= acceptance.max_mirror_support * count:
+                failure = (f"a mirror image of the source explains the matches as well ({rivals.mirror} agree with "
+                           f"it, {count} with the estimate; max_mirror_support {acceptance.max_mirror_support:g}): "
+                           "a mirrored scan, or a scene too symmetric to tell")
+            elif rivals.rival_far and rivals.rival >= acceptance.max_rival_support * count:
+                failure = (f"ambiguous: another motion, far from the estimate, explains {rivals.rival} of the other "
+                           f"matches against its {count} (max_rival_support {acceptance.max_rival_support:g})")
     return Verdict(failure is None, failure, count, total, float(ratio), spread, float(fitness), float(inlier_rmse),
                    agree)
+
+
+class Contest(NamedTuple):
+    """The rivals of an estimate among its matches (:func:`contest`): agreeing-match counts and transforms."""
+
+    mirror: int  # matches agreeing with the best mirror-image transform
+    mirror_transform: np.ndarray  # (4, 4) improper: it maps the *reflected* source (x -> -x) onto the target
+    rival: int  # matches agreeing with the best motion found among the estimate's non-agreeing matches
+    rival_transform: np.ndarray
+    rival_far: bool  # whether that motion is far from the estimate (so it is a real rival, not the same answer)
+
+
+#: a rival motion is "far" when it turns the matches' source centroid's neighbourhood by more than this (degrees)
+#: or moves the centroid by more than this many distances
+RIVAL_DEGREES, RIVAL_DISTANCES = 10.0, 3.0
+
+
+def _consensus(src: np.ndarray, ref: np.ndarray, distance: float, iterations: int, seed: int) -> tuple[int, np.ndarray]:
+    from gmonet_jax.registration.ransac import RansacSettings, ransac_correspondences
+
+    if len(src) < 3:
+        return 0, np.eye(4)
+    idx = np.arange(len(src))
+    res = ransac_correspondences(src, ref, np.stack([idx, idx], 1),
+                                 RansacSettings(distance=distance, iterations=iterations), seed=seed)
+    return (res.num_inliers if res.found else 0), res.transform
+
+
+def contest(src_corr: np.ndarray, ref_corr: np.ndarray, agree: np.ndarray, transform: np.ndarray,
+            distance: float, iterations: int = 20000, seed: int = 0) -> Contest:
+    """The estimate's two rivals on its own matches: RANSAC (``iterations``, at ``distance``) over the matches
+    with the source reflected (the best mirror-image transform), and over the matches that do not ``agree`` with
+    ``transform`` (the best other motion). Args: (K, 3) match coordinates, (K,) bool, (4, 4)."""
+    src = np.asarray(src_corr, np.float64).reshape(-1, 3)
+    ref = np.asarray(ref_corr, np.float64).reshape(-1, 3)
+    mirror, mirror_t = _consensus(src * np.array([-1.0, 1.0, 1.0]), ref, distance, iterations, seed)
+    rest = ~np.asarray(agree, bool)
+    rival, rival_t = _consensus(src[rest], ref[rest], distance, iterations, seed + 1)
+    t = np.asarray(transform, np.float64)
+    c = src.mean(0) if len(src) else np.zeros(3)
+    moved = np.linalg.norm((rival_t[:3, :3] @ c + rival_t[:3, 3]) - (t[:3, :3] @ c + t[:3, 3]))
+    turn = rival_t[:3, :3] @ t[:3, :3].T
+    angle = np.degrees(np.arccos(np.clip((np.trace(turn) - 1.0) / 2.0, -1.0, 1.0)))
+    far = bool(rival > 0 and (angle > RIVAL_DEGREES or moved > RIVAL_DISTANCES * distance))
+    return Contest(int(mirror), mirror_t, int(rival), rival_t, far)
 
 
 def principal_spread(points: np.ndarray) -> float:

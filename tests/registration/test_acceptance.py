@@ -119,3 +119,37 @@ def test_evaluation_reports_found_and_wrong_of_found(tmp_path):
     if found:
         assert summary["false_found_rate"] == sum(not r.success for r in found) / len(found)
     assert "found (%)" in report.table() and "wrong of found (%)" in report.table()
+
+
+def test_contest_refuses_a_mirror_image_and_an_ambiguous_estimate():
+    """Criterion 5. (a) Matches of a mirrored scan: a motion lines up a part of them (here the 60 on a symmetric
+    slab), but a mirror-image transform explains all 300 - refused. (b) Two motions far apart, each explaining
+    150 matches: whichever is the estimate, the other is a rival as strong - refused as ambiguous. (c) One motion
+    explaining 150 and chance among the rest: accepted, with the contest's numbers showing why."""
+    from gmonet_jax.registration.acceptance import contest
+
+    rng = np.random.default_rng(7)
+    flip = np.diag([-1.0, 1.0, 1.0])
+    src = rng.uniform(-2, 2, (400, 3))
+    ref = rng.uniform(-2, 2, (400, 3))
+    ref[:300] = src[:300] @ flip.T  # a mirrored copy: ref = reflection of src
+    src[:60, 0] = rng.normal(0, 0.003, 60)  # 60 of them on the mirror plane x = 0, where the identity agrees too
+    ref[:60] = src[:60] @ flip.T
+    v = judge(np.eye(4), src, ref, 0.4, 0.02, Acceptance(0.05, min_spread=0.0))
+    assert not v.found and "mirror image" in v.failure, v.failure
+
+    t1 = make_transform(random_rotation(rng), rng.uniform(-1, 1, 3))
+    t2 = make_transform(random_rotation(rng), rng.uniform(-1, 1, 3))
+    src = rng.uniform(-2, 2, (600, 3))
+    ref = rng.uniform(-2, 2, (600, 3))
+    ref[:150] = apply_transform(src[:150], t1)
+    ref[150:300] = apply_transform(src[150:300], t2)
+    v = judge(t1, src, ref, 0.4, 0.02, Acceptance(0.05))
+    assert not v.found and "ambiguous" in v.failure, v.failure
+
+    ref[150:300] = rng.uniform(-2, 2, (150, 3))
+    v = judge(t1, src, ref, 0.4, 0.02, Acceptance(0.05))
+    assert v.found, v.failure
+    c = contest(src, ref, v.agree, t1, 0.05)
+    assert c.mirror < 0.8 * v.num_inliers and c.rival < 0.8 * v.num_inliers
+    assert judge(t1, src, ref, 0.4, 0.02, Acceptance(0.05, contest_iterations=0)).found  # contest off
