@@ -73,3 +73,17 @@ def test_the_shipped_file_matches_its_config():
     expected = checkpoint.param_shapes(gmonet.init_params(jax.random.PRNGKey(0), cfg.model))
     assert checkpoint.param_shapes(params) == expected
     assert (SHIPPED_DIR / "indoor.npz").stat().st_size < 25 * 2**20
+
+
+@pytest.mark.skipif(not (SHIPPED_DIR / "indoor.npz").is_file(), reason="no shipped indoor model in this checkout")
+def test_the_shipped_model_registers_the_real_pair_0_1(real_3dmatch):
+    """The shipped weights by name on the real redkitchen pair 0-1: within 5 deg and 10 cm of the truth."""
+    import gmonet_jax
+    from gmonet_jax.geometry import relative_rotation_error
+
+    pair = np.load(real_3dmatch / "7-scenes-redkitchen__0__1.npz")
+    res = gmonet_jax.register(pair["src"].astype(np.float64), pair["ref"].astype(np.float64), checkpoint="indoor")
+    gt = pair["transform"]
+    assert res.found, res.failure
+    assert relative_rotation_error(res.transformation[:3, :3], gt[:3, :3]) < 5.0
+    assert np.linalg.norm(res.transformation[:3, 3] - gt[:3, 3]) < 0.10
