@@ -110,7 +110,7 @@ def test_kitti_make_batch_with_calibrated_limits(kitti):
     src, ref = grid_subsample(z["src"], 0.3), grid_subsample(z["ref"], 0.3)
     cfg = get_config("kitti").data
     s = PairSample(src=src, ref=ref, transform=z["transform"], meta={"index": 0})
-    with pytest.raises(ValueError, match="calibrate_neighbor_limits"):
+    with pytest.raises(ValueError, match="give one neighbour limit per stage"):
         make_batch(s, cfg, training=False)
     cfg = cfg.replace(neighbor_limits=calibrate_neighbor_limits([(src, ref)], cfg))
     assert len(cfg.neighbor_limits) == 5 and min(cfg.neighbor_limits) > 10
