@@ -268,8 +268,8 @@ class EvalConfig(_Replace):
     # consistency: points per cloud that are matched (more than a cloud has: every point), which ones - drawn in
     # proportion to the predicted overlap ("sample", interest-point sampling with a fixed seed) or the highest
     # ("overlap") - and what they are matched to: the other cloud's candidates ("candidates": one candidates x
-    # candidates product) or all its points ("all"). The defaults are 10x faster than RANSAC on a CPU at equal or
-    # better recall; 8192 / "all" matches every point both ways (docs/benchmarks.md, docs/interpretation.md)
+    # candidates product) or all its points ("all"). The defaults are chosen for speed at RANSAC's recall or better;
+    # 8192 / "all" matches every point both ways (docs/benchmarks.md, docs/interpretation.md)
     lgr_candidates: int = 2000
     lgr_candidate_by: str = "sample"
     lgr_match_to: str = "candidates"
@@ -297,7 +297,7 @@ class EvalConfig(_Replace):
     lgr_mutual: bool = True
     # the harness (registration.evaluate, estimator "lgr"): pairs whose network outputs are made before LGR
     # registers them one after another. No result depends on it; the timings do: on XLA's CPU backend the network
-    # releases its temporary memory (~170 MB, 12-15 ms) after its outputs are ready, which lands on whatever runs
+    # releases its temporary memory (~170 MB) after its outputs are ready, which lands on whatever runs
     # next - with chunks that is the next pair's network call, not LGR (docs/benchmarks.md). 1: pair by pair
     lgr_chunk: int = 16
 

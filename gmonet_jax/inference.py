@@ -73,8 +73,8 @@ class NetworkDescriber:
                            ) -> list[tuple[Registration, float, float]]:
         """:meth:`register_lgr` of several pairs: every pair's network call first, then LGR on each, one after
         another. The results are those of :meth:`register_lgr`; the LGR seconds are LGR's own: the network
-        releases its temporary memory after its outputs are ready (on XLA's CPU backend a 12-15 ms unmap of
-        ~170 MB on a runtime thread), which slows whatever runs next - here the next pair's network call."""
+        releases its temporary memory after its outputs are ready (on XLA's CPU backend an unmap of ~170 MB on a
+        runtime thread), which slows whatever runs next - here the next pair's network call."""
         ec = with_learned_eval(eval_cfg or self.cfg.eval, self.cfg.eval)
         described = []
         for sample in samples:

@@ -400,7 +400,7 @@ def _group_sequential(items, share: int, ladder, fine_level: int = 0):
         if len(group) < share:
             continue
         lengths = np.concatenate([np.asarray(b.lengths) for _, b in group])  # (2 * share, L)
-        if distributed.process_count() > 1:  # one small all-gather per step: 1.3 ms on gloo here (0.03 % of a step)
+        if distributed.process_count() > 1:  # one small all-gather per step (a negligible share of a step)
             lengths = np.asarray(multihost_utils.process_allgather(lengths)).reshape(-1, lengths.shape[-1])
         levels = choose_budget(list(lengths), ladder)
         budget = tuple(levels) + (levels[-1], group[0][1].budget()[-1])

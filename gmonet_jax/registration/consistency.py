@@ -90,8 +90,7 @@ def _mutual_argmax(a: jax.Array, a_mask: jax.Array, b: jax.Array, b_mask: jax.Ar
                    ) -> tuple[jax.Array, jax.Array]:
     """Unit (P, D), (P,), unit (Q, D), (Q,) -> (each a row's most similar real b row (P,), each b row's most similar
     real a row (Q,)), in equal blocks of at most ``chunk`` of a's rows: memory ~ chunk x Q, not P x Q (it matters
-    under vmap), and blocks of ~500 rows are the fastest on XLA's CPU backend (2000 x 2000: 4.3 ms against 5.0 ms
-    in blocks of 256 and 5.9 ms in one)."""
+    under vmap), and blocks of ~500 rows are the fastest on XLA's CPU backend (measured: docs/benchmarks-history.md)."""
     p = a.shape[0]
     chunk = _balanced_chunk(p, chunk)
 
@@ -125,7 +124,7 @@ def candidate_indices(scores: jax.Array, mask: jax.Array, num: int, by: str = "o
         return jax.lax.top_k(jnp.where(mask, scores, -jnp.inf), num)[1]
     if by == "sample":
         # a concrete key (a fixed seed) is drawn once while tracing, a constant of the compiled function (threefry
-        # costs ~0.2 ms per cloud on XLA's CPU backend); a traced key is drawn in the function as usual
+        # is not free on XLA's CPU backend); a traced key is drawn in the function as usual
         with jax.ensure_compile_time_eval():
             key = jax.random.PRNGKey(0) if key is None else key
             gumbel = jax.random.gumbel(key, scores.shape, jnp.float32)
@@ -232,8 +231,8 @@ def _first_true(mask: jax.Array, k: int, block: int = 32) -> tuple[jax.Array, ja
     puts the lower index first among equal values), without the sort: an inclusive running count per row, then
     a binary search per slot. The count is two matrix products with triangular matrices of ones (within blocks
     of ``block`` columns, then over the blocks; exact: integers below 2^24), which XLA's CPU backend runs on
-    every core - its cumsum is a windowed reduction and a log-depth scan gets fused into its producer. 256
-    seeds' pools, 2048 -> 64: 1.2 ms against top_k's 2.7 ms."""
+    every core - its cumsum is a windowed reduction and a log-depth scan gets fused into its producer - and beats
+    top_k there (docs/benchmarks-history.md)."""
     r, d = mask.shape
     m = jnp.concatenate([mask, jnp.zeros((r, -d % block), bool)], axis=1).astype(jnp.float32).reshape(r, -1, block)
     nb = m.shape[1]

@@ -82,7 +82,7 @@ def weighted_kabsch(src: jax.Array, ref: jax.Array, weights: jax.Array, rank_tol
 def squared_residuals(rot: jax.Array, t: jax.Array, src: jax.Array, ref: jax.Array) -> jax.Array:
     """|R src_i + t - ref_i|^2 of (C, 3) correspondences under (..., 3, 3) rotations and (..., 3) translations ->
     (..., C). Written out per coordinate: a batched (C, 3) x (3, 3) product is a slow call on XLA's CPU backend,
-    these nine multiply-adds fuse into one pass (256 hypotheses x 3000 correspondences: 8.6 ms -> 0.7 ms)."""
+    these nine multiply-adds fuse into one pass."""
     total = 0.0
     for i in range(3):
         e = (rot[..., i, 0, None] * src[:, 0] + rot[..., i, 1, None] * src[:, 1] + rot[..., i, 2, None] * src[:, 2]

@@ -26,8 +26,8 @@ def _pad_rows(x: np.ndarray, multiple: int) -> np.ndarray:
 def first_argmax(x: jax.Array, axis: int) -> jax.Array:
     """``jnp.argmax(x, axis)`` (int32; the first index among equal maxima, as argmax) as two plain reductions: the
     maximum, then the smallest index holding it (a float max of negated indices). XLA's CPU backend runs argmax as
-    a scalar loop over (value, index) pairs, 5-10x slower than these vectorised passes: a 1500 x 1500 similarity's
-    row and column argmax fall from 13 ms to 3 ms (docs/benchmarks.md).
+    a scalar loop over (value, index) pairs, several times slower than these vectorised passes
+    (docs/benchmarks-history.md).
 
     ``x`` must be finite and a materialised array - a matrix product's output, say - not an elementwise
     expression: XLA may fuse such an expression into both reductions and evaluate it twice with different rounding
