@@ -1,0 +1,54 @@
+"""experiments.ablation: variants x seeds trained and evaluated alike, resumable, its table read from the runs."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from experiments import ablation
+
+
+def _args(root, workdir, *extra):
+    return ["--preset", "test", "--variants", "baseline,mbm", "--seeds", "0", "--workdir", str(workdir),
+            "--max-steps", "2", "--synthetic-root", str(root), "--eval-pairs", "2", "--samples", "250",
+            "--estimators", "ransac", "--real-pairs", "none", "--train-arg=--workers", "--train-arg=0",
+            "--train-arg=--val-rr-pairs", "--train-arg=0", *extra]
+
+
+def test_two_variants_train_evaluate_resume_and_tabulate(tiny_synthetic_root, tmp_path, monkeypatch, capsys):
+    wd = tmp_path / "abl"
+    result = ablation.main(_args(tiny_synthetic_root, wd))
+    # only the loss switches differ between the variants' runs
+    base = json.loads((wd / "baseline-s0" / "config.json").read_text())
+    mbm = json.loads((wd / "mbm-s0" / "config.json").read_text())
+    assert (base["loss"]["use_pgm"], base["loss"]["use_mbm"], mbm["loss"]["use_pgm"], mbm["loss"]["use_mbm"]) == (
+        False, False, False, True)
+    assert {k: v for k, v in base.items() if k != "loss"} == {k: v for k, v in mbm.items() if k != "loss"}
+    # the table's numbers are the per-run evaluation files'
+    for v in ("baseline", "mbm"):
+        own = json.loads((wd / f"{v}-s0" / "ablation_eval.json").read_text())
+        run = result["runs"][v]["0"]
+        assert run["rr"] == own and run["steps"] == 2 and run["wall_s"] > 0
+    written = json.loads((wd / "ablation.json").read_text())
+    assert written["runs"] == result["runs"]
+    md = (wd / "ablation.md").read_text()
+    rr = 100 * result["runs"]["mbm"]["0"]["rr"]["synthetic 3DMatch"]["ransac"]["250"]
+    assert f"| mbm | {rr:.1f} ({rr:.1f}-{rr:.1f})" in md and "Table II" in md
+    assert (wd / "ablation.png").stat().st_size > 10_000
+
+    # an existing workdir needs --resume; with it, finished runs are neither retrained nor re-evaluated, and a
+    # run whose evaluation is missing is evaluated again
+    with pytest.raises(SystemExit, match="--resume"):
+        ablation.main(_args(tiny_synthetic_root, wd))
+    (wd / "mbm-s0" / "ablation_eval.json").unlink()
+    monkeypatch.setattr(ablation.subprocess, "run", lambda *a, **k: pytest.fail("a finished run was retrained"))
+    again = ablation.main(_args(tiny_synthetic_root, wd, "--resume"))
+    assert again["runs"] == result["runs"]
+
+
+def test_bad_options_are_one_line(tmp_path):
+    with pytest.raises(SystemExit, match="unknown \\['nope'\\]"):
+        ablation.main(["--workdir", str(tmp_path), "--variants", "baseline,nope"])
+    with pytest.raises(SystemExit, match="estimators"):
+        ablation.main(["--workdir", str(tmp_path), "--estimators", "icp"])
