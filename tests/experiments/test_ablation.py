@@ -16,6 +16,7 @@ def _args(root, workdir, *extra):
             "--train-arg=--val-rr-pairs", "--train-arg=0", *extra]
 
 
+@pytest.mark.slow  # two training subprocesses: ~65 s of CPU
 def test_two_variants_train_evaluate_resume_and_tabulate(tiny_synthetic_root, tmp_path, monkeypatch, capsys):
     wd = tmp_path / "abl"
     result = ablation.main(_args(tiny_synthetic_root, wd))
