@@ -275,7 +275,7 @@ def register(source: Any, target: Any, *, checkpoint: str | Path | None = None, 
         centred = refine_icp(src, ref, centred, settings.distance)
     fitness, rmse = alignment_fitness(src, ref, centred, acceptance.distance)
     verdict = judge(centred, reg.src_corr, reg.ref_corr, fitness, rmse, acceptance, hypothesis=reg.ransac.found,
-                    no_hypothesis=no_hypothesis)
+                    no_hypothesis=no_hypothesis, rivals=reg.rivals)
     seconds["refine_evaluate"] = time.perf_counter() - t0
     corr = np.stack([reg.src_index[verdict.agree], reg.ref_index[verdict.agree]], axis=1).astype(np.int64)
     return RegistrationResult(

@@ -77,8 +77,8 @@ class Verdict(NamedTuple):
 
 
 def judge(transform: np.ndarray, src_corr: np.ndarray, ref_corr: np.ndarray, fitness: float, inlier_rmse: float,
-          acceptance: Acceptance, *, hypothesis: bool = True, no_hypothesis: str = "the estimator found no hypothesis"
-          ) -> Verdict:
+          acceptance: Acceptance, *, hypothesis: bool = True, no_hypothesis: str = "the estimator found no hypothesis",
+          rivals=()) -> Verdict:
     """Judge ``transform`` (4, 4, src -> ref) by the criteria of the module docstring.
 
     Args:
@@ -87,6 +87,7 @@ def judge(transform: np.ndarray, src_corr: np.ndarray, ref_corr: np.ndarray, fit
       fitness, inlier_rmse: the full clouds' evaluation at ``acceptance.distance`` (``ransac.alignment_fitness``).
       acceptance: the thresholds.
       hypothesis: False when the estimator returned no hypothesis at all (``no_hypothesis`` is then the failure).
+      rivals: transforms the estimator found far from its estimate, for criterion 5 (:func:`contest`).
     """
     src = np.asarray(src_corr, np.float64).reshape(-1, 3)
     ref = np.asarray(ref_corr, np.float64).reshape(-1, 3)
@@ -115,13 +116,13 @@ def judge(transform: np.ndarray, src_corr: np.ndarray, ref_corr: np.ndarray, fit
     else:
         failure = None
         if acceptance.contest_iterations > 0:
-            rivals = contest(src, ref, agree, t, acceptance.distance, acceptance.contest_iterations)
-            if rivals.mirror >= acceptance.max_mirror_support * count:
-                failure = (f"a mirror image of the source explains the matches as well ({rivals.mirror} agree with "
+            rival_test = contest(src, ref, agree, t, acceptance.distance, acceptance.contest_iterations, rivals=rivals)
+            if rival_test.mirror >= acceptance.max_mirror_support * count:
+                failure = (f"a mirror image of the source explains the matches as well ({rival_test.mirror} agree with "
                            f"it, {count} with the estimate; max_mirror_support {acceptance.max_mirror_support:g}): "
                            "a mirrored scan, or a scene too symmetric to tell")
-            elif rivals.rival_far and rivals.rival >= acceptance.max_rival_support * count:
-                failure = (f"ambiguous: another motion, far from the estimate, explains {rivals.rival} of the other "
+            elif rival_test.rival_far and rival_test.rival >= acceptance.max_rival_support * count:
+                failure = (f"ambiguous: another motion, far from the estimate, explains {rival_test.rival} of the other "
                            f"matches against its {count} (max_rival_support {acceptance.max_rival_support:g})")
     return Verdict(failure is None, failure, count, total, float(ratio), spread, float(fitness), float(inlier_rmse),
                    agree)
@@ -154,10 +155,12 @@ def _consensus(src: np.ndarray, ref: np.ndarray, distance: float, iterations: in
 
 
 def contest(src_corr: np.ndarray, ref_corr: np.ndarray, agree: np.ndarray, transform: np.ndarray,
-            distance: float, iterations: int = 20000, seed: int = 0) -> Contest:
+            distance: float, iterations: int = 20000, seed: int = 0, rivals=()) -> Contest:
     """The estimate's two rivals on its own matches: RANSAC (``iterations``, at ``distance``) over the matches
-    with the source reflected (the best mirror-image transform), and over the matches that do not ``agree`` with
-    ``transform`` (the best other motion). Args: (K, 3) match coordinates, (K,) bool, (4, 4)."""
+    with the source reflected (the best mirror-image transform), and the best other motion - RANSAC over the
+    matches that do not ``agree`` with ``transform``, or one of ``rivals`` (transforms the estimator itself found
+    far from its estimate: LGR's best such hypothesis), whichever more matches agree with at ``distance``.
+    Args: (K, 3) match coordinates, (K,) bool, (4, 4), a sequence of (4, 4)."""
     src = np.asarray(src_corr, np.float64).reshape(-1, 3)
     ref = np.asarray(ref_corr, np.float64).reshape(-1, 3)
     mirror, mirror_t = _consensus(src * np.array([-1.0, 1.0, 1.0]), ref, distance, iterations, seed)
@@ -165,10 +168,18 @@ def contest(src_corr: np.ndarray, ref_corr: np.ndarray, agree: np.ndarray, trans
     rival, rival_t = _consensus(src[rest], ref[rest], distance, iterations, seed + 1)
     t = np.asarray(transform, np.float64)
     c = src.mean(0) if len(src) else np.zeros(3)
-    moved = np.linalg.norm((rival_t[:3, :3] @ c + rival_t[:3, 3]) - (t[:3, :3] @ c + t[:3, 3]))
-    turn = rival_t[:3, :3] @ t[:3, :3].T
-    angle = np.degrees(np.arccos(np.clip((np.trace(turn) - 1.0) / 2.0, -1.0, 1.0)))
-    far = bool(rival > 0 and (angle > RIVAL_DEGREES or moved > RIVAL_DISTANCES * distance))
+
+    def is_far(other):
+        moved = np.linalg.norm((other[:3, :3] @ c + other[:3, 3]) - (t[:3, :3] @ c + t[:3, 3]))
+        angle = np.degrees(np.arccos(np.clip((np.trace(other[:3, :3] @ t[:3, :3].T) - 1.0) / 2.0, -1.0, 1.0)))
+        return bool(angle > RIVAL_DEGREES or moved > RIVAL_DISTANCES * distance)
+
+    far = bool(rival > 0 and is_far(rival_t))
+    for other in rivals:
+        other = np.asarray(other, np.float64)
+        n = int(np.sum(np.linalg.norm(src @ other[:3, :3].T + other[:3, 3] - ref, axis=1) < distance))
+        if is_far(other) and (n > rival or not far):
+            rival, rival_t, far = n, other, True
     return Contest(int(mirror), mirror_t, int(rival), rival_t, far)
 
 

@@ -110,6 +110,7 @@ class Registration(NamedTuple):
     ref_corr: np.ndarray  # (K, 3)
     src_index: np.ndarray  # (K,) their rows in the description's src_points
     ref_index: np.ndarray  # (K,) rows in ref_points
+    rivals: tuple = ()  # (4, 4) transforms the estimator found far from its estimate (LGR: its best such one)
 
 
 def register_description(desc: Description, num_samples: int | None, settings: RansacSettings, *,
@@ -157,7 +158,8 @@ def lgr_registration(result, corr) -> Registration:
     est = RansacResult(np.asarray(result.transform, np.float64), float("nan"), float("nan"),
                        int(result.num_inliers), int(keep.sum()), bool(result.ok))
     idx = np.arange(len(src))
-    return Registration(est, src, ref, idx, idx)
+    rivals = (np.asarray(result.rival, np.float64),) if bool(getattr(result, "rival_ok", False)) else ()
+    return Registration(est, src, ref, idx, idx, rivals)
 
 
 #: the sample count under which an estimator without sampling (LGR: every superpoint match) is reported
@@ -436,7 +438,8 @@ def _evaluate_pair(k: int, sample: PairSample, label: str, info, describe_fn, ev
                 estimator_s.append(time.perf_counter() - t0)
             est = reg.ransac.transform
             fitness, rmse = alignment_fitness(sample.src, sample.ref, est, acceptance.distance)
-            verdict = judge(est, reg.src_corr, reg.ref_corr, fitness, rmse, acceptance, hypothesis=reg.ransac.found)
+            verdict = judge(est, reg.src_corr, reg.ref_corr, fitness, rmse, acceptance, hypothesis=reg.ransac.found,
+                            rivals=reg.rivals)
             if criterion == "kitti":
                 ok, err, crit = metrics.kitti_success(est, gt), float("nan"), "kitti"
             elif info is not None:

@@ -35,6 +35,10 @@ class LGRResult(NamedTuple):
     num_inliers: () int32, correspondences within the acceptance radius under ``transform``.
     inlier_mask: (C,) bool over the flattened correspondences (group-major).
     best_group:  () int32, the group whose hypothesis won.
+    rival:       (4, 4) the best-scoring hypothesis far from ``transform`` (:data:`RIVAL_DEGREES` /
+                 :data:`RIVAL_RADII` at the correspondences' centroid), which the acceptance test weighs against
+                 it; the identity when ``rival_ok`` is False (no such hypothesis).
+    rival_ok:    () bool.
     """
 
     transform: jax.Array
@@ -42,6 +46,13 @@ class LGRResult(NamedTuple):
     num_inliers: jax.Array
     inlier_mask: jax.Array
     best_group: jax.Array
+    rival: jax.Array
+    rival_ok: jax.Array
+
+
+#: a hypothesis is a rival of the estimate when it turns by more than this many degrees from it, or moves the
+#: correspondences' centroid by more than this many acceptance radii (registration.acceptance uses the same)
+RIVAL_DEGREES, RIVAL_RADII = 10.0, 3.0
 
 
 def to_transform(rotation: jax.Array, translation: jax.Array) -> jax.Array:
@@ -153,7 +164,18 @@ def lgr(src: jax.Array, ref: jax.Array, weights: jax.Array, acceptance_radius: f
     count = jnp.sum(mask).astype(jnp.int32)
     ok = ok & (jnp.max(scores) >= 0) & (count >= min_inliers)
     transform = jnp.where(ok, to_transform(rot, t), jnp.eye(4, dtype=rot.dtype))
-    return LGRResult(transform=transform, ok=ok, num_inliers=count, inlier_mask=mask, best_group=best)
+
+    # the best hypothesis far from the estimate: the estimate's rival in the acceptance test
+    centre = jnp.sum(jnp.where(valid[:, None], flat_s, 0.0), 0) / jnp.maximum(jnp.sum(valid), 1)
+    cos = (jnp.einsum("gij,ij->g", rots, rot) - 1.0) / 2.0  # trace(R_g R^T) = sum(R_g * R)
+    moved = jnp.linalg.norm(jnp.einsum("gij,j->gi", rots, centre) + ts - (rot @ centre + t), axis=-1)
+    far = (cos < jnp.cos(jnp.deg2rad(RIVAL_DEGREES))) | (moved > RIVAL_RADII * acceptance_radius)
+    rival_scores = jnp.where(far & oks, scores, -1.0)
+    r = jnp.argmax(rival_scores)
+    rival_ok = ok & (rival_scores[r] > 0)
+    rival = jnp.where(rival_ok, to_transform(rots[r], ts[r]), jnp.eye(4, dtype=rot.dtype))
+    return LGRResult(transform=transform, ok=ok, num_inliers=count, inlier_mask=mask, best_group=best,
+                     rival=rival, rival_ok=rival_ok)
 
 
 class PatchCorrespondences(NamedTuple):

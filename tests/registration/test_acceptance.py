@@ -153,3 +153,9 @@ def test_contest_refuses_a_mirror_image_and_an_ambiguous_estimate():
     c = contest(src, ref, v.agree, t1, 0.05)
     assert c.mirror < 0.8 * v.num_inliers and c.rival < 0.8 * v.num_inliers
     assert judge(t1, src, ref, 0.4, 0.02, Acceptance(0.05, contest_iterations=0)).found  # contest off
+    assert judge(t1, src, ref, 0.4, 0.02, Acceptance(0.05), rivals=(t2,)).found  # a rival nothing agrees with
+    # the estimator's own rival (LGR's best far hypothesis) counts where the contest's RANSAC misses it
+    ref[150:300] = apply_transform(src[150:300], t2)
+    few = Acceptance(0.05, contest_iterations=1)
+    assert not judge(t1, src, ref, 0.4, 0.02, few, rivals=(t2,)).found
+    assert "ambiguous" in judge(t1, src, ref, 0.4, 0.02, few, rivals=(t2,)).failure

@@ -85,6 +85,23 @@ def test_lgr_recovers_a_rigid_transform_with_80_percent_outliers():
     assert bool(res.ok) and np.abs(np.asarray(res.transform) - transform).max() < 0.02
 
 
+def test_lgr_reports_its_best_far_hypothesis_as_the_rival():
+    """Four groups follow the true motion, three another one far from it: the estimate is the first, the rival
+    the second; with one motion only there is no rival."""
+    src, ref, w, transform, good = _grouped_problem(2, inlier_groups=4)
+    rot2, t2 = _rigid(99)
+    other = [g for g in range(src.shape[0]) if g not in set(good.tolist())][:3]
+    ref = ref.at[jnp.asarray(other)].set(src[jnp.asarray(other)] @ jnp.asarray(rot2, jnp.float32).T + t2)
+    res = lgr(src, ref, w, acceptance_radius=0.05)
+    np.testing.assert_allclose(np.asarray(res.transform), transform, atol=1e-4)
+    second = np.eye(4)
+    second[:3, :3], second[:3, 3] = rot2, t2
+    assert bool(res.rival_ok)
+    np.testing.assert_allclose(np.asarray(res.rival), second, atol=1e-4)
+    src, ref, w, _, _ = _grouped_problem(3, inlier_groups=20, groups=20)
+    assert not bool(lgr(src, ref, w, acceptance_radius=0.05).rival_ok)
+
+
 def test_lgr_refinement_that_stops_at_its_fixed_point_equals_every_step():
     """The refinement loop stops once the inlier set repeats; the estimate is that of running all the steps:
     an explicit loop of re-weighted Kabsch on the best hypothesis' inliers."""
