@@ -119,7 +119,8 @@ def judge(transform: np.ndarray, src_corr: np.ndarray, ref_corr: np.ndarray, fit
             rival_test = contest(src, ref, agree, t, acceptance.distance, acceptance.contest_iterations, rivals=rivals)
             if rival_test.mirror >= acceptance.max_mirror_support * count:
                 failure = (f"a mirror image of the source explains the matches as well ({rival_test.mirror} agree "
-                           f"with it, {count} with the estimate; max_mirror_support {acceptance.max_mirror_support:g}): "
+                           f"with it, {count} with the estimate; max_mirror_support "
+                           f"{acceptance.max_mirror_support:g}): "
                            "a mirrored scan, or a scene too symmetric to tell")
             elif rival_test.rival_far and rival_test.rival >= acceptance.max_rival_support * count:
                 failure = (f"ambiguous: another motion, far from the estimate, explains {rival_test.rival} of the "
