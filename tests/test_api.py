@@ -285,3 +285,38 @@ def test_a_mirrored_scan_is_never_a_registration(real_3dmatch):
     ref = pair["ref"].astype(np.float64)
     res = gmonet_jax.register(ref * np.array([-1.0, 1.0, 1.0]), ref, iterations=5000)
     assert not res.found and "one plane" in res.failure, (res.fitness, res.num_inliers, res.num_correspondences)
+
+
+def _fragment(folder, name: str, side: str):
+    return np.load(folder / f"{name}.npz")[side].astype(np.float64)
+
+
+@pytest.mark.parametrize("estimator", ["ransac", "lgr"])
+def test_found_is_never_a_wrong_answer_on_hard_real_inputs(real_3dmatch, tmp_path, estimator):
+    """The issue's probes: a real ~9 %-overlap pair (redkitchen fragments 34 -> 1) and a fragment against its own
+    mirror image, with both estimators (RANSAC on FPFH, LGR on an untrained network). Whatever comes back as
+    found is right (LGR's 177-degree-wrong estimate of the pair is refused as ambiguous: its best far hypothesis
+    has 16 agreeing matches against 19), and the mirror - which no motion explains - is never found."""
+    import jax
+
+    from gmonet_jax.checkpoint import export_numpy
+    from gmonet_jax.config import get_config
+    from gmonet_jax.geometry import relative_rotation_error
+    from gmonet_jax.model import gmonet
+
+    frag1 = _fragment(real_3dmatch, "7-scenes-redkitchen__1__4", "ref")
+    frag34 = _fragment(real_3dmatch, "7-scenes-redkitchen__0__34", "src")
+    t_1_0 = np.linalg.inv(np.load(real_3dmatch / "7-scenes-redkitchen__0__1.npz")["transform"])
+    gt = t_1_0 @ np.load(real_3dmatch / "7-scenes-redkitchen__0__34.npz")["transform"]  # 34 -> 1
+    kw = dict(iterations=5000)
+    if estimator == "lgr":
+        cfg = get_config("test")
+        kw = dict(estimator="lgr", checkpoint=export_numpy(gmonet.init_params(jax.random.PRNGKey(0), cfg.model),
+                                                           cfg, tmp_path / "m.npz"))
+    res = gmonet_jax.register(frag34, frag1, **kw)
+    if res.found:
+        est = res.transformation
+        assert relative_rotation_error(est[:3, :3], gt[:3, :3]) < 15.0
+        assert np.linalg.norm(est[:3, 3] - gt[:3, 3]) < 0.3
+    mirror = gmonet_jax.register(frag1 * np.array([-1.0, 1.0, 1.0]), frag1, **kw)
+    assert not mirror.found, (mirror.fitness, mirror.num_inliers, mirror.num_correspondences)
