@@ -382,10 +382,6 @@ def start_distributed(args, module: str, argv: list[str] | None, timeout_s: int 
     return None
 
 
-def quiet(*_args, **_kwargs) -> None:
-    """The console of every process but process 0 of a multi-process run."""
-
-
 def first_on_primary(fn):
     """``fn()`` on process 0, then on the others (e.g. generating a dataset cache that the others then find)."""
     from gmonet_jax import distributed

@@ -31,10 +31,10 @@ from experiments.common import (
     kill_hook,
     looks_like_3dmatch,
     nonneg_int,
-    quiet,
     shout,
     start_distributed,
 )
+from gmonet_jax.common import quiet
 
 # Heavy imports (JAX, the package's models and solvers, open3d, matplotlib) are made inside the functions that
 # use them, so that --help and a bad option answer at once (about 0.25 s): see experiments/__init__.py.

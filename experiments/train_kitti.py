@@ -38,11 +38,11 @@ from experiments.common import (
     kill_hook,
     nonneg_int,
     positive_int,
-    quiet,
     shout,
     start_distributed,
 )
 from experiments.eval_3dmatch import _clean
+from gmonet_jax.common import quiet
 from gmonet_jax.config import Config
 
 # Heavy imports (JAX, the package's models and solvers, open3d, matplotlib) are made inside the functions that

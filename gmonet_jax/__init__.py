@@ -1,6 +1,6 @@
 """gmonet_jax: GMONet point cloud registration in JAX/Flax (pip-only, CPU to multi-GPU)."""
 
-__version__ = "0.1.0"
+from gmonet_jax._version import __version__
 
 __all__ = ["CloudDescription", "RegistrationResult", "describe", "register", "__version__"]
 

@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from gmonet_jax import __version__
+from gmonet_jax._version import __version__
 from gmonet_jax.arguments import check_register_arguments
 from gmonet_jax.checkpoint import load_params
 from gmonet_jax.config import get_config, with_learned_eval

@@ -25,16 +25,12 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any
 
+from gmonet_jax.common import Replaceable
 from gmonet_jax.errors import InputError
 
 
-class _Replace:
-    def replace(self, **changes):
-        return dataclasses.replace(self, **changes)
-
-
 @dataclass(frozen=True)
-class DataConfig(_Replace):
+class DataConfig(Replaceable):
     """Host-side data pipeline: voxel pyramid, neighbour limits, labels, augmentation."""
 
     dataset: str = "3dmatch"  # "3dmatch" | "kitti" | "npz" | "synthetic"
@@ -77,7 +73,7 @@ class DataConfig(_Replace):
 
 
 @dataclass(frozen=True)
-class ModelConfig(_Replace):
+class ModelConfig(Replaceable):
     """KPConv backbone + geometric transformer + overlap heads (paper Sec. III-B, III-C, III-E)."""
 
     num_stages: int = 4
@@ -122,7 +118,7 @@ class ModelConfig(_Replace):
 
 
 @dataclass(frozen=True)
-class PGMOConfig(_Replace):
+class PGMOConfig(Replaceable):
     """Partial graph matching optimizer on superpoints (paper Sec. III-D, Algorithm 1)."""
 
     alpha: float = 0.01
@@ -138,7 +134,7 @@ class PGMOConfig(_Replace):
 
 
 @dataclass(frozen=True)
-class FGMOConfig(_Replace):
+class FGMOConfig(Replaceable):
     """Mini-batch full graph matching optimizer on fine points (paper Sec. III-F)."""
 
     alpha: float = 0.01
@@ -158,7 +154,7 @@ class FGMOConfig(_Replace):
 
 
 @dataclass(frozen=True)
-class LossConfig(_Replace):
+class LossConfig(Replaceable):
     """Loss weights and switches (paper Sec. III-G; ablation Table II)."""
 
     lambda_c: float = 1.0
@@ -191,7 +187,7 @@ class LossConfig(_Replace):
 
 
 @dataclass(frozen=True)
-class TrainConfig(_Replace):
+class TrainConfig(Replaceable):
     """Optimisation schedule (paper Sec. IV-A)."""
 
     learning_rate: float = 1e-4
@@ -228,7 +224,7 @@ class TrainConfig(_Replace):
 
 
 @dataclass(frozen=True)
-class EvalConfig(_Replace):
+class EvalConfig(Replaceable):
     """Registration protocol (reference-notes section 3)."""
 
     samples: tuple[int, ...] = (5000, 2500, 1000, 500, 250)
@@ -317,7 +313,7 @@ TRAIN_FGMO_EPSILON = 1.0
 
 
 @dataclass(frozen=True)
-class Config(_Replace):
+class Config(Replaceable):
     name: str = "3dmatch"
     data: DataConfig = field(default_factory=DataConfig)
     model: ModelConfig = field(default_factory=ModelConfig)

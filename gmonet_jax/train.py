@@ -42,6 +42,7 @@ from tqdm.auto import tqdm
 
 from gmonet_jax import distributed, losses
 from gmonet_jax.checkpoint import Checkpointer, WorkdirLock, prepare_workdir, read_newest_meta
+from gmonet_jax.common import quiet
 from gmonet_jax.config import Config, TrainConfig, config_differences, config_from_dict, config_to_dict
 from gmonet_jax.data.batch import Batch
 from gmonet_jax.data.loader import PairLoader, calibrate_budget_ladder, make_batch, repad_batch, stack_batches
@@ -288,10 +289,6 @@ def _metric_means(m: PairMetrics, extra: dict) -> dict[str, float]:
 # ----------------------------------------------------------------------------------------------------------
 
 
-def _quiet(*_args, **_kwargs) -> None:
-    """The log of every process but process 0."""
-
-
 class TrainingStopped(RuntimeError):
     """Raised when training cannot go on (e.g. too many non-finite steps in a row); the message says why."""
 
@@ -479,7 +476,7 @@ def train_and_evaluate(
 
     workdir = Path(workdir)
     primary = distributed.is_primary()  # several processes: process 0 owns the workdir's files and its lock
-    log = log if primary else _quiet
+    log = log if primary else quiet
     if distributed.process_count() > 1 and cfg.train.grouping != "sequential":
         log(f"[train] {distributed.process_count()} processes: train.grouping 'sequential' (each process builds its "
             "share of every global batch; the batches do not depend on the number of processes)")
@@ -761,7 +758,7 @@ def _train_locked(cfg, workdir: Path, train_source, val_source, *, resume, max_s
                   val_rr_pairs, progress, on_step, log, init_params=None) -> dict[str, Any]:
 
     if not distributed.is_primary():
-        log, progress = _quiet, False
+        log, progress = quiet, False
     run = _prepare_run(cfg, workdir, train_source, val_source, resume=resume, num_workers=num_workers,
                        val_pairs=val_pairs, log=log, init_params=init_params)
     tc = cfg.train

@@ -320,3 +320,11 @@ def test_found_is_never_a_wrong_answer_on_hard_real_inputs(real_3dmatch, tmp_pat
         assert np.linalg.norm(est[:3, 3] - gt[:3, 3]) < 0.3
     mirror = gmonet_jax.register(frag1 * np.array([-1.0, 1.0, 1.0]), frag1, **kw)
     assert not mirror.found, (mirror.fitness, mirror.num_inliers, mirror.num_correspondences)
+
+
+def test_the_version_is_pyprojects():
+    import tomllib
+    from pathlib import Path
+
+    meta = tomllib.loads((Path(__file__).resolve().parents[1] / "pyproject.toml").read_text())
+    assert gmonet_jax.__version__ == meta["project"]["version"]

@@ -45,6 +45,7 @@ from typing import Any
 import numpy as np
 from tqdm.auto import tqdm
 
+from gmonet_jax.common import Replaceable
 from gmonet_jax.data.sources import KittiSource, kitti_relative_transform, kitti_standard_pairs
 from gmonet_jax.data.synthetic.cache import cache_base_dir, ensure_dataset, write_directory_atomically
 from gmonet_jax.data.synthetic.mesh import RayCaster, TriangleSoup, box, cylinder, sphere
@@ -64,16 +65,8 @@ KITTI_TR = np.array([[0.0, -1.0, 0.0, 0.0],
                      [0.0, 0.0, 0.0, 1.0]])
 
 
-class _Replace:
-    def replace(self, **changes):
-        return dataclasses.replace(self, **changes)
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-
 @dataclass(frozen=True)
-class LidarConfig(_Replace):
+class LidarConfig(Replaceable):
     """Spinning multi-beam LiDAR (defaults: Velodyne HDL-64E as on the KITTI car). Angles in degrees, lengths in m.
 
     Attributes:
@@ -121,7 +114,7 @@ class LidarConfig(_Replace):
 
 
 @dataclass(frozen=True)
-class SyntheticLidarConfig(_Replace):
+class SyntheticLidarConfig(Replaceable):
     """What to generate (lengths in m).
 
     Attributes:
@@ -162,9 +155,6 @@ class SyntheticLidarConfig(_Replace):
 
     def splits(self) -> dict[str, tuple[int, ...]]:
         return {s: tuple(getattr(self, f"{s}_sequences")) for s in _SPLITS}
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
 
 
 DEFAULT_CONFIG = SyntheticLidarConfig()

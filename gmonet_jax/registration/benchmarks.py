@@ -16,6 +16,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from gmonet_jax.common import quiet
 from gmonet_jax.config import Config, get_config
 from gmonet_jax.data.sources import ThreeDMatchSource
 from gmonet_jax.inference import NetworkDescriber
@@ -29,12 +30,8 @@ _KEYS_3DMATCH = ("RR", "RR_pairs", "RRE", "RTE", "IR", "FMR")
 _KEYS_KITTI = ("RR", "RR_pairs", "RRE", "RTE", "RTE_cm", "IR", "FMR")
 
 
-def _quiet(*_args, **_kwargs) -> None:
-    pass
-
-
 def versus_fpfh_3dmatch(params, cfg: Config, root: str | Path, max_pairs: int | None = None, *,
-                        progress: bool = False, ladder=None, log: Callable = _quiet) -> dict[str, Any]:
+                        progress: bool = False, ladder=None, log: Callable = quiet) -> dict[str, Any]:
     """``{benchmark: {"pairs", "samples", "gmonet": {RR, ...}, "fpfh": {...}}}`` on the test split of the
     3DMatch-layout dataset at ``root`` (the first ``max_pairs`` pairs of each benchmark; None: all), at 1000
     sample points (the preset's largest count when 1000 is not one of them)."""
@@ -64,7 +61,7 @@ def versus_fpfh_3dmatch(params, cfg: Config, root: str | Path, max_pairs: int | 
 
 
 def versus_fpfh_kitti(params, cfg: Config, test_source: Callable[[float], Any], max_pairs: int | None = None, *,
-                      progress: bool = False, log: Callable = _quiet) -> dict[str, Any]:
+                      progress: bool = False, log: Callable = quiet) -> dict[str, Any]:
     """``{"samples", "pairs", "gmonet": {samples: {RR, ...}}, "fpfh": {...}}`` under the KITTI criterion;
     ``test_source(voxel)`` gives the test pairs read at that input voxel."""
 
