@@ -225,7 +225,7 @@ def main(argv: list[str] | None = None) -> dict:
                           features_name=features, progress=not args.no_progress and primary)
     except (FileNotFoundError, ValueError) as e:  # bad files / pairs: one clear line
         raise SystemExit(f"error: {e}") from None
-    from gmonet_jax.registration.benchmarks import kitti_results
+    from gmonet_jax.versus import kitti_results
 
     result = kitti_results(report)
     if not primary:  # the pairs were split over the processes; process 0 reports and writes

@@ -146,7 +146,7 @@ def main(argv=None) -> int:
         return 2
     if syn_root is not None and not args.no_eval:
         from gmonet_jax.checkpoint import load_checkpoint_params
-        from gmonet_jax.registration.benchmarks import versus_fpfh_3dmatch
+        from gmonet_jax.versus import versus_fpfh_3dmatch
 
         params, _, _ = load_checkpoint_params(args.workdir)
         ladder = tuple(tuple(c) for c in summary["ladder"])  # the training shapes: no new compiles

@@ -128,7 +128,7 @@ def main(argv=None) -> int:
     cfg = build_kitti_config(args.preset or ("kitti" if real else "kitti_cpu"), args.overrides, args.epochs)
     check_workdir(args)
     from gmonet_jax.data.pyramid import with_calibrated_limits
-    from gmonet_jax.registration.benchmarks import versus_fpfh_kitti
+    from gmonet_jax.versus import versus_fpfh_kitti
     from gmonet_jax.train import TrainingStopped, train_and_evaluate
 
     sources, _ = first_on_primary(lambda: select_sources(args, log=say))  # process 0 writes the synthetic data

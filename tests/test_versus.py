@@ -1,4 +1,4 @@
-"""registration.benchmarks: the model beside FPFH + RANSAC on the same synthetic test pairs (what the main
+"""versus: the model beside FPFH + RANSAC on the same synthetic test pairs (what the main
 command reports after training), and the KITTI view of a report."""
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ from gmonet_jax import train
 from gmonet_jax.config import get_config
 from gmonet_jax.data.loader import make_batch
 from gmonet_jax.data.sources import ThreeDMatchSource
-from gmonet_jax.registration.benchmarks import kitti_results, versus_fpfh_3dmatch
+from gmonet_jax.versus import kitti_results, versus_fpfh_3dmatch
 
 
 def test_versus_fpfh_3dmatch_reports_both_methods_on_both_bands(tiny_synthetic_root):
