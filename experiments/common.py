@@ -188,6 +188,17 @@ def command(main):
     return run
 
 
+def json_ready(obj):
+    """``obj`` with every NaN / Inf float replaced by None (JSON has no NaN: results files hold null instead)."""
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, dict):
+        return {k: json_ready(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [json_ready(v) for v in obj]
+    return obj
+
+
 def write_output(path: Path, text: str, option: str, *, results: bool = False) -> None:
     """Write ``text`` to ``path`` atomically (a temporary file beside it, then a rename: an interrupted write
     never leaves half a file). A failure (a full disk, a vanished folder) names ``option`` and the file; with

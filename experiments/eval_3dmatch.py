@@ -18,7 +18,6 @@ import argparse
 import dataclasses
 import importlib
 import json
-import math
 import sys
 from pathlib import Path
 
@@ -30,6 +29,7 @@ from experiments.common import (
     check_output_file,
     comma_list,
     command,
+    json_ready,
     nonneg_int,
     positive_float,
     positive_int,
@@ -318,7 +318,7 @@ def main(argv: list[str] | None = None) -> dict:
         print(f"{len(report.missing_info)} pair(s) had no gt.info entry and were judged by correspondence RMSE:",
               *report.missing_info, sep="\n  ")
     if args.json is not None:  # first: it holds every pair's transform, the est.log files too
-        write_output(args.json, json.dumps(_clean(result), indent=2), "--json", results=True)
+        write_output(args.json, json.dumps(json_ready(result), indent=2), "--json", results=True)
         print(f"wrote {args.json}")
     if args.est_log is not None:
         fragments = _fragment_counts(gt_root, args.benchmark) if gt_root is not None else None
@@ -360,17 +360,6 @@ def _fragment_counts(gt_root: Path, benchmark: str) -> dict[str, int]:
             if (d / "gt.log").is_file():
                 out[d.name] = read_gt_log(d / "gt.log")[1]
     return out
-
-
-def _clean(obj):
-    """JSON has no NaN: write null instead."""
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    if isinstance(obj, dict):
-        return {k: _clean(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_clean(v) for v in obj]
-    return obj
 
 
 if __name__ == "__main__":

@@ -31,6 +31,7 @@ from experiments.common import (
     add_distributed_args,
     check_output_file,
     command,
+    json_ready,
     nonneg_float,
     number,
     positive_float,
@@ -38,7 +39,6 @@ from experiments.common import (
     write_output,
 )
 from experiments.eval_3dmatch import (
-    _clean,
     _nonneg_list,
     add_feature_args,
     add_output_args,
@@ -232,7 +232,7 @@ def main(argv: list[str] | None = None) -> dict:
         return result
     print(kitti_table(report))
     if args.json is not None:
-        write_output(args.json, json.dumps(_clean(result), indent=2), "--json", results=True)
+        write_output(args.json, json.dumps(json_ready(result), indent=2), "--json", results=True)
         print(f"wrote {args.json}")
     return result
 

@@ -35,13 +35,13 @@ from experiments.common import (
     check_workdir,
     command,
     first_on_primary,
+    json_ready,
     kill_hook,
     nonneg_int,
     positive_int,
     shout,
     start_distributed,
 )
-from experiments.eval_3dmatch import _clean
 from gmonet_jax.common import quiet
 from gmonet_jax.config import Config
 
@@ -128,8 +128,8 @@ def main(argv=None) -> int:
     cfg = build_kitti_config(args.preset or ("kitti" if real else "kitti_cpu"), args.overrides, args.epochs)
     check_workdir(args)
     from gmonet_jax.data.pyramid import with_calibrated_limits
-    from gmonet_jax.versus import versus_fpfh_kitti
     from gmonet_jax.train import TrainingStopped, train_and_evaluate
+    from gmonet_jax.versus import versus_fpfh_kitti
 
     sources, _ = first_on_primary(lambda: select_sources(args, log=say))  # process 0 writes the synthetic data
     voxel = cfg.data.voxel_size
@@ -159,9 +159,9 @@ def main(argv=None) -> int:
         summary["eval"] = versus_fpfh_kitti(params, cfg, lambda voxel: sources.get("test", voxel), args.eval_pairs,
                                             progress=not args.no_progress and primary, log=say)
         if primary:
-            (args.workdir / "eval.json").write_text(json.dumps(_clean(summary["eval"]), indent=1, default=str))
+            (args.workdir / "eval.json").write_text(json.dumps(json_ready(summary["eval"]), indent=1, default=str))
     if primary:
-        (args.workdir / "summary.json").write_text(json.dumps(_clean(summary), indent=1, default=str))
+        (args.workdir / "summary.json").write_text(json.dumps(json_ready(summary), indent=1, default=str))
     return 0
 
 
