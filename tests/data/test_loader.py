@@ -1,4 +1,4 @@
-"""Augmentation keeps ref ~ T src exactly and is deterministic; the loader is deterministic, resumable, bounded."""
+"""The loader is deterministic, resumable and bounded; batches stack, re-pad and split over processes."""
 
 from __future__ import annotations
 
@@ -6,77 +6,9 @@ import numpy as np
 import pytest
 
 from gmonet_jax.config import get_config
-from gmonet_jax.data.augment import augment_pair, sample_rng
-from gmonet_jax.data.batch import PairSample
 from gmonet_jax.data.loader import PairLoader, _Positions, make_batch, stack_batches
 from gmonet_jax.data.sources import ListSource
-from gmonet_jax.geometry import apply_transform, check_rigid, inverse_transform, make_transform, random_rotation
-
-
-def _exact_pair(rng, n=500):
-    """ref = T src exactly (same points, src expressed in its own frame)."""
-    ref = (rng.random((n, 3)) * [1.0, 0.8, 0.3]).astype(np.float64)
-    t = make_transform(random_rotation(rng), rng.normal(size=3))
-    src = apply_transform(ref, inverse_transform(t))
-    return PairSample(src=src.astype(np.float32), ref=ref.astype(np.float32), transform=t,
-                      meta={"scene": "synthetic", "index": 0, "src_id": 1, "ref_id": 0})
-
-
-@pytest.mark.parametrize("preset", ["3dmatch", "kitti"])
-def test_augmentation_keeps_ref_equal_T_src(preset):
-    rng = np.random.default_rng(0)
-    s = _exact_pair(rng)
-    cfg = get_config(preset).data.replace(augment_noise=0.0)
-    for k in range(8):  # both branches (rotate ref / rotate src), scale and shift for KITTI
-        a = augment_pair(s, cfg, sample_rng(1, 2, k))
-        check_rigid(a.transform)
-        np.testing.assert_allclose(apply_transform(a.src.astype(np.float64), a.transform), a.ref, atol=2e-5)
-        assert not np.allclose(a.ref, s.ref, atol=1e-3) or not np.allclose(a.src, s.src, atol=1e-3)
-    if preset == "kitti":  # scaled: pairwise distances change by a common factor
-        a = augment_pair(s, cfg, sample_rng(0, 0, 0))
-        f = np.linalg.norm(a.ref[1] - a.ref[0]) / np.linalg.norm(s.ref[1] - s.ref[0])
-        assert 0.8 <= f <= 1.2 and abs(f - 1) > 1e-4
-    # with noise the residual is bounded by the noise amplitude
-    cfg = get_config(preset).data
-    a = augment_pair(s, cfg, sample_rng(0, 0, 3))
-    res = np.linalg.norm(apply_transform(a.src.astype(np.float64), a.transform) - a.ref, axis=1).max()
-    assert 0 < res <= np.sqrt(3) * cfg.augment_noise + 1e-5  # two noise vectors, each |n| <= sqrt(3)/2 noise
-
-
-def test_bounded_rotation_augmentation_stays_within_its_angle():
-    """``augment_rotation_deg`` < 180: the augmentation rotates by at most that angle, keeps ref = T src, and
-    reaches near the bound; 180 keeps the reference's full-range draw (the same numbers as before)."""
-    from gmonet_jax.data.augment import axis_angle_rotation
-    from gmonet_jax.geometry import relative_rotation_error
-
-    rng = np.random.default_rng(0)
-    s = _exact_pair(rng)
-    cfg = get_config("3dmatch").data.replace(augment_noise=0.0, augment_rotation_deg=30.0)
-    angles = []
-    for k in range(40):
-        a = augment_pair(s, cfg, sample_rng(1, 2, k))
-        np.testing.assert_allclose(apply_transform(a.src.astype(np.float64), a.transform), a.ref, atol=2e-5)
-        angles.append(relative_rotation_error(a.transform[:3, :3], s.transform[:3, :3]))
-    assert max(angles) <= 30.0 + 1e-6 and max(angles) > 20.0
-    r = axis_angle_rotation(np.random.default_rng(3), np.radians(10))
-    np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-12)
-    assert np.linalg.det(r) == pytest.approx(1.0)
-    full = get_config("3dmatch").data.replace(augment_noise=0.0)
-    rng_a, rng_b = sample_rng(0, 0, 5), sample_rng(0, 0, 5)
-    a = augment_pair(s, full, rng_a)
-    aug = make_transform(random_rotation(rng_b), np.zeros(3))
-    expected = aug @ s.transform if rng_b.random() > 0.5 else s.transform @ aug.T
-    np.testing.assert_allclose(a.transform, expected, atol=1e-12)
-
-
-def test_augmentation_deterministic():
-    s = _exact_pair(np.random.default_rng(1))
-    cfg = get_config("3dmatch").data
-    a1, a2 = augment_pair(s, cfg, sample_rng(3, 1, 5)), augment_pair(s, cfg, sample_rng(3, 1, 5))
-    np.testing.assert_array_equal(a1.src, a2.src)
-    np.testing.assert_array_equal(a1.transform, a2.transform)
-    b = augment_pair(s, cfg, sample_rng(3, 2, 5))
-    assert not np.allclose(a1.transform, b.transform)
+from tests.data.test_augment import _exact_pair
 
 
 def _source(n=6, seed=0):
