@@ -161,7 +161,7 @@ def test_group_keeps_leftover_pairs_at_a_ladder_class(tiny_synthetic_root):
     """B = 2 with two budget classes: full groups per class, then the leftovers of both classes in one step
     re-padded to a ladder class that holds them; a single leftover pair is dropped."""
     from gmonet_jax.data.loader import repad_batch
-    from tests.data.test_augment_loader import _two_class_batches
+    from tests.data.test_loader import _two_class_batches
 
     cfg, sample, (small, big) = _two_class_batches(tiny_synthetic_root)
     a = make_batch(sample, cfg, training=False, ladder=(small, big))
@@ -253,7 +253,7 @@ def _class_grouping_run(root, pattern: list[str], monkeypatch):
     epoch e has the size class ``pattern[e][i]`` (one of "SMLX", a four-class ladder) and a tag in its points."""
     from gmonet_jax.data import loader as loader_mod
     from gmonet_jax.data.loader import PairLoader, repad_batch
-    from tests.data.test_augment_loader import _two_class_batches
+    from tests.data.test_loader import _two_class_batches
 
     cfg, sample, (small, _) = _two_class_batches(root)
     ladder = tuple(tuple(k * n for n in small) for k in (1, 2, 3, 4))
