@@ -67,6 +67,9 @@ class DataConfig(Replaceable):
     # with augment_rotation: the rotation's angle about a uniformly random axis is U[0, this] degrees; 180 (the
     # default) keeps the reference's full-range Euler zyx draw. Smaller: a curriculum towards full range
     augment_rotation_deg: float = 180.0
+    # a curriculum: the rotation's largest angle rises linearly from 0 to augment_rotation_deg over the first this
+    # many training pairs (their position in the run, epoch x pairs + position: the same on resume); 0: none
+    augment_rotation_ramp: int = 0
     augment_noise: float = 0.005  # uniform noise (U - 0.5) * augment_noise per coordinate
     augment_scale: tuple[float, float] | None = None  # KITTI: (0.8, 1.2)
     augment_shift: float | None = None  # KITTI: 2.0 (U[-shift, shift]^3)
@@ -418,7 +421,9 @@ def _indoor_cpu() -> Config:
     the synthetic world's 11 489 training pairs, in chunks that continue with ``--resume``).
 
     Every setting was chosen on the world's validation split (docs/training.md): the big world
-    (``data.synthetic_world = "world"``: 150 varied rooms scanned along a hand-held path); L_mbm from the first
+    (``data.synthetic_world = "world"``: 150 varied rooms scanned along a hand-held path); rotation augmentation
+    whose range rises from 0 to the full 180 degrees over the first 6000 pairs (a curriculum: at the full range
+    from the start the first 1000 steps left the validation precision at 0.08-0.11); L_mbm from the first
     step at the paper's weight; L_cpgm, which alone keeps the coarse level at chance, enters after the coarse
     metric has formed and at a tenth of the paper's weight; validation every 500 steps on 64 pairs as they are and
     turned (``train.val_rotated``).
@@ -426,16 +431,12 @@ def _indoor_cpu() -> Config:
     base = _cpu_demo()
     return base.replace(
         name="indoor_cpu",
-        data=base.data.replace(synthetic_world="world", augment_rotation=INDOOR_CPU_ROTATION > 0,
-                               augment_rotation_deg=max(INDOOR_CPU_ROTATION, 1.0)),
+        data=base.data.replace(synthetic_world="world", augment_rotation=True, augment_rotation_deg=180.0,
+                               augment_rotation_ramp=6000),
         loss=base.loss.replace(pgm_warmup_steps=2000, pgm_ramp_steps=2000, pgm_weight=0.1),
         train=base.train.replace(epochs=1, train_pairs=0, val_pairs=64, val_every=500, checkpoint_every=250,
                                  max_to_keep=2, val_rotated=True, best_metric="rot_coarse_precision"),
     )
-
-
-#: indoor_cpu's rotation augmentation (degrees about a random axis; 0: none) - docs/training.md
-INDOOR_CPU_ROTATION = 180.0
 
 
 def _test() -> Config:
@@ -745,6 +746,7 @@ FIELD_RULES: dict[tuple[str, str], tuple] = {
     ("data", "budget_steps"): _ALL_POS, ("data", "budget_ratios"): _ALL_POS, ("data", "budget_multiple"): _GE1,
     ("data", "ladder_classes"): _GE1, ("data", "augment_noise"): _NONNEG,
     ("data", "augment_rotation_deg"): _rule(lambda v: 0 <= v <= 180, "must be in [0, 180]"),
+    ("data", "augment_rotation_ramp"): _NONNEG,
     ("data", "augment_scale"): _rule(lambda v: v is None or 0 < v[0] <= v[1], "must be None or 0 < low <= high"),
     ("data", "augment_shift"): _rule(lambda v: v is None or v >= 0, "must be None or >= 0"),
     ("model", "num_stages"): _GE1, ("model", "input_dim"): _GE1, ("model", "init_dim"): _GE1,

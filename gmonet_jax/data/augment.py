@@ -29,8 +29,19 @@ def axis_angle_rotation(rng: np.random.Generator, max_angle: float) -> np.ndarra
     return np.eye(3) + np.sin(angle) * k + (1.0 - np.cos(angle)) * (k @ k)
 
 
-def augment_pair(sample: PairSample, cfg: DataConfig, rng: np.random.Generator) -> PairSample:
-    """Augmented copy of ``sample``; ``transform`` is updated so it still maps src onto ref.
+def rotation_limit(cfg: DataConfig, position: int | None) -> float:
+    """The largest augmentation angle (degrees) for the training pair at ``position`` (its place in the run:
+    epoch x pairs + position in the epoch): ``augment_rotation_deg``, reached linearly from 0 over the first
+    ``augment_rotation_ramp`` pairs (None: no curriculum, the full angle)."""
+    if cfg.augment_rotation_ramp <= 0 or position is None:
+        return float(cfg.augment_rotation_deg)
+    return float(cfg.augment_rotation_deg) * min(1.0, (int(position) + 1) / cfg.augment_rotation_ramp)
+
+
+def augment_pair(sample: PairSample, cfg: DataConfig, rng: np.random.Generator,
+                 position: int | None = None) -> PairSample:
+    """Augmented copy of ``sample``; ``transform`` is updated so it still maps src onto ref. ``position``: the
+    pair's place in the run, for the rotation curriculum (:func:`rotation_limit`).
 
     Rotation R on ref:  ref' = R ref,            T' = [R] T.
     Rotation R on src:  src' = R src,            T' = T [R]^-1.
@@ -41,8 +52,8 @@ def augment_pair(sample: PairSample, cfg: DataConfig, rng: np.random.Generator) 
     ref = np.asarray(sample.ref, np.float64)
     t = np.asarray(sample.transform, np.float64).copy()
     if cfg.augment_rotation:
-        rot = random_rotation(rng) if cfg.augment_rotation_deg >= 180 else axis_angle_rotation(
-            rng, np.radians(cfg.augment_rotation_deg))
+        limit = rotation_limit(cfg, position)
+        rot = random_rotation(rng) if limit >= 180 else axis_angle_rotation(rng, np.radians(limit))
         aug = make_transform(rot, np.zeros(3))
         if rng.random() > 0.5:
             ref = apply_transform(ref, aug)

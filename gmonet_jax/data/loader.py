@@ -84,13 +84,15 @@ class Timings:
 
 def make_batch(sample: PairSample, cfg: DataConfig, *, training: bool, seed: int = 0, epoch: int = 0,
                ladder: Sequence[Sequence[int]] | None = None, timings: Timings | None = None,
-               threads: bool = False) -> Batch:
+               threads: bool = False, position: int | None = None) -> Batch:
     """One pair -> :class:`~gmonet_jax.data.batch.Batch` (shapes in its docstring; cloud 0 = ref, 1 = src).
 
     Randomness (point limit, augmentation when ``training and cfg.augment``, correspondence subset) comes from
     (seed, epoch, sample.meta["index"]) only (epoch ignored when not training, so validation is repeatable).
     ``ladder`` defaults to ``budget_ladder(cfg)``. ``threads``: build
     the two pyramids concurrently (single-pair latency; the loader parallelises over pairs instead).
+    ``position``: the pair's place in the run (the loader's global position), for the rotation curriculum
+    ``cfg.augment_rotation_ramp``.
     """
     t0 = time.perf_counter()
     index = int(sample.meta.get("index", 0))
@@ -99,7 +101,7 @@ def make_batch(sample: PairSample, cfg: DataConfig, *, training: bool, seed: int
     check_rigid(sample.transform, name=f"{name}: transform")
     sample = prepare_points(sample, cfg, rng)
     if training and cfg.augment:
-        sample = augment_pair(sample, cfg, rng)
+        sample = augment_pair(sample, cfg, rng, position)
     if not (0 <= cfg.fine_level < cfg.num_stages):
         raise ValueError(f"DataConfig.fine_level={cfg.fine_level} outside [0, num_stages={cfg.num_stages})")
     t1, c1 = time.perf_counter(), time.process_time()
@@ -324,7 +326,7 @@ class _LoadAt:
         sample = self.source[index]
         sample = sample._replace(meta=dict(sample.meta, index=index))
         return make_batch(sample, self.cfg, training=self.training, seed=self.seed, epoch=epoch,
-                          ladder=self.ladder)
+                          ladder=self.ladder, position=k)
 
 
 class _Positions:

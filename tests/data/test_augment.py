@@ -75,3 +75,43 @@ def test_augmentation_deterministic():
     np.testing.assert_array_equal(a1.transform, a2.transform)
     b = augment_pair(s, cfg, sample_rng(3, 2, 5))
     assert not np.allclose(a1.transform, b.transform)
+
+
+def test_rotation_curriculum_rises_with_the_pairs_position():
+    """``augment_rotation_ramp``: the largest angle grows linearly with the pair's place in the run up to
+    ``augment_rotation_deg``; pairs early in the ramp turn by little, after it by up to the full range; the
+    loader hands every pair its global position (the same after a resume)."""
+    from gmonet_jax.data.augment import rotation_limit
+    from gmonet_jax.data.loader import make_batch
+    from gmonet_jax.geometry import relative_rotation_error
+
+    cfg = get_config("3dmatch").data.replace(augment_noise=0.0, augment_rotation_ramp=100)
+    assert [rotation_limit(cfg, k) for k in (0, 49, 99, 500)] == pytest.approx([1.8, 90.0, 180.0, 180.0])
+    assert rotation_limit(cfg, None) == 180.0 and rotation_limit(cfg.replace(augment_rotation_ramp=0), 3) == 180.0
+    s = _exact_pair(np.random.default_rng(0))
+    early = [relative_rotation_error(augment_pair(s, cfg, sample_rng(0, 0, k), 9).transform[:3, :3],
+                                     s.transform[:3, :3]) for k in range(30)]
+    assert max(early) <= 18.0 + 1e-6
+    batch = make_batch(s._replace(meta={"index": 0}), cfg, training=True, position=9)
+    plain = make_batch(s._replace(meta={"index": 0}), cfg, training=True)
+    assert not np.allclose(batch.transform, plain.transform)  # the position reaches the augmentation
+
+
+def test_the_loader_gives_each_pair_its_position_in_the_run():
+    """With a ramp far longer than the run, the loader's training pairs are barely turned; without one, fully
+    (four copies of one pair, so the order of the epoch does not matter)."""
+    from gmonet_jax.data.loader import PairLoader
+    from gmonet_jax.data.sources import ListSource
+    from gmonet_jax.geometry import relative_rotation_error
+
+    cfg = get_config("test").data.replace(augment_noise=0.0)
+    pair = _exact_pair(np.random.default_rng(0))
+    samples = [pair._replace(meta={"index": k}) for k in range(4)]
+    turned = {}
+    for ramp in (0, 10**9):
+        loader = PairLoader(ListSource(samples), cfg.replace(augment_rotation_ramp=ramp), training=True, seed=0,
+                            num_workers=0)
+        with loader:
+            turned[ramp] = max(relative_rotation_error(np.asarray(b.transform)[:3, :3], pair.transform[:3, :3])
+                               for _, b in loader.epoch_iter())
+    assert turned[10**9] < 1e-3 and turned[0] > 5.0, turned
