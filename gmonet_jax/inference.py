@@ -13,6 +13,7 @@ logged in one line and kept for every later pair, so one network shape serves th
 from __future__ import annotations
 
 import logging
+import os
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -35,11 +36,45 @@ _apply = jax.jit(gmonet.apply, static_argnames=("config",))
 
 logger = logging.getLogger(__name__)
 
+#: ``$GMONET_COMPILATION_CACHE``: the folder of the persistent compilation cache, or one of these to turn it off
+CACHE_ENV, CACHE_OFF = "GMONET_COMPILATION_CACHE", ("0", "off", "false", "no", "")
+_cache_folder: list[Path | None] = []  # set once per process by use_compilation_cache
+
+
+def use_compilation_cache(folder: str | Path | None = None) -> Path | None:
+    """Turn on JAX's persistent compilation cache, once per process, so that a network compiled for a batch
+    shape in one process is read back by the next instead of compiled again (a user's second ``register`` of
+    new scans pays no compile). ``folder``: default ``$GMONET_COMPILATION_CACHE``, else
+    ``<$GMONET_CACHE or ~/.cache/gmonet_jax>/xla``; ``GMONET_COMPILATION_CACHE=off`` turns it off. A cache folder
+    the user set for JAX itself (``JAX_COMPILATION_CACHE_DIR`` / ``jax_compilation_cache_dir``) is kept. Returns
+    the folder in use, None when off."""
+    if _cache_folder:
+        return _cache_folder[0]
+    env = os.environ.get(CACHE_ENV)
+    chosen: Path | None
+    if jax.config.jax_compilation_cache_dir:
+        chosen = Path(jax.config.jax_compilation_cache_dir)
+    elif folder is None and env is not None and env.strip().lower() in CACHE_OFF:
+        chosen = None
+    else:
+        from gmonet_jax.data.synthetic.cache import cache_base_dir
+
+        chosen = Path(folder or env or cache_base_dir() / "xla").expanduser()
+        try:
+            chosen.mkdir(parents=True, exist_ok=True)
+            jax.config.update("jax_compilation_cache_dir", str(chosen))
+        except OSError as e:  # a read-only home: compile every time, say so once
+            logger.warning(f"no persistent compilation cache ({chosen}: {e.strerror}); every process compiles anew")
+            chosen = None
+    _cache_folder.append(chosen)
+    return chosen
+
 
 class NetworkDescriber:
     """Callable ``sample -> Description`` using the network's fine features and overlap scores."""
 
     def __init__(self, params: Any, cfg: Config, ladder=None):
+        use_compilation_cache()
         self.params = jax.tree.map(jnp.asarray, params)
         self.cfg = cfg
         self.ladder = ladder
