@@ -262,7 +262,7 @@ def _class_grouping_run(root, pattern: list[str], monkeypatch):
                 for c, cls in zip("SMLX", ladder, strict=True)}
     order = {}
 
-    def tagged(sample, cfg, *, training, seed, epoch, ladder):
+    def tagged(sample, cfg, *, training, seed, epoch, ladder, position=None):
         index = sample.meta["index"]
         if epoch not in order:
             order[epoch] = list(loader_mod.epoch_order(len(pattern[0]), seed, epoch, True))
