@@ -16,7 +16,7 @@ import argparse
 import json
 from pathlib import Path
 
-from experiments.common import add_verbose_arg, check_output_file, comma_list, command, positive_int
+from experiments.common import add_verbose_arg, check_output_file, comma_list, command, positive_int, write_output
 
 # Heavy imports (JAX, the package's models and solvers, open3d) are made inside the functions that use them, so
 # that --help and a bad option answer at once: see experiments/__init__.py.
@@ -94,7 +94,7 @@ def main(argv=None) -> dict:
             print(f"{t['min_inlier_ratio']:>18g}{100 * t['found']:>10.1f}{100 * t['missed']:>10.1f}"
                   f"{100 * t['false']:>10.1f}")
     if args.json is not None:
-        args.json.write_text(json.dumps(out, indent=1))
+        write_output(args.json, json.dumps(out, indent=1), "--json", results=True)
         print(f"wrote {args.json}")
     return out
 

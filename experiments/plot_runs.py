@@ -14,7 +14,7 @@ import argparse
 import json
 from pathlib import Path
 
-from experiments.common import add_verbose_arg, check_output_file, command, positive_int
+from experiments.common import add_verbose_arg, check_output_file, command, positive_int, write_output
 
 # matplotlib is imported inside the function that plots, so that --help answers at once: see
 # experiments/__init__.py.
@@ -101,7 +101,7 @@ def main(argv=None) -> dict:
     plt.close(fig)
     print(f"wrote {args.png}")
     if args.json is not None:
-        args.json.write_text(json.dumps(out, indent=1))
+        write_output(args.json, json.dumps(out, indent=1), "--json", results=True)
         print(f"wrote {args.json}")
     return out
 
