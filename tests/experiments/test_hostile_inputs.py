@@ -109,8 +109,11 @@ def test_ctrl_c_during_training_is_one_line(tiny_synthetic_root, compile_cache, 
     from tests import training_runs as tr
 
     wd = tmp_path / "run"
+    # a run far longer than the wait, so that the signal always lands mid-run (with a warm compile cache the
+    # short run of TRAIN_ARGS could end before it, exit 0)
     proc = tr.start_training(["--data-root", str(tiny_synthetic_root), "--workdir", str(wd), "--set",
-                              "train.checkpoint_every=1"], compile_cache)
+                              "train.checkpoint_every=1", "--max-steps", "100000", "--epochs", "100000"],
+                             compile_cache)
     deadline = time.monotonic() + 300
     while time.monotonic() < deadline and proc.poll() is None:
         if (wd / "metrics.jsonl").is_file() and '"step": 2' in (wd / "metrics.jsonl").read_text():
