@@ -23,8 +23,10 @@ import math
 import os
 import re
 import shutil
+import signal
 import sys
 import tempfile
+import threading
 import time
 import types
 import typing
@@ -75,11 +77,13 @@ class Checkpointer:
 
     def save(self, step: int, state: Any, meta: dict[str, Any]) -> None:
         """Periodic checkpoint (asynchronous; call :meth:`wait` before reading it back)."""
-        self.latest.save(step, args=self._args(state, meta), force=True)
+        with _interrupts_deferred():
+            self.latest.save(step, args=self._args(state, meta), force=True)
 
     def save_best(self, step: int, state: Any, meta: dict[str, Any], score: float) -> None:
         """Keep ``state`` if ``score`` is the best so far (``best_mode`` says whether higher is better)."""
-        self.best.save(step, args=self._args(state, meta), metrics={"score": float(score)}, force=True)
+        with _interrupts_deferred():
+            self.best.save(step, args=self._args(state, meta), metrics={"score": float(score)}, force=True)
 
     def wait(self) -> None:
         self.latest.wait_until_finished()
@@ -116,6 +120,29 @@ class Checkpointer:
         self.wait()
         self.latest.close()
         self.best.close()
+
+
+@contextlib.contextmanager
+def _interrupts_deferred():
+    """Hold Ctrl-C (SIGINT) back while orbax starts a save, and raise it as ``KeyboardInterrupt`` right after.
+
+    A ``KeyboardInterrupt`` inside ``CheckpointManager.save`` can land after the save's background threads have
+    started but before the manager counts the save as in flight: ``wait_until_finished`` then returns at once,
+    ``close`` shuts the executors those threads still need, and they print orbax tracebacks instead of writing
+    the step. Off the main thread, or under a handler other than Python's default, nothing changes."""
+
+    if (threading.current_thread() is not threading.main_thread()
+            or signal.getsignal(signal.SIGINT) is not signal.default_int_handler):
+        yield
+        return
+    pending: list[int] = []
+    signal.signal(signal.SIGINT, lambda signum, frame: pending.append(signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    if pending:
+        raise KeyboardInterrupt
 
 
 # orbax abandons the metadata coroutines of a restore that fails part-way; they are collected later

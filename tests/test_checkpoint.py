@@ -58,6 +58,32 @@ def test_checkpointer_latest_and_best(tmp_path):
     assert cfg2 == cfg and meta2["epoch"] == 2
 
 
+@pytest.mark.parametrize("which", ["save", "save_best"])
+def test_ctrl_c_inside_a_save_lands_the_step_then_interrupts(tmp_path, monkeypatch, which):
+    """SIGINT while orbax is inside ``save``: the step still lands whole, then KeyboardInterrupt follows (the CI
+    failure: an interrupt mid-save let ``close`` shut the executors the save's threads still needed)."""
+    import signal
+
+    ck = checkpoint.Checkpointer(tmp_path, max_to_keep=2)
+    manager = ck.latest if which == "save" else ck.best
+    real_save = manager.save
+
+    def interrupted_save(*a, **kw):
+        os.kill(os.getpid(), signal.SIGINT)  # delivered at once to this (the main) thread
+        return real_save(*a, **kw)
+
+    monkeypatch.setattr(manager, "save", interrupted_save)
+    s = {"step": jnp.array(4), "params": {"w": jnp.full(3, 4.0)}}
+    with pytest.raises(KeyboardInterrupt):
+        if which == "save":
+            ck.save(4, s, {"epoch": 0})
+        else:
+            ck.save_best(4, s, {"epoch": 0}, 0.5)
+    ck.close()
+    assert manager.all_steps() == [4]
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
 def test_load_checkpoint_missing(tmp_path):
     with pytest.raises(FileNotFoundError, match="no orbax checkpoint"):
         checkpoint.load_checkpoint_params(tmp_path)
