@@ -2,10 +2,11 @@
 
 One home per concept (``from gmonet_jax.config import X`` serves every name below):
 
-* ``sections``      - the dataclasses (``DataConfig`` ... ``EvalConfig`` and ``Config`` holding them);
-  ``config_differences``, ``with_learned_eval``.
-* ``validation``    - ``FIELD_RULES``, ``check_config`` / ``validate_config``: every field's rule, then the rules
-  across fields.
+* ``sections``      - the dataclasses (``DataConfig`` ... ``EvalConfig`` and ``Config`` holding them), each field's
+  validation rule declared beside it; ``config_differences``, ``with_learned_eval``.
+* ``rules``         - how a field declares its rule (``rule(default, check)``) and the common checks.
+* ``validation``    - ``check_config`` / ``validate_config``: every field's rule (``FIELD_RULES``, read from the
+  fields), then the rules across fields.
 * ``presets``       - ``get_config(name)`` / ``PRESETS`` and ``at_voxel``, the one place a preset's lengths derive
   from its input voxel.
 * ``serialization`` - ``config_to_dict`` / ``config_from_dict`` (which also reads configs earlier versions wrote).
