@@ -1,5 +1,6 @@
-"""Number-for-number equivalence with the PyTorch reference (GeoTransformer) on the shared fixtures, and the
-state_dict converter. Skips when ../shared/reference is absent."""
+"""gmonet_jax.reference.weights: GeoTransformer's state_dict as our config and params, and the refusals of a
+state_dict of another layout or with a tensor of the wrong rank (also through experiments.import_geotransformer).
+The fixture tests skip when ../shared/reference is absent."""
 
 from __future__ import annotations
 
@@ -15,88 +16,14 @@ import pytest
 from gmonet_jax import reference as R
 from gmonet_jax.config import get_config
 from gmonet_jax.errors import InputError
-from gmonet_jax.paths import shared_data_dir
 from gmonet_jax.torch_checkpoint import TensorInfo
-
-FIXTURES = ("geotransformer_3dmatch_small", "geotransformer_kitti_small")
-
-
-def _folder(name: str) -> Path:
-    shared = shared_data_dir()
-    folder = shared.parent / "reference" / name if shared is not None else None
-    if folder is None or not (folder / "snapshot.pth.tar").is_file():
-        pytest.skip(f"shared reference fixture {name} not present")
-    return folder
-
-
-@pytest.fixture(scope="module", params=FIXTURES)
-def comparison(request):
-    folder = _folder(request.param)
-    return folder, R.compare_folder(folder)
-
-
-def test_every_tap_matches_the_reference(comparison):
-    _, result = comparison
-    expected = {"backbone.encoder1_1", "backbone.encoder4_3", "backbone.decoder2", "transformer.0", "transformer.1",
-                "embedding_ref_rows16", "embedding_src_rows16", "out.ref_feats_c", "out.src_feats_f"}
-    assert expected <= set(result["taps"])
-    for name, v in result["taps"].items():
-        assert v["rel"] < 1e-4, (name, v)
-    assert result["max_rel"] < 1e-5  # float32 gives ~1e-6
-
-
-def test_our_pyramid_equals_the_reference(comparison):
-    _, result = comparison
-    for level in result["pipeline"]["levels"]:
-        assert level["max_point_error_rel"] <= 1e-6, level
-        for kind in ("neighbors", "subsampling", "upsampling"):
-            if kind in level:
-                rows = level[kind]
-                assert rows["other"] == 0, (level["level"], kind, rows)
-                assert rows["tied"] <= 0.01 * (rows["equal"] + rows["tied"]), (level["level"], kind, rows)
-
-
-def test_gt_patch_overlaps_and_coarse_matching(comparison):
-    _, result = comparison
-    g = result["gt_node_corr"]
-    # our definition in the reference's float32 arithmetic reproduces its list exactly
-    ra = g["reference_arithmetic"]
-    assert ra["ok"] and ra["common"] == ra["pairs"] == g["reference"] and ra["max_overlap_error"] <= 1e-6, ra
-    assert g["common"] == g["reference"] and g["ok"], g
-    assert g["differing"] <= 0.02 * g["reference"], g  # only pairs at float32 ties of the reference's arithmetic
-    assert result["coarse_matching"]["ok"], result["coarse_matching"]
-    assert result["ok"]
-
-
-def test_fine_matching_and_lgr_match_the_reference(comparison):
-    """The reference layout's fine matching (log-domain OT with dustbin, mutual top-k with a confidence
-    threshold) and count-scored LGR on the fixture's own patches: the log assignment, the selected
-    correspondences and the estimated transform equal the reference's taps."""
-    _, result = comparison
-    f = result["fine_matching"]
-    assert f["log_assignment"]["rel"] < 1e-5
-    assert f["jaccard"] >= 0.99  # ties in the top-k may swap a few
-    if "corr_scores" in f:
-        assert f["corr_scores"]["rel"] < 1e-5 and f["ref_corr_points"]["rel"] < 1e-6
-    assert f["lgr_ok"] and f["estimated_transform"]["rel"] < 1e-3
-    assert result["checks"]["fine_matching"]
-
-
-def test_device_estimator_matches_the_reference_from_our_outputs(comparison):
-    """``eval.lgr_grouping = "reference"`` (registration.lgr.register_reference) from our network's outputs on the
-    reference's pyramid, with our patches of it: the reference's correspondences and estimated transform (its
-    settings read off meta.json); through our own pipeline it is reported."""
-    _, result = comparison
-    r = result["registration"]
-    assert r["lgr_ok"] and r["jaccard"] >= 0.98 and r["estimated_transform"]["rel"] < 1e-3, r
-    assert r["correspondences"] > 0 and result["checks"]["registration"]
-    assert "estimated_transform" in result["pipeline"]["registration"]
+from tests.reference.conftest import FIXTURES, reference_folder
 
 
 def test_omitted_biases_cancel_on_the_fixture():
     """Biases our model leaves out (before a one-channel-per-group GroupNorm; the key projection, which only
     shifts each softmax row) change nothing when put back with the reference's values."""
-    folder = _folder(FIXTURES[0])
+    folder = reference_folder(FIXTURES[0])
     sd = dict(np.load(folder / "state_dict.npz"))
     meta = json.loads((folder / "meta.json").read_text())
     inputs = dict(np.load(folder / "inputs.npz"))
@@ -125,7 +52,7 @@ def test_omitted_biases_cancel_on_the_fixture():
 
 
 def _state_dict(name):
-    return dict(np.load(_folder(name) / "state_dict.npz"))
+    return dict(np.load(reference_folder(name) / "state_dict.npz"))
 
 
 def test_converter_refuses_another_layout():
@@ -133,7 +60,7 @@ def test_converter_refuses_another_layout():
     with pytest.raises(InputError, match=r"'backbone.encoder5_1.KPConv.weights' says the backbone has 5 stages"):
         R.import_state_dict(_state_dict(FIXTURES[1]), preset)
     sd = _state_dict(FIXTURES[0])
-    meta = json.loads((_folder(FIXTURES[0]) / "meta.json").read_text())
+    meta = json.loads((reference_folder(FIXTURES[0]) / "meta.json").read_text())
     small = R.preset_from_meta(meta)
     broken = dict(sd)
     del broken["transformer.transformer.layers.2.attention.attention.proj_v.weight"]
@@ -150,7 +77,7 @@ def test_converter_refuses_another_layout():
 def test_import_into_gmonet_layout_keeps_encoder_and_transformer():
     from gmonet_jax.model import gmonet
 
-    folder = _folder(FIXTURES[0])
+    folder = reference_folder(FIXTURES[0])
     meta = json.loads((folder / "meta.json").read_text())
     preset = R.preset_from_meta(meta).replace(model=R.preset_from_meta(meta).model.replace(layout="gmonet"))
     sd = _state_dict(FIXTURES[0])
@@ -166,7 +93,7 @@ def test_import_into_gmonet_layout_keeps_encoder_and_transformer():
 def test_import_command_evaluates_end_to_end(tmp_path, capsys, real_3dmatch):
     from experiments import eval_3dmatch, import_geotransformer
 
-    folder = _folder(FIXTURES[0])
+    folder = reference_folder(FIXTURES[0])
     out = tmp_path / "gt.npz"
     assert import_geotransformer.main([str(folder / "snapshot.pth.tar"), str(out), "--set", "model.group_norm=8"]) == 0
     text = capsys.readouterr().out
@@ -204,13 +131,6 @@ def test_full_width_state_dict_imports_into_its_preset(preset):
                                   sd["transformer.transformer.layers.1.attention.attention.proj_v.weight"].T)
     np.testing.assert_array_equal(np.asarray(imported.model.kernel_points[3]),
                                   sd["backbone.encoder2_2.KPConv.kernel_points"].astype(np.float64))
-
-
-def test_a_folder_missing_a_file_is_named(tmp_path):
-    (tmp_path / "snapshot.pth.tar").write_bytes(b"")
-    (tmp_path / "inputs.npz").write_bytes(b"")
-    with pytest.raises(InputError, match=r"no taps\.npz \(a reference folder holds snapshot\.pth\.tar, inputs\.npz"):
-        R.compare_folder(tmp_path)
 
 
 # --- hostile and incomplete input (issue #34) -------------------------------------------------------------------------
@@ -366,25 +286,3 @@ def test_register_with_empty_neighbor_limits(tmp_path):
     src, ref, _ = make_pair(3, n=1000)
     result = register(src, ref, checkpoint=npz, iterations=1000)
     assert result.transformation.shape == (4, 4)
-
-
-def _fixture_copy(tmp_path: Path, name: str) -> Path:
-    """The reference folder's four required files (links, nothing is written into ../shared), no state_dict.npz."""
-    folder = _folder(name)
-    for f in ("snapshot.pth.tar", "inputs.npz", "taps.npz", "meta.json"):
-        (tmp_path / f).symlink_to(folder / f)
-    return tmp_path
-
-
-def test_a_folder_without_state_dict_npz_reads_the_snapshot(tmp_path):
-    folder = _fixture_copy(tmp_path, FIXTURES[0])
-    with np.load(_folder(FIXTURES[0]) / "state_dict.npz") as z:
-        want = float(z["optimal_transport.alpha"])
-    assert R._fixture_alpha(folder) == want == R._fixture_alpha(_folder(FIXTURES[0]))
-
-
-@pytest.mark.slow
-def test_fine_matching_without_state_dict_npz(tmp_path):
-    folder = _fixture_copy(tmp_path, FIXTURES[0])
-    f = R.compare_fine_matching(folder)
-    assert f["log_assignment"]["rel"] < 1e-5 and f["lgr_ok"]
