@@ -555,6 +555,17 @@ def _finish(path: Path, parsed: _Parsed, target: Any, max_bytes: int, dry: bool,
     return _walk(target, lambda where, t: arrays[id(t)])
 
 
+def _declared_before(path: Path, declared: Mapping[str, _Storage], storage_type: _StorageType, key: str,
+                     numel: int) -> _Storage | None:
+    """Storage ``key`` when the pickle has declared it before, None at its first declaration; a second declaration
+    must repeat the first's dtype and element count (else :class:`InputError`: its bytes could not be both)."""
+    known = declared.get(key)
+    if known is not None and (known.dtype, known.numel) != (storage_type.dtype, numel):
+        raise InputError(f"{path}: storage '{key}' is declared twice, as {known.numel} {known.dtype} and as {numel} "
+                         f"{storage_type.dtype} elements")
+    return known
+
+
 def _bounded_read(zf: zipfile.ZipFile, info: zipfile.ZipInfo, nbytes: int) -> bytes:
     """Exactly ``nbytes`` of a record whose header says it holds ``nbytes``: decompression stops there, so a header
     that understates a compressed record's size cannot inflate it past what was checked against the cap."""
@@ -595,11 +606,9 @@ def _read_zip(path: Path, zf: zipfile.ZipFile, max_bytes: int) -> _Parsed:
     cache: dict[str, _Storage] = {}
 
     def storages(storage_type: _StorageType, key: str, numel: int) -> _Storage:
-        if key in cache:
-            if (cache[key].dtype, cache[key].numel) != (storage_type.dtype, numel):
-                raise InputError(f"{path}: storage '{key}' is declared twice, as {cache[key].numel} "
-                                 f"{cache[key].dtype} and as {numel} {storage_type.dtype} elements")
-            return cache[key]
+        known = _declared_before(path, cache, storage_type, key, numel)
+        if known is not None:
+            return known
         record = f"{prefix}data/{key}"
         if record not in names:
             raise InputError(f"{path}: storage '{key}' referenced by the pickle is missing from the archive "
@@ -653,13 +662,10 @@ def _read_legacy(path: Path, data: bytes, max_bytes: int) -> _Parsed:
     found: dict[str, _Storage] = {}
 
     def collect(storage_type: _StorageType, key: str, numel: int) -> _Storage:
-        if key in found:
-            if (found[key].dtype, found[key].numel) != (storage_type.dtype, numel):
-                raise InputError(f"{path}: storage '{key}' is declared twice, as {found[key].numel} "
-                                 f"{found[key].dtype} and as {numel} {storage_type.dtype} elements")
-        else:
-            found[key] = _Storage(key, storage_type.dtype, numel, "<")
-        return found[key]
+        known = _declared_before(path, found, storage_type, key, numel)
+        if known is None:
+            known = found[key] = _Storage(key, storage_type.dtype, numel, "<")
+        return known
 
     unpickler = _CheckpointUnpickler(buf, path, collect, max_bytes)
     obj = unpickler.load()

@@ -446,6 +446,22 @@ def test_storage_too_short(tmp_path):
     assert str(path) in str(e.value)
 
 
+@pytest.mark.parametrize("write", [write_zip, write_legacy], ids=["zip", "legacy"])
+def test_a_storage_declared_twice(tmp_path, write):
+    """One storage key declared as 4 float32 and as 4 int32 elements (the same 16 bytes) is refused, in both
+    formats; declared twice alike, it is one storage that both tensors view."""
+    floats, ints = (Store(np.zeros(4, dtype), storage, key="k") for dtype, storage in ((np.float32, "FloatStorage"),
+                                                                                         (np.int32, "IntStorage")))
+    path = write(tmp_path / "twice.pth", {"a": Tensor(floats, 0, (4,), (1,)), "b": Tensor(ints, 0, (4,), (1,))})
+    with pytest.raises(InputError, match="storage 'k' is declared twice, as 4 float32 and as 4 int32 elements") as e:
+        load_torch_checkpoint(path)
+    assert str(path) in str(e.value)
+    shared = Store(np.arange(4, dtype=np.float32), "FloatStorage", key="k")
+    path = write(tmp_path / "shared.pth", {"a": Tensor(shared, 0, (4,), (1,)), "b": Tensor(shared, 1, (2,), (1,))})
+    _assert_same(load_torch_checkpoint(path), {"a": np.arange(4, dtype=np.float32),
+                                               "b": np.array([1, 2], np.float32)})
+
+
 @pytest.mark.parametrize("storage", ["QInt8Storage", "NoSuchStorage"])
 def test_unknown_storage_type(tmp_path, storage):
     path = write_zip(tmp_path / "qint.pth", {"w": tensor(np.ones(3, np.int8), storage)})
