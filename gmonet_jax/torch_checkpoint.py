@@ -44,11 +44,12 @@ numpy has no bfloat16: bfloat16 tensors are returned widened (exactly) to float3
 
 from __future__ import annotations
 
+import contextlib
 import io
 import math
 import struct
 import zipfile
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -645,13 +646,9 @@ def _read_legacy(path: Path, data: bytes, max_bytes: int) -> _Parsed:
     def plain() -> Any:
         return _CheckpointUnpickler(buf, path, no_storages).load()
 
-    try:
+    with _failures_name_the_file(path, "neither a zip-format nor a legacy torch checkpoint (unreadable pickle: "
+                                       "{error})"):
         magic = plain()
-    except (UnsafePickleError, InputError):
-        raise
-    except Exception as e:
-        raise InputError(f"{path}: neither a zip-format nor a legacy torch checkpoint (unreadable pickle: "
-                         f"{type(e).__name__}: {e})") from None
     if magic != LEGACY_MAGIC:
         raise InputError(f"{path}: a pickle, but not a torch checkpoint (no torch.save magic number; first object "
                          f"is a {type(magic).__name__})")
@@ -700,6 +697,19 @@ def _read_legacy(path: Path, data: bytes, max_bytes: int) -> _Parsed:
 
 
 # --- public API ----------------------------------------------------------------------------------------------------
+@contextlib.contextmanager
+def _failures_name_the_file(path: Path, message: str) -> Iterator[None]:
+    """Our own refusals (:class:`InputError`, :class:`UnsafePickleError`) leave the block as they are; any other
+    failure in it (a damaged record, a malformed pickle, wrong argument types, ...) becomes an :class:`InputError`
+    ``"{path}: {message}"``, ``{error}`` in ``message`` replaced by the failure's type and text."""
+    try:
+        yield
+    except (UnsafePickleError, InputError):
+        raise
+    except Exception as e:
+        raise InputError(f"{path}: " + message.format(error=f"{type(e).__name__}: {e}")) from None
+
+
 def _read(path: str | Path, max_bytes: int, finish: Callable[[Path, _Parsed], Any]) -> Any:
     """Parse ``path`` (zip or legacy) and return ``finish(path, parsed)`` while the file is open; every failure but
     a refused global or a missing file is an :class:`InputError` naming the file."""
@@ -719,25 +729,16 @@ def _read(path: str | Path, max_bytes: int, finish: Callable[[Path, _Parsed], An
             zf = zipfile.ZipFile(path)
         except (zipfile.BadZipFile, EOFError, OSError, ValueError) as e:
             raise InputError(f"{path}: truncated or damaged zip archive ({type(e).__name__}: {e})") from None
-        try:
-            with zf:
-                return finish(path, _read_zip(path, zf, max_bytes))
-        except (UnsafePickleError, InputError):
-            raise
-        except Exception as e:  # damaged record, malformed pickle, wrong argument types, ...
-            raise InputError(f"{path}: damaged zip-format checkpoint ({type(e).__name__}: {e})") from None
+        with _failures_name_the_file(path, "damaged zip-format checkpoint ({error})"), zf:
+            return finish(path, _read_zip(path, zf, max_bytes))
     if head[257:262] == b"ustar":
         raise InputError(f"{path}: tar archive - the pre-1.0 tar-format torch.save is not supported (re-save it with "
                          "a recent torch)")
     if head[:1] != b"\x80":  # every pickle of protocol >= 2 starts with PROTO
         raise InputError(f"{path}: neither a zip-format nor a legacy torch checkpoint (starts with {head[:8]!r})")
     _check_cap(path, "the legacy-format file (read whole)", size, max_bytes)
-    try:
+    with _failures_name_the_file(path, "damaged legacy torch checkpoint ({error})"):
         return finish(path, _read_legacy(path, path.read_bytes(), max_bytes))
-    except (UnsafePickleError, InputError):
-        raise
-    except Exception as e:
-        raise InputError(f"{path}: damaged legacy torch checkpoint ({type(e).__name__}: {e})") from None
 
 
 def load_torch_checkpoint(path: str | Path, *, max_bytes: int = DEFAULT_MAX_BYTES, dry: bool = False) -> Any:
