@@ -17,6 +17,7 @@ from gmonet_jax import distributed, train
 from gmonet_jax.config import get_config
 from gmonet_jax.data.loader import make_batch, stack_batches
 from gmonet_jax.data.sources import ThreeDMatchSource
+from gmonet_jax.train import grouping, loop
 from tests import training_runs as tr
 
 
@@ -167,15 +168,15 @@ def test_group_keeps_leftover_pairs_at_a_ladder_class(tiny_synthetic_root):
     a = make_batch(sample, cfg, training=False, ladder=(small, big))
     b = repad_batch(a, big + (big[-1], a.budget()[-1]), cfg.fine_level)
     items = [(i, x) for i, x in enumerate([a, b, a, b, a, b])]  # 3 small, 3 big pairs
-    steps = list(train._group(iter(items), 2, (small, big), cfg.fine_level))
+    steps = list(grouping._group(iter(items), 2, (small, big), cfg.fine_level))
     assert [m for m, _ in steps] == [[0, 2], [1, 3], [4, 5]]  # 4 (small) and 5 (big) share the last step
     # ... at the first class that holds both (b is a padded copy of a, so that is the small one)
     assert [s.budget()[: cfg.num_stages] for _, s in steps] == [small, big, small]
     assert all(s.points[0].shape[0] == 2 for _, s in steps)
     # without a ladder (the old behaviour) the leftovers 4 and 5 were lost
-    assert [m for m, _ in train._group(iter(items), 2)] == [[0, 2], [1, 3]]
+    assert [m for m, _ in grouping._group(iter(items), 2)] == [[0, 2], [1, 3]]
     # one leftover pair cannot fill a step: dropped
-    assert [m for m, _ in train._group(iter(items[:5]), 2, (small, big), cfg.fine_level)] == [[0, 2], [1, 3]]
+    assert [m for m, _ in grouping._group(iter(items[:5]), 2, (small, big), cfg.fine_level)] == [[0, 2], [1, 3]]
 
 
 def test_init_from_an_export_fine_tunes_those_parameters(tiny_synthetic_root, tmp_path):
@@ -275,11 +276,11 @@ def _class_grouping_run(root, pattern: list[str], monkeypatch):
     full = get_config("test")
     full = full.replace(data=cfg, train=full.train.replace(batch_size=2, grouping="class", epochs=len(pattern)))
     source = _Repeat(ThreeDMatchSource(root, "train"), len(pattern[0]))
-    return train._Run(cfg=full, workdir=None, loader=PairLoader(source, cfg, training=True, seed=0, num_workers=0,
-                                                                 ladder=ladder),
-                      val_loader=None, ladder=ladder, mesh=None, ckpt=None, state=None, steps_per_epoch=0,
-                      rows=(0, 2), primary=True, log=lambda *_: None, history={"best": None},
-                      grouping=train.ClassGrouping(2, ladder, cfg.fine_level))
+    return loop._Run(cfg=full, workdir=None, loader=PairLoader(source, cfg, training=True, seed=0, num_workers=0,
+                                                                ladder=ladder),
+                     val_loader=None, ladder=ladder, mesh=None, ckpt=None, state=None, steps_per_epoch=0,
+                     rows=(0, 2), primary=True, log=lambda *_: None, history={"best": None},
+                     grouping=train.ClassGrouping(2, ladder, cfg.fine_level))
 
 
 def _take_steps(run, stop=None) -> list:
@@ -352,15 +353,15 @@ def test_epoch_end_checkpoint_waits_for_the_validation(tiny_synthetic_root, monk
     run.cfg = run.cfg.replace(train=run.cfg.train.replace(checkpoint_every=1))
     run.state = types.SimpleNamespace(bad_steps=0)
     saved = []
-    monkeypatch.setattr(train, "train_step", lambda state, batch, cfg, n: (state, (None, None)))
-    monkeypatch.setattr(train, "shard_batch", lambda batch, mesh: batch)
-    monkeypatch.setattr(train, "metrics_to_host", lambda m, extra: {"loss": 0.0})
+    monkeypatch.setattr(loop, "train_step", lambda state, batch, cfg, n: (state, (None, None)))
+    monkeypatch.setattr(loop, "shard_batch", lambda batch, mesh: batch)
+    monkeypatch.setattr(loop, "metrics_to_host", lambda m, extra: {"loss": 0.0})
     monkeypatch.setattr(run, "save_periodic", lambda: saved.append(run.step))
     with open(tmp_path / "metrics.jsonl", "w") as logf:
         kw = dict(on_step=None, progress=False, shapes=set(), t_start=0.0)
-        assert train._train_epoch(run, logf, max_steps=None, **kw)  # epoch 1: 4 steps (2 of leftovers)
+        assert loop._train_epoch(run, logf, max_steps=None, **kw)  # epoch 1: 4 steps (2 of leftovers)
         assert saved == [1, 2, 3] and run.step == 4
-        assert not train._train_epoch(run, logf, max_steps=7, **kw)  # stopped by max_steps, one step short
+        assert not loop._train_epoch(run, logf, max_steps=7, **kw)  # stopped by max_steps, one step short
         assert saved == [1, 2, 3, 5, 6, 7]
 
 
@@ -374,13 +375,13 @@ def test_val_every_validates_within_an_epoch(tiny_synthetic_root, monkeypatch, t
         run.cfg = run.cfg.replace(train=run.cfg.train.replace(val_every=every, checkpoint_every=100))
         run.state = types.SimpleNamespace(bad_steps=0)
         validated = []
-        monkeypatch.setattr(train, "train_step", lambda state, batch, cfg, n: (state, (None, None)))
-        monkeypatch.setattr(train, "shard_batch", lambda batch, mesh: batch)
-        monkeypatch.setattr(train, "metrics_to_host", lambda m, extra: {"loss": 0.0})
-        monkeypatch.setattr(train, "_validate", lambda run, logf, *, epoch, val_rr_pairs, seen=validated: seen.append(
+        monkeypatch.setattr(loop, "train_step", lambda state, batch, cfg, n: (state, (None, None)))
+        monkeypatch.setattr(loop, "shard_batch", lambda batch, mesh: batch)
+        monkeypatch.setattr(loop, "metrics_to_host", lambda m, extra: {"loss": 0.0})
+        monkeypatch.setattr(loop, "_validate", lambda run, logf, *, epoch, val_rr_pairs, seen=validated: seen.append(
             run.step))
         with open(tmp_path / "metrics.jsonl", "w") as logf:
-            assert train._train_epoch(run, logf, max_steps=None, on_step=None, progress=False, shapes=set(),
+            assert loop._train_epoch(run, logf, max_steps=None, on_step=None, progress=False, shapes=set(),
                                       t_start=0.0)  # epoch 1: 4 steps, the 4th its last
         assert run.step == 4 and validated == expected, every
 
@@ -406,14 +407,14 @@ def test_val_rotated_adds_the_rotated_pairs_metrics(tiny_synthetic_root, monkeyp
     run = types.SimpleNamespace(val_loader=loaders[0], rot_val_loader=loaders[1], state=types.SimpleNamespace(
         params=params), cfg=cfg, step=3, history={"best": None}, ckpt=types.SimpleNamespace(
         save_best=lambda *a: None), meta=lambda: {}, log=lambda m: None)
-    monkeypatch.setattr(train, "validate", lambda p, c, loader, rr_pairs: {"coarse_precision": 0.5 if loader is
+    monkeypatch.setattr(loop, "validate", lambda p, c, loader, rr_pairs: {"coarse_precision": 0.5 if loader is
                                                                           loaders[0] else 0.25})
     with open(tmp_path / "m.jsonl", "w") as logf:
-        row = train._validate(run, logf, epoch=0, val_rr_pairs=0)
+        row = loop._validate(run, logf, epoch=0, val_rr_pairs=0)
     assert row["coarse_precision"] == 0.5 and row["rot_coarse_precision"] == 0.25
     assert run.history["best"]["score"] == 0.5  # best_metric "rr" without registrations: the plain precision
     run.cfg = cfg.replace(train=cfg.train.replace(best_metric="rot_coarse_precision"))
     run.history = {"best": None}
     with open(tmp_path / "m.jsonl", "w") as logf:
-        train._validate(run, logf, epoch=0, val_rr_pairs=0)
+        loop._validate(run, logf, epoch=0, val_rr_pairs=0)
     assert run.history["best"]["score"] == 0.25
