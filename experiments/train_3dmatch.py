@@ -124,7 +124,7 @@ def main(argv=None) -> int:
     if args.val_pairs is not None:
         cfg = cfg.replace(train=cfg.train.replace(val_pairs=args.val_pairs))
     check_workdir(args)
-    from gmonet_jax.train import TrainingStopped, train_and_evaluate
+    from gmonet_jax.train import RunOptions, TrainData, TrainingStopped, train_and_evaluate
 
     train_src, val_src, syn_root, _ = first_on_primary(  # process 0 writes the synthetic data
         lambda: select_sources(args, log=print if primary else quiet, world=cfg.data.synthetic_world))
@@ -137,10 +137,9 @@ def main(argv=None) -> int:
     on_step = kill_hook(args, distributed.process_index())
 
     try:
-        summary = train_and_evaluate(
-            cfg, args.workdir, train_src, val_src, resume=args.resume, max_steps=args.max_steps,
-            num_workers=args.workers, val_rr_pairs=args.val_rr_pairs,
-            progress=not args.no_progress, on_step=on_step, overwrite=args.overwrite, init_params=init_params)
+        summary = train_and_evaluate(cfg, args.workdir, TrainData(train_src, val_src), RunOptions(
+            resume=args.resume, max_steps=args.max_steps, num_workers=args.workers, val_rr_pairs=args.val_rr_pairs,
+            progress=not args.no_progress, on_step=on_step, overwrite=args.overwrite, init_params=init_params))
     except TrainingStopped as e:
         print(f"[train] stopped: {e}", file=sys.stderr)
         return 2

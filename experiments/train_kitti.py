@@ -128,7 +128,7 @@ def main(argv=None) -> int:
     cfg = build_kitti_config(args.preset or ("kitti" if real else "kitti_cpu"), args.overrides, args.epochs)
     check_workdir(args)
     from gmonet_jax.data.pyramid import with_calibrated_limits
-    from gmonet_jax.train import TrainingStopped, train_and_evaluate
+    from gmonet_jax.train import RunOptions, TrainData, TrainingStopped, train_and_evaluate
     from gmonet_jax.versus import versus_fpfh_kitti
 
     sources, _ = first_on_primary(lambda: select_sources(args, log=say))  # process 0 writes the synthetic data
@@ -144,11 +144,11 @@ def main(argv=None) -> int:
     say(f"[train] preset {cfg.name}: {n_train} of {len(train_src)} training pairs, {len(val_src)} validation pairs, "
           f"{cfg.train.epochs} epochs, lr {cfg.train.learning_rate:g}, workdir {args.workdir}")
     try:
-        summary = train_and_evaluate(
-            cfg, args.workdir, train_src, val_src if len(val_src) else None, resume=args.resume,
-            max_steps=args.max_steps, num_workers=args.workers, val_pairs=args.val_pairs,
-            val_rr_pairs=args.val_rr_pairs, progress=not args.no_progress, overwrite=args.overwrite,
-            on_step=kill_hook(args, distributed.process_index()))
+        summary = train_and_evaluate(cfg, args.workdir, TrainData(train_src, val_src if len(val_src) else None),
+                                     RunOptions(resume=args.resume, max_steps=args.max_steps, num_workers=args.workers,
+                                                val_pairs=args.val_pairs, val_rr_pairs=args.val_rr_pairs,
+                                                progress=not args.no_progress, overwrite=args.overwrite,
+                                                on_step=kill_hook(args, distributed.process_index())))
     except TrainingStopped as e:
         print(f"[train] stopped: {e}", file=sys.stderr)
         return 2

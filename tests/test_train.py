@@ -279,7 +279,8 @@ def _class_grouping_run(root, pattern: list[str], monkeypatch):
     return loop._Run(cfg=full, workdir=None, loader=PairLoader(source, cfg, training=True, seed=0, num_workers=0,
                                                                 ladder=ladder),
                      val_loader=None, ladder=ladder, mesh=None, ckpt=None, state=None, steps_per_epoch=0,
-                     rows=(0, 2), primary=True, log=lambda *_: None, history={"best": None},
+                     rows=(0, 2), primary=True, options=train.RunOptions(progress=False, log=lambda *_: None),
+                     history={"best": None},
                      grouping=train.ClassGrouping(2, ladder, cfg.fine_level))
 
 
@@ -358,10 +359,10 @@ def test_epoch_end_checkpoint_waits_for_the_validation(tiny_synthetic_root, monk
     monkeypatch.setattr(loop, "metrics_to_host", lambda m, extra: {"loss": 0.0})
     monkeypatch.setattr(run, "save_periodic", lambda: saved.append(run.step))
     with open(tmp_path / "metrics.jsonl", "w") as logf:
-        kw = dict(on_step=None, progress=False, shapes=set(), t_start=0.0)
-        assert loop._train_epoch(run, logf, max_steps=None, **kw)  # epoch 1: 4 steps (2 of leftovers)
+        assert loop._train_epoch(run, logf, shapes=set(), t_start=0.0)  # epoch 1: 4 steps (2 of leftovers)
         assert saved == [1, 2, 3] and run.step == 4
-        assert not loop._train_epoch(run, logf, max_steps=7, **kw)  # stopped by max_steps, one step short
+        run.options = run.options.replace(max_steps=7)
+        assert not loop._train_epoch(run, logf, shapes=set(), t_start=0.0)  # stopped by max_steps, one step short
         assert saved == [1, 2, 3, 5, 6, 7]
 
 
@@ -378,11 +379,9 @@ def test_val_every_validates_within_an_epoch(tiny_synthetic_root, monkeypatch, t
         monkeypatch.setattr(loop, "train_step", lambda state, batch, cfg, n: (state, (None, None)))
         monkeypatch.setattr(loop, "shard_batch", lambda batch, mesh: batch)
         monkeypatch.setattr(loop, "metrics_to_host", lambda m, extra: {"loss": 0.0})
-        monkeypatch.setattr(loop, "_validate", lambda run, logf, *, epoch, val_rr_pairs, seen=validated: seen.append(
-            run.step))
+        monkeypatch.setattr(loop, "_validate", lambda run, logf, *, epoch, seen=validated: seen.append(run.step))
         with open(tmp_path / "metrics.jsonl", "w") as logf:
-            assert loop._train_epoch(run, logf, max_steps=None, on_step=None, progress=False, shapes=set(),
-                                      t_start=0.0)  # epoch 1: 4 steps, the 4th its last
+            assert loop._train_epoch(run, logf, shapes=set(), t_start=0.0)  # epoch 1: 4 steps, the 4th its last
         assert run.step == 4 and validated == expected, every
 
 
@@ -406,15 +405,15 @@ def test_val_rotated_adds_the_rotated_pairs_metrics(tiny_synthetic_root, monkeyp
 
     run = types.SimpleNamespace(val_loader=loaders[0], rot_val_loader=loaders[1], state=types.SimpleNamespace(
         params=params), cfg=cfg, step=3, history={"best": None}, ckpt=types.SimpleNamespace(
-        save_best=lambda *a: None), meta=lambda: {}, log=lambda m: None)
+        save_best=lambda *a: None), meta=lambda: {}, options=train.RunOptions(log=lambda m: None))
     monkeypatch.setattr(loop, "validate", lambda p, c, loader, rr_pairs: {"coarse_precision": 0.5 if loader is
                                                                           loaders[0] else 0.25})
     with open(tmp_path / "m.jsonl", "w") as logf:
-        row = loop._validate(run, logf, epoch=0, val_rr_pairs=0)
+        row = loop._validate(run, logf, epoch=0)
     assert row["coarse_precision"] == 0.5 and row["rot_coarse_precision"] == 0.25
     assert run.history["best"]["score"] == 0.5  # best_metric "rr" without registrations: the plain precision
     run.cfg = cfg.replace(train=cfg.train.replace(best_metric="rot_coarse_precision"))
     run.history = {"best": None}
     with open(tmp_path / "m.jsonl", "w") as logf:
-        loop._validate(run, logf, epoch=0, val_rr_pairs=0)
+        loop._validate(run, logf, epoch=0)
     assert run.history["best"]["score"] == 0.25

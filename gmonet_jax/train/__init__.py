@@ -9,13 +9,21 @@ One module per part, read in this order:
 - :mod:`~gmonet_jax.train.grouping`: how single pairs become steps of one padding budget (``train.grouping``).
 - :mod:`~gmonet_jax.train.validation`: ``validate`` (losses, coarse precision, a quick registration recall).
 - :mod:`~gmonet_jax.train.curves`: ``plot_curves`` (``curves.png`` from ``metrics.jsonl``).
-- :mod:`~gmonet_jax.train.loop`: ``train_and_evaluate``, the run from its workdir checks to its summary (resume,
-  epochs, checkpoints, ``TrainingStopped``, ``TrainingInterrupted``).
+- :mod:`~gmonet_jax.train.loop`: ``train_and_evaluate(cfg, workdir, TrainData(train, val), RunOptions(...))``,
+  the run from its workdir checks to its summary (resume, epochs, checkpoints, ``TrainingStopped``,
+  ``TrainingInterrupted``).
 """
 
 from gmonet_jax.train.curves import plot_curves
 from gmonet_jax.train.grouping import ClassGrouping
-from gmonet_jax.train.loop import TrainingInterrupted, TrainingStopped, check_resume_config, train_and_evaluate
+from gmonet_jax.train.loop import (
+    RunOptions,
+    TrainData,
+    TrainingInterrupted,
+    TrainingStopped,
+    check_resume_config,
+    train_and_evaluate,
+)
 from gmonet_jax.train.sharding import (
     data_mesh,
     host_copy,
@@ -39,6 +47,8 @@ from gmonet_jax.train.validation import validate
 __all__ = [
     "ClassGrouping",
     "PairMetrics",
+    "RunOptions",
+    "TrainData",
     "TrainState",
     "TrainingInterrupted",
     "TrainingStopped",

@@ -15,6 +15,7 @@ import json
 import logging
 import os
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -25,7 +26,7 @@ from tqdm.auto import tqdm
 
 from gmonet_jax import distributed
 from gmonet_jax.checkpoint import Checkpointer, WorkdirLock, prepare_workdir, read_newest_meta
-from gmonet_jax.common import quiet
+from gmonet_jax.common import Replaceable, quiet
 from gmonet_jax.config import Config, config_differences, config_from_dict, config_to_dict
 from gmonet_jax.data.loader import PairLoader, calibrate_budget_ladder, make_batch
 from gmonet_jax.data.pyramid import budget_ladder
@@ -45,42 +46,61 @@ class TrainingStopped(RuntimeError):
     """Raised when training cannot go on (e.g. too many non-finite steps in a row); the message says why."""
 
 
-def train_and_evaluate(
-    cfg: Config,
-    workdir: str | Path,
-    train_source,
-    val_source=None,
-    *,
-    resume: bool = False,
-    max_steps: int | None = None,
-    num_workers: int = 2,
-    val_pairs: int | None = None,
-    val_rr_pairs: int = 0,
-    progress: bool = True,
-    on_step=None,
-    log=None,
-    overwrite: bool = False,
-    init_params: Any = None,
-) -> dict[str, Any]:
-    """Train GMONet on ``train_source`` (any source of PairSamples), validating on ``val_source`` each epoch.
+@dataclasses.dataclass(frozen=True)
+class TrainData:
+    """The pairs of a run: ``train`` (any source of PairSamples) and ``val``, validated on each epoch (None or
+    empty: no validation)."""
+
+    train: Any
+    val: Any = None
+
+
+@dataclasses.dataclass(frozen=True)
+class RunOptions(Replaceable):
+    """How a run goes, beside its config: where it starts and stops, its workers and what it reports. None of
+    them changes a step's math.
+
+    ``resume``: continue from the newest periodic checkpoint, exactly (same data order, augmentation and solver
+    sampling as an uninterrupted run); ``overwrite``: delete an earlier run in the workdir first.
+    ``max_steps``: stop after that many optimizer steps (None: ``train.epochs`` epochs). ``num_workers``: the
+    loaders' workers. ``val_pairs``: validate on that many pairs (None: ``train.val_pairs``); ``val_rr_pairs``:
+    register that many of them for a quick registration recall. ``progress``: a tqdm bar. ``on_step(step,
+    checkpointer)``: called after every step (tests use it to kill the process). ``log``: the run's lines (None:
+    this module's logger). ``init_params``: start from these parameters (fine-tuning, e.g. imported
+    GeoTransformer weights; they must match ``cfg.model``) instead of a fresh initialisation; a resumed run
+    ignores them.
+    """
+
+    resume: bool = False
+    overwrite: bool = False
+    max_steps: int | None = None
+    num_workers: int = 2
+    val_pairs: int | None = None
+    val_rr_pairs: int = 0
+    progress: bool = True
+    on_step: Callable[[int, Checkpointer], None] | None = None
+    log: Callable[[str], None] | None = None
+    init_params: Any = None
+
+
+def train_and_evaluate(cfg: Config, workdir: str | Path, data: TrainData,
+                       options: RunOptions | None = None) -> dict[str, Any]:
+    """Train GMONet on ``data.train``, validating on ``data.val`` each epoch; ``options``: :class:`RunOptions`
+    (None: its defaults, a fresh run of ``train.epochs`` epochs).
 
     Writes ``<workdir>/metrics.jsonl`` (one JSON row per step and per validation), ``<workdir>/curves.png``,
-    ``<workdir>/config.json`` and orbax checkpoints (``<workdir>/checkpoints``). ``resume``: continue from the
-    newest periodic checkpoint, exactly (same data order, augmentation and solver sampling as an uninterrupted
-    run). ``init_params``: start from these parameters (fine-tuning, e.g. imported GeoTransformer weights; they
-    must match ``cfg.model``) instead of a fresh initialisation; a resumed run ignores them.
-    ``on_step(step, checkpointer)``: called after every step (tests use it to kill the process).
-    Returns a summary dict (steps, epochs, wall time, compiled shapes, last/best validation metrics).
+    ``<workdir>/config.json`` and orbax checkpoints (``<workdir>/checkpoints``). Returns a summary dict (steps,
+    epochs, wall time, compiled shapes, last/best validation metrics).
 
     The workdir is locked for the run (a second run on it is refused; the lock goes with the process). A
-    workdir holding an earlier run is refused unless ``resume`` (continue it, with the same model config) or
-    ``overwrite`` (delete it first): two runs' checkpoints are never mixed.
+    workdir holding an earlier run is refused unless ``options.resume`` (continue it, with the same model
+    config) or ``options.overwrite`` (delete it first): two runs' checkpoints are never mixed.
     """
-    log = log or logger.info
-
+    options = options or RunOptions()
     workdir = Path(workdir)
     primary = distributed.is_primary()  # several processes: process 0 owns the workdir's files and its lock
-    log = log if primary else quiet
+    log = (options.log or logger.info) if primary else quiet
+    options = options.replace(log=log)
     if distributed.process_count() > 1 and cfg.train.grouping != "sequential":
         log(f"[train] {distributed.process_count()} processes: train.grouping 'sequential' (each process builds its "
             "share of every global batch; the batches do not depend on the number of processes)")
@@ -95,16 +115,13 @@ def train_and_evaluate(
         raise InputError(f"workdir {workdir}: cannot create or write it ({e.strerror or e})") from None
     try:
         if primary:
-            prepare_workdir(workdir, resume=resume, overwrite=overwrite, log=log)
+            prepare_workdir(workdir, resume=options.resume, overwrite=options.overwrite, log=log)
         distributed.barrier("gmonet-train-workdir-ready")
-        if resume:
+        if options.resume:
             check_resume_config(workdir, cfg, log=log)
-        if init_params is not None:
-
-            check_params_match(init_params, cfg, source="initial parameters")
-        return _train_locked(cfg, workdir, train_source, val_source, resume=resume, max_steps=max_steps,
-                             num_workers=num_workers, val_pairs=val_pairs, val_rr_pairs=val_rr_pairs,
-                             progress=progress, on_step=on_step, log=log, init_params=init_params)
+        if options.init_params is not None:
+            check_params_match(options.init_params, cfg, source="initial parameters")
+        return _train_locked(cfg, workdir, data, options)
     finally:
         if lock is not None:
             lock.release()
@@ -159,7 +176,7 @@ class _Run:
     steps_per_epoch: int
     rows: tuple[int, int]  # this process's rows [start, stop) of every global batch
     primary: bool
-    log: Any
+    options: RunOptions  # its ``log`` set (quiet on processes other than the first)
     history: dict
     grouping: ClassGrouping | None = None  # train.grouping "class" (its pending pairs are checkpointed)
     rot_val_loader: Any = None  # train.val_rotated: the validation pairs with their sources turned (RotatedSource)
@@ -182,13 +199,13 @@ class _Run:
         self.loader.restore(meta["loader"])
         self.history = meta.get("history", self.history)
         self.step = self.saved_step = step
-        self.log(f"[train] resumed from step {step} (epoch {self.loader.epoch}, pair {self.loader.step})")
+        self.options.log(f"[train] resumed from step {step} (epoch {self.loader.epoch}, pair {self.loader.step})")
         pending = (meta.get("grouping") or {}).get("pending")
         if self.grouping is not None and pending:  # pairs read before the checkpoint, waiting for a step
             self.grouping.restore((k, *self.loader.pair_at(k)) for k in pending)
         elif self.grouping is not None and pending is None and self.cfg.train.batch_size > 1:
-            self.log("[train] note: this checkpoint predates saved pending pairs; pairs that were waiting for a "
-                     "full step of their size class at the checkpoint are skipped")
+            self.options.log("[train] note: this checkpoint predates saved pending pairs; pairs that were waiting "
+                             "for a full step of their size class at the checkpoint are skipped")
 
     def epoch_ends_here(self) -> bool:
         """No step of this epoch follows the one just taken (its checkpoint then waits for the validation)."""
@@ -211,16 +228,13 @@ class _Run:
         return self.grouping.steps((self.loader.position(), m, b) for m, b in self.loader.epoch_iter())
 
 
-def _prepare_run(cfg, workdir: Path, train_source, val_source, *, resume, num_workers, val_pairs, log,
-                 init_params) -> _Run:
+def _prepare_run(cfg: Config, workdir: Path, data: TrainData, options: RunOptions) -> _Run:
     """Loaders, size classes, mesh, checkpointer and the (fresh, given or restored) state of a run; the run
     files of a fresh run are reset, those of a resumed one cut back to its checkpoint."""
-
-
-    tc = cfg.train
-    train_source = spread_subset(train_source, tc.train_pairs)
+    tc, log, num_workers = cfg.train, options.log, options.num_workers
+    train_source, val_source = spread_subset(data.train, tc.train_pairs), data.val
     if val_source is not None:
-        val_source = spread_subset(val_source, val_pairs or tc.val_pairs)
+        val_source = spread_subset(val_source, options.val_pairs or tc.val_pairs)
     if len(train_source) < tc.batch_size:
         raise ValueError(f"training source has {len(train_source)} pairs, fewer than batch_size={tc.batch_size}")
     # An explicit DataConfig.budget_ladder wins; otherwise size classes are calibrated on the training data.
@@ -247,18 +261,18 @@ def _prepare_run(cfg, workdir: Path, train_source, val_source, *, resume, num_wo
     first = make_batch(train_source[0], cfg.data, training=False, ladder=ladder)  # shapes for init only
     tx = make_optimizer(tc, steps_per_epoch)
     state = init_state(cfg, first, tx)
-    if init_params is not None:
-        params = jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), init_params)
+    if options.init_params is not None:
+        params = jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), options.init_params)
         state = state.replace(params=params, opt_state=tx.init(params))
         log("[train] starting from the given initial parameters")
     run = _Run(cfg=cfg, workdir=workdir, loader=loader, val_loader=val_loader, rot_val_loader=rot_val_loader,
                ladder=ladder, mesh=mesh,
                ckpt=Checkpointer(workdir, max_to_keep=tc.max_to_keep, best_mode="max"),
                state=replicate(state, mesh),  # restored in place: the checkpoint lands with the mesh's sharding
-               steps_per_epoch=steps_per_epoch, rows=rows, primary=primary, log=log, history={"best": None},
+               steps_per_epoch=steps_per_epoch, rows=rows, primary=primary, options=options, history={"best": None},
                grouping=ClassGrouping(tc.batch_size, ladder, cfg.data.fine_level) if tc.grouping == "class" else None)
-    restored = run.ckpt.restore_latest(run.state, log=log) if resume else None
-    if resume and restored is None:
+    restored = run.ckpt.restore_latest(run.state, log=log) if options.resume else None
+    if options.resume and restored is None:
         log(f"[train] --resume: no checkpoint in {workdir / 'checkpoints'}; starting from scratch")
     if restored is not None:
         run.state, meta = restored
@@ -274,15 +288,13 @@ def _prepare_run(cfg, workdir: Path, train_source, val_source, *, resume, num_wo
     return run
 
 
-def _train_epoch(run: _Run, logf, *, max_steps, on_step, progress: bool, shapes: set, t_start: float,
-                 val_rr_pairs: int = 0) -> bool:
-    """The steps of one epoch (from the loader's position) until the epoch or ``max_steps`` ends; whether the
-    epoch's steps ran out (so its validation is due). ``train.val_every`` > 0 validates every that many steps
-    as well (an epoch of a large dataset can be longer than a whole run)."""
-
-    tc = run.cfg.train
+def _train_epoch(run: _Run, logf, *, shapes: set, t_start: float) -> bool:
+    """The steps of one epoch (from the loader's position) until the epoch or ``run.options.max_steps`` ends;
+    whether the epoch's steps ran out (so its validation is due). ``train.val_every`` > 0 validates every that
+    many steps as well (an epoch of a large dataset can be longer than a whole run)."""
+    tc, opts = run.cfg.train, run.options
     epoch = run.loader.epoch
-    bar = tqdm(total=run.steps_per_epoch, initial=run.loader.step // tc.batch_size, disable=not progress,
+    bar = tqdm(total=run.steps_per_epoch, initial=run.loader.step // tc.batch_size, disable=not opts.progress,
                desc=f"epoch {epoch + 1}/{tc.epochs}", unit="step")
     t_prev = time.time()
     with contextlib.closing(bar):
@@ -305,30 +317,31 @@ def _train_epoch(run: _Run, logf, *, max_steps, on_step, progress: bool, shapes:
                     f"{run.step}); updates were skipped. Lower train.learning_rate or check the data. The last "
                     f"good state is in {run.workdir / 'checkpoints'}.")
             if tc.val_every and run.step % tc.val_every == 0 and not run.epoch_ends_here():
-                _validate(run, logf, epoch=epoch, val_rr_pairs=val_rr_pairs)
+                _validate(run, logf, epoch=epoch)
             if run.step % tc.checkpoint_every == 0 and not run.epoch_ends_here():
                 run.save_periodic()  # (at an epoch's end the checkpoint follows the validation: _end_of_epoch)
-            if on_step is not None:
-                on_step(run.step, run.ckpt)
-            if max_steps is not None and run.step >= max_steps:
+            if opts.on_step is not None:
+                opts.on_step(run.step, run.ckpt)
+            if opts.max_steps is not None and run.step >= opts.max_steps:
                 return False
     return True
 
 
-def _end_of_epoch(run: _Run, logf, *, epoch: int, val_rr_pairs: int) -> dict[str, float]:
+def _end_of_epoch(run: _Run, logf, *, epoch: int) -> dict[str, float]:
     """Validation (every process its share, gathered), the best checkpoint, the periodic one."""
-    last_val = _validate(run, logf, epoch=epoch, val_rr_pairs=val_rr_pairs)
+    last_val = _validate(run, logf, epoch=epoch)
     run.save_periodic()
     return last_val
 
 
-def _validate(run: _Run, logf, *, epoch: int, val_rr_pairs: int) -> dict[str, float]:
+def _validate(run: _Run, logf, *, epoch: int) -> dict[str, float]:
     """Validation (every process its share, gathered), its row in metrics.jsonl and the best checkpoint."""
     last_val: dict[str, float] = {}
     if run.val_loader is not None:
-        last_val = validate(run.state.params, run.cfg, run.val_loader, rr_pairs=val_rr_pairs)
+        rr_pairs = run.options.val_rr_pairs
+        last_val = validate(run.state.params, run.cfg, run.val_loader, rr_pairs=rr_pairs)
         if run.rot_val_loader is not None:  # the same pairs, each source turned by a random rotation
-            rotated = validate(run.state.params, run.cfg, run.rot_val_loader, rr_pairs=val_rr_pairs)
+            rotated = validate(run.state.params, run.cfg, run.rot_val_loader, rr_pairs=rr_pairs)
             last_val.update({f"rot_{k}": v for k, v in rotated.items()})
         last_val.update(kind="val", step=run.step, epoch=epoch)
         logf.write(json.dumps(last_val) + "\n")
@@ -338,7 +351,7 @@ def _validate(run: _Run, logf, *, epoch: int, val_rr_pairs: int) -> dict[str, fl
         if run.history["best"] is None or score > run.history["best"]["score"]:
             run.history["best"] = {"score": score, "step": run.step, "epoch": epoch}
         run.ckpt.save_best(run.step, run.state, run.meta(), score)
-        run.log(f"[train] epoch {epoch + 1}, step {run.step}: " + ", ".join(
+        run.options.log(f"[train] epoch {epoch + 1}, step {run.step}: " + ", ".join(
             f"{k} {v:.4f}" for k, v in last_val.items() if isinstance(v, float)))
     return last_val
 
@@ -358,14 +371,11 @@ class TrainingInterrupted(KeyboardInterrupt):
                 "same command with --resume to continue from it")
 
 
-def _train_locked(cfg, workdir: Path, train_source, val_source, *, resume, max_steps, num_workers, val_pairs,
-                  val_rr_pairs, progress, on_step, log, init_params=None) -> dict[str, Any]:
-
+def _train_locked(cfg: Config, workdir: Path, data: TrainData, options: RunOptions) -> dict[str, Any]:
     if not distributed.is_primary():
-        log, progress = quiet, False
-    run = _prepare_run(cfg, workdir, train_source, val_source, resume=resume, num_workers=num_workers,
-                       val_pairs=val_pairs, log=log, init_params=init_params)
-    tc = cfg.train
+        options = options.replace(log=quiet, progress=False)
+    run = _prepare_run(cfg, workdir, data, options)
+    tc, log, max_steps = cfg.train, options.log, options.max_steps
     shapes: set[tuple] = set()
     total_steps = tc.epochs * run.steps_per_epoch if max_steps is None else max_steps
     t_start = time.time()
@@ -379,10 +389,9 @@ def _train_locked(cfg, workdir: Path, train_source, val_source, *, resume, max_s
                     stack.enter_context(val_loader)
             while run.step < total_steps and run.loader.epoch < tc.epochs:
                 epoch = run.loader.epoch
-                if not _train_epoch(run, logf, max_steps=max_steps, on_step=on_step, progress=progress,
-                                    shapes=shapes, t_start=t_start, val_rr_pairs=val_rr_pairs):
+                if not _train_epoch(run, logf, shapes=shapes, t_start=t_start):
                     break  # stopped mid-epoch by max_steps
-                last_val = _end_of_epoch(run, logf, epoch=epoch, val_rr_pairs=val_rr_pairs)
+                last_val = _end_of_epoch(run, logf, epoch=epoch)
         run.save_periodic()
     except BaseException as e:
         # One process: wait for the checkpoints in flight, so they land. Several: leave at once - closing would

@@ -227,7 +227,7 @@ def test_overwrite_deletes_the_earlier_run(tmp_path):
 
 
 def test_workdir_lock_refuses_a_second_run_and_dies_with_its_owner(tmp_path):
-    from gmonet_jax.train import train_and_evaluate
+    from gmonet_jax.train import TrainData, train_and_evaluate
 
     workdir = tmp_path / "run"
     workdir.mkdir()
@@ -242,7 +242,7 @@ def test_workdir_lock_refuses_a_second_run_and_dies_with_its_owner(tmp_path):
     try:
         assert owner.stdout.readline().strip() == "held"
         with pytest.raises(InputError, match=rf"in use by another run \(pid {owner.pid}"):
-            train_and_evaluate(get_config("test"), workdir, None)
+            train_and_evaluate(get_config("test"), workdir, TrainData(None))
         assert not (workdir / "config.json").exists()
     finally:
         owner.send_signal(signal.SIGKILL)
@@ -441,7 +441,7 @@ def test_workdir_under_a_file(tmp_path, capsys):
 
 
 def test_resume_with_another_preset_is_one_line(tmp_path, test_checkpoint):
-    from gmonet_jax.train import train_and_evaluate
+    from gmonet_jax.train import RunOptions, TrainData, train_and_evaluate
 
     workdir, _ = test_checkpoint
     import shutil
@@ -449,7 +449,7 @@ def test_resume_with_another_preset_is_one_line(tmp_path, test_checkpoint):
     run = tmp_path / "run"
     shutil.copytree(workdir, run)
     with pytest.raises(InputError, match=r"--resume: the checkpoint .* is preset 'test' .* \(preset 'cpu_demo'\)"):
-        train_and_evaluate(get_config("cpu_demo"), run, None, resume=True)
+        train_and_evaluate(get_config("cpu_demo"), run, TrainData(None), RunOptions(resume=True))
 
 
 def test_empty_files_and_empty_metadata(tmp_path, capsys):
