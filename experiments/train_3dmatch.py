@@ -9,7 +9,7 @@ Data: ``--data-root`` is a 3DMatch root in the GeoTransformer layout (data/train
 metadata/{train,val}.pkl); ``--pairs`` a folder of <scene>__<ref>__<src>.npz pair files (trains and validates on
 them). With neither, the synthetic indoor dataset (procedural rooms scanned by a virtual depth camera) is
 generated once into the user cache (or ``--synthetic-root``) and used; after training, the model is evaluated
-on its test split beside FPFH + RANSAC on the same pairs.
+on its test split beside the shipped model (``--versus``, docs/models.md) and FPFH + RANSAC on the same pairs.
 
 Outputs in ``--workdir``: metrics.jsonl, curves.png, config.json, checkpoints/{latest,best}/<step>/,
 and (synthetic runs) eval.json.
@@ -57,6 +57,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "the smallest sample count of the preset; default 4, 0 to skip)")
     p.add_argument("--eval-pairs", type=nonneg_int, default=50,
                    help="synthetic runs: evaluate on N test pairs per benchmark (default 50; 0: all)")
+    p.add_argument("--versus", default="indoor", metavar="NAME",
+                   help="synthetic runs: evaluate this shipped model (docs/models.md) on the same test pairs "
+                        "beside the run's model and FPFH, to show what training longer buys (default: indoor; "
+                        "none: skip)")
     add_training_args(p, "train_3dmatch", cache_what="dataset", train_pairs_note="; cpu_demo: 150")
     return p
 
@@ -124,6 +128,12 @@ def main(argv=None) -> int:
     if args.val_pairs is not None:
         cfg = cfg.replace(train=cfg.train.replace(val_pairs=args.val_pairs))
     check_workdir(args)
+    others = {}
+    if args.versus != "none" and args.data_root is None and args.pairs is None and not args.no_eval:
+        from gmonet_jax.checkpoint import load_numpy
+        from gmonet_jax.pretrained import shipped_path
+
+        others[args.versus] = load_numpy(shipped_path(args.versus))
     from gmonet_jax.train import RunOptions, TrainData, TrainingStopped, train_and_evaluate
 
     train_src, val_src, syn_root, _ = first_on_primary(  # process 0 writes the synthetic data
@@ -151,7 +161,7 @@ def main(argv=None) -> int:
         ladder = tuple(tuple(c) for c in summary["ladder"])  # the training shapes: no new compiles
         summary["eval"] = versus_fpfh_3dmatch(params, cfg, syn_root, args.eval_pairs or None,
                                               progress=not args.no_progress and primary, ladder=ladder,
-                                              log=print if primary else quiet)
+                                              log=print if primary else quiet, others=others)
         if primary:
             (args.workdir / "eval.json").write_text(json.dumps(summary["eval"], indent=1))
     if primary:

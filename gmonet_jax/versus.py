@@ -12,7 +12,7 @@ On several processes the pairs are split over them and the results gathered (:fu
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -31,32 +31,41 @@ _KEYS_KITTI = ("RR", "RR_pairs", "RRE", "RTE", "RTE_cm", "IR", "FMR")
 
 
 def versus_fpfh_3dmatch(params, cfg: Config, root: str | Path, max_pairs: int | None = None, *,
-                        progress: bool = False, ladder=None, log: Callable = quiet) -> dict[str, Any]:
+                        progress: bool = False, ladder=None, log: Callable = quiet,
+                        others: Mapping[str, tuple[Any, Config]] | None = None) -> dict[str, Any]:
     """``{benchmark: {"pairs", "samples", "gmonet": {RR, ...}, "fpfh": {...}}}`` on the test split of the
     3DMatch-layout dataset at ``root`` (the first ``max_pairs`` pairs of each benchmark; None: all), at 1000
-    sample points (the preset's largest count when 1000 is not one of them)."""
+    sample points (the preset's largest count when 1000 is not one of them).
+
+    ``others``: more models (``name -> (params, their config)``, e.g. a shipped model) evaluated on the same pairs
+    under the same protocol (``cfg.eval``), each under its name beside "gmonet"; one line per benchmark compares
+    them all."""
 
     root = Path(root)
     results = {}
     samples_n = 1000 if 1000 in cfg.eval.samples else max(cfg.eval.samples)
     lookup = GtInfoLookup(root / "metadata" / "benchmarks")
+    ecfg = cfg.eval.replace(samples=(samples_n,))
+    methods = [("gmonet", "this run", lambda: NetworkDescriber(params, cfg, ladder=ladder), ecfg)]
+    for name, (p, c) in (others or {}).items():
+        if name in ("gmonet", "fpfh"):
+            raise ValueError(f"versus_fpfh_3dmatch: another model may not be named {name!r}")
+        methods.append((name, f"shipped {name!r}", lambda p=p, c=c: NetworkDescriber(p, c, ladder=ladder), ecfg))
+    methods.append(("fpfh", "FPFH+RANSAC", FPFHDescriber, ecfg.replace(ransac_distance=0.05)))
     for bench in ("3DMatch", "3DLoMatch"):
         source = ThreeDMatchSource(root, "test", benchmark=bench)
         n = len(source) if max_pairs is None else min(max_pairs, len(source))
         pairs = [source[i] for i in range(n)]
         row = {}
-        for name, describer, ecfg in (
-            ("gmonet", NetworkDescriber(params, cfg, ladder=ladder), cfg.eval.replace(samples=(samples_n,))),
-            ("fpfh", FPFHDescriber(), cfg.eval.replace(samples=(samples_n,), ransac_distance=0.05)),
-        ):
-            rep = evaluate(pairs, describer, ecfg, benchmark=bench, gt_info=lookup, on_missing_info="rmse",
+        for name, _, describer, method_cfg in methods:
+            rep = evaluate(pairs, describer(), method_cfg, benchmark=bench, gt_info=lookup, on_missing_info="rmse",
                            features_name=name, progress=progress)
             s = rep.summary(samples_n)
             row[name] = {k: s[k] for k in _KEYS_3DMATCH}
         results[bench] = {"pairs": n, "samples": samples_n, **row}
-        log(f"[eval] {bench} synthetic test ({n} pairs, {samples_n} samples): GMONet RR "
-            f"{100 * row['gmonet']['RR_pairs']:.1f}%  vs  FPFH+RANSAC RR {100 * row['fpfh']['RR_pairs']:.1f}%"
-            f"   (IR {100 * row['gmonet']['IR']:.1f}% vs {100 * row['fpfh']['IR']:.1f}%)")
+        log(f"[eval] {bench} synthetic test ({n} pairs, {samples_n} samples), RR (IR): " + "  |  ".join(
+            f"{label} {100 * row[name]['RR_pairs']:.1f}% ({100 * row[name]['IR']:.1f}%)"
+            for name, label, _, _ in methods))
     return results
 
 
