@@ -70,6 +70,7 @@ def main(argv: list[str] | None = None) -> dict:
     from gmonet_jax.data.sources import SubsetSource
     from gmonet_jax.model import gmonet
     from gmonet_jax.registration.device import register_lgr
+    from gmonet_jax.registration.lgr import LGRConfig
 
     params, cfg = load_params(args.checkpoint)
     if cfg.data.dataset != "kitti":  # the 3DMatch protocol's settings, as eval_3dmatch takes them (eval_kitti
@@ -87,8 +88,9 @@ def main(argv: list[str] | None = None) -> dict:
     apply = jax.jit(jax.vmap(lambda b: gmonet.apply(params, b, cfg.model)))
     outs = jax.block_until_ready(apply(stacked))
     ec, fl = cfg.eval, cfg.model.fine_level
-    single = jax.jit(lambda o, p, ln: register_lgr(o, p, ln, fl, ec)[0].transform)
-    batched = jax.jit(jax.vmap(lambda o, p, ln: register_lgr(o, p, ln, fl, ec)[0].transform))
+    lgr_cfg = LGRConfig.from_eval(ec)
+    single = jax.jit(lambda o, p, ln: register_lgr(o, p, ln, fl, lgr_cfg)[0].transform)
+    batched = jax.jit(jax.vmap(lambda o, p, ln: register_lgr(o, p, ln, fl, lgr_cfg)[0].transform))
     pick = lambda i: jax.tree.map(lambda x: x[i], (outs, stacked.patches, stacked.lengths))  # noqa: E731
     parts = [pick(i) for i in range(n)]
     jax.block_until_ready(single(*parts[0]))

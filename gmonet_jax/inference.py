@@ -31,6 +31,7 @@ from gmonet_jax.data.pyramid import calibrate_neighbor_limits
 from gmonet_jax.model import gmonet
 from gmonet_jax.registration.device import register_lgr
 from gmonet_jax.registration.evaluate import Description, Registration, lgr_registration, network_description
+from gmonet_jax.registration.lgr.config import LGRConfig
 
 _apply = jax.jit(gmonet.apply, static_argnames=("config",))
 
@@ -99,9 +100,10 @@ class NetworkDescriber:
 
     def register_lgr(self, sample: PairSample, eval_cfg=None) -> tuple[Registration, float, float]:
         """Network + local-to-global registration on device for one pair: (registration, seconds of the network
-        incl. the batch, seconds of LGR). ``eval_cfg``: the ``lgr_*`` settings (default: the describer's config);
-        ``lgr_grouping`` picks the groups (``registration.device.register_lgr``); ``lgr_ot_alpha`` is a learned
-        weight of imported GeoTransformer models, so it is always the describer's own (its checkpoint's)."""
+        incl. the batch, seconds of LGR). ``eval_cfg``: the ``lgr_*`` settings (default: the describer's config),
+        passed whole as ``LGRConfig.from_eval(eval_cfg)``; ``lgr_grouping`` picks the groups
+        (``registration.device.register_lgr``); ``lgr_ot_alpha`` is a learned weight of imported GeoTransformer
+        models, so it is always the describer's own (its checkpoint's)."""
         return self.register_lgr_chunk([sample], eval_cfg)[0]
 
     def register_lgr_chunk(self, samples: Sequence[PairSample], eval_cfg=None
@@ -110,7 +112,7 @@ class NetworkDescriber:
         another. The results are those of :meth:`register_lgr`; the LGR seconds are LGR's own: the network
         releases its temporary memory after its outputs are ready (on XLA's CPU backend an unmap of ~170 MB on a
         runtime thread), which slows whatever runs next - here the next pair's network call."""
-        ec = with_learned_eval(eval_cfg or self.cfg.eval, self.cfg.eval)
+        config = LGRConfig.from_eval(with_learned_eval(eval_cfg or self.cfg.eval, self.cfg.eval))
         described = []
         for sample in samples:
             t0 = time.perf_counter()
@@ -120,7 +122,7 @@ class NetworkDescriber:
         estimated = []
         for out, batch, describe_s in described:
             t0 = time.perf_counter()
-            res, corr = register_lgr(out, batch.patches, batch.lengths, self.cfg.model.fine_level, ec)
+            res, corr = register_lgr(out, batch.patches, batch.lengths, self.cfg.model.fine_level, config)
             res, corr = jax.device_get((res, corr))
             estimated.append((res, corr, describe_s, time.perf_counter() - t0))
         return [(lgr_registration(res, corr), describe_s, lgr_s) for res, corr, describe_s, lgr_s in estimated]

@@ -46,7 +46,7 @@ from gmonet_jax.geometry import apply_transform
 from gmonet_jax.model import attention, gmonet
 from gmonet_jax.model.backbone import _stage_layers, layer_kernel_points, layer_names, reference_block_name
 from gmonet_jax.registration.device import register_lgr
-from gmonet_jax.registration.lgr import coarse_matches, lgr, reference_patch_matching
+from gmonet_jax.registration.lgr import LGRConfig, coarse_matches, lgr, reference_patch_matching
 from gmonet_jax.torch_checkpoint import load_state_dict
 
 #: reference tensors that have no counterpart in our params, with the reason
@@ -758,7 +758,7 @@ def _registration_report(outputs, patches: np.ndarray, lengths: np.ndarray, taps
     our network's outputs and patches, against the reference's correspondences and estimated transform."""
     fl = cfg.model.fine_level
     res, corr = jax.device_get(register_lgr(jax.tree.map(jnp.asarray, outputs), jnp.asarray(patches),
-                                            jnp.asarray(lengths), fl, cfg.eval))
+                                            jnp.asarray(lengths), fl, LGRConfig.from_eval(cfg.eval)))
     keep = np.asarray(corr.weights).reshape(-1) > 0
     ours_ref, ours_src = (np.asarray(x).reshape(-1, 3)[keep] for x in (corr.ref, corr.src))
     a, c = _point_pairs(ours_ref, ours_src), _point_pairs(taps["out.ref_corr_points"], taps["out.src_corr_points"])

@@ -1,4 +1,5 @@
-"""Small synthetic scenes for registration tests (a few hundred points, known transforms)."""
+"""Small synthetic scenes for registration tests (a few hundred points, known transforms), perfect network outputs
+of one (:func:`perfect_outputs`) and LGR settings (:func:`lgr_config`)."""
 
 from __future__ import annotations
 
@@ -39,3 +40,50 @@ def make_pair(seed: int = 0, n: int = 1500, noise: float = 0.0):
 @pytest.fixture
 def pair():
     return make_pair(0)
+
+
+def perfect_outputs(seed=0):
+    """A real pyramid (test preset) of a room pair, with 'perfect' network outputs: each point's feature is the
+    code of its GT partner (the nearest ref point under the GT transform), so every feature match is right."""
+    import jax.numpy as jnp
+    from scipy.spatial import cKDTree
+
+    from gmonet_jax.config import get_config
+    from gmonet_jax.data.batch import PairSample
+    from gmonet_jax.data.loader import make_batch
+    from gmonet_jax.model.gmonet import Outputs
+
+    src, ref, t = make_pair(seed, n=3000)
+    cfg = get_config("test")
+    batch = make_batch(PairSample(src, ref, t, {"index": 0}), cfg.data, training=False)
+    rng = np.random.default_rng(seed)
+
+    def codes(level, dim):
+        n_ref, n_src = batch.lengths[0, level], batch.lengths[1, level]
+        pr, ps = batch.points[level][0], batch.points[level][1]
+        code = rng.normal(size=(pr.shape[0], dim))
+        code /= np.linalg.norm(code, axis=1, keepdims=True)
+        moved = apply_transform(ps[:n_src].astype(np.float64), t)
+        nearest = cKDTree(pr[:n_ref]).query(moved)[1]
+        feats = np.zeros((2,) + code.shape)
+        feats[0, :n_ref], feats[1, :n_src] = code[:n_ref], code[nearest]
+        mask = np.arange(pr.shape[0])[None] < batch.lengths[:, level][:, None]
+        return jnp.asarray(feats, jnp.float32), jnp.asarray(mask)
+
+    fl, cl = cfg.data.fine_level, cfg.data.num_stages - 1
+    ff, fm = codes(fl, 16)
+    cf, cm = codes(cl, 16)
+    out = Outputs(fine_points=jnp.asarray(batch.points[fl]), fine_feats=ff, fine_overlap_logits=jnp.zeros(fm.shape),
+                  fine_overlap=fm.astype(jnp.float32), fine_mask=fm, fine_norms=fm.astype(jnp.float32),
+                  coarse_points=jnp.asarray(batch.points[cl]),
+                  coarse_feats=cf, coarse_overlap_logits=jnp.zeros(cm.shape), coarse_overlap=cm.astype(jnp.float32),
+                  coarse_mask=cm)
+    return out, batch, t, cfg
+
+
+def lgr_config(**changes):
+    """``LGRConfig`` of the default ``EvalConfig`` with ``changes``."""
+    from gmonet_jax.config import EvalConfig
+    from gmonet_jax.registration.lgr.config import LGRConfig
+
+    return LGRConfig.from_eval(EvalConfig()).replace(**changes)

@@ -135,19 +135,21 @@ def test_network_description_scores_are_matching_times_overlap():
 
 
 class _PerfectLGRDescriber:
-    """register_lgr from the perfect network outputs of test_lgr (GT-coded features): LGR must register."""
+    """register_lgr from the perfect network outputs of ``conftest.perfect_outputs`` (GT-coded features): LGR must
+    register."""
 
     def register_lgr(self, s: PairSample, eval_cfg):
         import jax
         import jax.numpy as jnp
 
         from gmonet_jax.registration.evaluate import lgr_registration
-        from gmonet_jax.registration.lgr import register_outputs
-        from tests.registration.test_lgr import _perfect_outputs
+        from gmonet_jax.registration.lgr.patches import register_patches
+        from tests.registration.conftest import lgr_config, perfect_outputs
 
-        out, batch, _, cfg = _perfect_outputs(int(s.meta["index"]))
-        res, corr = register_outputs(out, jnp.asarray(batch.patches), jnp.asarray(batch.lengths),
-                                     cfg.data.fine_level, num_coarse=32, acceptance_radius=0.1)
+        out, batch, _, cfg = perfect_outputs(int(s.meta["index"]))
+        config = lgr_config(grouping="patches", num_coarse=32, acceptance_radius=0.1, refinements=5)
+        res, corr = register_patches(out, jnp.asarray(batch.patches), jnp.asarray(batch.lengths),
+                                     cfg.data.fine_level, config)
         return lgr_registration(*jax.device_get((res, corr))), 0.01, 0.02
 
 

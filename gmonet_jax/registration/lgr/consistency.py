@@ -1,8 +1,9 @@
-"""Seeded consistency groups: GMONet's fine features -> local groups of correspondences for :func:`lgr.lgr`.
+"""The "consistency" grouping: GMONet's fine features -> seeded groups of length-consistent correspondences for
+:func:`lgr.core.lgr` (the default, ``eval.lgr_grouping``).
 
 GMONet's training shapes two things the test-time pipeline uses: the fine features (FGMO) and the overlap
 scores. Its superpoint features are trained only through PGMO's partial transport, and a model trained briefly
-does not match superpoints reliably, so hypotheses made per coarse match (:func:`lgr.patch_correspondences`, the
+does not match superpoints reliably, so hypotheses made per coarse match (:func:`lgr.patches.patch_correspondences`, the
 reference's layout) inherit the coarse level's errors. This grouping builds the local groups from the fine level
 alone, on device and with fixed shapes (one pair; ``jax.vmap`` over pairs):
 
@@ -18,7 +19,7 @@ alone, on device and with fixed shapes (one pair; ``jax.vmap`` over pairs):
    are taken, compatibility inside the pool is counted (how many pool members each member agrees with, among those
    that also agree with the seed: the second-order consistency of SC^2-PCR, Chen et al. 2022), and the
    ``group_size`` best-supported members form the seed's group; weights = that support.
-5. :func:`lgr.lgr` makes one Kabsch hypothesis per group, scores it on *all* correspondences and refines the
+5. :func:`lgr.core.lgr` makes one Kabsch hypothesis per group, scores it on *all* correspondences and refines the
    winner.
 
 Everything is matrix products and top-k: one pair costs O(M^2 D) (matched to all points: O(M N D)) for the
@@ -27,16 +28,16 @@ matching, O(C T) for the degrees (T = ``degree_sample``) and O(S D + S K^2) for 
 
 from __future__ import annotations
 
-from functools import partial
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 
-from gmonet_jax.registration.lgr import LGRResult, lgr
+from gmonet_jax.registration.lgr.config import LGRConfig
+from gmonet_jax.registration.lgr.core import LGRResult, lgr
 from gmonet_jax.registration.matching import first_argmax
 
-__all__ = ["Correspondences", "candidate_indices", "consistency_groups", "feature_correspondences",
+__all__ = ["Correspondences", "candidate_correspondences", "candidate_indices", "consistency_groups",
            "register_consistency"]
 
 
@@ -133,7 +134,7 @@ def candidate_indices(scores: jax.Array, mask: jax.Array, num: int, by: str = "o
     raise ValueError(f"candidate_by must be 'overlap' or 'sample', got {by!r}")
 
 
-def feature_correspondences(ref_points: jax.Array, ref_feats: jax.Array, ref_scores: jax.Array,
+def candidate_correspondences(ref_points: jax.Array, ref_feats: jax.Array, ref_scores: jax.Array,
                             ref_mask: jax.Array, src_points: jax.Array, src_feats: jax.Array,
                             src_scores: jax.Array, src_mask: jax.Array, num_candidates: int = 1024,
                             candidate_by: str = "overlap", match_to: str = "all", sample_seed: int | jax.Array = 0
@@ -254,7 +255,7 @@ def consistency_groups(corr: Correspondences, tau: float, num_seeds: int = 256, 
       best ranked are the pools' members, and the seeds are the first ``num_seeds`` of them - with
       ``seed_spacing`` > 0, those whose rank is the largest within that distance (ref frame) come first, so that
       a cluster of well-ranked but wrong matches cannot take every seed.
-    Returns: (src (S, g, 3), ref (S, g, 3), weights (S, g)) for :func:`lgr.lgr`; a member's weight is the number
+    Returns: (src (S, g, 3), ref (S, g, 3), weights (S, g)) for :func:`lgr.core.lgr`; a member's weight is the number
       of pool members consistent with both it and the seed (0 for padding and for members that disagree with the
       seed).
     """
@@ -293,26 +294,21 @@ def consistency_groups(corr: Correspondences, tau: float, num_seeds: int = 256, 
     return jax.vmap(one)(s_ok[seeds], in_pool, members)
 
 
-@partial(jax.jit, static_argnames=("num_candidates", "num_seeds", "pool", "group_size", "num_refinements",
-                                   "seed_by", "degree_sample", "shortlist", "seed_spacing",
-                                   "candidate_by", "match_to", "sample_seed"))
-def register_consistency(outputs, acceptance_radius: float = 0.1, tau: float | None = None,
-                         num_candidates: int = 2000, num_seeds: int = 256, pool: int = 64, group_size: int = 16,
-                         num_refinements: int = 10, seed_by: str = "degree", degree_sample: int = 1024,
-                         shortlist: int = 2048, seed_spacing: float = 0.2, candidate_by: str = "sample",
-                         match_to: str = "candidates", sample_seed: int = 0
-                         ) -> tuple[LGRResult, Correspondences]:
+@jax.jit
+def register_consistency(outputs, config: LGRConfig) -> tuple[LGRResult, Correspondences]:
     """GMONet's outputs for one pair -> LGR estimate from seeded consistency groups (device only; vmap over pairs).
 
-    outputs: ``model.gmonet.Outputs`` of the pair (fine level); ``tau`` the length tolerance of the groups
-    (default: the acceptance radius). The hypotheses are scored and refined on all correspondences.
+    outputs: ``model.gmonet.Outputs`` of the pair (fine level); config: steps 1-2 read ``candidates``,
+    ``candidate_by``, ``match_to``, ``sample_seed``; steps 3-4 ``seeds``, ``pool``, ``group_size``, ``seed_by``,
+    ``degree_sample``, ``shortlist``, ``seed_spacing`` with the length tolerance tau = ``acceptance_radius``; step 5
+    ``acceptance_radius`` and ``refinements``. The hypotheses are scored and refined on all correspondences.
     """
-    corr = feature_correspondences(
+    corr = candidate_correspondences(
         outputs.fine_points[0], outputs.fine_feats[0], outputs.fine_overlap[0], outputs.fine_mask[0],
         outputs.fine_points[1], outputs.fine_feats[1], outputs.fine_overlap[1], outputs.fine_mask[1],
-        num_candidates, candidate_by, match_to, sample_seed)
-    gs, gr, gw = consistency_groups(corr, acceptance_radius if tau is None else tau, num_seeds, pool, group_size,
-                                    seed_by, degree_sample, shortlist, seed_spacing)
-    res = lgr(gs, gr, gw, acceptance_radius=acceptance_radius, num_refinements=num_refinements,
+        config.candidates, config.candidate_by, config.match_to, config.sample_seed)
+    gs, gr, gw = consistency_groups(corr, config.acceptance_radius, config.seeds, config.pool, config.group_size,
+                                    config.seed_by, config.degree_sample, config.shortlist, config.seed_spacing)
+    res = lgr(gs, gr, gw, acceptance_radius=config.acceptance_radius, num_refinements=config.refinements,
               corr=(corr.src, corr.ref, corr.weights))
     return res, corr

@@ -1,4 +1,4 @@
-"""Seeded consistency groups (registration.consistency) against a brute-force loop and known transforms."""
+"""Seeded consistency groups (lgr.consistency) against a brute-force loop and known transforms."""
 
 import jax
 import jax.numpy as jnp
@@ -6,15 +6,15 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from gmonet_jax.registration.consistency import (
+from gmonet_jax.registration.lgr.consistency import (
     Correspondences,
+    candidate_correspondences,
     consistency_degree,
     consistency_groups,
-    feature_correspondences,
     register_consistency,
 )
-from gmonet_jax.registration.lgr import lgr
-from tests.registration.test_lgr import _perfect_outputs
+from gmonet_jax.registration.lgr.core import lgr
+from tests.registration.conftest import lgr_config, perfect_outputs
 
 
 def _errors(est, t):
@@ -23,7 +23,7 @@ def _errors(est, t):
 
 
 @pytest.mark.parametrize("m,match_to", [(20, "all"), (60, "all"), (20, "candidates"), (48, "candidates")])
-def test_feature_correspondences_equal_a_brute_force_loop(m, match_to):
+def test_candidate_correspondences_equal_a_brute_force_loop(m, match_to):
     """m = 60: every point (the one-matrix path); 48: some src candidates are padding rows."""
     rng = np.random.default_rng(0)
     n, d = 60, 8
@@ -31,9 +31,9 @@ def test_feature_correspondences_equal_a_brute_force_loop(m, match_to):
     feats = [rng.normal(size=(n, d)).astype(np.float32) for _ in range(2)]
     scores = [rng.uniform(0.1, 1.0, size=n).astype(np.float32) for _ in range(2)]
     masks = [np.arange(n) < 50, np.arange(n) < 45]  # padded tails must never be chosen
-    corr = feature_correspondences(*(jnp.asarray(a) for a in (pts[0], feats[0], scores[0], masks[0],
-                                                              pts[1], feats[1], scores[1], masks[1])), m,
-                                 match_to=match_to)
+    corr = candidate_correspondences(*(jnp.asarray(a) for a in (pts[0], feats[0], scores[0], masks[0],
+                                                                pts[1], feats[1], scores[1], masks[1])), m,
+                                     match_to=match_to)
     # oracle: the m best real points per cloud, each matched to its most similar real point of the other cloud;
     # a src candidate whose match is a ref candidate that chose it back is already counted (weight 0)
     cand = [np.argsort(-np.where(masks[c], scores[c], -np.inf))[:m] for c in (0, 1)]
@@ -128,22 +128,22 @@ def test_consistency_groups_without_correspondences_fail_cleanly():
 def test_register_consistency_recovers_the_pair_and_vmaps():
     """Perfect fine features on a real test-preset pyramid -> the GT transform; vmap over pairs == one pair;
     jit == eager."""
-    out, _, t, _ = _perfect_outputs(0)
-    res, corr = register_consistency(out, acceptance_radius=0.1, num_candidates=512, num_seeds=64)
+    out, _, t, _ = perfect_outputs(0)
+    config = lgr_config(acceptance_radius=0.1, candidates=512, seeds=64)
+    res, corr = register_consistency(out, config)
     rot_err, t_err = _errors(np.asarray(res.transform), t)
     assert bool(res.ok) and rot_err < 2.0 and t_err < 0.05 and int(res.num_inliers) > 100
     assert corr.weights.shape == (1024,)
     stack = lambda x: jax.tree.map(lambda a: jnp.stack([a, a]), x)  # noqa: E731
-    both, _ = jax.vmap(lambda o: register_consistency(o, acceptance_radius=0.1, num_candidates=512,
-                                                      num_seeds=64))(stack(out))
+    both, _ = jax.vmap(lambda o: register_consistency(o, config))(stack(out))
     np.testing.assert_allclose(np.asarray(both.transform[1]), np.asarray(res.transform), atol=1e-5)
     with jax.disable_jit():
-        eager, _ = register_consistency(out, acceptance_radius=0.1, num_candidates=512, num_seeds=64)
+        eager, _ = register_consistency(out, config)
     np.testing.assert_allclose(np.asarray(eager.transform), np.asarray(res.transform), atol=1e-4)
 
 
 def test_mutual_argmax_in_chunks_equals_the_full_matrix():
-    from gmonet_jax.registration.consistency import _mutual_argmax
+    from gmonet_jax.registration.lgr.consistency import _mutual_argmax
 
     rng = np.random.default_rng(4)
     a, b = (rng.normal(size=(k, 8)).astype(np.float32) for k in (70, 50))
@@ -158,7 +158,7 @@ def test_mutual_argmax_in_chunks_equals_the_full_matrix():
 
 
 def test_balanced_chunks_cover_the_rows_in_the_fewest_equal_blocks():
-    from gmonet_jax.registration.consistency import _balanced_chunk
+    from gmonet_jax.registration.lgr.consistency import _balanced_chunk
 
     for n, most in ((2000, 512), (4000, 512), (70, 16), (70, 32), (300, 45), (7, 512), (512, 512), (513, 512)):
         c = _balanced_chunk(n, most)
@@ -171,7 +171,7 @@ def test_balanced_chunks_cover_the_rows_in_the_fewest_equal_blocks():
 def test_first_true_equals_top_k_of_values_sorted_in_descending_order(d, k):
     """The pools' selection: on values sorted best first (with ties), the first k True entries of a row are the
     top_k of the masked values - positions in order, and which slots exist (rows with fewer than k Trues)."""
-    from gmonet_jax.registration.consistency import _first_true
+    from gmonet_jax.registration.lgr.consistency import _first_true
 
     rng = np.random.default_rng(d)
     v = -np.sort(-rng.integers(0, 6, size=d)).astype(np.float32)  # descending, many ties
@@ -187,7 +187,7 @@ def test_first_true_equals_top_k_of_values_sorted_in_descending_order(d, k):
 
 
 def test_sampled_candidates_follow_the_scores_and_skip_padding():
-    from gmonet_jax.registration.consistency import candidate_indices
+    from gmonet_jax.registration.lgr.consistency import candidate_indices
 
     scores = jnp.asarray([0.1, 0.2, 0.3, 0.4, 0.0, 0.9, 0.9], jnp.float32)
     mask = jnp.asarray([True, True, True, True, True, False, False])  # the heavy tail is padding

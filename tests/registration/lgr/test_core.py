@@ -1,4 +1,5 @@
-"""Weighted Kabsch and local-to-global registration against closed forms, SciPy and known transforms."""
+"""Weighted Kabsch and local-to-global registration (lgr.core) against closed forms, SciPy and known
+transforms."""
 
 import jax
 import jax.numpy as jnp
@@ -6,7 +7,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from gmonet_jax.registration.lgr import lgr, squared_residuals, to_transform, weighted_kabsch
+from gmonet_jax.registration.lgr.core import lgr, squared_residuals, to_transform, weighted_kabsch
 
 
 def _rigid(seed):
@@ -147,95 +148,7 @@ def test_lgr_jit_equals_eager_and_vmap_equals_loop():
         assert int(batched.num_inliers[i]) == int(one.num_inliers)
 
 
-def _perfect_outputs(seed=0):
-    """A real pyramid (test preset) of a room pair, with 'perfect' network outputs: each point's feature is the
-    code of its GT partner (the nearest ref point under the GT transform), so every feature match is right."""
-    from scipy.spatial import cKDTree
-
-    from gmonet_jax.config import get_config
-    from gmonet_jax.data.batch import PairSample
-    from gmonet_jax.data.loader import make_batch
-    from gmonet_jax.geometry import apply_transform
-    from gmonet_jax.model.gmonet import Outputs
-    from tests.registration.conftest import make_pair
-
-    src, ref, t = make_pair(seed, n=3000)
-    cfg = get_config("test")
-    batch = make_batch(PairSample(src, ref, t, {"index": 0}), cfg.data, training=False)
-    rng = np.random.default_rng(seed)
-
-    def codes(level, dim):
-        n_ref, n_src = batch.lengths[0, level], batch.lengths[1, level]
-        pr, ps = batch.points[level][0], batch.points[level][1]
-        code = rng.normal(size=(pr.shape[0], dim))
-        code /= np.linalg.norm(code, axis=1, keepdims=True)
-        moved = apply_transform(ps[:n_src].astype(np.float64), t)
-        nearest = cKDTree(pr[:n_ref]).query(moved)[1]
-        feats = np.zeros((2,) + code.shape)
-        feats[0, :n_ref], feats[1, :n_src] = code[:n_ref], code[nearest]
-        mask = np.arange(pr.shape[0])[None] < batch.lengths[:, level][:, None]
-        return jnp.asarray(feats, jnp.float32), jnp.asarray(mask)
-
-    fl, cl = cfg.data.fine_level, cfg.data.num_stages - 1
-    ff, fm = codes(fl, 16)
-    cf, cm = codes(cl, 16)
-    out = Outputs(fine_points=jnp.asarray(batch.points[fl]), fine_feats=ff, fine_overlap_logits=jnp.zeros(fm.shape),
-                  fine_overlap=fm.astype(jnp.float32), fine_mask=fm, fine_norms=fm.astype(jnp.float32),
-                  coarse_points=jnp.asarray(batch.points[cl]),
-                  coarse_feats=cf, coarse_overlap_logits=jnp.zeros(cm.shape), coarse_overlap=cm.astype(jnp.float32),
-                  coarse_mask=cm)
-    return out, batch, t, cfg
-
-
-def test_gmonet_outputs_to_lgr_recover_the_pair():
-    """Coarse matches -> per-patch mutual matches by entropic OT -> LGR, on perfect features: the GT transform."""
-    from gmonet_jax.registration.lgr import register_outputs
-
-    out, batch, t, cfg = _perfect_outputs(0)
-    res, corr = register_outputs(out, jnp.asarray(batch.patches), jnp.asarray(batch.lengths), cfg.data.fine_level,
-                                 num_coarse=32, acceptance_radius=0.1)
-    assert bool(res.ok) and int(res.num_inliers) > 50
-    est = np.asarray(res.transform)
-    rot_err = np.degrees(np.arccos(np.clip((np.trace(est[:3, :3].T @ t[:3, :3]) - 1) / 2, -1, 1)))
-    assert rot_err < 2.0 and np.linalg.norm(est[:3, 3] - t[:3, 3]) < 0.05
-    assert corr.weights.shape == (32, batch.patches.shape[2]) and float(corr.weights.max()) > 0
-    # under vmap over pairs: the same estimate
-    stack = lambda x: jax.tree.map(lambda a: jnp.stack([a, a]), x)  # noqa: E731
-    res2, _ = jax.vmap(lambda o, p, n: register_outputs(o, p, n, cfg.data.fine_level, num_coarse=32,
-                                                        acceptance_radius=0.1))(
-        stack(out), stack(jnp.asarray(batch.patches)), stack(jnp.asarray(batch.lengths)))
-    np.testing.assert_allclose(np.asarray(res2.transform[1]), est, atol=1e-5)
-
-
-def test_reference_estimator_recovers_the_pair_from_perfect_outputs():
-    """The reference layout's estimator (coarse matching -> learnable OT with dustbin on the raw fine features ->
-    mutual top-k -> LGR), on perfect features: the GT transform, every correspondence in a matched patch pair's
-    slots, the same estimate under vmap over pairs."""
-    from gmonet_jax.registration.lgr import register_reference
-
-    out, batch, t, cfg = _perfect_outputs(1)
-    out = out._replace(fine_norms=4.0 * out.fine_mask)  # raw features of norm 4: a right match scores 4 / sqrt(16)
-    patches, lengths = jnp.asarray(batch.patches), jnp.asarray(batch.lengths)
-    kw = dict(num_coarse=32, topk=3, threshold=0.05, acceptance_radius=0.1, iters=50)
-    res, corr = register_reference(out, patches, lengths, cfg.data.fine_level, 1.0, **kw)
-    assert bool(res.ok) and int(res.num_inliers) > 50
-    est = np.asarray(res.transform)
-    rot_err = np.degrees(np.arccos(np.clip((np.trace(est[:3, :3].T @ t[:3, :3]) - 1) / 2, -1, 1)))
-    assert rot_err < 2.0 and np.linalg.norm(est[:3, 3] - t[:3, 3]) < 0.05
-    k = batch.patches.shape[2]
-    assert corr.weights.shape == (32, 3 * k) and float(corr.weights.max()) > 0.5
-    # a dustbin score above every match sends the mass to the dustbins: nothing passes the threshold
-    none, _ = register_reference(out, patches, lengths, cfg.data.fine_level, 50.0, **kw)
-    assert not bool(none.ok)
-    stack = lambda x: jax.tree.map(lambda a: jnp.stack([a, a]), x)  # noqa: E731
-    res2, _ = jax.vmap(lambda o, p, n: register_reference(o, p, n, cfg.data.fine_level, 1.0, **kw))(
-        stack(out), stack(patches), stack(lengths))
-    np.testing.assert_allclose(np.asarray(res2.transform[1]), est, atol=1e-5)
-
-
 def test_squared_residuals_equal_numpy_for_one_and_many_hypotheses():
-    from gmonet_jax.registration.lgr import squared_residuals
-
     rng = np.random.default_rng(7)
     src, ref = rng.normal(size=(50, 3)), rng.normal(size=(50, 3))
     rots = Rotation.random(4, random_state=7).as_matrix()
