@@ -16,7 +16,10 @@ from typing import Any
 
 from gmonet_jax.errors import InputError
 
-__all__ = ["REGISTER_RULES", "Rule", "argparse_type", "check_register_arguments"]
+__all__ = ["ESTIMATOR_NAMES", "REGISTER_RULES", "Rule", "argparse_type", "check_register_arguments"]
+
+#: the estimators' names, as ``registration.estimators.ESTIMATORS`` knows them (here: no JAX for ``--help``)
+ESTIMATOR_NAMES = ("ransac", "lgr")
 
 
 @dataclass(frozen=True)
@@ -81,7 +84,7 @@ REGISTER_RULES: dict[str, Rule] = {
     "min_spread": Rule("float", 0, 1, optional=True),
     "min_fitness": Rule("float", 0, 1, optional=True),
     "ignore_scale_mismatch": Rule("bool"),
-    "estimator": Rule("choice", choices=("ransac", "lgr")),
+    "estimator": Rule("choice", choices=ESTIMATOR_NAMES),
 }
 
 

@@ -30,7 +30,8 @@ from gmonet_jax.data.loader import make_batch
 from gmonet_jax.data.pyramid import calibrate_neighbor_limits
 from gmonet_jax.model import gmonet
 from gmonet_jax.registration.device import register_lgr
-from gmonet_jax.registration.evaluate import Description, Registration, lgr_registration, network_description
+from gmonet_jax.registration.estimators import Description, Registration, lgr_registration
+from gmonet_jax.registration.evaluate import network_description
 from gmonet_jax.registration.lgr.config import LGRConfig
 
 _apply = jax.jit(gmonet.apply, static_argnames=("config",))

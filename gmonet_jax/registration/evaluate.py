@@ -1,4 +1,5 @@
-"""Evaluation driver: any feature provider -> sampling -> JAX matching -> Open3D RANSAC -> benchmark metrics.
+"""Evaluation driver: any feature provider -> an estimator (``registration.estimators``: sampling -> JAX matching ->
+Open3D RANSAC, or LGR on the device) -> the acceptance test -> benchmark metrics.
 
 The provider is a ``describe_fn(sample: PairSample) -> Description`` (numpy arrays):
 ``(ref_points (M, 3), ref_feats (M, D), ref_scores (M,), src_points (N, 3), src_feats (N, D), src_scores (N,))``
@@ -9,8 +10,7 @@ FPFH (:class:`gmonet_jax.registration.fpfh.FPFHDescriber`) and the network go th
 
 from __future__ import annotations
 
-import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -25,25 +25,28 @@ from gmonet_jax.data.batch import PairSample
 from gmonet_jax.geometry import apply_transform, relative_rotation_error, relative_translation_error
 from gmonet_jax.registration import metrics
 from gmonet_jax.registration.acceptance import Acceptance, judge
-from gmonet_jax.registration.matching import feature_correspondences
-from gmonet_jax.registration.ransac import RansacResult, RansacSettings, alignment_fitness, ransac_correspondences
-from gmonet_jax.registration.sampling import interest_scores, matching_scores, sample_indices
+from gmonet_jax.registration.estimators import (
+    ALL_POINTS,
+    Described,
+    DescribeFn,
+    Description,
+    Estimator,
+    Registration,
+    Timing,
+    check_description,
+    lgr_registration,
+    make_estimator,
+    register_description,
+)
+from gmonet_jax.registration.ransac import RansacSettings, alignment_fitness
+from gmonet_jax.registration.sampling import interest_scores, matching_scores
+
+# Description, Registration, register_description, ...: at home in registration.estimators, importable from here
+__all__ = ["ALL_POINTS", "BENCHMARKS_3DMATCH", "DescribeFn", "Description", "EvalReport", "Registration", "Timing",
+           "check_description", "evaluate", "lgr_registration", "network_description", "pair_label",
+           "register_description", "samples_label"]
 
 BENCHMARKS_3DMATCH = ("3DMatch", "3DLoMatch")
-
-
-class Description(NamedTuple):
-    """What a feature provider returns for one pair (numpy, each cloud in its own frame)."""
-
-    ref_points: np.ndarray  # (M, 3)
-    ref_feats: np.ndarray  # (M, D)
-    ref_scores: np.ndarray  # (M,) non-negative sampling weights
-    src_points: np.ndarray  # (N, 3)
-    src_feats: np.ndarray  # (N, D)
-    src_scores: np.ndarray  # (N,)
-
-
-DescribeFn = Callable[[PairSample], Description | tuple]
 
 
 def network_description(ref_points: np.ndarray, ref_feats: np.ndarray, ref_overlap: np.ndarray,
@@ -68,102 +71,12 @@ def pair_label(sample: PairSample | dict) -> str:
     return f"{m.get('scene', '?')} (ref {m.get('ref_id', '?')}, src {m.get('src_id', '?')})"
 
 
-def check_description(desc: Description | tuple, label: str) -> Description:
-    """Validate a provider's output; errors name the pair and the offending array."""
-    if len(desc) != 6:
-        raise ValueError(f"{label}: describe_fn must return 6 arrays "
-                         f"(ref_points, ref_feats, ref_scores, src_points, src_feats, src_scores), got {len(desc)}")
-    d = Description(*(np.asarray(a) for a in desc))
-    for side in ("ref", "src"):
-        pts, feats, scores = (getattr(d, f"{side}_{k}") for k in ("points", "feats", "scores"))
-        if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) == 0:
-            raise ValueError(f"{label}: {side}_points must be a non-empty (N, 3) array, got {pts.shape}")
-        if feats.ndim != 2 or len(feats) != len(pts):
-            raise ValueError(f"{label}: {side}_feats {feats.shape} does not match {side}_points {pts.shape}")
-        if scores.shape != (len(pts),):
-            raise ValueError(f"{label}: {side}_scores {scores.shape} must be ({len(pts)},)")
-        for name, a in (("points", pts), ("feats", feats), ("scores", scores)):
-            if not np.all(np.isfinite(a)):
-                raise ValueError(f"{label}: {side}_{name} contain NaN or Inf")
-    if d.ref_feats.shape[1] != d.src_feats.shape[1]:
-        raise ValueError(f"{label}: feature dims differ (ref {d.ref_feats.shape[1]}, src {d.src_feats.shape[1]})")
-    return d
-
-
-@dataclass
-class Timing:
-    """Seconds spent per stage of :func:`register_description`, summed over calls, with the call count."""
-
-    sampling: float = 0.0
-    matching: float = 0.0
-    ransac: float = 0.0
-    calls: int = 0
-
-    def per_call(self) -> dict[str, float]:
-        n = max(self.calls, 1)
-        return {k: v / n for k, v in asdict(self).items() if k != "calls"}
-
-
-class Registration(NamedTuple):
-    ransac: RansacResult
-    src_corr: np.ndarray  # (K, 3) source points of the correspondences
-    ref_corr: np.ndarray  # (K, 3)
-    src_index: np.ndarray  # (K,) their rows in the description's src_points
-    ref_index: np.ndarray  # (K,) rows in ref_points
-    rivals: tuple = ()  # (4, 4) transforms the estimator found far from its estimate (LGR: its best such one)
-
-
-def register_description(desc: Description, num_samples: int | None, settings: RansacSettings, *,
-                         mutual: bool, seed: int, timing: Timing | None = None) -> Registration:
-    """Sample ``num_samples`` points per cloud (None: keep all), match features in JAX, RANSAC in Open3D."""
-    timing = timing if timing is not None else Timing()
-    rng = np.random.default_rng(seed)
-    t0 = time.perf_counter()
-    if num_samples is None:
-        ref_idx, src_idx = np.arange(len(desc.ref_points)), np.arange(len(desc.src_points))
-    else:
-        ref_idx = sample_indices(desc.ref_scores, num_samples, rng)
-        src_idx = sample_indices(desc.src_scores, num_samples, rng)
-    ref_pts, src_pts = desc.ref_points[ref_idx], desc.src_points[src_idx]
-    t1 = time.perf_counter()
-    corr = feature_correspondences(desc.src_feats[src_idx], desc.ref_feats[ref_idx], mutual=mutual)
-    t2 = time.perf_counter()
-    if len(corr) < settings.ransac_n:
-        raise ValueError(f"only {len(corr)} correspondences survive (mutual={mutual}); RANSAC needs at least "
-                         f"ransac_n = {settings.ransac_n}")
-    result = ransac_correspondences(src_pts, ref_pts, corr, settings, seed=int(rng.integers(2**31 - 1)))
-    t3 = time.perf_counter()
-    timing.sampling += t1 - t0
-    timing.matching += t2 - t1
-    timing.ransac += t3 - t2
-    timing.calls += 1
-    return Registration(result, src_pts[corr[:, 0]], ref_pts[corr[:, 1]], src_idx[corr[:, 0]], ref_idx[corr[:, 1]])
-
-
 def _overlap_points(sample: PairSample, radius: float) -> np.ndarray:
     """Source points with a reference point within ``radius`` under the GT (all src points if none)."""
     moved = apply_transform(sample.src.astype(np.float64), sample.transform)
     dist, _ = cKDTree(sample.ref).query(moved, distance_upper_bound=radius)
     pts = sample.src[np.isfinite(dist)]
     return pts if len(pts) else sample.src
-
-
-def lgr_registration(result, corr) -> Registration:
-    """A :class:`Registration` from ``registration.lgr`` outputs (numpy: ``LGRResult``, ``PatchCorrespondences``
-    of one pair): the correspondences are the weighted fine matches, found = the estimate's ``ok``."""
-    w = np.asarray(corr.weights).reshape(-1)
-    keep = w > 0
-    src = np.asarray(corr.src, np.float64).reshape(-1, 3)[keep]
-    ref = np.asarray(corr.ref, np.float64).reshape(-1, 3)[keep]
-    est = RansacResult(np.asarray(result.transform, np.float64), float("nan"), float("nan"),
-                       int(result.num_inliers), int(keep.sum()), bool(result.ok))
-    idx = np.arange(len(src))
-    rivals = (np.asarray(result.rival, np.float64),) if bool(getattr(result, "rival_ok", False)) else ()
-    return Registration(est, src, ref, idx, idx, rivals)
-
-
-#: the sample count under which an estimator without sampling (LGR: every superpoint match) is reported
-ALL_POINTS = 0
 
 
 def samples_label(num: int) -> str:
@@ -304,12 +217,13 @@ def evaluate(
         pair by the correspondence RMSE over its GT-overlapping source points (< ``rr_threshold``) and lists it.
       features_name: label stored in the report.
       settings: RANSAC settings (default: from ``eval_cfg``).
-      estimator: "ransac" or "lgr" (default ``eval_cfg.estimator``). "lgr" needs a describer with a
-        ``register_lgr(sample, eval_cfg) -> (Registration, describe_s, estimator_s)`` method (the network's,
-        :class:`gmonet_jax.inference.NetworkDescriber`); it samples nothing and is deterministic, so it is
-        reported once, under the sample count "all" (:data:`ALL_POINTS`) and seed 0. Pairs go to it in chunks of
-        ``eval_cfg.lgr_chunk`` through the describer's ``register_lgr_chunk(samples, eval_cfg)`` where it has
-        one (every network call of the chunk, then LGR on each: LGR's seconds are then its own).
+      estimator: "ransac" or "lgr" (default ``eval_cfg.estimator``; ``registration.estimators.make_estimator``).
+        "lgr" needs a describer with a ``register_lgr(sample, eval_cfg) -> (Registration, describe_s,
+        estimator_s)`` method (the network's, :class:`gmonet_jax.inference.NetworkDescriber`); it samples nothing
+        and is deterministic, so it is reported once, under the sample count "all" (:data:`ALL_POINTS`) and seed
+        0. Pairs go to it in chunks of ``eval_cfg.lgr_chunk`` through the describer's
+        ``register_lgr_chunk(samples, eval_cfg)`` where it has one (every network call of the chunk, then LGR on
+        each: LGR's seconds are then its own).
       split: (index, count): register only the pairs k with k % count == index and gather every process's
         results, so each process returns the whole report (default: this process of JAX's multi-process
         runtime - one process registers everything). Every random choice depends on (seed, k, samples) only, so
@@ -324,38 +238,33 @@ def evaluate(
     if len(samples) == 0:
         raise ValueError("no pairs to evaluate")
     eval_cfg = eval_cfg or EvalConfig()
-    estimator = estimator or eval_cfg.estimator
-    if estimator not in ("ransac", "lgr"):
-        raise ValueError(f"estimator must be 'ransac' or 'lgr', got {estimator!r}")
-    if estimator == "lgr" and not callable(getattr(describe_fn, "register_lgr", None)):
-        raise ValueError("estimator 'lgr' needs the network's outputs on the device (a describer with "
-                         "register_lgr, e.g. gmonet_jax.inference.NetworkDescriber); this feature provider has none "
-                         "- use estimator 'ransac'")
-    settings = settings or RansacSettings.from_eval(eval_cfg)
-    nums = tuple(int(n) for n in eval_cfg.samples) if estimator == "ransac" else (ALL_POINTS,)
-    seeds = tuple(int(s) for s in seeds) if estimator == "ransac" else (0,)
+    est = make_estimator(estimator or eval_cfg.estimator, eval_cfg, settings)
+    est.check(describe_fn)
+    settings = settings or RansacSettings.from_eval(eval_cfg)  # its distance is the acceptance test's, for both
+    nums, seeds = est.counts, est.seeds(seeds)
     names, infos, missing = _resolve_gt_info(samples, criterion, benchmark, gt_info, on_missing_info)
     index, count = split if split is not None else (distributed.process_index(), distributed.process_count())
     mine = [k for k in range(len(infos)) if k % count == index]
     timing = {n: Timing() for n in nums}
     bar = _progress(len(mine) * len(seeds) * len(nums), progress, desc=f"{benchmark} {features_name}")
+    protocol = _Protocol(eval_cfg, criterion, Acceptance.from_eval(eval_cfg, settings.distance), nums, seeds)
     results: list[tuple[int, int, int, metrics.PairResult]] = []  # (pair, samples, seed, result)
     times: list[tuple[int, float, list[float]]] = []  # (pair, describe s, estimator s per registration)
-    step = eval_cfg.lgr_chunk if estimator == "lgr" else 1
-    for start in range(0, len(mine), step):
-        ks = mine[start:start + step]
+    for start in range(0, len(mine), est.chunk):
+        ks = mine[start:start + est.chunk]
         chunk = [samples[k] for k in ks]  # loaded once, here (a source object reads its files lazily)
         for k, sample in zip(ks, chunk, strict=True):
             for name, pts in (("src", sample.src), ("ref", sample.ref)):
                 if not np.all(np.isfinite(pts)):
                     raise ValueError(f"{names[k]}: {name} cloud has NaN/Inf coordinates")
-        lgr = _register_lgr_chunk(describe_fn, chunk, eval_cfg) if estimator == "lgr" else [None] * len(ks)
-        for k, sample, lgr_k in zip(ks, chunk, lgr, strict=True):
-            rows, describe_s, estimator_s = _evaluate_pair(
-                k, sample, names[k], infos[k], describe_fn, eval_cfg, settings, criterion=criterion, nums=nums,
-                seeds=seeds, timing=timing, warm_up=k == mine[0], on_result=lambda: bar.update(1), lgr=lgr_k)
+        described = est.describe(describe_fn, chunk, [names[k] for k in ks])
+        for k, sample, pair in zip(ks, chunk, described, strict=True):
+            if k == mine[0]:  # compile outside the timing
+                est.warm_up(pair)
+            rows, estimator_s = _evaluate_pair(_Pair(k, sample, infos[k]), pair, est, protocol, timing,
+                                               on_result=lambda: bar.update(1))
             results += rows
-            times.append((k, describe_s, estimator_s))
+            times.append((k, pair.describe_s, estimator_s))
     bar.close()
     results, times = _gather_results(results, times, timing, count)
     records: dict[tuple[int, int], list[metrics.PairResult]] = {(n, s): [] for n in nums for s in seeds}
@@ -364,7 +273,7 @@ def evaluate(
     describe_times = [d_s for _, d_s, _ in times]
     estimator_times = [e for _, _, e_s in times for e in e_s]
     return EvalReport(benchmark, features_name, nums, seeds, names, records, timing, sum(describe_times), missing,
-                      eval_cfg.fmr_threshold, estimator, describe_times, estimator_times)
+                      eval_cfg.fmr_threshold, est.name, describe_times, estimator_times)
 
 
 def _resolve_gt_info(samples, criterion: str, benchmark: str, gt_info, on_missing_info: str):
@@ -390,52 +299,45 @@ def _resolve_gt_info(samples, criterion: str, benchmark: str, gt_info, on_missin
     return names, infos, missing
 
 
-def _register_lgr_chunk(describe_fn, chunk: list[PairSample], eval_cfg: EvalConfig) -> list[tuple]:
-    """(Registration, describe s, LGR s) of every pair of ``chunk``: the describer's ``register_lgr_chunk``
-    (network calls first, then LGR) where it has one, else its ``register_lgr`` pair by pair."""
-    many = getattr(describe_fn, "register_lgr_chunk", None)
-    if callable(many):
-        return list(many(chunk, eval_cfg))
-    return [describe_fn.register_lgr(sample, eval_cfg) for sample in chunk]
+class _Pair(NamedTuple):
+    """One pair of the evaluation: its index ``k`` among all pairs, the sample, its gt.info matrix (None: none)."""
+
+    k: int
+    sample: PairSample
+    info: np.ndarray | None
 
 
-def _evaluate_pair(k: int, sample: PairSample, label: str, info, describe_fn, eval_cfg: EvalConfig,
-                   settings: RansacSettings, *, criterion: str, nums, seeds, timing: dict[int, Timing],
-                   warm_up: bool, on_result, lgr: tuple | None = None) -> tuple[list, float, list[float]]:
-    """Describe pair ``k`` once and register it for every sample count and seed - or, given its LGR
-    (Registration, describe s, LGR s), use that once for all; returns its (k, samples, seed, PairResult) rows,
-    the describe seconds and the estimator seconds."""
-    t0 = time.perf_counter()
-    estimator_s: list[float] = []
-    lgr_reg = desc = None
-    if lgr is not None:
-        lgr_reg, describe_s, e_s = lgr
-        estimator_s.append(e_s)
-    else:
-        desc = check_description(describe_fn(sample), label)
-        describe_s = time.perf_counter() - t0
-    if warm_up and desc is not None:  # compile the matching kernel for every sample count outside the timing
-        for num in nums:
-            dummy = np.zeros((num, desc.src_feats.shape[1]), np.float32)
-            feature_correspondences(dummy, dummy, mutual=eval_cfg.mutual)
+class _Protocol(NamedTuple):
+    """How every pair is registered and judged: the settings, the criterion ("3dmatch" | "kitti"), the acceptance
+    test, the sample counts and the seeds."""
+
+    eval_cfg: EvalConfig
+    criterion: str
+    acceptance: Acceptance
+    nums: tuple[int, ...]
+    seeds: tuple[int, ...]
+
+
+def _evaluate_pair(pair: _Pair, described: Described, estimator: Estimator, protocol: _Protocol,
+                   timing: dict[int, Timing], on_result) -> tuple[list, list[float]]:
+    """Register a described pair for every sample count and seed of ``protocol`` (an estimator without sampling:
+    once) and judge each estimate; returns its (k, samples, seed, PairResult) rows and the estimator's seconds per
+    registration. ``on_result()`` after each."""
+    k, sample, info = pair
+    eval_cfg, criterion, acceptance = protocol.eval_cfg, protocol.criterion, protocol.acceptance
     gt = np.asarray(sample.transform, np.float64)
     counted = True
     if criterion == "3dmatch" and any(b in str(sample.meta.get("benchmark", "")) for b in BENCHMARKS_3DMATCH):
         counted = not metrics.is_consecutive(sample.meta["ref_id"], sample.meta["src_id"])
-    acceptance = Acceptance.from_eval(eval_cfg, settings.distance)  # the same test for RANSAC and LGR
     rmse_fallback = criterion == "3dmatch" and info is None
     overlap_pts = _overlap_points(sample, eval_cfg.rmse_overlap_radius) if rmse_fallback else None
-    rows = []
-    for num in nums:
-        for seed in seeds:
-            if lgr_reg is not None:
-                reg = lgr_reg
-            else:
-                pair_seed = np.random.SeedSequence([seed, k, num]).generate_state(1)[0]
-                t0 = time.perf_counter()
-                reg = register_description(desc, num, settings, mutual=eval_cfg.mutual, seed=int(pair_seed),
-                                           timing=timing[num])
-                estimator_s.append(time.perf_counter() - t0)
+    rows, estimator_s = [], []
+    for num in protocol.nums:
+        for seed in protocol.seeds:
+            pair_seed = np.random.SeedSequence([seed, k, num]).generate_state(1)[0]
+            estimate = estimator(described, num, int(pair_seed), timing[num])
+            estimator_s.append(estimate.seconds)
+            reg = estimate.registration
             est = reg.ransac.transform
             fitness, rmse = alignment_fitness(sample.src, sample.ref, est, acceptance.distance)
             verdict = judge(est, reg.src_corr, reg.ref_corr, fitness, rmse, acceptance, hypothesis=reg.ransac.found,
@@ -459,7 +361,7 @@ def _evaluate_pair(k: int, sample: PairSample, label: str, info, describe_fn, ev
                 found=verdict.found, failure=verdict.failure, fitness=float(fitness), agreeing=verdict.num_inliers,
                 agree_ratio=verdict.inlier_ratio, agree_spread=verdict.spread)))
             on_result()
-    return rows, describe_s, estimator_s
+    return rows, estimator_s
 
 
 def _gather_results(results: list, times: list, timing: dict[int, Timing], count: int) -> tuple[list, list]:

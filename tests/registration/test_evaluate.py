@@ -142,7 +142,7 @@ class _PerfectLGRDescriber:
         import jax
         import jax.numpy as jnp
 
-        from gmonet_jax.registration.evaluate import lgr_registration
+        from gmonet_jax.registration.estimators import lgr_registration
         from gmonet_jax.registration.lgr.patches import register_patches
         from tests.registration.conftest import lgr_config, perfect_outputs
 
