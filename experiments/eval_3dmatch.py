@@ -37,6 +37,7 @@ from experiments.common import (
     start_distributed,
     write_output,
 )
+from gmonet_jax.arguments import ESTIMATOR_NAMES
 from gmonet_jax.config import Config, apply_override, get_config, validate_config
 from gmonet_jax.paths import shared_data_dir
 
@@ -86,7 +87,7 @@ def add_ransac_args(proto, *, samples_default: str) -> None:
     proto.add_argument("--ransac-confidence", type=probability, default=None,
                        help="RANSAC confidence for early stopping (Open3D >= 0.12 meaning; default 0.999)")
     proto.add_argument("--mutual", action="store_true", help="keep only mutual nearest-neighbour matches")
-    proto.add_argument("--estimator", choices=("ransac", "lgr"), default=None,
+    proto.add_argument("--estimator", choices=ESTIMATOR_NAMES, default=None,
                        help="ransac: the paper's protocol (N sampled points, Open3D RANSAC; the default); lgr: "
                             "local-to-global registration on the device, no sampling, reported once under 'all' "
                             "(needs --checkpoint; eval.lgr_* settings: eval.lgr_grouping=consistency groups "
@@ -114,8 +115,11 @@ def protocol_settings(args, cfg, features: str):
             ev = validate_config(apply_override(cfg.replace(eval=ev), item), source=f"--set {item}").eval
         except ValueError as e:
             raise SystemExit(f"--set {item}: {e}") from None
-    if ev.estimator == "lgr" and features != "model":
-        raise SystemExit("--estimator lgr needs the network (--checkpoint CKPT): it runs on the network's outputs")
+    from gmonet_jax.registration.estimators import ESTIMATORS
+
+    if ESTIMATORS[ev.estimator].needs_network and features != "model":
+        raise SystemExit(f"--estimator {ev.estimator} needs the network (--checkpoint CKPT): it runs on the "
+                         "network's outputs")
     return ev
 
 

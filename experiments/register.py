@@ -38,7 +38,7 @@ from experiments.common import (
     positive_float,
     write_output,
 )
-from gmonet_jax.arguments import argparse_type
+from gmonet_jax.arguments import ESTIMATOR_NAMES, argparse_type
 
 # Heavy imports (JAX, the package's models and solvers, open3d, matplotlib) are made inside the functions that
 # use them, so that --help and a bad option answer at once (about 0.25 s): see experiments/__init__.py.
@@ -88,7 +88,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="smallest fraction of SRC points within --ransac-distance of REF after registration for "
                         "success (0..1; default: the preset's eval.min_fitness, 0.05)")
     p.add_argument("--icp", action="store_true", help="refine with point-to-point ICP on the full clouds")
-    p.add_argument("--estimator", choices=("ransac", "lgr"), default="ransac",
+    p.add_argument("--estimator", choices=ESTIMATOR_NAMES, default="ransac",
                    help="ransac (default): sampled interest points + Open3D RANSAC; lgr: local-to-global "
                         "registration on the device from groups of length-consistent fine matches (needs --checkpoint)")
     p.add_argument("--seed", type=nonneg_int, default=0, help="seed of sampling and RANSAC (default 0)")

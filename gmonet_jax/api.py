@@ -32,9 +32,9 @@ from gmonet_jax.data.batch import PairSample
 from gmonet_jax.data.io import check_points, load_points
 from gmonet_jax.errors import InputError
 from gmonet_jax.inference import NetworkDescriber, check_params_match
-from gmonet_jax.registration import RansacSettings, alignment_fitness, register_description
+from gmonet_jax.registration import RansacSettings, alignment_fitness
 from gmonet_jax.registration.acceptance import Acceptance, judge
-from gmonet_jax.registration.evaluate import check_description
+from gmonet_jax.registration.estimators import ESTIMATORS, make_estimator
 from gmonet_jax.registration.ransac import refine_icp
 from gmonet_jax.registration.units import (
     common_offset,
@@ -221,8 +221,9 @@ def register(source: Any, target: Any, *, checkpoint: str | Path | None = None, 
         ransac_n=ransac_n, mutual=mutual, min_inliers=min_inliers, min_inlier_ratio=min_inlier_ratio,
         min_spread=min_spread, min_fitness=min_fitness, ignore_scale_mismatch=ignore_scale_mismatch,
         estimator=estimator))
-    if estimator == "lgr" and checkpoint is None:
-        raise InputError("estimator 'lgr' needs a checkpoint (the network's outputs on the device); FPFH has none")
+    if ESTIMATORS[estimator].needs_network and checkpoint is None:
+        raise InputError(f"estimator {estimator!r} needs a checkpoint (the network's outputs on the device); FPFH "
+                         "has none")
     if preset not in (None, "checkpoint"):
         get_config_or_error(preset)
     seconds: dict[str, float] = {}
@@ -247,35 +248,30 @@ def register(source: Any, target: Any, *, checkpoint: str | Path | None = None, 
     overrides = {k: v for k, v in (("distance", distance), ("iterations", iterations), ("ransac_n", ransac_n))
                  if v is not None}
     settings = RansacSettings.from_eval(cfg.eval, **overrides)
+    est = make_estimator(estimator, cfg.eval.replace(mutual=mutual), settings)
     acceptance = Acceptance.from_eval(cfg.eval, distance, min_inliers=min_inliers,
                                       min_inlier_ratio=min_inlier_ratio, min_spread=min_spread,
                                       min_fitness=min_fitness)
     seconds["load"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
     sample = PairSample(src=src, ref=ref, transform=np.eye(4), meta={"scene": "", "src_id": -1, "ref_id": -1,
                                                                      "path": "source -> target"})
-    if estimator == "lgr":
-        if not callable(getattr(describe_fn, "register_lgr", None)):
-            raise InputError("estimator 'lgr' needs the network's describer; this checkpoint's provider has none")
-        reg, seconds["describe"], seconds["lgr"] = describe_fn.register_lgr(sample, cfg.eval)
-        key_src, key_ref = reg.src_corr.astype(np.float32), reg.ref_corr.astype(np.float32)
-        no_hypothesis = "LGR found no superpoint match whose hypothesis explains at least 3 fine matches"
-    else:
-        desc = check_description(describe_fn(sample), "input clouds")
-        seconds["describe"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        reg = register_description(desc, samples, settings, mutual=mutual, seed=seed)
-        seconds["match_ransac"] = time.perf_counter() - t0
-        key_src, key_ref = desc.src_points, desc.ref_points
-        no_hypothesis = (f"RANSAC found no hypothesis passing its checks in {settings.iterations} iterations "
-                         f"(ransac_n {settings.ransac_n})")
+    try:
+        est.check(describe_fn)
+    except ValueError:
+        raise InputError(f"estimator {estimator!r} needs the network's describer; this checkpoint's provider has "
+                         "none") from None
+    described = est.describe(describe_fn, [sample], ["input clouds"])[0]
+    seconds["describe"] = described.describe_s
+    estimate = est(described, samples, seed)
+    reg, seconds[est.timing_key] = estimate.registration, estimate.seconds
+    key_src, key_ref = est.keypoints(described, reg)
     centred = reg.ransac.transform
     t0 = time.perf_counter()
     if icp and reg.ransac.found:
         centred = refine_icp(src, ref, centred, settings.distance)
     fitness, rmse = alignment_fitness(src, ref, centred, acceptance.distance)
     verdict = judge(centred, reg.src_corr, reg.ref_corr, fitness, rmse, acceptance, hypothesis=reg.ransac.found,
-                    no_hypothesis=no_hypothesis, rivals=reg.rivals)
+                    no_hypothesis=est.no_hypothesis, rivals=reg.rivals)
     seconds["refine_evaluate"] = time.perf_counter() - t0
     corr = np.stack([reg.src_index[verdict.agree], reg.ref_index[verdict.agree]], axis=1).astype(np.int64)
     return RegistrationResult(
