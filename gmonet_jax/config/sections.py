@@ -71,7 +71,7 @@ class DataConfig(Replaceable):
     # level-l budget / level-0 budget
     budget_ratios: tuple[float, ...] = rule((1.0, 0.35, 0.11, 0.035, 0.012), ALL_POSITIVE)
     budget_multiple: int = rule(64, AT_LEAST_1)  # every budget is rounded up to a multiple of this
-    # size classes calibrated on the training data (train.py), + 2 fallback classes
+    # size classes calibrated on the training data (gmonet_jax.train), + 2 fallback classes
     ladder_classes: int = rule(4, AT_LEAST_1)
     # augmentation (training only)
     augment: bool = rule(True, ANY_VALUE)
@@ -292,7 +292,7 @@ class EvalConfig(Replaceable):
     # "ransac" (the paper's protocol: N sampled points, Open3D RANSAC) | "lgr" (local-to-global registration on
     # device, registration.lgr: every superpoint match, no sampling; the network's describer only)
     estimator: str = rule("ransac", one_of("ransac", "lgr"))
-    # how LGR's groups are made: "consistency" (registration.consistency: seeded groups of length-consistent fine
+    # how LGR's groups are made: "consistency" (registration.lgr.consistency: seeded groups of length-consistent fine
     # correspondences; GMONet's layout, see docs/interpretation.md) | "patches" (one group per superpoint match,
     # registration.lgr.patch_correspondences: Sinkhorn on the patches' cosine similarities, needs trained coarse
     # matching) | "reference" (registration.lgr.register_reference: the reference's own fine matching - learnable

@@ -33,7 +33,7 @@ from gmonet_jax.reference.overlaps import compare_gt_node_corr
 from gmonet_jax.reference.pyramid import batch_from_stacked, compare_pyramid, network_batch
 from gmonet_jax.reference.weights import import_state_dict
 from gmonet_jax.registration.device import register_lgr
-from gmonet_jax.registration.lgr import coarse_matches, lgr, reference_patch_matching
+from gmonet_jax.registration.lgr import LGRConfig, coarse_matches, lgr, reference_patch_matching
 
 __all__ = ["coarse_matching", "compare_fine_matching", "compare_folder", "reference_embedding"]
 
@@ -168,7 +168,7 @@ def _registration_report(outputs, patches: np.ndarray, lengths: np.ndarray, taps
     our network's outputs and patches, against the reference's correspondences and estimated transform."""
     fl = cfg.model.fine_level
     res, corr = jax.device_get(register_lgr(jax.tree.map(jnp.asarray, outputs), jnp.asarray(patches),
-                                            jnp.asarray(lengths), fl, cfg.eval))
+                                            jnp.asarray(lengths), fl, LGRConfig.from_eval(cfg.eval)))
     keep = np.asarray(corr.weights).reshape(-1) > 0
     ours_ref, ours_src = (np.asarray(x).reshape(-1, 3)[keep] for x in (corr.ref, corr.src))
     a, c = _point_pairs(ours_ref, ours_src), _point_pairs(taps["out.ref_corr_points"], taps["out.src_corr_points"])

@@ -28,7 +28,7 @@ _static = partial(flax.struct.field, pytree_node=False)
 
 @flax.struct.dataclass
 class LGRConfig:
-    """LGR's settings (the meaning of each field: ``EvalConfig.lgr_<field>`` in ``gmonet_jax/config.py``).
+    """LGR's settings (the meaning of each field: ``EvalConfig.lgr_<field>`` in ``gmonet_jax/config/sections.py``).
 
     Which grouping reads which: ``consistency`` - candidates, candidate_by, match_to, sample_seed, seeds,
     degree_sample, shortlist, seed_spacing, pool, group_size, seed_by; ``patches`` - num_coarse, temperature,
