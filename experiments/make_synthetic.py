@@ -11,8 +11,9 @@ Examples::
     python -m experiments.make_synthetic --out /tmp/world --preset world --workers 8  # 150/10/8 scenes, path
 
 Presets (--preset; the size and camera options given beside one override it): ``default`` (the original
-generator: a camera loop round box rooms, 10/2/4 scenes of 20 fragments) and ``world`` (:data:`WORLD_CONFIG`:
-a big training world of 150 train / 10 val / 8 test "varied" rooms, 30 fragments each along a hand-held path).
+generator: a camera loop round box rooms, 10/2/4 scenes of 20 fragments), ``world`` (:data:`WORLD_CONFIG`:
+a big training world of 150 train / 10 val / 8 test "varied" rooms, 30 fragments each along a hand-held path;
+the indoor_cpu preset's) and ``demo`` (the same on 30 / 4 / 4 rooms: the main command's, cpu_demo's).
 
 An existing complete dataset at ``--out`` is reused (not regenerated) for --preview / --stats / --fpfh-check
 when it was made with the same settings; made with others (e.g. another --seed) it is refused (exit 2) unless
@@ -56,8 +57,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--out", type=Path, help="dataset root to create (must not exist unless it already holds a "
                    "complete synthetic dataset, which is then reused)")
     p.add_argument("--default", action="store_true", help="generate/reuse the --preset's dataset in the user cache "
-                   "($GMONET_CACHE or ~/.cache/gmonet_jax) - what train_3dmatch uses (--preset world: what "
-                   "data.synthetic_world = world, e.g. the indoor_cpu preset, trains on); ignores the size options")
+                   "($GMONET_CACHE or ~/.cache/gmonet_jax) - what train_3dmatch uses (--preset NAME: what "
+                   "data.synthetic_world = NAME trains on: demo for cpu_demo, world for indoor_cpu); ignores the "
+                   "size options")
     p.add_argument("--preset", choices=sorted(PRESETS), default="default",
                    help="settings to start from (default: the original generator's); the options below override")
     p.add_argument("--seed", type=nonneg_int, help=f"master seed; same seed -> byte-identical files (default {d.seed})")

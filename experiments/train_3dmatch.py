@@ -93,7 +93,7 @@ def select_sources(args, log=print, world: str = "default"):
            "For the real benchmark: download 3DMatch in the GeoTransformer layout and pass",
            "  --data-root DIR   (DIR/data/train/<scene>/cloud_bin_N.pth, DIR/metadata/train.pkl, ...)"], log)
     root = synthetic.ensure_default_dataset(args.synthetic_root, progress=not args.no_progress,
-                                            config=synthetic.WORLDS[world])
+                                            config=synthetic.WORLDS[world], workers=max(1, args.workers))
     log(f"[data] synthetic dataset: {root}")
     return ThreeDMatchSource(root, "train"), ThreeDMatchSource(root, "val"), root, "cpu_demo"
 

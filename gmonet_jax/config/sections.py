@@ -40,8 +40,9 @@ class DataConfig(Replaceable):
 
     dataset: str = rule("3dmatch", one_of("3dmatch", "kitti", "npz", "synthetic"))
     # which synthetic dataset a run without real data trains on (gmonet_jax.data.synthetic.WORLDS): "default"
-    # (the demo's 10 box rooms) | "world" (150 varied rooms scanned along a hand-held path)
-    synthetic_world: str = rule("default", one_of("default", "world"))
+    # (the original generator's 10 box rooms) | "demo" (30 varied rooms scanned along a hand-held path: cpu_demo)
+    # | "world" (150 such rooms: indoor_cpu)
+    synthetic_world: str = rule("default", one_of("default", "demo", "world"))
     voxel_size: float = rule(0.025, POSITIVE)  # input voxel (m); stage i uses voxel_size * 2**i
     num_stages: int = rule(4, AT_LEAST_1)
     base_radius: float = rule(2.5, POSITIVE)  # r_i = base_radius * voxel_size * 2**i

@@ -223,3 +223,16 @@ def test_cli_default_takes_the_presets_world(path_root, monkeypatch):
     assert make_synthetic.main(["--default", "--preset", "world", "--workers", "2", "--no-progress"]) == 0
     assert seen == dict(root=None, seed=0, config=syn.WORLD_CONFIG, workers=2)
     assert syn.default_cache_dir(0, syn.WORLDS["world"]) != syn.default_cache_dir(0, syn.WORLDS["default"])
+
+
+def test_every_named_world_is_a_valid_synthetic_world_and_has_its_own_cache():
+    """``DataConfig.synthetic_world`` accepts exactly the names of WORLDS; each world caches in its own folder;
+    the demo world is the big world's generator on fewer rooms."""
+    from gmonet_jax.config import check_config, get_config
+
+    cfg = get_config("cpu_demo")
+    for name in syn.WORLDS:
+        assert check_config(cfg.replace(data=cfg.data.replace(synthetic_world=name))) == []
+    assert check_config(cfg.replace(data=cfg.data.replace(synthetic_world="mars")))
+    assert len({syn.default_cache_dir(0, c) for c in syn.WORLDS.values()}) == len(syn.WORLDS)
+    assert syn.DEMO_CONFIG.replace(train_scenes=150, val_scenes=10, test_scenes=8) == syn.WORLD_CONFIG

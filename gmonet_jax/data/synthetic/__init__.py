@@ -58,6 +58,7 @@ the user cache; shared with the LiDAR generator), :mod:`.stats` (realism statist
 from gmonet_jax.data.synthetic.cache import remove_stale_partials, write_directory_atomically
 from gmonet_jax.data.synthetic.config import (
     DEFAULT_CONFIG,
+    DEMO_CONFIG,
     INFO_FILE,
     PICKLE_PROTOCOL,
     SCENE_STYLES,
@@ -96,7 +97,7 @@ from gmonet_jax.data.synthetic.stats import (
 )
 
 __all__ = [
-    "BANDS", "DEFAULT_CONFIG", "INFO_FILE", "LAYOUTS", "OVERLAP_BINS", "PICKLE_PROTOCOL", "PLANAR_K",
+    "BANDS", "DEFAULT_CONFIG", "DEMO_CONFIG", "INFO_FILE", "LAYOUTS", "OVERLAP_BINS", "PICKLE_PROTOCOL", "PLANAR_K",
     "PLANAR_THRESHOLD", "SCENE_STYLES", "SYNTHETIC_VERSION", "SYNTHETIC_VERSION_V2", "TRAJECTORIES",
     "VARIED_LAYOUTS", "WORLDS", "WORLD_CONFIG", "FreeSpace", "RayCaster", "Renderer", "Scene", "SyntheticConfig",
     "TriangleSoup", "box", "build_scene", "camera_pose", "camera_trajectory", "cloud_statistics", "cylinder",

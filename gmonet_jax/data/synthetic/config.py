@@ -189,5 +189,10 @@ WORLD_CONFIG = DEFAULT_CONFIG.replace(train_scenes=150, val_scenes=10, test_scen
 path (at most 0.3 m and 8 degrees between consecutive fragments), 30 fragments per room (a walk of ~6 m, so the
 path comes back on itself now and then), up to 40 pairs per room and band."""
 
+DEMO_CONFIG = WORLD_CONFIG.replace(train_scenes=30, val_scenes=4, test_scenes=4)
+"""The main command's world (the ``cpu_demo`` preset): :data:`WORLD_CONFIG`'s rooms, camera path and pairs on 38
+rooms (30 / 4 / 4), small enough to generate in a few minutes of a 2-core machine. On it the demo's coarse level
+learns in its 300 steps; on the original generator's 10 box rooms it stays near chance (docs/training.md)."""
+
 #: The named synthetic datasets (``DataConfig.synthetic_world``, ``make_synthetic --preset``).
-WORLDS = {"default": DEFAULT_CONFIG, "world": WORLD_CONFIG}
+WORLDS = {"default": DEFAULT_CONFIG, "demo": DEMO_CONFIG, "world": WORLD_CONFIG}
