@@ -52,9 +52,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "config is the run's config (--set still applies; --preset not allowed)")
     p.add_argument("--val-pairs", type=nonneg_int, default=None,
                    help="validate on N pairs each epoch (= --set train.val_pairs=N; cpu_demo: 16, else all)")
-    p.add_argument("--val-rr-pairs", type=nonneg_int, default=4,
+    p.add_argument("--val-rr-pairs", type=nonneg_int, default=16,
                    help="also register N validation pairs each epoch and report their recall (RANSAC, "
-                        "the smallest sample count of the preset; default 4, 0 to skip)")
+                        "the smallest sample count of the preset; default 16, 0 to skip)")
     p.add_argument("--eval-pairs", type=nonneg_int, default=50,
                    help="synthetic runs: evaluate on N test pairs per benchmark (default 50; 0: all)")
     p.add_argument("--versus", default="indoor", metavar="NAME",

@@ -90,9 +90,10 @@ def _cpu_demo() -> Config:
     return base.replace(
         name="cpu_demo",
         # one compiled shape; no rotation augmentation: 300 steps cannot learn rotation invariance (the fragments
-        # keep their camera frames, as the test pairs; docs/interpretation.md, "cpu_demo preset")
+        # keep their camera frames, as the test pairs; docs/interpretation.md, "cpu_demo preset"); the demo world:
+        # on the original generator's box rooms the coarse level stays near chance for 300 steps (docs/training.md)
         data=base.data.replace(point_limit=5000, patch_k=128, max_correspondences=2048, ladder_classes=1,
-                               augment_rotation=False),
+                               augment_rotation=False, synthetic_world="demo"),
         model=base.model.replace(
             init_dim=32,
             group_norm=8,
@@ -103,6 +104,9 @@ def _cpu_demo() -> Config:
             blocks=("self", "cross", "self", "cross"),
         ),
         fgmo=base.fgmo.replace(subset_size=64, num_subsets=4),
+        # L_cpgm (PGMO's transported mass, the coarse term) from step 100, ramped to 0.1 by step 200: at full weight
+        # from step 0 it keeps coarse matching at chance (docs/training.md, "Why nothing learned")
+        loss=base.loss.replace(pgm_warmup_steps=100, pgm_ramp_steps=100, pgm_weight=0.1),
         train=base.train.replace(epochs=2, train_pairs=150, val_pairs=16, checkpoint_every=50, learning_rate=3e-4),
     )
 
