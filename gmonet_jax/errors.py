@@ -2,16 +2,23 @@
 
 ``InputError`` subclasses ``ValueError`` (so ``except ValueError`` still catches it). The commands in
 ``experiments`` print its message as one line on stderr and exit with status 2; a traceback is shown only with
-``-v`` - any other exception is a bug and keeps its traceback.
+``-v`` - any other exception is a bug and keeps its traceback. :class:`UnsafePickleError` (a refused pickle) lives
+here too, so that code catching bad input need not import the readers.
 """
 
 from __future__ import annotations
 
+import pickle
 from pathlib import Path
 
 
 class InputError(ValueError):
     """Bad input named in the message (file, command-line option, config field); not a bug in gmonet_jax."""
+
+
+class UnsafePickleError(pickle.UnpicklingError):
+    """A pickle referenced a global outside the allow-list (it could run code); raised by
+    :class:`gmonet_jax.data.io.RestrictedUnpickler`."""
 
 
 def require_file(path, what: str, folder_hint: str = ""):

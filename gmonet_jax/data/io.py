@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from gmonet_jax.errors import InputError, require_file
+from gmonet_jax.errors import InputError, UnsafePickleError, require_file
 
 # (module, name) pairs a metadata pickle or a legacy torch.save of numpy arrays may reference.
 _ALLOWED_GLOBALS = {
@@ -32,10 +32,6 @@ _ALLOWED_GLOBALS = {
     # protocol-2 pickles written by Python 3 encode bytes as _codecs.encode(str, "latin1") (torch.save does)
     ("_codecs", "encode"),
 }
-
-
-class UnsafePickleError(pickle.UnpicklingError):
-    """A pickle referenced a global outside the allow-list (it could run code)."""
 
 
 class RestrictedUnpickler(pickle.Unpickler):
