@@ -13,6 +13,7 @@ import traceback
 import zipfile
 from pathlib import Path
 
+from gmonet_jax.arguments import bound_problem, parse_number
 from gmonet_jax.config import Config, apply_override, get_config, validate_config
 from gmonet_jax.data.io import UnsafePickleError
 from gmonet_jax.errors import InputError
@@ -45,17 +46,12 @@ def number(cast=float, *, minimum=None, maximum=None, exclusive_min: bool = Fals
     argparse puts the option's name in front of the message, e.g. ``argument --fpfh-voxel: must be > 0, got 0``."""
 
     def parse(text: str):
-        try:
-            value = cast(text)
-        except ValueError:
-            kind = "an integer" if cast is int else "a number"
-            raise argparse.ArgumentTypeError(f"expected {kind}, got {text!r}") from None
+        value = parse_number(text, cast)
         if isinstance(value, float) and not math.isfinite(value):
             raise argparse.ArgumentTypeError(f"must be a finite number, got {text!r}")
-        if minimum is not None and (value <= minimum if exclusive_min else value < minimum):
-            raise argparse.ArgumentTypeError(f"must be {'>' if exclusive_min else '>='} {minimum}, got {text}")
-        if maximum is not None and value > maximum:
-            raise argparse.ArgumentTypeError(f"must be <= {maximum}, got {text}")
+        problem = bound_problem(value, minimum, maximum, exclusive_min, shown=text)
+        if problem is not None:
+            raise argparse.ArgumentTypeError(problem)
         return value
 
     return parse

@@ -16,7 +16,7 @@ from typing import Any
 
 from gmonet_jax.errors import InputError
 
-__all__ = ["REGISTER_RULES", "Rule", "argparse_type", "check_register_arguments"]
+__all__ = ["REGISTER_RULES", "Rule", "argparse_type", "bound_problem", "check_register_arguments", "parse_number"]
 
 
 @dataclass(frozen=True)
@@ -59,11 +59,27 @@ class Rule:
             return f"must be an integer, got {type(value).__name__} {value!r}"
         if not math.isfinite(float(value)):
             return f"must be a finite number, got {value!r}"
-        if self.minimum is not None and (value <= self.minimum if self.exclusive_min else value < self.minimum):
-            return f"must be {'>' if self.exclusive_min else '>='} {self.minimum:g}, got {value!r}"
-        if self.maximum is not None and value > self.maximum:
-            return f"must be <= {self.maximum:g}, got {value!r}"
-        return None
+        return bound_problem(value, self.minimum, self.maximum, self.exclusive_min, shown=repr(value))
+
+
+def bound_problem(value, minimum=None, maximum=None, exclusive_min: bool = False, *, shown: str) -> str | None:
+    """Why the number ``value`` is below ``minimum`` (at or below it with ``exclusive_min``) or above ``maximum``,
+    or None; ``shown``: the value as the message prints it (the text typed, on the command line)."""
+    if minimum is not None and (value <= minimum if exclusive_min else value < minimum):
+        return f"must be {'>' if exclusive_min else '>='} {minimum:g}, got {shown}"
+    if maximum is not None and value > maximum:
+        return f"must be <= {maximum:g}, got {shown}"
+    return None
+
+
+def parse_number(text: str, cast):
+    """``cast(text)`` (``int`` or ``float``) for an argparse ``type=``: ``ArgumentTypeError`` when the text is not
+    such a number (argparse names the option in front of the message)."""
+    try:
+        return cast(text)
+    except ValueError:
+        kind = "an integer" if cast is int else "a number"
+        raise argparse.ArgumentTypeError(f"expected {kind}, got {text!r}") from None
 
 
 #: ``gmonet_jax.register``'s arguments (Python names); the ``register`` command maps its options onto them
@@ -100,11 +116,7 @@ def argparse_type(name: str, cast=None):
     cast = cast or (int if rule.kind == "int" else float)
 
     def parse(text: str):
-        try:
-            value = cast(text)
-        except ValueError:
-            kind = "an integer" if cast is int else "a number"
-            raise argparse.ArgumentTypeError(f"expected {kind}, got {text!r}") from None
+        value = parse_number(text, cast)
         problem = rule.problem(value)
         if problem is not None:
             raise argparse.ArgumentTypeError(problem)
