@@ -138,7 +138,7 @@ def load_pairs(args, voxel: float, log=print):
                              sequences=args.sequences)
         label = f"KITTI {args.split}"
     else:
-        from gmonet_jax.data import synthetic_lidar
+        from gmonet_jax.data.synthetic import lidar as synthetic_lidar
 
         root = synthetic_lidar.ensure_default_dataset(Path(args.synthetic) if args.synthetic else None,
                                                       progress=not args.no_progress)

@@ -6,7 +6,7 @@ Examples::
     python -m experiments.make_synthetic_kitti --out /tmp/skitti --length 120 --azimuth-res 0.4
     python -m experiments.make_synthetic_kitti --out /tmp/skitti --train 0,1,2 --val 6 --test 8,9 --all-frames
 
-Read the result with ``gmonet_jax.data.synthetic_lidar.kitti_source(<out>, split)`` (a
+Read the result with ``gmonet_jax.data.synthetic.lidar.kitti_source(<out>, split)`` (a
 ``KittiSource(layout="raw")`` over the split's sequences) or ``python -m experiments.eval_kitti --synthetic <out>``.
 """
 
@@ -27,7 +27,7 @@ from experiments.common import (
     positive_float,
     positive_int,
 )
-from gmonet_jax.data import synthetic_lidar as L
+from gmonet_jax.data.synthetic import lidar as L
 
 _seqs = comma_list(int, "sequence numbers", minimum=0, allow_empty=True)
 

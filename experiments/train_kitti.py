@@ -86,7 +86,7 @@ class _Sources:
             return Voxelized(NpzPairSource(self.root), voxel)
         if self.kind == "kitti":
             return KittiSource(self.root, split, layout=kitti_layout(self.root), voxel_size=voxel)
-        from gmonet_jax.data import synthetic_lidar
+        from gmonet_jax.data.synthetic import lidar as synthetic_lidar
 
         return synthetic_lidar.kitti_source(self.root, split, voxel_size=voxel)
 
@@ -102,7 +102,7 @@ def select_sources(args, log=print) -> tuple[_Sources, str]:
 
         kitti_layout(args.data_root)  # clear error for a wrong folder
         return _Sources("kitti", args.data_root), "kitti"
-    from gmonet_jax.data import synthetic_lidar
+    from gmonet_jax.data.synthetic import lidar as synthetic_lidar
 
     shout(["No KITTI dataset given (--data-root): training on the SYNTHETIC outdoor LiDAR dataset",
            "(procedural streets scanned by a simulated 64-beam LiDAR; numbers are not KITTI numbers).",

@@ -9,7 +9,7 @@ import pytest
 
 from experiments import eval_kitti, train_kitti
 from gmonet_jax.config import get_config
-from gmonet_jax.data import synthetic_lidar as L
+from gmonet_jax.data.synthetic import lidar as L
 from gmonet_jax.data.pyramid import with_calibrated_limits
 
 TINY = L.SyntheticLidarConfig(seed=5, train_sequences=(0,), val_sequences=(6,), test_sequences=(8,),

@@ -45,63 +45,61 @@ Everything is deterministic from ``SyntheticConfig.seed``: each scene draws from
 ``np.random.SeedSequence((seed, split, index))``, files carry no time stamps, pickles use protocol 4 with sorted
 dict keys, and the JSON is written with sorted keys.
 
-Modules (everything public is re-exported here, so ``from gmonet_jax.data import synthetic as syn`` is the API):
-:mod:`.config` (:class:`SyntheticConfig`, layout constants), :mod:`.mesh` (box / cylinder / sphere primitives,
-:class:`~.mesh.TriangleSoup`, :class:`~.mesh.RayCaster`; shared with :mod:`gmonet_jax.data.synthetic_lidar`),
+Modules (everything public is re-exported here, so ``from gmonet_jax.data import synthetic as syn`` is the API;
+each is imported when one of its names is first read, so that the light :mod:`.config` - read by the commands'
+``--help`` - comes without numpy, scipy and open3d):
+:mod:`.config` (:class:`SyntheticConfig`, :class:`SyntheticLidarConfig`, layout constants), :mod:`.mesh` (box /
+cylinder / sphere primitives, :class:`~.mesh.TriangleSoup`, :class:`~.mesh.RayCaster`; shared with :mod:`.lidar`),
 :mod:`.furniture` (tables, chairs, shelves, cabinets, clutter), :mod:`.scene` (:func:`build_scene`),
 :mod:`.render` (camera trajectory, :class:`Renderer`, voxel reduction), :mod:`.path` (free floor space, the
 hand-held scanning path), :mod:`.pairs` (pair bands, ``gt.info``),
 :mod:`.dataset` (scene and dataset generation, files, the default dataset), :mod:`.cache` (atomic directories,
-the user cache; shared with the LiDAR generator), :mod:`.stats` (realism statistics, preview picture).
+the user cache; shared with the LiDAR generator), :mod:`.stats` (realism statistics, preview picture);
+:mod:`.lidar` is the outdoor benchmark (streets, a spinning LiDAR, the KITTI layout), used as ``syn.lidar``
+(its names are not re-exported: its ``DEFAULT_CONFIG``, ``generate_dataset``, ... are the outdoor ones).
 """
 
-from gmonet_jax.data.synthetic.cache import remove_stale_partials, write_directory_atomically
-from gmonet_jax.data.synthetic.config import (
-    DEFAULT_CONFIG,
-    INFO_FILE,
-    PICKLE_PROTOCOL,
-    SCENE_STYLES,
-    SYNTHETIC_VERSION,
-    SYNTHETIC_VERSION_V2,
-    TRAJECTORIES,
-    WORLD_CONFIG,
-    WORLDS,
-    SyntheticConfig,
-)
-from gmonet_jax.data.synthetic.dataset import (
-    default_cache_dir,
-    ensure_default_dataset,
-    generate_dataset,
-    generate_scene,
-    is_complete,
-    scene_names,
-)
-from gmonet_jax.data.synthetic.mesh import RayCaster, TriangleSoup, box, cylinder, sphere
-from gmonet_jax.data.synthetic.pairs import information_matrix, select_pairs
-from gmonet_jax.data.synthetic.path import FreeSpace, free_space, scan_path, walkable
-from gmonet_jax.data.synthetic.render import Renderer, camera_pose, camera_trajectory, voxel_first_point
-from gmonet_jax.data.synthetic.scene import LAYOUTS, VARIED_LAYOUTS, Scene, build_scene
-from gmonet_jax.data.synthetic.stats import (
-    BANDS,
-    OVERLAP_BINS,
-    PLANAR_K,
-    PLANAR_THRESHOLD,
-    cloud_statistics,
-    pair_statistics,
-    planar_fraction,
-    real_statistics,
-    render_preview,
-    rotation_angle_deg,
-    synthetic_statistics,
-)
+from __future__ import annotations
 
-__all__ = [
-    "BANDS", "DEFAULT_CONFIG", "INFO_FILE", "LAYOUTS", "OVERLAP_BINS", "PICKLE_PROTOCOL", "PLANAR_K",
-    "PLANAR_THRESHOLD", "SCENE_STYLES", "SYNTHETIC_VERSION", "SYNTHETIC_VERSION_V2", "TRAJECTORIES",
-    "VARIED_LAYOUTS", "WORLDS", "WORLD_CONFIG", "FreeSpace", "RayCaster", "Renderer", "Scene", "SyntheticConfig",
-    "TriangleSoup", "box", "build_scene", "camera_pose", "camera_trajectory", "cloud_statistics", "cylinder",
-    "default_cache_dir", "ensure_default_dataset", "free_space", "generate_dataset", "generate_scene",
-    "information_matrix", "is_complete", "pair_statistics", "planar_fraction", "real_statistics",
-    "remove_stale_partials", "render_preview", "rotation_angle_deg", "scan_path", "scene_names", "select_pairs",
-    "sphere", "synthetic_statistics", "voxel_first_point", "walkable", "write_directory_atomically",
-]
+import importlib
+
+#: submodule -> the public names it gives the package
+_EXPORTS = {
+    "cache": ("remove_stale_partials", "write_directory_atomically"),
+    "config": (
+        "DEFAULT_CONFIG", "INFO_FILE", "PICKLE_PROTOCOL", "SCENE_STYLES", "SYNTHETIC_VERSION", "SYNTHETIC_VERSION_V2",
+        "SyntheticConfig", "TRAJECTORIES", "WORLDS", "WORLD_CONFIG",
+    ),
+    "dataset": (
+        "default_cache_dir", "ensure_default_dataset", "generate_dataset", "generate_scene", "is_complete",
+        "scene_names",
+    ),
+    "mesh": ("RayCaster", "TriangleSoup", "box", "cylinder", "sphere"),
+    "pairs": ("information_matrix", "select_pairs"),
+    "path": ("FreeSpace", "free_space", "scan_path", "walkable"),
+    "render": ("Renderer", "camera_pose", "camera_trajectory", "voxel_first_point"),
+    "scene": ("LAYOUTS", "Scene", "VARIED_LAYOUTS", "build_scene"),
+    "stats": (
+        "BANDS", "OVERLAP_BINS", "PLANAR_K", "PLANAR_THRESHOLD", "cloud_statistics", "pair_statistics",
+        "planar_fraction", "real_statistics", "render_preview", "rotation_angle_deg", "synthetic_statistics",
+    ),
+}
+_OWNER = {name: module for module, names in _EXPORTS.items() for name in names}
+_SUBMODULES = (*_EXPORTS, "lidar")
+__all__ = sorted(_OWNER)
+
+
+def __getattr__(name: str):
+    """A re-exported name (or a submodule), imported from its submodule on first use (PEP 562)."""
+    if name in _OWNER:
+        value = getattr(importlib.import_module(f"{__name__}.{_OWNER[name]}"), name)
+    elif name in _SUBMODULES:
+        value = importlib.import_module(f"{__name__}.{name}")
+    else:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *__all__, *_SUBMODULES})

@@ -1,5 +1,5 @@
 """Dataset directories written atomically and the user cache they live in; shared by the synthetic indoor
-(:mod:`gmonet_jax.data.synthetic`) and outdoor (:mod:`gmonet_jax.data.synthetic_lidar`) generators."""
+(:mod:`gmonet_jax.data.synthetic`) and outdoor (:mod:`gmonet_jax.data.synthetic.lidar`) generators."""
 
 from __future__ import annotations
 

@@ -1,12 +1,17 @@
-"""What the synthetic indoor benchmark generates (:class:`SyntheticConfig`) and the names of its on-disk layout."""
+"""What the synthetic benchmarks generate - indoor rooms (:class:`SyntheticConfig`) and outdoor LiDAR streets
+(:class:`SyntheticLidarConfig`) - and the names of the indoor on-disk layout.
+
+Light on purpose (the standard library only): the commands' parsers read the defaults here for their --help.
+"""
 
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
+import numbers
+from dataclasses import dataclass, field
 from typing import Any
 
-import numpy as np
+from gmonet_jax.common import Replaceable
 
 SYNTHETIC_VERSION = "v1"
 """Version of a dataset made with the original generator settings (``trajectory="loop"``,
@@ -109,7 +114,7 @@ class SyntheticConfig:
 
         def _int(name, minimum):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int | np.integer):
+            if isinstance(v, bool) or not isinstance(v, numbers.Integral):  # numpy integers too
                 raise TypeError(f"SyntheticConfig.{name} must be an int, got {type(v).__name__} {v!r}")
             if v < minimum:
                 raise ValueError(f"SyntheticConfig.{name} must be >= {minimum}, got {v}")
@@ -156,7 +161,7 @@ class SyntheticConfig:
                 raise ValueError(f"SyntheticConfig.{name} must be one of {choices}, got {getattr(self, name)!r}")
         for name, lo, hi in (("path_step_m", 0.01, 2.0), ("path_step_deg", 0.1, 90.0), ("path_clearance", 0.1, 1.5)):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int | float | np.integer | np.floating) or not lo <= v <= hi:
+            if isinstance(v, bool) or not isinstance(v, numbers.Real) or not lo <= v <= hi:
                 raise ValueError(f"SyntheticConfig.{name} must be a number in [{lo}, {hi}], got {v!r}")
 
     @property
@@ -191,3 +196,97 @@ path comes back on itself now and then), up to 40 pairs per room and band."""
 
 #: The named synthetic datasets (``DataConfig.synthetic_world``, ``make_synthetic --preset``).
 WORLDS = {"default": DEFAULT_CONFIG, "world": WORLD_CONFIG}
+
+
+# ---------------------------------------------------------------------------------------------------------
+# The outdoor LiDAR dataset (gmonet_jax.data.synthetic.lidar)
+# ---------------------------------------------------------------------------------------------------------
+
+_KITTI_SEQUENCES = {"train": range(0, 6), "val": range(6, 8), "test": range(8, 11)}
+
+
+@dataclass(frozen=True)
+class LidarConfig(Replaceable):
+    """Spinning multi-beam LiDAR (defaults: Velodyne HDL-64E as on the KITTI car). Angles in degrees, lengths in m.
+
+    Attributes:
+      num_beams: lasers (rings), at evenly spaced elevations from elevation_max_deg down to elevation_min_deg.
+      azimuth_resolution_deg: horizontal step between firings (HDL-64E at 10 Hz: ~0.17); 0.2-0.4 gives
+        ~30-90k returns per street scan.
+      min_range, max_range: returns outside are dropped (the ego car body; the sensor's reach).
+      range_noise: sigma of the Gaussian range noise along the ray (HDL-64E: ~2 cm).
+      dropout: probability that a return is lost at random.
+      sensor_height: height of the sensor above the ground (KITTI: 1.73 m).
+    """
+
+    num_beams: int = 64
+    elevation_max_deg: float = 2.0
+    elevation_min_deg: float = -24.8
+    azimuth_resolution_deg: float = 0.3
+    min_range: float = 2.5
+    max_range: float = 80.0
+    range_noise: float = 0.02
+    dropout: float = 0.03
+    sensor_height: float = 1.73
+
+    def __post_init__(self):
+        if self.num_beams < 1:
+            raise ValueError(f"LidarConfig.num_beams must be >= 1, got {self.num_beams}")
+        if not 0 < self.azimuth_resolution_deg <= 90:
+            raise ValueError(f"LidarConfig.azimuth_resolution_deg must be in (0, 90], got "
+                             f"{self.azimuth_resolution_deg}")
+        if not self.elevation_min_deg < self.elevation_max_deg:
+            raise ValueError(f"LidarConfig: elevation_min_deg ({self.elevation_min_deg}) must be below "
+                             f"elevation_max_deg ({self.elevation_max_deg})")
+        if not 0 <= self.min_range < self.max_range:
+            raise ValueError(f"LidarConfig: need 0 <= min_range < max_range, got {self.min_range}, {self.max_range}")
+        if not 0 <= self.dropout < 1:
+            raise ValueError(f"LidarConfig.dropout must be in [0, 1), got {self.dropout}")
+
+
+
+@dataclass(frozen=True)
+class SyntheticLidarConfig(Replaceable):
+    """What to generate (lengths in m).
+
+    Attributes:
+      seed: master seed; the same seed gives byte-identical files.
+      train_sequences, val_sequences, test_sequences: KITTI sequence numbers per split (train 0-5, val 6-7,
+        test 8-10, so the split of a sequence number is the benchmark's).
+      sequence_length: metres driven per sequence (a standard pair spans ~10 m of driving).
+      frame_spacing: metres between consecutive frames (KITTI: 10 Hz at ~36 km/h = 1 m).
+      road_half_width: kerb-to-centre distance; the sensor drives at -lane_offset (right lane).
+      write_all_frames: also write the scans that are in no standard pair.
+      lidar: the sensor.
+    """
+
+    seed: int = 0
+    train_sequences: tuple[int, ...] = (0, 1)
+    val_sequences: tuple[int, ...] = (6,)
+    test_sequences: tuple[int, ...] = (8,)
+    sequence_length: float = 250.0
+    frame_spacing: float = 1.0
+    road_half_width: float = 5.0
+    lane_offset: float = 1.8
+    write_all_frames: bool = False
+    lidar: LidarConfig = field(default_factory=LidarConfig)
+
+    def __post_init__(self):
+        seen: dict[int, str] = {}
+        for split in SPLITS:
+            for s in getattr(self, f"{split}_sequences"):
+                if s not in _KITTI_SEQUENCES[split]:
+                    raise ValueError(f"SyntheticLidarConfig.{split}_sequences: {s} is not a KITTI {split} sequence "
+                                     f"({list(_KITTI_SEQUENCES[split])})")
+                if s in seen:
+                    raise ValueError(f"sequence {s} is listed in both {seen[s]} and {split}")
+                seen[s] = split
+        if self.sequence_length < 12 * self.frame_spacing or self.frame_spacing <= 0:
+            raise ValueError(f"SyntheticLidarConfig: sequence_length ({self.sequence_length}) must cover at least "
+                             f"one 10 m pair at frame_spacing {self.frame_spacing} > 0")
+
+    def splits(self) -> dict[str, tuple[int, ...]]:
+        return {s: tuple(getattr(self, f"{s}_sequences")) for s in SPLITS}
+
+
+DEFAULT_LIDAR_CONFIG = SyntheticLidarConfig()

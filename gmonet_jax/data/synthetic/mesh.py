@@ -1,7 +1,7 @@
 """Mesh primitives and the triangle soup the synthetic scenes are made of, and ray casting against it.
 
 Shared by the indoor rooms (:mod:`gmonet_jax.data.synthetic.scene`) and the outdoor streets
-(:mod:`gmonet_jax.data.synthetic_lidar`). A primitive is a ``(V, F)`` pair: (n, 3) float64 vertices and
+(:mod:`gmonet_jax.data.synthetic.lidar`). A primitive is a ``(V, F)`` pair: (n, 3) float64 vertices and
 (m, 3) int64 triangle indices in a local frame.
 """
 

@@ -38,23 +38,22 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from tqdm.auto import tqdm
 
-from gmonet_jax.common import Replaceable
 from gmonet_jax.data.sources import KittiSource, kitti_relative_transform, kitti_standard_pairs
 from gmonet_jax.data.synthetic.cache import cache_base_dir, ensure_dataset, write_directory_atomically
+from gmonet_jax.data.synthetic.config import DEFAULT_LIDAR_CONFIG, LidarConfig, SyntheticLidarConfig
 from gmonet_jax.data.synthetic.mesh import RayCaster, TriangleSoup, box, cylinder, sphere
 from gmonet_jax.geometry import inverse_transform
 
 SYNTHETIC_LIDAR_VERSION = "v1"
 INFO_FILE = "synthetic_lidar_info.json"
-_SPLITS = ("train", "val", "test")
-_KITTI_SEQUENCES = {"train": range(0, 6), "val": range(6, 8), "test": range(8, 11)}
+DEFAULT_CONFIG = DEFAULT_LIDAR_CONFIG
 
 # Velodyne (x forward, y left, z up) -> cam0 (x right, y down, z forward): the axis permutation of the KITTI
 # calibration with a KITTI-like lever arm (the real Tr adds sub-degree misalignments; they cancel in relative
@@ -65,99 +64,15 @@ KITTI_TR = np.array([[0.0, -1.0, 0.0, 0.0],
                      [0.0, 0.0, 0.0, 1.0]])
 
 
-@dataclass(frozen=True)
-class LidarConfig(Replaceable):
-    """Spinning multi-beam LiDAR (defaults: Velodyne HDL-64E as on the KITTI car). Angles in degrees, lengths in m.
-
-    Attributes:
-      num_beams: lasers (rings), at evenly spaced elevations from elevation_max_deg down to elevation_min_deg.
-      azimuth_resolution_deg: horizontal step between firings (HDL-64E at 10 Hz: ~0.17); 0.2-0.4 gives
-        ~30-90k returns per street scan.
-      min_range, max_range: returns outside are dropped (the ego car body; the sensor's reach).
-      range_noise: sigma of the Gaussian range noise along the ray (HDL-64E: ~2 cm).
-      dropout: probability that a return is lost at random.
-      sensor_height: height of the sensor above the ground (KITTI: 1.73 m).
-    """
-
-    num_beams: int = 64
-    elevation_max_deg: float = 2.0
-    elevation_min_deg: float = -24.8
-    azimuth_resolution_deg: float = 0.3
-    min_range: float = 2.5
-    max_range: float = 80.0
-    range_noise: float = 0.02
-    dropout: float = 0.03
-    sensor_height: float = 1.73
-
-    def __post_init__(self):
-        if self.num_beams < 1:
-            raise ValueError(f"LidarConfig.num_beams must be >= 1, got {self.num_beams}")
-        if not 0 < self.azimuth_resolution_deg <= 90:
-            raise ValueError(f"LidarConfig.azimuth_resolution_deg must be in (0, 90], got "
-                             f"{self.azimuth_resolution_deg}")
-        if not self.elevation_min_deg < self.elevation_max_deg:
-            raise ValueError(f"LidarConfig: elevation_min_deg ({self.elevation_min_deg}) must be below "
-                             f"elevation_max_deg ({self.elevation_max_deg})")
-        if not 0 <= self.min_range < self.max_range:
-            raise ValueError(f"LidarConfig: need 0 <= min_range < max_range, got {self.min_range}, {self.max_range}")
-        if not 0 <= self.dropout < 1:
-            raise ValueError(f"LidarConfig.dropout must be in [0, 1), got {self.dropout}")
-
-    def elevations(self) -> np.ndarray:
-        """(num_beams,) beam elevations in degrees, top beam first."""
-        return np.linspace(self.elevation_max_deg, self.elevation_min_deg, self.num_beams)
-
-    def azimuths(self) -> np.ndarray:
-        """(A,) firing azimuths in degrees over one full turn, A = round(360 / azimuth_resolution_deg)."""
-        n = max(1, int(round(360.0 / self.azimuth_resolution_deg)))
-        return np.arange(n) * (360.0 / n)
+def beam_elevations(lidar: LidarConfig) -> np.ndarray:
+    """(num_beams,) beam elevations in degrees, top beam first."""
+    return np.linspace(lidar.elevation_max_deg, lidar.elevation_min_deg, lidar.num_beams)
 
 
-@dataclass(frozen=True)
-class SyntheticLidarConfig(Replaceable):
-    """What to generate (lengths in m).
-
-    Attributes:
-      seed: master seed; the same seed gives byte-identical files.
-      train_sequences, val_sequences, test_sequences: KITTI sequence numbers per split (train 0-5, val 6-7,
-        test 8-10, so the split of a sequence number is the benchmark's).
-      sequence_length: metres driven per sequence (a standard pair spans ~10 m of driving).
-      frame_spacing: metres between consecutive frames (KITTI: 10 Hz at ~36 km/h = 1 m).
-      road_half_width: kerb-to-centre distance; the sensor drives at -lane_offset (right lane).
-      write_all_frames: also write the scans that are in no standard pair.
-      lidar: the sensor.
-    """
-
-    seed: int = 0
-    train_sequences: tuple[int, ...] = (0, 1)
-    val_sequences: tuple[int, ...] = (6,)
-    test_sequences: tuple[int, ...] = (8,)
-    sequence_length: float = 250.0
-    frame_spacing: float = 1.0
-    road_half_width: float = 5.0
-    lane_offset: float = 1.8
-    write_all_frames: bool = False
-    lidar: LidarConfig = field(default_factory=LidarConfig)
-
-    def __post_init__(self):
-        seen: dict[int, str] = {}
-        for split in _SPLITS:
-            for s in getattr(self, f"{split}_sequences"):
-                if s not in _KITTI_SEQUENCES[split]:
-                    raise ValueError(f"SyntheticLidarConfig.{split}_sequences: {s} is not a KITTI {split} sequence "
-                                     f"({list(_KITTI_SEQUENCES[split])})")
-                if s in seen:
-                    raise ValueError(f"sequence {s} is listed in both {seen[s]} and {split}")
-                seen[s] = split
-        if self.sequence_length < 12 * self.frame_spacing or self.frame_spacing <= 0:
-            raise ValueError(f"SyntheticLidarConfig: sequence_length ({self.sequence_length}) must cover at least "
-                             f"one 10 m pair at frame_spacing {self.frame_spacing} > 0")
-
-    def splits(self) -> dict[str, tuple[int, ...]]:
-        return {s: tuple(getattr(self, f"{s}_sequences")) for s in _SPLITS}
-
-
-DEFAULT_CONFIG = SyntheticLidarConfig()
+def firing_azimuths(lidar: LidarConfig) -> np.ndarray:
+    """(A,) firing azimuths in degrees over one full turn, A = round(360 / azimuth_resolution_deg)."""
+    n = max(1, int(round(360.0 / lidar.azimuth_resolution_deg)))
+    return np.arange(n) * (360.0 / n)
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -375,8 +290,8 @@ class SpinningLidar:
     def __init__(self, scene: StreetScene, cfg: LidarConfig):
         self.scene, self.cfg = scene, cfg
         self._caster = RayCaster(scene.vertices, scene.faces)
-        el = np.radians(cfg.elevations())[:, None]  # (B, 1)
-        az = np.radians(cfg.azimuths())[None, :]  # (1, A)
+        el = np.radians(beam_elevations(cfg))[:, None]  # (B, 1)
+        az = np.radians(firing_azimuths(cfg))[None, :]  # (1, A)
         self.dirs = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az),
                               np.broadcast_to(np.sin(el), (el.shape[0], az.shape[1]))], -1).reshape(-1, 3)  # (B*A, 3)
 
@@ -497,6 +412,7 @@ def _generate_into(root: Path, cfg: SyntheticLidarConfig, progress: bool) -> Non
                 stats[f"{seq:02d}"] = {"split": split, **_write_sequence(root, seq, out)}
     finally:
         bar.close()
+    # the module's name before it moved into the package: existing datasets (and their bytes) keep it
     info = {"generator": "gmonet_jax.data.synthetic_lidar", "version": SYNTHETIC_LIDAR_VERSION,
             "config": cfg.to_dict(), "splits": {k: list(v) for k, v in cfg.splits().items()},
             "pairs": {s: sum(stats[f"{q:02d}"]["pairs"] for q in seqs) for s, seqs in cfg.splits().items()},
@@ -553,7 +469,7 @@ def relative_transform_from_velo(velo_poses: np.ndarray, src: int, ref: int) -> 
 
 __all__ = [
     "DEFAULT_CONFIG", "KITTI_TR", "LidarConfig", "SpinningLidar", "StreetScene", "SyntheticLidarConfig",
-    "build_street", "cam0_poses", "default_cache_dir", "ensure_default_dataset", "generate_dataset",
-    "generate_sequence", "is_complete", "kitti_relative_transform", "kitti_source", "read_info",
+    "beam_elevations", "build_street", "cam0_poses", "default_cache_dir", "ensure_default_dataset", "generate_dataset",
+    "firing_azimuths", "generate_sequence", "is_complete", "kitti_relative_transform", "kitti_source", "read_info",
     "split_sequences", "vehicle_trajectory",
 ]

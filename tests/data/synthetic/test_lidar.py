@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from gmonet_jax.data import synthetic_lidar as L
+from gmonet_jax.data.synthetic import lidar as L
 from gmonet_jax.data.labels import overlap_ratio
 from gmonet_jax.data.sources import KittiSource, read_kitti_calib, read_kitti_poses
 
@@ -29,7 +29,7 @@ def test_scan_has_64_rings_at_the_configured_elevations(street):
     scan = lidar.scan(velo[5], np.random.default_rng(0))
     assert scan.dtype == np.float32 and scan.shape[1] == 4
     el = _elevation_deg(scan[:, :3].astype(np.float64))
-    beams = TINY.lidar.elevations()
+    beams = L.beam_elevations(TINY.lidar)
     assert len(beams) == 64 and beams[0] == 2.0 and beams[-1] == -24.8
     nearest = np.abs(el[:, None] - beams[None]).argmin(1)
     # range noise acts along the ray, so every point lies on its beam's cone (float32 rounding only)
