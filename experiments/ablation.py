@@ -30,17 +30,15 @@ import sys
 import time
 from pathlib import Path
 
-from experiments.common import (
-    add_verbose_arg,
-    comma_list,
-    command,
-    nonneg_int,
-    positive_int,
-    write_output,
-)
+from experiments.common import add_verbose_arg, comma_list, command, lazy, nonneg_int, positive_int, write_output
+from gmonet_jax.paths import shared_data_dir
 
-# Heavy imports (JAX, the package's models, open3d, matplotlib) are made inside the functions that use them, so
-# that --help and a bad option answer at once: see experiments/__init__.py.
+checkpoints, inference = lazy("gmonet_jax.checkpoint"), lazy("gmonet_jax.inference")
+sources, synthetic = lazy("gmonet_jax.data.sources"), lazy("gmonet_jax.data.synthetic")
+registration, evaluation = lazy("gmonet_jax.registration"), lazy("gmonet_jax.registration.evaluate")
+np = lazy("numpy")
+matplotlib, plt = lazy("matplotlib"), lazy("matplotlib.pyplot")
+
 
 #: variant -> (loss.use_pgm, loss.use_mbm)
 VARIANTS = {"baseline": (False, False), "pgm": (True, False), "mbm": (False, True), "full": (True, True)}
@@ -148,18 +146,13 @@ def train_run(args, variant: str, seed: int, state: dict, log=print) -> None:
 
 def eval_sets(args, cfg) -> list[tuple[str, str, object, object]]:
     """(set name, benchmark, pair source, gt.info lookup) of every evaluation set."""
-    from gmonet_jax.data import synthetic
-    from gmonet_jax.data.sources import NpzPairSource, SubsetSource, ThreeDMatchSource
-    from gmonet_jax.paths import shared_data_dir
-    from gmonet_jax.registration.metrics import GtInfoLookup
-
     root = args.synthetic_root or synthetic.default_cache_dir(0, synthetic.WORLDS[cfg.data.synthetic_world])
     sets = []
     for bench in ("3DMatch", "3DLoMatch"):
-        src = ThreeDMatchSource(root, "test", benchmark=bench)
+        src = sources.ThreeDMatchSource(root, "test", benchmark=bench)
         n = len(src) if args.eval_pairs == 0 else min(args.eval_pairs, len(src))
-        sets.append((f"synthetic {bench}", bench, SubsetSource(src, range(n)),
-                     GtInfoLookup(Path(root) / "metadata" / "benchmarks")))
+        sets.append((f"synthetic {bench}", bench, sources.SubsetSource(src, range(n)),
+                     registration.GtInfoLookup(Path(root) / "metadata" / "benchmarks")))
     real = args.real_pairs
     if real is None:
         shared = shared_data_dir()
@@ -168,9 +161,10 @@ def eval_sets(args, cfg) -> list[tuple[str, str, object, object]]:
         real = None
     if real is not None:
         for bench in ("3DMatch", "3DLoMatch"):
-            src = NpzPairSource(real, benchmark=bench)
+            src = sources.NpzPairSource(real, benchmark=bench)
             if len(src):
-                sets.append((f"real {bench}", bench, src, GtInfoLookup(Path(real) / "metadata" / "benchmarks")))
+                sets.append((f"real {bench}", bench, src,
+                             registration.GtInfoLookup(Path(real) / "metadata" / "benchmarks")))
     return sets
 
 
@@ -181,20 +175,18 @@ def evaluate_run(args, variant: str, seed: int, log=print) -> dict:
     out = folder / "ablation_eval.json"
     if out.is_file():
         return json.loads(out.read_text())
-    from gmonet_jax.checkpoint import load_checkpoint_params
-    from gmonet_jax.inference import NetworkDescriber
-    from gmonet_jax.registration.evaluate import ALL_POINTS, evaluate
-
-    params, cfg, _ = load_checkpoint_params(folder / "checkpoints" / "latest")  # the schedule's end, not "best"
-    describer = NetworkDescriber(params, cfg)
+    # the schedule's end, not "best"
+    params, cfg, _ = checkpoints.load_checkpoint_params(folder / "checkpoints" / "latest")
+    describer = inference.NetworkDescriber(params, cfg)
     result: dict = {}
     for name, bench, source, lookup in eval_sets(args, cfg):
         row = result.setdefault(name, {"pairs": len(source)})
         for est in args.estimators:
             samples = tuple(args.samples) if est == "ransac" else (min(args.samples),)
-            rep = evaluate(source, describer, cfg.eval.replace(samples=samples), benchmark=bench, gt_info=lookup,
-                           on_missing_info="rmse", features_name="gmonet", progress=False, estimator=est)
-            counts = samples if est == "ransac" else (ALL_POINTS,)
+            rep = evaluation.evaluate(source, describer, cfg.eval.replace(samples=samples), benchmark=bench,
+                                      gt_info=lookup, on_missing_info="rmse", features_name="gmonet", progress=False,
+                                      estimator=est)
+            counts = samples if est == "ransac" else (evaluation.ALL_POINTS,)
             row[est] = {str(n): float(rep.summary(n)["RR_pairs"]) for n in counts}
         log(f"[ablation] {run_name(variant, seed)} {name}: " + ", ".join(
             f"{e} {k} {100 * v:.1f}%" for e in args.estimators for k, v in row[e].items()))
@@ -258,12 +250,7 @@ def table(result: dict) -> str:
 
 
 def plot(result: dict, workdir: Path, png: Path) -> None:
-    import matplotlib
-
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
-
     cells = [c for c in _cells(result) if c[1] == "ransac"][:4] or _cells(result)[:4]
     fig, (ax, ax2) = plt.subplots(1, 2, figsize=(14, 4.5))
     variants = list(result["runs"])

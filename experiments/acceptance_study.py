@@ -16,10 +16,13 @@ import argparse
 import json
 from pathlib import Path
 
-from experiments.common import add_verbose_arg, check_output_file, comma_list, command, positive_int, write_output
+from experiments.common import add_verbose_arg, check_output_file, comma_list, command, lazy, positive_int, write_output
+from gmonet_jax.config import get_config
 
-# Heavy imports (JAX, the package's models and solvers, open3d) are made inside the functions that use them, so
-# that --help and a bad option answer at once: see experiments/__init__.py.
+inference = lazy("gmonet_jax.inference")
+sources, synthetic = lazy("gmonet_jax.data.sources"), lazy("gmonet_jax.data.synthetic")
+registration = lazy("gmonet_jax.registration")
+
 
 RATIOS = (0.0, 0.01, 0.02, 0.03, 0.05, 0.08, 0.1)
 
@@ -60,28 +63,22 @@ def main(argv=None) -> dict:
     if any(m != "fpfh" for m in args.methods) and args.checkpoint is None:
         raise SystemExit("--methods ransac / lgr need --checkpoint")
 
-    from gmonet_jax.config import get_config
-    from gmonet_jax.data import synthetic
-    from gmonet_jax.data.sources import ThreeDMatchSource
-    from gmonet_jax.registration import FPFHDescriber, evaluate
-
     root = synthetic.ensure_default_dataset(args.synthetic_root)
-    source = ThreeDMatchSource(root, "val")
+    source = sources.ThreeDMatchSource(root, "val")
     step = max(len(source) // args.pairs, 1)
     pairs = [source[i] for i in range(0, len(source), step)][: args.pairs]
     out: dict = {"pairs": len(pairs), "methods": {}}
     for method in args.methods:
         if method == "fpfh":
             cfg = get_config("3dmatch")
-            describe_fn = FPFHDescriber(cfg.data.voxel_size)
+            describe_fn = registration.FPFHDescriber(cfg.data.voxel_size)
         else:
-            from gmonet_jax.inference import from_checkpoint
-
-            describe_fn = from_checkpoint(args.checkpoint)
+            describe_fn = inference.from_checkpoint(args.checkpoint)
             cfg = describe_fn.cfg
         ev = cfg.eval.replace(samples=(args.samples,))
-        report = evaluate(pairs, describe_fn, ev, benchmark="val", criterion="3dmatch", on_missing_info="rmse",
-                          features_name=method, estimator="lgr" if method == "lgr" else "ransac")
+        report = registration.evaluate(pairs, describe_fn, ev, benchmark="val", criterion="3dmatch",
+                                       on_missing_info="rmse", features_name=method,
+                                       estimator="lgr" if method == "lgr" else "ransac")
         rows = [{"success": bool(r.success), "found": bool(r.found), "failure": r.failure,
                  "agree_ratio": float(r.agree_ratio), "agreeing": int(r.agreeing), "fitness": float(r.fitness),
                  "spread": float(r.agree_spread)}

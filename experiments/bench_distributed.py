@@ -25,12 +25,12 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
+from experiments.common import add_verbose_arg, command, lazy, nonneg_int, positive_int
 
-from experiments.common import add_verbose_arg, command, nonneg_int, positive_int
+distributed = lazy("gmonet_jax.distributed")
+jax, jnp, np = lazy("jax"), lazy("jax.numpy"), lazy("numpy")
+sharding = lazy("jax.sharding")
 
-# Heavy imports (JAX, the package's models and solvers, open3d, matplotlib) are made inside the functions that
-# use them, so that --help and a bad option answer at once (about 0.25 s): see experiments/__init__.py.
 
 REPO = Path(__file__).resolve().parents[1]
 #: parameters of the 3dmatch / cpu_demo model (bench_model), the size of the gradient all-reduce
@@ -60,18 +60,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 def allreduce_worker(args) -> None:
     """One of the D processes: time a cross-process sum of a ``--params`` float32 vector."""
-    from gmonet_jax import distributed
-
     distributed.initialize(args.coordinator, args.num_processes, args.process_id, timeout_s=60)
-    import jax
-    import jax.numpy as jnp
-    from jax.sharding import Mesh, NamedSharding
-    from jax.sharding import PartitionSpec as P
-
-    mesh = Mesh(np.array(jax.devices()), ("p",))
+    mesh = sharding.Mesh(np.array(jax.devices()), ("p",))
     local = np.full((jax.local_device_count(), args.params), 1.0 + distributed.process_index(), np.float32)
-    glob = jax.make_array_from_process_local_data(NamedSharding(mesh, P("p")), local)
-    reduce = jax.jit(lambda x: jnp.sum(x, axis=0), out_shardings=NamedSharding(mesh, P()))
+    glob = jax.make_array_from_process_local_data(sharding.NamedSharding(mesh, sharding.PartitionSpec("p")), local)
+    reduce = jax.jit(lambda x: jnp.sum(x, axis=0), out_shardings=sharding.NamedSharding(mesh, sharding.PartitionSpec()))
     jax.block_until_ready(reduce(glob))  # compile
     times = []
     for _ in range(args.repeats):
@@ -98,15 +91,11 @@ def measure_allreduce(devices: int, params: int, repeats: int) -> dict:
 
 def launch_with_stdout(devices: int, argv: list[str], fh) -> int:
     """:func:`gmonet_jax.distributed.launch_local` of this module with the copies' stdout in ``fh``."""
-    from gmonet_jax import distributed
-
     return distributed.launch_local(devices, "experiments.bench_distributed", argv, log=lambda *_: None, cwd=REPO,
                                     stdout=fh, stderr=subprocess.DEVNULL)
 
 
 def _env(devices: int | None) -> dict:
-    from gmonet_jax import distributed
-
     return distributed.host_device_env(devices=devices)
 
 
@@ -145,8 +134,6 @@ def main(argv=None) -> int:
         raise SystemExit("--steps must be >= 3 (the first step compiles)")
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-    import jax
-
     result = {"machine": f"{os.cpu_count()} CPU cores", "device": jax.devices()[0].device_kind,
               "date": time.strftime("%Y-%m-%d"), "preset": args.preset, "devices": args.devices}
     result["allreduce"] = measure_allreduce(args.devices, args.params, args.repeats)

@@ -27,13 +27,18 @@ from experiments.common import (
     checkpoint_or_preset,
     comma_list,
     command,
+    lazy,
     nonneg_int,
     pair_file,
     positive_int,
 )
+from gmonet_jax.errors import InputError
 
-# Heavy imports (JAX, the package's models and solvers, open3d, matplotlib) are made inside the functions that
-# use them, so that --help and a bad option answer at once (about 0.25 s): see experiments/__init__.py.
+losses, training = lazy("gmonet_jax.losses"), lazy("gmonet_jax.train")
+loader, sources = lazy("gmonet_jax.data.loader"), lazy("gmonet_jax.data.sources")
+gmonet = lazy("gmonet_jax.model.gmonet")
+costs, fgmo = lazy("gmonet_jax.solvers.costs"), lazy("gmonet_jax.solvers.fgmo")
+jax, jnp, np = lazy("jax"), lazy("jax.numpy"), lazy("numpy")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -57,9 +62,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 def mbm_loss_fn(cfg):
     """(fine feats (2, Nf, D), fine points (2, Nf, 3), corr, corr_mask, key) -> mini-batch matching loss."""
-    from gmonet_jax import losses
-    from gmonet_jax.solvers import costs, fgmo
-
     def loss(feats, points, corr, corr_mask, key):
         fo = fgmo.fgmo_minibatch(key, costs.Side(feats[0], points[0]), costs.Side(feats[1], points[1]), corr,
                                  corr_mask, cfg.fgmo)
@@ -70,9 +72,6 @@ def mbm_loss_fn(cfg):
 
 def measure(out, batch, cfg, subsets, draws: int, repeats: int, seed: int) -> list[dict]:
     """One row per K: relative gradient variance over ``draws`` subset draws, mean loss, seconds per call."""
-    import jax
-    import numpy as np
-
     rows = []
     for k in subsets:
         c = cfg.replace(fgmo=cfg.fgmo.replace(num_subsets=int(k)))
@@ -102,22 +101,13 @@ def measure(out, batch, cfg, subsets, draws: int, repeats: int, seed: int) -> li
 def main(argv: list[str] | None = None) -> list[dict]:
     args = build_parser().parse_args(argv)
     params, cfg = checkpoint_or_preset(args.checkpoint, args.preset, args.overrides)
-    import jax
-    import jax.numpy as jnp
-
-    from gmonet_jax import train
-    from gmonet_jax.data.loader import calibrate_budget_ladder, make_batch
-    from gmonet_jax.data.sources import ListSource, NpzPairSource
-    from gmonet_jax.errors import InputError
-    from gmonet_jax.model import gmonet
-
     if args.pairs is not None and not args.pairs.is_dir():
         raise InputError(f"--pairs {args.pairs}: folder not found")
-    sample = NpzPairSource([pair_file(args.pair, args.pairs)])[0]
-    ladder = calibrate_budget_ladder(ListSource([sample]), cfg.data, training=False, num_classes=1)
-    batch = jax.tree.map(jnp.asarray, make_batch(sample, cfg.data, training=False, ladder=ladder))
+    sample = sources.NpzPairSource([pair_file(args.pair, args.pairs)])[0]
+    ladder = loader.calibrate_budget_ladder(sources.ListSource([sample]), cfg.data, training=False, num_classes=1)
+    batch = jax.tree.map(jnp.asarray, loader.make_batch(sample, cfg.data, training=False, ladder=ladder))
     if params is None:
-        params = train.init_state(cfg, batch, train.make_optimizer(cfg.train, 1), seed=args.seed).params
+        params = training.init_state(cfg, batch, training.make_optimizer(cfg.train, 1), seed=args.seed).params
     out = jax.jit(gmonet.apply, static_argnums=2)(params, batch, cfg.model)
     gt, nf = int(batch.corr_mask.sum()), int(batch.lengths[0, cfg.data.fine_level])
     print(f"{cfg.name}: pair {args.pair}, fine level {cfg.model.fine_level} ({nf} ref points, "

@@ -21,10 +21,16 @@ import statistics
 import time
 from pathlib import Path
 
-from experiments.common import add_verbose_arg, check_output_file, command, positive_int
+from experiments.common import add_verbose_arg, check_output_file, command, lazy, positive_int
+from experiments.eval_3dmatch import protocol_eval
 
-# Heavy imports (JAX, the package's models and solvers, open3d, matplotlib) are made inside the functions that
-# use them, so that --help and a bad option answer at once (about 0.25 s): see experiments/__init__.py.
+checkpoints, inference = lazy("gmonet_jax.checkpoint"), lazy("gmonet_jax.inference")
+loader, sources = lazy("gmonet_jax.data.loader"), lazy("gmonet_jax.data.sources")
+synthetic = lazy("gmonet_jax.data.synthetic")
+gmonet = lazy("gmonet_jax.model.gmonet")
+device, evaluation = lazy("gmonet_jax.registration.device"), lazy("gmonet_jax.registration.evaluate")
+ransac = lazy("gmonet_jax.registration.ransac")
+jax, jnp = lazy("jax"), lazy("jax.numpy")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -46,49 +52,35 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _source(args):
-    from gmonet_jax.data.sources import NpzPairSource, ThreeDMatchSource
-
     if args.pairs is not None:
-        return NpzPairSource(args.pairs)
+        return sources.NpzPairSource(args.pairs)
     if args.data_root is not None:
-        return ThreeDMatchSource(args.data_root, "test", benchmark="3DMatch")
-    from gmonet_jax.data import synthetic
-
-    return ThreeDMatchSource(synthetic.ensure_default_dataset(), "test", benchmark="3DMatch")
+        return sources.ThreeDMatchSource(args.data_root, "test", benchmark="3DMatch")
+    return sources.ThreeDMatchSource(synthetic.ensure_default_dataset(), "test", benchmark="3DMatch")
 
 
 @command
 def main(argv: list[str] | None = None) -> dict:
     args = build_parser().parse_args(argv)
     check_output_file(args.json, "--json")
-    import jax
-    import jax.numpy as jnp
-
-    from experiments.eval_3dmatch import protocol_eval
-    from gmonet_jax.checkpoint import load_params
-    from gmonet_jax.data.loader import calibrate_budget_ladder, make_batch, repad_batch, stack_batches
-    from gmonet_jax.data.sources import SubsetSource
-    from gmonet_jax.model import gmonet
-    from gmonet_jax.registration.device import register_lgr
-
-    params, cfg = load_params(args.checkpoint)
+    params, cfg = checkpoints.load_params(args.checkpoint)
     if cfg.data.dataset != "kitti":  # the 3DMatch protocol's settings, as eval_3dmatch takes them (eval_kitti
         cfg = cfg.replace(eval=protocol_eval(cfg, "3dmatch"))  # keeps a KITTI checkpoint's own, and so do we)
     if args.grouping is not None:
         cfg = cfg.replace(eval=cfg.eval.replace(lgr_grouping=args.grouping))
     source = _source(args)
-    source = SubsetSource(source, range(min(args.batch, len(source))))
+    source = sources.SubsetSource(source, range(min(args.batch, len(source))))
     n = len(source)
-    ladder = calibrate_budget_ladder(source, cfg.data, training=False, num_pairs=n, num_classes=1, margin=1.0)
-    batches = [make_batch(source[i], cfg.data, training=False, ladder=ladder) for i in range(n)]
+    ladder = loader.calibrate_budget_ladder(source, cfg.data, training=False, num_pairs=n, num_classes=1, margin=1.0)
+    batches = [loader.make_batch(source[i], cfg.data, training=False, ladder=ladder) for i in range(n)]
     budget = tuple(max(v) for v in zip(*(b.budget() for b in batches), strict=True))  # one shape for all
-    batches = [repad_batch(b, budget, cfg.data.fine_level) for b in batches]
-    stacked = jax.tree.map(jnp.asarray, stack_batches(batches))
+    batches = [loader.repad_batch(b, budget, cfg.data.fine_level) for b in batches]
+    stacked = jax.tree.map(jnp.asarray, loader.stack_batches(batches))
     apply = jax.jit(jax.vmap(lambda b: gmonet.apply(params, b, cfg.model)))
     outs = jax.block_until_ready(apply(stacked))
     ec, fl = cfg.eval, cfg.model.fine_level
-    single = jax.jit(lambda o, p, ln: register_lgr(o, p, ln, fl, ec)[0].transform)
-    batched = jax.jit(jax.vmap(lambda o, p, ln: register_lgr(o, p, ln, fl, ec)[0].transform))
+    single = jax.jit(lambda o, p, ln: device.register_lgr(o, p, ln, fl, ec)[0].transform)
+    batched = jax.jit(jax.vmap(lambda o, p, ln: device.register_lgr(o, p, ln, fl, ec)[0].transform))
     pick = lambda i: jax.tree.map(lambda x: x[i], (outs, stacked.patches, stacked.lengths))  # noqa: E731
     parts = [pick(i) for i in range(n)]
     jax.block_until_ready(single(*parts[0]))
@@ -141,20 +133,14 @@ def _vs_ransac(parts, single, ec, repeats: int) -> dict:
     """RANSAC (the protocol's matching + Open3D) and LGR on the same outputs (``parts``: per pair, the arguments
     of ``single``, outputs first), alternating pair by pair: medians of wall-clock and CPU seconds per
     registration, and their ratios."""
-    import jax
-
-    from gmonet_jax.inference import outputs_description
-    from gmonet_jax.registration.evaluate import register_description
-    from gmonet_jax.registration.ransac import RansacSettings
-
-    settings = RansacSettings.from_eval(ec)
+    settings = ransac.RansacSettings.from_eval(ec)
     samples = int(max(ec.samples))
-    descs = [outputs_description(part[0]) for part in parts]
-    register_description(descs[0], samples, settings, mutual=ec.mutual, seed=0)  # Open3D's first call
+    descs = [inference.outputs_description(part[0]) for part in parts]
+    evaluation.register_description(descs[0], samples, settings, mutual=ec.mutual, seed=0)  # Open3D's first call
     times = {"ransac": [], "lgr": []}  # (wall, CPU) per registration
     for rep in range(repeats):
         for k, (desc, part) in enumerate(zip(descs, parts, strict=True)):
-            times["ransac"].append(_timed(register_description, desc, samples, settings, mutual=ec.mutual,
+            times["ransac"].append(_timed(evaluation.register_description, desc, samples, settings, mutual=ec.mutual,
                                           seed=rep * len(parts) + k))
             times["lgr"].append(_timed(lambda p: jax.block_until_ready(single(*p)), part))
     res = {"samples": samples, "iterations": settings.iterations, "registrations": len(times["lgr"])}

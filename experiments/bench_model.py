@@ -18,10 +18,17 @@ import statistics
 import time
 from pathlib import Path
 
-from experiments.common import add_pair_arg, add_verbose_arg, command, pair_file, positive_int
+from experiments.common import add_pair_arg, add_verbose_arg, command, lazy, pair_file, positive_int
+from gmonet_jax.config import get_config
 
-# Heavy imports (JAX, the package's models and solvers, open3d, matplotlib) are made inside the functions that
-# use them, so that --help and a bad option answer at once (about 0.25 s): see experiments/__init__.py.
+reference = lazy("gmonet_jax.reference")
+data_batch, loader = lazy("gmonet_jax.data.batch"), lazy("gmonet_jax.data.loader")
+sources = lazy("gmonet_jax.data.sources")
+attention, backbone = lazy("gmonet_jax.model.attention"), lazy("gmonet_jax.model.backbone")
+gmonet = lazy("gmonet_jax.model.gmonet")
+jax, jnp, np = lazy("jax"), lazy("jax.numpy"), lazy("numpy")
+optax = lazy("optax")
+
 
 REFERENCE = {"forward_s": 6.76, "backbone_s": 2.21, "transformer_s": 4.35, "train_step_s": 17.2,
              "peak_rss_gb": 5.3, "param_count": 9_829_377}
@@ -32,8 +39,6 @@ def _peak_rss_gb() -> float:
 
 
 def _timed(fn, *args, repeats: int) -> float:
-    import jax
-
     times = []
     for _ in range(repeats):
         t = time.perf_counter()
@@ -46,27 +51,18 @@ def load_batch(pair_path: Path, cfg, tight: bool = True):
     """The pair as a Batch. ``tight``: budgets from ``calibrate_budget_ladder`` on this pair (what a run on a
     dataset gets from its calibrated ladder); otherwise the preset's default ladder, whose coarse budget can
     be ~2x the real superpoint count (the coarse level costs O(budget^2))."""
-    import numpy as np
-
-    from gmonet_jax.data.batch import PairSample
-    from gmonet_jax.data.loader import calibrate_budget_ladder, make_batch
-    from gmonet_jax.data.sources import ListSource
-
     d = np.load(pair_path)
-    sample = PairSample(src=d["src"], ref=d["ref"], transform=np.asarray(d["transform"], np.float64),
+    sample = data_batch.PairSample(src=d["src"], ref=d["ref"], transform=np.asarray(d["transform"], np.float64),
                         meta={"index": 0, "scene": pair_path.stem, "src_id": 0, "ref_id": 0})
     data_cfg = cfg.data
     if tight:
-        data_cfg = data_cfg.replace(budget_ladder=calibrate_budget_ladder(ListSource([sample]), data_cfg,
-                                                                          training=False))
-    return make_batch(sample, data_cfg, training=False, seed=0)
+        data_cfg = data_cfg.replace(budget_ladder=loader.calibrate_budget_ladder(sources.ListSource([sample]), data_cfg,
+                                                                                 training=False))
+    return loader.make_batch(sample, data_cfg, training=False, seed=0)
 
 
 def simple_loss(out, batch):
     """Touches every head: fine/coarse overlap BCE against the batch labels + a feature agreement term."""
-    import jax
-    import jax.numpy as jnp
-
     def bce(logits, labels, mask):
         ll = jax.nn.softplus(logits) - labels * logits
         return jnp.sum(jnp.where(mask, ll, 0.0)) / jnp.maximum(jnp.sum(mask), 1)
@@ -86,10 +82,6 @@ def _decoder_timings(params, batch, mc, skips, coarse, repeats: int) -> dict:
     """The decoder's forward time from its own input (``decoder_s``) and that of its last layer alone
     (``decoder_last_layer_s``: nearest upsampling to the fine level + skip concat + unary; with the paper's
     layout the level-0 layer). ``skips``, ``coarse``: the encoder's and the transformer's outputs."""
-    import jax
-
-    from gmonet_jax.model import backbone, gmonet
-
     cl, fl = mc.num_stages - 1, mc.fine_level
     c_mask = backbone.level_masks(batch)[cl]
     dec_in = jax.jit(lambda p, c, s: gmonet.decoder_input(p, c, s, c_mask, mc)[0])(params, coarse, skips)
@@ -110,12 +102,6 @@ def _decoder_timings(params, batch, mc, skips, coarse, repeats: int) -> dict:
 def run(preset: str, pair_path: Path, repeats: int, tight: bool = True, import_state_dict: bool = False) -> dict:
     """Forward / train-step timings of ``preset`` on one pair. ``import_state_dict``: the params come from a
     GeoTransformer state_dict with the real key names and shapes (random values) through the converter."""
-    import jax
-    import optax
-
-    from gmonet_jax.config import get_config
-    from gmonet_jax.model import attention, backbone, gmonet
-
     cfg = get_config(preset)
     mc = cfg.model
     t = time.perf_counter()
@@ -125,8 +111,6 @@ def run(preset: str, pair_path: Path, repeats: int, tight: bool = True, import_s
     params = gmonet.init(jax.random.key(0), batch, mc)
     imported = {}
     if import_state_dict:
-        from gmonet_jax import reference
-
         sd = reference.synthetic_state_dict(cfg)
         t = time.perf_counter()
         cfg_i, params, report = reference.import_state_dict(sd, cfg)

@@ -21,10 +21,12 @@ import sys
 import time
 from pathlib import Path
 
-from experiments.common import add_pair_arg, add_verbose_arg, command, nonneg_int, pair_file, positive_int
+from experiments.common import add_pair_arg, add_verbose_arg, command, lazy, nonneg_int, pair_file, positive_int
+from gmonet_jax.config import get_config
+from gmonet_jax.paths import shared_data_dir
 
-# Heavy imports (JAX, the package's models and solvers, open3d, matplotlib) are made inside the functions that
-# use them, so that --help and a bad option answer at once (about 0.25 s): see experiments/__init__.py.
+loader, pyramid = lazy("gmonet_jax.data.loader"), lazy("gmonet_jax.data.pyramid")
+sources = lazy("gmonet_jax.data.sources")
 
 
 @command
@@ -43,43 +45,37 @@ def main(argv: list[str] | None = None) -> dict:
     add_verbose_arg(ap)
     args = ap.parse_args(argv)
 
-    from gmonet_jax.config import get_config
-    from gmonet_jax.data.loader import PairLoader, Timings, make_batch
-    from gmonet_jax.data.pyramid import _grid_radius_neighbors, budget_ladder
-    from gmonet_jax.data.sources import NpzPairSource
-    from gmonet_jax.paths import shared_data_dir
-
     root = shared_data_dir()
     if root is None or not (root / "3dmatch").is_dir():
         sys.exit("bench_pipeline: needs shared/data/3dmatch (set GMONET_SHARED_DATA to the shared data folder)")
     cfg = get_config(args.preset).data
-    source = NpzPairSource(root / "3dmatch")  # the loader's epochs
-    sample = NpzPairSource([pair_file(args.pair)])[0]
+    source = sources.NpzPairSource(root / "3dmatch")  # the loader's epochs
+    sample = sources.NpzPairSource([pair_file(args.pair)])[0]
 
     # single pair latency (eval mode: no augmentation, so the counts are the reference's)
-    make_batch(sample, cfg, training=False, threads=True)  # warm-up (numba compile / cache load)
-    tm, rows = Timings(), []
+    loader.make_batch(sample, cfg, training=False, threads=True)  # warm-up (numba compile / cache load)
+    tm, rows = loader.Timings(), []
     for _ in range(args.repeats):
         t0, c0 = time.perf_counter(), time.process_time()
-        batch = make_batch(sample, cfg, training=False, threads=True, timings=tm)
+        batch = loader.make_batch(sample, cfg, training=False, threads=True, timings=tm)
         rows.append((tm.pyramid, tm.labels, tm.pad, time.perf_counter() - t0, time.process_time() - c0,
                      tm.cpu_pyramid, tm.cpu_labels, tm.cpu_pad, tm.patches))
     med = [1000 * statistics.median(r[k] for r in rows) for k in range(9)]
 
     # loader throughput over the real pairs (training mode: augmentation on)
     # (worker start-up - a Python process per worker importing the package - is timed separately)
-    loader = PairLoader(source, cfg, training=True, seed=0, num_workers=args.workers, backend=args.backend)
+    pair_loader = loader.PairLoader(source, cfg, training=True, seed=0, num_workers=args.workers, backend=args.backend)
     shapes, n = set(), 0
     t0 = time.perf_counter()
     t_first = None
     for _ in range(args.loader_epochs):
-        for b in loader:
+        for b in pair_loader:
             shapes.add(b.budget())
             n += 1
             if t_first is None:
                 t_first = time.perf_counter()
     loader_rate = (n - 1) / max(time.perf_counter() - t_first, 1e-9)
-    loader.close()
+    pair_loader.close()
 
     res = {
         "pair": args.pair, "preset": args.preset, "repeats": args.repeats,
@@ -88,11 +84,11 @@ def main(argv: list[str] | None = None) -> dict:
         "load_average_1min": os.getloadavg()[0],
         "pyramid_labels_ms": 1000 * statistics.median(r[0] + r[1] for r in rows),
         "ref_level_counts": batch.lengths[0].tolist(), "src_level_counts": batch.lengths[1].tolist(),
-        "budget": list(batch.budget()), "ladder_size": len(budget_ladder(cfg)),
+        "budget": list(batch.budget()), "ladder_size": len(pyramid.budget_ladder(cfg)),
         "loader_pairs_per_s": loader_rate, "loader_workers": args.workers, "loader_pairs": n,
         "loader_backend": args.backend, "loader_startup_s": t_first - t0,
         "distinct_shapes_per_epoch": len(shapes),
-        "neighbor_backend": "numba grid" if _grid_radius_neighbors is not None else "cKDTree",
+        "neighbor_backend": "numba grid" if pyramid._grid_radius_neighbors is not None else "cKDTree",
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
     }

@@ -23,18 +23,26 @@ import sys
 import time
 from pathlib import Path
 
-from experiments.common import add_verbose_arg, comma_list, command, nonneg_int, positive_int
+from experiments.common import add_verbose_arg, comma_list, command, lazy, nonneg_int, positive_int
+from gmonet_jax.config import FGMOConfig, PGMOConfig
+from gmonet_jax.paths import shared_data_dir
 
-# Heavy imports (JAX, the package's models and solvers, open3d, matplotlib) are made inside the functions that
-# use them, so that --help and a bad option answer at once (about 0.25 s): see experiments/__init__.py.
+solvers, costs, fgmo = lazy("gmonet_jax.solvers"), lazy("gmonet_jax.solvers.costs"), lazy("gmonet_jax.solvers.fgmo")
+pgmo, synthetic = lazy("gmonet_jax.solvers.pgmo"), lazy("gmonet_jax.solvers.synthetic")
+jax, jnp, np = lazy("jax"), lazy("jax.numpy"), lazy("numpy")
+matplotlib, plt = lazy("matplotlib"), lazy("matplotlib.pyplot")
+# ott-jax is optional (the bench extra): _scaling catches its absence when _ott_gw first reads one of these
+geometry = lazy("ott.geometry.geometry")
+quadratic_problem = lazy("ott.problems.quadratic.quadratic_problem")
+ott_sinkhorn = lazy("ott.solvers.linear.sinkhorn")
+gromov_wasserstein = lazy("ott.solvers.quadratic.gromov_wasserstein")
+
 
 _CPU_MS: dict = {}  # label -> median process CPU ms of the last timing (robust to other load on the machine)
 
 
 def _timeit(fn, repeats: int, label: str | None = None) -> float:
     """Median wall time in ms of fn() (result blocked on), after one warm-up call; CPU time goes to _CPU_MS."""
-    import jax
-
     jax.block_until_ready(fn())
     ts, cs = [], []
     for _ in range(repeats):
@@ -81,14 +89,9 @@ def build_parser() -> argparse.ArgumentParser:
 @command
 def main(argv: list[str] | None = None) -> dict:
     args = build_parser().parse_args(argv)
-    import jax
-
-    from gmonet_jax.config import PGMOConfig
-    from gmonet_jax.solvers import use_cpu_cores
-
     if args.device:
         jax.config.update("jax_platforms", args.device)
-    use_cpu_cores(args.cpu_devices or None)  # before any JAX operation
+    solvers.use_cpu_cores(args.cpu_devices or None)  # before any JAX operation
     reps = 2 if args.quick else args.repeats
     sizes = [64, 256] if args.quick else list(args.sizes)
     res: dict = {
@@ -138,32 +141,21 @@ def _pot():
 
 def _reference_problem(res: dict) -> dict:
     """The shared N = 256, 30 % outlier problem (or the same recipe when the shared data is absent)."""
-    import numpy as np
-
-    from gmonet_jax.paths import shared_data_dir
-    from gmonet_jax.solvers.synthetic import make_pfgw_problem
-
     root = shared_data_dir()
     f = None if root is None else root / "solvers" / "pfgw_N256_out30_seed0.npz"
     if f is not None and f.is_file():
         res["problem"] = "shared/data/solvers/pfgw_N256_out30_seed0.npz"
         return dict(np.load(f))
     res["problem"] = "synthetic make_pfgw_problem(256, 0.3, seed=0) (shared data absent)"
-    return make_pfgw_problem(256, 0.3, seed=0)
+    return synthetic.make_pfgw_problem(256, 0.3, seed=0)
 
 
 def _problem_of(dd: dict):
-    import jax.numpy as jnp
-
-    from gmonet_jax.solvers import pgmo
-
     return pgmo.pgmo_problem(*(jnp.asarray(dd[k]) for k in ("CPQ", "C1", "C2")), float(dd["s"]),
                              jnp.asarray(dd["p"]), jnp.asarray(dd["q"]))
 
 
 def _f64(dd: dict, key: str):  # -> float64 numpy array
-    import numpy as np
-
     return np.asarray(dd[key], np.float64)
 
 
@@ -174,13 +166,10 @@ def _pot_exact(ot, dd: dict):
 
 def _single_pgmo(d: dict, cfg, reps: int, res: dict):
     """One PGMO solve of the reference problem: time, recovery, objective, feasibility."""
-    from gmonet_jax.solvers import pgmo
-    from gmonet_jax.solvers.synthetic import recovered_fraction
-
     prob = _problem_of(d)
     out = pgmo.solve(prob, cfg)
     res["pgmo_ms"] = _timeit(lambda: pgmo.solve(prob, cfg).plan, reps, "pgmo")
-    res["pgmo_recovered"] = recovered_fraction(out.plan, d["match_of_col"])
+    res["pgmo_recovered"] = synthetic.recovered_fraction(out.plan, d["match_of_col"])
     res["pgmo_objective"] = float(out.objective)
     res["pgmo_row_error"] = float(out.row_error)
     res["pgmo_mass_error"] = float(out.mass_error)
@@ -189,15 +178,10 @@ def _single_pgmo(d: dict, cfg, reps: int, res: dict):
 
 def _pot_baselines(ot, d: dict, prob, reps: int, res: dict, entropic: bool = True) -> None:
     """POT's exact partial FGW and (``entropic``) its best entropic variant on the reference problem."""
-    import jax.numpy as jnp
-
-    from gmonet_jax.solvers import pgmo
-    from gmonet_jax.solvers.synthetic import recovered_fraction
-
     match = d["match_of_col"]
     g_ex = _pot_exact(ot, d)
     res["pot_exact_ms"] = _host_time(lambda: _pot_exact(ot, d), reps, "pot_exact")
-    res["pot_exact_recovered"] = recovered_fraction(g_ex, match)
+    res["pot_exact_recovered"] = synthetic.recovered_fraction(g_ex, match)
     res["pot_exact_objective"] = float(pgmo.pgmo_objective(jnp.asarray(g_ex, jnp.float32), prob, 1.0))
     if not entropic:
         return
@@ -207,7 +191,7 @@ def _pot_baselines(ot, d: dict, prob, reps: int, res: dict, entropic: bool = Tru
             return ot.gromov.entropic_partial_fused_gromov_wasserstein(
                 _f64(d, "CPQ"), _f64(d, "C1"), _f64(d, "C2"), _f64(d, "p"), _f64(d, "q"), reg=reg,
                 m=float(d["s"]), alpha=0.5)
-        rec = recovered_fraction(ent(), match)
+        rec = synthetic.recovered_fraction(ent(), match)
         ms = _host_time(ent, max(1, reps // 3))
         res[f"pot_entropic_reg{reg}_ms"], res[f"pot_entropic_reg{reg}_recovered"] = ms, rec
         if best is None or rec > best[1]:
@@ -217,14 +201,7 @@ def _pot_baselines(ot, d: dict, prob, reps: int, res: dict, entropic: bool = Tru
 
 def _batched_pgmo(ot, d: dict, cfg, reps: int, res: dict) -> None:
     """32 problems of N = 256 (seeds of the same recipe): a loop of jitted solves vs each batch method."""
-    import jax
-    import jax.numpy as jnp
-    import numpy as np
-
-    from gmonet_jax.solvers import pgmo, resolve_batch_method
-    from gmonet_jax.solvers.synthetic import make_pfgw_problem, recovered_fraction
-
-    batch = [d] + [make_pfgw_problem(256, 0.3, seed=100 + i) for i in range(31)]
+    batch = [d] + [synthetic.make_pfgw_problem(256, 0.3, seed=100 + i) for i in range(31)]
     probs = [_problem_of(dd) for dd in batch]
     stacked = jax.tree.map(lambda *a: jnp.stack(a), *probs)
     # the loop baseline: jitted single solves (pgmo.solve without its host-side validation), full outputs
@@ -233,11 +210,11 @@ def _batched_pgmo(ot, d: dict, cfg, reps: int, res: dict) -> None:
     for method in ("vmap", "map", "split"):
         res[f"pgmo_{method}32_ms"] = _timeit(lambda m=method: pgmo.solve_batch(stacked, cfg, m).plan,
                                              max(1, reps // 2), f"pgmo_{method}32")
-    res["pgmo_batch_method"] = resolve_batch_method(cfg.batch_method)
+    res["pgmo_batch_method"] = solvers.resolve_batch_method(cfg.batch_method)
     res["pgmo_batch32_ms"] = res[f"pgmo_{res['pgmo_batch_method']}32_ms"]
     out_b = pgmo.solve_batch(stacked, cfg)
     res["pgmo_batch32_recovered_mean"] = float(np.mean(
-        [recovered_fraction(out_b.plan[i], dd["match_of_col"]) for i, dd in enumerate(batch)]))
+        [synthetic.recovered_fraction(out_b.plan[i], dd["match_of_col"]) for i, dd in enumerate(batch)]))
     if ot is not None:
         res["pot_exact_loop32_ms"] = _host_time(lambda: [_pot_exact(ot, dd) for dd in batch], 1, "pot_exact_loop32")
 
@@ -245,19 +222,11 @@ def _batched_pgmo(ot, d: dict, cfg, reps: int, res: dict) -> None:
 def _fgmo(reps: int, res: dict):
     """FGMO on K = 32 subsets of m = 128 (noisy permuted copies): loop vs batch methods; then the training entry
     point (32 subsets of 128 sampled from 2000 GT pairs, one jitted call). Returns the batched output."""
-    import jax
-    import jax.numpy as jnp
-    import numpy as np
-
-    from gmonet_jax.config import FGMOConfig
-    from gmonet_jax.solvers import costs, fgmo, resolve_batch_method
-    from gmonet_jax.solvers.synthetic import make_pfgw_problem, recovered_fraction
-
     fcfg = FGMOConfig(num_subsets=32, subset_size=128)
     res["fgmo_config"] = repr(fcfg)
     fprobs, fmatch = [], []
     for i in range(32):
-        dd = make_pfgw_problem(128, 0.0, feat_noise=1.0, alpha=0.01, seed=200 + i)
+        dd = synthetic.make_pfgw_problem(128, 0.0, feat_noise=1.0, alpha=0.01, seed=200 + i)
         fx, x, fy, y = (jnp.asarray(dd[k]) for k in ("FX", "X", "FY", "Y"))
         fprobs.append(fgmo.fgmo_problem(costs.inter_affinity(fx, fy), costs.intra_affinity(fx, x, 0.01),
                                         costs.intra_affinity(fy, y, 0.01)))
@@ -268,12 +237,13 @@ def _fgmo(reps: int, res: dict):
     for method in ("vmap", "map", "split"):
         res[f"fgmo_{method}_ms"] = _timeit(lambda m=method: fgmo.solve_batch(fstack, fcfg, m).plan,
                                            max(1, reps // 2), f"fgmo_{method}")
-    res["fgmo_batch_method"] = resolve_batch_method(fcfg.batch_method)
+    res["fgmo_batch_method"] = solvers.resolve_batch_method(fcfg.batch_method)
     res["fgmo_batched_ms"] = res[f"fgmo_{res['fgmo_batch_method']}_ms"]
     fo = fgmo.solve_batch(fstack, fcfg)
-    res["fgmo_recovered_mean"] = float(np.mean([recovered_fraction(fo.plan[i], fmatch[i]) for i in range(32)]))
+    res["fgmo_recovered_mean"] = float(np.mean([synthetic.recovered_fraction(fo.plan[i], fmatch[i])
+                                                for i in range(32)]))
     n_f = 2000
-    dd = make_pfgw_problem(n_f, 0.0, feat_noise=1.0, alpha=0.01, seed=7, dim=32)
+    dd = synthetic.make_pfgw_problem(n_f, 0.0, feat_noise=1.0, alpha=0.01, seed=7, dim=32)
     corr = jnp.asarray(np.stack([dd["match_of_col"], np.arange(n_f)], 1).astype(np.int32))
     ref, src = (costs.Side(jnp.asarray(dd[f]), jnp.asarray(dd[x])) for f, x in (("FX", "X"), ("FY", "Y")))
     mb = jax.jit(lambda k: fgmo.fgmo_minibatch(k, ref, src, corr, jnp.ones(n_f, bool), fcfg))
@@ -283,20 +253,15 @@ def _fgmo(reps: int, res: dict):
 
 def _scaling(ot, sizes, cfg, reps: int, res: dict, with_ott: bool = True) -> list[dict]:
     """PGMO time and compiled peak temp memory vs N, beside POT exact (N <= 512) and ott-jax's balanced GW."""
-    import jax
-
-    from gmonet_jax.solvers import pgmo
-    from gmonet_jax.solvers.synthetic import make_pfgw_problem, recovered_fraction
-
     scaling = []
     for n in sizes:
-        dd = make_pfgw_problem(n, 0.3, seed=n)
+        dd = synthetic.make_pfgw_problem(n, 0.3, seed=n)
         pr = _problem_of(dd)
         fn = jax.jit(lambda p: pgmo.pgmo_solve(p, cfg))
         mem = fn.lower(pr).compile().memory_analysis()
         temp = getattr(mem, "temp_size_in_bytes", None) if mem is not None else None
         row = {"n": n, "pgmo_ms": _timeit(lambda p=pr, f=fn: f(p).plan, max(1, reps // 3 if n >= 512 else reps)),
-               "pgmo_recovered": recovered_fraction(fn(pr).plan, dd["match_of_col"]),
+               "pgmo_recovered": synthetic.recovered_fraction(fn(pr).plan, dd["match_of_col"]),
                "pgmo_temp_mib": None if temp is None else temp / 2**20}
         if ot is not None and n <= 512:
             row["pot_exact_ms"] = _host_time(lambda dd=dd: _pot_exact(ot, dd), 1 if n >= 512 else 3)
@@ -306,7 +271,7 @@ def _scaling(ot, sizes, cfg, reps: int, res: dict, with_ott: bool = True) -> lis
         try:
             ott_jit = jax.jit(functools.partial(_ott_gw, pr))
             row["ott_gw_balanced_ms"] = _timeit(ott_jit, max(1, reps // 3))
-            row["ott_gw_recovered"] = recovered_fraction(ott_jit(), dd["match_of_col"])
+            row["ott_gw_recovered"] = synthetic.recovered_fraction(ott_jit(), dd["match_of_col"])
         except Exception as e:  # optional benchmark-only dependency (the `bench` extra)
             row["ott_gw_balanced_ms"] = None
             res.setdefault("ott_note", f"ott-jax not used: {type(e).__name__}: {str(e)[:80]}")
@@ -316,11 +281,6 @@ def _scaling(ot, sizes, cfg, reps: int, res: dict, with_ott: bool = True) -> lis
 
 def _ott_gw(pr):
     """ott-jax's balanced fused GW on the same costs (20 outer iterations at epsilon 0.03)."""
-    from ott.geometry import geometry  # optional
-    from ott.problems.quadratic import quadratic_problem
-    from ott.solvers.linear import sinkhorn as ott_sinkhorn
-    from ott.solvers.quadratic import gromov_wasserstein
-
     geom_xx = geometry.Geometry(cost_matrix=pr.cost_p)
     geom_yy = geometry.Geometry(cost_matrix=pr.cost_q)
     geom_xy = geometry.Geometry(cost_matrix=pr.cost_pq)
@@ -352,12 +312,7 @@ def _print_table(res: dict) -> None:
 
 
 def _plots(folder: Path, pgmo_out, fgmo_out, scaling) -> None:
-    import matplotlib  # deferred: slow, only with --plots
-    import numpy as np
-
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     folder.mkdir(parents=True, exist_ok=True)
     fig, ax = plt.subplots(1, 2, figsize=(9, 3.5))
     ax[0].plot(np.asarray(pgmo_out.objectives), marker="o")

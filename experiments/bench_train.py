@@ -16,27 +16,23 @@ import sys
 import time
 from pathlib import Path
 
-from experiments.common import add_pair_arg, add_verbose_arg, command, pair_file, positive_int
+from experiments.common import add_pair_arg, add_verbose_arg, command, lazy, pair_file, positive_int
+from gmonet_jax.config import get_config
 
-# Heavy imports (JAX, the package's models and solvers, open3d, matplotlib) are made inside the functions that
-# use them, so that --help and a bad option answer at once (about 0.25 s): see experiments/__init__.py.
+training = lazy("gmonet_jax.train")
+loader, sources = lazy("gmonet_jax.data.loader"), lazy("gmonet_jax.data.sources")
+jax, np = lazy("jax"), lazy("numpy")
 
 
 def time_variant(cfg, batch, repeats: int) -> dict[str, float]:
-    import jax
-    import numpy as np
-
-    from gmonet_jax import train
-    from gmonet_jax.data.loader import stack_batches
-
-    bb = stack_batches([batch])
-    tx = train.make_optimizer(cfg.train, 1000)
-    state = train.init_state(cfg, batch, tx)
-    mesh = train.data_mesh(1)
-    state = train.replicate(state, mesh)
-    dev_batch = train.shard_batch(bb, mesh)
+    bb = loader.stack_batches([batch])
+    tx = training.make_optimizer(cfg.train, 1000)
+    state = training.init_state(cfg, batch, tx)
+    mesh = training.data_mesh(1)
+    state = training.replicate(state, mesh)
+    dev_batch = training.shard_batch(bb, mesh)
     t0, c0 = time.perf_counter(), time.process_time()
-    compiled = train.train_step.lower(state, dev_batch, cfg, 1000).compile()
+    compiled = training.train_step.lower(state, dev_batch, cfg, 1000).compile()
     compile_s, compile_cpu = time.perf_counter() - t0, time.process_time() - c0
     times, cpus = [], []
     for _ in range(repeats + 1):  # the first run warms up buffers
@@ -62,17 +58,11 @@ def main(argv=None) -> int:
                         "fgmo_s = full step minus the step without that solver (forward + backward)")
     add_verbose_arg(p)
     args = p.parse_args(argv)
-    import jax
-
-    from gmonet_jax.config import get_config
-    from gmonet_jax.data.loader import calibrate_budget_ladder, make_batch
-    from gmonet_jax.data.sources import NpzPairSource
-
     pair = pair_file(args.pair)
     cfg = get_config(args.preset)
-    source = NpzPairSource([pair])
-    ladder = calibrate_budget_ladder(source, cfg.data, training=False, num_classes=1, margin=1.0)
-    batch = make_batch(source[0], cfg.data, training=False, ladder=ladder)
+    source = sources.NpzPairSource([pair])
+    ladder = loader.calibrate_budget_ladder(source, cfg.data, training=False, num_classes=1, margin=1.0)
+    batch = loader.make_batch(source[0], cfg.data, training=False, ladder=ladder)
     lengths = batch.lengths
     results = {"preset": cfg.name, "pair": pair.name, "points_per_level_ref": lengths[0].tolist(),
                "budget": list(batch.budget()), "devices": str(jax.devices()[0].device_kind), "variants": {}}

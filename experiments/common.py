@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import functools
+import importlib
 import logging
 import math
 import os
@@ -15,11 +16,36 @@ from pathlib import Path
 
 from gmonet_jax.arguments import bound_problem, parse_number
 from gmonet_jax.config import Config, apply_override, get_config, validate_config
-from gmonet_jax.data.io import UnsafePickleError
-from gmonet_jax.errors import InputError
+from gmonet_jax.errors import InputError, UnsafePickleError
+from gmonet_jax.paths import shared_data_dir
+from gmonet_jax.pretrained import SHIPPED, is_shipped_name
 
-# Heavy imports (JAX, the package's models and solvers, open3d, matplotlib) are made inside the functions that
-# use them, so that --help and a bad option answer at once (about 0.25 s): see experiments/__init__.py.
+
+class _LazyModule:
+    """Stands for a module until one of its attributes is read, then imports it (see :func:`lazy`)."""
+
+    __slots__ = ("_name", "_module")
+
+    def __init__(self, name: str):
+        self._name, self._module = name, None
+
+    def __getattr__(self, attr: str):
+        if self._module is None:
+            self._module = importlib.import_module(self._name)
+        return getattr(self._module, attr)
+
+    def __repr__(self) -> str:
+        return f"<lazy module {self._name!r}{' (not imported yet)' if self._module is None else ''}>"
+
+
+def lazy(name: str):
+    """The module ``name``, imported when one of its attributes is first read: a command binds its heavy modules
+    at the top with it (``np = lazy("numpy")``), so that ``--help`` answers without importing them (the import
+    rule of experiments/__init__.py)."""
+    return _LazyModule(name)
+
+
+checkpoints, distributed = lazy("gmonet_jax.checkpoint"), lazy("gmonet_jax.distributed")
 
 
 def comma_list(cast, what: str, minimum=None, allow_empty: bool = False):
@@ -168,16 +194,12 @@ def command(main):
             if isinstance(e, OSError) and e.filename is not None and str(e.filename) not in message:
                 message = f"{e.filename}: {message}"
         except Exception as e:
-            from gmonet_jax import distributed
-
             distributed.exit_if_peer_lost(e, prog)  # another process of a multi-process run died: say so, exit 3
             raise
         if verbose:
             traceback.print_exc()
         message = message[len("error: "):] if message.startswith("error: ") else message
         print(f"{prog}: error: {message}", file=sys.stderr)
-        from gmonet_jax import distributed
-
         distributed.exit_now(2)  # several processes: no shutdown barrier with peers that may not come
         raise UserExit(message) from None
 
@@ -215,8 +237,6 @@ def write_output(path: Path, text: str, option: str, *, results: bool = False) -
 
 def check_checkpoint_arg(checkpoint: Path) -> None:
     """``--checkpoint``: an existing file or folder, or the name of a shipped model (``gmonet_jax.pretrained``)."""
-    from gmonet_jax.pretrained import SHIPPED, is_shipped_name
-
     if not checkpoint.exists() and not is_shipped_name(checkpoint):
         raise SystemExit(f"--checkpoint {checkpoint}: no such file or folder, nor a shipped model "
                          f"({', '.join(sorted(SHIPPED))})")
@@ -274,9 +294,7 @@ def checkpoint_or_preset(checkpoint, preset: str, overrides: list[str]):
     of the analysis commands."""
     if checkpoint is None:
         return None, build_config(preset, overrides)
-    from gmonet_jax.checkpoint import load_checkpoint_params
-
-    params, stored, _ = load_checkpoint_params(checkpoint)
+    params, stored, _ = checkpoints.load_checkpoint_params(checkpoint)
     return params, apply_overrides(stored, overrides)
 
 
@@ -352,9 +370,7 @@ def check_workdir(args) -> None:
         raise SystemExit("--resume and --overwrite exclude each other")
     check_output_dir(args.workdir, "--workdir")
     if not args.overwrite:
-        from gmonet_jax.checkpoint import prepare_workdir
-
-        prepare_workdir(args.workdir, resume=args.resume, overwrite=False)
+        checkpoints.prepare_workdir(args.workdir, resume=args.resume, overwrite=False)
 
 
 def add_distributed_args(p: argparse.ArgumentParser) -> None:
@@ -375,8 +391,6 @@ def start_distributed(args, module: str, argv: list[str] | None, timeout_s: int 
     """Join JAX's multi-process runtime as the options say. ``--local-processes N``: launch N copies of
     ``module`` with the same options and return their exit status (the caller returns it); otherwise start the
     runtime (or stay one process) and return None."""
-    from gmonet_jax import distributed
-
     if args.local_processes is not None:
         if args.coordinator is not None or args.process_id is not None or args.num_processes is not None:
             raise SystemExit("--local-processes starts its own coordinator; drop --coordinator, --num-processes "
@@ -391,8 +405,6 @@ def start_distributed(args, module: str, argv: list[str] | None, timeout_s: int 
 
 def first_on_primary(fn):
     """``fn()`` on process 0, then on the others (e.g. generating a dataset cache that the others then find)."""
-    from gmonet_jax import distributed
-
     out = fn() if distributed.is_primary() else None
     distributed.barrier("gmonet-first-on-primary")
     return out if distributed.is_primary() else fn()
@@ -426,8 +438,6 @@ def add_pair_arg(parser: argparse.ArgumentParser) -> None:
 def pair_file(value: str | Path, folder: Path | None = None) -> Path:
     """``--pair`` as a file: an existing ``.npz`` path, else ``<folder>/<value>.npz`` (folder default: the shared
     3DMatch sample folder); InputError naming ``--pair`` when neither exists."""
-    from gmonet_jax.paths import shared_data_dir
-
     path = Path(value)
     if path.suffix == ".npz" or path.is_file():
         if not path.is_file():

@@ -32,10 +32,9 @@ import json
 import sys
 from pathlib import Path
 
-from experiments.common import add_verbose_arg, check_output_file, command, positive_float
+from experiments.common import add_verbose_arg, check_output_file, command, lazy, positive_float
 
-# Heavy imports (JAX, the package's models and solvers, open3d, matplotlib) are made inside the functions that
-# use them, so that --help and a bad option answer at once (about 0.25 s): see experiments/__init__.py.
+reference = lazy("gmonet_jax.reference")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -107,9 +106,7 @@ def main(argv=None) -> int:
     check_output_file(args.json, "--json")
     if not args.reference.is_dir():
         raise SystemExit(f"--reference {args.reference}: not a folder")
-    from gmonet_jax.reference import compare_folder
-
-    result = compare_folder(args.reference, tolerance=args.tolerance, pipeline=not args.no_pipeline)
+    result = reference.compare_folder(args.reference, tolerance=args.tolerance, pipeline=not args.no_pipeline)
     print(f"reference {args.reference}: {result['config']['stages']} stages, init_dim {result['config']['init_dim']}, "
           f"hidden {result['config']['hidden_dim']}; {result['import']['mapped']} tensors imported, "
           f"{len(result['import']['unused'])} unused")

@@ -25,13 +25,15 @@ from experiments.common import (
     add_distributed_args,
     add_verbose_arg,
     command,
+    lazy,
     nonneg_int,
     positive_int,
     start_distributed,
 )
 
-# Heavy imports (JAX, the package's models and solvers, open3d, matplotlib) are made inside the functions that
-# use them, so that --help and a bad option answer at once (about 0.25 s): see experiments/__init__.py.
+checkpoints, distributed = lazy("gmonet_jax.checkpoint"), lazy("gmonet_jax.distributed")
+jax, jnp, np = lazy("jax"), lazy("jax.numpy"), lazy("numpy")
+sharding = lazy("jax.sharding")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -58,24 +60,16 @@ def main(argv: list[str] | None = None) -> int:
         if code:
             raise SystemExit(code)
         return 0
-    from gmonet_jax import distributed
-
     index, count = distributed.process_index(), distributed.process_count()
     if args.fail_process is not None and args.fail_process == index:
         print(f"process {index}: failing on purpose (--fail-process)", file=sys.stderr, flush=True)
         raise SystemExit(1)
-    import jax
-    import jax.numpy as jnp
-    import numpy as np
-    from jax.sharding import Mesh, NamedSharding
-    from jax.sharding import PartitionSpec as P
-
-    mesh = Mesh(np.array(jax.devices()), ("data",))
+    mesh = sharding.Mesh(np.array(jax.devices()), ("data",))
     local_devices = jax.local_device_count()
     rows = args.rows * local_devices  # divisible over this process's devices
     local = np.full((rows, 3), float(index + 1), np.float32)
     # a collective with a dead peer raises; the command wrapper says so in one line and exits 3
-    glob = jax.make_array_from_process_local_data(NamedSharding(mesh, P("data")), local)
+    glob = jax.make_array_from_process_local_data(sharding.NamedSharding(mesh, sharding.PartitionSpec("data")), local)
     total = float(jax.jit(jnp.sum)(glob))
     expected = float(sum((i + 1) * rows * 3 for i in range(count)))
     ok = abs(total - expected) < 1e-3 * expected
@@ -85,9 +79,7 @@ def main(argv: list[str] | None = None) -> int:
     if not ok:
         raise SystemExit(1)
     if args.checkpoint is not None:
-        from gmonet_jax.checkpoint import Checkpointer
-
-        ckpt = Checkpointer(args.checkpoint)
+        ckpt = checkpoints.Checkpointer(args.checkpoint)
         state = {"x": glob}
         ckpt.save(1, state, {"check": "distributed"})  # the same step into both managers, as an epoch's end
         ckpt.save_best(1, state, {"check": "distributed"}, score=total)

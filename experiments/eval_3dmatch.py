@@ -30,6 +30,7 @@ from experiments.common import (
     comma_list,
     command,
     json_ready,
+    lazy,
     nonneg_int,
     positive_float,
     positive_int,
@@ -37,11 +38,13 @@ from experiments.common import (
     start_distributed,
     write_output,
 )
-from gmonet_jax.config import Config, apply_override, get_config, validate_config
+from gmonet_jax.config import Config, apply_override, config_differences, get_config, validate_config
 from gmonet_jax.paths import shared_data_dir
 
-# Heavy imports (JAX, the package's models and solvers, open3d, matplotlib) are made inside the functions that
-# use them, so that --help and a bad option answer at once (about 0.25 s): see experiments/__init__.py.
+checkpoints, distributed = lazy("gmonet_jax.checkpoint"), lazy("gmonet_jax.distributed")
+sources = lazy("gmonet_jax.data.sources")
+registration = lazy("gmonet_jax.registration")
+
 
 DEFAULT_MODEL_PROVIDER = "gmonet_jax.inference:make_describer"
 
@@ -179,8 +182,6 @@ CHECKPOINT_PRESET = "checkpoint"
 
 def config_mismatches(ckpt: Config, preset: Config) -> list[str]:
     """``section.field: checkpoint vs preset`` for every differing model field and network-relevant data field."""
-    from gmonet_jax.config import config_differences
-
     return [f"{sec}.{name}: checkpoint {va!r} vs preset {vb!r}"
             for sec, name, va, vb in config_differences(ckpt, preset)
             if (sec == "model" and name not in WEIGHT_FIELDS) or (sec == "data" and name in NETWORK_DATA_FIELDS)]
@@ -209,9 +210,7 @@ def resolve_preset(name: str | None, checkpoint: Path | None, protocol: str = "3
         if checkpoint is None:
             raise SystemExit("--preset checkpoint needs --checkpoint CKPT")
         check_checkpoint_arg(checkpoint)
-        from gmonet_jax.checkpoint import load_params
-
-        loaded = load_params(checkpoint)
+        loaded = checkpoints.load_params(checkpoint)
         cfg = loaded[1] if name is not None else loaded[1].replace(eval=protocol_eval(loaded[1], protocol))
         return cfg, False, loaded
     try:
@@ -236,11 +235,9 @@ def load_provider_factory(spec: str):
 def model_describer(checkpoint: Path, cfg: Config | None, provider: str, loaded=None):
     """Load a checkpoint (or take ``loaded`` = its (params, config), already read), check its config against the
     preset (None: no check), and build the network's describe_fn."""
-    from gmonet_jax.checkpoint import load_params
-
     if loaded is None:
         check_checkpoint_arg(checkpoint)
-        loaded = load_params(checkpoint)
+        loaded = checkpoints.load_params(checkpoint)
     params, ckpt_cfg = loaded
     diffs = config_mismatches(ckpt_cfg, cfg) if cfg is not None else []
     if diffs:
@@ -250,19 +247,17 @@ def model_describer(checkpoint: Path, cfg: Config | None, provider: str, loaded=
 
 def load_pairs(args):
     """The pair source named on the command line (pairs are read one at a time during the evaluation)."""
-    from gmonet_jax.data.sources import NpzPairSource, RotatedSource, SubsetSource, ThreeDMatchSource
-
     if (args.pairs is None) == (args.data_root is None):
         raise SystemExit("give exactly one of --pairs DIR or --data-root DIR")
     if args.pairs is not None:
-        source = NpzPairSource(args.pairs, benchmark=args.benchmark)
+        source = sources.NpzPairSource(args.pairs, benchmark=args.benchmark)
     else:
-        source = ThreeDMatchSource(args.data_root, split="test", benchmark=args.benchmark)
+        source = sources.ThreeDMatchSource(args.data_root, split="test", benchmark=args.benchmark)
     n = len(source) if args.limit is None else min(args.limit, len(source))
     if n == 0:
         raise SystemExit(f"no {args.benchmark} pairs found in {args.pairs or args.data_root}")
-    pairs = SubsetSource(source, range(n))
-    return pairs if getattr(args, "rotate", None) is None else RotatedSource(pairs, seed=args.rotate)
+    pairs = sources.SubsetSource(source, range(n))
+    return pairs if getattr(args, "rotate", None) is None else sources.RotatedSource(pairs, seed=args.rotate)
 
 
 @command
@@ -275,8 +270,6 @@ def main(argv: list[str] | None = None) -> dict:
             raise SystemExit("--est-log writes the official benchmark's files, which hold the unturned fragments' "
                              "transforms: drop --rotate or --est-log")
     primary = joined_run(args, "experiments.eval_3dmatch", argv)
-    from gmonet_jax.registration import FPFHDescriber, GtInfoLookup, GtInfoMissingError, evaluate
-
     cfg, check, loaded = resolve_preset(args.preset, args.checkpoint)
     features = args.features or ("model" if args.checkpoint is not None else "fpfh")
     ev = protocol_settings(args, cfg, features)
@@ -287,7 +280,7 @@ def main(argv: list[str] | None = None) -> dict:
     else:
         if args.checkpoint is not None:
             print("note: --features fpfh ignores --checkpoint", file=sys.stderr)
-        describe = FPFHDescriber(args.fpfh_voxel, normals=args.fpfh_normals)
+        describe = registration.FPFHDescriber(args.fpfh_voxel, normals=args.fpfh_normals)
     gt_root = args.gt_info_root
     if gt_root is None and args.data_root is not None and (args.data_root / "metadata" / "benchmarks").is_dir():
         gt_root = args.data_root / "metadata" / "benchmarks"
@@ -301,10 +294,11 @@ def main(argv: list[str] | None = None) -> dict:
         pairs = load_pairs(args)
         if args.est_log is not None:
             check_est_log_scenes(args.est_log, pairs)
-        report = evaluate(pairs, describe, ev, benchmark=args.benchmark, gt_info=GtInfoLookup(gt_root),
-                          seeds=args.seeds, on_missing_info=args.missing_gt_info, features_name=features,
-                          progress=not args.no_progress and primary)
-    except (GtInfoMissingError, FileNotFoundError, ValueError) as e:  # bad files / pairs: one clear line
+        report = registration.evaluate(pairs, describe, ev, benchmark=args.benchmark,
+                                       gt_info=registration.GtInfoLookup(gt_root), seeds=args.seeds,
+                                       on_missing_info=args.missing_gt_info, features_name=features,
+                                       progress=not args.no_progress and primary)
+    except (registration.GtInfoMissingError, FileNotFoundError, ValueError) as e:  # bad files / pairs: one clear line
         raise SystemExit(f"error: {e}") from None
     result = report.to_json()
     result["rotate_seed"] = args.rotate  # None: the fragments as they are
@@ -333,8 +327,6 @@ def joined_run(args, module: str, argv) -> bool:
     code = start_distributed(args, module, argv)
     if code is not None:
         raise SystemExit(code)
-    from gmonet_jax import distributed
-
     return distributed.is_primary()
 
 
@@ -351,14 +343,12 @@ def check_est_log_scenes(folder: Path, pairs) -> None:
 
 def _fragment_counts(gt_root: Path, benchmark: str) -> dict[str, int]:
     """{scene: fragment count} from the gt.log headers under ``gt_root/benchmark`` (empty when absent)."""
-    from gmonet_jax.data.sources import read_gt_log
-
     out = {}
     folder = Path(gt_root) / benchmark
     if folder.is_dir():
         for d in folder.iterdir():
             if (d / "gt.log").is_file():
-                out[d.name] = read_gt_log(d / "gt.log")[1]
+                out[d.name] = sources.read_gt_log(d / "gt.log")[1]
     return out
 
 

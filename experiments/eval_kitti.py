@@ -32,6 +32,7 @@ from experiments.common import (
     check_output_file,
     command,
     json_ready,
+    lazy,
     nonneg_float,
     number,
     positive_float,
@@ -50,8 +51,10 @@ from experiments.eval_3dmatch import (
 )
 from gmonet_jax.config import get_config, with_learned_eval
 
-# Heavy imports (JAX, the package's models and solvers, open3d, matplotlib) are made inside the functions that
-# use them, so that --help and a bad option answer at once (about 0.25 s): see experiments/__init__.py.
+checkpoints, versus = lazy("gmonet_jax.checkpoint"), lazy("gmonet_jax.versus")
+pyramid, sources = lazy("gmonet_jax.data.pyramid"), lazy("gmonet_jax.data.sources")
+synthetic = lazy("gmonet_jax.data.synthetic")
+registration, evaluation = lazy("gmonet_jax.registration"), lazy("gmonet_jax.registration.evaluate")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -103,61 +106,51 @@ class Voxelized:
         return dict(self.source.describe(i), benchmark="KITTI")
 
     def __getitem__(self, i: int):
-        from gmonet_jax.data.pyramid import grid_subsample
-
         s = self.source[i]
-        return s._replace(src=grid_subsample(s.src, self.voxel), ref=grid_subsample(s.ref, self.voxel),
+        return s._replace(src=pyramid.grid_subsample(s.src, self.voxel), ref=pyramid.grid_subsample(s.ref, self.voxel),
                           meta=dict(s.meta, benchmark="KITTI"))
 
 
 def kitti_layout(root: Path) -> str:
     """'raw' or 'downsampled' for a KITTI root; SystemExit naming the expected layout otherwise."""
-    from gmonet_jax.data.sources import KITTI_LAYOUT
-
     if (root / "sequences").is_dir():
         return "raw"
     if (root / "downsampled").is_dir() and (root / "metadata").is_dir():
         return "downsampled"
-    raise SystemExit(f"--data-root {root}: not a KITTI odometry root.\n{KITTI_LAYOUT}")
+    raise SystemExit(f"--data-root {root}: not a KITTI odometry root.\n{sources.KITTI_LAYOUT}")
 
 
 def load_pairs(args, voxel: float, log=print):
     """(pair source, label) for the data options; clouds come out at ``voxel`` (0: as stored)."""
-    from gmonet_jax.data.sources import KittiSource, NpzPairSource, SubsetSource
-
     given = [x is not None for x in (args.pairs, args.data_root, args.synthetic)]
     if sum(given) != 1:
         raise SystemExit("give exactly one of --pairs DIR, --data-root DIR or --synthetic [ROOT]")
     if args.pairs is not None:
-        source, label = NpzPairSource(args.pairs), f"KITTI pairs {args.pairs}"
+        source, label = sources.NpzPairSource(args.pairs), f"KITTI pairs {args.pairs}"
         if voxel:
             source = Voxelized(source, voxel)
     elif args.data_root is not None:
         layout = kitti_layout(args.data_root)
-        source = KittiSource(args.data_root, args.split, layout=layout, voxel_size=voxel or None,
-                             sequences=args.sequences)
+        source = sources.KittiSource(args.data_root, args.split, layout=layout, voxel_size=voxel or None,
+                                     sequences=args.sequences)
         label = f"KITTI {args.split}"
     else:
-        from gmonet_jax.data.synthetic import lidar as synthetic_lidar
-
-        root = synthetic_lidar.ensure_default_dataset(Path(args.synthetic) if args.synthetic else None,
+        root = synthetic.lidar.ensure_default_dataset(Path(args.synthetic) if args.synthetic else None,
                                                       progress=not args.no_progress)
         log(f"[data] synthetic KITTI-layout dataset: {root}")
-        seqs = args.sequences or synthetic_lidar.split_sequences(root)[args.split]
-        source = KittiSource(root, args.split, layout="raw", voxel_size=voxel or None, sequences=seqs)
+        seqs = args.sequences or synthetic.lidar.split_sequences(root)[args.split]
+        source = sources.KittiSource(root, args.split, layout="raw", voxel_size=voxel or None, sequences=seqs)
         label = f"synthetic KITTI {args.split}"
     n = len(source) if args.limit is None else min(args.limit, len(source))
     if n == 0:
         raise SystemExit(f"no pairs found ({label})")
-    return SubsetSource(source, range(n)), label
+    return sources.SubsetSource(source, range(n)), label
 
 
 def kitti_table(report) -> str:
     """Paper Table III layout: RR (%), RRE (deg), RTE (cm) per sample count, plus IR and FMR."""
-    from gmonet_jax.registration.evaluate import samples_label
-
-    cols = [samples_label(n) for n in report.samples]
-    s = {samples_label(n): report.summary(n) for n in report.samples}
+    cols = [evaluation.samples_label(n) for n in report.samples]
+    s = {evaluation.samples_label(n): report.summary(n) for n in report.samples}
     rows = [("RR (%)", "RR_pairs", 100.0), ("RRE (deg)", "RRE", 1.0), ("RTE (cm)", "RTE", 100.0),
             ("IR (%)", "IR", 100.0), ("FMR (%)", "FMR", 100.0)]
     lines = [f"{report.benchmark} | features {report.features} | {len(report.pair_names)} pairs | "
@@ -170,11 +163,9 @@ def kitti_table(report) -> str:
 
 def load_model(checkpoint: Path, preset: str | None):
     """(params, config) of a checkpoint; with ``preset``, the checkpoint must match it (network fields)."""
-    from gmonet_jax.checkpoint import load_params
-
     if not checkpoint.exists():
         raise SystemExit(f"--checkpoint {checkpoint}: no such file or folder")
-    params, ckpt_cfg = load_params(checkpoint)
+    params, ckpt_cfg = checkpoints.load_params(checkpoint)
     if preset is None:
         return params, ckpt_cfg
     cfg = _preset(preset)
@@ -199,8 +190,6 @@ def main(argv: list[str] | None = None) -> dict:
     args = build_parser().parse_args(argv)
     check_output_file(args.json, "--json")  # before the evaluation, not after it
     primary = joined_run(args, "experiments.eval_kitti", argv)
-    from gmonet_jax.registration import FPFHDescriber, evaluate
-
     features = args.features or ("model" if args.checkpoint is not None else "fpfh")
     if features == "model":
         if args.checkpoint is None:
@@ -211,7 +200,7 @@ def main(argv: list[str] | None = None) -> dict:
         if args.checkpoint is not None:
             print("note: --features fpfh ignores --checkpoint", file=sys.stderr)
         cfg = _preset(args.preset or "kitti")
-        describe = FPFHDescriber(args.fpfh_voxel, normals=args.fpfh_normals)
+        describe = registration.FPFHDescriber(args.fpfh_voxel, normals=args.fpfh_normals)
     ev = protocol_settings(args, cfg, features)
     voxel = cfg.data.voxel_size if args.input_voxel is None else args.input_voxel
     if voxel < 0:
@@ -221,13 +210,11 @@ def main(argv: list[str] | None = None) -> dict:
               file=sys.stderr)
     try:
         pairs, label = load_pairs(args, voxel)
-        report = evaluate(pairs, describe, ev, benchmark=label, criterion="kitti", seeds=args.seeds,
-                          features_name=features, progress=not args.no_progress and primary)
+        report = registration.evaluate(pairs, describe, ev, benchmark=label, criterion="kitti", seeds=args.seeds,
+                                       features_name=features, progress=not args.no_progress and primary)
     except (FileNotFoundError, ValueError) as e:  # bad files / pairs: one clear line
         raise SystemExit(f"error: {e}") from None
-    from gmonet_jax.versus import kitti_results
-
-    result = kitti_results(report)
+    result = versus.kitti_results(report)
     if not primary:  # the pairs were split over the processes; process 0 reports and writes
         return result
     print(kitti_table(report))

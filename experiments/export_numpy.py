@@ -15,10 +15,9 @@ import argparse
 import sys
 from pathlib import Path
 
-from experiments.common import add_verbose_arg, check_output_file, command
+from experiments.common import add_verbose_arg, check_output_file, command, lazy
 
-# Heavy imports (JAX, the package's models and solvers, open3d, matplotlib) are made inside the functions that
-# use them, so that --help and a bad option answer at once (about 0.25 s): see experiments/__init__.py.
+checkpoints = lazy("gmonet_jax.checkpoint")
 
 
 @command
@@ -30,12 +29,10 @@ def main(argv=None) -> int:
     add_verbose_arg(p)
     args = p.parse_args(argv)
     check_output_file(args.out, "OUT")
-    from gmonet_jax import checkpoint
-
-    params, cfg, meta = checkpoint.load_checkpoint_params(args.checkpoint)  # errors: one line, exit 2 (@command)
-    path = checkpoint.export_numpy(params, cfg, args.out, extra_meta={"step": meta.get("step")})
-    n = sum(v.size for v in checkpoint.flatten_params(params).values())
-    print(f"wrote {path}: {len(checkpoint.flatten_params(params))} arrays, {n:,} parameters, preset {cfg.name!r}, "
+    params, cfg, meta = checkpoints.load_checkpoint_params(args.checkpoint)  # errors: one line, exit 2 (@command)
+    path = checkpoints.export_numpy(params, cfg, args.out, extra_meta={"step": meta.get("step")})
+    n = sum(v.size for v in checkpoints.flatten_params(params).values())
+    print(f"wrote {path}: {len(checkpoints.flatten_params(params))} arrays, {n:,} parameters, preset {cfg.name!r}, "
           f"step {meta.get('step')}")
     return 0
 

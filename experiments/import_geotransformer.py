@@ -39,12 +39,15 @@ from experiments.common import (
     apply_overrides,
     check_output_file,
     command,
+    lazy,
     nonneg_int,
     positive_float,
 )
+from gmonet_jax.config import get_config
 
-# Heavy imports (JAX, the package's models and solvers, open3d, matplotlib) are made inside the functions that
-# use them, so that --help and a bad option answer at once (about 0.25 s): see experiments/__init__.py.
+checkpoints, reference = lazy("gmonet_jax.checkpoint"), lazy("gmonet_jax.reference")
+torch_checkpoint = lazy("gmonet_jax.torch_checkpoint")
+gmonet = lazy("gmonet_jax.model.gmonet")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -72,16 +75,11 @@ def main(argv=None) -> int:
     check_output_file(args.out, "OUT")
     if args.out.suffix != ".npz":
         raise SystemExit(f"OUT {args.out}: the export must be a .npz file")
-    from gmonet_jax.checkpoint import export_numpy
-    from gmonet_jax.config import get_config
-    from gmonet_jax.model.gmonet import param_count
-    from gmonet_jax.reference import check_state_dict_shapes, import_state_dict
-    from gmonet_jax.torch_checkpoint import DEFAULT_MAX_BYTES, load_state_dict
-
-    max_bytes = DEFAULT_MAX_BYTES if args.max_gib is None else int(args.max_gib * 2**30)
+    max_bytes = torch_checkpoint.DEFAULT_MAX_BYTES if args.max_gib is None else int(args.max_gib * 2**30)
     source = str(args.checkpoint)
-    sd = load_state_dict(args.checkpoint, key=args.key, max_bytes=max_bytes,  # names and ranks before any read
-                         check=lambda infos: check_state_dict_shapes(infos, source))
+    # the tensors' names and ranks are checked before any of them is read
+    sd = torch_checkpoint.load_state_dict(args.checkpoint, key=args.key, max_bytes=max_bytes,
+                                          check=lambda infos: reference.check_state_dict_shapes(infos, source))
     name = args.preset
     if name is None:
         name = "geotransformer_kitti" if "backbone.encoder5_1.KPConv.weights" in sd else "geotransformer_3dmatch"
@@ -90,16 +88,16 @@ def main(argv=None) -> int:
     except ValueError as e:
         raise SystemExit(f"--preset: {e}") from None
     preset = apply_overrides(preset, args.overrides)
-    cfg, params, report = import_state_dict(sd, preset, layout=preset.model.layout, seed=args.seed,
-                                            source=str(args.checkpoint))
+    cfg, params, report = reference.import_state_dict(sd, preset, layout=preset.model.layout, seed=args.seed,
+                                                      source=str(args.checkpoint))
     m = cfg.model
     widths = [f"{f}: {getattr(preset.model, f)} -> {getattr(m, f)}" for f in
               ("init_dim", "encoder_channels", "hidden_dim", "output_dim", "fine_dim", "blocks")
               if getattr(preset.model, f) != getattr(m, f)]
-    export_numpy(params, cfg, args.out, extra_meta={"imported_from": str(args.checkpoint),
-                                                    "unused": report.unused, "fresh": report.fresh})
+    checkpoints.export_numpy(params, cfg, args.out, extra_meta={"imported_from": str(args.checkpoint),
+                                                                "unused": report.unused, "fresh": report.fresh})
     print(f"{args.checkpoint}: {len(sd)} tensors; preset {cfg.name!r}, layout {m.layout!r}, {m.num_stages} stages, "
-          f"{param_count(params):,} parameters")
+          f"{gmonet.param_count(params):,} parameters")
     if widths:
         print("widths read off the tensors differ from the preset's: " + "; ".join(widths)
               + " (evaluate with --preset checkpoint)")

@@ -24,12 +24,16 @@ from experiments.common import (
     checkpoint_or_preset,
     comma_list,
     command,
+    lazy,
     nonneg_int,
     positive_int,
 )
 
-# Heavy imports (JAX, the package's models and solvers, open3d, matplotlib) are made inside the functions that
-# use them, so that --help and a bad option answer at once (about 0.25 s): see experiments/__init__.py.
+training = lazy("gmonet_jax.train")
+loader, sources = lazy("gmonet_jax.data.loader"), lazy("gmonet_jax.data.sources")
+synthetic = lazy("gmonet_jax.data.synthetic")
+jax, jnp, optax = lazy("jax"), lazy("jax.numpy"), lazy("optax")
+
 
 TERMS = ("circle", "pgm", "mbm", "overlap")
 
@@ -69,13 +73,8 @@ def term_config(cfg, term: str):
 
 def gradient_rows(params, batch, cfg, key, pgmo_eps, fgmo_eps) -> list[dict]:
     """One row per (term, epsilon): loss value, gradient norm, cosine with the circle gradient."""
-    import jax
-    import optax
-
-    from gmonet_jax import train
-
     def grad_of(c):  # eager (one jit per config would compile the whole network each time)
-        return jax.value_and_grad(lambda p: train.pair_loss(p, batch, key, c)[0])(params)
+        return jax.value_and_grad(lambda p: training.pair_loss(p, batch, key, c)[0])(params)
 
     v_circle, g_circle = grad_of(term_config(cfg, "circle"))
     n_circle = optax.tree.norm(g_circle)
@@ -98,27 +97,18 @@ def main(argv: list[str] | None = None) -> list[dict]:
     if args.num_pairs < 1:
         raise SystemExit(f"--num-pairs must be >= 1, got {args.num_pairs}")
     params, cfg = checkpoint_or_preset(args.checkpoint, args.preset, args.overrides)
-    import jax
-    import jax.numpy as jnp
-
-    from gmonet_jax import train
-    from gmonet_jax.data.loader import calibrate_budget_ladder, make_batch
-    from gmonet_jax.data.sources import NpzPairSource, ThreeDMatchSource, spread_subset
-
     if args.pairs is not None:
         if not args.pairs.is_dir():
             raise SystemExit(f"--pairs {args.pairs}: folder not found")
-        source = NpzPairSource(args.pairs)
+        source = sources.NpzPairSource(args.pairs)
     else:
-        from gmonet_jax.data import synthetic
-
-        source = ThreeDMatchSource(synthetic.ensure_default_dataset(args.synthetic_root), "train")
-    source = spread_subset(source, args.num_pairs)
-    ladder = calibrate_budget_ladder(source, cfg.data, training=False, num_classes=1)
-    batches = [jax.tree.map(jnp.asarray, make_batch(source[i], cfg.data, training=False, ladder=ladder))
+        source = sources.ThreeDMatchSource(synthetic.ensure_default_dataset(args.synthetic_root), "train")
+    source = sources.spread_subset(source, args.num_pairs)
+    ladder = loader.calibrate_budget_ladder(source, cfg.data, training=False, num_classes=1)
+    batches = [jax.tree.map(jnp.asarray, loader.make_batch(source[i], cfg.data, training=False, ladder=ladder))
                for i in range(len(source))]
     if params is None:
-        params = train.init_state(cfg, batches[0], train.make_optimizer(cfg.train, 1), seed=args.seed).params
+        params = training.init_state(cfg, batches[0], training.make_optimizer(cfg.train, 1), seed=args.seed).params
     pgmo_eps = args.pgmo_eps or (cfg.pgmo.epsilon,)
     fgmo_eps = args.fgmo_eps or (cfg.fgmo.epsilon,)
     rows = []

@@ -31,16 +31,17 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
+from experiments.common import add_verbose_arg, command, lazy, nonneg_float, nonneg_int, positive_float, positive_int
+from gmonet_jax.config import get_config
+from gmonet_jax.data.synthetic.config import DEFAULT_CONFIG, SCENE_STYLES, TRAJECTORIES, WORLDS
+from gmonet_jax.paths import shared_data_dir
 
-from experiments.common import add_verbose_arg, command, nonneg_float, nonneg_int, positive_float, positive_int
-from gmonet_jax.data import synthetic as syn
+syn, sources = lazy("gmonet_jax.data.synthetic"), lazy("gmonet_jax.data.sources")
+registration = lazy("gmonet_jax.registration")
+np = lazy("numpy")
 
-# Heavy imports (JAX, the package's models and solvers, open3d, matplotlib) are made inside the functions that
-# use them, so that --help and a bad option answer at once (about 0.25 s): see experiments/__init__.py.
 
-WORLD_CONFIG = syn.WORLD_CONFIG  # gmonet_jax.data.synthetic.WORLD_CONFIG
-PRESETS = syn.WORLDS
+PRESETS = WORLDS  # default, world (gmonet_jax.data.synthetic.WORLD_CONFIG)
 
 # option -> SyntheticConfig field, for the options that set a field as given (None: take the preset's)
 _FIELDS = {"seed": "seed", "scenes": "train_scenes", "val_scenes": "val_scenes", "test_scenes": "test_scenes",
@@ -50,7 +51,7 @@ _FIELDS = {"seed": "seed", "scenes": "train_scenes", "val_scenes": "val_scenes",
 
 
 def parse_args(argv=None) -> argparse.Namespace:
-    d = syn.DEFAULT_CONFIG
+    d = DEFAULT_CONFIG
     p = argparse.ArgumentParser(prog="python -m experiments.make_synthetic", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", type=Path, help="dataset root to create (must not exist unless it already holds a "
@@ -75,7 +76,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--noise-scale", type=nonneg_float, default=1.0,
                    help=f"multiply the depth noise model sigma(z) = {d.noise_sigma0} + {d.noise_sigma_quad} "
                    "(z - 0.4)^2 m by this")
-    p.add_argument("--trajectory", choices=syn.TRAJECTORIES, help="camera trajectory: 'loop' (the original: round "
+    p.add_argument("--trajectory", choices=TRAJECTORIES, help="camera trajectory: 'loop' (the original: round "
                    "the room, ~23 degrees between fragments) or 'path' (a slow hand-held walk through the free floor; "
                    f"default {d.trajectory})")
     p.add_argument("--path-step", type=positive_float, metavar="M", help="path: the most the camera travels "
@@ -84,7 +85,7 @@ def parse_args(argv=None) -> argparse.Namespace:
                    f"between consecutive fragments (degrees; default {d.path_step_deg})")
     p.add_argument("--path-clearance", type=positive_float, metavar="M", help="path: distance kept from walls "
                    f"and furniture (m; default {d.path_clearance})")
-    p.add_argument("--scene-style", choices=syn.SCENE_STYLES, help="rooms: 'classic' (the original four layouts, "
+    p.add_argument("--scene-style", choices=SCENE_STYLES, help="rooms: 'classic' (the original four layouts, "
                    "boxes) or 'varied' (L-shapes, columns, six layouts, a larger furniture catalogue, denser "
                    f"clutter; default {d.scene_style})")
     p.add_argument("--preview", type=Path, metavar="PNG", help="save a picture of a scene and two pairs")
@@ -126,7 +127,7 @@ def _changed_fields(old: dict, cfg: syn.SyntheticConfig) -> list[tuple[str, obje
     def fields(c):
         return {f.name: list(v) if isinstance(v := getattr(c, f.name), tuple) else v for f in dataclasses.fields(c)}
 
-    there, asked = fields(syn.DEFAULT_CONFIG) | old, fields(cfg)
+    there, asked = fields(DEFAULT_CONFIG) | old, fields(cfg)
     return [(k, there.get(k), asked.get(k)) for k in sorted(set(there) | set(asked)) if there.get(k) != asked.get(k)]
 
 
@@ -162,21 +163,15 @@ def fpfh_check(root: Path, num_pairs: int, seed: int = 0, samples: int = 5000) -
     """FPFH + RANSAC through the evaluation harness (``gmonet_jax.registration.evaluate``, 3DMatch preset: 5 cm
     RANSAC, 50k iterations, gt.info criterion) on ``num_pairs`` non-consecutive test pairs of each benchmark,
     spread evenly over the pair list. Returns {benchmark: {pairs, RR, RRE, RTE, IR, FMR}}."""
-    from gmonet_jax.config import get_config
-    from gmonet_jax.data.sources import ThreeDMatchSource
-    from gmonet_jax.registration.evaluate import evaluate
-    from gmonet_jax.registration.fpfh import FPFHDescriber
-    from gmonet_jax.registration.metrics import GtInfoLookup
-
     ev = get_config("3dmatch").eval.replace(samples=(samples,))
     out = {}
     for bench in ("3DMatch", "3DLoMatch"):
-        src = ThreeDMatchSource(root, split=bench)
+        src = sources.ThreeDMatchSource(root, split=bench)
         cand = [k for k in range(len(src)) if src.describe(k)["src_id"] > src.describe(k)["ref_id"] + 1]
         pick = [cand[k] for k in np.linspace(0, len(cand) - 1, min(num_pairs, len(cand))).round().astype(int)]
-        report = evaluate([src[k] for k in pick], FPFHDescriber(), ev, benchmark=bench,
-                          gt_info=GtInfoLookup(root / "metadata" / "benchmarks"), seeds=(seed,),
-                          features_name="fpfh", progress=False)
+        report = registration.evaluate([src[k] for k in pick], registration.FPFHDescriber(), ev, benchmark=bench,
+                                       gt_info=registration.GtInfoLookup(root / "metadata" / "benchmarks"),
+                                       seeds=(seed,), features_name="fpfh", progress=False)
         summ = report.summary(samples)
         out[bench] = {"pairs": len(pick), **{k: summ[k] for k in ("RR", "RR_pairs", "RRE", "RTE", "IR", "FMR")}}
     return out
@@ -223,8 +218,6 @@ def main(argv=None) -> int:
     if args.preview:
         print("preview:", syn.render_preview(root, args.preview, args.preview_scene))
     if args.stats:
-        from gmonet_jax.paths import shared_data_dir
-
         stats = split_statistics(root)
         columns = {f"{root.name}:{k.replace('synthetic_', '')}": v for k, v in stats.items()}
         for other in args.compare:

@@ -22,18 +22,21 @@ from experiments.common import (
     add_verbose_arg,
     comma_list,
     command,
+    lazy,
     nonneg_float,
     nonneg_int,
     positive_float,
     positive_int,
 )
-from gmonet_jax.data.synthetic import lidar as L
+from gmonet_jax.data.synthetic.config import DEFAULT_LIDAR_CONFIG
+
+L = lazy("gmonet_jax.data.synthetic.lidar")
 
 _seqs = comma_list(int, "sequence numbers", minimum=0, allow_empty=True)
 
 
 def parse_args(argv=None) -> argparse.Namespace:
-    d, dl = L.DEFAULT_CONFIG, L.DEFAULT_CONFIG.lidar
+    d, dl = DEFAULT_LIDAR_CONFIG, DEFAULT_LIDAR_CONFIG.lidar
     p = argparse.ArgumentParser(prog="python -m experiments.make_synthetic_kitti", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", type=Path, help="dataset root to create (must not exist)")
@@ -67,12 +70,12 @@ def main(argv=None) -> int:
         root = L.ensure_default_dataset(seed=args.seed, progress=not args.no_progress)
     else:
         try:
-            lidar = L.DEFAULT_CONFIG.lidar.replace(azimuth_resolution_deg=args.azimuth_res, num_beams=args.beams,
-                                                   max_range=args.max_range, range_noise=args.range_noise)
-            cfg = L.DEFAULT_CONFIG.replace(seed=args.seed, train_sequences=args.train, val_sequences=args.val,
-                                           test_sequences=args.test, sequence_length=args.length,
-                                           frame_spacing=args.spacing, write_all_frames=args.all_frames,
-                                           lidar=lidar)
+            lidar = DEFAULT_LIDAR_CONFIG.lidar.replace(azimuth_resolution_deg=args.azimuth_res, num_beams=args.beams,
+                                                       max_range=args.max_range, range_noise=args.range_noise)
+            cfg = DEFAULT_LIDAR_CONFIG.replace(seed=args.seed, train_sequences=args.train, val_sequences=args.val,
+                                               test_sequences=args.test, sequence_length=args.length,
+                                               frame_spacing=args.spacing, write_all_frames=args.all_frames,
+                                               lidar=lidar)
             root = L.generate_dataset(args.out, cfg, progress=not args.no_progress)
         except (ValueError, FileExistsError) as e:
             raise SystemExit(f"error: {e}") from None

@@ -14,10 +14,9 @@ import argparse
 import json
 from pathlib import Path
 
-from experiments.common import add_verbose_arg, check_output_file, command, positive_int, write_output
+from experiments.common import add_verbose_arg, check_output_file, command, lazy, positive_int, write_output
 
-# matplotlib is imported inside the function that plots, so that --help answers at once: see
-# experiments/__init__.py.
+matplotlib, plt = lazy("matplotlib"), lazy("matplotlib.pyplot")
 
 
 def _run(text: str) -> tuple[str, Path]:
@@ -62,11 +61,7 @@ def main(argv=None) -> dict:
     args = build_parser().parse_args(argv)
     check_output_file(args.png, "--png")
     check_output_file(args.json, "--json")
-    import matplotlib
-
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     fig, axes = plt.subplots(1, 4, figsize=(18, 4))
     out: dict = {}
     for label, folder in args.run:

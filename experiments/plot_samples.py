@@ -15,11 +15,10 @@ import argparse
 import json
 from pathlib import Path
 
-from experiments.common import add_verbose_arg, check_output_file, command
+from experiments.common import add_verbose_arg, check_output_file, command, lazy
 from gmonet_jax.errors import InputError, require_file
 
-# Heavy imports (JAX, the package's models and solvers, open3d, matplotlib) are made inside the functions that
-# use them, so that --help and a bad option answer at once (about 0.25 s): see experiments/__init__.py.
+matplotlib, plt = lazy("matplotlib"), lazy("matplotlib.pyplot")
 
 
 def _run(text: str) -> tuple[str, Path]:
@@ -86,11 +85,7 @@ def table(rows: list[dict]) -> str:
 
 
 def plot(rows: list[dict], png: Path, title: str = "") -> Path:
-    import matplotlib
-
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     benches = list(dict.fromkeys(r["benchmark"] for r in rows))
     labels = list(dict.fromkeys(r["label"] for r in rows))
     colours = {lab: f"C{i}" for i, lab in enumerate(labels)}

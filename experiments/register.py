@@ -27,21 +27,25 @@ import json
 import sys
 from pathlib import Path
 
-import numpy as np
-
+import gmonet_jax
 from experiments.common import (
     add_verbose_arg,
     check_checkpoint_arg,
     check_output_file,
     command,
+    lazy,
     nonneg_int,
     positive_float,
     write_output,
 )
 from gmonet_jax.arguments import argparse_type
 
-# Heavy imports (JAX, the package's models and solvers, open3d, matplotlib) are made inside the functions that
-# use them, so that --help and a bad option answer at once (about 0.25 s): see experiments/__init__.py.
+geometry = lazy("gmonet_jax.geometry")
+data_io = lazy("gmonet_jax.data.io")
+np = lazy("numpy")
+matplotlib, plt = lazy("matplotlib"), lazy("matplotlib.pyplot")
+o3d = lazy("open3d")
+
 
 #: exit status of a registration that ran but failed (no hypothesis, too few inliers, too low fitness)
 EXIT_FAILED = 3
@@ -112,20 +116,12 @@ def build_parser() -> argparse.ArgumentParser:
 def read_cloud(path: Path) -> np.ndarray:
     """(N, 3) float64 points from any supported file (float64 keeps georeferenced coordinates); errors name
     the file."""
-    from gmonet_jax.data.io import load_points
-
-    return load_points(path, dtype=np.float64)
+    return data_io.load_points(path, dtype=np.float64)
 
 
 def plot_before_after(src, ref, transform, path: Path, title: str = "") -> None:
     """Two panels (before / after), points projected on the reference cloud's two main axes."""
-    import matplotlib
-
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from gmonet_jax.geometry import apply_transform
-
     rng = np.random.default_rng(0)
 
     def sub(p, n=15000):
@@ -136,7 +132,7 @@ def plot_before_after(src, ref, transform, path: Path, title: str = "") -> None:
     axes = vt[:2].T  # (3, 2) the two principal directions of ref
 
     fig, panels = plt.subplots(1, 2, figsize=(12, 6))
-    for ax, moved, name in ((panels[0], src, "before"), (panels[1], apply_transform(src, transform), "after")):
+    for ax, moved, name in ((panels[0], src, "before"), (panels[1], geometry.apply_transform(src, transform), "after")):
         r2, s2 = (sub(ref) - center) @ axes, (sub(moved) - center) @ axes
         ax.scatter(r2[:, 0], r2[:, 1], s=0.3, c="tab:blue", label="ref", alpha=0.5)
         ax.scatter(s2[:, 0], s2[:, 1], s=0.3, c="tab:orange", label="src", alpha=0.5)
@@ -152,8 +148,6 @@ def plot_before_after(src, ref, transform, path: Path, title: str = "") -> None:
 
 def save_aligned(path: Path, src: np.ndarray, ref: np.ndarray, transform: np.ndarray) -> None:
     """One PLY with both clouds: the reference in blue, the source (moved by ``transform``) in orange."""
-    import open3d as o3d
-
     moved = src @ transform[:3, :3].T + transform[:3, 3]
     pts = np.concatenate([ref, moved]).astype(np.float64)
     colours = np.concatenate([np.tile([0.12, 0.47, 0.71], (len(ref), 1)), np.tile([1.0, 0.5, 0.05], (len(src), 1))])
@@ -166,8 +160,6 @@ def save_aligned(path: Path, src: np.ndarray, ref: np.ndarray, transform: np.nda
 @command
 def main(argv: list[str] | None = None) -> np.ndarray:
     args = build_parser().parse_args(argv)
-
-    import gmonet_jax
 
     for path, option in ((args.out, "--out"), (args.plot, "--plot"), (args.json, "--json"),
                          (args.save_aligned, "--save-aligned")):

@@ -38,10 +38,15 @@ import time
 import warnings
 from pathlib import Path
 
-from experiments.common import add_verbose_arg, check_output_dir, command, positive_int
+from experiments.common import add_verbose_arg, check_output_dir, command, lazy, positive_int
+from gmonet_jax.config import FGMOConfig, PGMOConfig
 
-# Heavy imports (JAX, the package's models and solvers, open3d, matplotlib) are made inside the functions that
-# use them, so that --help and a bad option answer at once (about 0.25 s): see experiments/__init__.py.
+solvers, fgmo, pgmo = lazy("gmonet_jax.solvers"), lazy("gmonet_jax.solvers.fgmo"), lazy("gmonet_jax.solvers.pgmo")
+sinkhorn, synthetic = lazy("gmonet_jax.solvers.sinkhorn"), lazy("gmonet_jax.solvers.synthetic")
+jax, jnp, np = lazy("jax"), lazy("jax.numpy"), lazy("numpy")
+matplotlib, plt = lazy("matplotlib"), lazy("matplotlib.pyplot")
+ot = lazy("ot")
+
 
 STUDIES = ("outliers", "symmetry", "convergence", "scaling", "gradients")
 MATCH_THRESHOLD = 0.5  # a column is matched when it carries at least this fraction of its capacity
@@ -66,30 +71,18 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _device() -> dict:
-    import jax
-
     d = jax.devices()[0]
     return {"platform": d.platform, "device_kind": d.device_kind, "devices": jax.device_count()}
 
 
 def _stack_pgmo(problems, masses=None):
     """Stack make_pfgw_problem dicts into one batched PGMOProblem (masses: override of s per problem)."""
-    import jax.numpy as jnp
-    import numpy as np
-
-    from gmonet_jax.solvers import pgmo
-
     st = lambda k: jnp.asarray(np.stack([d[k] for d in problems]))  # noqa: E731
     s = np.asarray([d["s"] for d in problems] if masses is None else masses, np.float32)
     return pgmo.PGMOProblem(st("CPQ"), st("C1"), st("C2"), st("p"), st("q"), jnp.asarray(s))
 
 
 def _stack_fgmo(problems):
-    import jax.numpy as jnp
-    import numpy as np
-
-    from gmonet_jax.solvers import fgmo
-
     st = lambda k: jnp.asarray(np.stack([d[k] for d in problems]))  # noqa: E731
     b, n = len(problems), problems[0]["CPQ"].shape[0]
     ones = jnp.ones((b, n), bool)
@@ -99,25 +92,15 @@ def _stack_fgmo(problems):
 @functools.cache
 def _batched_sinkhorn(epsilon: float, iters: int):
     """One jitted, vmapped balanced Sinkhorn per setting (compiled once per batch shape, not per call)."""
-    import jax
-
-    from gmonet_jax.solvers.sinkhorn import sinkhorn
-
-    return jax.jit(jax.vmap(lambda c: sinkhorn(c, epsilon=epsilon, num_iters=iters).plan))
+    return jax.jit(jax.vmap(lambda c: sinkhorn.sinkhorn(c, epsilon=epsilon, num_iters=iters).plan))
 
 
 def _sinkhorn_batch(problems, epsilon=0.01, iters=300):
-    import jax.numpy as jnp
-    import numpy as np
-
     return np.asarray(_batched_sinkhorn(epsilon, iters)(jnp.asarray(np.stack([d["CPQ"] for d in problems]))))
 
 
 def _pot_partial(d, mass=None):
     """POT's exact partial FGW on one problem (float64; alpha 0.5 = our gw_weight 1 objective up to a factor 2)."""
-    import numpy as np
-    import ot
-
     f64 = lambda k: np.asarray(d[k], np.float64)  # noqa: E731
     m = float(d["s"] if mass is None else mass)
     return ot.gromov.partial_fused_gromov_wasserstein(f64("CPQ"), f64("C1"), f64("C2"), f64("p"), f64("q"), m=m,
@@ -131,8 +114,6 @@ def match_metrics(plan, match_of_col, capacity) -> dict:
     a full column carries: q_j for a partial plan, 1 for FGMO's doubly stochastic one). Outlier rows are the rows
     no inlier column matches. ``outlier_mass``: mean over the two sides of the share of the plan's mass on
     outlier rows (resp. columns)."""
-    import numpy as np
-
     plan = np.asarray(plan, np.float64)
     match = np.asarray(match_of_col)
     inl_col = match >= 0
@@ -150,14 +131,10 @@ def match_metrics(plan, match_of_col, capacity) -> dict:
 
 
 def _mean_metrics(rows: list[dict]) -> dict:
-    import numpy as np
-
     return {k: float(np.nanmean([r[k] for r in rows])) for k in rows[0]}
 
 
 def _save(out: Path, name: str, res: dict, fig) -> None:
-    import matplotlib.pyplot as plt
-
     (out / f"{name}.json").write_text(json.dumps(res, indent=1))
     fig.tight_layout()
     fig.savefig(out / f"{name}.png", dpi=120)
@@ -173,19 +150,13 @@ def _subtitle(res: dict) -> str:
 
 
 def study_outliers(n: int, trials: int, seed: int, quick: bool) -> tuple[dict, object]:
-    import matplotlib.pyplot as plt
-    import numpy as np
-
-    from gmonet_jax.config import FGMOConfig, PGMOConfig
-    from gmonet_jax.solvers import fgmo, pgmo
-    from gmonet_jax.solvers.synthetic import make_pfgw_problem
-
     ratios = [0.0, 0.5] if quick else [0.0, 0.2, 0.4, 0.6, 0.8]
     pcfg, fcfg = PGMOConfig(gw_weight=1.0), FGMOConfig()
     methods = {k: {"precision": [], "recall": [], "outlier_mass": []}
                for k in ("pgmo", "pgmo_s_minus20", "pgmo_s_plus20", "fgmo", "sinkhorn", "pot_partial")}
     for r_i, ratio in enumerate(ratios):
-        ds = [make_pfgw_problem(n, ratio, feat_noise=1.0, alpha=0.5, seed=seed + 1000 * r_i + t) for t in range(trials)]
+        ds = [synthetic.make_pfgw_problem(n, ratio, feat_noise=1.0, alpha=0.5, seed=seed + 1000 * r_i + t)
+              for t in range(trials)]
         s = np.array([d["s"] for d in ds])
         q = np.stack([d["q"] for d in ds])
         plans = {"pgmo": pgmo.solve_batch(_stack_pgmo(ds), pcfg).plan,
@@ -221,27 +192,20 @@ def study_outliers(n: int, trials: int, seed: int, quick: bool) -> tuple[dict, o
 
 
 def study_symmetry(n: int, trials: int, seed: int, quick: bool) -> tuple[dict, object]:
-    import matplotlib.pyplot as plt
-    import numpy as np
-
-    from gmonet_jax.config import PGMOConfig
-    from gmonet_jax.solvers import pgmo
-    from gmonet_jax.solvers.synthetic import make_symmetric_problem, recovered_fraction
-
     group = 4 if quick else 8
     alphas = [0.0, 1.0] if quick else [0.0, 0.1, 0.3, 1.0, 3.0]
     weights = [0.0, 1.0] if quick else [0.0, 0.25, 1.0, 4.0]
     acc = {f"{w:g}": [] for w in weights}
     sink = []
     for a_i, alpha in enumerate(alphas):
-        ds = [make_symmetric_problem(n, group_size=group, outlier_frac=0.2, alpha=alpha, seed=seed + 100 * a_i + t)
-              for t in range(trials)]
+        ds = [synthetic.make_symmetric_problem(n, group_size=group, outlier_frac=0.2, alpha=alpha,
+                                               seed=seed + 100 * a_i + t) for t in range(trials)]
         for w in weights:
             plan = pgmo.solve_batch(_stack_pgmo(ds), PGMOConfig(gw_weight=w)).plan
-            acc[f"{w:g}"].append(float(np.mean([recovered_fraction(plan[t], ds[t]["match_of_col"])
+            acc[f"{w:g}"].append(float(np.mean([synthetic.recovered_fraction(plan[t], ds[t]["match_of_col"])
                                                 for t in range(trials)])))
         sp = _sinkhorn_batch(ds)
-        sink.append(float(np.mean([recovered_fraction(sp[t], ds[t]["match_of_col"]) for t in range(trials)])))
+        sink.append(float(np.mean([synthetic.recovered_fraction(sp[t], ds[t]["match_of_col"]) for t in range(trials)])))
         print(f"[symmetry] alpha {alpha:g}: " + ", ".join(f"w {w} {v[-1]:.2f}" for w, v in acc.items())
               + f", sinkhorn {sink[-1]:.2f}", flush=True)
     res = {"study": "symmetry", "n": n, "trials": trials, "group_size": group, "outlier_frac": 0.2,
@@ -261,15 +225,8 @@ def study_symmetry(n: int, trials: int, seed: int, quick: bool) -> tuple[dict, o
 
 
 def study_convergence(n: int, trials: int, seed: int, quick: bool) -> tuple[dict, object]:
-    import matplotlib.pyplot as plt
-    import numpy as np
-
-    from gmonet_jax.config import PGMOConfig
-    from gmonet_jax.solvers import pgmo
-    from gmonet_jax.solvers.synthetic import make_pfgw_problem
-
     k_max = 10 if quick else 60
-    ds = [make_pfgw_problem(n, 0.3, feat_noise=1.0, alpha=0.5, seed=seed + 7000 + t) for t in range(trials)]
+    ds = [synthetic.make_pfgw_problem(n, 0.3, feat_noise=1.0, alpha=0.5, seed=seed + 7000 + t) for t in range(trials)]
     batch = _stack_pgmo(ds)
     base = PGMOConfig(gw_weight=1.0, num_outer=k_max)
     obj_pot = []  # POT's exact plan evaluated with our objective (gw_weight 1 = 2 x POT's fused objective)
@@ -327,8 +284,6 @@ def study_convergence(n: int, trials: int, seed: int, quick: bool) -> tuple[dict
 
 
 def _timed(fn, repeats: int) -> float:
-    import jax
-
     jax.block_until_ready(fn())  # compile / warm up
     times = []
     for _ in range(repeats):
@@ -339,21 +294,13 @@ def _timed(fn, repeats: int) -> float:
 
 
 def study_scaling(n: int, trials: int, seed: int, quick: bool) -> tuple[dict, object]:
-    import jax
-    import jax.numpy as jnp
-    import matplotlib.pyplot as plt
-
-    from gmonet_jax.config import PGMOConfig
-    from gmonet_jax.solvers import pgmo
-    from gmonet_jax.solvers.synthetic import make_pfgw_problem
-
     cfg = PGMOConfig(gw_weight=1.0)
     sizes = [16, 32] if quick else [64, 128, 256, 512, 1024, 2048]
     pot_max = 32 if quick else 512
     have_ott = _ott_gw_seconds(None) is not None  # optional (the bench extra)
     by_n = {"N": sizes, "pgmo_s": [], "pot_partial_s": [], "ott_gw_s": []}
     for size in sizes:
-        d = make_pfgw_problem(size, 0.3, seed=seed + size)
+        d = synthetic.make_pfgw_problem(size, 0.3, seed=seed + size)
         prob = pgmo.pgmo_problem(jnp.asarray(d["CPQ"]), jnp.asarray(d["C1"]), jnp.asarray(d["C2"]), float(d["s"]))
         by_n["pgmo_s"].append(_timed(lambda prob=prob: pgmo.solve(prob, cfg).plan, 1 if size >= 1024 else 3))
         if size <= pot_max:
@@ -369,7 +316,7 @@ def study_scaling(n: int, trials: int, seed: int, quick: bool) -> tuple[dict, ob
     bn = 16 if quick else 64
     by_b = {"N": bn, "B": batches, "vmap": [], "map": [], "split": [], "loop": []}
     for b in batches:
-        ds = [make_pfgw_problem(bn, 0.3, seed=seed + 9000 + t) for t in range(b)]
+        ds = [synthetic.make_pfgw_problem(bn, 0.3, seed=seed + 9000 + t) for t in range(b)]
         stacked = _stack_pgmo(ds)
         for method in ("vmap", "map", "split"):
             by_b[method].append(_timed(lambda m=method, st=stacked: pgmo.solve_batch(st, cfg, method=m).plan, 3) / b)
@@ -402,12 +349,9 @@ def study_scaling(n: int, trials: int, seed: int, quick: bool) -> tuple[dict, ob
 def _ott_gw_seconds(d) -> float | None:
     """ott-jax's entropic (balanced) GW on the problem's intra costs, seconds per solve after compilation; None
     when ott-jax is not installed or does not import (``d`` None: only that check, 0.0 when it imports)."""
-
     try:
         with warnings.catch_warnings():  # ott's jaxopt dependency warns that it is unmaintained
             warnings.simplefilter("ignore", DeprecationWarning)
-            import jax
-            import jax.numpy as jnp
             from ott.geometry import geometry
             from ott.problems.quadratic import quadratic_problem
             from ott.solvers.linear import sinkhorn as ott_sinkhorn
@@ -424,22 +368,13 @@ def _ott_gw_seconds(d) -> float | None:
 
 
 def study_gradients(n: int, trials: int, seed: int, quick: bool) -> tuple[dict, object]:
-    import jax
-    import jax.numpy as jnp
-    import matplotlib.pyplot as plt
-    import numpy as np
-
-    from gmonet_jax.config import PGMOConfig
-    from gmonet_jax.solvers import pgmo
-    from gmonet_jax.solvers.synthetic import make_pfgw_problem
-
     eps_list = [0.1, 1.0] if quick else [0.01, 0.03, 0.1, 0.3, 1.0, 3.0]
     k_list = [5] if quick else [5, 10, 20, 40]
     size = 8 if quick else 16
     rng = np.random.default_rng(seed)
     rows = []
     with jax.enable_x64(True):
-        d = make_pfgw_problem(size, 0.3, seed=seed + 31)
+        d = synthetic.make_pfgw_problem(size, 0.3, seed=seed + 31)
         prob = pgmo.pgmo_problem(*(jnp.asarray(d[k], jnp.float64) for k in ("CPQ", "C1", "C2")), float(d["s"]))
         w = jnp.asarray(rng.normal(size=size))  # a random linear read-out of the row matching scores
         directions = [jnp.asarray(v / np.linalg.norm(v)) for v in rng.normal(size=(3, size, size))]
@@ -489,11 +424,7 @@ RUNNERS = {"outliers": study_outliers, "symmetry": study_symmetry, "convergence"
 def main(argv: list[str] | None = None) -> dict:
     args = build_parser().parse_args(argv)
     check_output_dir(args.out, "--out")
-    from gmonet_jax.solvers import use_cpu_cores
-
-    use_cpu_cores()  # one host device per core, for solve_batch(method="split") (no-op on accelerators)
-    import matplotlib
-
+    solvers.use_cpu_cores()  # one host device per core, for solve_batch(method="split") (no-op on accelerators)
     matplotlib.use("Agg")
     n = args.n or (16 if args.quick else 64)
     trials = args.trials or (2 if args.quick else 16)

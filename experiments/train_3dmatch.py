@@ -29,6 +29,7 @@ from experiments.common import (
     command,
     first_on_primary,
     kill_hook,
+    lazy,
     looks_like_3dmatch,
     nonneg_int,
     shout,
@@ -36,8 +37,9 @@ from experiments.common import (
 )
 from gmonet_jax.common import quiet
 
-# Heavy imports (JAX, the package's models and solvers, open3d, matplotlib) are made inside the functions that
-# use them, so that --help and a bad option answer at once (about 0.25 s): see experiments/__init__.py.
+checkpoints, distributed = lazy("gmonet_jax.checkpoint"), lazy("gmonet_jax.distributed")
+training, versus = lazy("gmonet_jax.train"), lazy("gmonet_jax.versus")
+sources, synthetic = lazy("gmonet_jax.data.sources"), lazy("gmonet_jax.data.synthetic")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -64,26 +66,20 @@ def build_parser() -> argparse.ArgumentParser:
 def select_sources(args, log=print, world: str = "default"):
     """(train_source, val_source, synthetic_root or None, default preset); ``world``: the synthetic dataset
     (``data.synthetic_world``) used when no real data is given."""
-    from gmonet_jax.data.sources import NpzPairSource, ThreeDMatchSource
-
     if args.pairs is not None:
         if not args.pairs.is_dir():
             raise SystemExit(f"--pairs {args.pairs}: folder not found")
-        src = NpzPairSource(args.pairs)
+        src = sources.NpzPairSource(args.pairs)
         if len(src) == 0:
             raise SystemExit(f"--pairs {args.pairs}: no pair files")
         return src, src, None, "3dmatch"
     if args.data_root is not None:
         if not looks_like_3dmatch(args.data_root):
-            from gmonet_jax.data.sources import THREEDMATCH_LAYOUT
-
-            raise SystemExit(f"--data-root {args.data_root}: not a 3DMatch root.\n{THREEDMATCH_LAYOUT}")
-        train = ThreeDMatchSource(args.data_root, "train")
+            raise SystemExit(f"--data-root {args.data_root}: not a 3DMatch root.\n{sources.THREEDMATCH_LAYOUT}")
+        train = sources.ThreeDMatchSource(args.data_root, "train")
         if len(train) == 0:
             raise SystemExit(f"--data-root {args.data_root}: metadata/train.pkl lists no training pairs")
-        return train, ThreeDMatchSource(args.data_root, "val"), None, "3dmatch"
-    from gmonet_jax.data import synthetic
-
+        return train, sources.ThreeDMatchSource(args.data_root, "val"), None, "3dmatch"
     shout(["No 3DMatch dataset given (--data-root): training on the SYNTHETIC indoor dataset",
            "(procedural rooms scanned by a virtual depth camera; numbers are not 3DMatch numbers).",
            "For the real benchmark: download 3DMatch in the GeoTransformer layout and pass",
@@ -91,7 +87,7 @@ def select_sources(args, log=print, world: str = "default"):
     root = synthetic.ensure_default_dataset(args.synthetic_root, progress=not args.no_progress,
                                             config=synthetic.WORLDS[world])
     log(f"[data] synthetic dataset: {root}")
-    return ThreeDMatchSource(root, "train"), ThreeDMatchSource(root, "val"), root, "cpu_demo"
+    return sources.ThreeDMatchSource(root, "train"), sources.ThreeDMatchSource(root, "val"), root, "cpu_demo"
 
 
 def default_preset(args) -> str:
@@ -105,17 +101,13 @@ def main(argv=None) -> int:
     code = start_distributed(args, "experiments.train_3dmatch", argv)
     if code is not None:
         return code
-    from gmonet_jax import distributed
-
     primary = distributed.is_primary()
     # every option is parsed and checked before any work (data generation, loading, compiling)
     init_params = None
     if args.init_from is not None:
         if args.preset is not None:
             raise SystemExit("--init-from uses the config stored in the export; drop --preset (use --set to change it)")
-        from gmonet_jax.checkpoint import load_numpy
-
-        init_params, stored = load_numpy(args.init_from)
+        init_params, stored = checkpoints.load_numpy(args.init_from)
         cfg = build_config("checkpoint", args.overrides, args.epochs, extra_presets={"checkpoint": lambda: stored})
     else:
         cfg = build_config(args.preset or default_preset(args), args.overrides, args.epochs)
@@ -124,8 +116,6 @@ def main(argv=None) -> int:
     if args.val_pairs is not None:
         cfg = cfg.replace(train=cfg.train.replace(val_pairs=args.val_pairs))
     check_workdir(args)
-    from gmonet_jax.train import TrainingStopped, train_and_evaluate
-
     train_src, val_src, syn_root, _ = first_on_primary(  # process 0 writes the synthetic data
         lambda: select_sources(args, log=print if primary else quiet, world=cfg.data.synthetic_world))
     n_train = min(len(train_src), cfg.train.train_pairs or len(train_src))
@@ -137,22 +127,19 @@ def main(argv=None) -> int:
     on_step = kill_hook(args, distributed.process_index())
 
     try:
-        summary = train_and_evaluate(
+        summary = training.train_and_evaluate(
             cfg, args.workdir, train_src, val_src, resume=args.resume, max_steps=args.max_steps,
             num_workers=args.workers, val_rr_pairs=args.val_rr_pairs,
             progress=not args.no_progress, on_step=on_step, overwrite=args.overwrite, init_params=init_params)
-    except TrainingStopped as e:
+    except training.TrainingStopped as e:
         print(f"[train] stopped: {e}", file=sys.stderr)
         return 2
     if syn_root is not None and not args.no_eval:
-        from gmonet_jax.checkpoint import load_checkpoint_params
-        from gmonet_jax.versus import versus_fpfh_3dmatch
-
-        params, _, _ = load_checkpoint_params(args.workdir)
+        params, _, _ = checkpoints.load_checkpoint_params(args.workdir)
         ladder = tuple(tuple(c) for c in summary["ladder"])  # the training shapes: no new compiles
-        summary["eval"] = versus_fpfh_3dmatch(params, cfg, syn_root, args.eval_pairs or None,
-                                              progress=not args.no_progress and primary, ladder=ladder,
-                                              log=print if primary else quiet)
+        summary["eval"] = versus.versus_fpfh_3dmatch(params, cfg, syn_root, args.eval_pairs or None,
+                                                     progress=not args.no_progress and primary, ladder=ladder,
+                                                     log=print if primary else quiet)
         if primary:
             (args.workdir / "eval.json").write_text(json.dumps(summary["eval"], indent=1))
     if primary:

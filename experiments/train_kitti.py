@@ -37,16 +37,20 @@ from experiments.common import (
     first_on_primary,
     json_ready,
     kill_hook,
+    lazy,
     nonneg_int,
     positive_int,
     shout,
     start_distributed,
 )
+from experiments.eval_kitti import Voxelized, kitti_layout
 from gmonet_jax.common import quiet
 from gmonet_jax.config import Config
 
-# Heavy imports (JAX, the package's models and solvers, open3d, matplotlib) are made inside the functions that
-# use them, so that --help and a bad option answer at once (about 0.25 s): see experiments/__init__.py.
+checkpoints, distributed = lazy("gmonet_jax.checkpoint"), lazy("gmonet_jax.distributed")
+training, versus = lazy("gmonet_jax.train"), lazy("gmonet_jax.versus")
+pyramid, sources = lazy("gmonet_jax.data.pyramid"), lazy("gmonet_jax.data.sources")
+synthetic = lazy("gmonet_jax.data.synthetic")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -79,16 +83,11 @@ class _Sources:
         self.kind, self.root = kind, root
 
     def get(self, split: str, voxel: float):
-        from experiments.eval_kitti import Voxelized, kitti_layout
-        from gmonet_jax.data.sources import KittiSource, NpzPairSource
-
         if self.kind == "pairs":
-            return Voxelized(NpzPairSource(self.root), voxel)
+            return Voxelized(sources.NpzPairSource(self.root), voxel)
         if self.kind == "kitti":
-            return KittiSource(self.root, split, layout=kitti_layout(self.root), voxel_size=voxel)
-        from gmonet_jax.data.synthetic import lidar as synthetic_lidar
-
-        return synthetic_lidar.kitti_source(self.root, split, voxel_size=voxel)
+            return sources.KittiSource(self.root, split, layout=kitti_layout(self.root), voxel_size=voxel)
+        return synthetic.lidar.kitti_source(self.root, split, voxel_size=voxel)
 
 
 def select_sources(args, log=print) -> tuple[_Sources, str]:
@@ -98,17 +97,13 @@ def select_sources(args, log=print) -> tuple[_Sources, str]:
             raise SystemExit(f"--pairs {args.pairs}: folder not found")
         return _Sources("pairs", args.pairs), "kitti"
     if args.data_root is not None:
-        from experiments.eval_kitti import kitti_layout
-
         kitti_layout(args.data_root)  # clear error for a wrong folder
         return _Sources("kitti", args.data_root), "kitti"
-    from gmonet_jax.data.synthetic import lidar as synthetic_lidar
-
     shout(["No KITTI dataset given (--data-root): training on the SYNTHETIC outdoor LiDAR dataset",
            "(procedural streets scanned by a simulated 64-beam LiDAR; numbers are not KITTI numbers).",
            "For the real benchmark: download KITTI odometry (velodyne, calib, poses) and pass",
            "  --data-root DIR   (DIR/sequences/<NN>/velodyne/*.bin, DIR/poses/<NN>.txt, calib.txt)"], log)
-    root = synthetic_lidar.ensure_default_dataset(args.synthetic_root, progress=not args.no_progress)
+    root = synthetic.lidar.ensure_default_dataset(args.synthetic_root, progress=not args.no_progress)
     log(f"[data] synthetic KITTI-layout dataset: {root}")
     return _Sources("synthetic", root), "kitti_cpu"
 
@@ -119,45 +114,37 @@ def main(argv=None) -> int:
     code = start_distributed(args, "experiments.train_kitti", argv)
     if code is not None:
         return code
-    from gmonet_jax import distributed
-
     primary = distributed.is_primary()
     say = print if primary else quiet
     # every option is parsed and checked before any work (data generation, calibration, compiling)
     real = args.pairs is not None or args.data_root is not None
     cfg = build_kitti_config(args.preset or ("kitti" if real else "kitti_cpu"), args.overrides, args.epochs)
     check_workdir(args)
-    from gmonet_jax.data.pyramid import with_calibrated_limits
-    from gmonet_jax.train import TrainingStopped, train_and_evaluate
-    from gmonet_jax.versus import versus_fpfh_kitti
-
-    sources, _ = first_on_primary(lambda: select_sources(args, log=say))  # process 0 writes the synthetic data
+    splits, _ = first_on_primary(lambda: select_sources(args, log=say))  # process 0 writes the synthetic data
     voxel = cfg.data.voxel_size
-    train_src = sources.get("train", voxel)
-    val_src = train_src if sources.kind == "pairs" else sources.get("val", voxel)
+    train_src = splits.get("train", voxel)
+    val_src = train_src if splits.kind == "pairs" else splits.get("val", voxel)
     if len(train_src) == 0:
         raise SystemExit("no training pairs found")
     if args.max_train_pairs is not None:
         cfg = cfg.replace(train=cfg.train.replace(train_pairs=args.max_train_pairs))
-    cfg = with_calibrated_limits(cfg, train_src, args.calibration_pairs, log=say)
+    cfg = pyramid.with_calibrated_limits(cfg, train_src, args.calibration_pairs, log=say)
     n_train = min(len(train_src), cfg.train.train_pairs or len(train_src))
     say(f"[train] preset {cfg.name}: {n_train} of {len(train_src)} training pairs, {len(val_src)} validation pairs, "
           f"{cfg.train.epochs} epochs, lr {cfg.train.learning_rate:g}, workdir {args.workdir}")
     try:
-        summary = train_and_evaluate(
+        summary = training.train_and_evaluate(
             cfg, args.workdir, train_src, val_src if len(val_src) else None, resume=args.resume,
             max_steps=args.max_steps, num_workers=args.workers, val_pairs=args.val_pairs,
             val_rr_pairs=args.val_rr_pairs, progress=not args.no_progress, overwrite=args.overwrite,
             on_step=kill_hook(args, distributed.process_index()))
-    except TrainingStopped as e:
+    except training.TrainingStopped as e:
         print(f"[train] stopped: {e}", file=sys.stderr)
         return 2
-    if sources.kind == "synthetic" and not args.no_eval:
-        from gmonet_jax.checkpoint import load_checkpoint_params
-
-        params, _, _ = load_checkpoint_params(args.workdir)
-        summary["eval"] = versus_fpfh_kitti(params, cfg, lambda voxel: sources.get("test", voxel), args.eval_pairs,
-                                            progress=not args.no_progress and primary, log=say)
+    if splits.kind == "synthetic" and not args.no_eval:
+        params, _, _ = checkpoints.load_checkpoint_params(args.workdir)
+        summary["eval"] = versus.versus_fpfh_kitti(params, cfg, lambda voxel: splits.get("test", voxel),
+                                                   args.eval_pairs, progress=not args.no_progress and primary, log=say)
         if primary:
             (args.workdir / "eval.json").write_text(json.dumps(json_ready(summary["eval"]), indent=1, default=str))
     if primary:

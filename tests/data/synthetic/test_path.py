@@ -190,11 +190,11 @@ def test_statistics_per_band(path_root):
 
 
 def test_cli_presets_and_path_options(path_root, tmp_path, capsys):
-    from experiments.make_synthetic import WORLD_CONFIG, build_config, main, parse_args
+    from experiments.make_synthetic import build_config, main, parse_args
 
-    assert WORLD_CONFIG.train_scenes >= 100 and WORLD_CONFIG.trajectory == "path"
+    assert syn.WORLD_CONFIG.train_scenes >= 100 and syn.WORLD_CONFIG.trajectory == "path"
     cfg = build_config(parse_args(["--out", "x", "--preset", "world", "--scenes", "3", "--path-step-deg", "5"]))
-    assert cfg == WORLD_CONFIG.replace(train_scenes=3, path_step_deg=5.0)
+    assert cfg == syn.WORLD_CONFIG.replace(train_scenes=3, path_step_deg=5.0)
     assert build_config(parse_args(["--out", "x"])) == syn.DEFAULT_CONFIG
     assert main(["--out", str(tmp_path / "y"), "--trajectory", "path", "--path-clearance", "4", "--no-progress"]) == 2
     assert "path_clearance" in capsys.readouterr().err and not (tmp_path / "y").exists()
