@@ -13,10 +13,9 @@ table: docs/interpretation.md, "Acceptance".
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
-from experiments.common import add_verbose_arg, check_output_file, comma_list, command, lazy, positive_int, write_output
+from experiments.common import add_verbose_arg, check_output_file, comma_list, command, lazy, positive_int, write_json
 from gmonet_jax.config import get_config
 
 inference = lazy("gmonet_jax.inference")
@@ -91,8 +90,7 @@ def main(argv=None) -> dict:
             print(f"{t['min_inlier_ratio']:>18g}{100 * t['found']:>10.1f}{100 * t['missed']:>10.1f}"
                   f"{100 * t['false']:>10.1f}")
     if args.json is not None:
-        write_output(args.json, json.dumps(out, indent=1), "--json", results=True)
-        print(f"wrote {args.json}")
+        write_json(args.json, out)
     return out
 
 

@@ -25,12 +25,12 @@ from experiments.common import (
     add_pair_arg,
     add_verbose_arg,
     checkpoint_or_preset,
-    comma_list,
     command,
     lazy,
     nonneg_int,
     pair_file,
     positive_int,
+    positive_int_list,
 )
 from gmonet_jax.errors import InputError
 
@@ -49,7 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "an initialisation")
     p.add_argument("--pairs", type=Path, help="folder of npz pair files (default: shared/data/3dmatch)")
     add_pair_arg(p)
-    p.add_argument("--subsets", type=comma_list(int, "integers", minimum=1), default=(1, 2, 4, 8, 16, 32),
+    p.add_argument("--subsets", type=positive_int_list, default=(1, 2, 4, 8, 16, 32),
                    help="values of K (default 1,2,4,8,16,32)")
     p.add_argument("--draws", type=positive_int, default=16, help="independent subset draws per K (default 16)")
     p.add_argument("--repeats", type=positive_int, default=5, help="timed calls per K (median; default 5)")

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import functools
 import importlib
+import json
 import logging
 import math
 import os
@@ -88,6 +89,20 @@ nonneg_float = number(float, minimum=0)
 positive_int = number(int, minimum=1)
 nonneg_int = number(int, minimum=0)
 probability = number(float, minimum=0, maximum=1, exclusive_min=True)
+positive_int_list = comma_list(int, "integers", minimum=1)
+nonneg_int_list = comma_list(int, "integers", minimum=0)
+
+
+def labelled_path(what: str):
+    """argparse type: ``LABEL=PATH`` -> (label, Path); ``what`` names the path in the message (``WORKDIR``)."""
+
+    def parse(text: str) -> tuple[str, Path]:
+        label, sep, path = text.partition("=")
+        if not sep or not label or not path:
+            raise argparse.ArgumentTypeError(f"expected LABEL={what}, got {text!r}")
+        return label, Path(path)
+
+    return parse
 
 
 def add_verbose_arg(parser: argparse.ArgumentParser) -> None:
@@ -233,6 +248,13 @@ def write_output(path: Path, text: str, option: str, *, results: bool = False) -
             print(f"could not write {option} {path}; the results follow on stdout", file=sys.stderr)
             print(text)
         raise SystemExit(f"{option} {path}: could not write the file ({e.strerror or e})") from None
+
+
+def write_json(path: Path, data, *, indent: int = 1, option: str = "--json") -> None:
+    """``data`` as JSON into ``path`` with :func:`write_output` (atomic; the results go to stdout when the file
+    cannot be written), then ``wrote PATH`` on stdout."""
+    write_output(path, json.dumps(data, indent=indent), option, results=True)
+    print(f"wrote {path}")
 
 
 def check_checkpoint_arg(checkpoint: Path) -> None:

@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import importlib
-import json
 import sys
 from pathlib import Path
 
@@ -27,16 +26,17 @@ from experiments.common import (
     check_checkpoint_arg,
     check_output_dir,
     check_output_file,
-    comma_list,
     command,
     json_ready,
     lazy,
     nonneg_int,
+    nonneg_int_list,
     positive_float,
     positive_int,
+    positive_int_list,
     probability,
     start_distributed,
-    write_output,
+    write_json,
 )
 from gmonet_jax.config import Config, apply_override, config_differences, get_config, validate_config
 from gmonet_jax.paths import shared_data_dir
@@ -53,10 +53,6 @@ def default_gt_info_root() -> Path | None:
     d = shared_data_dir()
     root = d / "3dmatch" / "metadata" / "benchmarks" if d is not None else None
     return root if root is not None and root.is_dir() else None
-
-
-_int_list = comma_list(int, "integers", minimum=1)
-_nonneg_list = comma_list(int, "integers", minimum=0)
 
 
 def add_feature_args(p: argparse.ArgumentParser, *, voxel_default: float, checkpoint_note: str) -> None:
@@ -80,9 +76,9 @@ def add_feature_args(p: argparse.ArgumentParser, *, voxel_default: float, checkp
 
 def add_ransac_args(proto, *, samples_default: str) -> None:
     """Sampling / RANSAC options shared by the evaluation commands (None = the preset's value)."""
-    proto.add_argument("--samples", type=_int_list, default=None,
+    proto.add_argument("--samples", type=positive_int_list, default=None,
                        help=f"comma-separated sample counts per cloud (default: the preset's, {samples_default})")
-    proto.add_argument("--seeds", type=_nonneg_list, default=(0,),
+    proto.add_argument("--seeds", type=nonneg_int_list, default=(0,),
                        help="comma-separated seeds; each changes sampling and RANSAC (default 0)")
     proto.add_argument("--ransac-iterations", type=positive_int, default=None,
                        help="RANSAC max iterations (default 50000)")
@@ -312,8 +308,7 @@ def main(argv: list[str] | None = None) -> dict:
         print(f"{len(report.missing_info)} pair(s) had no gt.info entry and were judged by correspondence RMSE:",
               *report.missing_info, sep="\n  ")
     if args.json is not None:  # first: it holds every pair's transform, the est.log files too
-        write_output(args.json, json.dumps(json_ready(result), indent=2), "--json", results=True)
-        print(f"wrote {args.json}")
+        write_json(args.json, json_ready(result), indent=2)
     if args.est_log is not None:
         fragments = _fragment_counts(gt_root, args.benchmark) if gt_root is not None else None
         files = report.write_est_logs(args.est_log, max(report.samples), report.seeds[0], fragments)

@@ -23,7 +23,6 @@ has the ``eval_3dmatch`` layout (``results.<samples>.{RR, RR_pairs, RRE, RTE}``,
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -34,13 +33,13 @@ from experiments.common import (
     json_ready,
     lazy,
     nonneg_float,
+    nonneg_int_list,
     number,
     positive_float,
     positive_int,
-    write_output,
+    write_json,
 )
 from experiments.eval_3dmatch import (
-    _nonneg_list,
     add_feature_args,
     add_output_args,
     add_ransac_args,
@@ -70,7 +69,7 @@ def build_parser() -> argparse.ArgumentParser:
                           "when absent)")
     src.add_argument("--split", default="test", choices=["train", "val", "test"],
                      help="split of --data-root / --synthetic (default test: sequences 08-10)")
-    src.add_argument("--sequences", type=_nonneg_list, default=None,
+    src.add_argument("--sequences", type=nonneg_int_list, default=None,
                      help="comma-separated sequence numbers instead of the split's (raw layout)")
     src.add_argument("--limit", type=positive_int, default=None, help="evaluate only the first N pairs (smoke runs)")
     add_feature_args(p, voxel_default=0.3,
@@ -219,8 +218,7 @@ def main(argv: list[str] | None = None) -> dict:
         return result
     print(kitti_table(report))
     if args.json is not None:
-        write_output(args.json, json.dumps(json_ready(result), indent=2), "--json", results=True)
-        print(f"wrote {args.json}")
+        write_json(args.json, json_ready(result), indent=2)
     return result
 
 

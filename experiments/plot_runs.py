@@ -14,22 +14,23 @@ import argparse
 import json
 from pathlib import Path
 
-from experiments.common import add_verbose_arg, check_output_file, command, lazy, positive_int, write_output
+from experiments.common import (
+    add_verbose_arg,
+    check_output_file,
+    command,
+    labelled_path,
+    lazy,
+    positive_int,
+    write_json,
+)
 
 matplotlib, plt = lazy("matplotlib"), lazy("matplotlib.pyplot")
-
-
-def _run(text: str) -> tuple[str, Path]:
-    label, sep, folder = text.partition("=")
-    if not sep or not label or not folder:
-        raise argparse.ArgumentTypeError(f"expected LABEL=WORKDIR, got {text!r}")
-    return label, Path(folder)
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m experiments.plot_runs", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--run", type=_run, action="append", required=True, metavar="LABEL=WORKDIR",
+    p.add_argument("--run", type=labelled_path("WORKDIR"), action="append", required=True, metavar="LABEL=WORKDIR",
                    help="a training run (repeatable)")
     p.add_argument("--png", type=Path, required=True, help="the picture to write")
     p.add_argument("--json", type=Path, help="also write the plotted numbers")
@@ -96,8 +97,7 @@ def main(argv=None) -> dict:
     plt.close(fig)
     print(f"wrote {args.png}")
     if args.json is not None:
-        write_output(args.json, json.dumps(out, indent=1), "--json", results=True)
-        print(f"wrote {args.json}")
+        write_json(args.json, out)
     return out
 
 

@@ -15,23 +15,16 @@ import argparse
 import json
 from pathlib import Path
 
-from experiments.common import add_verbose_arg, check_output_file, command, lazy
+from experiments.common import add_verbose_arg, check_output_file, command, labelled_path, lazy
 from gmonet_jax.errors import InputError, require_file
 
 matplotlib, plt = lazy("matplotlib"), lazy("matplotlib.pyplot")
 
 
-def _run(text: str) -> tuple[str, Path]:
-    label, sep, path = text.partition("=")
-    if not sep or not label or not path:
-        raise argparse.ArgumentTypeError(f"expected LABEL=PATH.json, got {text!r}")
-    return label, Path(path)
-
-
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m experiments.plot_samples", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--run", type=_run, action="append", required=True, metavar="LABEL=PATH",
+    p.add_argument("--run", type=labelled_path("PATH.json"), action="append", required=True, metavar="LABEL=PATH",
                    help="an eval_3dmatch --json file and its legend label (repeat; same label = same colour)")
     p.add_argument("--png", type=Path, help="write the figure here")
     p.add_argument("--title", default="", help="figure title (default: none)")
