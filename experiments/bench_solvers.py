@@ -199,6 +199,19 @@ def _pot_baselines(ot, d: dict, prob, reps: int, res: dict, entropic: bool = Tru
     res["pot_entropic_ms"], res["pot_entropic_recovered"], res["pot_entropic_reg"] = best
 
 
+def _time_batch_methods(res: dict, name: str, tag: str, batched_key: str, single, probs, solve_batch, stacked, cfg,
+                        reps: int) -> None:
+    """Times a Python loop of ``single`` over ``probs`` (``res[name_loop<tag>_ms]``) and ``solve_batch`` by each
+    method (``res[name_<method><tag>_ms]``); records the method ``cfg.batch_method`` resolves to
+    (``res[name_batch_method]``) and its time (``res[batched_key]``)."""
+    res[f"{name}_loop{tag}_ms"] = _timeit(lambda: [single(p) for p in probs], max(1, reps // 2), f"{name}_loop{tag}")
+    for method in ("vmap", "map", "split"):
+        res[f"{name}_{method}{tag}_ms"] = _timeit(lambda m=method: solve_batch(stacked, cfg, m).plan,
+                                                  max(1, reps // 2), f"{name}_{method}{tag}")
+    res[f"{name}_batch_method"] = solvers.resolve_batch_method(cfg.batch_method)
+    res[batched_key] = res[f"{name}_{res[f'{name}_batch_method']}{tag}_ms"]
+
+
 def _batched_pgmo(ot, d: dict, cfg, reps: int, res: dict) -> None:
     """32 problems of N = 256 (seeds of the same recipe): a loop of jitted solves vs each batch method."""
     batch = [d] + [synthetic.make_pfgw_problem(256, 0.3, seed=100 + i) for i in range(31)]
@@ -206,12 +219,7 @@ def _batched_pgmo(ot, d: dict, cfg, reps: int, res: dict) -> None:
     stacked = jax.tree.map(lambda *a: jnp.stack(a), *probs)
     # the loop baseline: jitted single solves (pgmo.solve without its host-side validation), full outputs
     single = jax.jit(lambda p: pgmo.pgmo_solve(p, cfg))  # the whole output, as solve_batch returns
-    res["pgmo_loop32_ms"] = _timeit(lambda: [single(p) for p in probs], max(1, reps // 2), "pgmo_loop32")
-    for method in ("vmap", "map", "split"):
-        res[f"pgmo_{method}32_ms"] = _timeit(lambda m=method: pgmo.solve_batch(stacked, cfg, m).plan,
-                                             max(1, reps // 2), f"pgmo_{method}32")
-    res["pgmo_batch_method"] = solvers.resolve_batch_method(cfg.batch_method)
-    res["pgmo_batch32_ms"] = res[f"pgmo_{res['pgmo_batch_method']}32_ms"]
+    _time_batch_methods(res, "pgmo", "32", "pgmo_batch32_ms", single, probs, pgmo.solve_batch, stacked, cfg, reps)
     out_b = pgmo.solve_batch(stacked, cfg)
     res["pgmo_batch32_recovered_mean"] = float(np.mean(
         [synthetic.recovered_fraction(out_b.plan[i], dd["match_of_col"]) for i, dd in enumerate(batch)]))
@@ -233,12 +241,7 @@ def _fgmo(reps: int, res: dict):
         fmatch.append(dd["match_of_col"])
     fstack = jax.tree.map(lambda *a: jnp.stack(a), *fprobs)
     fsingle = jax.jit(lambda p: fgmo.fgmo_solve(p, fcfg))  # full outputs, as solve_batch
-    res["fgmo_loop_ms"] = _timeit(lambda: [fsingle(p) for p in fprobs], max(1, reps // 2), "fgmo_loop")
-    for method in ("vmap", "map", "split"):
-        res[f"fgmo_{method}_ms"] = _timeit(lambda m=method: fgmo.solve_batch(fstack, fcfg, m).plan,
-                                           max(1, reps // 2), f"fgmo_{method}")
-    res["fgmo_batch_method"] = solvers.resolve_batch_method(fcfg.batch_method)
-    res["fgmo_batched_ms"] = res[f"fgmo_{res['fgmo_batch_method']}_ms"]
+    _time_batch_methods(res, "fgmo", "", "fgmo_batched_ms", fsingle, fprobs, fgmo.solve_batch, fstack, fcfg, reps)
     fo = fgmo.solve_batch(fstack, fcfg)
     res["fgmo_recovered_mean"] = float(np.mean([synthetic.recovered_fraction(fo.plan[i], fmatch[i])
                                                 for i in range(32)]))
