@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from gmonet_jax.data.synthetic import mesh
 from gmonet_jax.data.synthetic.furniture import (
     bed,
     bookcase,
@@ -46,16 +47,7 @@ from gmonet_jax.data.synthetic.furniture import (
     wardrobe,
     window,
 )
-from gmonet_jax.data.synthetic.mesh import (
-    TriangleSoup,
-    axis_matrix,
-    box,
-    cylinder,
-    ellipsoid,
-    frustum,
-    sphere,
-    transform_part,
-)
+from gmonet_jax.data.synthetic.mesh import TriangleSoup, box
 
 LAYOUTS = ("office", "storage", "living", "kitchen")
 VARIED_LAYOUTS = ("office", "storage", "living", "kitchen", "bedroom", "meeting")
@@ -365,14 +357,14 @@ def _add_floor_clutter(room: _Room):
         kind = rng.choice(["bin", "lamp", "ball", "box", "pile", "panel"], p=[0.2, 0.1, 0.15, 0.2, 0.2, 0.15])
         if kind == "bin":
             r, h = rng.uniform(0.12, 0.3), rng.uniform(0.3, 0.9)
-            room.place_free(lambda r=r, h=h: [cylinder((0.0, 0.0), 0.0, r, h)], 2 * r, 2 * r)
+            room.place_free(lambda r=r, h=h: [mesh.cylinder((0.0, 0.0), 0.0, r, h)], 2 * r, 2 * r)
         elif kind == "lamp":
             h = rng.uniform(1.2, 1.7)
             # tall items stand by the walls so the camera loop never passes through them
             room.place_wall(lambda h=h: floor_lamp(h), 0.36, 0.36)
         elif kind == "ball":
             r = rng.uniform(0.1, 0.35)
-            room.place_free(lambda r=r: [sphere((0.0, 0.0, r), r)], 2 * r, 2 * r)
+            room.place_free(lambda r=r: [mesh.sphere((0.0, 0.0, r), r)], 2 * r, 2 * r)
         elif kind == "box":
             w, d, h = rng.uniform(0.3, 0.8, size=3)
             room.place_free(lambda w=w, d=d, h=h: [box((-w / 2, -d / 2, 0.0), (w / 2, d / 2, h))], w, d)
@@ -435,7 +427,7 @@ def _add_columns(room: _Room):
                 rect = (x - r, y - r, x + r, y + r)
                 if room.floor.free(rect, margin=0.8):
                     room.floor.take(rect)
-                    room.soup.add([cylinder((x, y), 0.0, r, sz - 0.02, 20)] if rng.random() < 0.5 else
+                    room.soup.add([mesh.cylinder((x, y), 0.0, r, sz - 0.02, 20)] if rng.random() < 0.5 else
                                   [box((x - r, y - r, 0.0), (x + r, y + r, sz - 0.02))])
                     break
 
@@ -527,8 +519,8 @@ def _add_wall_dressing(room: _Room):
         room.hang(lambda w=w: wall_shelf(rng, w), w, z0 - 0.15, z0 + 0.4)
     if rng.random() < 0.4:
         r = rng.uniform(0.12, 0.22)
-        face = axis_matrix(0, -np.pi / 2)  # the cylinder's axis from z to +y (out of the wall)
-        room.hang(lambda r=r: [transform_part(cylinder((0.0, 0.0), 0.0, r, 0.04, 20), face, (0.0, 0.0, r))],
+        face = mesh.axis_matrix(0, -np.pi / 2)  # the cylinder's axis from z to +y (out of the wall)
+        room.hang(lambda r=r: [mesh.transform_part(mesh.cylinder((0.0, 0.0), 0.0, r, 0.04, 20), face, (0.0, 0.0, r))],
                   2 * r, 1.7, 1.7 + 2 * r)
     for _ in range(int(rng.integers(0, 3))):
         w = rng.uniform(0.5, 1.4)
@@ -543,7 +535,7 @@ def _add_wall_dressing(room: _Room):
         # direction), not the outer corner of an L-shape or bump-out
         if np.dot(u0, n1) < -0.5 and room.floor.free(rect, margin=0.0):
             room.floor.take(rect)
-            room.soup.add([cylinder((p[0], p[1]), 0.0, r, sz - 0.02, 12)])
+            room.soup.add([mesh.cylinder((p[0], p[1]), 0.0, r, sz - 0.02, 12)])
     parts = []
     for _, a, u, n, length in room.segments():
         lo, hi = np.minimum(a, a + u * length + n * 0.015), np.maximum(a, a + u * length + n * 0.015)
@@ -641,9 +633,9 @@ def _varied_storage(room: _Room):
         if spot is not None:
             x, y, yaw = spot
             half = d / 2
-            room.try_place(lambda: [transform_part(p, None, (0.0, -half / 2, 0.0)) for p in
+            room.try_place(lambda: [mesh.transform_part(p, None, (0.0, -half / 2, 0.0)) for p in
                                     _stocked_shelf(rng, w, half, h)] +
-                           [transform_part(p, axis_matrix(2, np.pi), (0.0, half / 2, 0.0)) for p in
+                           [mesh.transform_part(p, mesh.axis_matrix(2, np.pi), (0.0, half / 2, 0.0)) for p in
                             _stocked_shelf(rng, w, half, h)], _footprint(x, y, yaw, w, d), yaw, x, y)
     if rng.random() < 0.7:
         w, d = rng.uniform(1.2, 2.0), rng.uniform(0.6, 0.9)
@@ -665,7 +657,7 @@ def _stocked_shelf(rng, w, d, h):
             if bh > 0.05 and kind < 0.45:
                 parts.append(box((x, -d / 2 + 0.03, z0 + 0.025), (x + bw, -d / 2 + 0.03 + bd, z0 + 0.025 + bh)))
             elif bh > 0.08 and kind < 0.65:
-                parts += [transform_part(p, None, (x + bw / 2, 0.0, z0 + 0.025))
+                parts += [mesh.transform_part(p, None, (x + bw / 2, 0.0, z0 + 0.025))
                           for p in crate(rng, bw, d - 0.04, bh)]
             elif kind < 0.85:
                 parts += varied_clutter(rng, x, x + bw, -d / 2 + 0.03, d / 2, z0 + 0.025, 1)
@@ -719,7 +711,7 @@ def _varied_kitchen(room: _Room):
             x, y, yaw = spot
             top = [box((-w / 2 - 0.05, -0.85, 0.9), (w / 2 + 0.05, 0.05, 0.94)),
                    box((-w / 2, -0.7, 0.0), (w / 2, -0.1, 0.9))]
-            stools = [transform_part(p, None, (sx_, 0.45, 0.0)) for sx_ in
+            stools = [mesh.transform_part(p, None, (sx_, 0.45, 0.0)) for sx_ in
                       np.linspace(-w / 2 + 0.25, w / 2 - 0.25, max(1, int(w // 0.55))) for p in stool(rng)]
             room.try_place(lambda: top + stools + varied_clutter(rng, -w / 2, w / 2, -0.85, 0.05, 0.94, 3),
                            _footprint(x, y, yaw, w, 1.7), yaw, x, y)
@@ -740,7 +732,7 @@ def _varied_bedroom(room: _Room):
         if ns:
             for sx in (-1, 1):
                 nh = rng.uniform(0.45, 0.65)
-                parts += [transform_part(p, None, (sx * (bw / 2 + 0.05 + ns / 2), -bl / 2 + ns / 2, 0.0))
+                parts += [mesh.transform_part(p, None, (sx * (bw / 2 + 0.05 + ns / 2), -bl / 2 + ns / 2, 0.0))
                           for p in cabinet(rng, ns, ns, nh)]
         return parts
 
@@ -755,7 +747,7 @@ def _varied_bedroom(room: _Room):
         room.place_segment(lambda: desk(rng, w, 0.6, 0.74), w, 0.6, 1.1)
         room.place_free(lambda: office_chair(rng) if rng.random() < 0.5 else chair(rng), 0.55, 0.55)
     if rng.random() < 0.5:
-        room.place_free(lambda: [frustum((0.0, 0.0), 0.0, 0.18, 0.22, rng.uniform(0.4, 0.6), 14)], 0.45, 0.45)
+        room.place_free(lambda: [mesh.frustum((0.0, 0.0), 0.0, 0.18, 0.22, rng.uniform(0.4, 0.6), 14)], 0.45, 0.45)
 
 
 def _varied_meeting(room: _Room):
@@ -796,17 +788,17 @@ def _add_varied_clutter(room: _Room):
         kind = rng.choice(kinds, p=p / p.sum())
         if kind == "bin":
             r, h = rng.uniform(0.1, 0.3), rng.uniform(0.25, 0.9)
-            room.place_free(lambda r=r, h=h: [cylinder((0.0, 0.0), 0.0, r, h)], 2 * r, 2 * r)
+            room.place_free(lambda r=r, h=h: [mesh.cylinder((0.0, 0.0), 0.0, r, h)], 2 * r, 2 * r)
         elif kind == "bucket":
             r, h = rng.uniform(0.1, 0.25), rng.uniform(0.2, 0.6)
-            room.place_free(lambda r=r, h=h: [frustum((0.0, 0.0), 0.0, r, r * rng.uniform(0.4, 1.4), h)],
+            room.place_free(lambda r=r, h=h: [mesh.frustum((0.0, 0.0), 0.0, r, r * rng.uniform(0.4, 1.4), h)],
                             2.8 * r, 2.8 * r)
         elif kind == "ball":
             r = rng.uniform(0.08, 0.35)
-            room.place_free(lambda r=r: [sphere((0.0, 0.0, r), r)], 2 * r, 2 * r)
+            room.place_free(lambda r=r: [mesh.sphere((0.0, 0.0, r), r)], 2 * r, 2 * r)
         elif kind == "bag":
             a, b, c = rng.uniform(0.15, 0.35), rng.uniform(0.1, 0.25), rng.uniform(0.15, 0.3)
-            room.place_free(lambda a=a, b=b, c=c: [ellipsoid((0.0, 0.0, c), (a, b, c))], 2 * a, 2 * b)
+            room.place_free(lambda a=a, b=b, c=c: [mesh.ellipsoid((0.0, 0.0, c), (a, b, c))], 2 * a, 2 * b)
         elif kind == "box":
             w, d, h = np.exp(rng.uniform(np.log(0.1), np.log(0.9), 3))
             room.place_free(lambda w=w, d=d, h=h: [box((-w / 2, -d / 2, 0.0), (w / 2, d / 2, h))], w, d)
