@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from gmonet_jax.data.synthetic import lidar as L
 from gmonet_jax.data.labels import overlap_ratio
 from gmonet_jax.data.sources import KittiSource, read_kitti_calib, read_kitti_poses
+from gmonet_jax.data.synthetic import lidar as L
 
 # a small, fast configuration: 1 deg azimuth steps, short sequences
 TINY = L.SyntheticLidarConfig(seed=3, train_sequences=(0,), val_sequences=(), test_sequences=(8,),
