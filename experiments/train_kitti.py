@@ -45,7 +45,6 @@ from experiments.common import (
 )
 from experiments.eval_kitti import Voxelized, kitti_layout
 from gmonet_jax.common import quiet
-from gmonet_jax.config import Config
 
 checkpoints, distributed = lazy("gmonet_jax.checkpoint"), lazy("gmonet_jax.distributed")
 training, versus = lazy("gmonet_jax.train"), lazy("gmonet_jax.versus")
@@ -70,10 +69,6 @@ def build_parser() -> argparse.ArgumentParser:
                    help="synthetic runs: evaluate on at most N test pairs (default: all)")
     add_training_args(p, "train_kitti", cache_what="LiDAR dataset")
     return p
-
-
-def build_kitti_config(preset: str, overrides: list[str], epochs: int | None = None) -> Config:
-    return build_config(preset, overrides, epochs)
 
 
 class _Sources:
@@ -118,7 +113,7 @@ def main(argv=None) -> int:
     say = print if primary else quiet
     # every option is parsed and checked before any work (data generation, calibration, compiling)
     real = args.pairs is not None or args.data_root is not None
-    cfg = build_kitti_config(args.preset or ("kitti" if real else "kitti_cpu"), args.overrides, args.epochs)
+    cfg = build_config(args.preset or ("kitti" if real else "kitti_cpu"), args.overrides, args.epochs)
     check_workdir(args)
     splits, _ = first_on_primary(lambda: select_sources(args, log=say))  # process 0 writes the synthetic data
     voxel = cfg.data.voxel_size

@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 
 from experiments import eval_kitti, train_kitti
+from experiments.common import build_config
 from gmonet_jax.config import get_config
-from gmonet_jax.data.synthetic import lidar as L
 from gmonet_jax.data.pyramid import with_calibrated_limits
+from gmonet_jax.data.synthetic import lidar as L
 
 TINY = L.SyntheticLidarConfig(seed=5, train_sequences=(0,), val_sequences=(6,), test_sequences=(8,),
                               sequence_length=30.0, lidar=L.LidarConfig(azimuth_resolution_deg=1.0))
@@ -96,7 +97,7 @@ def test_eval_kitti_errors(tmp_path, tiny_root):
     with pytest.raises(SystemExit, match="--preset"):
         eval_kitti.main(["--features", "fpfh", "--preset", "nope", "--synthetic", str(tiny_root)])
     with pytest.raises(SystemExit, match="--preset"):
-        train_kitti.build_kitti_config("nope", [])
+        build_config("nope", [])
 
 
 def test_kitti_raw_root_through_eval(tiny_root, tmp_path):
