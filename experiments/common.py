@@ -31,6 +31,8 @@ class _LazyModule:
         self._name, self._module = name, None
 
     def __getattr__(self, attr: str):
+        if attr in _LazyModule.__slots__:  # unset: a copy made without __init__ (no recursion)
+            raise AttributeError(attr)
         if self._module is None:
             self._module = importlib.import_module(self._name)
         return getattr(self._module, attr)
