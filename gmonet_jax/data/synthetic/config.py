@@ -244,7 +244,6 @@ class LidarConfig(Replaceable):
             raise ValueError(f"LidarConfig.dropout must be in [0, 1), got {self.dropout}")
 
 
-
 @dataclass(frozen=True)
 class SyntheticLidarConfig(Replaceable):
     """What to generate (lengths in m).
