@@ -23,19 +23,31 @@ from gmonet_jax.pretrained import SHIPPED, is_shipped_name
 
 
 class _LazyModule:
-    """Stands for a module until one of its attributes is read, then imports it (see :func:`lazy`)."""
+    """Stands for a module until one of its attributes is read, then imports it (see :func:`lazy`). Setting or
+    deleting an attribute acts on the module itself, so a test's ``monkeypatch.setattr(cmd.np, ...)`` patches
+    numpy as it would through a plain import."""
 
     __slots__ = ("_name", "_module")
 
     def __init__(self, name: str):
-        self._name, self._module = name, None
+        object.__setattr__(self, "_name", name)
+        object.__setattr__(self, "_module", None)
+
+    def _load(self):
+        if self._module is None:
+            object.__setattr__(self, "_module", importlib.import_module(self._name))
+        return self._module
 
     def __getattr__(self, attr: str):
         if attr in _LazyModule.__slots__:  # unset: a copy made without __init__ (no recursion)
             raise AttributeError(attr)
-        if self._module is None:
-            self._module = importlib.import_module(self._name)
-        return getattr(self._module, attr)
+        return getattr(self._load(), attr)
+
+    def __setattr__(self, attr: str, value) -> None:
+        setattr(self._load(), attr, value)
+
+    def __delattr__(self, attr: str) -> None:
+        delattr(self._load(), attr)
 
     def __repr__(self) -> str:
         return f"<lazy module {self._name!r}{' (not imported yet)' if self._module is None else ''}>"

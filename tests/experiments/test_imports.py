@@ -37,9 +37,11 @@ def test_no_command_loads_a_heavy_module_for_its_help():
     assert out.returncode == 0, out.stderr[-2000:]
 
 
-def test_lazy_stands_for_the_module_until_first_use():
+def test_lazy_stands_for_the_module_until_first_use_and_patches_it():
     code = ("import sys; from experiments.common import lazy; j = lazy('json'); sys.modules.pop('json', None)\n"
             "assert 'json' not in sys.modules and 'not imported yet' in repr(j)\n"
-            "assert j.dumps([1]) == '[1]' and 'json' in sys.modules and j.loads is sys.modules['json'].loads")
+            "assert j.dumps([1]) == '[1]' and 'json' in sys.modules and j.loads is sys.modules['json'].loads\n"
+            "j.extra = 1; assert sys.modules['json'].extra == 1\n"  # a monkeypatch through the proxy
+            "del j.extra; assert not hasattr(sys.modules['json'], 'extra')")
     out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr[-2000:]
