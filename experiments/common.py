@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 import functools
+import importlib
+import json
 import logging
 import math
 import os
@@ -13,12 +15,52 @@ import traceback
 import zipfile
 from pathlib import Path
 
+from gmonet_jax.arguments import bound_problem, parse_number
 from gmonet_jax.config import Config, apply_override, get_config, validate_config
-from gmonet_jax.data.io import UnsafePickleError
-from gmonet_jax.errors import InputError
+from gmonet_jax.errors import InputError, UnsafePickleError
+from gmonet_jax.paths import shared_data_dir
+from gmonet_jax.pretrained import SHIPPED, is_shipped_name
 
-# Heavy imports (JAX, the package's models and solvers, open3d, matplotlib) are made inside the functions that
-# use them, so that --help and a bad option answer at once (about 0.25 s): see experiments/__init__.py.
+
+class _LazyModule:
+    """Stands for a module until one of its attributes is read, then imports it (see :func:`lazy`). Setting or
+    deleting an attribute acts on the module itself, so a test's ``monkeypatch.setattr(cmd.np, ...)`` patches
+    numpy as it would through a plain import."""
+
+    __slots__ = ("_name", "_module")
+
+    def __init__(self, name: str):
+        object.__setattr__(self, "_name", name)
+        object.__setattr__(self, "_module", None)
+
+    def _load(self):
+        if self._module is None:
+            object.__setattr__(self, "_module", importlib.import_module(self._name))
+        return self._module
+
+    def __getattr__(self, attr: str):
+        if attr in _LazyModule.__slots__:  # unset: a copy made without __init__ (no recursion)
+            raise AttributeError(attr)
+        return getattr(self._load(), attr)
+
+    def __setattr__(self, attr: str, value) -> None:
+        setattr(self._load(), attr, value)
+
+    def __delattr__(self, attr: str) -> None:
+        delattr(self._load(), attr)
+
+    def __repr__(self) -> str:
+        return f"<lazy module {self._name!r}{' (not imported yet)' if self._module is None else ''}>"
+
+
+def lazy(name: str):
+    """The module ``name``, imported when one of its attributes is first read: a command binds its heavy modules
+    at the top with it (``np = lazy("numpy")``), so that ``--help`` answers without importing them (the import
+    rule of experiments/__init__.py)."""
+    return _LazyModule(name)
+
+
+checkpoints, distributed = lazy("gmonet_jax.checkpoint"), lazy("gmonet_jax.distributed")
 
 
 def comma_list(cast, what: str, minimum=None, allow_empty: bool = False):
@@ -45,17 +87,12 @@ def number(cast=float, *, minimum=None, maximum=None, exclusive_min: bool = Fals
     argparse puts the option's name in front of the message, e.g. ``argument --fpfh-voxel: must be > 0, got 0``."""
 
     def parse(text: str):
-        try:
-            value = cast(text)
-        except ValueError:
-            kind = "an integer" if cast is int else "a number"
-            raise argparse.ArgumentTypeError(f"expected {kind}, got {text!r}") from None
+        value = parse_number(text, cast)
         if isinstance(value, float) and not math.isfinite(value):
             raise argparse.ArgumentTypeError(f"must be a finite number, got {text!r}")
-        if minimum is not None and (value <= minimum if exclusive_min else value < minimum):
-            raise argparse.ArgumentTypeError(f"must be {'>' if exclusive_min else '>='} {minimum}, got {text}")
-        if maximum is not None and value > maximum:
-            raise argparse.ArgumentTypeError(f"must be <= {maximum}, got {text}")
+        problem = bound_problem(value, minimum, maximum, exclusive_min, shown=text)
+        if problem is not None:
+            raise argparse.ArgumentTypeError(problem)
         return value
 
     return parse
@@ -66,6 +103,20 @@ nonneg_float = number(float, minimum=0)
 positive_int = number(int, minimum=1)
 nonneg_int = number(int, minimum=0)
 probability = number(float, minimum=0, maximum=1, exclusive_min=True)
+positive_int_list = comma_list(int, "integers", minimum=1)
+nonneg_int_list = comma_list(int, "integers", minimum=0)
+
+
+def labelled_path(what: str):
+    """argparse type: ``LABEL=PATH`` -> (label, Path); ``what`` names the path in the message (``WORKDIR``)."""
+
+    def parse(text: str) -> tuple[str, Path]:
+        label, sep, path = text.partition("=")
+        if not sep or not label or not path:
+            raise argparse.ArgumentTypeError(f"expected LABEL={what}, got {text!r}")
+        return label, Path(path)
+
+    return parse
 
 
 def add_verbose_arg(parser: argparse.ArgumentParser) -> None:
@@ -172,16 +223,12 @@ def command(main):
             if isinstance(e, OSError) and e.filename is not None and str(e.filename) not in message:
                 message = f"{e.filename}: {message}"
         except Exception as e:
-            from gmonet_jax import distributed
-
             distributed.exit_if_peer_lost(e, prog)  # another process of a multi-process run died: say so, exit 3
             raise
         if verbose:
             traceback.print_exc()
         message = message[len("error: "):] if message.startswith("error: ") else message
         print(f"{prog}: error: {message}", file=sys.stderr)
-        from gmonet_jax import distributed
-
         distributed.exit_now(2)  # several processes: no shutdown barrier with peers that may not come
         raise UserExit(message) from None
 
@@ -217,10 +264,15 @@ def write_output(path: Path, text: str, option: str, *, results: bool = False) -
         raise SystemExit(f"{option} {path}: could not write the file ({e.strerror or e})") from None
 
 
+def write_json(path: Path, data, *, indent: int = 1, option: str = "--json") -> None:
+    """``data`` as JSON into ``path`` with :func:`write_output` (atomic; the results go to stdout when the file
+    cannot be written), then ``wrote PATH`` on stdout."""
+    write_output(path, json.dumps(data, indent=indent), option, results=True)
+    print(f"wrote {path}")
+
+
 def check_checkpoint_arg(checkpoint: Path) -> None:
     """``--checkpoint``: an existing file or folder, or the name of a shipped model (``gmonet_jax.pretrained``)."""
-    from gmonet_jax.pretrained import SHIPPED, is_shipped_name
-
     if not checkpoint.exists() and not is_shipped_name(checkpoint):
         raise SystemExit(f"--checkpoint {checkpoint}: no such file or folder, nor a shipped model "
                          f"({', '.join(sorted(SHIPPED))})")
@@ -278,9 +330,7 @@ def checkpoint_or_preset(checkpoint, preset: str, overrides: list[str]):
     of the analysis commands."""
     if checkpoint is None:
         return None, build_config(preset, overrides)
-    from gmonet_jax.checkpoint import load_checkpoint_params
-
-    params, stored, _ = load_checkpoint_params(checkpoint)
+    params, stored, _ = checkpoints.load_checkpoint_params(checkpoint)
     return params, apply_overrides(stored, overrides)
 
 
@@ -356,9 +406,7 @@ def check_workdir(args) -> None:
         raise SystemExit("--resume and --overwrite exclude each other")
     check_output_dir(args.workdir, "--workdir")
     if not args.overwrite:
-        from gmonet_jax.checkpoint import prepare_workdir
-
-        prepare_workdir(args.workdir, resume=args.resume, overwrite=False)
+        checkpoints.prepare_workdir(args.workdir, resume=args.resume, overwrite=False)
 
 
 def add_distributed_args(p: argparse.ArgumentParser) -> None:
@@ -379,8 +427,6 @@ def start_distributed(args, module: str, argv: list[str] | None, timeout_s: int 
     """Join JAX's multi-process runtime as the options say. ``--local-processes N``: launch N copies of
     ``module`` with the same options and return their exit status (the caller returns it); otherwise start the
     runtime (or stay one process) and return None."""
-    from gmonet_jax import distributed
-
     if args.local_processes is not None:
         if args.coordinator is not None or args.process_id is not None or args.num_processes is not None:
             raise SystemExit("--local-processes starts its own coordinator; drop --coordinator, --num-processes "
@@ -395,8 +441,6 @@ def start_distributed(args, module: str, argv: list[str] | None, timeout_s: int 
 
 def first_on_primary(fn):
     """``fn()`` on process 0, then on the others (e.g. generating a dataset cache that the others then find)."""
-    from gmonet_jax import distributed
-
     out = fn() if distributed.is_primary() else None
     distributed.barrier("gmonet-first-on-primary")
     return out if distributed.is_primary() else fn()
@@ -430,8 +474,6 @@ def add_pair_arg(parser: argparse.ArgumentParser) -> None:
 def pair_file(value: str | Path, folder: Path | None = None) -> Path:
     """``--pair`` as a file: an existing ``.npz`` path, else ``<folder>/<value>.npz`` (folder default: the shared
     3DMatch sample folder); InputError naming ``--pair`` when neither exists."""
-    from gmonet_jax.paths import shared_data_dir
-
     path = Path(value)
     if path.suffix == ".npz" or path.is_file():
         if not path.is_file():

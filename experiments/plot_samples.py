@@ -15,24 +15,16 @@ import argparse
 import json
 from pathlib import Path
 
-from experiments.common import add_verbose_arg, check_output_file, command
+from experiments.common import add_verbose_arg, check_output_file, command, labelled_path, lazy
 from gmonet_jax.errors import InputError, require_file
 
-# Heavy imports (JAX, the package's models and solvers, open3d, matplotlib) are made inside the functions that
-# use them, so that --help and a bad option answer at once (about 0.25 s): see experiments/__init__.py.
-
-
-def _run(text: str) -> tuple[str, Path]:
-    label, sep, path = text.partition("=")
-    if not sep or not label or not path:
-        raise argparse.ArgumentTypeError(f"expected LABEL=PATH.json, got {text!r}")
-    return label, Path(path)
+matplotlib, plt = lazy("matplotlib"), lazy("matplotlib.pyplot")
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m experiments.plot_samples", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--run", type=_run, action="append", required=True, metavar="LABEL=PATH",
+    p.add_argument("--run", type=labelled_path("PATH.json"), action="append", required=True, metavar="LABEL=PATH",
                    help="an eval_3dmatch --json file and its legend label (repeat; same label = same colour)")
     p.add_argument("--png", type=Path, help="write the figure here")
     p.add_argument("--title", default="", help="figure title (default: none)")
@@ -86,11 +78,7 @@ def table(rows: list[dict]) -> str:
 
 
 def plot(rows: list[dict], png: Path, title: str = "") -> Path:
-    import matplotlib
-
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     benches = list(dict.fromkeys(r["benchmark"] for r in rows))
     labels = list(dict.fromkeys(r["label"] for r in rows))
     colours = {lab: f"C{i}" for i, lab in enumerate(labels)}
