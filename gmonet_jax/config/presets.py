@@ -104,9 +104,11 @@ def _cpu_demo() -> Config:
             blocks=("self", "cross", "self", "cross"),
         ),
         fgmo=base.fgmo.replace(subset_size=64, num_subsets=4),
-        # L_cpgm (PGMO's transported mass, the coarse term) from step 100, ramped to 0.1 by step 200: at full weight
-        # from step 0 it keeps coarse matching at chance (docs/training.md, "Why nothing learned")
-        loss=base.loss.replace(pgm_warmup_steps=100, pgm_ramp_steps=100, pgm_weight=0.1),
+        # L_cpgm (PGMO's transported mass, the coarse term) waits for the coarse level to form: at full weight from
+        # step 0 it keeps coarse matching at chance, and even at 0.1 from step 200 it pulled the validation precision
+        # from 0.23 to 0.16 in 50 steps, so within the demo's 300 steps it stays off (its solver skipped); a longer
+        # run (--epochs) ramps it to 0.1 over the next 100 (docs/training.md, "The main command's schedule")
+        loss=base.loss.replace(pgm_warmup_steps=300, pgm_ramp_steps=100, pgm_weight=0.1),
         train=base.train.replace(epochs=2, train_pairs=150, val_pairs=16, checkpoint_every=50, learning_rate=3e-4),
     )
 
