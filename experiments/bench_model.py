@@ -18,7 +18,7 @@ import statistics
 import time
 from pathlib import Path
 
-from experiments.common import add_pair_arg, add_verbose_arg, command, lazy, pair_file, positive_int
+from experiments.common import add_pair_arg, add_verbose_arg, command, lazy, median_times, pair_file, positive_int
 from gmonet_jax.config import get_config
 
 reference = lazy("gmonet_jax.reference")
@@ -39,12 +39,8 @@ def _peak_rss_gb() -> float:
 
 
 def _timed(fn, *args, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t)
-    return statistics.median(times)
+    """Median seconds of ``fn(*args)`` (the caller has compiled it)."""
+    return median_times(lambda: fn(*args), repeats, warm_up=False)[0]
 
 
 def load_batch(pair_path: Path, cfg, tight: bool = True):

@@ -18,12 +18,11 @@ import functools
 import json
 import os
 import platform
-import statistics
 import sys
 import time
 from pathlib import Path
 
-from experiments.common import add_verbose_arg, comma_list, command, lazy, nonneg_int, positive_int
+from experiments.common import add_verbose_arg, comma_list, command, lazy, median_times, nonneg_int, positive_int
 from gmonet_jax.config import FGMOConfig, PGMOConfig
 from gmonet_jax.paths import shared_data_dir
 
@@ -41,31 +40,17 @@ gromov_wasserstein = lazy("ott.solvers.quadratic.gromov_wasserstein")
 _CPU_MS: dict = {}  # label -> median process CPU ms of the last timing (robust to other load on the machine)
 
 
-def _timeit(fn, repeats: int, label: str | None = None) -> float:
+def _timeit(fn, repeats: int, label: str | None = None, block: bool = True) -> float:
     """Median wall time in ms of fn() (result blocked on), after one warm-up call; CPU time goes to _CPU_MS."""
-    jax.block_until_ready(fn())
-    ts, cs = [], []
-    for _ in range(repeats):
-        t0, c0 = time.perf_counter(), time.process_time()
-        jax.block_until_ready(fn())
-        ts.append(time.perf_counter() - t0)
-        cs.append(time.process_time() - c0)
+    wall, cpu = median_times(fn, repeats, block=block)
     if label is not None:
-        _CPU_MS[label] = 1e3 * statistics.median(cs)
-    return 1e3 * statistics.median(ts)
+        _CPU_MS[label] = 1e3 * cpu
+    return 1e3 * wall
 
 
 def _host_time(fn, repeats: int, label: str | None = None) -> float:
-    fn()
-    ts, cs = [], []
-    for _ in range(repeats):
-        t0, c0 = time.perf_counter(), time.process_time()
-        fn()
-        ts.append(time.perf_counter() - t0)
-        cs.append(time.process_time() - c0)
-    if label is not None:
-        _CPU_MS[label] = 1e3 * statistics.median(cs)
-    return 1e3 * statistics.median(ts)
+    """:func:`_timeit` of host code (nothing to block on)."""
+    return _timeit(fn, repeats, label, block=False)
 
 
 def build_parser() -> argparse.ArgumentParser:

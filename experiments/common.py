@@ -10,7 +10,9 @@ import logging
 import math
 import os
 import signal
+import statistics
 import sys
+import time
 import traceback
 import zipfile
 from pathlib import Path
@@ -61,6 +63,26 @@ def lazy(name: str):
 
 
 checkpoints, distributed = lazy("gmonet_jax.checkpoint"), lazy("gmonet_jax.distributed")
+jax = lazy("jax")
+
+
+def median_times(fn, repeats: int, *, warm_up: bool = True, block: bool = True) -> tuple[float, float]:
+    """The benchmarks' one timer: median wall-clock and median process CPU seconds (all threads) of ``repeats``
+    calls of ``fn()``, after one untimed call when ``warm_up`` (compiling); ``block``: wait for JAX's result."""
+
+    def call():
+        out = fn()
+        return jax.block_until_ready(out) if block else out
+
+    if warm_up:
+        call()
+    walls, cpus = [], []
+    for _ in range(repeats):
+        t, c = time.perf_counter(), time.process_time()
+        call()
+        walls.append(time.perf_counter() - t)
+        cpus.append(time.process_time() - c)
+    return statistics.median(walls), statistics.median(cpus)
 
 
 def comma_list(cast, what: str, minimum=None, allow_empty: bool = False):

@@ -33,12 +33,11 @@ from __future__ import annotations
 import argparse
 import functools
 import json
-import statistics
 import time
 import warnings
 from pathlib import Path
 
-from experiments.common import add_verbose_arg, check_output_dir, command, lazy, positive_int
+from experiments.common import add_verbose_arg, check_output_dir, command, lazy, median_times, positive_int
 from gmonet_jax.config import FGMOConfig, PGMOConfig
 
 solvers, fgmo, pgmo = lazy("gmonet_jax.solvers"), lazy("gmonet_jax.solvers.fgmo"), lazy("gmonet_jax.solvers.pgmo")
@@ -284,13 +283,8 @@ def study_convergence(n: int, trials: int, seed: int, quick: bool) -> tuple[dict
 
 
 def _timed(fn, repeats: int) -> float:
-    jax.block_until_ready(fn())  # compile / warm up
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(fn())
-        times.append(time.perf_counter() - t)
-    return statistics.median(times)
+    """Median seconds of ``fn()`` after a compiling call."""
+    return median_times(fn, repeats)[0]
 
 
 def study_scaling(n: int, trials: int, seed: int, quick: bool) -> tuple[dict, object]:
