@@ -73,15 +73,21 @@ def test_ctrl_c_inside_a_save_lands_the_step_then_interrupts(tmp_path, monkeypat
         return real_save(*a, **kw)
 
     monkeypatch.setattr(manager, "save", interrupted_save)
-    s = {"step": jnp.array(4), "params": {"w": jnp.full(3, 4.0)}}
-    with pytest.raises(KeyboardInterrupt):
-        if which == "save":
-            ck.save(4, s, {"epoch": 0})
-        else:
-            ck.save_best(4, s, {"epoch": 0}, 0.5)
-    ck.close()
-    assert manager.all_steps() == [4]
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    # Python's own handler, as in a command run from a terminal (a suite started in the background of a
+    # non-interactive shell inherits SIGINT ignored)
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        s = {"step": jnp.array(4), "params": {"w": jnp.full(3, 4.0)}}
+        with pytest.raises(KeyboardInterrupt):
+            if which == "save":
+                ck.save(4, s, {"epoch": 0})
+            else:
+                ck.save_best(4, s, {"epoch": 0}, 0.5)
+        ck.close()
+        assert manager.all_steps() == [4]
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def test_load_checkpoint_missing(tmp_path):
