@@ -114,13 +114,18 @@ def test_ctrl_c_during_training_is_one_line(tiny_synthetic_root, compile_cache, 
     proc = tr.start_training(["--data-root", str(tiny_synthetic_root), "--workdir", str(wd), "--set",
                               "train.checkpoint_every=1", "--max-steps", "100000", "--epochs", "100000"],
                              compile_cache)
-    deadline = time.monotonic() + 300
-    while time.monotonic() < deadline and proc.poll() is None:
-        if (wd / "metrics.jsonl").is_file() and '"step": 2' in (wd / "metrics.jsonl").read_text():
-            break
-        time.sleep(0.2)
-    proc.send_signal(signal.SIGINT)
-    rc, _, err = tr.finish(proc)
+    try:
+        deadline = time.monotonic() + 300
+        while time.monotonic() < deadline and proc.poll() is None:
+            if (wd / "metrics.jsonl").is_file() and '"step": 2' in (wd / "metrics.jsonl").read_text():
+                break
+            time.sleep(0.2)
+        proc.send_signal(signal.SIGINT)
+        rc, _, err = tr.finish(proc, timeout=300)
+    finally:  # a run that ignored the signal must not outlive the test
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
     assert rc == 130, err[-2000:]
     lines = [ln for ln in err.splitlines() if ln.strip() and not ln.startswith("warning")]
     assert "Traceback" not in err and len(lines) == 1, err[-2000:]
