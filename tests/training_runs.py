@@ -9,7 +9,6 @@ a minute on 2 cores, and the killed-and-resumed runs of both tests must reproduc
 from __future__ import annotations
 
 import json
-import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -23,17 +22,13 @@ TRAIN_ARGS = ["--preset", "test", "--no-progress", "--workers", "0", "--epochs",
 LOSS_KEYS = ("loss", "circle", "pgm", "mbm", "overlap")
 
 
-def _default_sigint() -> None:
-    # a suite started in the background of a non-interactive shell inherits SIGINT ignored, and so would the run:
-    # give it the default disposition, so that Python's Ctrl-C handling is what the tests see
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
-
-
 def start_training(args, env) -> subprocess.Popen:
-    """``train_3dmatch`` with :data:`TRAIN_ARGS` and ``args``, its output piped, SIGINT at its default."""
+    """``train_3dmatch`` with :data:`TRAIN_ARGS` and ``args``, its output piped.
+
+    (No ``preexec_fn``: it makes subprocess fork, and JAX, running in this process, warns at a fork; a suite
+    started with SIGINT ignored passes that on, so the Ctrl-C test needs a shell that delivers it.)"""
     return subprocess.Popen([sys.executable, "-m", "experiments.train_3dmatch", *TRAIN_ARGS, *args], cwd=REPO,
-                            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            preexec_fn=_default_sigint)
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
 def finish(proc: subprocess.Popen, timeout: float = 600) -> tuple[int, str, str]:
