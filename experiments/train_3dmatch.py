@@ -53,6 +53,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--init-from", type=Path, default=None, metavar="PARAMS.npz",
                    help="fine-tune from these parameters: an export_numpy / import_geotransformer .npz; its stored "
                         "config is the run's config (--set still applies; --preset not allowed)")
+    p.add_argument("--init-step", default=None, metavar="N|export",
+                   help="with --init-from: a warm start that continues the schedule at step N (data order, "
+                        "rotation curriculum, learning rate, loss warm-ups; the optimizer's moments start afresh), "
+                        "e.g. to go on from the weights a lost run exported; 'export': the step the export records")
     p.add_argument("--val-pairs", type=nonneg_int, default=None,
                    help="validate on N pairs each epoch (= --set train.val_pairs=N; cpu_demo: 16, else all)")
     p.add_argument("--val-rr-pairs", type=nonneg_int, default=16,
@@ -95,6 +99,25 @@ def select_sources(args, log=print, world: str = "default"):
     return sources.ThreeDMatchSource(root, "train"), sources.ThreeDMatchSource(root, "val"), root, "cpu_demo"
 
 
+def warm_start_step(value: str | None, export) -> int:
+    """``--init-step``'s step: N, or 'export' for the step the export records (0 without --init-step)."""
+    if value is None:
+        return 0
+    if value == "export":
+        step = checkpoints.export_meta(export).get("step")
+        if not isinstance(step, int) or isinstance(step, bool) or step < 0:
+            raise SystemExit(f"--init-step export: {export} records no step (not written by export_numpy from a "
+                             "training run); give the step as a number")
+        return step
+    try:
+        step = int(value)
+    except ValueError:
+        step = -1
+    if step < 0:
+        raise SystemExit(f"--init-step {value!r}: a step number >= 0 or 'export'")
+    return step
+
+
 def default_preset(args) -> str:
     """The preset a run gets without --preset: the paper's with real data, the CPU demo on synthetic data."""
     return "3dmatch" if (args.pairs is not None or args.data_root is not None) else "cpu_demo"
@@ -108,12 +131,15 @@ def main(argv=None) -> int:
         return code
     primary = distributed.is_primary()
     # every option is parsed and checked before any work (data generation, loading, compiling)
-    init_params = None
+    init_params, init_step = None, 0
+    if args.init_step is not None and args.init_from is None:
+        raise SystemExit("--init-step needs --init-from (the weights exported at that step)")
     if args.init_from is not None:
         if args.preset is not None:
             raise SystemExit("--init-from uses the config stored in the export; drop --preset (use --set to change it)")
         init_params, stored = checkpoints.load_numpy(args.init_from)
         cfg = build_config("checkpoint", args.overrides, args.epochs, extra_presets={"checkpoint": lambda: stored})
+        init_step = warm_start_step(args.init_step, args.init_from)
     else:
         cfg = build_config(args.preset or default_preset(args), args.overrides, args.epochs)
     if args.max_train_pairs is not None:
@@ -137,7 +163,8 @@ def main(argv=None) -> int:
     try:
         options = training.RunOptions(
             resume=args.resume, max_steps=args.max_steps, num_workers=args.workers, val_rr_pairs=args.val_rr_pairs,
-            progress=not args.no_progress, on_step=on_step, overwrite=args.overwrite, init_params=init_params)
+            progress=not args.no_progress, on_step=on_step, overwrite=args.overwrite, init_params=init_params,
+            init_step=init_step)
         summary = training.train_and_evaluate(cfg, args.workdir, training.TrainData(train_src, val_src), options)
     except training.TrainingStopped as e:
         print(f"[train] stopped: {e}", file=sys.stderr)

@@ -486,6 +486,22 @@ def _check_arrays(flat: dict[str, np.ndarray], path: Path) -> dict[str, np.ndarr
     return out
 
 
+def export_meta(path: str | Path) -> dict[str, Any]:
+    """What an :func:`export_numpy` file records beside its config and parameter structure (``export_numpy``'s
+    command stores ``step``, ``import_geotransformer`` ``imported_from``); {} for an export without any."""
+    path = require_file(path, "a .npz params export")
+    try:
+        with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as z:
+            if CONFIG_KEY not in z.files:
+                raise InputError(f"{path}: no embedded config ({CONFIG_KEY}); not written by export_numpy")
+            meta = json.loads(str(z[CONFIG_KEY]))
+    except (ValueError, OSError, EOFError, KeyError, zipfile.BadZipFile, zlib.error) as e:
+        raise InputError(f"{path}: not a readable .npz export ({type(e).__name__}: {_first_line(e)})") from None
+    if not isinstance(meta, dict):
+        raise InputError(f"{path}: unreadable embedded metadata (not a JSON object)")
+    return {k: v for k, v in meta.items() if k not in ("config", "tree")}
+
+
 def load_numpy(path: str | Path) -> tuple[Any, Config]:
     """Inverse of :func:`export_numpy`: (params of numpy arrays in the model's own structure, Config).
 

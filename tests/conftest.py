@@ -54,8 +54,8 @@ def compile_cache(tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
-def uninterrupted_run(tiny_synthetic_root, compile_cache, tmp_path_factory):
-    """The metrics rows of tests.training_runs' run, uninterrupted, on 1 process x 2 CPU devices."""
+def uninterrupted_workdir(tiny_synthetic_root, compile_cache, tmp_path_factory):
+    """The workdir of tests.training_runs' run, uninterrupted, on 1 process x 2 CPU devices (read it, never write)."""
     from gmonet_jax import distributed
     from tests import training_runs as tr
 
@@ -63,7 +63,15 @@ def uninterrupted_run(tiny_synthetic_root, compile_cache, tmp_path_factory):
     rc, _, err = tr.finish(tr.start_training(["--data-root", str(tiny_synthetic_root), "--workdir", str(wd)],
                                              distributed.host_device_env(compile_cache, 2)))
     assert rc == 0, err[-3000:]
-    rows = tr.metric_rows(wd)
+    return wd
+
+
+@pytest.fixture(scope="session")
+def uninterrupted_run(uninterrupted_workdir):
+    """The metrics rows of tests.training_runs' run, uninterrupted."""
+    from tests import training_runs as tr
+
+    rows = tr.metric_rows(uninterrupted_workdir)
     assert [(r["kind"], r["step"]) for r in rows] == [("train", 1), ("train", 2), ("train", 3), ("val", 3),
                                                       ("train", 4)]
     return rows

@@ -22,12 +22,12 @@ TRAIN_ARGS = ["--preset", "test", "--no-progress", "--workers", "0", "--epochs",
 LOSS_KEYS = ("loss", "circle", "pgm", "mbm", "overlap")
 
 
-def start_training(args, env) -> subprocess.Popen:
-    """``train_3dmatch`` with :data:`TRAIN_ARGS` and ``args``, its output piped.
+def start_training(args, env, base=TRAIN_ARGS) -> subprocess.Popen:
+    """``train_3dmatch`` with ``base`` (:data:`TRAIN_ARGS`) and ``args``, its output piped.
 
     (No ``preexec_fn``: it makes subprocess fork, and JAX, running in this process, warns at a fork; a suite
     started with SIGINT ignored passes that on, so the Ctrl-C test needs a shell that delivers it.)"""
-    return subprocess.Popen([sys.executable, "-m", "experiments.train_3dmatch", *TRAIN_ARGS, *args], cwd=REPO,
+    return subprocess.Popen([sys.executable, "-m", "experiments.train_3dmatch", *base, *args], cwd=REPO,
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 

@@ -35,6 +35,7 @@ from gmonet_jax.train.sharding import (
 from gmonet_jax.train.step import (
     PairMetrics,
     TrainState,
+    at_step,
     batch_loss,
     eval_step,
     init_state,
@@ -52,6 +53,7 @@ __all__ = [
     "TrainState",
     "TrainingInterrupted",
     "TrainingStopped",
+    "at_step",
     "batch_loss",
     "check_resume_config",
     "data_mesh",

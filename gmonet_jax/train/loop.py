@@ -36,7 +36,7 @@ from gmonet_jax.inference import check_params_match
 from gmonet_jax.train.curves import plot_curves
 from gmonet_jax.train.grouping import ClassGrouping, group_sequential
 from gmonet_jax.train.sharding import data_mesh, metrics_to_host, replicate, shard_batch
-from gmonet_jax.train.step import TrainState, init_state, make_optimizer, train_step
+from gmonet_jax.train.step import TrainState, at_step, init_state, make_optimizer, train_step
 from gmonet_jax.train.validation import validate
 
 logger = logging.getLogger(__name__)
@@ -68,7 +68,11 @@ class RunOptions(Replaceable):
     checkpointer)``: called after every step (tests use it to kill the process). ``log``: the run's lines (None:
     this module's logger). ``init_params``: start from these parameters (fine-tuning, e.g. imported
     GeoTransformer weights; they must match ``cfg.model``) instead of a fresh initialisation; a resumed run
-    ignores them.
+    ignores them. ``init_step``: with ``init_params``, a warm start that continues a run's schedule at that step
+    (e.g. from the weights a lost run exported there, ``export_numpy`` stores the step): the data order and
+    augmentation (the rotation curriculum included), the learning-rate schedule, the L_cpgm / L_mbm warm-ups and
+    the solver keys pick up where that run was; only the optimizer's moments start afresh (and, with
+    ``train.batch_size`` > 1, the pairs the lost run held between steps are skipped).
     """
 
     resume: bool = False
@@ -81,6 +85,7 @@ class RunOptions(Replaceable):
     on_step: Callable[[int, Checkpointer], None] | None = None
     log: Callable[[str], None] | None = None
     init_params: Any = None
+    init_step: int = 0
 
 
 def train_and_evaluate(cfg: Config, workdir: str | Path, data: TrainData,
@@ -119,6 +124,9 @@ def train_and_evaluate(cfg: Config, workdir: str | Path, data: TrainData,
         distributed.barrier("gmonet-train-workdir-ready")
         if options.resume:
             check_resume_config(workdir, cfg, log=log)
+        if options.init_step < 0 or (options.init_step and options.init_params is None):
+            raise InputError(f"init_step={options.init_step}: a warm start's step must be >= 0 and needs "
+                             "init_params (the weights exported at that step)")
         if options.init_params is not None:
             check_params_match(options.init_params, cfg, source="initial parameters")
         return _train_locked(cfg, workdir, data, options)
@@ -207,6 +215,16 @@ class _Run:
             self.options.log("[train] note: this checkpoint predates saved pending pairs; pairs that were waiting "
                              "for a full step of their size class at the checkpoint are skipped")
 
+    def start_at(self, step: int) -> None:
+        """A warm start's position: the loader at the pairs of optimizer step ``step`` (nothing saved yet)."""
+        epoch, within = divmod(step, self.steps_per_epoch)
+        self.loader.restore({"epoch": epoch, "step": within * self.cfg.train.batch_size,
+                             "seed": self.loader.seed})
+        self.step = step
+        pair = within * self.cfg.train.batch_size
+        self.options.log(f"[train] warm start at step {step} (epoch {epoch + 1}, pair {pair}): the schedule "
+                         "continues there, the optimizer's moments start afresh")
+
     def epoch_ends_here(self) -> bool:
         """No step of this epoch follows the one just taken (its checkpoint then waits for the validation)."""
         flushing = self.grouping is not None and self.grouping.flushing  # the loader is in the next epoch
@@ -265,6 +283,11 @@ def _prepare_run(cfg: Config, workdir: Path, data: TrainData, options: RunOption
         params = jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), options.init_params)
         state = state.replace(params=params, opt_state=tx.init(params))
         log("[train] starting from the given initial parameters")
+    if options.init_params is not None and options.init_step:
+        if options.init_step >= tc.epochs * steps_per_epoch:
+            raise InputError(f"init_step={options.init_step}: the run has only {tc.epochs * steps_per_epoch} steps "
+                             f"({tc.epochs} epochs of {steps_per_epoch})")
+        state = at_step(state, options.init_step)
     run = _Run(cfg=cfg, workdir=workdir, loader=loader, val_loader=val_loader, rot_val_loader=rot_val_loader,
                ladder=ladder, mesh=mesh,
                ckpt=Checkpointer(workdir, max_to_keep=tc.max_to_keep, best_mode="max"),
@@ -277,6 +300,8 @@ def _prepare_run(cfg: Config, workdir: Path, data: TrainData, options: RunOption
     if restored is not None:
         run.state, meta = restored
         run.resume_from(meta, int(run.state.step))
+    elif options.init_params is not None and options.init_step:
+        run.start_at(options.init_step)
     if primary:
         if restored is not None and run.log_path.exists():  # drop rows written after the checkpoint
             keep = [r for r in run.log_path.read_text().splitlines()

@@ -63,6 +63,20 @@ def make_optimizer(cfg: TrainConfig, steps_per_epoch: int) -> optax.GradientTran
     return optax.chain(*parts)
 
 
+def at_step(state: TrainState, step: int) -> TrainState:
+    """``state`` placed at optimizer step ``step``: the train step's counter (its solver keys and the L_cpgm /
+    L_mbm warm-ups) and the learning-rate schedule's count; the optimizer's moments, and Adam's bias-correction
+    count with them, are left as they are. A warm start (:class:`RunOptions` ``init_step``) continues a run's
+    schedule from exported weights with this."""
+    def placed(s):
+        if isinstance(s, optax.ScaleByScheduleState):
+            return s._replace(count=jnp.asarray(step, s.count.dtype))
+        return s
+
+    opt_state = jax.tree.map(placed, state.opt_state, is_leaf=lambda s: isinstance(s, optax.ScaleByScheduleState))
+    return state.replace(step=jnp.asarray(step, jnp.int32), opt_state=opt_state)
+
+
 def init_state(cfg: Config, example_batch, tx: optax.GradientTransformation, seed: int | None = None) -> TrainState:
     """Fresh TrainState from an example (single-pair, unbatched) Batch."""
     seed = cfg.train.seed if seed is None else seed

@@ -96,6 +96,32 @@ def test_init_from_an_export_fine_tunes_those_parameters(tiny_synthetic_root, tm
                             str(tmp_path / "w2")])
 
 
+def test_warm_start_continues_the_schedule_of_an_export(uninterrupted_workdir, uninterrupted_run,
+                                                       tiny_synthetic_root, tmp_path, compile_cache):
+    """``--init-from P.npz --init-step export`` from the uninterrupted run's step-2 checkpoint, exported: the run
+    takes steps 3 and 4 (not 1-2 again) on the same pairs with the same solver keys, so its first training row -
+    the losses before any update - equals the uninterrupted run's step 3 to 1e-5; bad --init-step values refuse."""
+    from experiments import export_numpy, train_3dmatch
+
+    export = tmp_path / "p.npz"
+    assert export_numpy.main([str(uninterrupted_workdir / "checkpoints" / "latest" / "2"), str(export)]) == 0
+    wd = tmp_path / "warm"
+    rc, out, err = tr.finish(tr.start_training(
+        ["--init-from", str(export), "--init-step", "export", "--data-root", str(tiny_synthetic_root),
+         "--workdir", str(wd)], distributed.host_device_env(compile_cache, 2), base=tr.TRAIN_ARGS[2:]))
+    assert rc == 0, err[-3000:]
+    assert "warm start at step 2" in out + err
+    rows = tr.metric_rows(wd)
+    assert [(r["kind"], r["step"]) for r in rows] == [("train", 3), ("val", 3), ("train", 4)]
+    step3 = next(r for r in uninterrupted_run if (r["kind"], r["step"]) == ("train", 3))
+    for key in tr.LOSS_KEYS:
+        assert rows[0][key] == pytest.approx(step3[key], rel=1e-5, abs=1e-7), key
+    with pytest.raises(SystemExit, match="needs --init-from"):
+        train_3dmatch.main(["--init-step", "3", "--workdir", str(tmp_path / "w2")])
+    with pytest.raises(SystemExit, match="a step number"):
+        train_3dmatch.main(["--init-from", str(export), "--init-step", "soon", "--workdir", str(tmp_path / "w3")])
+
+
 def test_epoch_end_checkpoint_waits_for_the_validation(tiny_synthetic_root, monkeypatch, tmp_path):
     """With a checkpoint every step, ``_train_epoch`` saves every step but the epoch's last (that one is saved
     after the validation: a checkpoint taken before it made a resumed run validate the epoch again and fail on

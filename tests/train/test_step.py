@@ -80,3 +80,22 @@ def test_optimizer_matches_pytorch_update_rule(optimizer):
             v = tc.adam_b2 * v + (1 - tc.adam_b2) * g * g
             w = w - tc.learning_rate * (m / (1 - tc.adam_b1**t)) / (np.sqrt(v / (1 - tc.adam_b2**t)) + 1e-8)
         np.testing.assert_allclose(np.asarray(p["w"]), w, rtol=1e-5, atol=1e-6)
+
+
+def test_at_step_places_the_schedule_and_leaves_the_moments():
+    """``at_step``: the learning rate of the next update is the schedule's at that step (here two decays of 0.5
+    in), and Adam's first update after it is still a first update (its bias correction restarts with the
+    moments): exactly lr(step) * sign(g) on a toy quadratic; the train step's counter is the step."""
+    tc = get_config("test").train.replace(optimizer="adam", learning_rate=0.1, weight_decay=0.0, grad_clip=0.0,
+                                          lr_decay=0.5, lr_decay_epochs=1)
+    tx = train.make_optimizer(tc, 2)  # two steps an epoch: step 4 is two decays in
+    p = {"w": jnp.zeros(3)}
+    g = {"w": jnp.array([1.0, -2.0, 0.5])}
+    state = train.TrainState(step=jnp.zeros((), jnp.int32), params=p, opt_state=tx.init(p),
+                             rng=jax.random.PRNGKey(0), bad_steps=jnp.zeros((), jnp.int32))
+    placed = train.at_step(state, 4)
+    assert int(placed.step) == 4
+    fresh, _ = tx.update(g, state.opt_state, p)
+    upd, _ = tx.update(g, placed.opt_state, p)
+    np.testing.assert_allclose(np.asarray(fresh["w"]), -0.1 * np.sign(g["w"]), rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(upd["w"]), -0.025 * np.sign(g["w"]), rtol=1e-5)
