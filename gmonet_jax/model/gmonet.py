@@ -125,12 +125,21 @@ def apply(params: dict, batch, config: ModelConfig, taps: dict | None = None) ->
     transformer's un-normalised output (``transformer``) are stored in it (comparisons; eager use)."""
     _check(batch, config)
     cfg = config
-    fl, cl = cfg.fine_level, cfg.num_stages - 1
-    masks = backbone.level_masks(batch)
+    cl = cfg.num_stages - 1
     skips = backbone.encoder(params["encoder"], batch, cfg, taps)  # [(2, N_l, ch[l])]
     coarse = attention.transformer(params["transformer"], batch.points[cl], skips[cl], batch.lengths[:, cl], cfg)
     if taps is not None:
         taps["transformer"] = coarse
+    return decode(params, batch, coarse, skips, cfg, taps)
+
+
+def decode(params: dict, batch, coarse: jax.Array, skips: list[jax.Array], config: ModelConfig,
+           taps: dict | None = None) -> Outputs:
+    """:func:`apply` after the transformer: the overlap heads and the decoder on the transformer's output
+    ``coarse`` (2, Nc, D) and the encoder's ``skips``."""
+    cfg = config
+    fl, cl = cfg.fine_level, cfg.num_stages - 1
+    masks = backbone.level_masks(batch)
     c_mask, f_mask = masks[cl], masks[fl]
     dec_in, c_logit, c_score = decoder_input(params, coarse, skips, c_mask, cfg)
     fine = backbone.decoder(params["decoder"], dec_in, skips, batch, cfg, taps)  # (2, Nf, out)

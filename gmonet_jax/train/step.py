@@ -104,24 +104,58 @@ class PairMetrics(NamedTuple):
     pgmo_row_error: jax.Array
 
 
+def pgm_terms(out: gmonet.Outputs, batch, mass: jax.Array, cfg: Config) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """PGMO on the pair's superpoints and L_cpgm: (loss, labelled superpoints, PGMO's row-marginal error).
+    ``mass``: the transported mass s (:func:`losses.transported_mass`; no gradient flows into it)."""
+    lc = cfg.loss
+    cref, csrc = out.coarse_mask[0], out.coarse_mask[1]
+    sides = [Side(out.coarse_feats[i], out.coarse_points[i], out.coarse_overlap[i], out.coarse_mask[i])
+             for i in (0, 1)]
+    sol = pgmo.pgmo_from_features(*sides, jax.lax.stop_gradient(mass), cfg.pgmo)
+    lab_r, lab_s = losses.superpoint_match_labels(batch.patch_overlap, cref, csrc, lc.circle_pos_threshold)
+    value, count = losses.partial_matching_loss(sol.row_scores, sol.col_scores, lab_r, lab_s, cref, csrc)
+    return value, jnp.asarray(count, jnp.int32), jnp.asarray(sol.row_error, jnp.float32)
+
+
+def mbm_terms(out: gmonet.Outputs, batch, key: jax.Array, cfg: Config) -> tuple[jax.Array, jax.Array]:
+    """Mini-batch FGMO on K subsets of the pair's GT correspondences and L_mbm: (loss, counted subsets)."""
+    fo = fgmo.fgmo_minibatch(key, Side(out.fine_feats[0], out.fine_points[0]),
+                             Side(out.fine_feats[1], out.fine_points[1]), batch.corr, batch.corr_mask, cfg.fgmo)
+    value, count = losses.minibatch_matching_loss(fo.plans, fo.subset_valid, fo.node_mask)
+    return value, jnp.asarray(count, jnp.int32)
+
+
+def dense_terms(out: gmonet.Outputs, batch, key: jax.Array, cfg: Config):
+    """The losses without a solver: (circle loss, its count, fine overlap BCE, its count, coarse precision)."""
+    cref, csrc = out.coarse_mask[0], out.coarse_mask[1]
+    src_in_ref = out.coarse_points[1] @ batch.transform[:3, :3].T + batch.transform[:3, 3]
+    circle, circle_n = losses.overlap_aware_circle_loss(
+        out.coarse_feats[0], out.coarse_feats[1], batch.patch_overlap, cref, csrc, cfg.loss,
+        ref_points=out.coarse_points[0], src_points_in_ref=src_in_ref, key=key)
+    ov, ov_n = losses.overlap_loss(out.fine_overlap_logits, batch.fine_overlap, out.fine_mask)
+    prec, _ = losses.coarse_matching_precision(
+        out.coarse_feats[0], out.coarse_feats[1], batch.patch_overlap, cref, csrc)
+    return circle, circle_n, ov, ov_n, prec
+
+
 def pair_loss(params, batch, key: jax.Array, cfg: Config, step: jax.Array | None = None
               ) -> tuple[jax.Array, PairMetrics]:
     """All GMONet losses for one (unbatched) pair. Solvers run only for the terms that are switched on, and
     (``step`` given) only once their warm-up (``loss.pgm_warmup_steps``, ``mbm_warmup_steps``) has passed; without
     ``step`` (validation) the graph-matching terms have their plateau weights (``loss.pgm_weight``, ``mbm_weight``)."""
-    out = gmonet.apply(params, batch, cfg.model)
+    return outputs_loss(gmonet.apply(params, batch, cfg.model), batch, key, cfg, step)
+
+
+def outputs_loss(out: gmonet.Outputs, batch, key: jax.Array, cfg: Config, step: jax.Array | None = None
+                 ) -> tuple[jax.Array, PairMetrics]:
+    """:func:`pair_loss` from the network's outputs ``out``."""
     lc = cfg.loss
     zero = jnp.zeros((), jnp.float32)
     izero = jnp.zeros((), jnp.int32)
-    cref, csrc = out.coarse_mask[0], out.coarse_mask[1]
-
-    key_circle = jax.random.fold_in(key, 1)  # FGMO's subsets keep ``key`` itself
-    src_in_ref = out.coarse_points[1] @ batch.transform[:3, :3].T + batch.transform[:3, 3]
-    circle, circle_n = losses.overlap_aware_circle_loss(
-        out.coarse_feats[0], out.coarse_feats[1], batch.patch_overlap, cref, csrc, lc,
-        ref_points=out.coarse_points[0], src_points_in_ref=src_in_ref, key=key_circle)
-
-    mass = losses.transported_mass(batch.patch_overlap, cref, csrc, lc.circle_pos_threshold)
+    # FGMO's subsets keep ``key`` itself
+    circle, circle_n, ov, ov_n, prec = dense_terms(out, batch, jax.random.fold_in(key, 1), cfg)
+    mass = losses.transported_mass(batch.patch_overlap, out.coarse_mask[0], out.coarse_mask[1],
+                                   lc.circle_pos_threshold)
     weights = {t: jnp.asarray(getattr(lc, f"{t}_weight"), jnp.float32) if step is None
                else losses.term_weight(step, t, lc) for t in ("pgm", "mbm")}
 
@@ -132,28 +166,12 @@ def pair_loss(params, batch, key: jax.Array, cfg: Config, step: jax.Array | None
             return compute()
         return jax.lax.cond(weights[term] > 0, compute, lambda: empty)
 
-    def pgm_terms():
-        sides = [Side(out.coarse_feats[i], out.coarse_points[i], out.coarse_overlap[i], out.coarse_mask[i])
-                 for i in (0, 1)]
-        sol = pgmo.pgmo_from_features(*sides, jax.lax.stop_gradient(mass), cfg.pgmo)
-        lab_r, lab_s = losses.superpoint_match_labels(batch.patch_overlap, cref, csrc, lc.circle_pos_threshold)
-        value, count = losses.partial_matching_loss(sol.row_scores, sol.col_scores, lab_r, lab_s, cref, csrc)
-        return value, jnp.asarray(count, jnp.int32), jnp.asarray(sol.row_error, jnp.float32)
-
-    def mbm_terms():
-        fo = fgmo.fgmo_minibatch(key, Side(out.fine_feats[0], out.fine_points[0]),
-                                 Side(out.fine_feats[1], out.fine_points[1]), batch.corr, batch.corr_mask, cfg.fgmo)
-        value, count = losses.minibatch_matching_loss(fo.plans, fo.subset_valid, fo.node_mask)
-        return value, jnp.asarray(count, jnp.int32)
-
     nothing = (zero, izero, zero)
-    pgm, pgm_n, row_err = when_weighted("pgm", pgm_terms, nothing) if lc.use_pgm else nothing
-    mbm, mbm_n = when_weighted("mbm", mbm_terms, (zero, izero)) if lc.use_mbm else (zero, izero)
-
-    ov, ov_n = losses.overlap_loss(out.fine_overlap_logits, batch.fine_overlap, out.fine_mask)
+    pgm, pgm_n, row_err = (when_weighted("pgm", lambda: pgm_terms(out, batch, mass, cfg), nothing)
+                           if lc.use_pgm else nothing)
+    mbm, mbm_n = (when_weighted("mbm", lambda: mbm_terms(out, batch, key, cfg), (zero, izero))
+                  if lc.use_mbm else (zero, izero))
     total = losses.combine(circle, pgm, mbm, ov, lc, weights["pgm"], weights["mbm"])
-    prec, _ = losses.coarse_matching_precision(
-        out.coarse_feats[0], out.coarse_feats[1], batch.patch_overlap, cref, csrc)
     metrics = PairMetrics(
         loss=total, circle=circle, pgm=pgm, mbm=mbm, overlap=ov,
         circle_count=jnp.asarray(circle_n, jnp.int32), pgm_count=jnp.asarray(pgm_n, jnp.int32),

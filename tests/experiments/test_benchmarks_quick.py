@@ -64,6 +64,11 @@ def test_bench_lgr_on_two_pairs(tiny_synthetic_root, tmp_path, capsys):
 def test_bench_model_and_train_on_the_test_preset(tmp_path):
     m, t = tmp_path / "m.json", tmp_path / "t.json"
     bench_model.main(["--preset", "test", "--repeats", "1", "--json", str(m)])
-    bench_train.main(["--preset", "test", "--repeats", "1", "--json", str(t)])
+    bench_train.main(["--preset", "test", "--repeats", "1", "--json", str(t), "--stages",
+                      "--profile", str(tmp_path / "trace")])
     assert json.loads(m.read_text())["forward_s"] > 0
-    assert set(json.loads(t.read_text())["variants"]) >= {"full", "no_solvers"}
+    res = json.loads(t.read_text())
+    assert set(res["variants"]) >= {"full", "no_solvers"}
+    stages = {r["stage"]: r for r in res["stages"]}
+    assert stages["PGMO + L_cpgm"]["backward_s"] is not None and stages["optimizer (clip + Adam)"]["forward_s"] > 0
+    assert list((tmp_path / "trace").rglob("*.xplane.pb"))
