@@ -48,12 +48,13 @@ def geometry_indices(points: jax.Array, length: jax.Array, cfg: ModelConfig):
     n = points.shape[0]
     k = cfg.angle_k
     valid = jnp.arange(n) < length  # (N,)
-    diff = points[None, :, :] - points[:, None, :]  # (N, N, 3) p_j - p_i
+    # coordinates one by one (3 arrays (N, N) of p_j - p_i): XLA's CPU backend reduces a minor axis of 3 poorly
+    dx, dy, dz = (points[None, :, i] - points[:, None, i] for i in range(3))
     if cfg.conventions == "reference":  # GeoTransformer's |p_i|^2 - 2 p_i.p_j + |p_j|^2 (diagonal not exactly 0)
         n2 = jnp.sum(jnp.square(points), axis=-1)
         sq = jnp.maximum(n2[:, None] - 2.0 * points @ points.T + n2[None, :], 0.0)
     else:
-        sq = jnp.sum(jnp.square(diff), axis=-1)  # (N, N)
+        sq = dx * dx + dy * dy + dz * dz  # (N, N)
     d_idx = jnp.sqrt(jnp.maximum(sq, 0.0)) / cfg.sigma_d  # (N, N)
     # k nearest real neighbours of each anchor, itself excluded
     cand = valid[None, :] & ~jnp.eye(n, dtype=bool)  # (N, N)
@@ -62,9 +63,12 @@ def geometry_indices(points: jax.Array, length: jax.Array, cfg: ModelConfig):
     top, knn = jax.lax.top_k(neg, kk)  # (N, k)
     a_valid = jnp.isfinite(top)  # (N, k)
     ref_vec = jnp.take(points, knn, axis=0) - points[:, None, :]  # (N, k, 3) p_x - p_i
-    cross = jnp.cross(ref_vec[:, None, :, :], diff[:, :, None, :])  # (N, N, k, 3)
-    sin = jnp.linalg.norm(cross, axis=-1)  # (N, N, k)
-    cos = jnp.sum(ref_vec[:, None, :, :] * diff[:, :, None, :], axis=-1)  # (N, N, k)
+    rx, ry, rz = (ref_vec[:, None, :, i] for i in range(3))  # (N, 1, k)
+    dx, dy, dz = dx[..., None], dy[..., None], dz[..., None]  # (N, N, 1)
+    cx, cy, cz = ry * dz - rz * dy, rz * dx - rx * dz, rx * dy - ry * dx  # (N, N, k) ref_vec x diff
+    sin = jnp.sqrt(cx * cx + cy * cy + cz * cz)  # (N, N, k)
+    cos = rx * dx + ry * dy + rz * dz  # (N, N, k)
+    cos = jnp.where(cos == 0, 0.0, cos)  # -0 (e.g. at p_j = p_i) as a sum's +0: arctan2(0, -0) would be 180 deg
     a_idx = jnp.arctan2(sin, cos) * (180.0 / math.pi / cfg.sigma_a)  # (N, N, k)
     if kk < k:  # clouds with fewer than k+1 points: pad with invalid neighbours
         a_idx = jnp.pad(a_idx, ((0, 0), (0, 0), (0, k - kk)))

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from gmonet_jax.config import ModelConfig
 from gmonet_jax.model import kpconv as kp
@@ -51,11 +52,12 @@ def layer_names(cfg: ModelConfig) -> list[str]:
     return [name for name, *_ in _stage_layers(cfg)]
 
 
-def layer_kernel_points(cfg: ModelConfig, index: int, radius: float) -> jax.Array:
-    """(K, 3) kernel points of encoder layer ``index``: the configured (imported) ones, else generated."""
+def layer_kernel_points(cfg: ModelConfig, index: int, radius: float) -> np.ndarray:
+    """(K, 3) float32 kernel points of encoder layer ``index``: the configured (imported) ones, else generated
+    (a constant of the traced network)."""
     if cfg.kernel_points:
-        return jnp.asarray(cfg.kernel_points[index], jnp.float32)
-    return jnp.asarray(kp.kernel_points(cfg.kernel_size, radius, cfg.kernel_seed))
+        return np.asarray(cfg.kernel_points[index], np.float32)
+    return kp.kernel_points(cfg.kernel_size, radius, cfg.kernel_seed)
 
 
 def init_encoder(key, cfg: ModelConfig) -> dict:
@@ -82,6 +84,7 @@ def encoder(params: dict, batch, cfg: ModelConfig, taps: dict | None = None) -> 
     pts = batch.points
     feats = jnp.where(masks[0][..., None], jnp.ones(pts[0].shape[:2] + (cfg.input_dim,), jnp.float32), 0.0)
     outs = []
+    shared = {}  # the layers of a level with the same kernel share its influences (kp.influences)
     for index, (name, _, _, s, strided) in enumerate(_stage_layers(cfg)):
         # a strided block at stage s convolves with the previous stage's radius on the subsampling indices
         r_stage = s - 1 if strided else s
@@ -93,10 +96,14 @@ def encoder(params: dict, batch, cfg: ModelConfig, taps: dict | None = None) -> 
         hood = kp.Neighbourhood(q_points=pts[s], s_points=pts[src], neighbors=nb, s_lengths=batch.lengths[:, src],
                                 s_mask=masks[src], q_mask=masks[s])
         kernel = kp.Kernel(kpts, sigma)
+        key = (s, strided, sigma, kpts.tobytes())
+        if key not in shared:
+            shared[key] = kp.influences(kernel, hood)
         if name == "conv0":
-            feats = kp.conv_block(params[name], kernel, cfg.group_norm, hood, feats, cfg.conventions)
+            feats = kp.conv_block(params[name], kernel, cfg.group_norm, hood, feats, cfg.conventions, shared[key])
         else:
-            feats = kp.residual_block(params[name], kernel, cfg.group_norm, hood, feats, strided, cfg.conventions)
+            feats = kp.residual_block(params[name], kernel, cfg.group_norm, hood, feats, strided, cfg.conventions,
+                                      shared[key])
         if taps is not None:
             taps[name] = feats
         if name in ("res0_1", f"res{s}_2"):  # last block of the stage

@@ -181,11 +181,27 @@ def kpconv(
         (entries >= s_length are padding); s_length: () int real support count; s_feats: (N, Cin).
     Returns (M, Cout).
     """
+    infl = kernel_influence(kpoints, sigma, q_points, s_points, neighbors, s_length)
+    return kpconv_from_influence(weights, infl, neighbors, s_length, s_feats, conventions)
+
+
+def kernel_influence(kpoints: jax.Array, sigma: float, q_points: jax.Array, s_points: jax.Array,
+                     neighbors: jax.Array, s_length: jax.Array) -> jax.Array:
+    """(M, H, K) linear influences max(0, 1 - |p_j - q_i - x_k| / sigma) of each query's neighbours on the
+    kernel points, 0 for padding neighbours (arguments as in :func:`kpconv`). Geometry only: layers of one
+    level with the same kernel share it (:func:`kpconv_from_influence`)."""
     valid = neighbors < s_length  # (M, H)
     nb_pts = gather_rows(s_points, neighbors) - q_points[:, None, :]  # (M, H, 3)
-    diff = nb_pts[:, :, None, :] - kpoints  # (M, H, K, 3)
-    dist = jnp.sqrt(jnp.sum(jnp.square(diff), axis=-1))  # (M, H, K)
-    infl = jnp.maximum(1.0 - dist / sigma, 0.0) * valid[..., None]  # (M, H, K)
+    # the squared distance as three (M, H, K) terms, one elementwise loop: XLA's CPU backend reduces a minor
+    # axis of 3 of an (M, H, K, 3) array poorly (docs/benchmarks.md, "Where the train step goes")
+    sq = sum(jnp.square(nb_pts[..., i : i + 1] - kpoints[:, i]) for i in range(3))  # (M, H, K)
+    return jnp.maximum(1.0 - jnp.sqrt(sq) / sigma, 0.0) * valid[..., None]
+
+
+def kpconv_from_influence(weights: jax.Array, infl: jax.Array, neighbors: jax.Array, s_length: jax.Array,
+                          s_feats: jax.Array, conventions: str = "masked") -> jax.Array:
+    """:func:`kpconv` on precomputed influences ``infl`` (M, H, K) (:func:`kernel_influence`)."""
+    valid = neighbors < s_length  # (M, H)
     nb_feats = gather_rows(s_feats, neighbors)  # (M, H, Cin)
     # Cheapest order: contract the neighbours first (M H K Cin), then one (K Cin, Cout) matmul.
     wf = jnp.einsum("mhk,mhc->mkc", infl, nb_feats)  # (M, K, Cin)
@@ -283,29 +299,39 @@ class Neighbourhood(NamedTuple):
     q_mask: jax.Array  # (2, M) bool
 
 
-def _kpconv2(p, kernel: Kernel, hood: Neighbourhood, feats, conventions="masked"):
-    """KPConv (+ bias) vmapped over the cloud axis: (2, N, C) support features -> (2, M, Cout)."""
-    # Rematerialised in the backward pass: the (M, H, Cin) gathered features and (M, H, K) influences are
-    # the largest activations of the backbone; recomputing them is cheaper than keeping them (peak memory).
-    f = jax.checkpoint(lambda w, q, sp, nb, sl, x: kpconv(w, kernel.points, kernel.sigma, q, sp, nb, sl, x,
-                                                          conventions))
-    y = jax.vmap(f, in_axes=(None, 0, 0, 0, 0, 0))(p["w"], hood.q_points, hood.s_points, hood.neighbors,
-                                                   hood.s_lengths, feats)
+def influences(kernel: Kernel, hood: Neighbourhood) -> jax.Array:
+    """(2, M, H, K) :func:`kernel_influence` of both clouds of ``hood`` for ``kernel``."""
+    return jax.vmap(kernel_influence, in_axes=(None, None, 0, 0, 0, 0))(
+        kernel.points, kernel.sigma, hood.q_points, hood.s_points, hood.neighbors, hood.s_lengths)
+
+
+def _kpconv2(p, kernel: Kernel, hood: Neighbourhood, feats, conventions="masked", infl=None):
+    """KPConv (+ bias) vmapped over the cloud axis: (2, N, C) support features -> (2, M, Cout). ``infl``: the
+    layer's :func:`influences` (computed here when None)."""
+    if infl is None:
+        infl = influences(kernel, hood)
+    # Rematerialised in the backward pass: the (M, H, Cin) gathered features are the largest activations of
+    # the backbone; regathering them is cheaper than keeping them (peak memory). The influences are an input
+    # (geometry, no gradient), so the backward reuses them instead of recomputing the distances.
+    f = jax.checkpoint(lambda w, a, nb, sl, x: kpconv_from_influence(w, a, nb, sl, x, conventions))
+    y = jax.vmap(f, in_axes=(None, 0, 0, 0, 0))(p["w"], infl, hood.neighbors, hood.s_lengths, feats)
     return y + p["b"] if "b" in p else y
 
 
-def conv_block(p, kernel: Kernel, groups, hood: Neighbourhood, feats, conventions="masked"):
-    """(2, N, Cin) support features -> (2, M, Cout) query features (KPConv + GN + LeakyReLU)."""
-    y = _kpconv2(p["kpconv"], kernel, hood, feats, conventions)
+def conv_block(p, kernel: Kernel, groups, hood: Neighbourhood, feats, conventions="masked", infl=None):
+    """(2, N, Cin) support features -> (2, M, Cout) query features (KPConv + GN + LeakyReLU); ``infl`` as in
+    :func:`_kpconv2`."""
+    y = _kpconv2(p["kpconv"], kernel, hood, feats, conventions, infl)
     return leaky_relu(group_norm(p["norm"], y, hood.q_mask, groups))
 
 
-def residual_block(p, kernel: Kernel, groups, hood: Neighbourhood, feats, strided: bool, conventions="masked"):
+def residual_block(p, kernel: Kernel, groups, hood: Neighbourhood, feats, strided: bool, conventions="masked",
+                   infl=None):
     """Residual block: (2, N, Cin) support features -> (2, M, Cout), padded rows 0; ``strided`` uses max-pooled
-    support features as the shortcut."""
+    support features as the shortcut; ``infl`` as in :func:`_kpconv2`."""
     s_mask, q_mask = hood.s_mask, hood.q_mask
     x = unary(p["unary1"], feats, s_mask, groups) if "unary1" in p else feats  # (2, N, mid)
-    x = _kpconv2(p["kpconv"], kernel, hood, x, conventions)  # (2, M, mid)
+    x = _kpconv2(p["kpconv"], kernel, hood, x, conventions, infl)  # (2, M, mid)
     x = leaky_relu(group_norm(p["norm"], x, q_mask, groups))
     x = unary(p["unary2"], x, q_mask, groups, relu=False)  # (2, M, Cout)
     if strided:

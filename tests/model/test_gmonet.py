@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from gmonet_jax.config import get_config
-from gmonet_jax.model import gmonet
+from gmonet_jax.model import attention, gmonet
+from gmonet_jax.model import kpconv as kp
 from tests.model.tiny_pyramid import cloud_levels, make_pyramid, random_pair
 
 CFG = get_config("test").model
@@ -168,3 +169,45 @@ def test_3dmatch_param_count_accounted():
                 - w_g_bias - key_bias - emb_bias - gn_cancelled - ot_alpha)
     assert ours == expected
     assert abs(ours - REFERENCE_PARAMS) / REFERENCE_PARAMS < 0.05
+
+
+def _plain_influence(kpoints, sigma, q_points, s_points, neighbors, s_length):
+    """KPConv's influences as first written: distances by a reduction over the coordinate axis."""
+    valid = neighbors < s_length
+    diff = (kp.gather_rows(s_points, neighbors) - q_points[:, None, :])[:, :, None, :] - kpoints
+    return jnp.maximum(1.0 - jnp.sqrt(jnp.sum(jnp.square(diff), axis=-1)) / sigma, 0.0) * valid[..., None]
+
+
+def _plain_geometry(points, length, cfg):
+    """attention.geometry_indices (masked conventions) as first written: jnp.cross and norms over the last axis."""
+    n = points.shape[0]
+    valid = jnp.arange(n) < length
+    diff = points[None, :, :] - points[:, None, :]
+    sq = jnp.sum(jnp.square(diff), axis=-1)
+    top, knn = jax.lax.top_k(jnp.where(valid[None, :] & ~jnp.eye(n, dtype=bool), -sq, -jnp.inf), cfg.angle_k)
+    ref_vec = jnp.take(points, knn, axis=0) - points[:, None, :]
+    sin = jnp.linalg.norm(jnp.cross(ref_vec[:, None, :, :], diff[:, :, None, :]), axis=-1)
+    cos = jnp.sum(ref_vec[:, None, :, :] * diff[:, :, None, :], axis=-1)
+    return (jnp.sqrt(sq) / cfg.sigma_d, jnp.arctan2(sin, cos) * (180.0 / np.pi / cfg.sigma_a), jnp.isfinite(top))
+
+
+def test_geometry_formulations_match_the_plain_ones(pair, monkeypatch):
+    """The network's outputs and gradients with its fast geometry (KPConv influences shared by the layers of a
+    level and written coordinate by coordinate; the embedding's distances and angles likewise) equal those with
+    the plain formulas, each layer computing its own influences."""
+    batch, _, params, out = pair
+    loss = lambda p: _toy_loss(gmonet.apply(p, batch, CFG), batch)
+    grads = jax.jit(jax.grad(loss))(params)
+    monkeypatch.setattr(kp, "influences", lambda kernel, hood: jax.vmap(
+        _plain_influence, in_axes=(None, None, 0, 0, 0, 0))(kernel.points, kernel.sigma, hood.q_points,
+                                                            hood.s_points, hood.neighbors, hood.s_lengths))
+    monkeypatch.setattr(attention, "geometry_indices", _plain_geometry)
+    plain = gmonet.apply(params, batch, CFG)
+    for name, x, y in zip(out._fields, out, plain, strict=True):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-6, err_msg=name)
+    plain_grads = jax.jit(jax.grad(loss))(params)
+    top = max(float(np.abs(np.asarray(g)).max()) for g in jax.tree.leaves(grads))
+    for (path, g), want in zip(jax.tree_util.tree_flatten_with_path(grads)[0], jax.tree.leaves(plain_grads),
+                               strict=True):
+        np.testing.assert_allclose(np.asarray(g), np.asarray(want), rtol=1e-4, atol=1e-6 * top,
+                                   err_msg=jax.tree_util.keystr(path))
