@@ -310,10 +310,10 @@ def _kpconv2(p, kernel: Kernel, hood: Neighbourhood, feats, conventions="masked"
     layer's :func:`influences` (computed here when None)."""
     if infl is None:
         infl = influences(kernel, hood)
-    # Rematerialised in the backward pass: the (M, H, Cin) gathered features are the largest activations of
-    # the backbone; regathering them is cheaper than keeping them (peak memory). The influences are an input
-    # (geometry, no gradient), so the backward reuses them instead of recomputing the distances.
-    f = jax.checkpoint(lambda w, a, nb, sl, x: kpconv_from_influence(w, a, nb, sl, x, conventions))
+    # No rematerialisation: the backward needs the influences (an input, shared by the level's layers) and the
+    # contracted (M, K, Cin) features, not the (M, H, Cin) gathered ones; recomputing the contraction cost time
+    # and saved no peak memory (compiled temp size of the encoder's gradient equal with and without)
+    f = lambda w, a, nb, sl, x: kpconv_from_influence(w, a, nb, sl, x, conventions)
     y = jax.vmap(f, in_axes=(None, 0, 0, 0, 0))(p["w"], infl, hood.neighbors, hood.s_lengths, feats)
     return y + p["b"] if "b" in p else y
 
