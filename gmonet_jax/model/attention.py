@@ -176,8 +176,15 @@ _cheb_tiled.defvjp(_cheb_tiled_fwd, _cheb_tiled_bwd)
 
 
 def _score_tile(q_t, coef_d, coef_a, xd, xa, av):
-    """q_t (H, R, dim) . r over one tile -> (H, R, C)."""
-    return jnp.einsum("hne,nme->hnm", q_t, _cheb_tile(coef_d, coef_a, xd, xa, av))
+    """q_t (H, R, dim) . r over one tile -> (H, R, C).
+
+    r = r_d + r_a (Eq. 1) is linear in the distance polynomials, so the distance half is q_t . (T(xd) coef_d)
+    = (q_t coef_d^T) . T(xd): the queries are projected onto the Md coefficients once per row, and each pair
+    costs Md MACs per head instead of Md x dim for r_d (the angle half, a max over neighbours, is not linear)."""
+    u = jnp.einsum("hne,me->hnm", q_t, coef_d)  # (H, R, Md)
+    s_d = jnp.einsum("hnm,ncm->hnc", u, _cheb_values(xd, coef_d.shape[0]))  # (H, R, C)
+    ra = _cheb_values(xa, coef_a.shape[0]) @ coef_a  # (R, C, k, dim)
+    return s_d + jnp.einsum("hne,nce->hnc", q_t, _max_over_neighbours(ra, av))
 
 
 def _tile_slices(xd, xa, av, i, j, tile):
@@ -223,10 +230,10 @@ def _score_tile_bwd(q_t, coef_d, coef_a, xd, xa, av, g_t):
     ra = jnp.where(av[:, None, :, None], ra, jnp.finfo(ra.dtype).min)
     mx = jnp.max(ra, axis=2)  # (R, C, dim)
     has = jnp.any(av, axis=1)[:, None, None]  # (R, 1, 1)
-    r = vd @ coef_d + jnp.where(has, mx, 0.0)  # (R, C, dim)
-    dq = jnp.einsum("hnm,nme->hne", g_t, r)  # (H, R, dim)
-    gr = jnp.einsum("hnm,hne->nme", g_t, q_t)  # (R, C, dim) cotangent of r
-    dcd = jnp.einsum("rcm,rcd->md", vd, gr)
+    gu = jnp.einsum("hnc,ncm->hnm", g_t, vd)  # (H, R, Md) cotangent of u = q_t coef_d^T (see _score_tile)
+    dq = jnp.einsum("hnc,nce->hne", g_t, jnp.where(has, mx, 0.0)) + gu @ coef_d  # (H, R, dim)
+    dcd = jnp.einsum("hnm,hne->me", gu, q_t)
+    gr = jnp.einsum("hnm,hne->nme", g_t, q_t)  # (R, C, dim) cotangent of the angle half r_a
     sel = (ra == mx[:, :, None, :]).astype(ra.dtype)  # (R, C, k, dim)
     w = sel / jnp.maximum(jnp.sum(sel, axis=2, keepdims=True), 1.0)
     dca = jnp.einsum("rcxm,rcxd->md", va, jnp.where(has[..., None], w * gr[:, :, None, :], 0.0))
