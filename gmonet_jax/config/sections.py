@@ -123,6 +123,10 @@ class ModelConfig(Replaceable):
     # "chebyshev": the projected sinusoid W^T sin(t) is evaluated through its Chebyshev interpolant on the
     # range of t (exact to float32 for t_max <= ~(nodes - 16) / 0.6); "exact": sinusoid then matmul.
     embed_method: str = rule("chebyshev", one_of("chebyshev", "exact"))
+    # "chebyshev": r (N, N, hidden_dim) of a cloud is built once and shared by the self-attention layers when it
+    # takes at most this many MiB (float32, padded N), else rebuilt tile by tile inside each layer's scores and
+    # never stored (memory O(N^2) instead of O(N^2 hidden_dim)); 0: never stored. Speed only: same values.
+    embed_share_mib: float = rule(256.0, NON_NEGATIVE)
     embed_nodes_d: int = rule(48, AT_LEAST_1)  # distance range t = delta / sigma_d up to ~50 (3DMatch: ~10 m)
     embed_nodes_a: int = rule(20, AT_LEAST_1)  # angle range t = rho / sigma_a in [0, 180 / sigma_a] (12 for 15 deg)
     # "gmonet": the decoder starts from [transformer output | sigmoid(coarse overlap)] and ends in fine_dim + 1

@@ -121,8 +121,7 @@ def _max_over_neighbours(ra: jax.Array, a_valid: jax.Array) -> jax.Array:
 def _cheb_tile(coef_d, coef_a, xd, xa, av):
     """One tile of Eq. (1) from Chebyshev coefficients: xd (R, C), xa (R, C, k), av (R, k) -> (R, C, dim)."""
     rd = _cheb_values(xd, coef_d.shape[0]) @ coef_d  # (R, C, dim)
-    ra = _cheb_values(xa, coef_a.shape[0]) @ coef_a  # (R, C, k, dim)
-    return rd + _max_over_neighbours(ra, av)
+    return rd + _angle_half(coef_a, xa, av)[0]
 
 
 def _tile_coords(t, nt, tile):
@@ -160,16 +159,34 @@ def _cheb_tiled_bwd(tile, res, g):
 
     def body(t, acc):
         i, j = _tile_coords(t, nt, tile)
-        xd_t = jax.lax.dynamic_slice(xd, (i, j), (tile, tile))
-        xa_t = jax.lax.dynamic_slice(xa, (i, j, 0), (tile, tile, xa.shape[2]))
-        av_t = jax.lax.dynamic_slice(av, (i, 0), (tile, av.shape[1]))
-        g_t = jax.lax.dynamic_slice(g, (i, j, 0), (tile, tile, g.shape[2]))
-        _, vjp = jax.vjp(lambda cd, ca: _cheb_tile(cd, ca, xd_t, xa_t, av_t), coef_d, coef_a)
-        dcd, dca = vjp(g_t)
-        return acc[0] + dcd, acc[1] + dca
+        xd_t, xa_t, av_t = _tile_slices(xd, xa, av, i, j, tile)
+        g_t = jax.lax.dynamic_slice(g, (i, j, 0), (tile, tile, g.shape[2]))  # (R, C, dim) cotangent of r
+        dcd = jnp.einsum("rcm,rce->me", _cheb_values(xd_t, coef_d.shape[0]), g_t)
+        return acc[0] + dcd, acc[1] + _angle_half_vjp(*_angle_half(coef_a, xa_t, av_t), g_t)
 
     dcd, dca = jax.lax.fori_loop(0, nt * nt, body, (jnp.zeros_like(coef_d), jnp.zeros_like(coef_a)))
     return dcd, dca, None, None, None, None
+
+
+def _angle_half(coef_a, xa, av):
+    """One tile's angle half r_a = max over valid neighbours x of T(xa_x) coef_a, with what its VJP needs:
+    (r_a (R, C, dim), (va (R, C, k, Ma), ra (R, C, k, dim) masked, mx (R, C, dim), has (R, 1, 1)))."""
+    va = _cheb_values(xa, coef_a.shape[0])  # (R, C, k, Ma)
+    ra = va @ coef_a  # (R, C, k, dim)
+    ra = jnp.where(av[:, None, :, None], ra, jnp.finfo(ra.dtype).min)
+    mx = jnp.max(ra, axis=2)  # (R, C, dim)
+    has = jnp.any(av, axis=1)[:, None, None]  # (R, 1, 1)
+    return jnp.where(has, mx, 0.0), (va, ra, mx, has)
+
+
+def _angle_half_vjp(r_a, saved, gr):
+    """d coef_a of one tile's angle half (:func:`_angle_half`) for the cotangent gr (R, C, dim) of r_a. The max
+    routes its cotangent to the arg-max neighbour, split evenly among ties (the rule ``jnp.max`` differentiates
+    with)."""
+    va, ra, mx, has = saved
+    sel = (ra == mx[:, :, None, :]).astype(ra.dtype)  # (R, C, k, dim)
+    w = sel / jnp.maximum(jnp.sum(sel, axis=2, keepdims=True), 1.0)
+    return jnp.einsum("rcxm,rcxd->md", va, jnp.where(has[..., None], w * gr[:, :, None, :], 0.0))
 
 
 _cheb_tiled.defvjp(_cheb_tiled_fwd, _cheb_tiled_bwd)
@@ -183,8 +200,7 @@ def _score_tile(q_t, coef_d, coef_a, xd, xa, av):
     costs Md MACs per head instead of Md x dim for r_d (the angle half, a max over neighbours, is not linear)."""
     u = jnp.einsum("hne,me->hnm", q_t, coef_d)  # (H, R, Md)
     s_d = jnp.einsum("hnm,ncm->hnc", u, _cheb_values(xd, coef_d.shape[0]))  # (H, R, C)
-    ra = _cheb_values(xa, coef_a.shape[0]) @ coef_a  # (R, C, k, dim)
-    return s_d + jnp.einsum("hne,nce->hnc", q_t, _max_over_neighbours(ra, av))
+    return s_d + jnp.einsum("hne,nce->hnc", q_t, _angle_half(coef_a, xa, av)[0])
 
 
 def _tile_slices(xd, xa, av, i, j, tile):
@@ -221,23 +237,15 @@ def _score_tile_bwd(q_t, coef_d, coef_a, xd, xa, av, g_t):
     """Closed-form VJP of ``_score_tile`` w.r.t. (q_t, coef_d, coef_a) for one tile (g_t (H, R, C)).
 
     Written out rather than ``jax.vjp``: autodiff of the tile (polynomial values, matmuls, masked max over
-    the k neighbours) ran ~10x slower than the forward tile on XLA CPU. The max routes its cotangent to the
-    arg-max neighbour, split evenly among ties (the rule ``jnp.max`` differentiates with).
+    the k neighbours) ran ~10x slower than the forward tile on XLA CPU.
     """
     vd = _cheb_values(xd, coef_d.shape[0])  # (R, C, Md)
-    va = _cheb_values(xa, coef_a.shape[0])  # (R, C, k, Ma)
-    ra = va @ coef_a  # (R, C, k, dim)
-    ra = jnp.where(av[:, None, :, None], ra, jnp.finfo(ra.dtype).min)
-    mx = jnp.max(ra, axis=2)  # (R, C, dim)
-    has = jnp.any(av, axis=1)[:, None, None]  # (R, 1, 1)
+    r_a, saved = _angle_half(coef_a, xa, av)  # (R, C, dim)
     gu = jnp.einsum("hnc,ncm->hnm", g_t, vd)  # (H, R, Md) cotangent of u = q_t coef_d^T (see _score_tile)
-    dq = jnp.einsum("hnc,nce->hne", g_t, jnp.where(has, mx, 0.0)) + gu @ coef_d  # (H, R, dim)
+    dq = jnp.einsum("hnc,nce->hne", g_t, r_a) + gu @ coef_d  # (H, R, dim)
     dcd = jnp.einsum("hnm,hne->me", gu, q_t)
     gr = jnp.einsum("hnm,hne->nme", g_t, q_t)  # (R, C, dim) cotangent of the angle half r_a
-    sel = (ra == mx[:, :, None, :]).astype(ra.dtype)  # (R, C, k, dim)
-    w = sel / jnp.maximum(jnp.sum(sel, axis=2, keepdims=True), 1.0)
-    dca = jnp.einsum("rcxm,rcxd->md", va, jnp.where(has[..., None], w * gr[:, :, None, :], 0.0))
-    return dq, dcd, dca
+    return dq, dcd, _angle_half_vjp(r_a, saved, gr)
 
 
 def _cheb_scores_bwd(tile, res, g):
@@ -266,10 +274,12 @@ _cheb_scores.defvjp(_cheb_scores_fwd, _cheb_scores_bwd)
 def geometric_scores(p: dict, points: jax.Array, length: jax.Array, cfg: ModelConfig):
     """A function qg (H, N, dim) -> (H, N, N), s[h, i, j] = qg[h, i] . r_ij with r of Eq. (1) for this cloud.
 
-    Chebyshev method: fused and tiled (r never stored; see ``_cheb_scores``). Exact method: r materialised
-    once and contracted. Padded i or j entries are junk or 0; mask them.
+    Chebyshev method: r built once tile by tile and contracted by each layer when it fits
+    ``cfg.embed_share_mib`` (:func:`shares_embedding`), else fused and tiled inside the scores (r never
+    stored; see ``_cheb_scores``). Exact method: r materialised once and contracted. Padded i or j entries are
+    junk or 0; mask them.
     """
-    if cfg.embed_method == "exact":
+    if cfg.embed_method == "exact" or shares_embedding(points.shape[0], cfg):
         r = geometric_embedding(p, points, length, cfg)  # (N, N, dim)
         return lambda qg: jnp.einsum("hne,nme->hnm", qg, r)
     g = _prepare(p, points, length, cfg)
@@ -282,6 +292,14 @@ def geometric_scores(p: dict, points: jax.Array, length: jax.Array, cfg: ModelCo
         return s[:, :n, :n]
 
     return scores
+
+
+def shares_embedding(n: int, cfg: ModelConfig) -> bool:
+    """Whether the chebyshev r (n, n, hidden_dim) of a cloud of n rows (padded) is stored once and shared by the
+    self-attention layers (``cfg.embed_share_mib``) rather than rebuilt inside each layer's fused scores."""
+    chunk = cfg.embed_chunk if 0 < cfg.embed_chunk < n else n
+    n_pad = -(-n // chunk) * chunk
+    return cfg.embed_method == "chebyshev" and n_pad * n_pad * cfg.hidden_dim * 4 <= cfg.embed_share_mib * 2**20
 
 
 def _prepare(p: dict, points: jax.Array, length: jax.Array, cfg: ModelConfig):

@@ -177,9 +177,11 @@ def test_chebyshev_tiled_embedding_gradients_match_exact():
         np.testing.assert_allclose(np.asarray(b), np.asarray(a), atol=1e-4 * scale, rtol=1e-3)
 
 
-def test_fused_scores_match_exact_with_gradients():
-    """geometric_scores: the fused tiled Chebyshev path (custom VJP) vs the materialised exact r, values and
-    gradients w.r.t. the embedding parameters and the projected queries."""
+@pytest.mark.parametrize("share_mib", [0.0, 64.0])
+def test_fused_scores_match_exact_with_gradients(share_mib):
+    """geometric_scores: the Chebyshev paths (custom VJPs) - fused in tiles inside the scores (share_mib 0) or
+    r built once in tiles and contracted (shared) - vs the materialised exact r, values and gradients w.r.t.
+    the embedding parameters and the projected queries."""
     rng = np.random.default_rng(7)
     n, budget, heads = 11, 16, CFG.num_heads
     pts = _padded(rng.uniform(0, 2, (n, 3)).astype(np.float32), budget)
@@ -188,7 +190,9 @@ def test_fused_scores_match_exact_with_gradients():
     p = att.init_embedding(jax.random.key(7), CFG)
 
     def loss(q, x, method):
-        s = att.geometric_scores(q, pts, jnp.int32(n), CFG.replace(embed_method=method, embed_chunk=8))(x)
+        cfg = CFG.replace(embed_method=method, embed_chunk=8, embed_share_mib=share_mib)
+        assert att.shares_embedding(budget, cfg) == (method == "chebyshev" and share_mib > 0)
+        s = att.geometric_scores(q, pts, jnp.int32(n), cfg)(x)
         return jnp.sum(s[:, :n, :n] * w)
 
     vg = jax.jit(jax.value_and_grad(loss, argnums=(0, 1)), static_argnums=2)
@@ -203,7 +207,8 @@ def test_fused_scores_match_exact_with_gradients():
 
 
 @pytest.mark.slow
-def test_fused_chebyshev_transformer_matches_exact_with_gradients():
+@pytest.mark.parametrize("share_mib", [0.0, 64.0])
+def test_fused_chebyshev_transformer_matches_exact_with_gradients(share_mib):
     """The fused tiled score path (r never stored, custom VJP) equals the exact, materialised one: outputs and
     gradients w.r.t. every transformer parameter, on clouds with padding."""
     rng = np.random.default_rng(6)
@@ -218,7 +223,7 @@ def test_fused_chebyshev_transformer_matches_exact_with_gradients():
     p = att.init_transformer(jax.random.key(6), CFG)
 
     def loss(q, method):
-        cfg = CFG.replace(embed_method=method, embed_chunk=8)
+        cfg = CFG.replace(embed_method=method, embed_chunk=8, embed_share_mib=share_mib)
         return jnp.sum(att.transformer(q, pts, feats, lengths, cfg) * w)
 
     vg = jax.jit(jax.value_and_grad(loss), static_argnums=1)
