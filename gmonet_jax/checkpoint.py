@@ -486,19 +486,28 @@ def _check_arrays(flat: dict[str, np.ndarray], path: Path) -> dict[str, np.ndarr
     return out
 
 
+def _read_export(path: Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """(arrays, embedded metadata) of an :func:`export_numpy` file; InputError naming ``path`` when unreadable."""
+    try:
+        with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as z:  # our handle: closed on any error
+            flat = {k: z[k] for k in z.files}
+    except (ValueError, OSError, EOFError, KeyError, zipfile.BadZipFile, zlib.error) as e:
+        raise InputError(f"{path}: not a readable .npz export ({type(e).__name__}: {_first_line(e)})") from None
+    if CONFIG_KEY not in flat:
+        raise InputError(f"{path}: no embedded config ({CONFIG_KEY}); not written by export_numpy")
+    try:
+        meta = json.loads(str(flat.pop(CONFIG_KEY)))
+    except ValueError as e:
+        raise InputError(f"{path}: unreadable embedded config ({_first_line(e)})") from None
+    if not isinstance(meta, dict):
+        raise InputError(f"{path}: unreadable embedded config (not a JSON object)")
+    return flat, meta
+
+
 def export_meta(path: str | Path) -> dict[str, Any]:
     """What an :func:`export_numpy` file records beside its config and parameter structure (``export_numpy``'s
     command stores ``step``, ``import_geotransformer`` ``imported_from``); {} for an export without any."""
-    path = require_file(path, "a .npz params export")
-    try:
-        with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as z:
-            if CONFIG_KEY not in z.files:
-                raise InputError(f"{path}: no embedded config ({CONFIG_KEY}); not written by export_numpy")
-            meta = json.loads(str(z[CONFIG_KEY]))
-    except (ValueError, OSError, EOFError, KeyError, zipfile.BadZipFile, zlib.error) as e:
-        raise InputError(f"{path}: not a readable .npz export ({type(e).__name__}: {_first_line(e)})") from None
-    if not isinstance(meta, dict):
-        raise InputError(f"{path}: unreadable embedded metadata (not a JSON object)")
+    _, meta = _read_export(require_file(path, "a .npz params export"))
     return {k: v for k, v in meta.items() if k not in ("config", "tree")}
 
 
@@ -509,15 +518,8 @@ def load_numpy(path: str | Path) -> tuple[Any, Config]:
     or a config this version cannot read - an unknown field, a value of the wrong type, one the config's validation
     refuses - gives :class:`InputError` naming the file and the array or field."""
     path = require_file(path, "a .npz params export", " (an orbax checkpoint folder is read without .npz)")
+    flat, meta = _read_export(path)
     try:
-        with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as z:  # our handle: closed on any error
-            flat = {k: z[k] for k in z.files}
-    except (ValueError, OSError, EOFError, KeyError, zipfile.BadZipFile, zlib.error) as e:
-        raise InputError(f"{path}: not a readable .npz export ({type(e).__name__}: {_first_line(e)})") from None
-    if CONFIG_KEY not in flat:
-        raise InputError(f"{path}: no embedded config ({CONFIG_KEY}); not written by export_numpy")
-    try:
-        meta = json.loads(str(flat.pop(CONFIG_KEY)))
         cfg = config_from_dict(meta["config"])
     except (ValueError, KeyError, TypeError, AttributeError) as e:
         raise InputError(f"{path}: unreadable embedded config ({_first_line(e)})") from None
