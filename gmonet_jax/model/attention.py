@@ -111,11 +111,17 @@ def _cheb_projection(p_lin: dict, t_max: jax.Array, m: int, dim: int) -> jax.Arr
     return jnp.asarray(d, jnp.float32) @ f  # (m, dim)
 
 
+def _masked_max(ra: jax.Array, a_valid: jax.Array):
+    """ra (R, C, k, dim), a_valid (R, k) -> (ra with invalid x at the float minimum, its max over x (R, C, dim),
+    whether the anchor has a valid x (R, 1, 1))."""
+    ra = jnp.where(a_valid[:, None, :, None], ra, jnp.finfo(ra.dtype).min)
+    return ra, jnp.max(ra, axis=2), jnp.any(a_valid, axis=1)[:, None, None]
+
+
 def _max_over_neighbours(ra: jax.Array, a_valid: jax.Array) -> jax.Array:
     """ra (R, C, k, dim), a_valid (R, k) -> (R, C, dim): max over valid x (0 if the anchor has none)."""
-    ra = jnp.where(a_valid[:, None, :, None], ra, jnp.finfo(ra.dtype).min)
-    ra = jnp.max(ra, axis=2)
-    return jnp.where(jnp.any(a_valid, axis=1)[:, None, None], ra, 0.0)
+    _, mx, has = _masked_max(ra, a_valid)
+    return jnp.where(has, mx, 0.0)
 
 
 def _cheb_tile(coef_d, coef_a, xd, xa, av):
@@ -172,10 +178,7 @@ def _angle_half(coef_a, xa, av):
     """One tile's angle half r_a = max over valid neighbours x of T(xa_x) coef_a, with what its VJP needs:
     (r_a (R, C, dim), (va (R, C, k, Ma), ra (R, C, k, dim) masked, mx (R, C, dim), has (R, 1, 1)))."""
     va = _cheb_values(xa, coef_a.shape[0])  # (R, C, k, Ma)
-    ra = va @ coef_a  # (R, C, k, dim)
-    ra = jnp.where(av[:, None, :, None], ra, jnp.finfo(ra.dtype).min)
-    mx = jnp.max(ra, axis=2)  # (R, C, dim)
-    has = jnp.any(av, axis=1)[:, None, None]  # (R, 1, 1)
+    ra, mx, has = _masked_max(va @ coef_a, av)  # (R, C, k, dim), (R, C, dim), (R, 1, 1)
     return jnp.where(has, mx, 0.0), (va, ra, mx, has)
 
 

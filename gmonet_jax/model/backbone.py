@@ -95,15 +95,14 @@ def encoder(params: dict, batch, cfg: ModelConfig, taps: dict | None = None) -> 
         nb = batch.subsampling[s - 1] if strided else batch.neighbors[s]
         hood = kp.Neighbourhood(q_points=pts[s], s_points=pts[src], neighbors=nb, s_lengths=batch.lengths[:, src],
                                 s_mask=masks[src], q_mask=masks[s])
-        kernel = kp.Kernel(kpts, sigma)
         key = (s, strided, sigma, kpts.tobytes())
         if key not in shared:
-            shared[key] = kp.influences(kernel, hood)
+            shared[key] = kp.influences(kp.Kernel(kpts, sigma), hood)
         if name == "conv0":
-            feats = kp.conv_block(params[name], kernel, cfg.group_norm, hood, feats, cfg.conventions, shared[key])
+            feats = kp.conv_block(params[name], shared[key], cfg.group_norm, hood, feats, cfg.conventions)
         else:
-            feats = kp.residual_block(params[name], kernel, cfg.group_norm, hood, feats, strided, cfg.conventions,
-                                      shared[key])
+            feats = kp.residual_block(params[name], shared[key], cfg.group_norm, hood, feats, strided,
+                                      cfg.conventions)
         if taps is not None:
             taps[name] = feats
         if name in ("res0_1", f"res{s}_2"):  # last block of the stage

@@ -305,11 +305,9 @@ def influences(kernel: Kernel, hood: Neighbourhood) -> jax.Array:
         kernel.points, kernel.sigma, hood.q_points, hood.s_points, hood.neighbors, hood.s_lengths)
 
 
-def _kpconv2(p, kernel: Kernel, hood: Neighbourhood, feats, conventions="masked", infl=None):
-    """KPConv (+ bias) vmapped over the cloud axis: (2, N, C) support features -> (2, M, Cout). ``infl``: the
-    layer's :func:`influences` (computed here when None)."""
-    if infl is None:
-        infl = influences(kernel, hood)
+def _kpconv2(p, infl: jax.Array, hood: Neighbourhood, feats, conventions="masked"):
+    """KPConv (+ bias) vmapped over the cloud axis: (2, N, C) support features -> (2, M, Cout); ``infl``: the
+    layer's kernel :func:`influences` on ``hood`` (2, M, H, K)."""
     # No rematerialisation: the backward needs the influences (an input, shared by the level's layers) and the
     # contracted (M, K, Cin) features, not the (M, H, Cin) gathered ones; recomputing the contraction cost time
     # and saved no peak memory (compiled temp size of the encoder's gradient equal with and without)
@@ -318,20 +316,19 @@ def _kpconv2(p, kernel: Kernel, hood: Neighbourhood, feats, conventions="masked"
     return y + p["b"] if "b" in p else y
 
 
-def conv_block(p, kernel: Kernel, groups, hood: Neighbourhood, feats, conventions="masked", infl=None):
+def conv_block(p, infl: jax.Array, groups, hood: Neighbourhood, feats, conventions="masked"):
     """(2, N, Cin) support features -> (2, M, Cout) query features (KPConv + GN + LeakyReLU); ``infl`` as in
     :func:`_kpconv2`."""
-    y = _kpconv2(p["kpconv"], kernel, hood, feats, conventions, infl)
+    y = _kpconv2(p["kpconv"], infl, hood, feats, conventions)
     return leaky_relu(group_norm(p["norm"], y, hood.q_mask, groups))
 
 
-def residual_block(p, kernel: Kernel, groups, hood: Neighbourhood, feats, strided: bool, conventions="masked",
-                   infl=None):
+def residual_block(p, infl: jax.Array, groups, hood: Neighbourhood, feats, strided: bool, conventions="masked"):
     """Residual block: (2, N, Cin) support features -> (2, M, Cout), padded rows 0; ``strided`` uses max-pooled
     support features as the shortcut; ``infl`` as in :func:`_kpconv2`."""
     s_mask, q_mask = hood.s_mask, hood.q_mask
     x = unary(p["unary1"], feats, s_mask, groups) if "unary1" in p else feats  # (2, N, mid)
-    x = _kpconv2(p["kpconv"], kernel, hood, x, conventions, infl)  # (2, M, mid)
+    x = _kpconv2(p["kpconv"], infl, hood, x, conventions)  # (2, M, mid)
     x = leaky_relu(group_norm(p["norm"], x, q_mask, groups))
     x = unary(p["unary2"], x, q_mask, groups, relu=False)  # (2, M, Cout)
     if strided:
