@@ -59,7 +59,8 @@ def prepared_step(cfg, batch, at_step: int):
     return compiled, state, dev_batch, time.perf_counter() - t0, time.process_time() - c0
 
 
-def time_variant(cfg, batch, repeats: int, at_step: int) -> dict[str, float]:
+def time_variant(cfg, batch, repeats: int, at_step: int) -> tuple[dict[str, float], tuple]:
+    """(timings, (compiled step, its state after the timed steps, device batch) for a trace)."""
     compiled, state, dev_batch, compile_s, compile_cpu = prepared_step(cfg, batch, at_step)
     times, cpus = [], []
     for _ in range(repeats + 1):  # the first run warms up buffers
@@ -68,8 +69,9 @@ def time_variant(cfg, batch, repeats: int, at_step: int) -> dict[str, float]:
         jax.block_until_ready(state)
         times.append(time.perf_counter() - t0)
         cpus.append(time.process_time() - c0)
-    return {"compile_s": compile_s, "compile_cpu_s": compile_cpu, "step_s": float(np.median(times[1:])),
-            "step_cpu_s": float(np.median(cpus[1:])), "loss": float(np.asarray(m.loss)[0])}
+    return ({"compile_s": compile_s, "compile_cpu_s": compile_cpu, "step_s": float(np.median(times[1:])),
+             "step_cpu_s": float(np.median(cpus[1:])), "loss": float(np.asarray(m.loss)[0])},
+            (compiled, state, dev_batch))
 
 
 def time_stages(cfg, source, ladder, repeats: int) -> list[dict]:
@@ -109,11 +111,10 @@ def print_stages(rows: list[dict], step_s: float) -> None:
     print(f"{'sum of the device stages':<46}{1000 * total:>11.0f}{'':>12}{'':>8}   whole step {1000 * step_s:.0f} ms")
 
 
-def write_trace(cfg, batch, at_step: int, folder: Path) -> None:
-    """A jax.profiler trace of two full steps (after one untraced) in ``folder``."""
-    compiled, state, dev_batch, _, _ = prepared_step(cfg, batch, at_step)
-    state, _ = compiled(state, dev_batch)
-    jax.block_until_ready(state)
+def write_trace(step, folder: Path) -> None:
+    """A jax.profiler trace of two full steps in ``folder``; ``step``: (compiled step, state, device batch) of a
+    :func:`time_variant` (already run, so nothing compiles or warms up inside the trace)."""
+    compiled, state, dev_batch = step
     folder.mkdir(parents=True, exist_ok=True)
     with jax.profiler.trace(str(folder)):
         for i in range(2):
@@ -156,8 +157,9 @@ def main(argv=None) -> int:
                      ("no_fgmo", cfg.replace(loss=cfg.loss.replace(use_mbm=False)))]
     at = solvers_running_step(cfg) if args.at_step is None else args.at_step
     results["at_step"] = at
+    steps = {}
     for name, c in variants:
-        results["variants"][name] = time_variant(c, batch, args.repeats, at)
+        results["variants"][name], steps[name] = time_variant(c, batch, args.repeats, at)
     v = results["variants"]
     full, base = v["full"], v["no_solvers"]
     results["solver_share"] = max(0.0, (full["step_s"] - base["step_s"]) / full["step_s"])
@@ -168,7 +170,7 @@ def main(argv=None) -> int:
     if args.stages:
         results["stages"] = time_stages(cfg, source, ladder, args.repeats)
     if args.profile is not None:
-        write_trace(cfg, batch, at, args.profile)
+        write_trace(steps["full"], args.profile)
         results["trace"] = str(args.profile)
     print(f"train step on {pair.name} ({cfg.name} preset, at step {at}), ref points per level "
           f"{lengths[0].tolist()}, budget {list(batch.budget())}")

@@ -13,6 +13,7 @@ the sum of the stages differs from the step; ``bench_train`` prints both.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -37,10 +38,17 @@ class Stage:
     const: Any
     differentiable: bool = True
 
+    @functools.cached_property
+    def _compiled(self) -> Callable[[Any, Any], Any]:
+        return jax.jit(self.fn)
+
+    def outputs(self) -> Any:
+        """The stage's outputs (the next stages' inputs), by the same compiled call :meth:`forward` times."""
+        return self._compiled(self.diff, self.const)
+
     def forward(self) -> Callable[[], Any]:
-        """The compiled forward on this stage's inputs (a call with no arguments)."""
-        f = jax.jit(lambda d, c: _floats(self.fn(d, c)))
-        return lambda: f(self.diff, self.const)
+        """The compiled forward on this stage's inputs (a call with no arguments) -> its float outputs."""
+        return lambda: _floats(self.outputs())
 
     def forward_backward(self) -> Callable[[], Any]:
         """The compiled forward and VJP (cotangent ones on every float output), gradients of ``diff``."""
@@ -79,15 +87,15 @@ def train_stages(cfg: Config, params: dict, batch, key: jax.Array, grads_like: A
     mc = cfg.model
     cl = mc.num_stages - 1
     enc = Stage("encoder (KPConv)", lambda p, b: backbone.encoder(p, b, mc), params["encoder"], batch)
-    skips = jax.jit(enc.fn)(enc.diff, enc.const)
+    skips = enc.outputs()
     tr = Stage("geometric transformer",
                lambda d, c: attention.transformer(d[0], c[0], d[1], c[1], mc),
                (params["transformer"], skips[cl]), (batch.points[cl], batch.lengths[:, cl]))
-    coarse = jax.jit(tr.fn)(tr.diff, tr.const)
+    coarse = tr.outputs()
     rest = {k: v for k, v in params.items() if k not in ("encoder", "transformer")}
     dec = Stage("overlap heads + decoder",
                 lambda d, b: gmonet.decode(d[0], b, d[1], d[2], mc), (rest, coarse, skips), batch)
-    out = jax.jit(dec.fn)(dec.diff, dec.const)
+    out = dec.outputs()
     floats, others = _split_outputs(out)
     mass = losses.transported_mass(batch.patch_overlap, out.coarse_mask[0], out.coarse_mask[1],
                                    cfg.loss.circle_pos_threshold)
