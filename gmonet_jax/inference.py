@@ -12,6 +12,7 @@ logged in one line and kept for every later pair, so one network shape serves th
 
 from __future__ import annotations
 
+import functools
 import logging
 import os
 import time
@@ -20,7 +21,6 @@ from pathlib import Path
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from gmonet_jax.checkpoint import load_params, param_shapes
@@ -28,6 +28,7 @@ from gmonet_jax.config import Config, with_learned_eval
 from gmonet_jax.data.batch import PairSample
 from gmonet_jax.data.loader import make_batch
 from gmonet_jax.data.pyramid import calibrate_neighbor_limits
+from gmonet_jax.executables import Executables
 from gmonet_jax.model import gmonet
 from gmonet_jax.registration.device import register_lgr
 from gmonet_jax.registration.estimators import Description, Registration, lgr_registration
@@ -36,11 +37,18 @@ from gmonet_jax.registration.lgr.config import LGRConfig
 
 _apply = jax.jit(gmonet.apply, static_argnames=("config",))
 
+
+@functools.partial(jax.jit, static_argnames=("fine_level",))
+def _register_lgr(outputs, patches, lengths, config: LGRConfig, *, fine_level: int):
+    return register_lgr(outputs, patches, lengths, fine_level, config)
+
+
 logger = logging.getLogger(__name__)
 
 #: ``$GMONET_COMPILATION_CACHE``: the folder of the persistent compilation cache, or one of these to turn it off
 CACHE_ENV, CACHE_OFF = "GMONET_COMPILATION_CACHE", ("0", "off", "false", "no", "")
 _cache_folder: list[Path | None] = []  # set once per process by use_compilation_cache
+_executables: list[Executables] = []  # the network's and LGR's compiled executables (same folder, "executables/")
 
 
 def use_compilation_cache(folder: str | Path | None = None) -> Path | None:
@@ -49,7 +57,10 @@ def use_compilation_cache(folder: str | Path | None = None) -> Path | None:
     new scans pays no compile). ``folder``: default ``$GMONET_COMPILATION_CACHE``, else
     ``<$GMONET_CACHE or ~/.cache/gmonet_jax>/xla``; ``GMONET_COMPILATION_CACHE=off`` turns it off. A cache folder
     the user set for JAX itself (``JAX_COMPILATION_CACHE_DIR`` / ``jax_compilation_cache_dir``) is kept. Returns
-    the folder in use, None when off."""
+    the folder in use, None when off. Inside it ``executables/`` keeps the network's and LGR's compiled
+    executables (:mod:`gmonet_jax.executables`), so the next process neither traces nor lowers them; every
+    compile of the process is cached, however short (``jax_persistent_cache_min_compile_time_secs = 0``: the
+    small eager computations of a registration add up to a second)."""
     if _cache_folder:
         return _cache_folder[0]
     env = os.environ.get(CACHE_ENV)
@@ -68,8 +79,17 @@ def use_compilation_cache(folder: str | Path | None = None) -> Path | None:
         except OSError as e:  # a read-only home: compile every time, say so once
             logger.warning(f"no persistent compilation cache ({chosen}: {e.strerror}); every process compiles anew")
             chosen = None
+    if chosen is not None:
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     _cache_folder.append(chosen)
+    _executables.append(Executables(None if chosen is None else chosen / "executables"))
     return chosen
+
+
+def executables() -> Executables:
+    """The process's :class:`Executables` (in the compilation cache's folder; memory only when it is off)."""
+    use_compilation_cache()
+    return _executables[0]
 
 
 class NetworkDescriber:
@@ -77,7 +97,7 @@ class NetworkDescriber:
 
     def __init__(self, params: Any, cfg: Config, ladder=None):
         use_compilation_cache()
-        self.params = jax.tree.map(jnp.asarray, params)
+        self.params = jax.device_put(params)
         self.cfg = cfg
         self.ladder = ladder
 
@@ -95,9 +115,9 @@ class NetworkDescriber:
     def _device_outputs(self, sample: PairSample):
         if not self.cfg.data.neighbor_limits:
             self._calibrate_limits(sample)
-        batch = jax.tree.map(jnp.asarray, make_batch(sample, self.cfg.data, training=False, seed=0, epoch=0,
+        batch = jax.device_put(make_batch(sample, self.cfg.data, training=False, seed=0, epoch=0,
                                                      ladder=self.ladder))
-        return _apply(self.params, batch, self.cfg.model), batch
+        return executables()("gmonet.apply", _apply, (self.params, batch), {"config": self.cfg.model}), batch
 
     def register_lgr(self, sample: PairSample, eval_cfg=None) -> tuple[Registration, float, float]:
         """Network + local-to-global registration on device for one pair: (registration, seconds of the network
@@ -123,7 +143,8 @@ class NetworkDescriber:
         estimated = []
         for out, batch, describe_s in described:
             t0 = time.perf_counter()
-            res, corr = register_lgr(out, batch.patches, batch.lengths, self.cfg.model.fine_level, config)
+            res, corr = executables()("register_lgr", _register_lgr, (out, batch.patches, batch.lengths, config),
+                                      {"fine_level": self.cfg.model.fine_level})
             res, corr = jax.device_get((res, corr))
             estimated.append((res, corr, describe_s, time.perf_counter() - t0))
         return [(lgr_registration(res, corr), describe_s, lgr_s) for res, corr, describe_s, lgr_s in estimated]
@@ -144,10 +165,15 @@ def outputs_description(out) -> Description:
     return network_description(rp, rf, ro, sp, sf, so)
 
 
+@functools.lru_cache(maxsize=8)
+def _expected_shapes(model_cfg) -> dict:
+    return param_shapes(jax.eval_shape(lambda: gmonet.init_params(jax.random.PRNGKey(0), model_cfg)))
+
+
 def check_params_match(params: Any, cfg: Config, source: str = "checkpoint") -> None:
     """Raise ValueError naming the first parameter whose shape differs from what ``cfg.model`` builds."""
 
-    expected = param_shapes(jax.eval_shape(lambda: gmonet.init_params(jax.random.PRNGKey(0), cfg.model)))
+    expected = _expected_shapes(cfg.model)
     got = param_shapes(params)
     missing = sorted(set(expected) - set(got))
     extra = sorted(set(got) - set(expected))

@@ -245,7 +245,7 @@ def test_empty_neighbor_limits_are_calibrated_on_the_first_pair(monkeypatch, cap
 
     cfg = get_config("test")
     cfg = cfg.replace(data=cfg.data.replace(neighbor_limits=()))
-    monkeypatch.setattr(inference, "_apply", lambda params, batch, config: "outputs")
+    monkeypatch.setattr(inference, "executables", lambda: lambda name, fn, args, static: "outputs")
     describer = inference.NetworkDescriber({}, cfg)
     pairs = [PairSample(*make_pair(seed, n=800), {"scene": "s", "ref_id": 0, "src_id": 1, "index": seed})
              for seed in (1, 2)]

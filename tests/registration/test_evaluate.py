@@ -239,10 +239,16 @@ def test_network_describer_chunk_runs_every_network_call_before_lgr(monkeypatch)
     describer = inference.NetworkDescriber(params, cfg)
     single = [describer.register_lgr(s) for s in pairs]
     calls = []
-    net, lgr = inference.NetworkDescriber._device_outputs, inference.register_lgr
+    net, exe = inference.NetworkDescriber._device_outputs, inference.executables()
     monkeypatch.setattr(inference.NetworkDescriber, "_device_outputs",
                         lambda self, s: calls.append("network") or net(self, s))
-    monkeypatch.setattr(inference, "register_lgr", lambda *a: calls.append("lgr") or lgr(*a))
+
+    def recording(name, fn, args, static=None):  # LGR runs through the process's executables
+        if name == "register_lgr":
+            calls.append("lgr")
+        return exe(name, fn, args, static)
+
+    monkeypatch.setattr(inference, "executables", lambda: recording)
     chunk = describer.register_lgr_chunk(pairs)
     assert calls == ["network", "network", "lgr", "lgr"]
     for (reg, d_s, e_s), (ref, _, _) in zip(chunk, single, strict=True):

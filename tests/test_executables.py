@@ -1,0 +1,55 @@
+"""executables: compiled executables stored under a key of name, shapes, statics and environment; unreadable
+entries are compiled again. (A new process reading them back: tests/test_inference.py.)"""
+
+from __future__ import annotations
+
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from gmonet_jax.executables import Executables
+
+
+@partial(jax.jit, static_argnames=("power",))
+def _f(x, y, *, power: int):
+    return {"p": x**power @ y, "s": jnp.linalg.svd(y)[1]}  # an SVD: LAPACK's kernels in the executable
+
+
+def test_store_read_back_and_keys(tmp_path):
+    x, y = jnp.arange(12.0).reshape(3, 4) / 10, jnp.eye(4) + 0.5
+    first = Executables(tmp_path)
+    got = first("f", _f, (x, y), {"power": 2})
+    want = _f(x, y, power=2)
+    np.testing.assert_allclose(got["p"], want["p"], rtol=1e-6)
+    assert (first.hits, first.compiled) == (0, 1)
+    first("f", _f, (x, y), {"power": 2})  # in memory: no new compile, no read
+    assert (first.hits, first.compiled) == (0, 1) and len(list(tmp_path.glob("*.exe"))) == 1
+
+    second = Executables(tmp_path)  # a fresh object reads the stored executable
+    np.testing.assert_allclose(second("f", _f, (x, y), {"power": 2})["s"], want["s"], rtol=1e-6)
+    assert (second.hits, second.compiled) == (1, 0)
+    second("f", _f, (x, y), {"power": 3})  # another static value, another shape, another name: new keys
+    second("f", _f, (x[:2], y), {"power": 2})
+    second("g", _f, (x, y), {"power": 2})
+    assert second.compiled == 3 and len(list(tmp_path.glob("*.exe"))) == 4
+
+
+def test_an_unreadable_entry_is_compiled_again(tmp_path):
+    x, y = jnp.ones((2, 3)), jnp.eye(3)
+    Executables(tmp_path)("f", _f, (x, y), {"power": 1})
+    (path,) = tmp_path.glob("*.exe")
+    path.write_bytes(path.read_bytes()[:100])  # truncated
+    again = Executables(tmp_path)
+    np.testing.assert_allclose(again("f", _f, (x, y), {"power": 1})["p"], x @ y)
+    assert (again.hits, again.compiled) == (0, 1)
+    assert len(path.read_bytes()) > 100  # replaced by a whole one
+    assert not list(tmp_path.glob(".*.tmp"))
+
+
+def test_memory_only():
+    cache = Executables(None)
+    x = jnp.ones((2, 2))
+    np.testing.assert_allclose(cache("f", _f, (x, x), {"power": 1})["p"], x @ x)
+    assert cache.folder is None and cache.compiled == 1
