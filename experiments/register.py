@@ -95,6 +95,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--estimator", choices=ESTIMATOR_NAMES, default="ransac",
                    help="ransac (default): sampled interest points + Open3D RANSAC; lgr: local-to-global "
                         "registration on the device from groups of length-consistent fine matches (needs --checkpoint)")
+    p.add_argument("--rotation-search", type=int, choices=(1, 24, 60), default=None, metavar="K",
+                   help="with --estimator lgr: also register SRC turned by each of the K = 24 (a cube's) or 60 (an "
+                        "icosahedron's) rotations and keep the estimate with the most LGR inliers - for scans in "
+                        "arbitrary frames, K network calls (1: off; default: the checkpoint's eval.rotation_search)")
     p.add_argument("--seed", type=nonneg_int, default=0, help="seed of sampling and RANSAC (default 0)")
     p.add_argument("--src-scale", type=positive_float, default=1.0,
                    help="multiply SRC coordinates by this (e.g. 0.001 for mm)")
@@ -180,7 +184,7 @@ def main(argv: list[str] | None = None) -> np.ndarray:
             ransac_n=args.ransac_n, mutual=args.mutual, min_inliers=args.min_inliers, min_fitness=args.min_fitness,
             min_inlier_ratio=args.min_inlier_ratio, min_spread=args.min_spread,
             ignore_scale_mismatch=args.ignore_scale_mismatch, names=(f"SRC {args.src}", f"REF {args.ref}"),
-            estimator=args.estimator)
+            estimator=args.estimator, rotation_search=args.rotation_search)
     except ValueError as e:
         message = str(e)
         if message.startswith("scale mismatch"):

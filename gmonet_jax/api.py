@@ -195,7 +195,8 @@ def register(source: Any, target: Any, *, checkpoint: str | Path | None = None, 
              mutual: bool = False, min_inliers: int | None = None, min_fitness: float | None = None,
              min_inlier_ratio: float | None = None, min_spread: float | None = None,
              ignore_scale_mismatch: bool = False,
-             names: tuple[str, str] = ("source", "target"), estimator: str = "ransac") -> RegistrationResult:
+             names: tuple[str, str] = ("source", "target"), estimator: str = "ransac",
+             rotation_search: int | None = None) -> RegistrationResult:
     """Estimate the rigid transform that maps ``source`` onto ``target``.
 
     Features: FPFH at ``voxel`` when no ``checkpoint`` is given, else the network (an orbax checkpoint or a
@@ -204,7 +205,10 @@ def register(source: Any, target: Any, *, checkpoint: str | Path | None = None, 
     n = 3, 50,000 iterations). ``icp``: point-to-point ICP refinement on the full clouds.
     ``estimator="lgr"``: local-to-global registration on the device (groups of length-consistent fine matches,
     ``eval.lgr_grouping``) instead of sampling + RANSAC (needs a checkpoint; ``samples``, ``mutual`` and the RANSAC
-    settings then do not apply; the preset's ``eval.lgr_*`` settings do).
+    settings then do not apply; the preset's ``eval.lgr_*`` settings do). ``rotation_search`` (LGR only; None:
+    the config's ``eval.rotation_search``, 1 = off): also register the source turned by each of the 24 or 60
+    rotations of a cube's / icosahedron's rotation group and keep the estimate with the most LGR inliers - for
+    scans in arbitrary frames (that many network calls).
 
     ``found`` is False (with ``failure``) when the estimator found no hypothesis or its estimate fails the same
     acceptance test whatever the estimator (``registration.acceptance``, at ``distance``, default the preset's
@@ -220,7 +224,10 @@ def register(source: Any, target: Any, *, checkpoint: str | Path | None = None, 
         voxel=voxel, samples=samples, icp=icp, seed=seed, distance=distance, iterations=iterations,
         ransac_n=ransac_n, mutual=mutual, min_inliers=min_inliers, min_inlier_ratio=min_inlier_ratio,
         min_spread=min_spread, min_fitness=min_fitness, ignore_scale_mismatch=ignore_scale_mismatch,
-        estimator=estimator))
+        estimator=estimator, rotation_search=rotation_search))
+    if rotation_search not in (None, 1) and estimator != "lgr":
+        raise InputError(f"rotation_search={rotation_search} needs estimator='lgr' (the search runs the network and "
+                         f"LGR on every turned copy of the source), got estimator={estimator!r}")
     if ESTIMATORS[estimator].needs_network and checkpoint is None:
         raise InputError(f"estimator {estimator!r} needs a checkpoint (the network's outputs on the device); FPFH "
                          "has none")
@@ -248,7 +255,11 @@ def register(source: Any, target: Any, *, checkpoint: str | Path | None = None, 
     overrides = {k: v for k, v in (("distance", distance), ("iterations", iterations), ("ransac_n", ransac_n))
                  if v is not None}
     settings = RansacSettings.from_eval(cfg.eval, **overrides)
-    est = make_estimator(estimator, cfg.eval.replace(mutual=mutual), settings)
+    search = cfg.eval.rotation_search if rotation_search is None or estimator != "lgr" else rotation_search
+    try:
+        est = make_estimator(estimator, cfg.eval.replace(mutual=mutual, rotation_search=search), settings)
+    except ValueError as e:  # a config whose rotation search needs LGR, registered with RANSAC
+        raise InputError(f"{e} (give estimator='lgr', or rotation_search=1)") from None
     acceptance = Acceptance.from_eval(cfg.eval, distance, min_inliers=min_inliers,
                                       min_inlier_ratio=min_inlier_ratio, min_spread=min_spread,
                                       min_fitness=min_fitness)

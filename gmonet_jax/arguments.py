@@ -33,7 +33,7 @@ class Rule:
     maximum: float | None = None
     exclusive_min: bool = False
     optional: bool = False
-    choices: tuple[str, ...] = ()
+    choices: tuple = ()
     meaning: str = ""
 
     def describe(self) -> str:
@@ -102,6 +102,7 @@ REGISTER_RULES: dict[str, Rule] = {
     "min_fitness": Rule("float", 0, 1, optional=True),
     "ignore_scale_mismatch": Rule("bool"),
     "estimator": Rule("choice", choices=ESTIMATOR_NAMES),
+    "rotation_search": Rule("choice", choices=(1, 24, 60), optional=True),
 }
 
 

@@ -67,6 +67,46 @@ def random_rotation(rng: np.random.Generator, max_angle: float = 2 * np.pi) -> n
     return euler_zyx_to_rotation(rng.uniform(0.0, max_angle, size=3))
 
 
+def axis_angle_rotation(axis: np.ndarray, angle: float) -> np.ndarray:
+    """(3, 3) rotation by ``angle`` (radians) about ``axis`` (any length > 0), Rodrigues' formula."""
+    k = np.asarray(axis, np.float64) / np.linalg.norm(axis)
+    kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + np.sin(angle) * kx + (1.0 - np.cos(angle)) * kx @ kx
+
+
+#: the rotation groups :func:`rotation_group` builds: order -> generators (the octahedron's 4- and 3-fold axes,
+#: the icosahedron's 5- and 3-fold axes)
+_GOLDEN = (1.0 + 5.0**0.5) / 2.0
+_GROUP_GENERATORS = {
+    1: (),
+    24: (((0.0, 0.0, 1.0), np.pi / 2), ((1.0, 1.0, 1.0), 2 * np.pi / 3)),
+    60: (((0.0, 1.0, _GOLDEN), 2 * np.pi / 5), ((1.0, 1.0, 1.0), 2 * np.pi / 3)),
+}
+ROTATION_GROUP_ORDERS = tuple(_GROUP_GENERATORS)
+
+
+def rotation_group(order: int) -> np.ndarray:
+    """(order, 3, 3) float64: the finite rotation group of that order - 1 (the identity), 24 (the cube's
+    rotations: every rotation lies within 62.8 degrees of one) or 60 (the icosahedron's: within 44.5 degrees);
+    the identity first, the rest in a fixed order."""
+    if order not in _GROUP_GENERATORS:
+        raise ValueError(f"rotation group order must be one of {list(ROTATION_GROUP_ORDERS)}, got {order}")
+    gens = [axis_angle_rotation(np.asarray(a), t) for a, t in _GROUP_GENERATORS[order]]
+    group, frontier = [np.eye(3)], [np.eye(3)]
+    while frontier and len(group) <= order:  # closure under the generators, breadth first (a fixed order)
+        new = []
+        for g in frontier:
+            for h in gens:
+                m = h @ g
+                if min(np.abs(m - e).max() for e in group + new) > 1e-6:
+                    new.append(m)
+        group += new
+        frontier = new
+    if len(group) != order:  # a wrong generator table: never silently a different set
+        raise AssertionError(f"the generators closed to {len(group)} rotations, not {order}")
+    return np.stack(group)
+
+
 def rotation_to_quaternion(rot: np.ndarray) -> np.ndarray:
     """(3, 3) rotation -> unit quaternion (w, x, y, z) with w >= 0 (Shepperd's method)."""
     m = np.asarray(rot, dtype=np.float64)

@@ -28,7 +28,9 @@ from gmonet_jax.config import Config, with_learned_eval
 from gmonet_jax.data.batch import PairSample
 from gmonet_jax.data.loader import make_batch
 from gmonet_jax.data.pyramid import calibrate_neighbor_limits
+from gmonet_jax.data.sources import turn_source
 from gmonet_jax.executables import Executables
+from gmonet_jax.geometry import rotation_group
 from gmonet_jax.model import gmonet
 from gmonet_jax.registration.device import register_lgr
 from gmonet_jax.registration.estimators import Description, Registration, lgr_registration
@@ -132,8 +134,30 @@ class NetworkDescriber:
         """:meth:`register_lgr` of several pairs: every pair's network call first, then LGR on each, one after
         another. The results are those of :meth:`register_lgr`; the LGR seconds are LGR's own: the network
         releases its temporary memory after its outputs are ready (on XLA's CPU backend an unmap of ~170 MB on a
-        runtime thread), which slows whatever runs next - here the next pair's network call."""
-        config = LGRConfig.from_eval(with_learned_eval(eval_cfg or self.cfg.eval, self.cfg.eval))
+        runtime thread), which slows whatever runs next - here the next pair's network call.
+
+        ``eval.rotation_search`` K > 1: each pair's source is turned by each of the K rotations of
+        ``geometry.rotation_group(K)`` (about its centroid), the network and LGR run on every turned copy (the K
+        network calls first), and the estimate with the most LGR inliers (a found one before one that is not;
+        the untouched source on a tie) is kept, mapped back to the original source: its transform composed with
+        the turn, its matches' source points turned back. The seconds are those of all K."""
+        ev = with_learned_eval(eval_cfg or self.cfg.eval, self.cfg.eval)
+        config = LGRConfig.from_eval(ev)
+        if ev.rotation_search == 1:
+            return [(lgr_registration(res, corr), d_s, l_s) for res, corr, d_s, l_s in self._lgr(samples, config)]
+        turns = rotation_group(ev.rotation_search)
+        done = []
+        for sample in samples:
+            turned = [turn_source(sample, r) for r in turns]
+            tries = self._lgr([s for s, _ in turned], config)
+            best = max(range(len(tries)), key=lambda k: (bool(tries[k][0].ok), int(tries[k][0].num_inliers), -k))
+            reg = _turned_back(lgr_registration(*tries[best][:2]), turned[best][1])
+            done.append((reg, sum(t[2] for t in tries), sum(t[3] for t in tries)))
+        return done
+
+    def _lgr(self, samples: Sequence[PairSample], config: LGRConfig) -> list[tuple[Any, Any, float, float]]:
+        """Every pair's network call, then LGR on each: (LGR result, correspondences (numpy), network seconds incl.
+        the batch, LGR seconds) per pair."""
         described = []
         for sample in samples:
             t0 = time.perf_counter()
@@ -147,10 +171,18 @@ class NetworkDescriber:
                                       {"fine_level": self.cfg.model.fine_level})
             res, corr = jax.device_get((res, corr))
             estimated.append((res, corr, describe_s, time.perf_counter() - t0))
-        return [(lgr_registration(res, corr), describe_s, lgr_s) for res, corr, describe_s, lgr_s in estimated]
+        return estimated
 
     def __call__(self, sample: PairSample) -> Description:
         return outputs_description(self.outputs(sample))
+
+
+def _turned_back(reg: Registration, turn: np.ndarray) -> Registration:
+    """An estimate made on a source turned by the (4, 4) ``turn`` -> the same estimate of the original source."""
+    back = np.linalg.inv(turn)
+    src = reg.src_corr @ back[:3, :3].T + back[:3, 3]
+    return reg._replace(ransac=reg.ransac._replace(transform=reg.ransac.transform @ turn), src_corr=src,
+                        rivals=tuple(np.asarray(r) @ turn for r in reg.rivals))
 
 
 def outputs_description(out) -> Description:

@@ -328,3 +328,13 @@ def test_the_version_is_pyprojects():
 
     meta = tomllib.loads((Path(__file__).resolve().parents[1] / "pyproject.toml").read_text())
     assert gmonet_jax.__version__ == meta["project"]["version"]
+
+
+def test_rotation_search_arguments():
+    from tests.registration.conftest import make_pair
+
+    src, ref, _ = make_pair(0, n=500)
+    with pytest.raises(InputError, match="rotation_search must be 1 or 24 or 60"):
+        gmonet_jax.register(src, ref, rotation_search=12)
+    with pytest.raises(InputError, match="needs estimator='lgr'"):
+        gmonet_jax.register(src, ref, rotation_search=24)

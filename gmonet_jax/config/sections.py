@@ -297,6 +297,12 @@ class EvalConfig(Replaceable):
     # "ransac" (the paper's protocol: N sampled points, Open3D RANSAC) | "lgr" (local-to-global registration on
     # device, registration.lgr: every superpoint match, no sampling; the network's describer only)
     estimator: str = rule("ransac", one_of("ransac", "lgr"))
+    # "lgr" only: the source is also turned by every rotation of a finite group of this order (1: off; 24: the
+    # cube's, every rotation within 63 degrees of one; 60: the icosahedron's, within 45), the network and LGR run
+    # on each turned copy and the estimate with the most LGR inliers is kept - for scans in arbitrary frames with
+    # a model that matches only within a limited relative rotation (docs/interpretation.md, "Rotation search").
+    # Costs that many network calls per pair
+    rotation_search: int = rule(1, Check(lambda v: v in (1, 24, 60), "must be 1 (off), 24 or 60"))
     # how LGR's groups are made: "consistency" (registration.lgr.consistency: seeded groups of length-consistent fine
     # correspondences; GMONet's layout, see docs/interpretation.md) | "patches" (one group per superpoint match,
     # registration.lgr.patch_correspondences: Sinkhorn on the patches' cosine similarities, needs trained coarse

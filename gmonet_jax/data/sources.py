@@ -580,14 +580,20 @@ class RotatedSource:
         return Rotation.from_rotvec(axis / np.linalg.norm(axis) * angle).as_matrix()
 
     def __getitem__(self, i: int) -> PairSample:
-        s = self.source[i]
-        r = self.rotation(i)
-        c = np.asarray(s.src, np.float64).mean(0)
-        turn = np.eye(4)
-        turn[:3, :3], turn[:3, 3] = r, c - r @ c  # x -> R (x - c) + c
-        src = ((np.asarray(s.src, np.float64) - c) @ r.T + c).astype(s.src.dtype)
-        transform = np.asarray(s.transform, np.float64) @ np.linalg.inv(turn)
-        return s._replace(src=src, transform=transform, meta=dict(s.meta, rotation_seed=self.seed))
+        s, _ = turn_source(self.source[i], self.rotation(i))
+        return s._replace(meta=dict(s.meta, rotation_seed=self.seed))
+
+
+def turn_source(sample: PairSample, rotation: np.ndarray) -> tuple[PairSample, np.ndarray]:
+    """``sample`` with its source turned by the (3, 3) ``rotation`` about the source's centroid and the ground
+    truth updated to match; with the (4, 4) turn (x -> R (x - c) + c) that maps the old source onto the new."""
+    r = np.asarray(rotation, np.float64)
+    c = np.asarray(sample.src, np.float64).mean(0)
+    turn = np.eye(4)
+    turn[:3, :3], turn[:3, 3] = r, c - r @ c
+    src = ((np.asarray(sample.src, np.float64) - c) @ r.T + c).astype(sample.src.dtype)
+    transform = np.asarray(sample.transform, np.float64) @ np.linalg.inv(turn)
+    return sample._replace(src=src, transform=transform), turn
 
 
 def spread_subset(source, n: int):

@@ -213,6 +213,9 @@ class RansacEstimator:
     @classmethod
     def from_eval(cls, eval_cfg: EvalConfig, settings: RansacSettings | None = None) -> RansacEstimator:
         """``eval_cfg``'s sample counts, mutual filter and RANSAC settings (``settings``: these instead)."""
+        if eval_cfg.rotation_search != 1:
+            raise ValueError(f"eval.rotation_search = {eval_cfg.rotation_search} needs estimator 'lgr' (the search "
+                             "runs the network and LGR on every turned copy); RANSAC has none")
         return cls(settings or RansacSettings.from_eval(eval_cfg), tuple(int(n) for n in eval_cfg.samples),
                    eval_cfg.mutual)
 

@@ -11,7 +11,7 @@ from gmonet_jax.errors import InputError
 
 def test_field_rules_are_the_fields_own_declarations():
     assert FIELD_RULES == {(sec, name): c for sec, cls in SECTIONS.items() for name, c in rules_of(cls).items()}
-    assert len(FIELD_RULES) == 140  # as many rules as the table they replaced, + model.embed_share_mib
+    assert len(FIELD_RULES) == 141  # the table they replaced, + model.embed_share_mib, eval.rotation_search
 
 
 @pytest.mark.parametrize("sec,name,value,line", [
