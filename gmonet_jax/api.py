@@ -160,6 +160,31 @@ def _prepare(points: np.ndarray, name: str, notes: list[str]) -> np.ndarray:
     return points
 
 
+#: clouds with more points than this are voxel-downsampled before anything else (:func:`_bounded`)
+LARGE_INPUT_POINTS = 500_000
+
+
+def _bounded(points: np.ndarray, name: str, distance: float, notes: list[str]) -> np.ndarray:
+    """A cloud of more than :data:`LARGE_INPUT_POINTS` points voxel-downsampled (one mean point per voxel,
+    ``data.pyramid.grid_subsample``) at a fifth of the acceptance ``distance`` - finer than anything the network
+    (its input voxel) or the acceptance test resolves - doubling the voxel until at most that many remain, and
+    noted, so that time and memory are bounded by the scene, not by the scanner's density."""
+    if len(points) <= LARGE_INPUT_POINTS:
+        return points
+    from gmonet_jax.data.pyramid import grid_subsample
+
+    voxel = distance / 5.0
+    down = grid_subsample(points, voxel)
+    while len(down) > LARGE_INPUT_POINTS:
+        voxel *= 2.0
+        down = grid_subsample(down, voxel)
+    message = (f"{name}: {len(points):,} points voxel-downsampled at {voxel:.4g} to {len(down):,} (clouds over "
+               f"{LARGE_INPUT_POINTS:,} points are, at a fifth of the acceptance distance {distance:g} or coarser)")
+    notes.append(message)
+    logger.warning(message)
+    return down
+
+
 def _features(checkpoint, voxel: float, preset: str | None):
     """(describe_fn, its name, the config of the protocol and model): FPFH at ``voxel`` with ``preset``'s protocol
     (default 3dmatch) without a checkpoint; else the network, read once, under ``preset`` (it must match) or its
@@ -263,6 +288,7 @@ def register(source: Any, target: Any, *, checkpoint: str | Path | None = None, 
     acceptance = Acceptance.from_eval(cfg.eval, distance, min_inliers=min_inliers,
                                       min_inlier_ratio=min_inlier_ratio, min_spread=min_spread,
                                       min_fitness=min_fitness)
+    src, ref = (_bounded(pts, name, acceptance.distance, notes) for name, pts in zip(names, (src, ref), strict=True))
     seconds["load"] = time.perf_counter() - t0
     sample = PairSample(src=src, ref=ref, transform=np.eye(4), meta={"scene": "", "src_id": -1, "ref_id": -1,
                                                                      "path": "source -> target"})

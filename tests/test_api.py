@@ -338,3 +338,23 @@ def test_rotation_search_arguments():
         gmonet_jax.register(src, ref, rotation_search=12)
     with pytest.raises(InputError, match="needs estimator='lgr'"):
         gmonet_jax.register(src, ref, rotation_search=24)
+
+
+def test_a_million_point_scan_is_downsampled_and_said_so(real_pair):
+    """Clouds over LARGE_INPUT_POINTS are voxel-downsampled before registration (work bounded by the scene),
+    with a note naming the cloud, the voxel and the points kept; the dense scan registers as the sparse one."""
+    from gmonet_jax.api import LARGE_INPUT_POINTS
+
+    src, ref, gt = real_pair
+    rng = np.random.default_rng(0)
+    dense = np.repeat(np.asarray(src, np.float64), -(-1_000_000 // len(src)), axis=0)[:1_000_000]
+    dense = dense + rng.normal(scale=0.003, size=dense.shape)  # a denser scanner's view of the same scene
+    assert LARGE_INPUT_POINTS < len(dense) == 1_000_000
+    res = gmonet_jax.register(dense, ref, iterations=20000, seed=3)
+    (note,) = [n for n in res.notes if "downsampled" in n]
+    assert note.startswith("source: 1,000,000 points voxel-downsampled at 0.01 to ")
+    kept = int(note.split(" to ")[1].split(" ")[0].replace(",", ""))
+    assert kept <= LARGE_INPUT_POINTS
+    assert not any(n.startswith("target") for n in res.notes)  # the real-size cloud is left alone
+    assert res.found and _rre(res.transformation, gt) < 5
+    assert np.linalg.norm(res.transformation[:3, 3] - gt[:3, 3]) < 0.2

@@ -10,7 +10,7 @@ import json
 import jax
 import pytest
 
-from experiments import bench_lgr, bench_model, bench_pipeline, bench_solvers, bench_train
+from experiments import bench_lgr, bench_model, bench_pipeline, bench_scaling, bench_solvers, bench_train
 from gmonet_jax import checkpoint, train
 from gmonet_jax.config import get_config
 from gmonet_jax.data.loader import make_batch
@@ -72,3 +72,18 @@ def test_bench_model_and_train_on_the_test_preset(tmp_path):
     stages = {r["stage"]: r for r in res["stages"]}
     assert stages["PGMO + L_cpgm"]["backward_s"] is not None and stages["optimizer (clip + Adam)"]["forward_s"] > 0
     assert list((tmp_path / "trace").rglob("*.xplane.pb"))
+
+
+@needs_shared
+def test_bench_scaling_two_sizes(tmp_path, capsys):
+    """Each size in its own process; the larger one over LARGE_INPUT_POINTS is downsampled and says so."""
+    from gmonet_jax.api import LARGE_INPUT_POINTS
+
+    out, png = tmp_path / "s.json", tmp_path / "s.png"
+    bench_scaling.main(["--sizes", f"5000,{LARGE_INPUT_POINTS + 1000}", "--estimator", "ransac", "--json", str(out),
+                        "--png", str(png)])
+    rows = json.loads(out.read_text())["rows"]
+    assert [r["points"] for r in rows] == [5000, LARGE_INPUT_POINTS + 1000]
+    assert rows[0]["kept"] == [] and len(rows[1]["kept"]) == 2 and max(rows[1]["kept"]) <= LARGE_INPUT_POINTS
+    assert all(r["first_s"] > 0 and r["warm_s"] > 0 and r["peak_rss_gb"] > 0 for r in rows)
+    assert png.stat().st_size > 0 and "| points per cloud |" in capsys.readouterr().out
