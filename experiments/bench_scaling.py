@@ -113,10 +113,10 @@ def plot(rows: list[dict], path: Path) -> None:
     fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.5))
     a.plot(pts, [r["first_s"] for r in rows], "o-", label="first call of a process")
     a.plot(pts, [r["warm_s"] for r in rows], "s-", label="warm call")
-    a.set(xscale="log", xlabel="points per cloud", ylabel="seconds", title="register time")
+    a.set(xscale="log", xlabel="points per cloud", ylabel="seconds", title="register time", ylim=(0, None))
     a.legend()
     b.plot(pts, [r["peak_rss_gb"] for r in rows], "o-")
-    b.set(xscale="log", xlabel="points per cloud", ylabel="GB", title="peak RSS of the process")
+    b.set(xscale="log", xlabel="points per cloud", ylabel="GB", title="peak RSS of the process", ylim=(0, None))
     fig.tight_layout()
     fig.savefig(path, dpi=110)
 

@@ -77,13 +77,19 @@ def test_the_shipped_file_matches_its_config():
 
 @pytest.mark.skipif(not (SHIPPED_DIR / "indoor.npz").is_file(), reason="no shipped indoor model in this checkout")
 def test_the_shipped_model_registers_the_real_pair_0_1(real_3dmatch):
-    """The shipped weights by name on the real redkitchen pair 0-1: within 5 deg and 10 cm of the truth."""
+    """The shipped weights by name on the real redkitchen pair 0-1 (LGR): within 5 deg and 10 cm of the truth, as
+    it is and with its source turned by a random rotation (the 24-turn rotation search)."""
     import gmonet_jax
+    from gmonet_jax.data.batch import PairSample
+    from gmonet_jax.data.sources import RotatedSource
     from gmonet_jax.geometry import relative_rotation_error
 
     pair = np.load(real_3dmatch / "7-scenes-redkitchen__0__1.npz")
-    res = gmonet_jax.register(pair["src"].astype(np.float64), pair["ref"].astype(np.float64), checkpoint="indoor")
-    gt = pair["transform"]
-    assert res.found, res.failure
-    assert relative_rotation_error(res.transformation[:3, :3], gt[:3, :3]) < 5.0
-    assert np.linalg.norm(res.transformation[:3, 3] - gt[:3, 3]) < 0.10
+    sample = PairSample(pair["src"], pair["ref"], pair["transform"], {})
+    turned = RotatedSource([sample], seed=0)[0]
+    for s, search in ((sample, 1), (turned, 24)):
+        res = gmonet_jax.register(s.src.astype(np.float64), s.ref.astype(np.float64), checkpoint="indoor",
+                                  estimator="lgr", rotation_search=search)
+        assert res.found, res.failure
+        assert relative_rotation_error(res.transformation[:3, :3], s.transform[:3, :3]) < 5.0
+        assert np.linalg.norm(res.transformation[:3, 3] - s.transform[:3, 3]) < 0.10
