@@ -16,7 +16,11 @@ lowered one would crash in it, so :func:`_runtime_ready` fills them first, and w
 executables are kept in memory only (a slower second process, never a crash).
 
 Files are written atomically (temporary file, then rename); a file that cannot be read back or loaded (truncated,
-from another build) is compiled again and replaced. ``folder=None`` keeps executables in memory only.
+from another build) is compiled again and replaced, and so is one whose first run fails: on XLA's CPU backend an
+executable loaded into a process that has already compiled kernels of the same names (the same function jitted
+the ordinary way, as the test suite does) fails to find them ("Function ... not found"), so a stored executable's
+first run in a process is finished inside the call, where such an error is caught and the function compiled here.
+A fresh process - a user's ``register`` - loads them. ``folder=None`` keeps executables in memory only.
 """
 
 from __future__ import annotations
@@ -101,21 +105,32 @@ class Executables:
     def __init__(self, folder: str | Path | None):
         self.folder = None if folder is None or not _runtime_ready() else Path(folder)
         self._loaded: dict[str, Any] = {}
-        self.hits = self.compiled = 0  # executables read from the folder / compiled by this object
+        # executables read from the folder / compiled by this object / read but unable to run (compiled again)
+        self.hits = self.compiled = self.rejected = 0
 
     def __call__(self, name: str, fn: Callable, args: tuple, static: Mapping[str, Any] | None = None):
         static = dict(static or {})
         key = _signature(name, args, static)
         exe = self._loaded.get(key)
-        if exe is None:
-            exe = self._read(key)
-            if exe is None:
-                exe = _compile_afresh(fn, args, static)
-                self.compiled += 1
-                self._write(key, exe)
+        if exe is not None:
+            return exe(*args)
+        exe = self._read(key)
+        if exe is not None:
+            try:  # its first run, finished here: a stored executable that cannot run is compiled again
+                out = jax.block_until_ready(exe(*args))
+            except jax.errors.JaxRuntimeError as e:
+                logger.info(f"[cache] {key}.exe does not run here ({str(e).splitlines()[0][:120]}); compiling "
+                            "it again")
+                self.rejected += 1
+                self._path(key).unlink(missing_ok=True)
             else:
                 self.hits += 1
-            self._loaded[key] = exe
+                self._loaded[key] = exe
+                return out
+        exe = _compile_afresh(fn, args, static)
+        self.compiled += 1
+        self._write(key, exe)
+        self._loaded[key] = exe
         return exe(*args)
 
     def _path(self, key: str) -> Path | None:

@@ -60,9 +60,9 @@ def use_compilation_cache(folder: str | Path | None = None) -> Path | None:
     ``<$GMONET_CACHE or ~/.cache/gmonet_jax>/xla``; ``GMONET_COMPILATION_CACHE=off`` turns it off. A cache folder
     the user set for JAX itself (``JAX_COMPILATION_CACHE_DIR`` / ``jax_compilation_cache_dir``) is kept. Returns
     the folder in use, None when off. Inside it ``executables/`` keeps the network's and LGR's compiled
-    executables (:mod:`gmonet_jax.executables`), so the next process neither traces nor lowers them; every
-    compile of the process is cached, however short (``jax_persistent_cache_min_compile_time_secs = 0``: the
-    small eager computations of a registration add up to a second)."""
+    executables (:mod:`gmonet_jax.executables`), so the next process neither traces nor lowers them. (JAX's
+    threshold for caching a compile stays its own, 1 s: executables loaded from both caches into one process
+    can clash over kernel names, and a registration compiles nothing else that slow.)"""
     if _cache_folder:
         return _cache_folder[0]
     env = os.environ.get(CACHE_ENV)
@@ -81,8 +81,6 @@ def use_compilation_cache(folder: str | Path | None = None) -> Path | None:
         except OSError as e:  # a read-only home: compile every time, say so once
             logger.warning(f"no persistent compilation cache ({chosen}: {e.strerror}); every process compiles anew")
             chosen = None
-    if chosen is not None:
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     _cache_folder.append(chosen)
     _executables.append(Executables(None if chosen is None else chosen / "executables"))
     return chosen

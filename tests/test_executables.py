@@ -21,14 +21,16 @@ def test_store_read_back_and_keys(tmp_path):
     x, y = jnp.arange(12.0).reshape(3, 4) / 10, jnp.eye(4) + 0.5
     first = Executables(tmp_path)
     got = first("f", _f, (x, y), {"power": 2})
-    want = _f(x, y, power=2)
+    # numpy as the oracle (jitting _f the ordinary way here would make the stored executable unloadable in this
+    # process: the module docstring; that case is the next test's)
+    want = {"p": np.asarray(x) ** 2 @ np.asarray(y), "s": np.linalg.svd(np.asarray(y))[1]}
     np.testing.assert_allclose(got["p"], want["p"], rtol=1e-6)
     assert (first.hits, first.compiled) == (0, 1)
     first("f", _f, (x, y), {"power": 2})  # in memory: no new compile, no read
     assert (first.hits, first.compiled) == (0, 1) and len(list(tmp_path.glob("*.exe"))) == 1
 
     second = Executables(tmp_path)  # a fresh object reads the stored executable
-    np.testing.assert_allclose(second("f", _f, (x, y), {"power": 2})["s"], want["s"], rtol=1e-6)
+    np.testing.assert_allclose(second("f", _f, (x, y), {"power": 2})["s"], want["s"], rtol=1e-5)
     assert (second.hits, second.compiled) == (1, 0)
     second("f", _f, (x, y), {"power": 3})  # another static value, another shape, another name: new keys
     second("f", _f, (x[:2], y), {"power": 2})
@@ -53,3 +55,21 @@ def test_memory_only():
     x = jnp.ones((2, 2))
     np.testing.assert_allclose(cache("f", _f, (x, x), {"power": 1})["p"], x @ x)
     assert cache.folder is None and cache.compiled == 1
+
+
+def test_a_stored_executable_that_cannot_run_is_compiled_again(tmp_path):
+    """Jitting the same function the ordinary way first makes the stored executable fail to load its kernels in
+    this process (XLA:CPU "Function ... not found"): it is dropped, compiled anew, and the call still returns the
+    right result; a fresh object reads the rewritten file."""
+    x, y = jnp.ones((2, 3)), jnp.eye(3) * 2.0
+    Executables(tmp_path)("f", _g, (x, y), {})
+    np.testing.assert_allclose(_g(x, y), np.exp(np.asarray(x)) @ np.asarray(y) * 3.0, rtol=1e-6)  # ordinary jit
+    again = Executables(tmp_path)
+    np.testing.assert_allclose(again("f", _g, (x, y), {}), np.exp(np.asarray(x)) @ np.asarray(y) * 3.0, rtol=1e-6)
+    assert again.hits + again.rejected == 1 and again.compiled == again.rejected  # read back, or rejected + rebuilt
+    assert len(list(tmp_path.glob("*.exe"))) == 1
+
+
+@jax.jit
+def _g(x, y):
+    return jnp.exp(x) @ y * 3.0

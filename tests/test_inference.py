@@ -37,7 +37,7 @@ def _line(out: str, tag: str) -> str:
 
 def _run(env_cache: str) -> tuple[str, str]:
     env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}  # the suite's own cache off
-    env.update(GMONET_COMPILATION_CACHE=env_cache, JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
+    env.update(GMONET_COMPILATION_CACHE=env_cache)
     out = subprocess.run([sys.executable, "-c", _SCRIPT], cwd=REPO, env=env, capture_output=True, text=True,
                          timeout=600)
     assert out.returncode == 0, out.stderr[-2000:]
