@@ -6,12 +6,14 @@
 
 Every variant trains with the same preset, data, schedule, steps and seeds - only the loss switches differ:
 
-    baseline  circle + overlap                 (loss.use_pgm = false, loss.use_mbm = false; the paper's baseline)
-    pgm       + L_cpgm on superpoints (PGMO)   (use_pgm = true,  use_mbm = false)
-    mbm       + L_mbm on fine points (FGMO)    (use_pgm = false, use_mbm = true)
-    full      + both                           (use_pgm = true,  use_mbm = true)
+    baseline  circle + overlap + fine circle   (loss.use_pgm = false, use_mbm = false, use_fine_circle = true)
+    pgm       + L_cpgm on superpoints (PGMO)   (use_pgm = true,  use_mbm = false, use_fine_circle = true)
+    mbm       L_mbm (FGMO) for the fine circle (use_pgm = false, use_mbm = true,  use_fine_circle = false)
+    full      both: the paper's total          (use_pgm = true,  use_mbm = true,  use_fine_circle = false)
 
-so the preset's schedule of each term (``loss.pgm_*``, ``loss.mbm_*``) applies wherever that term is on. Each
+The paper's baseline names the coarse circle and fine overlap losses only, but something must train the fine
+features it matches: here the fine circle loss L_c the paper drafted (commented out beside L_mbm), which L_mbm
+replaces (docs/interpretation.md, "Ablation baseline"). The preset's schedule of each term (``loss.pgm_*``, ``loss.mbm_*``) applies wherever that term is on. Each
 run is ``train_3dmatch`` in its own process (``<workdir>/<variant>-s<seed>``, continued with ``--resume`` when
 it was cut off), then evaluated on the same pairs with the same protocol: the synthetic test split's two bands
 (the first ``--eval-pairs`` of each) and, when present, the real pairs of ``../shared/data/3dmatch`` (both bands),
@@ -40,7 +42,7 @@ np = lazy("numpy")
 matplotlib, plt = lazy("matplotlib"), lazy("matplotlib.pyplot")
 
 
-#: variant -> (loss.use_pgm, loss.use_mbm)
+#: variant -> (loss.use_pgm, loss.use_mbm); the fine circle loss is on exactly where L_mbm is off
 VARIANTS = {"baseline": (False, False), "pgm": (True, False), "mbm": (False, True), "full": (True, True)}
 #: the paper's Table II (3DMatch / 3DLoMatch RR %, 5000 samples): the baseline and each variant's gain (pp)
 PAPER_GAINS = {"pgm": (0.58, 0.6), "mbm": (1.38, 3.0), "full": (2.08, 5.0)}
@@ -109,6 +111,7 @@ def train_command(args, variant: str, seed: int, resume: bool) -> list[str]:
     cmd = [sys.executable, "-m", "experiments.train_3dmatch", "--preset", args.preset,
            "--workdir", str(args.workdir / run_name(variant, seed)), "--no-eval", "--no-progress",
            "--set", f"loss.use_pgm={str(use_pgm).lower()}", "--set", f"loss.use_mbm={str(use_mbm).lower()}",
+           "--set", f"loss.use_fine_circle={str(not use_mbm).lower()}",
            "--set", f"train.seed={seed}", "--resume" if resume else "--overwrite"]
     if args.max_steps is not None:
         cmd += ["--max-steps", str(args.max_steps)]

@@ -73,11 +73,28 @@ def overlap_aware_circle_loss(
             pos = pos & (xyz < cfg.circle_pos_radius)
         if cfg.circle_neg_radius is not None:
             neg = neg & (xyz > cfg.circle_neg_radius)
-    if cfg.circle_anchors and key is None:
-        raise ValueError("loss.circle_anchors > 0 needs a PRNG key")
-    keys = jax.random.split(key, 2) if cfg.circle_anchors else (None, None)
     dist = pairwise_feature_distance(ref_feats, src_feats)  # (Nr, Ns)
-    pos_scale = jnp.sqrt(jnp.where(pos, patch_overlap, 0.0))
+    return circle_loss(dist, pos, neg, jnp.sqrt(jnp.where(pos, patch_overlap, 0.0)), cfg, cfg.circle_anchors, key)
+
+
+def circle_loss(dist: jax.Array, pos: jax.Array, neg: jax.Array, pos_scale: jax.Array, cfg: LossConfig,
+                anchors: int = 0, key: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
+    """The circle loss of a feature-distance matrix, both ways (rows, then columns, as anchors).
+
+    Per anchor ``softplus(LSE_pos + LSE_neg) / log_scale`` with circle-loss self-paced weights (held constant in
+    the gradient; a positive's weight also scaled by ``pos_scale``), averaged over the anchors that have both a
+    positive and a negative - all of them, or ``anchors`` drawn at random per side (0: all); rows and columns
+    are averaged.
+
+    Args:
+      dist: (N, M) feature distances. pos, neg: (N, M) bool positive / negative pairs (disjoint).
+      pos_scale: (N, M) weight of each positive (1: the plain circle loss).
+      key: PRNG key (needed for ``anchors`` > 0).
+    Returns: (loss, number of anchors used).
+    """
+    if anchors and key is None:
+        raise ValueError("a circle loss over sampled anchors (loss.circle_anchors > 0) needs a PRNG key")
+    keys = jax.random.split(key, 2) if anchors else (None, None)
     pos_w = jax.lax.stop_gradient(jnp.maximum(dist - cfg.circle_pos_optimal, 0.0) * pos_scale)
     neg_w = jax.lax.stop_gradient(jnp.maximum(cfg.circle_neg_optimal - dist, 0.0))
     gamma = cfg.circle_log_scale
@@ -86,13 +103,13 @@ def overlap_aware_circle_loss(
     neg_logits = jnp.where(neg, gamma * (cfg.circle_neg_margin - dist) * neg_w, neg_inf)
 
     def one_side(pl, nl, pm, nm, k):
-        anchors = jnp.any(pm, -1) & jnp.any(nm, -1)
-        if cfg.circle_anchors and cfg.circle_anchors < anchors.shape[0]:
-            anchors = anchors & _random_subset(k, anchors, cfg.circle_anchors)
-        lse_p = jax.nn.logsumexp(jnp.where(anchors[:, None], pl, 0.0), axis=-1)
-        lse_n = jax.nn.logsumexp(jnp.where(anchors[:, None], nl, 0.0), axis=-1)
+        used = jnp.any(pm, -1) & jnp.any(nm, -1)
+        if anchors and anchors < used.shape[0]:
+            used = used & _random_subset(k, used, anchors)
+        lse_p = jax.nn.logsumexp(jnp.where(used[:, None], pl, 0.0), axis=-1)
+        lse_n = jax.nn.logsumexp(jnp.where(used[:, None], nl, 0.0), axis=-1)
         per_anchor = jax.nn.softplus(lse_p + lse_n) / gamma
-        return _masked_mean(per_anchor, anchors)
+        return _masked_mean(per_anchor, used)
 
     row, n_row = one_side(pos_logits, neg_logits, pos, neg, keys[0])
     col, n_col = one_side(pos_logits.T, neg_logits.T, pos.T, neg.T, keys[1])
@@ -100,6 +117,45 @@ def overlap_aware_circle_loss(
     both = (n_row > 0) & (n_col > 0)
     loss = jnp.where(both, 0.5 * (row + col), row + col)  # one empty side contributes 0
     return loss, n
+
+
+def fine_circle_loss(
+    key: jax.Array,
+    ref_feats: jax.Array,
+    src_feats: jax.Array,
+    ref_points: jax.Array,
+    src_points_in_ref: jax.Array,
+    corr: jax.Array,
+    corr_mask: jax.Array,
+    cfg: LossConfig,
+) -> tuple[jax.Array, jax.Array]:
+    """Fine-level circle loss L_c (the paper's commented-out fine loss: L_coc without the overlap weight).
+
+    ``cfg.fine_circle_points`` GT correspondences are drawn at random; their ref points (rows) and src points
+    (columns) form an (n, n) problem in which a pair is positive when its points lie within
+    ``cfg.fine_circle_pos_radius`` of each other under the GT transform and negative beyond
+    ``cfg.fine_circle_neg_radius`` (the rest ignored) - Predator's sampling. The circle loss of
+    :func:`circle_loss` with every positive weighted 1. This project's baseline for the fine features where the
+    ablation switches L_mbm off (docs/interpretation.md, "Ablation baseline").
+
+    Args:
+      key: PRNG key. ref_feats: (Nr, D), src_feats: (Ns, D) fine features.
+      ref_points: (Nr, 3); src_points_in_ref: (Ns, 3) the src fine points under the GT transform.
+      corr: (C, 2) int32 GT pairs (ref index, src index), padded; corr_mask: (C,) bool.
+    Returns: (loss, number of anchors used); 0 with count 0 when the pair has no GT correspondence.
+    """
+    n = min(cfg.fine_circle_points, corr.shape[0])
+    picked = _random_subset(key, corr_mask, n)  # (C,) bool, min(n, real) of the real rows
+    idx = jax.lax.top_k(picked.astype(jnp.int32) * 2 + corr_mask.astype(jnp.int32), n)[1]  # picked rows first
+    taken = picked[idx]
+    ri = jnp.clip(corr[idx, 0], 0, ref_feats.shape[0] - 1)
+    si = jnp.clip(corr[idx, 1], 0, src_feats.shape[0] - 1)
+    xyz = pairwise_feature_distance(ref_points[ri], src_points_in_ref[si])
+    real = taken[:, None] & taken[None, :]
+    pos = real & (xyz < cfg.fine_circle_pos_radius)
+    neg = real & (xyz > cfg.fine_circle_neg_radius)
+    dist = pairwise_feature_distance(ref_feats[ri], src_feats[si])
+    return circle_loss(dist, pos, neg, jnp.ones_like(dist), cfg)
 
 
 def _random_subset(key: jax.Array, candidates: jax.Array, num: int) -> jax.Array:
@@ -213,12 +269,14 @@ def is_scheduled(term: str, cfg: LossConfig) -> bool:
 
 
 def combine(circle, pgm, mbm, overlap, cfg: LossConfig, w_pgm: jax.Array | float = 1.0,
-            w_mbm: jax.Array | float = 1.0) -> jax.Array:
+            w_mbm: jax.Array | float = 1.0, fine_circle: jax.Array | float = 0.0) -> jax.Array:
     """Paper total: lambda_c (L_coc + w_pgm L_cpgm) + lambda_f (w_mbm L_mbm + L_o), with per-term switches;
-    ``w_*`` are the graph-matching terms' weights of :func:`term_weight` (1: the paper's)."""
+    ``w_*`` are the graph-matching terms' weights of :func:`term_weight` (1: the paper's). With
+    ``cfg.use_fine_circle`` the fine circle loss L_c joins the fine part (the ablation's baseline)."""
     zero = jnp.zeros(())
     coarse = (circle if cfg.use_circle else zero) + (w_pgm * pgm if cfg.use_pgm else zero)
-    fine = (w_mbm * mbm if cfg.use_mbm else zero) + (overlap if cfg.use_overlap else zero)
+    fine = ((w_mbm * mbm if cfg.use_mbm else zero) + (overlap if cfg.use_overlap else zero)
+            + (fine_circle if cfg.use_fine_circle else zero))
     return cfg.lambda_c * coarse + cfg.lambda_f * fine
 
 

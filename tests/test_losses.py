@@ -230,3 +230,79 @@ def test_minibatch_matching_loss_ignores_padded_positions():
     got, _ = losses.minibatch_matching_loss(jnp.asarray(big[None], jnp.float32), jnp.array([True]), nm)
     want, _ = losses.minibatch_matching_loss(jnp.asarray(plan[None], jnp.float32), jnp.array([True]))
     assert float(got) == pytest.approx(float(want), rel=1e-5)
+
+
+def _naive_plain_circle(fr, fs, xyz, cfg):
+    """The circle loss without overlap weights (Predator's), per-anchor loops: positives within
+    ``fine_circle_pos_radius``, negatives beyond ``fine_circle_neg_radius``."""
+    g = cfg.circle_log_scale
+
+    def side(a, b, x):
+        vals = []
+        for i in range(len(a)):
+            pos_terms, neg_terms = [], []
+            for j in range(len(b)):
+                d = np.linalg.norm(a[i] - b[j])
+                if x[i, j] < cfg.fine_circle_pos_radius:
+                    pos_terms.append(g * (d - cfg.circle_pos_margin) * max(d - cfg.circle_pos_optimal, 0.0))
+                elif x[i, j] > cfg.fine_circle_neg_radius:
+                    neg_terms.append(g * (cfg.circle_neg_margin - d) * max(cfg.circle_neg_optimal - d, 0.0))
+            if pos_terms and neg_terms:
+                lse = np.log(np.sum(np.exp(pos_terms))) + np.log(np.sum(np.exp(neg_terms)))
+                vals.append(np.log1p(np.exp(lse)) / g)
+        return np.mean(vals) if vals else 0.0
+
+    return 0.5 * (side(fr, fs, xyz) + side(fs, fr, xyz.T))
+
+
+def _fine_problem(seed, nr=40, ns=35, c=12, pad=4):
+    rng = np.random.default_rng(seed)
+    fr, fs = rng.normal(size=(nr, 8)), rng.normal(size=(ns, 8))
+    fr /= np.linalg.norm(fr, axis=1, keepdims=True)
+    fs /= np.linalg.norm(fs, axis=1, keepdims=True)
+    pr = rng.uniform(0, 0.4, size=(nr, 3))
+    corr = np.stack([rng.choice(nr, c, replace=False), rng.choice(ns, c, replace=False)], 1)
+    ps = rng.uniform(0, 0.4, size=(ns, 3))
+    ps[corr[:, 1]] = pr[corr[:, 0]] + rng.normal(scale=0.01, size=(c, 3))  # the GT pairs lie close
+    corr_padded = np.concatenate([corr, rng.integers(0, 30, size=(pad, 2))])  # padding rows carry garbage
+    mask = np.arange(c + pad) < c
+    return fr, fs, pr, ps, corr, corr_padded, mask
+
+
+def test_fine_circle_loss_matches_naive_loop_on_the_gt_pairs():
+    """Every real GT pair drawn (points >= pairs): the plain circle loss of their ref rows and src columns, the
+    padding rows never used; the radius sets decide positives and negatives."""
+    fr, fs, pr, ps, corr, corr_padded, mask = _fine_problem(0)
+    j = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    xyz = np.linalg.norm(pr[corr[:, 0]][:, None] - ps[corr[:, 1]][None], axis=-1)
+    for cfg in (CFG.replace(fine_circle_points=64), CFG.replace(fine_circle_points=16, fine_circle_neg_radius=0.2)):
+        got, n = losses.fine_circle_loss(jax.random.PRNGKey(3), j(fr), j(fs), j(pr), j(ps),
+                                         jnp.asarray(corr_padded, jnp.int32), jnp.asarray(mask), cfg)
+        want = _naive_plain_circle(fr[corr[:, 0]], fs[corr[:, 1]], xyz, cfg)
+        assert want > 0 and float(got) == pytest.approx(want, rel=1e-4)
+        assert int(n) == 2 * len(corr)  # every drawn pair is an anchor both ways (its own partner + negatives)
+
+
+def test_fine_circle_loss_draws_its_points_and_is_zero_without_gt_pairs():
+    fr, fs, pr, ps, corr, corr_padded, mask = _fine_problem(1)
+    j = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    args = (j(fr), j(fs), j(pr), j(ps), jnp.asarray(corr_padded, jnp.int32))
+    cfg = CFG.replace(fine_circle_points=5)
+    draws = {round(float(losses.fine_circle_loss(jax.random.PRNGKey(k), *args, jnp.asarray(mask), cfg)[0]), 6)
+             for k in range(6)}
+    counts = {int(losses.fine_circle_loss(jax.random.PRNGKey(k), *args, jnp.asarray(mask), cfg)[1])
+              for k in range(6)}
+    # 5 pairs drawn, a new draw per key; an anchor without a negative among the 5 is not counted
+    assert len(draws) > 1 and max(counts) == 10 and min(counts) > 0
+    value, n = losses.fine_circle_loss(jax.random.PRNGKey(0), *args, jnp.zeros_like(jnp.asarray(mask)), cfg)
+    assert float(value) == 0.0 and int(n) == 0
+    grad = jax.grad(lambda f: losses.fine_circle_loss(jax.random.PRNGKey(0), f, *args[1:], jnp.asarray(mask),
+                                                      cfg)[0])(args[0])
+    assert np.all(np.isfinite(np.asarray(grad))) and float(jnp.abs(grad).sum()) > 0
+
+
+def test_combine_adds_the_fine_circle_loss_only_when_switched_on():
+    c, p, m, o, fc = (jnp.array(v) for v in (1.0, 2.0, 3.0, 4.0, 5.0))
+    assert float(losses.combine(c, p, m, o, CFG, fine_circle=fc)) == 10.0
+    cfg = CFG.replace(use_mbm=False, use_fine_circle=True, lambda_f=2.0)
+    assert float(losses.combine(c, p, m, o, cfg, fine_circle=fc)) == 1.0 + 2.0 + 2.0 * (4.0 + 5.0)

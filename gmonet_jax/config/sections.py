@@ -222,6 +222,14 @@ class LossConfig(Replaceable):
     mbm_warmup_steps: int = rule(0, NON_NEGATIVE)
     mbm_ramp_steps: int = rule(0, NON_NEGATIVE)
     mbm_weight: float = rule(1.0, NON_NEGATIVE)
+    # The fine circle loss L_c (the paper's commented-out fine-feature loss; not in its total): what supervises the
+    # fine features where L_mbm is off - the ablation's baseline and pgm variants (docs/interpretation.md,
+    # "Ablation baseline"). Positives within pos_radius under the GT transform, negatives beyond neg_radius
+    # (metres; Predator's 3DMatch radii), over ``fine_circle_points`` GT correspondences drawn per pair and step.
+    use_fine_circle: bool = rule(False, ANY_VALUE)
+    fine_circle_points: int = rule(256, AT_LEAST_1)
+    fine_circle_pos_radius: float = rule(0.0375, POSITIVE)
+    fine_circle_neg_radius: float = rule(0.1, POSITIVE)
 
 
 @dataclass(frozen=True)

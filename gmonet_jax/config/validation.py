@@ -49,6 +49,10 @@ def _problems_across_fields(cfg: Config) -> list[str]:
             and lc.circle_neg_radius < lc.circle_pos_radius:
         problems.append(f"loss.circle_neg_radius = {lc.circle_neg_radius} is below loss.circle_pos_radius = "
                         f"{lc.circle_pos_radius} (negatives lie beyond the positives' radius)")
+    if lc.fine_circle_neg_radius < lc.fine_circle_pos_radius:
+        problems.append(f"loss.fine_circle_neg_radius = {lc.fine_circle_neg_radius} is below "
+                        f"loss.fine_circle_pos_radius = {lc.fine_circle_pos_radius} (negatives lie beyond the "
+                        "positives' radius)")
     if len(m.encoder_channels) != m.num_stages:
         problems.append(f"model.encoder_channels has {len(m.encoder_channels)} entries, model.num_stages is "
                         f"{m.num_stages}")

@@ -22,8 +22,9 @@ def plot_curves(log_path, png_path) -> None:
         return
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     steps = [r["step"] for r in train]
-    for key in ("loss", "circle", "pgm", "mbm", "overlap"):
-        axes[0].plot(steps, [r[key] for r in train], label=key, lw=1)
+    for key in ("loss", "circle", "pgm", "mbm", "overlap", "fine_circle"):
+        if any(r.get(key) for r in train):  # a term that is off stays 0 and is left out
+            axes[0].plot(steps, [r.get(key, np.nan) for r in train], label=key, lw=1)
     axes[0].set_xlabel("step")
     axes[0].set_ylabel("loss")
     axes[0].set_title("training losses")

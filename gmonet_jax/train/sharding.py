@@ -69,7 +69,7 @@ def _metric_means(m: PairMetrics, extra: dict) -> dict[str, float]:
     out = {}
     for name in PairMetrics._fields:
         v = np.asarray(getattr(m, name), np.float64)
-        if name in ("circle", "pgm", "mbm"):
+        if name in ("circle", "pgm", "mbm", "fine_circle"):
             cnt = np.asarray(getattr(m, name + "_count"))
             out[name] = float(v[cnt > 0].mean()) if np.any(cnt > 0) else 0.0
         else:

@@ -6,6 +6,7 @@ One step (paper Sec. III-G, IV-A)::
       -> PGMO on superpoints (mass s from GT patch overlaps)  -> L_cpgm
       -> mini-batch FGMO on K subsets of m GT correspondences  -> L_mbm
       -> circle loss on superpoint features -> L_coc ; fine overlap BCE -> L_o
+      (-> with loss.use_fine_circle, the fine circle loss on GT correspondences -> L_c: the ablation's baseline)
       -> total = lambda_c (L_coc + L_cpgm) + lambda_f (L_mbm + L_o) -> clipped Adam update
 
 The step is pure: ``train_step(state, batch) -> (state, metrics)``, compiled once per padding budget. A
@@ -95,10 +96,12 @@ class PairMetrics(NamedTuple):
     pgm: jax.Array
     mbm: jax.Array
     overlap: jax.Array
+    fine_circle: jax.Array
     circle_count: jax.Array
     pgm_count: jax.Array
     mbm_count: jax.Array
     overlap_count: jax.Array
+    fine_circle_count: jax.Array
     coarse_precision: jax.Array
     pgmo_mass: jax.Array
     pgmo_row_error: jax.Array
@@ -122,6 +125,14 @@ def mbm_terms(out: gmonet.Outputs, batch, key: jax.Array, cfg: Config) -> tuple[
     fo = fgmo.fgmo_minibatch(key, Side(out.fine_feats[0], out.fine_points[0]),
                              Side(out.fine_feats[1], out.fine_points[1]), batch.corr, batch.corr_mask, cfg.fgmo)
     value, count = losses.minibatch_matching_loss(fo.plans, fo.subset_valid, fo.node_mask)
+    return value, jnp.asarray(count, jnp.int32)
+
+
+def fine_circle_terms(out: gmonet.Outputs, batch, key: jax.Array, cfg: Config) -> tuple[jax.Array, jax.Array]:
+    """The fine circle loss L_c on the pair's GT correspondences (``loss.use_fine_circle``): (loss, anchors)."""
+    src_in_ref = out.fine_points[1] @ batch.transform[:3, :3].T + batch.transform[:3, 3]
+    value, count = losses.fine_circle_loss(key, out.fine_feats[0], out.fine_feats[1], out.fine_points[0],
+                                           src_in_ref, batch.corr, batch.corr_mask, cfg.loss)
     return value, jnp.asarray(count, jnp.int32)
 
 
@@ -171,11 +182,14 @@ def outputs_loss(out: gmonet.Outputs, batch, key: jax.Array, cfg: Config, step: 
                            if lc.use_pgm else nothing)
     mbm, mbm_n = (when_weighted("mbm", lambda: mbm_terms(out, batch, key, cfg), (zero, izero))
                   if lc.use_mbm else (zero, izero))
-    total = losses.combine(circle, pgm, mbm, ov, lc, weights["pgm"], weights["mbm"])
+    fc, fc_n = (fine_circle_terms(out, batch, jax.random.fold_in(key, 2), cfg) if lc.use_fine_circle
+                else (zero, izero))
+    total = losses.combine(circle, pgm, mbm, ov, lc, weights["pgm"], weights["mbm"], fc)
     metrics = PairMetrics(
-        loss=total, circle=circle, pgm=pgm, mbm=mbm, overlap=ov,
+        loss=total, circle=circle, pgm=pgm, mbm=mbm, overlap=ov, fine_circle=fc,
         circle_count=jnp.asarray(circle_n, jnp.int32), pgm_count=jnp.asarray(pgm_n, jnp.int32),
         mbm_count=jnp.asarray(mbm_n, jnp.int32), overlap_count=jnp.asarray(ov_n, jnp.int32),
+        fine_circle_count=fc_n,
         coarse_precision=prec, pgmo_mass=mass, pgmo_row_error=jnp.asarray(row_err, jnp.float32))
     return total, metrics
 

@@ -11,7 +11,7 @@ from gmonet_jax.errors import InputError
 
 def test_field_rules_are_the_fields_own_declarations():
     assert FIELD_RULES == {(sec, name): c for sec, cls in SECTIONS.items() for name, c in rules_of(cls).items()}
-    assert len(FIELD_RULES) == 141  # the table they replaced, + model.embed_share_mib, eval.rotation_search
+    assert len(FIELD_RULES) == 144  # the table they replaced, + model.embed_share_mib, eval.rotation_search
 
 
 @pytest.mark.parametrize("sec,name,value,line", [
@@ -53,3 +53,10 @@ def test_validate_config_lists_every_problem_in_one_error():
         validate_config(bad, "run/config.json")
     assert str(e.value) == ("run/config.json: invalid configuration: loss.lambda_c = -1.0: must be >= 0; "
                             "model.layout = 'geotransformer' has no overlap heads: set loss.use_overlap = false")
+
+
+def test_the_fine_circle_radii_must_nest():
+    cfg = get_config("test")
+    bad = cfg.replace(loss=cfg.loss.replace(fine_circle_pos_radius=0.2, fine_circle_neg_radius=0.1))
+    assert check_config(bad) == ["loss.fine_circle_neg_radius = 0.1 is below loss.fine_circle_pos_radius = 0.2 "
+                                 "(negatives lie beyond the positives' radius)"]

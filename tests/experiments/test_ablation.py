@@ -25,6 +25,7 @@ def test_two_variants_train_evaluate_resume_and_tabulate(tiny_synthetic_root, tm
     mbm = json.loads((wd / "mbm-s0" / "config.json").read_text())
     assert (base["loss"]["use_pgm"], base["loss"]["use_mbm"], mbm["loss"]["use_pgm"], mbm["loss"]["use_mbm"]) == (
         False, False, False, True)
+    assert (base["loss"]["use_fine_circle"], mbm["loss"]["use_fine_circle"]) == (True, False)
     assert {k: v for k, v in base.items() if k != "loss"} == {k: v for k, v in mbm.items() if k != "loss"}
     # the table's numbers are the per-run evaluation files'
     for v in ("baseline", "mbm"):
@@ -53,3 +54,11 @@ def test_bad_options_are_one_line(tmp_path):
         ablation.main(["--workdir", str(tmp_path), "--variants", "baseline,nope"])
     with pytest.raises(SystemExit, match="estimators"):
         ablation.main(["--workdir", str(tmp_path), "--estimators", "icp"])
+
+
+def test_the_fine_circle_loss_supervises_the_fine_features_exactly_where_l_mbm_is_off(tmp_path):
+    args = ablation.build_parser().parse_args(["--workdir", str(tmp_path)])
+    for variant, (use_pgm, use_mbm) in ablation.VARIANTS.items():
+        cmd = " ".join(ablation.train_command(args, variant, 0, resume=False))
+        assert f"loss.use_pgm={str(use_pgm).lower()}" in cmd and f"loss.use_mbm={str(use_mbm).lower()}" in cmd
+        assert f"loss.use_fine_circle={str(not use_mbm).lower()}" in cmd
