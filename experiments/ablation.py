@@ -13,7 +13,8 @@ Every variant trains with the same preset, data, schedule, steps and seeds - onl
 
 The paper's baseline names the coarse circle and fine overlap losses only, but something must train the fine
 features it matches: here the fine circle loss L_c the paper drafted (commented out beside L_mbm), which L_mbm
-replaces (docs/interpretation.md, "Ablation baseline"). The preset's schedule of each term (``loss.pgm_*``, ``loss.mbm_*``) applies wherever that term is on. Each
+replaces (docs/interpretation.md, "Ablation baseline"). The preset's schedule of each term (``loss.pgm_*``,
+``loss.mbm_*``) applies wherever that term is on. Each
 run is ``train_3dmatch`` in its own process (``<workdir>/<variant>-s<seed>``, continued with ``--resume`` when
 it was cut off), then evaluated on the same pairs with the same protocol: the synthetic test split's two bands
 (the first ``--eval-pairs`` of each) and, when present, the real pairs of ``../shared/data/3dmatch`` (both bands),
