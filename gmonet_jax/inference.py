@@ -112,11 +112,11 @@ class NetworkDescriber:
                     f"(80th percentile of the neighbour counts of both clouds): {list(limits)}")
         self.cfg = self.cfg.replace(data=data.replace(neighbor_limits=limits))
 
-    def _device_outputs(self, sample: PairSample):
+    def _device_outputs(self, sample: PairSample, clouds: dict | None = None):
         if not self.cfg.data.neighbor_limits:
             self._calibrate_limits(sample)
         batch = jax.device_put(make_batch(sample, self.cfg.data, training=False, seed=0, epoch=0,
-                                                     ladder=self.ladder))
+                                          ladder=self.ladder, clouds=clouds))
         return executables()("gmonet.apply", _apply, (self.params, batch), {"config": self.cfg.model}), batch
 
     def register_lgr(self, sample: PairSample, eval_cfg=None) -> tuple[Registration, float, float]:
@@ -138,7 +138,8 @@ class NetworkDescriber:
         ``geometry.rotation_group(K)`` (about its centroid), the network and LGR run on every turned copy (the K
         network calls first), and the estimate with the most LGR inliers (a found one before one that is not;
         the untouched source on a tie) is kept, mapped back to the original source: its transform composed with
-        the turn, its matches' source points turned back. The seconds are those of all K."""
+        the turn, its matches' source points turned back. The seconds are those of all K. The reference cloud's
+        pyramid is built once per pair and shared by the K batches (``make_batch``'s ``clouds``)."""
         ev = with_learned_eval(eval_cfg or self.cfg.eval, self.cfg.eval)
         config = LGRConfig.from_eval(ev)
         if ev.rotation_search == 1:
@@ -147,19 +148,20 @@ class NetworkDescriber:
         done = []
         for sample in samples:
             turned = [turn_source(sample, r) for r in turns]
-            tries = self._lgr([s for s, _ in turned], config)
+            tries = self._lgr([s for s, _ in turned], config, clouds={})
             best = max(range(len(tries)), key=lambda k: (bool(tries[k][0].ok), int(tries[k][0].num_inliers), -k))
             reg = _turned_back(lgr_registration(*tries[best][:2]), turned[best][1])
             done.append((reg, sum(t[2] for t in tries), sum(t[3] for t in tries)))
         return done
 
-    def _lgr(self, samples: Sequence[PairSample], config: LGRConfig) -> list[tuple[Any, Any, float, float]]:
+    def _lgr(self, samples: Sequence[PairSample], config: LGRConfig, clouds: dict | None = None
+             ) -> list[tuple[Any, Any, float, float]]:
         """Every pair's network call, then LGR on each: (LGR result, correspondences (numpy), network seconds incl.
-        the batch, LGR seconds) per pair."""
+        the batch, LGR seconds) per pair; ``clouds`` as ``make_batch``'s (pairs that share a cloud)."""
         described = []
         for sample in samples:
             t0 = time.perf_counter()
-            out, batch = self._device_outputs(sample)
+            out, batch = self._device_outputs(sample, clouds)
             jax.block_until_ready(out)
             described.append((out, batch, time.perf_counter() - t0))
         estimated = []

@@ -82,7 +82,7 @@ def test_rotation_search_keeps_the_best_turn_and_maps_it_back(monkeypatch):
     rival = np.eye(4)
     rival[:3, 3] = [0.5, 0.0, 0.0]
 
-    def fake_lgr(self, samples, config):
+    def fake_lgr(self, samples, config, clouds=None):
         seen.append(len(samples))
         out = []
         for k, s in enumerate(samples):

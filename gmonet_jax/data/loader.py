@@ -8,6 +8,7 @@ then pads everything to the smallest class of the budget ladder that fits.
 from __future__ import annotations
 
 import functools
+import hashlib
 import os
 import threading
 import time
@@ -84,7 +85,7 @@ class Timings:
 
 def make_batch(sample: PairSample, cfg: DataConfig, *, training: bool, seed: int = 0, epoch: int = 0,
                ladder: Sequence[Sequence[int]] | None = None, timings: Timings | None = None,
-               threads: bool = False, position: int | None = None) -> Batch:
+               threads: bool = False, position: int | None = None, clouds: dict | None = None) -> Batch:
     """One pair -> :class:`~gmonet_jax.data.batch.Batch` (shapes in its docstring; cloud 0 = ref, 1 = src).
 
     Randomness (point limit, augmentation when ``training and cfg.augment``, correspondence subset) comes from
@@ -92,7 +93,9 @@ def make_batch(sample: PairSample, cfg: DataConfig, *, training: bool, seed: int
     ``ladder`` defaults to ``budget_ladder(cfg)``. ``threads``: build
     the two pyramids concurrently (single-pair latency; the loader parallelises over pairs instead).
     ``position``: the pair's place in the run (the loader's global position), for the rotation curriculum
-    ``cfg.augment_rotation_ramp``.
+    ``cfg.augment_rotation_ramp``. ``clouds``: a dict that keeps each cloud's pyramid and patches by its config
+    and a digest of its prepared points, read before building one - for pairs that share a cloud (the rotation
+    search's reference, the same in every turn); the batch is the same with or without it.
     """
     t0 = time.perf_counter()
     index = int(sample.meta.get("index", 0))
@@ -108,10 +111,15 @@ def make_batch(sample: PairSample, cfg: DataConfig, *, training: bool, seed: int
     patch_s = [0.0, 0.0]
 
     def pyramid_and_patches(points, which):  # per cloud; the patches need only this cloud's levels
+        key = None if clouds is None else (cfg, hashlib.blake2b(points.tobytes(), digest_size=16).digest())
+        if key in (clouds or {}):
+            return clouds[key]
         pyr = build_pyramid(points, cfg, name=f"{name} ({which})")
         tp = time.perf_counter()
         patches = cloud_patches(pyr, cfg)
         patch_s[which == "src"] = time.perf_counter() - tp
+        if key is not None:
+            clouds[key] = (pyr, patches)
         return pyr, patches
 
     if threads:  # the two clouds in two threads (the numba kernels release the GIL)

@@ -6,10 +6,21 @@ import math
 
 import numpy as np
 
+#: the robust statistics of a cloud (median, percentiles) are taken on at most this many of its points, evenly
+#: strided through it: on a 2M-point scan they otherwise cost more than the network
+STATISTICS_POINTS = 200_000
+
+
+def statistics_sample(points: np.ndarray, limit: int = STATISTICS_POINTS) -> np.ndarray:
+    """At most ``limit`` rows of ``points``, every k-th (a view; all of them when there are fewer): what the
+    percentiles and medians of the checks below read."""
+    return points[::-(-len(points) // limit)] if len(points) > limit else points
+
 
 def robust_extent(points: np.ndarray) -> float:
-    """Diagonal of the 1st-99th percentile bounding box (insensitive to a few stray points)."""
-    p = np.asarray(points, dtype=np.float64)
+    """Diagonal of the 1st-99th percentile bounding box (insensitive to a few stray points; on
+    :func:`statistics_sample`)."""
+    p = np.asarray(statistics_sample(points), dtype=np.float64)
     if len(p) == 0:
         return 0.0
     lo, hi = np.percentile(p, [1, 99], axis=0)
@@ -46,13 +57,16 @@ def voxel_problems(points: np.ndarray, voxel: float, name: str) -> list[str]:
 
 def drop_far_outliers(points: np.ndarray, name: str, factor: float = 100.0) -> tuple[np.ndarray, str | None]:
     """Remove points farther from the cloud's median than ``factor`` x its 99th-percentile distance (a stray
-    point at 1e30 would otherwise make every voxel grid and KD-tree degenerate). Returns (kept points, message
-    or None). The computation is float64, so huge finite coordinates do not overflow."""
+    point at 1e30 would otherwise make every voxel grid and KD-tree degenerate); the median and the percentile
+    are the :func:`statistics_sample`'s. Returns (kept points, message or None). The computation is float64, so
+    huge finite coordinates do not overflow."""
     p = np.asarray(points, dtype=np.float64)
     if len(p) < 10:
         return points, None
-    d = np.linalg.norm(p - np.median(p, axis=0), axis=1)
-    scale = float(np.percentile(d, 99))
+    sample = statistics_sample(p)
+    centre = np.median(sample, axis=0)
+    d = np.linalg.norm(p - centre, axis=1)
+    scale = float(np.percentile(d if sample is p else np.linalg.norm(sample - centre, axis=1), 99))
     if not np.isfinite(d).all():
         keep = np.isfinite(d)
     elif scale <= 0:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import jax
 import numpy as np
 import pytest
 
@@ -177,3 +178,26 @@ def test_process_shares_cover_every_batch_once_and_round_trip():
                         seen += ks
                     per_epoch = n if keep_tail else (n // batch) * batch
                     assert sorted(seen) == [e * n + i for e in range(2) for i in range(per_epoch)]
+
+
+def test_pairs_that_share_a_cloud_build_its_pyramid_once_and_give_the_same_batches(monkeypatch):
+    """``make_batch(clouds=...)``, the rotation search's path: the reference, the same in every turned pair, is
+    built once; every batch equals the one built without the dict."""
+    from gmonet_jax.data import loader as loader_mod
+    from gmonet_jax.data.sources import turn_source
+    from gmonet_jax.geometry import rotation_group
+
+    cfg = get_config("test").data.replace(voxel_size=0.05, point_limit=400)
+    sample = _exact_pair(np.random.default_rng(3), n=700)
+    turned = [turn_source(sample, r)[0] for r in rotation_group(24)[:4]]
+    plain = [make_batch(s, cfg, training=False) for s in turned]
+    built = []
+    real_build = loader_mod.build_pyramid
+    monkeypatch.setattr(loader_mod, "build_pyramid", lambda pts, c, name: built.append(name) or real_build(
+        pts, c, name=name))
+    clouds: dict = {}
+    shared = [make_batch(s, cfg, training=False, clouds=clouds) for s in turned]
+    assert sum("(ref)" in n for n in built) == 1 and sum("(src)" in n for n in built) == 4 and len(clouds) == 5
+    for a, b in zip(plain, shared, strict=True):
+        for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+            np.testing.assert_array_equal(x, y)

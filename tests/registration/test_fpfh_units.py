@@ -6,7 +6,14 @@ import numpy as np
 import pytest
 
 from gmonet_jax.registration.fpfh import compute_fpfh
-from gmonet_jax.registration.units import robust_extent, scale_mismatch, voxel_problems
+from gmonet_jax.registration.units import (
+    STATISTICS_POINTS,
+    drop_far_outliers,
+    robust_extent,
+    scale_mismatch,
+    statistics_sample,
+    voxel_problems,
+)
 
 from .conftest import room_points
 
@@ -63,3 +70,21 @@ def test_centroid_normals_make_fpfh_rotation_invariant_stock_ones_do_not():
     assert changed["centroid"] < 0.02 and changed["stock"] > 0.2, changed
     with pytest.raises(ValueError, match="normals must be one of"):
         compute_fpfh(pts, 0.05, normals="up")
+
+
+def test_large_clouds_take_their_statistics_on_a_strided_sample_with_the_same_answers():
+    """Over STATISTICS_POINTS points the median and percentiles are read on every k-th point: the outliers
+    dropped and the extent are those of the statistics on every point (written out here)."""
+    rng = np.random.default_rng(2)
+    pts = rng.uniform(-3, 3, size=(3 * STATISTICS_POINTS + 17, 3)) * [1.0, 2.0, 0.5]
+    far = rng.choice(len(pts), 40, replace=False)
+    pts[far] *= 1e6  # stray points, as a scanner's
+    sample = statistics_sample(pts)
+    assert len(sample) <= STATISTICS_POINTS and np.shares_memory(sample, pts)
+    assert statistics_sample(pts[:1000]) is pts[:1000].base or len(statistics_sample(pts[:1000])) == 1000
+    d = np.linalg.norm(pts - np.median(pts, 0), axis=1)
+    want = pts[d <= 100 * np.percentile(d, 99)]
+    kept, message = drop_far_outliers(pts, "scan")
+    assert np.array_equal(kept, want) and len(kept) == len(pts) - 40 and "dropped 40" in message
+    full = np.linalg.norm(np.percentile(kept, 99, 0) - np.percentile(kept, 1, 0))
+    assert robust_extent(kept) == pytest.approx(full, rel=0.01)
