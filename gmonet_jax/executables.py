@@ -31,6 +31,8 @@ import os
 import pickle
 import platform
 import tempfile
+import threading
+from collections import OrderedDict
 from collections.abc import Callable, Mapping
 from functools import cache
 from pathlib import Path
@@ -88,13 +90,18 @@ def _signature(name: str, args: tuple, static: Mapping[str, Any]) -> str:
 def _compile_afresh(fn: Callable, args: tuple, static: Mapping[str, Any]):
     """``fn`` compiled here, not read from JAX's persistent cache: an executable that cache loaded lacks the
     machine code of its fused kernels when serialized again (the next process fails with "Function ... not
-    found")."""
-    was = jax.config.jax_enable_compilation_cache
-    jax.config.update("jax_enable_compilation_cache", False)
-    try:
-        return fn.lower(*args, **static).compile()
-    finally:
-        jax.config.update("jax_enable_compilation_cache", was)
+    found"). The switch is process-wide, so compiles through here take turns (a lock): two threads could
+    otherwise leave the cache off for good."""
+    with _AFRESH:
+        was = jax.config.jax_enable_compilation_cache
+        jax.config.update("jax_enable_compilation_cache", False)
+        try:
+            return fn.lower(*args, **static).compile()
+        finally:
+            jax.config.update("jax_enable_compilation_cache", was)
+
+
+_AFRESH = threading.Lock()
 
 
 class Executables:
@@ -102,9 +109,12 @@ class Executables:
     read from ``folder`` when a previous process stored one for the same key (module docstring), else compiled
     here (and stored). ``fn``: a ``jax.jit`` function whose static arguments are exactly ``static``."""
 
+    #: executables kept in memory (one per shape class and function: a registration uses a few)
+    MEMORY_ENTRIES = 32
+
     def __init__(self, folder: str | Path | None):
         self.folder = None if folder is None or not _runtime_ready() else Path(folder)
-        self._loaded: dict[str, Any] = {}
+        self._loaded: OrderedDict[str, Any] = OrderedDict()  # the last MEMORY_ENTRIES used, newest last
         # executables read from the folder / compiled by this object / read but unable to run (compiled again)
         self.hits = self.compiled = self.rejected = 0
 
@@ -113,6 +123,7 @@ class Executables:
         key = _signature(name, args, static)
         exe = self._loaded.get(key)
         if exe is not None:
+            self._loaded.move_to_end(key)
             return exe(*args)
         exe = self._read(key)
         if exe is not None:
@@ -125,13 +136,19 @@ class Executables:
                 self._path(key).unlink(missing_ok=True)
             else:
                 self.hits += 1
-                self._loaded[key] = exe
+                self._keep(key, exe)
                 return out
         exe = _compile_afresh(fn, args, static)
         self.compiled += 1
         self._write(key, exe)
-        self._loaded[key] = exe
+        self._keep(key, exe)
         return exe(*args)
+
+    def _keep(self, key: str, exe) -> None:
+        """Keep ``exe`` in memory, dropping the least recently used beyond :attr:`MEMORY_ENTRIES`."""
+        self._loaded[key] = exe
+        while len(self._loaded) > self.MEMORY_ENTRIES:
+            self._loaded.popitem(last=False)
 
     def _path(self, key: str) -> Path | None:
         return None if self.folder is None else self.folder / f"{key}.exe"

@@ -73,3 +73,31 @@ def test_a_stored_executable_that_cannot_run_is_compiled_again(tmp_path):
 @jax.jit
 def _g(x, y):
     return jnp.exp(x) @ y * 3.0
+
+
+def test_memory_keeps_the_most_recently_used_and_compiles_take_turns(monkeypatch):
+    """At most MEMORY_ENTRIES executables stay in memory (the least recently used leave first); compiles from two
+    threads at once leave JAX's persistent cache as it was."""
+    import threading
+
+    monkeypatch.setattr(Executables, "MEMORY_ENTRIES", 2)
+    cache = Executables(None)
+    y = jnp.eye(2)
+    shapes = [jnp.ones((n, 2)) for n in (1, 2, 3)]
+    cache("f", _f, (shapes[0], y), {"power": 1})
+    cache("f", _f, (shapes[1], y), {"power": 1})
+    cache("f", _f, (shapes[0], y), {"power": 1})  # used again: now the newest
+    cache("f", _f, (shapes[2], y), {"power": 1})  # evicts shapes[1]'s
+    assert cache.compiled == 3 and len(cache._loaded) == 2
+    cache("f", _f, (shapes[0], y), {"power": 1})
+    assert cache.compiled == 3
+    cache("f", _f, (shapes[1], y), {"power": 1})
+    assert cache.compiled == 4
+    was = jax.config.jax_enable_compilation_cache
+    threads = [threading.Thread(target=lambda p=p: Executables(None)("f", _f, (shapes[0], y), {"power": p}))
+               for p in (2, 3, 4, 5)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert jax.config.jax_enable_compilation_cache == was
