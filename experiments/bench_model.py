@@ -26,6 +26,7 @@ data_batch, loader = lazy("gmonet_jax.data.batch"), lazy("gmonet_jax.data.loader
 sources = lazy("gmonet_jax.data.sources")
 attention, backbone = lazy("gmonet_jax.model.attention"), lazy("gmonet_jax.model.backbone")
 gmonet = lazy("gmonet_jax.model.gmonet")
+train_loop = lazy("gmonet_jax.train.loop")
 jax, jnp, np = lazy("jax"), lazy("jax.numpy"), lazy("numpy")
 optax = lazy("optax")
 
@@ -148,6 +149,7 @@ def run(preset: str, pair_path: Path, repeats: int, tight: bool = True, import_s
     t, c = time.perf_counter(), time.process_time()
     train = jax.jit(step, donate_argnums=(0, 1)).lower(params, opt_state, batch).compile()
     res["train_compile_s"], res["train_compile_cpu_s"] = time.perf_counter() - t, time.process_time() - c
+    train_loop.release_host_memory()  # as the training loop does after a compile
     times = []
     for _ in range(repeats):
         t = time.perf_counter()

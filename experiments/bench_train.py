@@ -35,6 +35,7 @@ from experiments.common import (
 from gmonet_jax.config import get_config
 
 training, profile = lazy("gmonet_jax.train"), lazy("gmonet_jax.train.profile")
+train_loop = lazy("gmonet_jax.train.loop")
 loader, sources = lazy("gmonet_jax.data.loader"), lazy("gmonet_jax.data.sources")
 jax, np = lazy("jax"), lazy("numpy")
 
@@ -56,6 +57,7 @@ def prepared_step(cfg, batch, at_step: int):
     dev_batch = training.shard_batch(bb, mesh)
     t0, c0 = time.perf_counter(), time.process_time()
     compiled = training.train_step.lower(state, dev_batch, cfg, steps_per_epoch).compile()
+    train_loop.release_host_memory()  # as the training loop does after a compile
     return compiled, state, dev_batch, time.perf_counter() - t0, time.process_time() - c0
 
 

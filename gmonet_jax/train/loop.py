@@ -10,7 +10,9 @@ taking part.
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import dataclasses
+import functools
 import json
 import logging
 import os
@@ -313,6 +315,24 @@ def _prepare_run(cfg: Config, workdir: Path, data: TrainData, options: RunOption
     return run
 
 
+@functools.cache
+def _libc():
+    try:
+        return ctypes.CDLL("libc.so.6")
+    except OSError:  # not glibc (macOS, musl): nothing to trim
+        return None
+
+
+def release_host_memory() -> None:
+    """Give the heap memory that compiling left behind back to the system (glibc's ``malloc_trim``; a no-op
+    elsewhere). XLA's compile of a train step leaves ~1 GB of freed small blocks that glibc keeps; the step's own
+    buffers then come on top, so a run's peak RSS is the compile's garbage plus the step (3dmatch, network step:
+    5.48 -> 4.42 GB, docs/benchmarks.md). Called after each new batch shape's first step and each validation."""
+    libc = _libc()
+    if libc is not None and hasattr(libc, "malloc_trim"):
+        libc.malloc_trim(0)
+
+
 def _train_epoch(run: _Run, logf, *, shapes: set, t_start: float) -> bool:
     """The steps of one epoch (from the loader's position) until the epoch or ``run.options.max_steps`` ends;
     whether the epoch's steps ran out (so its validation is due). ``train.val_every`` > 0 validates every that
@@ -324,10 +344,13 @@ def _train_epoch(run: _Run, logf, *, shapes: set, t_start: float) -> bool:
     t_prev = time.time()
     with contextlib.closing(bar):
         for _, batch in run.steps():
+            compiles = batch.budget() not in shapes
             shapes.add(batch.budget())
             run.state, (m, extra) = train_step(run.state, shard_batch(batch, run.mesh), run.cfg, run.steps_per_epoch)
             run.step += 1
             row = metrics_to_host(m, extra)
+            if compiles:  # its compile's garbage goes back before the next step's buffers come
+                release_host_memory()
             now = time.time()
             row.update(kind="train", step=run.step, epoch=epoch, time=now - t_start,
                        pairs_per_s=tc.batch_size / max(now - t_prev, 1e-9))
@@ -368,6 +391,7 @@ def _validate(run: _Run, logf, *, epoch: int) -> dict[str, float]:
         if run.rot_val_loader is not None:  # the same pairs, each source turned by a random rotation
             rotated = validate(run.state.params, run.cfg, run.rot_val_loader, rr_pairs=rr_pairs)
             last_val.update({f"rot_{k}": v for k, v in rotated.items()})
+        release_host_memory()  # the evaluation steps' compiles, as the train step's
         last_val.update(kind="val", step=run.step, epoch=epoch)
         logf.write(json.dumps(last_val) + "\n")
         logf.flush()

@@ -161,3 +161,36 @@ def test_val_every_validates_within_an_epoch(tiny_synthetic_root, monkeypatch, t
         with open(tmp_path / "metrics.jsonl", "w") as logf:
             assert loop._train_epoch(run, logf, shapes=set(), t_start=0.0)  # epoch 1: 4 steps, the 4th its last
         assert run.step == 4 and validated == expected, every
+
+
+def test_release_host_memory_gives_freed_heap_back():
+    """After many small blocks are freed (as a compile leaves them) glibc keeps them resident;
+    release_host_memory returns them (run in a fresh process; skipped where the C library is not glibc)."""
+    import subprocess
+    import sys
+
+    pytest.importorskip("ctypes")
+    code = """
+import ctypes
+from gmonet_jax.train.loop import _libc, release_host_memory
+if _libc() is None or not hasattr(_libc(), "malloc_trim"):
+    print("skip"); raise SystemExit
+libc = ctypes.CDLL("libc.so.6")
+libc.malloc.restype = ctypes.c_void_p
+libc.free.argtypes = [ctypes.c_void_p]
+libc.memset.argtypes = [ctypes.c_void_p, ctypes.c_int, ctypes.c_size_t]
+rss = lambda: int(open("/proc/self/statm").read().split()[1]) * 4096 / 2**20
+blocks = [libc.malloc(4096) for _ in range(60_000)]
+for b in blocks:
+    libc.memset(b, 1, 4096)
+keep = libc.malloc(4096)  # above them: the heap's top cannot shrink by itself
+for b in blocks:
+    libc.free(b)
+before = rss()
+release_host_memory()
+print(before - rss())
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    if out[-1] == "skip":
+        pytest.skip("not glibc")
+    assert float(out[-1]) > 150  # MiB of the ~234 freed
