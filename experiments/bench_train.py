@@ -10,7 +10,8 @@ The step is timed at ``--at-step`` (default: past every loss term's warm-up and 
 (gmonet_jax.train.profile: encoder, transformer, heads + decoder, the losses, PGMO, FGMO, the optimizer) with
 its forward and its backward (forward + VJP minus forward). ``--profile DIR``: a ``jax.profiler`` trace of two
 full steps in DIR (open it with TensorBoard's profile plugin or xprof). Prints tables; ``--json`` writes
-compile_s / step_s per variant, solver_share, the stages and peak_rss_gb.
+compile_s / step_s / temp_gb (the compiled step's temporary buffers) per variant, solver_share, the stages
+(with each differentiable stage's forward + VJP temp_gb) and peak_rss_gb.
 """
 
 from __future__ import annotations
@@ -61,6 +62,13 @@ def prepared_step(cfg, batch, at_step: int):
     return compiled, state, dev_batch, time.perf_counter() - t0, time.process_time() - c0
 
 
+def temp_gb(compiled) -> float:
+    """The compiled step's temporary buffers (XLA's memory analysis, GB): what one step adds to the resident
+    memory of the parameters, the optimizer state and the runtime."""
+    mem = compiled.memory_analysis()
+    return float(getattr(mem, "temp_size_in_bytes", 0) or 0) / 1e9 if mem is not None else float("nan")
+
+
 def time_variant(cfg, batch, repeats: int, at_step: int) -> tuple[dict[str, float], tuple]:
     """(timings, (compiled step, its state after the timed steps, device batch) for a trace)."""
     compiled, state, dev_batch, compile_s, compile_cpu = prepared_step(cfg, batch, at_step)
@@ -72,7 +80,8 @@ def time_variant(cfg, batch, repeats: int, at_step: int) -> tuple[dict[str, floa
         times.append(time.perf_counter() - t0)
         cpus.append(time.process_time() - c0)
     return ({"compile_s": compile_s, "compile_cpu_s": compile_cpu, "step_s": float(np.median(times[1:])),
-             "step_cpu_s": float(np.median(cpus[1:])), "loss": float(np.asarray(m.loss)[0])},
+             "step_cpu_s": float(np.median(cpus[1:])), "loss": float(np.asarray(m.loss)[0]),
+             "temp_gb": temp_gb(compiled)},
             (compiled, state, dev_batch))
 
 
@@ -98,18 +107,21 @@ def time_stages(cfg, source, ladder, repeats: int) -> list[dict]:
             jax.block_until_ready(both())
             row["compile_s"] += time.perf_counter() - t0
             row["backward_s"] = max(0.0, median_times(both, repeats, warm_up=False)[0] - row["forward_s"])
+            row["temp_gb"] = stage.backward_temp_bytes() / 1e9
         rows.append(row)
     return rows
 
 
 def print_stages(rows: list[dict], step_s: float) -> None:
     total = sum(r["forward_s"] + (r["backward_s"] or 0.0) for r in rows[1:])
-    print(f"\n{'stage (one pair, compiled alone)':<46}{'forward ms':>11}{'backward ms':>12}{'share':>8}")
+    print(f"\n{'stage (one pair, compiled alone)':<46}{'forward ms':>11}{'backward ms':>12}{'share':>8}"
+          f"{'fwd+bwd temp GB':>17}")
     for r in rows:
         own = r["forward_s"] + (r["backward_s"] or 0.0)
         back = "-" if r["backward_s"] is None else f"{1000 * r['backward_s']:.0f}"
         share = f"{100 * own / total:.1f}%" if r is not rows[0] else "(host)"
-        print(f"{r['stage']:<46}{1000 * r['forward_s']:>11.0f}{back:>12}{share:>8}")
+        temp = f"{r['temp_gb']:.3f}" if "temp_gb" in r else "-"
+        print(f"{r['stage']:<46}{1000 * r['forward_s']:>11.0f}{back:>12}{share:>8}{temp:>17}")
     print(f"{'sum of the device stages':<46}{1000 * total:>11.0f}{'':>12}{'':>8}   whole step {1000 * step_s:.0f} ms")
 
 
@@ -176,9 +188,10 @@ def main(argv=None) -> int:
         results["trace"] = str(args.profile)
     print(f"train step on {pair.name} ({cfg.name} preset, at step {at}), ref points per level "
           f"{lengths[0].tolist()}, budget {list(batch.budget())}")
-    print(f"{'variant':<12}{'compile s':>11}{'step s':>9}{'step CPU s':>12}{'loss':>9}")
+    print(f"{'variant':<12}{'compile s':>11}{'step s':>9}{'step CPU s':>12}{'loss':>9}{'temp GB':>9}")
     for name, r in results["variants"].items():
-        print(f"{name:<12}{r['compile_s']:>11.1f}{r['step_s']:>9.2f}{r['step_cpu_s']:>12.2f}{r['loss']:>9.3f}")
+        print(f"{name:<12}{r['compile_s']:>11.1f}{r['step_s']:>9.2f}{r['step_cpu_s']:>12.2f}{r['loss']:>9.3f}"
+              f"{r['temp_gb']:>9.2f}")
     print(f"share of the step in PGMO + FGMO: {100 * results['solver_share']:.1f}%   "
           f"peak RSS {results['peak_rss_gb']:.2f} GB")
     if args.per_solver:

@@ -52,13 +52,17 @@ class Stage:
 
     def forward_backward(self) -> Callable[[], Any]:
         """The compiled forward and VJP (cotangent ones on every float output), gradients of ``diff``."""
-
-        def both(d, c):
-            out, pull = jax.vjp(lambda x: _floats(self.fn(x, c)), d)
-            return pull(jax.tree.map(jnp.ones_like, out))[0]
-
-        f = jax.jit(both)
+        f = jax.jit(self._forward_vjp)
         return lambda: f(self.diff, self.const)
+
+    def _forward_vjp(self, d, c):
+        out, pull = jax.vjp(lambda x: _floats(self.fn(x, c)), d)
+        return pull(jax.tree.map(jnp.ones_like, out))[0]
+
+    def backward_temp_bytes(self) -> int:
+        """The temporary buffers (bytes, XLA's memory analysis) of this stage's forward + VJP compiled alone."""
+        mem = jax.jit(self._forward_vjp).lower(self.diff, self.const).compile().memory_analysis()
+        return int(getattr(mem, "temp_size_in_bytes", 0) or 0) if mem is not None else 0
 
 
 def _floats(tree) -> list[jax.Array]:

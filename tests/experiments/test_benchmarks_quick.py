@@ -71,6 +71,9 @@ def test_bench_model_and_train_on_the_test_preset(tmp_path):
     assert set(res["variants"]) >= {"full", "no_solvers"}
     stages = {r["stage"]: r for r in res["stages"]}
     assert stages["PGMO + L_cpgm"]["backward_s"] is not None and stages["optimizer (clip + Adam)"]["forward_s"] > 0
+    # memory: every variant's and every differentiable stage's compiled temporaries, the backward's above 0
+    assert all(v["temp_gb"] > 0 for v in res["variants"].values())
+    assert stages["encoder (KPConv)"]["temp_gb"] > 0 and "temp_gb" not in stages["optimizer (clip + Adam)"]
     assert list((tmp_path / "trace").rglob("*.xplane.pb"))
 
 
