@@ -218,12 +218,44 @@ def max_pool(s_feats: jax.Array, neighbors: jax.Array, s_length: jax.Array, conv
 
     ``conventions="reference"``: a row with any padding neighbour also takes the max with 0 (GeoTransformer pads
     the support with a zero row and maxes over all H columns)."""
+    return _max_pool(s_feats, neighbors, s_length, conventions == "reference", s_feats.shape[0])
+
+
+def _max_pool_winners(s_feats, neighbors, s_length, zero_pad: bool):
+    """(M, C) max, (M, C) support row it came from (the first on a tie; s_feats rows = "a padding column won",
+    which only ``zero_pad`` allows), (M,) rows with a valid neighbour."""
     valid = neighbors < s_length  # (M, H)
     nb = gather_rows(s_feats, neighbors)  # (M, H, C)
-    pad = 0.0 if conventions == "reference" else jnp.finfo(nb.dtype).min
+    pad = 0.0 if zero_pad else jnp.finfo(nb.dtype).min
     nb = jnp.where(valid[..., None], nb, pad)
-    out = jnp.max(nb, axis=1)  # (M, C)
-    return jnp.where(jnp.any(valid, axis=1)[:, None], out, 0.0)
+    col = jnp.argmax(nb, axis=1)  # (M, C)
+    out = jnp.take_along_axis(nb, col[:, None, :], axis=1)[:, 0]
+    row = jnp.take_along_axis(jnp.where(valid, neighbors, s_feats.shape[0]), col, axis=1)  # (M, C)
+    return out, row, jnp.any(valid, axis=1)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3, 4))
+def _max_pool(s_feats, neighbors, s_length, zero_pad: bool, n: int):
+    out, _, any_valid = _max_pool_winners(s_feats, neighbors, s_length, zero_pad)
+    return jnp.where(any_valid[:, None], out, 0.0)
+
+
+def _max_pool_fwd(s_feats, neighbors, s_length, zero_pad, n):
+    out, row, any_valid = _max_pool_winners(s_feats, neighbors, s_length, zero_pad)
+    return jnp.where(any_valid[:, None], out, 0.0), (row, any_valid, neighbors, s_length)
+
+
+def _max_pool_bwd(zero_pad, n, res, g):
+    # the gradient of each (row, channel) goes to the support row that won it: an (M, C) scatter instead of the
+    # autodiff of a max over the gathered (M, H, C) features (several tensors of that size in the backward)
+    row, any_valid, neighbors, s_length = res
+    g = jnp.where(any_valid[:, None], g, 0.0)
+    channel = jnp.broadcast_to(jnp.arange(g.shape[1]), g.shape)
+    grad = jnp.zeros((n, g.shape[1]), g.dtype).at[row, channel].add(g, mode="drop")  # row n: padding won
+    return grad, np.zeros(neighbors.shape, jax.dtypes.float0), np.zeros(np.shape(s_length), jax.dtypes.float0)
+
+
+_max_pool.defvjp(_max_pool_fwd, _max_pool_bwd)
 
 
 # --------------------------------------------------------------------------------------------- blocks

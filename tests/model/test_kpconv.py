@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -89,3 +90,31 @@ def test_max_pool_and_group_norm_against_numpy():
     assert np.all(got[~mask] == 0)
     with pytest.raises(ValueError, match="divisible"):
         kp.group_norm(p, x, mask, 3)
+
+
+@pytest.mark.parametrize("conventions", ["masked", "reference"])
+def test_max_pool_gradient_goes_to_each_winner_as_a_naive_loop_says(conventions):
+    """max_pool's own VJP (an (M, C) scatter to the winning support row) against a loop over rows and channels;
+    rows without a valid neighbour and, with the reference's zero padding, padding that wins get nothing."""
+    rng = np.random.default_rng(4)
+    n, m, h, c, length = 30, 12, 5, 4, 26
+    f = rng.normal(size=(n, c)).astype(np.float32)
+    nb = rng.integers(0, n + 1, size=(m, h)).astype(np.int32)  # n: the shadow row; >= length: padding
+    nb[3] = n  # no valid neighbour
+    nb[5] = [0, 1, n, n, n]
+    f[[0, 1]] = -np.abs(f[[0, 1]])  # row 5's real neighbours below 0: the reference's zero padding wins
+    w = rng.normal(size=(m, c)).astype(np.float32)
+    grad = np.asarray(jax.grad(lambda x: jnp.sum(w * kp.max_pool(x, jnp.asarray(nb), jnp.int32(length),
+                                                                   conventions)))(jnp.asarray(f)))
+    want = np.zeros_like(f)
+    for i in range(m):
+        real = [j for j in nb[i] if j < length]
+        for ch in range(c):
+            if not real:
+                continue
+            best = max(real, key=lambda j: f[j, ch])
+            if conventions == "reference" and len(real) < h and f[best, ch] < 0:
+                continue  # a padding column (0) won
+            want[best, ch] += w[i, ch]
+    np.testing.assert_allclose(grad, want, rtol=1e-6, atol=1e-6)
+    assert np.abs(want).max() > 0.1
