@@ -20,6 +20,7 @@ from pathlib import Path
 
 from experiments.common import add_pair_arg, add_verbose_arg, command, lazy, median_times, pair_file, positive_int
 from gmonet_jax.config import get_config
+from gmonet_jax.errors import InputError
 
 reference = lazy("gmonet_jax.reference")
 data_batch, loader = lazy("gmonet_jax.data.batch"), lazy("gmonet_jax.data.loader")
@@ -31,8 +32,10 @@ jax, jnp, np = lazy("jax"), lazy("jax.numpy"), lazy("numpy")
 optax = lazy("optax")
 
 
-REFERENCE = {"forward_s": 6.76, "backbone_s": 2.21, "transformer_s": 4.35, "train_step_s": 17.2,
-             "peak_rss_gb": 5.3, "param_count": 9_829_377}
+#: the reference's figures printed beside ours without ``--reference-json``: bench_reference's medians of the two
+#: rounds of docs/benchmarks.md's "Network" window (PyTorch 2.13 CPU, 2 threads, this machine kind)
+REFERENCE = {"forward_s": 13.18, "backbone_s": 3.36, "transformer_s": 9.20, "train_step_s": 20.8,
+             "peak_rss_gb": 5.46, "param_count": 9_829_377}
 
 
 def _peak_rss_gb() -> float:
@@ -175,10 +178,19 @@ def main(argv=None) -> int:
                     help="take the params from a GeoTransformer state_dict with the real key names and shapes "
                          "(random values) through gmonet_jax.reference.import_state_dict (use with --preset "
                          "geotransformer_3dmatch: the reference's own network at full width)")
+    ap.add_argument("--reference-json", type=Path, default=None, metavar="PATH",
+                    help="the reference column from this bench_reference JSON (a run of the same window; default: "
+                         "the figures of docs/benchmarks.md)")
     ap.add_argument("--default-ladder", action="store_true",
                     help="pad to the preset's default budget ladder instead of a ladder calibrated on the pair")
     add_verbose_arg(ap)
     args = ap.parse_args(argv)
+    reference = REFERENCE
+    if args.reference_json is not None:
+        try:
+            reference = {k: json.loads(args.reference_json.read_text())[k] for k in REFERENCE}
+        except (OSError, ValueError, KeyError) as e:
+            raise InputError(f"--reference-json {args.reference_json}: not a bench_reference result ({e})") from None
     pair = pair_file(args.pair)
     res = run(args.preset, pair, args.repeats, tight=not args.default_ladder,
               import_state_dict=args.import_state_dict)
@@ -190,7 +202,7 @@ def main(argv=None) -> int:
     for key in ("compile_s", "compile_cpu_s", "train_compile_s", "train_compile_cpu_s", "forward_s",
                 "backbone_encoder_s", "transformer_s", "decoder_s", "decoder_last_layer_s", "train_step_s",
                 "peak_rss_gb", "param_count", "fine_level", "fine_points", "fine_dim", "load_average"):
-        ref = {"backbone_encoder_s": REFERENCE["backbone_s"]}.get(key, REFERENCE.get(key, ""))
+        ref = {"backbone_encoder_s": reference["backbone_s"]}.get(key, reference.get(key, ""))
         val = res[key]
         print(f"{key:<22}{val:>12.3f}{ref!s:>12}" if isinstance(val, float) else f"{key:<22}{val:>12}{ref!s:>12}")
     if args.json:

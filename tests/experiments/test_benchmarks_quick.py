@@ -90,3 +90,12 @@ def test_bench_scaling_two_sizes(tmp_path, capsys):
     assert rows[0]["kept"] == [] and len(rows[1]["kept"]) == 2 and max(rows[1]["kept"]) <= LARGE_INPUT_POINTS
     assert all(r["first_s"] > 0 and r["warm_s"] > 0 and r["peak_rss_gb"] > 0 for r in rows)
     assert png.stat().st_size > 0 and "| points per cloud |" in capsys.readouterr().out
+
+
+def test_bench_model_reads_the_reference_column_from_a_bench_reference_json(tmp_path):
+    from experiments.common import UserExit
+
+    bad = tmp_path / "ref.json"
+    bad.write_text('{"forward_s": 1.0}')
+    with pytest.raises(UserExit, match="not a bench_reference result .'backbone_s'"):
+        bench_model.main(["--preset", "test", "--reference-json", str(bad)])
