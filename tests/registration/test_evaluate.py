@@ -241,7 +241,7 @@ def test_network_describer_chunk_runs_every_network_call_before_lgr(monkeypatch)
     calls = []
     net, exe = inference.NetworkDescriber._device_outputs, inference.executables()
     monkeypatch.setattr(inference.NetworkDescriber, "_device_outputs",
-                        lambda self, s: calls.append("network") or net(self, s))
+                        lambda self, s, clouds=None: calls.append("network") or net(self, s, clouds))
 
     def recording(name, fn, args, static=None):  # LGR runs through the process's executables
         if name == "register_lgr":
