@@ -107,12 +107,17 @@ def _save_state(workdir: Path, state: dict) -> None:
     write_output(workdir / "ablation_state.json", json.dumps(state, indent=1), "ablation state")
 
 
-def train_command(args, variant: str, seed: int, resume: bool) -> list[str]:
+def variant_switches(variant: str) -> dict[str, bool]:
+    """The loss switches of one variant (``LossConfig`` fields): L_cpgm, L_mbm, and the fine circle loss exactly
+    where L_mbm is off."""
     use_pgm, use_mbm = VARIANTS[variant]
+    return {"use_pgm": use_pgm, "use_mbm": use_mbm, "use_fine_circle": not use_mbm}
+
+
+def train_command(args, variant: str, seed: int, resume: bool) -> list[str]:
+    switches = [a for k, on in variant_switches(variant).items() for a in ("--set", f"loss.{k}={str(on).lower()}")]
     cmd = [sys.executable, "-m", "experiments.train_3dmatch", "--preset", args.preset,
-           "--workdir", str(args.workdir / run_name(variant, seed)), "--no-eval", "--no-progress",
-           "--set", f"loss.use_pgm={str(use_pgm).lower()}", "--set", f"loss.use_mbm={str(use_mbm).lower()}",
-           "--set", f"loss.use_fine_circle={str(not use_mbm).lower()}",
+           "--workdir", str(args.workdir / run_name(variant, seed)), "--no-eval", "--no-progress", *switches,
            "--set", f"train.seed={seed}", "--resume" if resume else "--overwrite"]
     if args.max_steps is not None:
         cmd += ["--max-steps", str(args.max_steps)]
@@ -198,8 +203,25 @@ def evaluate_run(args, variant: str, seed: int, log=print) -> dict:
     return result
 
 
+def training_seconds(metrics: Path) -> float:
+    """Wall seconds of a run's training loop from its ``metrics.jsonl``: each row's ``time`` counts from its
+    process's start, so a resumed run's rows start again near 0 and the chunks' last times add up (the steps cut
+    back at a resume are not counted: what the kept steps took)."""
+    total, last = 0.0, 0.0
+    if metrics.is_file():
+        for line in metrics.read_text().splitlines():
+            t = json.loads(line).get("time") if line.strip() else None
+            if t is None:
+                continue
+            if t < last:  # a new chunk
+                total += last
+            last = t
+    return total + last
+
+
 def collect(args, state: dict) -> dict:
-    """ablation.json's content, from the per-run evaluation files."""
+    """ablation.json's content, from the per-run evaluation files; a run's wall seconds are its training loop's
+    over every chunk (the driver's own clock misses a chunk cut off with the session)."""
     runs = {}
     for v in args.variants:
         for s in args.seeds:
@@ -207,7 +229,8 @@ def collect(args, state: dict) -> dict:
             folder = args.workdir / name
             entry = state.get(name, {})
             runs.setdefault(v, {})[str(s)] = {
-                "steps": entry.get("steps"), "wall_s": round(entry.get("wall_s", 0.0), 1),
+                "steps": entry.get("steps"),
+                "wall_s": round(training_seconds(folder / "metrics.jsonl") or entry.get("wall_s", 0.0), 1),
                 "rr": json.loads((folder / "ablation_eval.json").read_text())}
     return {"preset": args.preset, "max_steps": args.max_steps, "seeds": list(args.seeds),
             "samples": list(args.samples), "estimators": list(args.estimators), "runs": runs}

@@ -1,7 +1,7 @@
 """Benchmark the full training step (network + PGMO + mini-batch FGMO + losses + Adam) on a real pair.
 
     python -m experiments.bench_train [--preset 3dmatch] [--pair PATH.npz] [--repeats 3] [--json PATH]
-        [--stages] [--profile DIR]
+        [--stages] [--profile DIR] [--per-solver | --ablation]
 
 Times one jitted ``train_step`` with both optimizers and without them (``loss.use_pgm = use_mbm = False``), so
 the difference is the share of the step spent in PGMO/FGMO (paper, on a TITAN GPU: PGMO 150 ms, FGMO 90 ms).
@@ -11,7 +11,9 @@ The step is timed at ``--at-step`` (default: past every loss term's warm-up and 
 its forward and its backward (forward + VJP minus forward). ``--profile DIR``: a ``jax.profiler`` trace of two
 full steps in DIR (open it with TensorBoard's profile plugin or xprof). Prints tables; ``--json`` writes
 compile_s / step_s / temp_gb (the compiled step's temporary buffers) per variant, solver_share, the stages
-(with each differentiable stage's forward + VJP temp_gb) and peak_rss_gb.
+(with each differentiable stage's forward + VJP temp_gb) and peak_rss_gb. ``--ablation``: the four variants of
+``experiments.ablation`` instead, with exactly its loss switches (the fine circle loss where L_mbm is off), so
+each variant's training cost per step sits beside its registration recall.
 """
 
 from __future__ import annotations
@@ -67,6 +69,20 @@ def temp_gb(compiled) -> float:
     memory of the parameters, the optimizer state and the runtime."""
     mem = compiled.memory_analysis()
     return float(getattr(mem, "temp_size_in_bytes", 0) or 0) / 1e9 if mem is not None else float("nan")
+
+
+def variant_configs(cfg, per_solver: bool = False, ablation: bool = False) -> list[tuple[str, object]]:
+    """(name, config) of each timed variant: the full step and the step without the solvers; with ``per_solver``
+    also without each solver alone; with ``ablation`` the ablation's four variants instead (its switches)."""
+    if ablation:
+        from experiments.ablation import VARIANTS, variant_switches
+
+        return [(name, cfg.replace(loss=cfg.loss.replace(**variant_switches(name)))) for name in VARIANTS]
+    variants = [("full", cfg), ("no_solvers", cfg.replace(loss=cfg.loss.replace(use_pgm=False, use_mbm=False)))]
+    if per_solver:
+        variants += [("no_pgmo", cfg.replace(loss=cfg.loss.replace(use_pgm=False))),
+                     ("no_fgmo", cfg.replace(loss=cfg.loss.replace(use_mbm=False)))]
+    return variants
 
 
 def time_variant(cfg, batch, repeats: int, at_step: int) -> tuple[dict[str, float], tuple]:
@@ -155,8 +171,13 @@ def main(argv=None) -> int:
     p.add_argument("--per-solver", action="store_true",
                    help="also time the step without PGMO and without FGMO alone (two more compiles): pgmo_s and "
                         "fgmo_s = full step minus the step without that solver (forward + backward)")
+    p.add_argument("--ablation", action="store_true",
+                   help="time the four variants of experiments.ablation instead (baseline, pgm, mbm, full: its "
+                        "loss switches, the fine circle loss where L_mbm is off), each against the baseline")
     add_verbose_arg(p)
     args = p.parse_args(argv)
+    if args.ablation and args.per_solver:
+        p.error("--ablation and --per-solver time different variant sets: pick one")
     pair = pair_file(args.pair)
     cfg = get_config(args.preset)
     source = sources.NpzPairSource([pair])
@@ -165,21 +186,20 @@ def main(argv=None) -> int:
     lengths = batch.lengths
     results = {"preset": cfg.name, "pair": pair.name, "points_per_level_ref": lengths[0].tolist(),
                "budget": list(batch.budget()), "devices": str(jax.devices()[0].device_kind), "variants": {}}
-    variants = [("full", cfg), ("no_solvers", cfg.replace(loss=cfg.loss.replace(use_pgm=False, use_mbm=False)))]
-    if args.per_solver:
-        variants += [("no_pgmo", cfg.replace(loss=cfg.loss.replace(use_pgm=False))),
-                     ("no_fgmo", cfg.replace(loss=cfg.loss.replace(use_mbm=False)))]
+    variants = variant_configs(cfg, args.per_solver, args.ablation)
     at = solvers_running_step(cfg) if args.at_step is None else args.at_step
     results["at_step"] = at
     steps = {}
     for name, c in variants:
         results["variants"][name], steps[name] = time_variant(c, batch, args.repeats, at)
     v = results["variants"]
-    full, base = v["full"], v["no_solvers"]
+    full, base = v["full"], v["baseline" if args.ablation else "no_solvers"]
     results["solver_share"] = max(0.0, (full["step_s"] - base["step_s"]) / full["step_s"])
     if args.per_solver:
         results["pgmo_s"] = max(0.0, full["step_s"] - v["no_pgmo"]["step_s"])
         results["fgmo_s"] = max(0.0, full["step_s"] - v["no_fgmo"]["step_s"])
+    if args.ablation:  # each variant's extra cost over the baseline (L_mbm's replaces the fine circle loss's)
+        results["over_baseline_s"] = {name: r["step_s"] - base["step_s"] for name, r in v.items()}
     results["peak_rss_gb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
     if args.stages:
         results["stages"] = time_stages(cfg, source, ladder, args.repeats)
@@ -194,6 +214,10 @@ def main(argv=None) -> int:
               f"{r['temp_gb']:>9.2f}")
     print(f"share of the step in PGMO + FGMO: {100 * results['solver_share']:.1f}%   "
           f"peak RSS {results['peak_rss_gb']:.2f} GB")
+    if args.ablation:
+        print("over the ablation's baseline: " + ", ".join(
+            f"{name} {1000 * d:+.0f} ms ({100 * d / base['step_s']:+.0f} %)"
+            for name, d in results["over_baseline_s"].items() if name != "baseline"))
     if args.per_solver:
         print(f"PGMO {1000 * results['pgmo_s']:.0f} ms, FGMO {1000 * results['fgmo_s']:.0f} ms per step "
               "(forward + backward; paper Table IV, TITAN RTX: PGMO 150 ms, FGMO 90 ms)")

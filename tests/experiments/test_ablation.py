@@ -62,3 +62,28 @@ def test_the_fine_circle_loss_supervises_the_fine_features_exactly_where_l_mbm_i
         cmd = " ".join(ablation.train_command(args, variant, 0, resume=False))
         assert f"loss.use_pgm={str(use_pgm).lower()}" in cmd and f"loss.use_mbm={str(use_mbm).lower()}" in cmd
         assert f"loss.use_fine_circle={str(not use_mbm).lower()}" in cmd
+
+
+def test_bench_train_times_the_ablations_variants_with_its_switches():
+    """bench_train --ablation compiles exactly the configs the ablation trains (the switches its commands set)."""
+    from experiments import bench_train
+    from gmonet_jax.config import get_config
+
+    cfg = get_config("indoor_cpu")
+    timed = dict(bench_train.variant_configs(cfg, ablation=True))
+    assert list(timed) == list(ablation.VARIANTS)
+    for variant, c in timed.items():
+        use_pgm, use_mbm = ablation.VARIANTS[variant]
+        assert (c.loss.use_pgm, c.loss.use_mbm, c.loss.use_fine_circle) == (use_pgm, use_mbm, not use_mbm)
+        assert c.replace(loss=cfg.loss) == cfg  # nothing else differs
+    with pytest.raises(SystemExit):
+        bench_train.main(["--ablation", "--per-solver"])
+
+
+def test_training_seconds_add_the_chunks_of_a_resumed_run(tmp_path):
+    rows = [{"kind": "train", "time": t} for t in (1.0, 2.0, 10.0)] + [{"kind": "val"}] + \
+           [{"kind": "train", "time": t} for t in (0.5, 4.0)]
+    m = tmp_path / "metrics.jsonl"
+    m.write_text("\n".join(json.dumps(r) for r in rows) + "\n")
+    assert ablation.training_seconds(m) == pytest.approx(14.0)
+    assert ablation.training_seconds(tmp_path / "missing.jsonl") == 0.0
