@@ -21,7 +21,8 @@ it was cut off), then evaluated on the same pairs with the same protocol: the sy
 at each ``--samples`` count with RANSAC and once with LGR. Written into ``--workdir``: ``ablation.json`` (per
 variant and seed: RR per set, estimator and sample count, steps, wall seconds), ``ablation.md`` (the table beside
 the paper's Table II, differences to the baseline in points and whether each exceeds the seed range) and
-``ablation.png`` (RR per variant with its range over seeds; validation coarse precision per variant).
+``ablation.png`` (RR per variant with its range over seeds; validation coarse precision per variant; the final fine
+inlier ratio per variant).
 """
 
 from __future__ import annotations
@@ -178,12 +179,16 @@ def eval_sets(args, cfg) -> list[tuple[str, str, object, object]]:
 
 
 def evaluate_run(args, variant: str, seed: int, log=print) -> dict:
-    """RR (pair-weighted) of one trained run on every set: ``{set: {estimator: {samples: RR}}}``; cached in the
-    run's folder (``ablation_eval.json``)."""
+    """RR (pair-weighted) of one trained run on every set, ``{set: {estimator: {samples: RR}}}``, with the fine
+    correspondences' inlier ratio and feature-matching recall at each RANSAC sample count (``ir``, ``fmr``);
+    cached in the run's folder (``ablation_eval.json``; one from before ``ir`` was recorded is evaluated again)."""
     folder = args.workdir / run_name(variant, seed)
     out = folder / "ablation_eval.json"
     if out.is_file():
-        return json.loads(out.read_text())
+        cached = json.loads(out.read_text())
+        if all("ir" in row for row in cached.values()):
+            return cached
+        log(f"[ablation] {run_name(variant, seed)}: its evaluation has no inlier ratios; evaluating again")
     # the schedule's end, not "best"
     params, cfg, _ = checkpoints.load_checkpoint_params(folder / "checkpoints" / "latest")
     describer = inference.NetworkDescriber(params, cfg)
@@ -197,8 +202,12 @@ def evaluate_run(args, variant: str, seed: int, log=print) -> dict:
                                       estimator=est)
             counts = samples if est == "ransac" else (evaluation.ALL_POINTS,)
             row[est] = {str(n): float(rep.summary(n)["RR_pairs"]) for n in counts}
+            if est == "ransac" or "ir" not in row:  # the correspondences' quality, whatever estimates from them
+                for key, metric in (("ir", "IR"), ("fmr", "FMR")):
+                    row[key] = {str(n): float(rep.summary(n)[metric]) for n in counts}
         log(f"[ablation] {run_name(variant, seed)} {name}: " + ", ".join(
-            f"{e} {k} {100 * v:.1f}%" for e in args.estimators for k, v in row[e].items()))
+            f"{e} {k} {100 * v:.1f}%" for e in args.estimators for k, v in row[e].items())
+            + ", IR " + ", ".join(f"{k} {100 * v:.1f}%" for k, v in row["ir"].items()))
     write_output(out, json.dumps(result, indent=1), "evaluation", results=True)
     return result
 
@@ -273,21 +282,56 @@ def table(result: dict) -> str:
              + "; ".join(f"{v} +{a} / +{b}" for v, (a, b) in PAPER_GAINS.items()) + ".",
              "RR: pair-weighted registration recall (%), mean over seeds (range); differences to the baseline in "
              "points, * where larger than both seed ranges."]
-    return "\n".join(lines + paper) + "\n"
+    return "\n".join(lines + paper + quality_table(result)) + "\n"
+
+
+def _quality(result: dict, variant: str, st: str, key: str) -> list[float] | None:
+    """One variant's ``ir`` or ``fmr`` (%) on one set at the most RANSAC samples, per seed (None if unrecorded)."""
+    rows = [run["rr"][st] for run in result["runs"][variant].values()]
+    if not all(key in r for r in rows):
+        return None
+    return [100 * r[key][max(r[key], key=int)] for r in rows]
+
+
+def quality_table(result: dict) -> list[str]:
+    """Markdown lines: the fine correspondences' inlier ratio and feature-matching recall per variant and set (at
+    the most RANSAC samples), mean (range over seeds) - what the fine losses train, before any estimator."""
+    sets = list(next(iter(next(iter(result["runs"].values())).values()))["rr"])
+    cols = [(st, key) for st in sets for key in ("ir", "fmr")]
+    rows = []
+    for v in result["runs"]:
+        vals = [_quality(result, v, st, key) for st, key in cols]
+        if any(x is None for x in vals):
+            return []
+        rows.append(f"| {v} | " + " | ".join(f"{np.mean(x):.1f} ({min(x):.1f}-{max(x):.1f})" for x in vals) + " |")
+    head = "| variant | " + " | ".join(f"{st} {key.upper()}" for st, key in cols) + " |"
+    return ["", head, "|" + "---|" * (len(cols) + 1), *rows,
+            "", f"IR: inlier ratio of the fine correspondences (%, {max(result['samples'])} sampled points), FMR: "
+            "feature-matching recall (pairs with IR > 5 %); mean over seeds (range)."]
 
 
 def plot(result: dict, workdir: Path, png: Path) -> None:
+    """RR per variant (bars: range over seeds), the validation coarse precision over training and the final fine
+    inlier ratio per variant (the training loop's validation does not measure the fine level, and only the last
+    checkpoints are kept, so the fine level is read at the end)."""
     matplotlib.use("Agg")
     cells = [c for c in _cells(result) if c[1] == "ransac"][:4] or _cells(result)[:4]
-    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(14, 4.5))
+    sets = list(next(iter(next(iter(result["runs"].values())).values()))["rr"])
+    fig, (ax, ax2, ax3) = plt.subplots(1, 3, figsize=(19, 4.5), gridspec_kw={"width_ratios": [2.2, 1.2, 1.2]})
     variants = list(result["runs"])
     width = 0.8 / max(len(variants), 1)
-    for k, v in enumerate(variants):
-        vals = [_values(result, v, c) for c in cells]
+
+    def bars(axis, k, vals, label):
         mean = np.array([np.mean(x) for x in vals])
         err = np.array([[m - min(x) for m, x in zip(mean, vals, strict=True)],
                         [max(x) - m for m, x in zip(mean, vals, strict=True)]])
-        ax.bar(np.arange(len(cells)) + k * width, mean, width, yerr=err, capsize=3, label=v)
+        axis.bar(np.arange(len(vals)) + k * width, mean, width, yerr=err, capsize=3, label=label)
+
+    for k, v in enumerate(variants):
+        bars(ax, k, [_values(result, v, c) for c in cells], v)
+        ir = [_quality(result, v, st, "ir") for st in sets]
+        if all(x is not None for x in ir):
+            bars(ax3, k, ir, v)
         curves = []
         for s in result["runs"][v]:
             rows = [json.loads(r) for r in (workdir / run_name(v, int(s)) / "metrics.jsonl").read_text().splitlines()
@@ -304,6 +348,10 @@ def plot(result: dict, workdir: Path, png: Path) -> None:
     ax2.set_xlabel("step")
     if ax2.lines:
         ax2.legend(fontsize=8)
+    ax3.set_xticks(np.arange(len(sets)) + 0.4 - width / 2, [st.replace(" ", "\n") for st in sets], fontsize=8)
+    ax3.set_ylabel("inlier ratio (%)")
+    ax3.set_title(f"fine inlier ratio at the end ({max(result['samples'])} points)" if ax3.patches
+                  else "no inlier ratios recorded")
     fig.tight_layout()
     fig.savefig(png, dpi=110)
     plt.close(fig)

@@ -37,6 +37,9 @@ def test_two_variants_train_evaluate_resume_and_tabulate(tiny_synthetic_root, tm
     md = (wd / "ablation.md").read_text()
     rr = 100 * result["runs"]["mbm"]["0"]["rr"]["synthetic 3DMatch"]["ransac"]["250"]
     assert f"| mbm | {rr:.1f} ({rr:.1f}-{rr:.1f})" in md and "Table II" in md
+    # the fine level's quality, read back from the same files: IR and FMR per set at the most samples
+    ir = 100 * result["runs"]["baseline"]["0"]["rr"]["synthetic 3DLoMatch"]["ir"]["250"]
+    assert 0 <= ir <= 100 and f"{ir:.1f} ({ir:.1f}-{ir:.1f})" in md.split("IR |")[-1] and "FMR" in md
     assert (wd / "ablation.png").stat().st_size > 10_000
 
     # an existing workdir needs --resume; with it, finished runs are neither retrained nor re-evaluated, and a
@@ -44,6 +47,10 @@ def test_two_variants_train_evaluate_resume_and_tabulate(tiny_synthetic_root, tm
     with pytest.raises(SystemExit, match="--resume"):
         ablation.main(_args(tiny_synthetic_root, wd))
     (wd / "mbm-s0" / "ablation_eval.json").unlink()
+    # one written before the inlier ratios were recorded is evaluated again too
+    stale = wd / "baseline-s0" / "ablation_eval.json"
+    stale.write_text(json.dumps({k: {e: r for e, r in row.items() if e not in ("ir", "fmr")}
+                                 for k, row in json.loads(stale.read_text()).items()}))
     monkeypatch.setattr(ablation.subprocess, "run", lambda *a, **k: pytest.fail("a finished run was retrained"))
     again = ablation.main(_args(tiny_synthetic_root, wd, "--resume"))
     assert again["runs"] == result["runs"]
