@@ -93,9 +93,10 @@ def make_batch(sample: PairSample, cfg: DataConfig, *, training: bool, seed: int
     ``ladder`` defaults to ``budget_ladder(cfg)``. ``threads``: build
     the two pyramids concurrently (single-pair latency; the loader parallelises over pairs instead).
     ``position``: the pair's place in the run (the loader's global position), for the rotation curriculum
-    ``cfg.augment_rotation_ramp``. ``clouds``: a dict that keeps each cloud's pyramid and patches by its config
-    and a digest of its prepared points, read before building one - for pairs that share a cloud (the rotation
-    search's reference, the same in every turn); the batch is the same with or without it.
+    ``cfg.augment_rotation_ramp``. ``clouds``: a dict that keeps the reference cloud's pyramid and patches by
+    its config and a digest of its prepared points, read before building one - for pairs that share their
+    reference (the rotation search's turns: only the source turns, so its pyramids are not kept); the batch is the
+    same with or without it.
     """
     t0 = time.perf_counter()
     index = int(sample.meta.get("index", 0))
@@ -111,7 +112,8 @@ def make_batch(sample: PairSample, cfg: DataConfig, *, training: bool, seed: int
     patch_s = [0.0, 0.0]
 
     def pyramid_and_patches(points, which):  # per cloud; the patches need only this cloud's levels
-        key = None if clouds is None else (cfg, hashlib.blake2b(points.tobytes(), digest_size=16).digest())
+        key = (None if clouds is None or which != "ref"
+               else (cfg, hashlib.blake2b(points.tobytes(), digest_size=16).digest()))
         if key in (clouds or {}):
             return clouds[key]
         pyr = build_pyramid(points, cfg, name=f"{name} ({which})")

@@ -182,7 +182,7 @@ def test_process_shares_cover_every_batch_once_and_round_trip():
 
 def test_pairs_that_share_a_cloud_build_its_pyramid_once_and_give_the_same_batches(monkeypatch):
     """``make_batch(clouds=...)``, the rotation search's path: the reference, the same in every turned pair, is
-    built once; every batch equals the one built without the dict."""
+    built once and the only one kept; every batch equals the one built without the dict."""
     from gmonet_jax.data import loader as loader_mod
     from gmonet_jax.data.sources import turn_source
     from gmonet_jax.geometry import rotation_group
@@ -197,7 +197,8 @@ def test_pairs_that_share_a_cloud_build_its_pyramid_once_and_give_the_same_batch
         pts, c, name=name))
     clouds: dict = {}
     shared = [make_batch(s, cfg, training=False, clouds=clouds) for s in turned]
-    assert sum("(ref)" in n for n in built) == 1 and sum("(src)" in n for n in built) == 4 and len(clouds) == 5
+    # only the shared reference is kept: the turned sources are never built twice
+    assert sum("(ref)" in n for n in built) == 1 and sum("(src)" in n for n in built) == 4 and len(clouds) == 1
     for a, b in zip(plain, shared, strict=True):
         for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
             np.testing.assert_array_equal(x, y)
