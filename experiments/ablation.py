@@ -154,9 +154,10 @@ def train_run(args, variant: str, seed: int, state: dict, log=print) -> None:
     _save_state(args.workdir, state)
 
 
-def eval_sets(args, cfg) -> list[tuple[str, str, object, object]]:
-    """(set name, benchmark, pair source, gt.info lookup) of every evaluation set."""
-    root = args.synthetic_root or synthetic.default_cache_dir(0, synthetic.WORLDS[cfg.data.synthetic_world])
+def eval_sets(args, world: str) -> list[tuple[str, str, object, object]]:
+    """(set name, benchmark, pair source, gt.info lookup) of every evaluation set; ``world``: the runs'
+    ``data.synthetic_world`` (the synthetic test split's, unless ``--synthetic-root``)."""
+    root = args.synthetic_root or synthetic.default_cache_dir(0, synthetic.WORLDS[world])
     sets = []
     for bench in ("3DMatch", "3DLoMatch"):
         src = sources.ThreeDMatchSource(root, "test", benchmark=bench)
@@ -193,7 +194,7 @@ def evaluate_run(args, variant: str, seed: int, log=print) -> dict:
     params, cfg, _ = checkpoints.load_checkpoint_params(folder / "checkpoints" / "latest")
     describer = inference.NetworkDescriber(params, cfg)
     result: dict = {}
-    for name, bench, source, lookup in eval_sets(args, cfg):
+    for name, bench, source, lookup in eval_sets(args, cfg.data.synthetic_world):
         row = result.setdefault(name, {"pairs": len(source)})
         for est in args.estimators:
             samples = tuple(args.samples) if est == "ransac" else (min(args.samples),)
@@ -241,8 +242,14 @@ def collect(args, state: dict) -> dict:
                 "steps": entry.get("steps"),
                 "wall_s": round(training_seconds(folder / "metrics.jsonl") or entry.get("wall_s", 0.0), 1),
                 "rr": json.loads((folder / "ablation_eval.json").read_text())}
+    first = args.workdir / run_name(args.variants[0], args.seeds[0]) / "config.json"
+    world = json.loads(first.read_text())["data"]["synthetic_world"]
+    # the pairs that enter RR, per set (the same for every run): one of them is 100 / counted points of RR
+    counted = {name: sum(evaluation.counted_pair(source[i]) for i in range(len(source)))
+               for name, _, source, _ in eval_sets(args, world)}
     return {"preset": args.preset, "max_steps": args.max_steps, "seeds": list(args.seeds),
-            "samples": list(args.samples), "estimators": list(args.estimators), "runs": runs}
+            "samples": list(args.samples), "estimators": list(args.estimators), "counted_pairs": counted,
+            "runs": runs}
 
 
 def _cells(result: dict) -> list[tuple[str, str, str]]:
@@ -259,8 +266,8 @@ def _values(result: dict, variant: str, cell) -> list[float]:
 
 def table(result: dict) -> str:
     """Markdown: mean RR (range over seeds) per variant and column; differences to the baseline in points, marked
-    * when larger than the seed ranges of both (the seed range is the spread used: a paired bootstrap over test
-    pairs would need more pairs than the sets have)."""
+    * when larger than the seed ranges of both and than one pair of the set (the seed range is the spread used: a
+    paired bootstrap over test pairs would need more pairs than the sets have)."""
     cells = _cells(result)
     head = "| variant | " + " | ".join(f"{st} {est} {n}" for st, est, n in cells) + " |"
     lines = [head, "|" + "---|" * (len(cells) + 1)]
@@ -274,14 +281,16 @@ def table(result: dict) -> str:
             if base is not None and v != "baseline":
                 bvals = _values(result, "baseline", c)
                 diff = mean - sum(bvals) / len(bvals)
-                big = abs(diff) > max(hi - lo, max(bvals) - min(bvals))
+                one_pair = 100.0 / max(result.get("counted_pairs", {}).get(c[0], 0), 1)
+                big = abs(diff) > max(hi - lo, max(bvals) - min(bvals), one_pair)
                 text += f" {diff:+.1f}{'*' if big else ''}"
             row.append(text)
         lines.append(f"| {v} | " + " | ".join(row) + " |")
     paper = ["", "The paper's Table II (3DMatch / 3DLoMatch RR gain over its baseline, 5000 samples, pp): "
              + "; ".join(f"{v} +{a} / +{b}" for v, (a, b) in PAPER_GAINS.items()) + ".",
              "RR: pair-weighted registration recall (%), mean over seeds (range); differences to the baseline in "
-             "points, * where larger than both seed ranges."]
+             "points, * where larger than both seed ranges and than one pair (pairs entering RR: "
+             + ", ".join(f"{k} {n}" for k, n in result.get("counted_pairs", {}).items()) + ")."]
     return "\n".join(lines + paper + quality_table(result)) + "\n"
 
 

@@ -43,7 +43,7 @@ from gmonet_jax.registration.sampling import interest_scores, matching_scores
 
 # Description, Registration, register_description, ...: at home in registration.estimators, importable from here
 __all__ = ["ALL_POINTS", "BENCHMARKS_3DMATCH", "DescribeFn", "Description", "EvalReport", "Registration", "Timing",
-           "check_description", "evaluate", "lgr_registration", "network_description", "pair_label",
+           "check_description", "counted_pair", "evaluate", "lgr_registration", "network_description", "pair_label",
            "register_description", "samples_label"]
 
 BENCHMARKS_3DMATCH = ("3DMatch", "3DLoMatch")
@@ -77,6 +77,14 @@ def _overlap_points(sample: PairSample, radius: float) -> np.ndarray:
     dist, _ = cKDTree(sample.ref).query(moved, distance_upper_bound=radius)
     pts = sample.src[np.isfinite(dist)]
     return pts if len(pts) else sample.src
+
+
+def counted_pair(sample: PairSample, criterion: str = "3dmatch") -> bool:
+    """Whether a pair enters RR: under the 3DMatch protocol a pair of consecutive fragments of a 3DMatch /
+    3DLoMatch benchmark does not; every other pair does."""
+    if criterion == "3dmatch" and any(b in str(sample.meta.get("benchmark", "")) for b in BENCHMARKS_3DMATCH):
+        return not metrics.is_consecutive(sample.meta["ref_id"], sample.meta["src_id"])
+    return True
 
 
 def samples_label(num: int) -> str:
@@ -326,9 +334,7 @@ def _evaluate_pair(pair: _Pair, described: Described, estimator: Estimator, prot
     k, sample, info = pair
     eval_cfg, criterion, acceptance = protocol.eval_cfg, protocol.criterion, protocol.acceptance
     gt = np.asarray(sample.transform, np.float64)
-    counted = True
-    if criterion == "3dmatch" and any(b in str(sample.meta.get("benchmark", "")) for b in BENCHMARKS_3DMATCH):
-        counted = not metrics.is_consecutive(sample.meta["ref_id"], sample.meta["src_id"])
+    counted = counted_pair(sample, criterion)
     rmse_fallback = criterion == "3dmatch" and info is None
     overlap_pts = _overlap_points(sample, eval_cfg.rmse_overlap_radius) if rmse_fallback else None
     rows, estimator_s = [], []

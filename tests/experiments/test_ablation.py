@@ -94,3 +94,18 @@ def test_training_seconds_add_the_chunks_of_a_resumed_run(tmp_path):
     m.write_text("\n".join(json.dumps(r) for r in rows) + "\n")
     assert ablation.training_seconds(m) == pytest.approx(14.0)
     assert ablation.training_seconds(tmp_path / "missing.jsonl") == 0.0
+
+
+def test_a_difference_is_starred_only_beyond_both_seed_ranges_and_one_pair():
+    def run(rr):
+        return {"steps": 2, "wall_s": 1.0, "rr": {"real 3DLoMatch": {"pairs": 10, "ransac": {"5000": rr}}}}
+
+    def result(counted, pgm):
+        return {"estimators": ["ransac"], "samples": [5000], "counted_pairs": {"real 3DLoMatch": counted},
+                "runs": {"baseline": {"0": run(0.0), "1": run(0.0)}, "pgm": {"0": run(pgm[0]), "1": run(pgm[1])}}}
+
+    # both seeds one pair more: +10 points, no seed spread - but that is one pair of 10, not more
+    assert "+10.0 |" in ablation.table(result(10, (0.1, 0.1)))
+    assert "+10.0* |" in ablation.table(result(20, (0.1, 0.1)))  # two pairs of 20
+    assert "+15.0 |" in ablation.table(result(20, (0.0, 0.3)))  # within the pgm seeds' range (30 points)
+    assert "pairs entering RR: real 3DLoMatch 20" in ablation.table(result(20, (0.1, 0.1)))
