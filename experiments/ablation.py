@@ -19,7 +19,8 @@ run is ``train_3dmatch`` in its own process (``<workdir>/<variant>-s<seed>``, co
 it was cut off), then evaluated on the same pairs with the same protocol: the synthetic test split's two bands
 (the first ``--eval-pairs`` of each) and, when present, the real pairs of ``../shared/data/3dmatch`` (both bands),
 at each ``--samples`` count with RANSAC and once with LGR. Written into ``--workdir``: ``ablation.json`` (per
-variant and seed: RR per set, estimator and sample count, steps, wall seconds), ``ablation.md`` (the table beside
+variant and seed: RR per set, estimator and sample count, the fine IR and FMR, steps, wall seconds; the pairs
+entering RR per set), ``ablation.md`` (the table beside
 the paper's Table II, differences to the baseline in points and whether each exceeds the seed range) and
 ``ablation.png`` (RR per variant with its range over seeds; validation coarse precision per variant; the final fine
 inlier ratio per variant).
@@ -245,7 +246,8 @@ def collect(args, state: dict) -> dict:
     first = args.workdir / run_name(args.variants[0], args.seeds[0]) / "config.json"
     world = json.loads(first.read_text())["data"]["synthetic_world"]
     # the pairs that enter RR, per set (the same for every run): one of them is 100 / counted points of RR
-    counted = {name: sum(evaluation.counted_pair(source[i]) for i in range(len(source)))
+    # (the loaded sample's meta: an npz pair's describe() has no benchmark until its file is read)
+    counted = {name: sum(evaluation.counted_pair(source[i].meta) for i in range(len(source)))
                for name, _, source, _ in eval_sets(args, world)}
     return {"preset": args.preset, "max_steps": args.max_steps, "seeds": list(args.seeds),
             "samples": list(args.samples), "estimators": list(args.estimators), "counted_pairs": counted,

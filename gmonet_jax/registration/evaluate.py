@@ -10,7 +10,7 @@ FPFH (:class:`gmonet_jax.registration.fpfh.FPFHDescriber`) and the network go th
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -79,11 +79,11 @@ def _overlap_points(sample: PairSample, radius: float) -> np.ndarray:
     return pts if len(pts) else sample.src
 
 
-def counted_pair(sample: PairSample, criterion: str = "3dmatch") -> bool:
-    """Whether a pair enters RR: under the 3DMatch protocol a pair of consecutive fragments of a 3DMatch /
-    3DLoMatch benchmark does not; every other pair does."""
-    if criterion == "3dmatch" and any(b in str(sample.meta.get("benchmark", "")) for b in BENCHMARKS_3DMATCH):
-        return not metrics.is_consecutive(sample.meta["ref_id"], sample.meta["src_id"])
+def counted_pair(meta: Mapping[str, Any], criterion: str = "3dmatch") -> bool:
+    """Whether a pair (its metadata: ``sample.meta`` or ``source.describe(i)``) enters RR: under the 3DMatch
+    protocol a pair of consecutive fragments of a 3DMatch / 3DLoMatch benchmark does not; every other pair does."""
+    if criterion == "3dmatch" and any(b in str(meta.get("benchmark", "")) for b in BENCHMARKS_3DMATCH):
+        return not metrics.is_consecutive(meta["ref_id"], meta["src_id"])
     return True
 
 
@@ -334,7 +334,7 @@ def _evaluate_pair(pair: _Pair, described: Described, estimator: Estimator, prot
     k, sample, info = pair
     eval_cfg, criterion, acceptance = protocol.eval_cfg, protocol.criterion, protocol.acceptance
     gt = np.asarray(sample.transform, np.float64)
-    counted = counted_pair(sample, criterion)
+    counted = counted_pair(sample.meta, criterion)
     rmse_fallback = criterion == "3dmatch" and info is None
     overlap_pts = _overlap_points(sample, eval_cfg.rmse_overlap_radius) if rmse_fallback else None
     rows, estimator_s = [], []

@@ -260,8 +260,8 @@ def test_network_describer_chunk_runs_every_network_call_before_lgr(monkeypatch)
 def test_counted_pairs_leave_out_consecutive_fragments_under_the_3dmatch_protocol():
     from gmonet_jax.registration.evaluate import counted_pair
 
-    assert not counted_pair(sample(0, 0, 1)) and counted_pair(sample(0, 0, 2))
-    assert counted_pair(sample(0, 0, 1), criterion="kitti")
+    assert not counted_pair(sample(0, 0, 1).meta) and counted_pair(sample(0, 0, 2).meta)
+    assert counted_pair(sample(0, 0, 1).meta, criterion="kitti")
     rep = evaluate([sample(0, 0, 1), sample(1, 0, 5)], perfect_describe, CFG.replace(samples=(200,)),
                    on_missing_info="rmse", progress=False)
     assert [r.counted for r in rep.records[(200, 0)]] == [False, True]
